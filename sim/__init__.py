@@ -1,0 +1,1 @@
+"""The digital twin: MuJoCo excavator, height-field soil, hydraulics, sensors, recording."""

@@ -1,0 +1,132 @@
+"""The MuJoCo excavator: model with the scenario's terrain, named handles, pose setting, bucket geometry.
+
+Everything geometric is read from the compiled model (sites, tendons, mesh) or models/machine.yaml.
+"""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from models import EXCAVATOR_XML
+from perception.machine import CYLINDERS
+
+HINGES = ("boom", "arm", "bucket")
+
+
+def build_model(nx: int, ny: int, x0: float, y0: float, cell: float, z0: float, dz: float) -> mujoco.MjModel:
+    """Compile the excavator with an (ny, nx) height field whose samples sit at the soil cell centres."""
+    spec = mujoco.MjSpec.from_file(str(EXCAVATOR_XML))
+    rx, ry = (nx - 1) * cell / 2.0, (ny - 1) * cell / 2.0
+    hf = spec.add_hfield(name="terrain")
+    hf.nrow, hf.ncol, hf.size = ny, nx, [rx, ry, dz, 0.5]
+    hf.userdata = np.zeros(ny * nx, dtype=np.float32)
+    spec.add_material(name="soil", rgba=[0.55, 0.47, 0.36, 1.0])
+    g = spec.worldbody.add_geom(name="terrain", type=mujoco.mjtGeom.mjGEOM_HFIELD, pos=[x0 + rx, y0 + ry, z0])
+    g.hfieldname, g.contype, g.conaffinity, g.material = "terrain", 1, 1, "soil"
+    return spec.compile()
+
+
+class Excavator:
+    """Named access to one model/data pair."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData | None = None):
+        self.model = model
+        self.data = data if data is not None else mujoco.MjData(model)
+        m = model
+        self.qadr = {n: int(m.jnt_qposadr[m.joint(n).id]) for n in ("swing", *HINGES, "side_link", "bucket_link")}
+        self.dadr = {n: int(m.jnt_dofadr[m.joint(n).id]) for n in ("swing", *HINGES)}
+        self.tendon = {c: m.tendon(f"{c}_cyl").id for c in CYLINDERS}
+        self.act = {n: m.actuator(f"{n}_cyl" if n != "swing" else n).id for n in ("swing", *CYLINDERS)}
+        self.site = {n: m.site(n).id for n in ("arm_N", "bucket_Q", "bucket_T", "bucket_D")}
+        self.body = {n: m.body(n).id for n in ("arm", "bucket", "house")}
+        self.hfield_id = m.hfield("terrain").id
+        self.terrain_geom = m.geom("terrain").id
+        side = m.site("side_link_M").pos
+        link = m.site("bucket_link_Q").pos
+        self._nm, self._mq = float(np.linalg.norm(side)), float(np.linalg.norm(link))
+
+    # --- pose ---------------------------------------------------------------------------------------
+    def set_pose(self, swing: float, angles: np.ndarray) -> None:
+        """Set swing and [boom, arm, bucket] angles (rad) and close the bucket four-bar geometrically."""
+        d = self.data
+        d.qpos[:] = 0.0
+        d.qvel[:] = 0.0
+        d.qpos[self.qadr["swing"]] = swing
+        for n, a in zip(HINGES, angles):
+            d.qpos[self.qadr[n]] = a
+        mujoco.mj_kinematics(self.model, d)
+        # N and Q in the arm frame (x-z plane): intersect circles |MN| = NM, |MQ| = MQ
+        R, p = d.xmat[self.body["arm"]].reshape(3, 3), d.xpos[self.body["arm"]]
+        n = R.T @ (d.site_xpos[self.site["arm_N"]] - p)
+        q = R.T @ (d.site_xpos[self.site["bucket_Q"]] - p)
+        n2, q2 = n[[0, 2]], q[[0, 2]]
+        v = q2 - n2
+        L = float(np.linalg.norm(v))
+        a = (self._nm ** 2 - self._mq ** 2 + L ** 2) / (2 * L)
+        h2 = self._nm ** 2 - a * a
+        if h2 < 0:
+            raise ValueError("bucket four-bar cannot be assembled at this bucket angle")
+        u = v / L
+        perp = np.array([-u[1], u[0]])  # CCW of N->Q: the cylinder side
+        m2 = n2 + a * u + math.sqrt(h2) * perp
+        side = math.atan2(m2[1] - n2[1], m2[0] - n2[0])
+        link = math.atan2(q2[1] - m2[1], q2[0] - m2[0]) - side
+        d.qpos[self.qadr["side_link"]] = side
+        d.qpos[self.qadr["bucket_link"]] = link
+        mujoco.mj_forward(self.model, d)
+
+    def joint_angles(self) -> np.ndarray:
+        """True [boom, arm, bucket] joint angles, rad."""
+        return np.array([self.data.qpos[self.qadr[n]] for n in HINGES])
+
+    def swing(self) -> float:
+        return float(self.data.qpos[self.qadr["swing"]])
+
+    def cylinder_lengths(self) -> np.ndarray:
+        """Pin-to-pin lengths of [boom, arm, bucket] cylinders from the physics, m."""
+        return np.array([self.data.ten_length[self.tendon[c]] for c in CYLINDERS])
+
+    def cylinder_forces(self) -> np.ndarray:
+        """Actuator forces along [boom, arm, bucket] cylinders, N (positive extends)."""
+        return np.array([self.data.actuator_force[self.act[c]] for c in CYLINDERS])
+
+    def tip(self) -> np.ndarray:
+        """World position of the bucket tip T, m."""
+        return self.data.site_xpos[self.site["bucket_T"]].copy()
+
+    def bucket_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation and origin of the bucket body in world."""
+        b = self.body["bucket"]
+        return self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy()
+
+
+def bucket_envelope(profile: np.ndarray, width: float, spacing: float) -> np.ndarray:
+    """Points on the bucket's closed cross-section boundary, extruded over its width (bucket frame), m."""
+    closed = np.vstack([profile, profile[:1]])
+    pts = []
+    for a, b in zip(closed[:-1], closed[1:]):
+        n = max(int(math.ceil(np.linalg.norm(b - a) / spacing)), 1)
+        t = np.arange(n) / n
+        pts.append(a + t[:, None] * (b - a))
+    xz = np.vstack(pts)
+    ny = max(int(math.ceil(width / spacing)), 1) + 1
+    ys = np.linspace(-width / 2.0, width / 2.0, ny)
+    X = np.repeat(xz[:, 0], ny)
+    Z = np.repeat(xz[:, 1], ny)
+    Y = np.tile(ys, len(xz))
+    return np.stack([X, Y, Z], axis=1)
+
+
+def struck_capacity(profile: np.ndarray, width: float) -> float:
+    """Volume below the strike plane: profile area times width, m^3."""
+    x, z = profile[:, 0], profile[:, 1]
+    return abs(0.5 * (np.dot(x, np.roll(z, -1)) - np.dot(z, np.roll(x, -1)))) * width
+
+
+def heaped_capacity(profile: np.ndarray, width: float) -> float:
+    """SAE J296-style heaped capacity: struck volume plus a 1:1 heap over the strike plane, m^3."""
+    strike = float(np.linalg.norm(profile[-1] - profile[0]))
+    heap = strike * width ** 2 / 4.0 - width ** 3 / 12.0 if strike >= width else width * strike ** 2 / 4.0 - strike ** 3 / 12.0
+    return struck_capacity(profile, width) + heap

@@ -1,0 +1,308 @@
+"""Height-field soil: bank and loose layers on a world-aligned grid, mirrored into a MuJoCo hfield.
+
+State per cell: bank surface height (m, world z), bank material, loose layer as mass per area (kg/m^2)
+and its material. Storing the loose layer as mass keeps mass conservation exact whatever the labels do;
+its thickness is mass / loose density. Cell (j, i) is the square centred at (x0 + i*cell, y0 + j*cell).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+G = 9.81
+_DIRS = ((0, 1), (0, -1), (1, 0), (-1, 0))
+
+
+@dataclass(frozen=True)
+class Material:
+    """One soil material; see models/materials.yaml for units."""
+    name: str
+    density: float
+    swell: float
+    cohesion: float
+    friction_deg: float
+    wall_friction_deg: float
+    repose_deg: float
+    reflectivity: float
+    color: tuple[float, float, float]
+
+    @property
+    def loose_density(self) -> float:
+        """Density of the loosened (excavated or dumped) material, kg/m^3."""
+        return self.density / self.swell
+
+
+MATERIAL_KEYS = tuple(f.name for f in fields(Material) if f.name != "name")
+
+
+def load_materials(path: str | Path | None = None, overrides: dict | None = None) -> list[Material]:
+    """Material table from YAML (default models/materials.yaml) with per-material overrides applied."""
+    if path is None:
+        from models import MATERIALS_YAML
+        path = MATERIALS_YAML
+    table = yaml.safe_load(Path(path).read_text())
+    for name, over in (overrides or {}).items():
+        table[name] = {**table.get(name, {}), **over}
+    out = []
+    for name, row in table.items():
+        missing = [k for k in MATERIAL_KEYS if k not in row]
+        if missing:
+            raise ValueError(f"{path}: material '{name}' lacks {', '.join(missing)}")
+        out.append(Material(name=name, **{k: (tuple(row[k]) if k == "color" else float(row[k]))
+                                          for k in MATERIAL_KEYS}))
+    return out
+
+
+@dataclass
+class CutResult:
+    """What one carving step removed: bank volume (m^3) and mass per material (kg)."""
+    bank_volume: float
+    loose_volume: float
+    mass: np.ndarray
+    cells: tuple[np.ndarray, np.ndarray]
+    depth: np.ndarray
+
+
+class Soil:
+    """Grid soil with carving, deposition and angle-of-repose relaxation."""
+
+    def __init__(self, x0: float, y0: float, cell: float, bank_top: np.ndarray, bank_mat: np.ndarray,
+                 materials: list[Material], datum: float):
+        self.x0, self.y0, self.cell = float(x0), float(y0), float(cell)
+        self.bank_top = np.array(bank_top, dtype=float)
+        self.bank_mat = np.array(bank_mat, dtype=np.int16)
+        self.loose_mass = np.zeros_like(self.bank_top)
+        self.loose_mat = self.bank_mat.copy()
+        self.materials = materials
+        self.names = [m.name for m in materials]
+        self.rho_bank = np.array([m.density for m in materials])
+        self.rho_loose = np.array([m.loose_density for m in materials])
+        self.tan_repose = np.tan(np.radians([m.repose_deg for m in materials]))
+        self.datum = float(datum)
+        if np.any(self.bank_top <= self.datum):
+            raise ValueError("terrain: ground reaches below the soil datum")
+        self._hf: np.ndarray | None = None
+
+    # --- geometry ---------------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.bank_top.shape
+
+    @property
+    def cell_area(self) -> float:
+        return self.cell * self.cell
+
+    def loose_thickness(self) -> np.ndarray:
+        """Loose layer thickness per cell, m."""
+        return self.loose_mass / self.rho_loose[self.loose_mat]
+
+    def height(self) -> np.ndarray:
+        """Surface height per cell (bank + loose), world z in m."""
+        return self.bank_top + self.loose_thickness()
+
+    def top_material(self) -> np.ndarray:
+        """Material label of the surface layer per cell."""
+        return np.where(self.loose_mass > 0.0, self.loose_mat, self.bank_mat)
+
+    def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(P,2) world xy in m -> row, column indices and a mask of points inside the grid."""
+        xy = np.asarray(xy, dtype=float)
+        i = np.floor((xy[:, 0] - self.x0) / self.cell + 0.5).astype(np.int64)
+        j = np.floor((xy[:, 1] - self.y0) / self.cell + 0.5).astype(np.int64)
+        ny, nx = self.shape
+        ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        return j, i, ok
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Surface height at (P,2) world xy (nearest cell; NaN outside the grid), m."""
+        j, i, ok = self.cell_index(np.atleast_2d(xy))
+        h = np.full(len(j), np.nan)
+        jj, ii = j[ok], i[ok]
+        h[ok] = self.bank_top[jj, ii] + self.loose_mass[jj, ii] / self.rho_loose[self.loose_mat[jj, ii]]
+        return h
+
+    def total_mass(self) -> float:
+        """Mass of the ground above the datum, kg."""
+        bank = (self.bank_top - self.datum) * self.rho_bank[self.bank_mat]
+        return float(self.cell_area * (bank.sum() + self.loose_mass.sum()))
+
+    # --- MuJoCo mirror ----------------------------------------------------------------------------
+    def attach_hfield(self, model, hfield_id: int, z0: float) -> None:
+        """Mirror the heights into model.hfield_data (in place: rays and contacts see edits at once).
+
+        z0 is the world z of hfield value 0 (the hfield geom's height).
+        """
+        ny, nx = self.shape
+        if model.hfield_nrow[hfield_id] != ny or model.hfield_ncol[hfield_id] != nx:
+            raise ValueError("hfield size does not match the soil grid")
+        adr = model.hfield_adr[hfield_id]
+        self._hf = model.hfield_data[adr: adr + ny * nx].reshape(ny, nx)
+        self._hf_z0, self._hf_dz = float(z0), float(model.hfield_size[hfield_id][2])
+        self.sync()
+
+    def sync(self, rows: slice = slice(None), cols: slice = slice(None)) -> None:
+        """Copy the surface heights of a window into the hfield."""
+        if self._hf is None:
+            return
+        h = self.height()[rows, cols]
+        v = (h - self._hf_z0) / self._hf_dz
+        if v.size and (v.min() < 0.0 or v.max() > 1.0):
+            raise ValueError("terrain: surface left the height-field range")
+        self._hf[rows, cols] = v
+
+    # --- carving ----------------------------------------------------------------------------------
+    def carve(self, points: np.ndarray) -> CutResult:
+        """Lower every cell above the lowest of (P,3) world points falling in it (the bucket's envelope)."""
+        nmat = len(self.materials)
+        j, i, ok = self.cell_index(points[:, :2])
+        if not np.any(ok):
+            return CutResult(0.0, 0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0))
+        ny, nx = self.shape
+        flat = j[ok] * nx + i[ok]
+        uniq, inv = np.unique(flat, return_inverse=True)
+        env = np.full(len(uniq), np.inf)
+        np.minimum.at(env, inv, points[ok, 2])
+        jj, ii = uniq // nx, uniq % nx
+        lt = self.loose_mass[jj, ii] / self.rho_loose[self.loose_mat[jj, ii]]
+        h = self.bank_top[jj, ii] + lt
+        cut = h - env
+        sel = cut > 0.0
+        if not np.any(sel):
+            return CutResult(0.0, 0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0))
+        jj, ii, cut, lt = jj[sel], ii[sel], cut[sel], lt[sel]
+        d_loose = np.minimum(cut, lt)
+        d_bank = cut - d_loose
+        lm, bm = self.loose_mat[jj, ii], self.bank_mat[jj, ii]
+        m_loose = np.where(d_loose >= lt, self.loose_mass[jj, ii], d_loose * self.rho_loose[lm])
+        self.loose_mass[jj, ii] -= m_loose
+        self.loose_mass[jj, ii] = np.maximum(self.loose_mass[jj, ii], 0.0)
+        self.bank_top[jj, ii] -= d_bank
+        a = self.cell_area
+        mass = (np.bincount(lm, m_loose * a, nmat) + np.bincount(bm, d_bank * self.rho_bank[bm] * a, nmat))
+        self._sync_cells(jj, ii)
+        return CutResult(float(d_bank.sum() * a), float((m_loose / self.rho_loose[lm]).sum() * a), mass,
+                         (jj, ii), cut)
+
+    def _sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
+        if len(jj):
+            self.sync(slice(jj.min(), jj.max() + 1), slice(ii.min(), ii.max() + 1))
+
+    # --- deposition and relaxation ----------------------------------------------------------------
+    def deposit(self, jj: np.ndarray, ii: np.ndarray, weights: np.ndarray, mass: float, material: int) -> None:
+        """Spread `mass` kg of loose `material` over cells (jj, ii) in proportion to weights."""
+        if mass <= 0.0 or len(jj) == 0:
+            return
+        w = np.asarray(weights, float)
+        w = w / w.sum()
+        add = mass * w / self.cell_area
+        empty = self.loose_mass[jj, ii] <= 0.0
+        self.loose_mat[jj[empty], ii[empty]] = material
+        np.add.at(self.loose_mass, (jj, ii), add)
+        self._sync_cells(jj, ii)
+
+    def deposit_disk(self, xy: tuple[float, float], radius: float, mass: float, material: int) -> None:
+        """Deposit `mass` kg of loose material uniformly on a disk of `radius` m around world xy."""
+        r = max(radius, self.cell)
+        n = int(math.ceil(r / self.cell))
+        cj, ci, ok = self.cell_index(np.array([xy]))
+        if not ok[0]:
+            raise ValueError(f"dump spot {xy} lies outside the terrain")
+        dj, di = np.mgrid[-n:n + 1, -n:n + 1]
+        inside = (dj * dj + di * di) * self.cell ** 2 <= r * r
+        jj, ii = (cj[0] + dj[inside]), (ci[0] + di[inside])
+        ny, nx = self.shape
+        keep = (jj >= 0) & (jj < ny) & (ii >= 0) & (ii < nx)
+        self.deposit(jj[keep], ii[keep], np.ones(keep.sum()), mass, material)
+
+    def slope_excess(self, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
+        """Per cell, the largest rise to a neighbour beyond the repose slope where loose material lies, m."""
+        h = self.height()[rows, cols]
+        loose = self.loose_mass[rows, cols] > 0.0
+        tanr = self.tan_repose[self.loose_mat[rows, cols]] * self.cell
+        out = np.zeros_like(h)
+        for dj, di in _DIRS:
+            nb = _shift(h, dj, di, np.inf)
+            out = np.maximum(out, np.where(loose, h - nb - tanr, 0.0))
+        return out
+
+    def relax(self, rows: slice = slice(None), cols: slice = slice(None), tol: float = 1e-5,
+              max_iter: int = 20000) -> int:
+        """Let loose material slide until no slope exceeds its angle of repose (within tol m); returns iterations."""
+        b = self.bank_top[rows, cols]
+        lm_mass = self.loose_mass[rows, cols].copy()
+        lmat = self.loose_mat[rows, cols].copy()
+        it = 0
+        for it in range(1, max_iter + 1):
+            rho = self.rho_loose[lmat]
+            h = b + lm_mass / rho
+            tanr = self.tan_repose[lmat] * self.cell
+            exc = []
+            for dj, di in _DIRS:
+                e = h - _shift(h, dj, di, np.inf) - tanr
+                exc.append(np.where(lm_mass > 0.0, np.maximum(e, 0.0), 0.0))
+            exc = np.stack(exc)
+            worst = exc.max()
+            if worst <= tol:
+                break
+            n_pos = (exc > 0).sum(axis=0)
+            # moving e/(n+1) to each of n lower neighbours levels an isolated cell exactly at repose
+            move = exc / (n_pos + 1.0) * rho * 0.9
+            total = move.sum(axis=0)
+            scale = np.where(total > lm_mass, lm_mass / np.maximum(total, 1e-300), 1.0)
+            move *= scale
+            out = move.sum(axis=0)
+            lm_new = lm_mass - out
+            incoming = np.stack([_shift(move[k], -dj, -di, 0.0) for k, (dj, di) in enumerate(_DIRS)])
+            src_mat = np.stack([_shift(lmat, -dj, -di, 0) for dj, di in _DIRS])
+            inc = incoming.sum(axis=0)
+            newly = (lm_new <= 0.0) & (inc > 0.0)
+            if np.any(newly):
+                best = np.take_along_axis(src_mat, incoming.argmax(axis=0)[None], 0)[0]
+                lmat = np.where(newly, best, lmat)
+            # a drained cell may end at -1e-17 from round-off
+            lm_mass = np.maximum(lm_new + inc, 0.0)
+        self.loose_mass[rows, cols] = lm_mass
+        self.loose_mat[rows, cols] = lmat
+        self.sync(rows, cols)
+        return it
+
+    def window(self, jj: np.ndarray, ii: np.ndarray, margin: int) -> tuple[slice, slice]:
+        """Slices of the cells' bounding box grown by `margin` cells, clipped to the grid."""
+        ny, nx = self.shape
+        return (slice(max(int(jj.min()) - margin, 0), min(int(jj.max()) + margin + 1, ny)),
+                slice(max(int(ii.min()) - margin, 0), min(int(ii.max()) + margin + 1, nx)))
+
+
+def _shift(a: np.ndarray, dj: int, di: int, fill) -> np.ndarray:
+    """out[j, i] = a[j + dj, i + di], `fill` outside."""
+    out = np.full_like(a, fill)
+    ny, nx = a.shape
+    out[max(-dj, 0):ny - max(dj, 0), max(-di, 0):nx - max(di, 0)] = \
+        a[max(dj, 0):ny - max(-dj, 0) or None, max(di, 0):nx - max(-di, 0) or None]
+    return out
+
+
+def fee_resistance(mat: Material, depth: float, width: float, rake: float, surcharge: float,
+                   loose: bool) -> float:
+    """Fundamental Earthmoving Equation (McKyes): cutting resistance in N for a blade at `rake` rad, depth m."""
+    if depth <= 0.0:
+        return 0.0
+    phi = math.radians(mat.friction_deg)
+    delta = math.radians(mat.wall_friction_deg)
+    c = 0.0 if loose else mat.cohesion
+    gamma = (mat.loose_density if loose else mat.density) * G
+    rho = min(max(rake, math.radians(10.0)), math.radians(90.0))
+    beta = np.radians(np.linspace(5.0, 85.0, 161))
+    den = math.cos(rho + delta) + math.sin(rho + delta) / np.tan(beta + phi)
+    den = np.where(den > 1e-6, den, np.nan)
+    cot_r, cot_b = 1.0 / math.tan(rho), 1.0 / np.tan(beta)
+    n_gamma = (cot_r + cot_b) / (2.0 * den)
+    n_c = (1.0 + cot_b / np.tan(beta + phi)) / den
+    n_q = (cot_r + cot_b) / den
+    f = width * (gamma * depth ** 2 * n_gamma + c * depth * n_c + surcharge * depth * n_q)
+    f = f[np.isfinite(f) & (f > 0)]
+    return float(f.min()) if f.size else 0.0

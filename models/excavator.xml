@@ -17,11 +17,12 @@
   </default>
   <worldbody>
     <light name="sun" pos="0 0 6" dir="0 0 -1" directional="true" castshadow="false"/>
+    <!-- the house only swings above the tracks and never reaches the ground, so it does not collide:
+         hfield collisions cost per covered cell. The boom and the arm do collide with the ground. -->
     <geom name="undercarriage" type="box" size="0.75 0.50 0.12" pos="0 0 -0.28" material="track"/>
     <body name="house" pos="0 0 0">
       <joint name="swing" type="hinge" axis="0 0 1" damping="2000" armature="20"/>
-      <geom name="house" type="box" size="0.55 0.48 0.32" pos="-0.25 0 0.22" mass="550.0"
-            contype="1" conaffinity="0"/>
+      <geom name="house" type="box" size="0.55 0.48 0.32" pos="-0.25 0 0.22" mass="550.0"/>
       <body name="base" pos="0.3 0.0 0.0">
           <site name="base_F" pos="0.000000 0 0.000000" size="0.012" rgba="1 0.8 0 1"/>
           <site name="base_B" pos="0.000000 0 -0.175000" size="0.012" rgba="1 0.8 0 1"/>
@@ -57,13 +58,13 @@
               <site name="bucket_T_right" pos="0.400000 -0.1905 0.000000" size="0.01"/>
             </body>
             <body name="side_link" pos="0.689000 0 0.000000">
-              <joint name="side_link" type="hinge" axis="0 -1 0"/>
+              <joint name="side_link" type="hinge" axis="0 -1 0" armature="1.0"/>
               <geom name="side_link" type="capsule" fromto="0 0 0 0.298000 0 0.000000" size="0.015"
                     mass="2.0" material="steel"/>
           <site name="side_link_N" pos="0.000000 0 0.000000" size="0.012" rgba="1 0.8 0 1"/>
           <site name="side_link_M" pos="0.298000 0 0.000000" size="0.012" rgba="1 0.8 0 1"/>
               <body name="bucket_link" pos="0.298000 0 0.000000">
-                <joint name="bucket_link" type="hinge" axis="0 -1 0"/>
+                <joint name="bucket_link" type="hinge" axis="0 -1 0" armature="1.0"/>
                 <geom name="bucket_link" type="capsule" fromto="0 0 0 0.249000 0 0.000000" size="0.015"
                       mass="2.5" material="steel"/>
           <site name="bucket_link_M" pos="0.000000 0 0.000000" size="0.012" rgba="1 0.8 0 1"/>
@@ -85,8 +86,8 @@
   </tendon>
   <actuator>
     <position name="swing" joint="swing" kp="2e5" kv="2e4" forcerange="-6000.0 6000.0"/>
-    <position name="boom_cyl" tendon="boom_cyl" kp="4e6" kv="6e4" ctrlrange="0.4950 0.7450" forcerange="-53391.4 79278.1"/>
-    <position name="arm_cyl" tendon="arm_cyl" kp="4e6" kv="6e4" ctrlrange="0.4600 0.7200" forcerange="-48537.6 68357.1"/>
-    <position name="bucket_cyl" tendon="bucket_cyl" kp="4e6" kv="6e4" ctrlrange="0.4200 0.7100" forcerange="-25886.7 40448.0"/>
+    <position name="boom_cyl" tendon="boom_cyl" kp="4e+07" kv="2e+05" ctrlrange="0.4950 0.7450" forcerange="-53391.4 79278.1"/>
+    <position name="arm_cyl" tendon="arm_cyl" kp="2e+07" kv="1.5e+05" ctrlrange="0.4600 0.7200" forcerange="-48537.6 68357.1"/>
+    <position name="bucket_cyl" tendon="bucket_cyl" kp="5e+06" kv="5e+04" ctrlrange="0.4200 0.7100" forcerange="-25886.7 40448.0"/>
   </actuator>
 </mujoco>

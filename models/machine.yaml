@@ -34,9 +34,10 @@ pins:
     T: [0.400000, 0.000000]
 # pin-to-pin length = l0 + stroke (LVDT, 0 = fully retracted); bore/rod diameters in m; max_flow in m^3/s
 cylinders:
-  boom: {from: base.B, to: boom.G, l0: 0.495, stroke_max: 0.250, bore: 0.070, rod: 0.040, max_flow: 4.667e-4}
-  arm: {from: boom.H, to: arm.K, l0: 0.460, stroke_max: 0.260, bore: 0.065, rod: 0.035, max_flow: 4.0e-4}
-  bucket: {from: arm.L, to: side_link.M, l0: 0.420, stroke_max: 0.290, bore: 0.050, rod: 0.030, max_flow: 3.0e-4}
+# servo_kp (N/m) and servo_kv (N s/m): the valve's stroke servo, stiff against the load it moves
+  boom: {from: base.B, to: boom.G, l0: 0.495, stroke_max: 0.250, bore: 0.070, rod: 0.040, max_flow: 4.667e-4, servo_kp: 4.0e+7, servo_kv: 2.0e+5}
+  arm: {from: boom.H, to: arm.K, l0: 0.460, stroke_max: 0.260, bore: 0.065, rod: 0.035, max_flow: 4.0e-4, servo_kp: 2.0e+7, servo_kv: 1.5e+5}
+  bucket: {from: arm.L, to: side_link.M, l0: 0.420, stroke_max: 0.290, bore: 0.050, rod: 0.030, max_flow: 3.0e-4, servo_kp: 5.0e+6, servo_kv: 5.0e+4}
 joint_limits_deg: {boom: [-49.61, 58.84], arm: [-140.94, -41.08], bucket: [-151.36, -3.50]}
 hydraulics:
   relief_pressure: 2.06e+7   # Pa, main relief: caps the cylinder force
@@ -55,4 +56,6 @@ bucket_profile:
   - [0.260, 0.220]
   - [0.340, 0.130]
   - [0.400, 0.000]
+# rotor-like inertia (kg m^2) on the light four-bar links keeps the stiff bucket servo stable at a 1 ms step
+link_armature: 1.0
 masses_kg: {house: 550.0, boom: 55.0, arm: 30.0, bucket: 28.0, side_link: 2.0, bucket_link: 2.5}

@@ -96,6 +96,12 @@ class Excavator:
         """World position of the bucket tip T, m."""
         return self.data.site_xpos[self.site["bucket_T"]].copy()
 
+    def tip_velocity(self) -> np.ndarray:
+        """World linear velocity of the bucket tip T, m/s."""
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.site["bucket_T"], v, 0)
+        return v[3:].copy()
+
     def bucket_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Rotation and origin of the bucket body in world."""
         b = self.body["bucket"]

@@ -65,6 +65,7 @@ class CutResult:
     mass: np.ndarray
     cells: tuple[np.ndarray, np.ndarray]
     depth: np.ndarray
+    footprint: tuple[np.ndarray, np.ndarray]  # every cell under the points, cut or not
 
 
 class Soil:
@@ -100,9 +101,10 @@ class Soil:
         """Loose layer thickness per cell, m."""
         return self.loose_mass / self.rho_loose[self.loose_mat]
 
-    def height(self) -> np.ndarray:
-        """Surface height per cell (bank + loose), world z in m."""
-        return self.bank_top + self.loose_thickness()
+    def height(self, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
+        """Surface height per cell (bank + loose) of a window (default: all), world z in m."""
+        lm = self.loose_mass[rows, cols]
+        return self.bank_top[rows, cols] + lm / self.rho_loose[self.loose_mat[rows, cols]]
 
     def top_material(self) -> np.ndarray:
         """Material label of the surface layer per cell."""
@@ -148,7 +150,7 @@ class Soil:
         """Copy the surface heights of a window into the hfield."""
         if self._hf is None:
             return
-        h = self.height()[rows, cols]
+        h = self.height(rows, cols)
         v = (h - self._hf_z0) / self._hf_dz
         if v.size and (v.min() < 0.0 or v.max() > 1.0):
             raise ValueError("terrain: surface left the height-field range")
@@ -160,19 +162,20 @@ class Soil:
         nmat = len(self.materials)
         j, i, ok = self.cell_index(points[:, :2])
         if not np.any(ok):
-            return CutResult(0.0, 0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0))
+            return CutResult(0.0, 0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0), (j[:0], i[:0]))
         ny, nx = self.shape
         flat = j[ok] * nx + i[ok]
         uniq, inv = np.unique(flat, return_inverse=True)
         env = np.full(len(uniq), np.inf)
         np.minimum.at(env, inv, points[ok, 2])
         jj, ii = uniq // nx, uniq % nx
+        foot = (jj, ii)
         lt = self.loose_mass[jj, ii] / self.rho_loose[self.loose_mat[jj, ii]]
         h = self.bank_top[jj, ii] + lt
         cut = h - env
         sel = cut > 0.0
         if not np.any(sel):
-            return CutResult(0.0, 0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0))
+            return CutResult(0.0, 0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0), foot)
         jj, ii, cut, lt = jj[sel], ii[sel], cut[sel], lt[sel]
         d_loose = np.minimum(cut, lt)
         d_bank = cut - d_loose
@@ -185,7 +188,7 @@ class Soil:
         mass = (np.bincount(lm, m_loose * a, nmat) + np.bincount(bm, d_bank * self.rho_bank[bm] * a, nmat))
         self._sync_cells(jj, ii)
         return CutResult(float(d_bank.sum() * a), float((m_loose / self.rho_loose[lm]).sum() * a), mass,
-                         (jj, ii), cut)
+                         (jj, ii), cut, foot)
 
     def _sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
         if len(jj):
@@ -204,6 +207,20 @@ class Soil:
         np.add.at(self.loose_mass, (jj, ii), add)
         self._sync_cells(jj, ii)
 
+    def ring(self, jj: np.ndarray, ii: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Cells within `width` cells of a cell set but not in it (where a full bucket pushes soil)."""
+        rows, cols = self.window(jj, ii, width)
+        m = np.zeros((rows.stop - rows.start, cols.stop - cols.start), bool)
+        m[jj - rows.start, ii - cols.start] = True
+        grown = m.copy()
+        for _ in range(width):
+            g = grown.copy()
+            for dj, di in _DIRS:
+                g |= _shift(grown, dj, di, False)
+            grown = g
+        rj, ri = np.nonzero(grown & ~m)
+        return rj + rows.start, ri + cols.start
+
     def deposit_disk(self, xy: tuple[float, float], radius: float, mass: float, material: int) -> None:
         """Deposit `mass` kg of loose material uniformly on a disk of `radius` m around world xy."""
         r = max(radius, self.cell)
@@ -220,7 +237,7 @@ class Soil:
 
     def slope_excess(self, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
         """Per cell, the largest rise to a neighbour beyond the repose slope where loose material lies, m."""
-        h = self.height()[rows, cols]
+        h = self.height(rows, cols)
         loose = self.loose_mass[rows, cols] > 0.0
         tanr = self.tan_repose[self.loose_mat[rows, cols]] * self.cell
         out = np.zeros_like(h)

@@ -76,7 +76,7 @@ def mjcf(m: dict) -> str:
         tendons.append(f'    <spatial name="{name}_cyl" width="0.022" rgba="0.15 0.15 0.15 1">'
                        f'<site site="{s1}"/><site site="{s2}"/></spatial>')
         acts.append(
-            f'    <position name="{name}_cyl" tendon="{name}_cyl" kp="4e6" kv="6e4" '
+            f'    <position name="{name}_cyl" tendon="{name}_cyl" kp="{c["servo_kp"]:.4g}" kv="{c["servo_kv"]:.4g}" '
             f'ctrlrange="{c["l0"]:.4f} {c["l0"] + c["stroke_max"]:.4f}" '
             f'forcerange="{-relief * a_rod:.1f} {relief * a_head:.1f}"/>')
     boom_c, arm_d = pins["boom"]["C"], pins["arm"]["D"]
@@ -103,11 +103,12 @@ def mjcf(m: dict) -> str:
   </default>
   <worldbody>
     <light name="sun" pos="0 0 6" dir="0 0 -1" directional="true" castshadow="false"/>
+    <!-- the house only swings above the tracks and never reaches the ground, so it does not collide:
+         hfield collisions cost per covered cell. The boom and the arm do collide with the ground. -->
     <geom name="undercarriage" type="box" size="0.75 0.50 0.12" pos="0 0 -0.28" material="track"/>
     <body name="house" pos="0 0 0">
       <joint name="swing" type="hinge" axis="0 0 1" damping="2000" armature="20"/>
-      <geom name="house" type="box" size="0.55 0.48 0.32" pos="-0.25 0 0.22" mass="{mass['house']}"
-            contype="1" conaffinity="0"/>
+      <geom name="house" type="box" size="0.55 0.48 0.32" pos="-0.25 0 0.22" mass="{mass['house']}"/>
       <body name="base" pos="{hx} {hy} {hz}">
 {sites("base")}
         <geom name="boom_bracket" type="capsule" fromto="0 0 0 {_p(pins['base']['B'])}" size="0.05"
@@ -133,12 +134,12 @@ def mjcf(m: dict) -> str:
               <site name="bucket_T_right" pos="{tx:.6f} {-half_w} {tz:.6f}" size="0.01"/>
             </body>
             <body name="side_link" pos="{_p(arm_n)}">
-              <joint name="side_link" type="hinge" axis="0 -1 0"/>
+              <joint name="side_link" type="hinge" axis="0 -1 0" armature="{m['link_armature']}"/>
               <geom name="side_link" type="capsule" fromto="0 0 0 {_p(sl_m)}" size="0.015"
                     mass="{mass['side_link']}" material="steel"/>
 {sites("side_link")}
               <body name="bucket_link" pos="{_p(sl_m)}">
-                <joint name="bucket_link" type="hinge" axis="0 -1 0"/>
+                <joint name="bucket_link" type="hinge" axis="0 -1 0" armature="{m['link_armature']}"/>
                 <geom name="bucket_link" type="capsule" fromto="0 0 0 {_p(bq)}" size="0.015"
                       mass="{mass['bucket_link']}" material="steel"/>
 {sites("bucket_link")}

@@ -1,0 +1,1 @@
+"""Monitoring pipeline: reads recordings (twin or field), runs perception, scores against truth."""

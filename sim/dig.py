@@ -1,0 +1,125 @@
+"""Dig-cycle planning: task-space waypoints -> joint trajectories at the control rate.
+
+A cycle is penetrate -> drag -> curl -> lift -> swing -> dump (then the next cycle's approach, or return).
+The bucket chord angle asked for at each waypoint is clipped to what the joint and stroke limits allow
+at that tip position; a tip position with no feasible bucket angle makes the dig unreachable.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.kinematics import Linkage
+
+PHI_SCAN = np.radians(np.arange(-260.0, 61.0, 1.0))
+PHI_MARGIN = math.radians(3.0)
+TOOL_SPEED = 0.25       # m/s, tip speed while in soil
+STROKE_USE = 0.8        # fraction of the flow-limited cylinder speed the plan may use
+CURL_PHI, PEN_PHI, DRAG_PHI, DUMP_PHI = (math.radians(a) for a in (-205.0, -80.0, -115.0, -40.0))
+
+
+class UnreachableDig(ValueError):
+    """A dig (or the dump) that the linkage cannot reach."""
+
+
+@dataclass
+class Waypoint:
+    swing: float   # rad
+    r: float       # tip x in the boom plane, m
+    z: float       # tip z, m (world z; the boom plane origin F is at z = 0)
+    phi: float     # desired bucket chord angle, rad
+
+
+@dataclass
+class Phase:
+    name: str
+    dig: int
+    swing: np.ndarray   # (n,) rad
+    angles: np.ndarray  # (n, 3) rad
+
+
+def phi_range(lk: Linkage, r: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Feasible bucket-angle interval [lo, hi] (rad) at each tip position; NaN where none."""
+    n, k = len(r), len(PHI_SCAN)
+    tip = np.repeat(np.stack([r, z], 1), k, axis=0)
+    q = lk.angles_from_tip(tip, np.tile(PHI_SCAN, n))
+    ok = lk.within_limits(q).reshape(n, k)
+    lo = np.where(ok.any(1), PHI_SCAN[np.argmax(ok, axis=1)], np.nan)
+    hi = np.where(ok.any(1), PHI_SCAN[k - 1 - np.argmax(ok[:, ::-1], axis=1)], np.nan)
+    return lo, hi
+
+
+def clip_bucket_angle(lk: Linkage, r, z, phi) -> np.ndarray:
+    lo, hi = phi_range(lk, np.atleast_1d(r), np.atleast_1d(z))
+    lo, hi = lo + PHI_MARGIN, np.maximum(hi - PHI_MARGIN, lo + PHI_MARGIN)
+    return np.clip(phi, lo, hi)  # NaN propagates from unreachable positions
+
+
+def plane_coords(lk: Linkage, x: float, y: float) -> tuple[float, float]:
+    """World (x, y) -> (swing angle rad, tip x in the boom plane m)."""
+    return math.atan2(y, x), math.hypot(x, y) - float(lk.boom_foot[0])
+
+
+def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: float | None,
+                v_limit: np.ndarray, swing_speed: float, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """Joint trajectory from a to b with a cosine time law, slow enough for the flow-limited cylinders."""
+    u = np.linspace(0.0, 1.0, 101)
+    sw, r, z, ph = (np.interp(u, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z", "phi"))
+    ph = clip_bucket_angle(lk, r, z, ph)
+    if np.any(np.isnan(ph)):
+        k = int(np.argmax(np.isnan(ph)))
+        raise UnreachableDig(f"{label}: tip position r={r[k]:.2f} m, z={z[k]:.2f} m is out of reach")
+    q = lk.angles_from_tip(np.stack([r, z], 1), ph)
+    s = lk.strokes(q)
+    rate = np.abs(np.diff(s, axis=0)).max(axis=0) * 100.0 / (STROKE_USE * v_limit)
+    need = [rate.max(), abs(b.swing - a.swing) / (STROKE_USE * swing_speed) * 1.0]
+    if tool_speed:
+        need.append(math.hypot(b.r - a.r, b.z - a.z) / tool_speed)
+    T = max(0.4, 0.5 * math.pi * max(need))
+    n = int(math.ceil(T / dt))
+    tt = (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n)) / 2.0
+    sw, r, z, ph = (np.interp(tt, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z", "phi"))
+    ph = clip_bucket_angle(lk, r, z, ph)
+    if np.any(np.isnan(ph)):
+        raise UnreachableDig(f"{label}: the path leaves the workspace")
+    return sw, lk.angles_from_tip(np.stack([r, z], 1), ph)
+
+
+def dig_waypoints(lk: Linkage, dig, surface, clearance: float) -> dict[str, Waypoint]:
+    """Penetrate/drag/curl/lift waypoints of one dig; surface(x, y) gives the local ground height, m."""
+    psi, r0 = plane_coords(lk, dig.x, dig.y)
+    r1 = r0 - dig.drag_length
+    c, s = math.cos(psi), math.sin(psi)
+    bf = float(lk.boom_foot[0])
+    z0 = surface((bf + r0) * c, (bf + r0) * s)
+    z1 = surface((bf + r1) * c, (bf + r1) * s)
+    top = max(z0, z1) + clearance
+    return {
+        "approach": Waypoint(psi, r0 + 0.05, z0 + 0.20, PEN_PHI),
+        "penetrate": Waypoint(psi, r0, z0 - dig.depth, PEN_PHI),
+        "drag": Waypoint(psi, r1, z1 - dig.depth, DRAG_PHI),
+        "curl": Waypoint(psi, r1 - 0.08, z1 - dig.depth + 0.30, CURL_PHI),
+        "lift": Waypoint(psi, r1 - 0.10, top, CURL_PHI),
+    }
+
+
+def dump_waypoints(lk: Linkage, dump, ground: float) -> dict[str, Waypoint]:
+    """Carry-over and dump waypoints above the dump spot."""
+    psi, r = plane_coords(lk, dump.x, dump.y)
+    z = ground + dump.release_height
+    return {"swing": Waypoint(psi, r, z, CURL_PHI), "dump": Waypoint(psi, r, z, DUMP_PHI)}
+
+
+def check_reachable(lk: Linkage, digs, dump, surface) -> None:
+    """Fail before simulating if any dig's or the dump's waypoints are out of reach."""
+    for i, d in enumerate(digs):
+        wps = dig_waypoints(lk, d, surface, 0.35)
+        for name, w in wps.items():
+            if np.isnan(clip_bucket_angle(lk, w.r, w.z, w.phi)).any():
+                raise UnreachableDig(f"digs[{i}] ({d.x}, {d.y}, depth {d.depth}): the {name} point "
+                                     f"(r={w.r:.2f} m from the boom foot, z={w.z:.2f} m) is out of reach")
+    for name, w in dump_waypoints(lk, dump, surface(dump.x, dump.y)).items():
+        if np.isnan(clip_bucket_angle(lk, w.r, w.z, w.phi)).any():
+            raise UnreachableDig(f"dump ({dump.x}, {dump.y}): the {name} point is out of reach")

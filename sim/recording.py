@@ -1,0 +1,101 @@
+"""MCAP writer with ROS 2 (CDR) message encodings, written unchunked and flushed as it goes.
+
+Unchunked records go to disk one by one, so a killed run leaves a file that a streaming reader reads up
+to its last complete message; the summary and footer are added on close.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+DIG_EVENT_TYPE = "extwin_msgs/msg/DigEvent"
+DIG_EVENT_DEF = """std_msgs/Header header
+uint32 index
+string phase
+"""
+T0_NS = 1_700_000_000 * 1_000_000_000  # recordings start at a fixed epoch so runs are byte-identical
+
+
+def typestore():
+    """ROS 2 Humble types plus the twin's DigEvent."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg(DIG_EVENT_DEF, DIG_EVENT_TYPE))
+    return ts
+
+
+class RecordingWriter:
+    """Append ROS 2 messages to an MCAP file; one channel per topic."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, object]):
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")
+        self._w = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
+        self._w.start(profile="ros2", library="excavation-twin")
+        self.ts = typestore()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._seq = 0
+        self._w.add_metadata("extwin", {k: json.dumps(v) for k, v in metadata.items()})
+        self.T = self.ts.types
+        self._fh.flush()
+
+    def stamp(self, t: float):
+        ns = T0_NS + int(round(t * 1e9))
+        return self.T["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+    def header(self, t: float, frame: str):
+        return self.T["std_msgs/msg/Header"](stamp=self.stamp(t), frame_id=frame)
+
+    def write(self, topic: str, msgtype: str, t: float, msg) -> None:
+        """Serialise msg (a rosbags message of msgtype) on topic at sim time t s."""
+        if topic not in self._channels:
+            if msgtype not in self._schemas:
+                text, _ = self.ts.generate_msgdef(msgtype, ros_version=2)
+                self._schemas[msgtype] = self._w.register_schema(msgtype, "ros2msg", text.encode())
+            cid = self._w.register_channel(topic, "cdr", self._schemas[msgtype])
+            self._channels[topic] = (cid, msgtype)
+        cid, _ = self._channels[topic]
+        ns = T0_NS + int(round(t * 1e9))
+        self._w.add_message(cid, ns, bytes(self.ts.serialize_cdr(msg, msgtype)), ns, self._seq)
+        self._seq += 1
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._w.finish()
+            self._fh.close()
+
+    # --- message helpers --------------------------------------------------------------------------
+    def joint_state(self, t: float, names: list[str], position: np.ndarray) -> None:
+        m = self.T["sensor_msgs/msg/JointState"](header=self.header(t, "house"), name=list(names),
+                                                  position=np.asarray(position, np.float64),
+                                                  velocity=np.zeros(0), effort=np.zeros(0))
+        self.write("/excavator/joint_states", "sensor_msgs/msg/JointState", t, m)
+
+    def pressure(self, t: float, topic: str, frame: str, pa: float, variance: float) -> None:
+        m = self.T["sensor_msgs/msg/FluidPressure"](header=self.header(t, frame), fluid_pressure=float(pa),
+                                                     variance=float(variance))
+        self.write(topic, "sensor_msgs/msg/FluidPressure", t, m)
+
+    def tf(self, t: float, transforms: list[tuple[str, str, np.ndarray, np.ndarray]], static: bool = False) -> None:
+        """transforms: (parent, child, translation xyz m, quaternion wxyz)."""
+        T = self.T
+        msgs = [T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(t, parent), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]),
+                                                           w=float(q[0]))))
+                for parent, child, p, q in transforms]
+        self.write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage", t,
+                   T["tf2_msgs/msg/TFMessage"](transforms=msgs))
+
+    def dig_event(self, t: float, index: int, phase: str) -> None:
+        m = self.T[DIG_EVENT_TYPE](header=self.header(t, "world"), index=int(index), phase=phase)
+        self.write("/events/dig", DIG_EVENT_TYPE, t, m)

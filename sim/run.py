@@ -1,0 +1,505 @@
+"""One simulation: scenario -> physics + soil + hydraulics + sensors -> recording.mcap and truth files."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+from perception.kinematics import Linkage
+from perception.machine import CYLINDERS, cylinders, load_machine
+from sim import dig as plan
+from sim.excavator import Excavator, build_model, bucket_envelope, heaped_capacity, struck_capacity
+from sim.hydraulics import StrokeServo, chamber_pressures, net_force
+from sim.recording import RecordingWriter
+from sim.scenario import Scenario, to_dict
+from sim.sensors.proprio import read_lvdt, read_pressure, read_swing
+from sim.soil import G, Soil, fee_resistance, load_materials
+from sim.terrain import HFIELD_BELOW, HFIELD_RANGE, build_soil, cell_centres
+
+CTRL_DT = 0.01          # s, control, soil and sensor tick
+SUBSTEPS = 10           # physics steps per tick (1 ms each)
+DUMP_TIME = 0.6         # s to empty the bucket once it faces down
+SOIL_PHASES = ("penetrate", "drag", "curl", "lift")
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product without np.cross's per-call overhead (this runs every tick)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def quat_z(a: float) -> np.ndarray:
+    return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
+
+
+def quat_hinge(a: float) -> np.ndarray:
+    """Rotation by a about -y (the MJCF hinge axis: CCW positive in the boom plane), wxyz."""
+    return np.array([math.cos(a / 2), 0.0, -math.sin(a / 2), 0.0])
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
+    return q
+
+
+def optical_frame(position, look_at, roll_deg: float) -> np.ndarray:
+    """Rotation (columns x right, y down, z forward: REP-103 optical) of a camera looking at a point."""
+    z = np.asarray(look_at, float) - np.asarray(position, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-9:
+        x = np.array([0.0, -1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = math.radians(roll_deg)
+    xr, yr = math.cos(r) * x + math.sin(r) * y, -math.sin(r) * x + math.cos(r) * y
+    return np.stack([xr, yr, z], axis=1)
+
+
+def rpy_matrix(rpy_deg) -> np.ndarray:
+    r, p, y = np.radians(rpy_deg)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def polygon_mask(x: np.ndarray, y: np.ndarray, poly: list) -> np.ndarray:
+    """Even-odd point-in-polygon test for arrays of points."""
+    inside = np.zeros(x.shape, bool)
+    p = np.asarray(poly, float)
+    for (x1, y1), (x2, y2) in zip(p, np.roll(p, -1, axis=0)):
+        cond = (y1 > y) != (y2 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = (x2 - x1) * (y - y1) / (y2 - y1) + x1
+        inside ^= cond & (x < xc)
+    return inside
+
+
+def default_dig_region(lk: Linkage, digs) -> list[list[float]]:
+    """Axis-aligned box around every dig's swept footprint, with a 0.3 m margin."""
+    pts = []
+    bf = float(lk.boom_foot[0])
+    for d in digs:
+        psi, r0 = plan.plane_coords(lk, d.x, d.y)
+        for r in (r0 + 0.1, r0 - d.drag_length - 0.2):
+            for lat in (-0.3, 0.3):
+                pts.append(((bf + r) * math.cos(psi) - lat * math.sin(psi),
+                            (bf + r) * math.sin(psi) + lat * math.cos(psi)))
+    p = np.asarray(pts)
+    (x0, y0), (x1, y1) = p.min(0), p.max(0)
+    return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
+
+
+@dataclass
+class DigTruth:
+    index: int
+    bank_volume_cut_m3: float = 0.0
+    cut_mass_kg: np.ndarray | None = None
+    loose_volume_carried_m3: float = 0.0
+    carried_mass_kg: float = 0.0
+    spilled_bank_m3: float = 0.0
+    contact_point: list = field(default_factory=lambda: [0.0, 0.0, math.inf])
+    contact_depth_m: float = 0.0
+    peak_bucket_force_n: float = 0.0
+    peak_bucket_net_force_measured_n: float = 0.0
+    ground_volume_truth_m3: float = 0.0
+    material: str = ""
+    t_start: float = 0.0
+    t_end: float = 0.0
+
+
+@dataclass
+class SimResult:
+    digs: list[DigTruth]
+    sim_time_s: float
+    wall_time_s: float
+    physics_wall_s: float
+    out_dir: Path | None
+
+
+class Twin:
+    """The excavator, its soil and its sensors, stepped together at the control rate."""
+
+    def __init__(self, sc: Scenario, record_path: Path | None = None):
+        self.sc = sc
+        self.machine = load_machine()
+        self.lk = Linkage.from_machine(self.machine)
+        self.cyl = cylinders(self.machine)
+        self.head_area = np.array([self.cyl[c].head_area for c in CYLINDERS])
+        self.rod_area = np.array([self.cyl[c].rod_area for c in CYLINDERS])
+        hyd = self.machine["hydraulics"]
+        self.p_return = float(hyd["return_pressure"])
+        seed_seq = np.random.SeedSequence(sc.seed)
+        terrain_ss, sensor_ss = seed_seq.spawn(2)
+        self.rng = np.random.default_rng(sensor_ss)
+        self.materials = load_materials(overrides=sc.materials)
+        t = sc.terrain
+        self.soil: Soil = build_soil(t, sc.piles, self.materials, np.random.default_rng(terrain_ss))
+        ny, nx = self.soil.shape
+        z0 = t.ground_z - HFIELD_BELOW
+        self.model = build_model(nx, ny, t.x0, t.y0, t.cell, z0, HFIELD_RANGE)
+        self.ex = Excavator(self.model)
+        self.soil.attach_hfield(self.model, self.ex.hfield_id, z0)
+        width = float(self.machine["link_lengths"]["bucket_width"])
+        self.profile = np.asarray(self.machine["bucket_profile"], float)
+        self.capacity = heaped_capacity(self.profile, width)
+        self.struck = struck_capacity(self.profile, width)
+        self.width = width
+        self.envelope = bucket_envelope(self.profile, width, 0.7 * t.cell)
+        lo, hi = self.envelope.min(0), self.envelope.max(0)
+        self.box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        pc = self.profile.mean(axis=0)
+        self.cavity_centre = np.array([pc[0], 0.0, pc[1]])
+        self.plate = np.array([*(self.profile[-2] - self.profile[-1])])
+        self.plate = np.array([self.plate[0], 0.0, self.plate[1]]) / np.linalg.norm(self.plate)
+        self.load = np.zeros(len(self.materials))  # bucket contents, kg per material
+        self._dumped = 0
+        self.servo = StrokeServo(self.cyl, float(hyd["swing_speed_max"]))
+        self.v_limit = np.minimum(self.servo.v_out, self.servo.v_in)
+        self.X, self.Y = cell_centres(t)
+        self.region = sc.dig_region or default_dig_region(self.lk, sc.digs)
+        self.region_mask = polygon_mask(self.X, self.Y, self.region)
+        self.t = 0.0
+        self.physics_wall = 0.0
+        self.ref_height = self.soil.height()
+        self.writer = None
+        self.record_path = record_path
+        self.traj: list[np.ndarray] = []
+        sens = sc.sensors
+        self._next_sensor, self._next_tf = 0.0, 0.0
+        if record_path is not None:
+            meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": self.region,
+                    "machine": {k: v for k, v in self.machine.items() if not k.startswith("_")},
+                    "scenario_config": to_dict(sc), "units": "SI", "frame": "world"}
+            self.writer = RecordingWriter(record_path, meta)
+            self._write_static()
+        self.sens = sens
+
+    # --- setup ------------------------------------------------------------------------------------
+    def home(self) -> plan.Waypoint:
+        return plan.Waypoint(0.0, 1.15, 0.05, plan.CURL_PHI)
+
+    def reset(self) -> None:
+        w = self.home()
+        phi = plan.clip_bucket_angle(self.lk, w.r, w.z, w.phi)
+        q = self.lk.angles_from_tip(np.array([[w.r, w.z]]), phi)[0]
+        self.ex.set_pose(w.swing, q)
+        s = self.ex.cylinder_lengths() - self.lk.l0
+        self.servo.reset(s, w.swing)
+        self._apply_ctrl(s, w.swing)
+        for _ in range(50):  # settle the loop constraint and the servos under gravity
+            self._step_physics()
+
+    def _write_static(self) -> None:
+        st = self.sc.sensors.stereo
+        li = self.sc.sensors.lidar
+        self.writer.tf(0.0, [
+            ("world", "stereo_left_optical", np.asarray(st.position), quat_from_matrix(
+                optical_frame(st.position, st.look_at, st.roll_deg))),
+            ("world", "lidar", np.asarray(li.position), quat_from_matrix(rpy_matrix(li.rpy_deg))),
+        ], static=True)
+
+    # --- stepping ---------------------------------------------------------------------------------
+    def _apply_ctrl(self, strokes: np.ndarray, swing: float) -> None:
+        d = self.ex.data
+        d.ctrl[self.ex.act["swing"]] = swing
+        for k, c in enumerate(CYLINDERS):
+            d.ctrl[self.ex.act[c]] = self.lk.l0[k] + strokes[k]
+
+    def _step_physics(self) -> None:
+        t0 = time.perf_counter()
+        mujoco.mj_step(self.model, self.ex.data, nstep=SUBSTEPS)
+        self.physics_wall += time.perf_counter() - t0
+
+    def _external_forces(self, phase: str, truth: DigTruth | None) -> None:
+        """Weight of the bucket contents and the FEE cutting resistance, applied to the bucket body."""
+        ex, d = self.ex, self.ex.data
+        b = ex.body["bucket"]
+        R, p = ex.bucket_frame()
+        com = d.xipos[b]
+        force, torque = np.zeros(3), np.zeros(3)
+        mass = float(self.load.sum())
+        if mass > 0:
+            f = np.array([0.0, 0.0, -mass * G])
+            force += f
+            torque += _cross(p + R @ self.cavity_centre - com, f)
+        tip = ex.tip()
+        v = ex.tip_velocity()
+        speed = float(np.linalg.norm(v))
+        if phase in SOIL_PHASES and speed > 1e-6:
+            ref = self.soil_ref_at(tip[:2])
+            depth = ref[0] - tip[2]
+            if depth > 0:
+                mat = self.materials[ref[1]]
+                u = v / speed
+                rake = math.acos(float(np.clip(np.dot(R @ self.plate, u), -1.0, 1.0)))
+                vol = float((self.load / self.soil.rho_loose).sum())
+                q = mat.loose_density * G * vol / (self.width * 0.3)
+                fee = fee_resistance(mat, depth, self.width, rake, q, loose=ref[2])
+                f = -u * fee * math.tanh(speed / 0.02)
+                force += f
+                torque += _cross(tip - com, f)
+        d.xfrc_applied[b, :3] = force
+        d.xfrc_applied[b, 3:] = torque
+
+    def soil_ref_at(self, xy: np.ndarray) -> tuple[float, int, bool]:
+        j, i, ok = self.soil.cell_index(xy[None])
+        if not ok[0]:
+            return -math.inf, 0, False
+        j, i = int(j[0]), int(i[0])
+        return float(self.ref_height[j, i]), int(self.ref_mat[j, i]), bool(self.ref_loose[j, i])
+
+    def _carve(self, truth: DigTruth | None) -> None:
+        R, p = self.ex.bucket_frame()
+        box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the full envelope
+        lo = box[:, 2].min()
+        s = self.soil
+        j, i, ok = s.cell_index(np.stack([box[:, :2].min(0), box[:, :2].max(0)]))
+        ny, nx = s.shape
+        rows = slice(int(np.clip(j[0], 0, ny)), int(np.clip(j[1] + 1, 0, ny)))
+        cols = slice(int(np.clip(i[0], 0, nx)), int(np.clip(i[1] + 1, 0, nx)))
+        if rows.start >= rows.stop or cols.start >= cols.stop or lo >= s.height(rows, cols).max():
+            return
+        pts = self.envelope @ R.T + p
+        cut = s.carve(pts)
+        if cut.mass.sum() <= 0:
+            return
+        self.load += cut.mass
+        vol = float((self.load / s.rho_loose).sum())
+        if vol > self.capacity:
+            frac = (vol - self.capacity) / vol
+            spill = self.load * frac
+            self.load -= spill
+            rj, ri = s.ring(*cut.footprint, 2)
+            s.deposit(rj, ri, np.ones(len(rj)), float(spill.sum()), int(np.argmax(spill)))
+        if truth is not None:
+            truth.bank_volume_cut_m3 += cut.bank_volume
+            truth.cut_mass_kg = cut.mass if truth.cut_mass_kg is None else truth.cut_mass_kg + cut.mass
+
+    def _dump(self, rate_kg: float) -> None:
+        R, p = self.ex.bucket_frame()
+        opening = -R[:, 2]
+        if opening[2] > -0.3 or self.load.sum() <= 0:
+            return
+        self._release(min(rate_kg * CTRL_DT, float(self.load.sum())), R, p)
+
+    def _release(self, kg: float, R: np.ndarray, p: np.ndarray) -> None:
+        if kg <= 0:
+            return
+        lip = p + R @ np.array([(self.profile[0, 0] + self.profile[-1, 0]) / 2, 0.0, 0.0])
+        total = float(self.load.sum())
+        part = self.load * (kg / total)
+        xy = (float(lip[0]), float(lip[1]))
+        self.soil.deposit_disk(xy, 0.12, float(part.sum()), int(np.argmax(part)))
+        self._dumped += 1
+        if self._dumped % 10 == 0:  # let the growing heap slump while it is poured, coarsely
+            j, i, _ = self.soil.cell_index(np.array([xy]))
+            self.soil.relax(*self.soil.window(j, i, 30), tol=2e-3, max_iter=400)
+        self.load -= part
+        self.load[self.load < 1e-12] = 0.0
+
+    def tick(self, swing_target: float, s_target: np.ndarray, phase: str, truth: DigTruth | None,
+             dump_rate: float = 0.0) -> None:
+        """One control period: servo references from the stroke targets (m), physics, soil, sensors."""
+        s_ref, sw_ref = self.servo.update(s_target, swing_target, CTRL_DT)
+        self._apply_ctrl(s_ref, sw_ref)
+        self._external_forces(phase, truth)
+        self._step_physics()
+        self.t += CTRL_DT
+        self._carve(truth if phase in SOIL_PHASES else None)
+        if phase == "dump":
+            self._dump(dump_rate)
+        tip = self.ex.tip()
+        if truth is not None and phase in ("penetrate", "drag", "curl"):
+            if tip[2] < truth.contact_point[2]:
+                truth.contact_point = tip.tolist()
+            truth.peak_bucket_force_n = max(truth.peak_bucket_force_n, float(self.ex.cylinder_forces()[2]))
+        self._sense(phase, truth)
+
+    def _sense(self, phase: str, truth: DigTruth | None) -> None:
+        sens = self.sens
+        t = self.t
+        if t + 1e-9 >= self._next_sensor:
+            self._next_sensor += 1.0 / sens.lvdt_rate_hz
+            strokes = self.ex.cylinder_lengths() - self.lk.l0
+            lvdt = read_lvdt(strokes, self.lk.stroke_max, sens.lvdt_noise_m, self.rng)
+            swing = read_swing(self.ex.swing(), sens.swing_noise_rad, self.rng)
+            ph, pr = chamber_pressures(self.ex.cylinder_forces(), self.head_area, self.rod_area, self.p_return)
+            ph = read_pressure(ph, sens.pressure_noise_pa, sens.pressure_max_pa, self.rng)
+            pr = read_pressure(pr, sens.pressure_noise_pa, sens.pressure_max_pa, self.rng)
+            if truth is not None and phase in ("penetrate", "drag", "curl"):
+                fnet = float(net_force(ph[2], pr[2], self.head_area[2], self.rod_area[2]))
+                truth.peak_bucket_net_force_measured_n = max(truth.peak_bucket_net_force_measured_n, fnet)
+            self.traj.append(np.concatenate([[t, self.ex.swing()], self.ex.joint_angles(), self.ex.tip(),
+                                             strokes]))
+            w = self.writer
+            if w is not None:
+                w.joint_state(t, ["swing", "boom_stroke", "arm_stroke", "bucket_stroke"], [swing, *lvdt])
+                var = sens.pressure_noise_pa ** 2
+                for k, c in enumerate(CYLINDERS):
+                    w.pressure(t, f"/hydraulics/{c}/head_pressure", f"{c}_cylinder", ph[k], var)
+                    w.pressure(t, f"/hydraulics/{c}/rod_pressure", f"{c}_cylinder", pr[k], var)
+                if t + 1e-9 >= self._next_tf:
+                    self._next_tf += 1.0 / sens.tf_rate_hz
+                    self._write_tf(t, swing, lvdt)
+                w.flush()
+
+    def _write_tf(self, t: float, swing: float, lvdt: np.ndarray) -> None:
+        """Link poses from the measured strokes, as a robot_state_publisher on the field rig would."""
+        q = self.lk.joint_angles(lvdt[None])[0]
+        bc, ad = self.lk.boom_c, self.lk.arm_d
+        self.writer.tf(t, [
+            ("world", "house", np.zeros(3), quat_z(swing)),
+            ("house", "boom", self.lk.boom_foot, quat_hinge(q[0])),
+            ("boom", "arm", np.array([bc[0], 0.0, bc[1]]), quat_hinge(q[1])),
+            ("arm", "bucket", np.array([ad[0], 0.0, ad[1]]), quat_hinge(q[2])),
+        ])
+
+    def run_phase(self, name: str, dig_index: int, sw: np.ndarray, q: np.ndarray, truth: DigTruth | None,
+                  settle: float = 0.3) -> None:
+        if self.writer is not None:
+            self.writer.dig_event(self.t, dig_index, name)
+        rate = float(self.load.sum()) / DUMP_TIME
+        strokes = self.lk.strokes(q)
+        for k in range(len(sw)):
+            self.tick(sw[k], strokes[k], name, truth, rate)
+        for _ in range(int(settle / CTRL_DT)):
+            self.tick(sw[-1], strokes[-1], name, truth, rate)
+
+    def current_waypoint(self) -> plan.Waypoint:
+        q = self.ex.joint_angles()
+        r, z = self.lk.tip(q[None])[0]
+        return plan.Waypoint(self.ex.swing(), float(r), float(z), float(q.sum()))
+
+    def surface_max(self, x: float, y: float, radius: float = 0.3) -> float:
+        d = np.hypot(self.X - x, self.Y - y) <= radius
+        return float(self.soil.height()[d].max()) if d.any() else self.sc.terrain.ground_z
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True) -> SimResult:
+    """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz."""
+    wall0 = time.perf_counter()
+    out = Path(out_dir) if out_dir is not None else None
+    partial = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        partial = out / "recording.mcap.partial"
+    twin = Twin(sc, partial)
+    lk = twin.lk
+    plan.check_reachable(lk, sc.digs, sc.dump, lambda x, y: twin.surface_max(x, y, 0.1))
+    twin.reset()
+    soil = twin.soil
+    twin.initial_mass = soil.total_mass()
+    h0 = soil.height()
+    heights, mats = [h0], [soil.top_material()]
+    truths: list[DigTruth] = []
+    bar = tqdm(total=len(sc.digs), unit="dig", disable=not progress, leave=False)
+    try:
+        for i, d in enumerate(sc.digs):
+            tr = DigTruth(index=i, t_start=twin.t)
+            twin.ref_height = soil.height()
+            twin.ref_mat = soil.top_material()
+            twin.ref_loose = soil.loose_mass > 0
+            dump_ground = twin.surface_max(sc.dump.x, sc.dump.y, 0.35)
+            wps = plan.dig_waypoints(lk, d, lambda x, y: twin.surface_max(x, y, 0.1),
+                                     max(0.35, dump_ground - twin.surface_max(d.x, d.y) + 0.25))
+            wps.update(plan.dump_waypoints(lk, sc.dump, dump_ground))
+            label = f"digs[{i}]"
+            for name in ("approach", "penetrate", "drag", "curl", "lift", "swing", "dump"):
+                a = twin.current_waypoint()
+                tool = plan.TOOL_SPEED if name in SOIL_PHASES else None
+                sw, q = plan.interpolate(lk, a, wps[name], CTRL_DT, tool, twin.v_limit,
+                                         twin.servo.swing_speed, f"{label} {name}")
+                twin.run_phase(name, i, sw, q, tr)
+                bar.set_postfix_str(f"{name} t={twin.t:.1f}s")
+                if name == "lift":
+                    tr.loose_volume_carried_m3 = float((twin.load / soil.rho_loose).sum())
+                    tr.carried_mass_kg = float(twin.load.sum())
+                    tr.spilled_bank_m3 = tr.bank_volume_cut_m3 - float((twin.load / soil.rho_bank).sum())
+            R, p = twin.ex.bucket_frame()
+            twin._release(float(twin.load.sum()), R, p)  # what still clings falls off as the bucket shakes
+            jj, ii = np.nonzero(soil.loose_mass > 0)
+            near = np.hypot(twin.X[jj, ii] - sc.dump.x, twin.Y[jj, ii] - sc.dump.y) < 1.5
+            if near.any():
+                soil.relax(*soil.window(jj[near], ii[near], 15))
+            tri = twin.region_mask
+            region_cells = np.nonzero(tri)
+            if region_cells[0].size:
+                soil.relax(*soil.window(*region_cells, 2))
+            h = soil.height()
+            tr.ground_volume_truth_m3 = float(((h0 - h) * tri).sum() * soil.cell_area)
+            cp = np.asarray(tr.contact_point)
+            ref = twin.soil_ref_at(cp[:2])[0]
+            tr.contact_depth_m = float(ref - cp[2]) if np.isfinite(ref) else 0.0
+            tr.material = twin.materials[int(np.argmax(tr.cut_mass_kg))].name if tr.cut_mass_kg is not None else ""
+            tr.t_end = twin.t
+            truths.append(tr)
+            heights.append(h)
+            mats.append(soil.top_material())
+            bar.update(1)
+        a = twin.current_waypoint()
+        sw, q = plan.interpolate(lk, a, twin.home(), CTRL_DT, None, twin.v_limit, twin.servo.swing_speed, "return")
+        twin.run_phase("return", len(sc.digs), sw, q, None)
+    finally:
+        bar.close()
+        twin.close()
+    if out is not None:
+        os.replace(partial, out / "recording.mcap")
+        write_truth(out, twin, truths, np.stack(heights), np.stack(mats))
+    return SimResult(truths, twin.t, time.perf_counter() - wall0, twin.physics_wall, out)
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_truth(out: Path, twin: Twin, truths: list[DigTruth], heights: np.ndarray, mats: np.ndarray) -> None:
+    """truth.json, truth_terrain.npz and truth_trajectory.npz beside the recording."""
+    sc, soil = twin.sc, twin.soil
+    digs = []
+    acc_bank = 0.0
+    for tr in truths:
+        acc_bank += tr.bank_volume_cut_m3
+        digs.append({
+            "index": tr.index, "material": tr.material,
+            "bank_volume_cut_m3": tr.bank_volume_cut_m3, "bank_volume_truth_m3": acc_bank,
+            "bucket_volume_truth_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
+            "spilled_bank_m3": tr.spilled_bank_m3,
+            "ground_volume_truth_m3": tr.ground_volume_truth_m3,
+            "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
+            "peak_bucket_force_n": tr.peak_bucket_force_n,
+            "peak_bucket_net_force_measured_n": tr.peak_bucket_net_force_measured_n,
+            "t_start_s": tr.t_start, "t_end_s": tr.t_end,
+        })
+    truth = {
+        "scenario": sc.name, "seed": sc.seed, "dig_region": twin.region,
+        "bucket": {"struck_capacity_m3": twin.struck, "heaped_capacity_m3": twin.capacity},
+        "digs": digs,
+        "segments": [{"name": f"segment_{k}", "material": s.material, "x": s.x, "y": s.y}
+                     for k, s in enumerate(sc.terrain.segments)],
+        "materials": [m.name for m in twin.materials],
+        "mass_kg": {"initial": twin.initial_mass, "ground": soil.total_mass(), "bucket": float(twin.load.sum())},
+        "duration_s": twin.t,
+    }
+    _atomic(out / "truth.json", lambda p: p.write_text(json.dumps(truth, indent=1)))
+    _atomic(out / "truth_terrain.npz", lambda p: np.savez_compressed(
+        open(p, "wb"), x0=soil.x0, y0=soil.y0, cell=soil.cell, height=heights, material=mats,
+        material_names=np.array(twin.materials and [m.name for m in twin.materials])))
+    traj = np.asarray(twin.traj)
+    _atomic(out / "truth_trajectory.npz", lambda p: np.savez_compressed(
+        open(p, "wb"), t=traj[:, 0], swing=traj[:, 1], angles=traj[:, 2:5], tip_world=traj[:, 5:8],
+        strokes=traj[:, 8:11]))

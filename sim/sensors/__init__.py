@@ -1,0 +1,1 @@
+"""Simulated sensors: each turns simulator state into what the field hardware would report."""

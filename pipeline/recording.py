@@ -60,6 +60,9 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
     channels: dict[int, Channel] = {}
     t0 = None
     with open(path, "rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise RecordingError(f"{path}: not an MCAP file (bad magic)")
+        fh.seek(0)
         try:
             reader = StreamReader(fh, skip_magic=False)
             for rec in reader.records:
@@ -81,7 +84,8 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
                     yield Stamped(ch.topic, (rec.log_time - t0) * 1e-9, ts.deserialize_cdr(rec.data, sch.name))
         except (McapError, EOFError) as exc:
             if t0 is None:
-                raise RecordingError(f"{path}: not a readable MCAP file ({exc.__class__.__name__})") from None
+                raise RecordingError(f"{path}: truncated or corrupt before its first message "
+                                     f"({exc.__class__.__name__})") from None
             return  # truncated tail: everything complete so far has been yielded
 
 

@@ -80,11 +80,12 @@ def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: fl
     T = max(0.4, 0.5 * math.pi * max(need))
     n = int(math.ceil(T / dt))
     tt = (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n)) / 2.0
-    sw, r, z, ph = (np.interp(tt, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z", "phi"))
-    ph = clip_bucket_angle(lk, r, z, ph)
-    if np.any(np.isnan(ph)):
+    # the feasible bucket angle varies smoothly along the path: clip on the coarse samples, interpolate
+    sw, r, z = (np.interp(tt, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z"))
+    q = lk.angles_from_tip(np.stack([r, z], 1), np.interp(tt, u, ph))
+    if np.any(np.isnan(q)):
         raise UnreachableDig(f"{label}: the path leaves the workspace")
-    return sw, lk.angles_from_tip(np.stack([r, z], 1), ph)
+    return sw, q
 
 
 def dig_waypoints(lk: Linkage, dig, surface, clearance: float) -> dict[str, Waypoint]:

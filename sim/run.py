@@ -262,6 +262,8 @@ class Twin:
         box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the full envelope
         lo = box[:, 2].min()
         s = self.soil
+        if lo >= s.top:
+            return
         j, i, ok = s.cell_index(np.stack([box[:, :2].min(0), box[:, :2].max(0)]))
         ny, nx = s.shape
         rows = slice(int(np.clip(j[0], 0, ny)), int(np.clip(j[1] + 1, 0, ny)))
@@ -437,7 +439,9 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
             tri = twin.region_mask
             region_cells = np.nonzero(tri)
             if region_cells[0].size:
-                soil.relax(*soil.window(*region_cells, 2))
+                win = soil.window(*region_cells, 2)
+                if soil.slope_excess(*win).max() > 1e-5:  # spill pushed up beside the trench
+                    soil.relax(*win)
             h = soil.height()
             tr.ground_volume_truth_m3 = float(((h0 - h) * tri).sum() * soil.cell_area)
             cp = np.asarray(tr.contact_point)

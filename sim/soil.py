@@ -87,6 +87,7 @@ class Soil:
         if np.any(self.bank_top <= self.datum):
             raise ValueError("terrain: ground reaches below the soil datum")
         self._hf: np.ndarray | None = None
+        self.top = float(self.height().max())  # upper bound of the surface: a cheap "above ground" test
 
     # --- geometry ---------------------------------------------------------------------------------
     @property
@@ -205,6 +206,8 @@ class Soil:
         empty = self.loose_mass[jj, ii] <= 0.0
         self.loose_mat[jj[empty], ii[empty]] = material
         np.add.at(self.loose_mass, (jj, ii), add)
+        self.top = max(self.top, float((self.bank_top[jj, ii] + self.loose_mass[jj, ii]
+                                        / self.rho_loose[self.loose_mat[jj, ii]]).max()))
         self._sync_cells(jj, ii)
 
     def ring(self, jj: np.ndarray, ii: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -250,42 +253,65 @@ class Soil:
               max_iter: int = 20000) -> int:
         """Let loose material slide until no slope exceeds its angle of repose (within tol m); returns iterations."""
         b = self.bank_top[rows, cols]
-        lm_mass = self.loose_mass[rows, cols].copy()
-        lmat = self.loose_mat[rows, cols].copy()
+        m = self.loose_mass[rows, cols].copy()
+        mat = self.loose_mat[rows, cols].copy()
+        E = np.zeros((4,) + b.shape)  # excess towards +i, -i, +j, -j
         it = 0
         for it in range(1, max_iter + 1):
-            rho = self.rho_loose[lmat]
-            h = b + lm_mass / rho
-            tanr = self.tan_repose[lmat] * self.cell
-            exc = []
-            for dj, di in _DIRS:
-                e = h - _shift(h, dj, di, np.inf) - tanr
-                exc.append(np.where(lm_mass > 0.0, np.maximum(e, 0.0), 0.0))
-            exc = np.stack(exc)
-            worst = exc.max()
-            if worst <= tol:
+            rho = self.rho_loose[mat]
+            h = b + m / rho
+            tc = self.tan_repose[mat] * self.cell
+            dx = h[:, :-1] - h[:, 1:]
+            dy = h[:-1] - h[1:]
+            E[0, :, :-1] = dx - tc[:, :-1]
+            E[1, :, 1:] = -dx - tc[:, 1:]
+            E[2, :-1] = dy - tc[:-1]
+            E[3, 1:] = -dy - tc[1:]
+            np.maximum(E, 0.0, out=E)
+            E *= m > 0.0
+            if E.max() <= tol:
                 break
-            n_pos = (exc > 0).sum(axis=0)
+            n_pos = (E > 0.0).sum(axis=0)
             # moving e/(n+1) to each of n lower neighbours levels an isolated cell exactly at repose
-            move = exc / (n_pos + 1.0) * rho * 0.9
+            move = E * (0.9 * rho / (n_pos + 1.0))
             total = move.sum(axis=0)
-            scale = np.where(total > lm_mass, lm_mass / np.maximum(total, 1e-300), 1.0)
-            move *= scale
-            out = move.sum(axis=0)
-            lm_new = lm_mass - out
-            incoming = np.stack([_shift(move[k], -dj, -di, 0.0) for k, (dj, di) in enumerate(_DIRS)])
-            src_mat = np.stack([_shift(lmat, -dj, -di, 0) for dj, di in _DIRS])
-            inc = incoming.sum(axis=0)
-            newly = (lm_new <= 0.0) & (inc > 0.0)
-            if np.any(newly):
-                best = np.take_along_axis(src_mat, incoming.argmax(axis=0)[None], 0)[0]
-                lmat = np.where(newly, best, lmat)
-            # a drained cell may end at -1e-17 from round-off
-            lm_mass = np.maximum(lm_new + inc, 0.0)
-        self.loose_mass[rows, cols] = lm_mass
-        self.loose_mat[rows, cols] = lmat
+            over = total > m
+            if over.any():
+                move *= np.where(over, m / np.maximum(total, 1e-300), 1.0)
+                total = move.sum(axis=0)
+            inc = np.zeros_like(m)
+            inc[:, 1:] += move[0, :, :-1]
+            inc[:, :-1] += move[1, :, 1:]
+            inc[1:] += move[2, :-1]
+            inc[:-1] += move[3, 1:]
+            m_new = m - total
+            newly = (m_new <= 0.0) & (inc > 0.0)
+            if newly.any():
+                mat = self._inherit_label(mat, move, newly)
+            m = np.maximum(m_new + inc, 0.0)  # a drained cell may end at -1e-17 from round-off
+            E[:] = 0.0
+        self.loose_mass[rows, cols] = m
+        self.loose_mat[rows, cols] = mat
         self.sync(rows, cols)
         return it
+
+    @staticmethod
+    def _inherit_label(mat: np.ndarray, move: np.ndarray, newly: np.ndarray) -> np.ndarray:
+        """Cells that were bare take the label of the neighbour that poured the most into them."""
+        best = np.zeros(mat.shape)
+        out = mat.copy()
+        for k, (src, dst) in enumerate((((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                                        ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                                        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                                        ((slice(1, None), slice(None)), (slice(None, -1), slice(None))))):
+            amount = np.zeros(mat.shape)
+            amount[dst] = move[k][src]
+            labels = np.zeros_like(mat)
+            labels[dst] = mat[src]
+            take = newly & (amount > best)
+            out[take] = labels[take]
+            best = np.maximum(best, amount)
+        return out
 
     def window(self, jj: np.ndarray, ii: np.ndarray, margin: int) -> tuple[slice, slice]:
         """Slices of the cells' bounding box grown by `margin` cells, clipped to the grid."""

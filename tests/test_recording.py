@@ -1,0 +1,93 @@
+"""The recording: standard ROS 2 MCAP, read back by an independent reader, robust to truncation."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap_ros2.reader import read_ros2_messages
+
+from conftest import SHORT, write_scenario
+from pipeline.recording import RecordingError, iter_messages, load_proprio, read_metadata
+
+ROOT = Path(__file__).resolve().parents[1]
+TOPICS = {"/excavator/joint_states", "/tf_static", "/tf", "/events/dig"} | {
+    f"/hydraulics/{c}/{s}_pressure" for c in ("boom", "arm", "bucket") for s in ("head", "rod")}
+
+
+def test_independent_reader_sees_every_topic(short_run):
+    rec = short_run["dir"] / "recording.mcap"
+    counts = {}
+    for m in read_ros2_messages(str(rec)):
+        counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
+        if m.channel.topic == "/excavator/joint_states" and counts[m.channel.topic] == 1:
+            assert list(m.ros_msg.name) == ["swing", "boom_stroke", "arm_stroke", "bucket_stroke"]
+        if m.channel.topic == "/hydraulics/bucket/head_pressure" and counts[m.channel.topic] == 1:
+            assert 0.0 <= m.ros_msg.fluid_pressure <= 2.5e7
+    assert set(counts) == TOPICS
+    mine = {}
+    for m in iter_messages(rec):
+        mine[m.topic] = mine.get(m.topic, 0) + 1
+    assert mine == counts
+    dur = short_run["truth"]["duration_s"]
+    assert counts["/excavator/joint_states"] == pytest.approx(dur * 100, abs=2)
+
+
+def test_metadata_carries_scenario_and_dig_region(short_run):
+    meta = read_metadata(short_run["dir"] / "recording.mcap")
+    assert meta["scenario"] == "short" and meta["seed"] == 7
+    assert len(meta["dig_region"]) >= 3
+    assert meta["dig_region"] == short_run["truth"]["dig_region"]
+
+
+def test_truncated_recording_reads_up_to_the_last_complete_message(short_run, tmp_path):
+    full = (short_run["dir"] / "recording.mcap").read_bytes()
+    n_full = sum(1 for _ in iter_messages(short_run["dir"] / "recording.mcap"))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full[: len(full) * 6 // 10 + 13])  # mid-record
+    n_cut = sum(1 for _ in iter_messages(cut))
+    assert 0.5 * n_full < n_cut < 0.7 * n_full
+    p = load_proprio(cut)
+    assert len(p.t) > 0 and np.all(np.diff(p.t) > 0)
+
+
+def test_killed_simulation_leaves_a_readable_recording(tmp_path):
+    sc = write_scenario(tmp_path / "s.yaml", SHORT)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "sim", str(sc), "--out", str(out), "--quiet"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = out / "recording.mcap.partial"
+    deadline = time.time() + 60
+    while time.time() < deadline and (not partial.exists() or partial.stat().st_size < 200_000):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert partial.exists()
+    p = load_proprio(partial)
+    assert len(p.t) > 100
+    assert not (out / "truth.json").exists()
+
+
+def test_missing_topic_and_garbage_are_one_line_errors(tmp_path, short_run):
+    bogus = tmp_path / "x.mcap"
+    bogus.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match="x.mcap"):
+        load_proprio(bogus)
+    with pytest.raises(RecordingError, match="no such recording"):
+        load_proprio(tmp_path / "absent.mcap")
+    # a recording without the joint-state topic
+    from sim.recording import RecordingWriter
+    w = RecordingWriter(tmp_path / "nojs.mcap", {"scenario": "x"})
+    for k in range(5):
+        w.pressure(0.01 * k, "/hydraulics/boom/head_pressure", "boom_cylinder", 1e6, 4e8)
+    w.close()
+    with pytest.raises(RecordingError, match="/excavator/joint_states is missing"):
+        load_proprio(tmp_path / "nojs.mcap")
+    # cut inside the metadata, before any message
+    small = tmp_path / "small.mcap"
+    small.write_bytes((short_run["dir"] / "recording.mcap").read_bytes()[:300])
+    with pytest.raises(RecordingError, match="truncated"):
+        load_proprio(small)

@@ -1,0 +1,129 @@
+"""Soil invariants: mass conservation, angle of repose, exact truth volumes, the MuJoCo mirror."""
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim.excavator import build_model
+from sim.soil import Soil, fee_resistance, load_materials
+
+MATS = load_materials()
+NAMES = [m.name for m in MATS]
+
+
+def flat_soil(ny=80, nx=90, cell=0.02, z=-0.4, mat="natural_ground_1", rng=None):
+    h = np.full((ny, nx), z)
+    if rng is not None:
+        h += rng.normal(0, 0.005, h.shape)
+    return Soil(0.0, 0.0, cell, h, np.full((ny, nx), NAMES.index(mat)), MATS, datum=z - 2.0)
+
+
+def slab(x0, x1, y0, y1, z, step=0.005):
+    xs, ys = np.arange(x0, x1, step), np.arange(y0, y1, step)
+    X, Y = np.meshgrid(xs, ys)
+    return np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+
+
+def test_carve_removes_exactly_the_cells_above_the_envelope():
+    s = flat_soil(rng=np.random.default_rng(0))
+    before = s.height()
+    cut = s.carve(slab(0.5, 0.9, 0.4, 0.8, -0.5))
+    after = s.height()
+    assert np.all(after <= before + 1e-15)
+    lowered = before - after
+    assert cut.bank_volume == pytest.approx(lowered.sum() * s.cell_area, rel=1e-12)
+    assert np.allclose(after[lowered > 0], -0.5)
+    rho = MATS[NAMES.index("natural_ground_1")].density
+    assert cut.mass.sum() == pytest.approx(cut.bank_volume * rho, rel=1e-12)
+    assert cut.bank_volume == pytest.approx(0.4 * 0.4 * 0.1, rel=0.15)
+
+
+def test_mass_is_conserved_through_carve_deposit_relax():
+    rng = np.random.default_rng(1)
+    s = flat_soil(rng=rng)
+    m0 = s.total_mass()
+    carried = np.zeros(len(MATS))
+    for k in range(5):
+        cut = s.carve(slab(0.3 + 0.1 * k, 0.6 + 0.1 * k, 0.3, 0.7, -0.45 - 0.02 * k))
+        carried += cut.mass
+        assert (s.total_mass() + carried.sum() - m0) / m0 == pytest.approx(0.0, abs=1e-12)
+    s.deposit_disk((1.2, 1.0), 0.1, carried.sum() * 0.6, NAMES.index("sand"))
+    s.deposit_disk((1.25, 1.0), 0.1, carried.sum() * 0.4, NAMES.index("soil"))
+    s.relax()
+    assert abs(s.total_mass() - m0) / m0 <= 1e-9
+    # and the dumped material is loose, with the loose density
+    assert s.loose_mass.sum() * s.cell_area == pytest.approx(carried.sum(), rel=1e-9)
+
+
+def test_relaxation_leaves_no_slope_above_repose():
+    s = flat_soil()
+    sand = NAMES.index("sand")
+    s.deposit_disk((0.9, 0.8), 0.06, 60.0, sand)
+    assert s.slope_excess().max() > 0.05  # a tower before relaxing
+    s.relax(tol=1e-5)
+    h = s.height()
+    loose = s.loose_mass > 0
+    tan = math.tan(math.radians(MATS[sand].repose_deg))
+    for a, b, la, lb in ((h[:-1], h[1:], loose[:-1], loose[1:]), (h[:, :-1], h[:, 1:], loose[:, :-1], loose[:, 1:])):
+        higher_is_loose = ((a > b) & la) | ((b > a) & lb)  # only loose material must stand at repose
+        slope = np.abs(a - b) / s.cell
+        assert np.all(slope[higher_is_loose] <= tan + 1e-5 / s.cell + 1e-9)
+    assert s.slope_excess().max() <= 1e-5
+    # a pile, not a pancake: its top is well above the ground
+    assert h.max() - (-0.4) > 0.1
+
+
+def test_loose_material_is_carved_before_bank():
+    s = flat_soil()
+    s.deposit_disk((0.9, 0.8), 0.3, 100.0, NAMES.index("sand"))
+    loose_before = s.loose_mass.sum()
+    bank_before = s.bank_top.copy()
+    j, i, _ = s.cell_index(np.array([[0.9, 0.8]]))
+    top = s.height()[j[0], i[0]]
+    cut = s.carve(slab(0.85, 0.95, 0.75, 0.85, top - 0.01))
+    assert cut.bank_volume == 0.0
+    assert s.loose_mass.sum() < loose_before
+    assert np.array_equal(s.bank_top, bank_before)
+
+
+def test_hfield_mirror_and_ray_cast_see_the_dig():
+    ny, nx, cell, x0, y0 = 60, 70, 0.02, 1.0, -0.6
+    z0, dz = -2.4, 4.5
+    model = build_model(nx, ny, x0, y0, cell, z0, dz)
+    data = mujoco.MjData(model)
+    h = np.full((ny, nx), -0.4)
+    s = Soil(x0, y0, cell, h, np.full((ny, nx), 3), MATS, datum=-2.4)
+    hid = model.hfield("terrain").id
+    s.attach_hfield(model, hid, z0)
+    mujoco.mj_forward(model, data)
+    geomid = np.zeros(1, np.int32)
+
+    def ray_z(x, y):
+        d = mujoco.mj_ray(model, data, np.array([x, y, 2.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
+        assert geomid[0] == model.geom("terrain").id
+        return 2.0 - d
+
+    assert ray_z(1.5, -0.1) == pytest.approx(-0.4, abs=1e-5)
+    s.carve(slab(1.3, 1.7, -0.3, 0.1, -0.55))
+    adr = model.hfield_adr[hid]
+    hf = model.hfield_data[adr:adr + nx * ny].reshape(ny, nx)
+    assert np.allclose(z0 + hf * dz, s.height(), atol=1e-6)  # float32 in the model
+    assert ray_z(1.5, -0.1) == pytest.approx(-0.55, abs=1e-5)
+    assert ray_z(1.1, 0.4) == pytest.approx(-0.4, abs=1e-5)
+
+
+def test_fee_bank_resists_more_than_loose_and_grows_with_depth():
+    m = MATS[NAMES.index("natural_ground_2")]
+    rake = math.radians(60)
+    f = [fee_resistance(m, d, 0.381, rake, 0.0, loose=False) for d in (0.05, 0.1, 0.2)]
+    assert f[0] < f[1] < f[2]
+    assert fee_resistance(m, 0.1, 0.381, rake, 0.0, loose=True) < 0.5 * f[1]
+    assert fee_resistance(m, 0.0, 0.381, rake, 0.0, loose=False) == 0.0
+    # order of magnitude for a 15 in bucket 10 cm deep in cohesive ground: kN, not N or MN
+    assert 300.0 < f[1] < 20000.0
+
+
+def test_material_overrides_apply():
+    mats = load_materials(overrides={"sand": {"density": 1500.0}})
+    assert [m for m in mats if m.name == "sand"][0].density == 1500.0

@@ -160,6 +160,8 @@ class Twin:
         self.cavity_centre = np.array([pc[0], 0.0, pc[1]])
         self.plate = np.array([*(self.profile[-2] - self.profile[-1])])
         self.plate = np.array([self.plate[0], 0.0, self.plate[1]]) / np.linalg.norm(self.plate)
+        self._colliders = [(g, int(self.model.geom_contype[g])) for g in range(self.model.ngeom)
+                           if self.model.geom_contype[g] and self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
         self.load = np.zeros(len(self.materials))  # bucket contents, kg per material
         self._dumped = 0
         self.servo = StrokeServo(self.cyl, float(hyd["swing_speed_max"]))
@@ -214,7 +216,21 @@ class Twin:
         for k, c in enumerate(CYLINDERS):
             d.ctrl[self.ex.act[c]] = self.lk.l0[k] + strokes[k]
 
+    def _cull_ground_contacts(self) -> None:
+        """Switch off a link's ground collision while it is entirely above the highest soil point.
+
+        Exact (no contact is possible there) and it matters: the hfield narrow phase costs per covered
+        cell, and would otherwise run for the boom on every step.
+        """
+        d, m = self.ex.data, self.model
+        top = self.soil.top + 0.1  # margin for the motion within one control period
+        for g, on in self._colliders:
+            r, half = m.geom_size[g, 0], m.geom_size[g, 1]
+            lowest = d.geom_xpos[g, 2] - abs(d.geom_xmat[g, 8]) * half - r
+            m.geom_contype[g] = on if lowest < top else 0
+
     def _step_physics(self) -> None:
+        self._cull_ground_contacts()
         t0 = time.perf_counter()
         mujoco.mj_step(self.model, self.ex.data, nstep=SUBSTEPS)
         self.physics_wall += time.perf_counter() - t0

@@ -239,34 +239,32 @@ class Soil:
         self.deposit(jj[keep], ii[keep], np.ones(keep.sum()), mass, material)
 
     def slope_excess(self, rows: slice = slice(None), cols: slice = slice(None)) -> np.ndarray:
-        """Per cell, the largest rise to a neighbour beyond the repose slope where loose material lies, m."""
+        """Per cell, the largest drop to one of its 8 neighbours beyond the repose slope where loose material lies, m."""
         h = self.height(rows, cols)
-        loose = self.loose_mass[rows, cols] > 0.0
-        tanr = self.tan_repose[self.loose_mat[rows, cols]] * self.cell
+        tc = self.tan_repose[self.loose_mat[rows, cols]] * self.cell
         out = np.zeros_like(h)
-        for dj, di in _DIRS:
-            nb = _shift(h, dj, di, np.inf)
-            out = np.maximum(out, np.where(loose, h - nb - tanr, 0.0))
-        return out
+        for src, dst, dist in _neighbour_slices(h.shape):
+            out[src] = np.maximum(out[src], h[src] - h[dst] - tc[src] * dist)
+        return np.where(self.loose_mass[rows, cols] > 0.0, out, 0.0)
 
     def relax(self, rows: slice = slice(None), cols: slice = slice(None), tol: float = 1e-5,
               max_iter: int = 20000) -> int:
-        """Let loose material slide until no slope exceeds its angle of repose (within tol m); returns iterations."""
+        """Let loose material slide until no slope to any of the 8 neighbours exceeds its angle of repose.
+
+        Converges to within tol m of height per neighbour step; returns the iterations used.
+        """
         b = self.bank_top[rows, cols]
         m = self.loose_mass[rows, cols].copy()
         mat = self.loose_mat[rows, cols].copy()
-        E = np.zeros((4,) + b.shape)  # excess towards +i, -i, +j, -j
+        nbrs = _neighbour_slices(b.shape)
+        E = np.zeros((len(nbrs),) + b.shape)
         it = 0
         for it in range(1, max_iter + 1):
             rho = self.rho_loose[mat]
             h = b + m / rho
             tc = self.tan_repose[mat] * self.cell
-            dx = h[:, :-1] - h[:, 1:]
-            dy = h[:-1] - h[1:]
-            E[0, :, :-1] = dx - tc[:, :-1]
-            E[1, :, 1:] = -dx - tc[:, 1:]
-            E[2, :-1] = dy - tc[:-1]
-            E[3, 1:] = -dy - tc[1:]
+            for k, (src, dst, dist) in enumerate(nbrs):
+                E[k][src] = h[src] - h[dst] - tc[src] * dist
             np.maximum(E, 0.0, out=E)
             E *= m > 0.0
             if E.max() <= tol:
@@ -280,14 +278,22 @@ class Soil:
                 move *= np.where(over, m / np.maximum(total, 1e-300), 1.0)
                 total = move.sum(axis=0)
             inc = np.zeros_like(m)
-            inc[:, 1:] += move[0, :, :-1]
-            inc[:, :-1] += move[1, :, 1:]
-            inc[1:] += move[2, :-1]
-            inc[:-1] += move[3, 1:]
+            for k, (src, dst, _) in enumerate(nbrs):
+                inc[dst] += move[k][src]
             m_new = m - total
             newly = (m_new <= 0.0) & (inc > 0.0)
-            if newly.any():
-                mat = self._inherit_label(mat, move, newly)
+            if newly.any():  # bare cells take the label of the neighbour that poured the most into them
+                best = np.zeros(m.shape)
+                new_mat = mat.copy()
+                for k, (src, dst, _) in enumerate(nbrs):
+                    amount = np.zeros(m.shape)
+                    amount[dst] = move[k][src]
+                    labels = np.zeros_like(mat)
+                    labels[dst] = mat[src]
+                    take = newly & (amount > best)
+                    new_mat[take] = labels[take]
+                    best = np.maximum(best, amount)
+                mat = new_mat
             m = np.maximum(m_new + inc, 0.0)  # a drained cell may end at -1e-17 from round-off
             E[:] = 0.0
         self.loose_mass[rows, cols] = m
@@ -295,29 +301,25 @@ class Soil:
         self.sync(rows, cols)
         return it
 
-    @staticmethod
-    def _inherit_label(mat: np.ndarray, move: np.ndarray, newly: np.ndarray) -> np.ndarray:
-        """Cells that were bare take the label of the neighbour that poured the most into them."""
-        best = np.zeros(mat.shape)
-        out = mat.copy()
-        for k, (src, dst) in enumerate((((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                                        ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                                        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
-                                        ((slice(1, None), slice(None)), (slice(None, -1), slice(None))))):
-            amount = np.zeros(mat.shape)
-            amount[dst] = move[k][src]
-            labels = np.zeros_like(mat)
-            labels[dst] = mat[src]
-            take = newly & (amount > best)
-            out[take] = labels[take]
-            best = np.maximum(best, amount)
-        return out
-
     def window(self, jj: np.ndarray, ii: np.ndarray, margin: int) -> tuple[slice, slice]:
         """Slices of the cells' bounding box grown by `margin` cells, clipped to the grid."""
         ny, nx = self.shape
         return (slice(max(int(jj.min()) - margin, 0), min(int(jj.max()) + margin + 1, ny)),
                 slice(max(int(ii.min()) - margin, 0), min(int(ii.max()) + margin + 1, nx)))
+
+
+def _neighbour_slices(shape: tuple[int, int]) -> list[tuple[tuple, tuple, float]]:
+    """(source cells, their neighbour cells, distance in cells) for the 8 neighbour directions."""
+    ny, nx = shape
+    out = []
+    for dj in (-1, 0, 1):
+        for di in (-1, 0, 1):
+            if dj == di == 0:
+                continue
+            src = (slice(max(-dj, 0), ny - max(dj, 0)), slice(max(-di, 0), nx - max(di, 0)))
+            dst = (slice(max(dj, 0), ny - max(-dj, 0)), slice(max(di, 0), nx - max(-di, 0)))
+            out.append((src, dst, math.hypot(dj, di)))
+    return out
 
 
 def _shift(a: np.ndarray, dj: int, di: int, fill) -> np.ndarray:

@@ -70,6 +70,10 @@ def test_relaxation_leaves_no_slope_above_repose():
         slope = np.abs(a - b) / s.cell
         assert np.all(slope[higher_is_loose] <= tan + 1e-5 / s.cell + 1e-9)
     assert s.slope_excess().max() <= 1e-5
+    # diagonals too: the pile is round, not a diamond
+    d = (h[:-1, :-1] - h[1:, 1:]) / (s.cell * math.sqrt(2))
+    hi_loose = ((h[:-1, :-1] > h[1:, 1:]) & loose[:-1, :-1]) | ((h[1:, 1:] > h[:-1, :-1]) & loose[1:, 1:])
+    assert np.all(np.abs(d[hi_loose]) <= tan + 1e-5 / s.cell + 1e-9)
     # a pile, not a pancake: its top is well above the ground
     assert h.max() - (-0.4) > 0.1
 

@@ -1,0 +1,58 @@
+"""The twin's physics details: ground contacts of the links, servo limits, hydraulic pressures."""
+import numpy as np
+import pytest
+
+from sim import load_scenario
+from sim.hydraulics import StrokeServo, chamber_pressures, net_force
+from sim.run import Twin
+from perception.machine import cylinders, load_machine
+
+
+@pytest.fixture(scope="module")
+def twin():
+    sc = load_scenario()
+    return Twin(sc, None)
+
+
+def test_arm_collides_with_the_ground_and_bucket_does_not(twin):
+    lk, ex = twin.lk, twin.ex
+    # wrist D 5 cm below the ground, bucket hanging: the arm capsule reaches into the soil
+    q = lk.angles_from_tip(np.array([[1.6, -0.85]]), np.radians(-90.0))[0]
+    ex.set_pose(0.0, q)
+    twin.servo.reset(ex.cylinder_lengths() - lk.l0, 0.0)
+    twin._apply_ctrl(twin.servo.ref, 0.0)
+    twin._step_physics()
+    names = {twin.model.geom(c.geom1).name for c in ex.data.contact[: ex.data.ncon]} | \
+            {twin.model.geom(c.geom2).name for c in ex.data.contact[: ex.data.ncon]}
+    assert "arm" in names and "terrain" in names
+    assert "bucket" not in names
+    # high in the air, the culled links have no contacts and the state is unchanged by culling
+    q = lk.angles_from_tip(np.array([[1.3, 0.8]]), np.radians(-150.0))[0]
+    ex.set_pose(0.0, q)
+    twin._step_physics()
+    assert ex.data.ncon == 0
+
+
+def test_pressures_reproduce_the_force_with_the_passive_side_at_return():
+    cyl = cylinders(load_machine())
+    ah = np.array([c.head_area for c in cyl.values()])
+    ar = np.array([c.rod_area for c in cyl.values()])
+    f = np.array([25e3, -12e3, 0.0])
+    ph, pr = chamber_pressures(f, ah, ar, 3e5)
+    assert np.allclose(net_force(ph, pr, ah, ar), f)
+    assert pr[0] == 3e5 and ph[1] == 3e5
+    assert ph[0] > 3e5 and pr[1] > 3e5  # the loaded side carries the force
+    assert ph[2] * ah[2] == pytest.approx(pr[2] * ar[2])  # no force: the chambers balance
+
+
+def test_servo_reference_respects_the_pump_flow():
+    cyl = cylinders(load_machine())
+    servo = StrokeServo(cyl, 0.6)
+    servo.reset(np.full(3, 0.1), 0.0)
+    ref, sw = servo.update(np.full(3, 0.3), 2.0, 0.1)
+    v = (ref - 0.1) / 0.1
+    assert np.allclose(v, [c.max_flow / c.head_area for c in cyl.values()])
+    assert sw == pytest.approx(0.06)
+    ref, _ = servo.update(np.zeros(3), 0.0, 0.01)
+    assert np.all(ref >= 0.0)
+    assert np.allclose((v * 0.1 + 0.1 - ref) / 0.01, [c.max_flow / c.rod_area for c in cyl.values()])

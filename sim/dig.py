@@ -88,17 +88,26 @@ def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: fl
     return sw, q
 
 
-def dig_waypoints(lk: Linkage, dig, surface, clearance: float) -> dict[str, Waypoint]:
-    """Penetrate/drag/curl/lift waypoints of one dig; surface(x, y) gives the local ground height, m."""
+def dig_waypoints(lk: Linkage, dig, height_at, clearance: float) -> dict[str, Waypoint]:
+    """Penetrate/drag/curl/lift waypoints of one dig; height_at((P,2) world xy) gives the ground heights, m.
+
+    The dig's depth counts from the current ground under the drag path (the median height under each half),
+    so a dig repeated in the same place goes one depth deeper each time.
+    """
     psi, r0 = plane_coords(lk, dig.x, dig.y)
     r1 = r0 - dig.drag_length
     c, s = math.cos(psi), math.sin(psi)
     bf = float(lk.boom_foot[0])
-    z0 = surface((bf + r0) * c, (bf + r0) * s)
-    z1 = surface((bf + r1) * c, (bf + r1) * s)
-    top = max(z0, z1) + clearance
+    rr = np.linspace(r0, r1, 11)
+    lat = np.array([-0.15, 0.0, 0.15])
+    R, L = np.meshgrid(bf + rr, lat, indexing="ij")
+    h = height_at(np.stack([R * c - L * s, R * s + L * c], -1).reshape(-1, 2)).reshape(len(rr), len(lat))
+    z0, z1 = float(np.median(h[:6])), float(np.median(h[5:]))
+    ra = bf + np.array([r0, r0 + 0.1, r0 + 0.2])
+    z_front = float(np.nanmax(height_at(np.stack([ra * c, ra * s], 1))))
+    top = float(np.nanmax(h)) + clearance
     return {
-        "approach": Waypoint(psi, r0 + 0.05, z0 + 0.20, PEN_PHI),
+        "approach": Waypoint(psi, r0 + 0.05, max(z0, z_front) + 0.20, PEN_PHI),
         "penetrate": Waypoint(psi, r0, z0 - dig.depth, PEN_PHI),
         "drag": Waypoint(psi, r1, z1 - dig.depth, DRAG_PHI),
         "curl": Waypoint(psi, r1 - 0.08, z1 - dig.depth + 0.30, CURL_PHI),
@@ -113,14 +122,14 @@ def dump_waypoints(lk: Linkage, dump, ground: float) -> dict[str, Waypoint]:
     return {"swing": Waypoint(psi, r, z, CURL_PHI), "dump": Waypoint(psi, r, z, DUMP_PHI)}
 
 
-def check_reachable(lk: Linkage, digs, dump, surface) -> None:
+def check_reachable(lk: Linkage, digs, dump, height_at) -> None:
     """Fail before simulating if any dig's or the dump's waypoints are out of reach."""
     for i, d in enumerate(digs):
-        wps = dig_waypoints(lk, d, surface, 0.35)
+        wps = dig_waypoints(lk, d, height_at, 0.35)
         for name, w in wps.items():
             if np.isnan(clip_bucket_angle(lk, w.r, w.z, w.phi)).any():
                 raise UnreachableDig(f"digs[{i}] ({d.x}, {d.y}, depth {d.depth}): the {name} point "
                                      f"(r={w.r:.2f} m from the boom foot, z={w.z:.2f} m) is out of reach")
-    for name, w in dump_waypoints(lk, dump, surface(dump.x, dump.y)).items():
+    for name, w in dump_waypoints(lk, dump, float(height_at(np.array([[dump.x, dump.y]]))[0])).items():
         if np.isnan(clip_bucket_angle(lk, w.r, w.z, w.phi)).any():
             raise UnreachableDig(f"dump ({dump.x}, {dump.y}): the {name} point is out of reach")

@@ -320,7 +320,7 @@ class Twin:
         self._dumped += 1
         if self._dumped % 10 == 0:  # let the growing heap slump while it is poured, coarsely
             j, i, _ = self.soil.cell_index(np.array([xy]))
-            self.soil.relax(*self.soil.window(j, i, 30), tol=2e-3, max_iter=400)
+            self.soil.relax(*self.soil.window(j, i, 30), tol=2e-3, max_iter=200)
         self.load -= part
         self.load[self.load < 1e-12] = 0.0
 
@@ -332,7 +332,7 @@ class Twin:
         self._external_forces(phase, truth)
         self._step_physics()
         self.t += CTRL_DT
-        self._carve(truth if phase in SOIL_PHASES else None)
+        self._carve(truth)
         if phase == "dump":
             self._dump(dump_rate)
         tip = self.ex.tip()
@@ -416,7 +416,7 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
         partial = out / "recording.mcap.partial"
     twin = Twin(sc, partial)
     lk = twin.lk
-    plan.check_reachable(lk, sc.digs, sc.dump, lambda x, y: twin.surface_max(x, y, 0.1))
+    plan.check_reachable(lk, sc.digs, sc.dump, twin.soil.height_at)
     twin.reset()
     soil = twin.soil
     twin.initial_mass = soil.total_mass()
@@ -431,7 +431,7 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
             twin.ref_mat = soil.top_material()
             twin.ref_loose = soil.loose_mass > 0
             dump_ground = twin.surface_max(sc.dump.x, sc.dump.y, 0.35)
-            wps = plan.dig_waypoints(lk, d, lambda x, y: twin.surface_max(x, y, 0.1),
+            wps = plan.dig_waypoints(lk, d, soil.height_at,
                                      max(0.35, dump_ground - twin.surface_max(d.x, d.y) + 0.25))
             wps.update(plan.dump_waypoints(lk, sc.dump, dump_ground))
             label = f"digs[{i}]"
@@ -448,18 +448,14 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
                     tr.spilled_bank_m3 = tr.bank_volume_cut_m3 - float((twin.load / soil.rho_bank).sum())
             R, p = twin.ex.bucket_frame()
             twin._release(float(twin.load.sum()), R, p)  # what still clings falls off as the bucket shakes
-            jj, ii = np.nonzero(soil.loose_mass > 0)
-            near = np.hypot(twin.X[jj, ii] - sc.dump.x, twin.Y[jj, ii] - sc.dump.y) < 1.5
-            if near.any():
-                soil.relax(*soil.window(jj[near], ii[near], 15))
-            tri = twin.region_mask
-            region_cells = np.nonzero(tri)
-            if region_cells[0].size:
-                win = soil.window(*region_cells, 2)
-                if soil.slope_excess(*win).max() > 1e-5:  # spill pushed up beside the trench
-                    soil.relax(*win)
+            # the poured heap and anything pushed aside while digging slump to their angle of repose
+            j, i, _ = soil.cell_index(np.array([[sc.dump.x, sc.dump.y]]))
+            soil.settle(*soil.window(j, i, int(1.0 / soil.cell)))
+            rj, ri = np.nonzero(twin.region_mask)
+            if len(rj):
+                soil.settle(*soil.window(rj, ri, 2))
             h = soil.height()
-            tr.ground_volume_truth_m3 = float(((h0 - h) * tri).sum() * soil.cell_area)
+            tr.ground_volume_truth_m3 = float(((h0 - h) * twin.region_mask).sum() * soil.cell_area)
             cp = np.asarray(tr.contact_point)
             ref = twin.soil_ref_at(cp[:2])[0]
             tr.contact_depth_m = float(ref - cp[2]) if np.isfinite(ref) else 0.0

@@ -14,6 +14,7 @@ import numpy as np
 import yaml
 
 G = 9.81
+LOOSE_EPS = 1e-9  # m: a loose film thinner than this does not slide (it keeps its mass where it is)
 _DIRS = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
@@ -245,7 +246,8 @@ class Soil:
         out = np.zeros_like(h)
         for src, dst, dist in _neighbour_slices(h.shape):
             out[src] = np.maximum(out[src], h[src] - h[dst] - tc[src] * dist)
-        return np.where(self.loose_mass[rows, cols] > 0.0, out, 0.0)
+        film = self.loose_mass[rows, cols] > LOOSE_EPS * self.rho_loose[self.loose_mat[rows, cols]]
+        return np.where(film, out, 0.0)
 
     def relax(self, rows: slice = slice(None), cols: slice = slice(None), tol: float = 1e-5,
               max_iter: int = 20000) -> int:
@@ -266,7 +268,7 @@ class Soil:
             for k, (src, dst, dist) in enumerate(nbrs):
                 E[k][src] = h[src] - h[dst] - tc[src] * dist
             np.maximum(E, 0.0, out=E)
-            E *= m > 0.0
+            E *= m > LOOSE_EPS * rho
             if E.max() <= tol:
                 break
             n_pos = (E > 0.0).sum(axis=0)
@@ -300,6 +302,26 @@ class Soil:
         self.loose_mat[rows, cols] = mat
         self.sync(rows, cols)
         return it
+
+    def settle(self, rows: slice = slice(None), cols: slice = slice(None), tol: float = 1e-4,
+               margin: int = 8, rounds: int = 20) -> int:
+        """Relax only around the cells of a window whose slopes exceed repose (by more than tol m).
+
+        Repeats on the grown neighbourhood while material keeps sliding out of it; returns iterations.
+        """
+        total = 0
+        r0, c0 = rows.start or 0, cols.start or 0
+        for _ in range(rounds):
+            jj, ii = np.nonzero(self.slope_excess(rows, cols) > tol)
+            if len(jj) == 0:
+                break
+            win = self.window(jj + r0, ii + c0, margin)
+            total += self.relax(*win, tol=tol)
+            # what slid to the edge of the relaxed window may now be too steep just outside it
+            rows = slice(max(win[0].start - margin, 0), win[0].stop + margin)
+            cols = slice(max(win[1].start - margin, 0), win[1].stop + margin)
+            r0, c0 = rows.start, cols.start
+        return total
 
     def window(self, jj: np.ndarray, ii: np.ndarray, margin: int) -> tuple[slice, slice]:
         """Slices of the cells' bounding box grown by `margin` cells, clipped to the grid."""

@@ -63,7 +63,7 @@ def test_relaxation_leaves_no_slope_above_repose():
     assert s.slope_excess().max() > 0.05  # a tower before relaxing
     s.relax(tol=1e-5)
     h = s.height()
-    loose = s.loose_mass > 0
+    loose = s.loose_thickness() > 1e-9
     tan = math.tan(math.radians(MATS[sand].repose_deg))
     for a, b, la, lb in ((h[:-1], h[1:], loose[:-1], loose[1:]), (h[:, :-1], h[:, 1:], loose[:, :-1], loose[:, 1:])):
         higher_is_loose = ((a > b) & la) | ((b > a) & lb)  # only loose material must stand at repose

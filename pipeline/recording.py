@@ -6,6 +6,7 @@ needs nothing from the simulator. A truncated file (a killed run) is read up to 
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -82,7 +83,7 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
                     if sch.name not in ts.types:
                         _register(ts, sch)
                     yield Stamped(ch.topic, (rec.log_time - t0) * 1e-9, ts.deserialize_cdr(rec.data, sch.name))
-        except (McapError, EOFError) as exc:
+        except (McapError, EOFError, struct.error) as exc:
             if t0 is None:
                 raise RecordingError(f"{path}: truncated or corrupt before its first message "
                                      f"({exc.__class__.__name__})") from None
@@ -96,7 +97,7 @@ def read_metadata(path: str | Path) -> dict:
             for rec in StreamReader(fh, skip_magic=False).records:
                 if isinstance(rec, Metadata) and rec.name == "extwin":
                     return {k: json.loads(v) for k, v in rec.metadata.items()}
-        except (McapError, EOFError):
+        except (McapError, EOFError, struct.error):
             pass
     return {}
 

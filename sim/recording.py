@@ -96,6 +96,42 @@ class RecordingWriter:
         self.write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage", t,
                    T["tf2_msgs/msg/TFMessage"](transforms=msgs))
 
+    def pointcloud(self, t: float, topic: str, frame: str, xyz: np.ndarray, rgb: np.ndarray | None) -> None:
+        """Unorganised PointCloud2: float32 x, y, z (+ rgb packed into a float32, the ROS convention)."""
+        T = self.T
+        n = len(xyz)
+        fields = [T["sensor_msgs/msg/PointField"](name=k, offset=4 * i, datatype=7, count=1)
+                  for i, k in enumerate(("x", "y", "z"))]
+        cols = [np.asarray(xyz, np.float32)]
+        if rgb is not None:
+            fields.append(T["sensor_msgs/msg/PointField"](name="rgb", offset=12, datatype=7, count=1))
+            c = np.asarray(rgb, np.uint32)
+            packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype(np.uint32).view(np.float32)
+            cols.append(packed[:, None])
+        arr = np.ascontiguousarray(np.hstack(cols), dtype=np.float32)
+        step = 4 * arr.shape[1]
+        m = T["sensor_msgs/msg/PointCloud2"](header=self.header(t, frame), height=1, width=n, fields=fields,
+                                             is_bigendian=False, point_step=step, row_step=step * n,
+                                             data=arr.view(np.uint8).ravel(), is_dense=True)
+        self.write(topic, "sensor_msgs/msg/PointCloud2", t, m)
+
+    def image(self, t: float, topic: str, frame: str, img: np.ndarray) -> None:
+        T = self.T
+        h, w = img.shape[:2]
+        m = T["sensor_msgs/msg/Image"](header=self.header(t, frame), height=h, width=w, encoding="rgb8",
+                                       is_bigendian=0, step=3 * w, data=np.ascontiguousarray(img, np.uint8).ravel())
+        self.write(topic, "sensor_msgs/msg/Image", t, m)
+
+    def camera_info(self, t: float, topic: str, frame: str, K: np.ndarray, w: int, h: int) -> None:
+        T = self.T
+        P = np.zeros((3, 4))
+        P[:, :3] = K
+        m = T["sensor_msgs/msg/CameraInfo"](
+            header=self.header(t, frame), height=h, width=w, distortion_model="plumb_bob", d=np.zeros(5),
+            k=K.ravel().astype(float), r=np.eye(3).ravel(), p=P.ravel(), binning_x=0, binning_y=0,
+            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+        self.write(topic, "sensor_msgs/msg/CameraInfo", t, m)
+
     def dig_event(self, t: float, index: int, phase: str) -> None:
         m = self.T[DIG_EVENT_TYPE](header=self.header(t, "world"), index=int(index), phase=phase)
         self.write("/events/dig", DIG_EVENT_TYPE, t, m)

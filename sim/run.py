@@ -10,16 +10,20 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import open3d as o3d
 from tqdm import tqdm
 
 from perception.kinematics import Linkage
 from perception.machine import CYLINDERS, cylinders, load_machine
+from perception.volume import polygon_mask
 from sim import dig as plan
+from sim.frames import optical_frame, quat_from_matrix, quat_hinge, quat_z, rpy_matrix
 from sim.excavator import Excavator, build_model, bucket_envelope, heaped_capacity, struck_capacity
 from sim.hydraulics import StrokeServo, chamber_pressures, net_force
 from sim.recording import RecordingWriter
 from sim.scenario import Scenario, to_dict
 from sim.sensors.proprio import read_lvdt, read_pressure, read_swing
+from sim.sensors.stereo import StereoCamera, shade, terrain_mesh
 from sim.soil import G, Soil, fee_resistance, load_materials
 from sim.terrain import HFIELD_BELOW, HFIELD_RANGE, build_soil, cell_centres
 
@@ -32,55 +36,6 @@ SOIL_PHASES = ("penetrate", "drag", "curl", "lift")
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """3-vector cross product without np.cross's per-call overhead (this runs every tick)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def quat_z(a: float) -> np.ndarray:
-    return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
-
-
-def quat_hinge(a: float) -> np.ndarray:
-    """Rotation by a about -y (the MJCF hinge axis: CCW positive in the boom plane), wxyz."""
-    return np.array([math.cos(a / 2), 0.0, -math.sin(a / 2), 0.0])
-
-
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
-    return q
-
-
-def optical_frame(position, look_at, roll_deg: float) -> np.ndarray:
-    """Rotation (columns x right, y down, z forward: REP-103 optical) of a camera looking at a point."""
-    z = np.asarray(look_at, float) - np.asarray(position, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    if np.linalg.norm(x) < 1e-9:
-        x = np.array([0.0, -1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    r = math.radians(roll_deg)
-    xr, yr = math.cos(r) * x + math.sin(r) * y, -math.sin(r) * x + math.cos(r) * y
-    return np.stack([xr, yr, z], axis=1)
-
-
-def rpy_matrix(rpy_deg) -> np.ndarray:
-    r, p, y = np.radians(rpy_deg)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def polygon_mask(x: np.ndarray, y: np.ndarray, poly: list) -> np.ndarray:
-    """Even-odd point-in-polygon test for arrays of points."""
-    inside = np.zeros(x.shape, bool)
-    p = np.asarray(poly, float)
-    for (x1, y1), (x2, y2) in zip(p, np.roll(p, -1, axis=0)):
-        cond = (y1 > y) != (y2 > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xc = (x2 - x1) * (y - y1) / (y2 - y1) + x1
-        inside ^= cond & (x < xc)
-    return inside
 
 
 def default_dig_region(lk: Linkage, digs) -> list[list[float]]:
@@ -138,8 +93,9 @@ class Twin:
         hyd = self.machine["hydraulics"]
         self.p_return = float(hyd["return_pressure"])
         seed_seq = np.random.SeedSequence(sc.seed)
-        terrain_ss, sensor_ss = seed_seq.spawn(2)
+        terrain_ss, sensor_ss, camera_ss, texture_ss = seed_seq.spawn(4)
         self.rng = np.random.default_rng(sensor_ss)
+        self.cam_rng = np.random.default_rng(camera_ss)
         self.materials = load_materials(overrides=sc.materials)
         t = sc.terrain
         self.soil: Soil = build_soil(t, sc.piles, self.materials, np.random.default_rng(terrain_ss))
@@ -184,6 +140,12 @@ class Twin:
             self.writer = RecordingWriter(record_path, meta)
             self._write_static()
         self.sens = sens
+        self.camera = StereoCamera(sens.stereo)
+        # a fixed texture per cell: the ground's pattern stays put while the camera looks again
+        self.texture = np.random.default_rng(texture_ss).standard_normal(self.soil.shape)
+        self.mat_rgb = np.array([m.color for m in self.materials])
+        self.mat_contrast = np.array([m.texture_contrast for m in self.materials])
+        self.camera_poses: list[dict] = []
 
     # --- setup ------------------------------------------------------------------------------------
     def home(self) -> plan.Waypoint:
@@ -392,6 +354,40 @@ class Twin:
         for _ in range(int(settle / CTRL_DT)):
             self.tick(sw[-1], strokes[-1], name, truth, rate)
 
+    def _colour_of(self, pts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        j, i, ok = self.soil.cell_index(pts[:, :2])
+        j, i = np.clip(j, 0, self.soil.shape[0] - 1), np.clip(i, 0, self.soil.shape[1] - 1)
+        mat = self.soil.top_material()[j, i]
+        base = self.mat_rgb[mat] * (1.0 + self.mat_contrast[mat] * self.texture[j, i])[:, None]
+        return shade(base, normals)
+
+    def capture(self, kind: str, index: int) -> None:
+        """A burst of stereo frames at the camera's rate, the machine holding still."""
+        cam = self.camera
+        if self.writer is not None:
+            self.writer.dig_event(self.t, index, kind)
+        v, f = terrain_mesh(self.soil.height(), self.soil.x0, self.soil.y0, self.soil.cell)
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(f.astype(np.int32))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(mesh)
+        pose = cam.true_pose(self.cam_rng)
+        self.camera_poses.append({"kind": kind, "index": index, "t": self.t,
+                                  "rotation": pose[0].tolist(), "position": pose[1].tolist()})
+        hold = self.ex.cylinder_lengths() - self.lk.l0
+        sw = self.ex.swing()
+        for k in range(cam.cfg.burst_frames):
+            pts, rgb, img = cam.capture(scene, self._colour_of, pose, self.cam_rng)
+            if self.writer is not None:
+                w = self.writer
+                w.camera_info(self.t, "/stereo/left/camera_info", "stereo_left_optical", cam.K.matrix(),
+                              cam.K.width, cam.K.height)
+                w.image(self.t, "/stereo/left/image_raw", "stereo_left_optical", img)
+                w.pointcloud(self.t, "/stereo/points", "stereo_left_optical", pts, rgb)
+            for _ in range(max(int(round(1.0 / (cam.cfg.rate_hz * CTRL_DT))), 1)):
+                self.tick(sw, hold, kind, None)
+
     def current_waypoint(self) -> plan.Waypoint:
         q = self.ex.joint_angles()
         r, z = self.lk.tip(q[None])[0]
@@ -418,6 +414,7 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
     lk = twin.lk
     plan.check_reachable(lk, sc.digs, sc.dump, twin.soil.height_at)
     twin.reset()
+    twin.capture("reference", 0)
     soil = twin.soil
     twin.initial_mass = soil.total_mass()
     h0 = soil.height()
@@ -449,11 +446,12 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
             R, p = twin.ex.bucket_frame()
             twin._release(float(twin.load.sum()), R, p)  # what still clings falls off as the bucket shakes
             # the poured heap and anything pushed aside while digging slump to their angle of repose
-            j, i, _ = soil.cell_index(np.array([[sc.dump.x, sc.dump.y]]))
-            soil.settle(*soil.window(j, i, int(1.0 / soil.cell)))
+            dj, di, _ = soil.cell_index(np.array([[sc.dump.x, sc.dump.y]]))
+            soil.settle(*soil.window(dj, di, int(1.0 / soil.cell)))
             rj, ri = np.nonzero(twin.region_mask)
             if len(rj):
                 soil.settle(*soil.window(rj, ri, 2))
+            twin.capture("capture", i)
             h = soil.height()
             tr.ground_volume_truth_m3 = float(((h0 - h) * twin.region_mask).sum() * soil.cell_area)
             cp = np.asarray(tr.contact_point)
@@ -505,6 +503,7 @@ def write_truth(out: Path, twin: Twin, truths: list[DigTruth], heights: np.ndarr
         "scenario": sc.name, "seed": sc.seed, "dig_region": twin.region,
         "bucket": {"struck_capacity_m3": twin.struck, "heaped_capacity_m3": twin.capacity},
         "digs": digs,
+        "camera_poses": twin.camera_poses,
         "segments": [{"name": f"segment_{k}", "material": s.material, "x": s.x, "y": s.y}
                      for k, s in enumerate(sc.terrain.segments)],
         "materials": [m.name for m in twin.materials],

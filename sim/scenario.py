@@ -73,9 +73,21 @@ class Terrain:
 
 @dataclass
 class Camera:
-    position: list = _f([2.0, -2.6, 1.4], "m", "camera position in world", length=3)
-    look_at: list = _f([2.0, 0.0, -0.4], "m", "world point on the optical axis", length=3)
+    position: list = _f([3.0, 0.0, 2.4], "m", "camera position in world (on a post in front of the dig area)", length=3)
+    look_at: list = _f([1.9, 0.0, -0.4], "m", "world point on the optical axis", length=3)
     roll_deg: float = _f(0.0, "deg", "roll about the optical axis", -180.0, 180.0)
+    width: int = _f(640, "px", "image width", 16, 4096)
+    height: int = _f(360, "px", "image height", 16, 4096)
+    fx: float = _f(350.0, "px", "focal length", 10.0, 10000.0)
+    baseline: float = _f(0.12, "m", "stereo baseline", 0.01, 1.0)
+    rate_hz: float = _f(15.0, "Hz", "frame rate while capturing", 0.1, 100.0)
+    burst_frames: int = _f(3, "-", "frames per capture (before excavation and after each dig)", 1, 100)
+    disparity_sigma_px: float = _f(0.1, "px", "disparity noise (1 sigma): sigma_z = z^2 sigma_d / (f b)", 0.0, 5.0)
+    texture_threshold: float = _f(6.0, "grey/px", "image gradient below which matching starts to fail", 0.0, 255.0)
+    dropout_max: float = _f(0.9, "-", "dropout probability on a textureless pixel", 0.0, 1.0)
+    max_range: float = _f(20.0, "m", "depth beyond which no match is reported", 0.5, 100.0)
+    jitter_m: float = _f(0.003, "m", "post sway between captures, translation (1 sigma)", 0.0, 0.5)
+    jitter_deg: float = _f(0.05, "deg", "post sway between captures, rotation (1 sigma)", 0.0, 10.0)
 
 
 @dataclass

@@ -30,6 +30,7 @@ class Material:
     repose_deg: float
     reflectivity: float
     color: tuple[float, float, float]
+    texture_contrast: float
 
     @property
     def loose_density(self) -> float:

@@ -49,7 +49,7 @@ def test_truth_volumes_are_cell_sums(short_run):
     t, truth = short_run["terrain"], short_run["truth"]
     h = t["height"]
     assert h.shape[0] == len(truth["digs"]) + 1
-    from sim.run import polygon_mask
+    from perception.volume import polygon_mask
     ny, nx = h.shape[1:]
     X, Y = np.meshgrid(t["x0"] + np.arange(nx) * t["cell"], t["y0"] + np.arange(ny) * t["cell"])
     mask = polygon_mask(X, Y, truth["dig_region"])

@@ -1,0 +1,130 @@
+"""Rasterise point clouds into world-aligned height grids (2.5D), vectorised with bincount."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Cell (j, i) is the square centred at (x0 + i*cell, y0 + j*cell); shape (ny, nx)."""
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+
+    @classmethod
+    def covering(cls, xmin: float, xmax: float, ymin: float, ymax: float, cell: float) -> "Grid":
+        """Smallest grid of cell-aligned squares covering a box, m."""
+        if not (cell > 0 and np.isfinite([xmin, xmax, ymin, ymax]).all() and xmax >= xmin and ymax >= ymin):
+            raise ValueError(f"grid: bad extent or cell ({xmin}, {xmax}, {ymin}, {ymax}, {cell})")
+        x0 = np.floor(xmin / cell + 0.5) * cell
+        y0 = np.floor(ymin / cell + 0.5) * cell
+        return cls(float(x0), float(y0), float(cell), int(np.floor((xmax - x0) / cell + 0.5)) + 1,
+                   int(np.floor((ymax - y0) / cell + 0.5)) + 1)
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x, y of every cell centre, each (ny, nx), m."""
+        return np.meshgrid(self.x0 + np.arange(self.nx) * self.cell, self.y0 + np.arange(self.ny) * self.cell)
+
+
+@dataclass
+class HeightGrid:
+    """Per-cell statistics of the points' z (m); NaN where a cell has no point."""
+    grid: Grid
+    mean: np.ndarray
+    count: np.ndarray
+    var: np.ndarray
+    min: np.ndarray | None = None
+    max: np.ndarray | None = None
+    filled: np.ndarray | None = None  # cells whose mean was interpolated, not measured
+
+    @property
+    def known(self) -> np.ndarray:
+        return np.isfinite(self.mean)
+
+
+def rasterize_heights(points: np.ndarray, grid: Grid, extrema: bool = False) -> HeightGrid:
+    """(N,3) points in world, m -> per-cell mean, count, variance (and min, max) of z on `grid`."""
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise ValueError(f"points: expected an (N, 3) array, got shape {p.shape}")
+    finite = np.isfinite(p[:, :3]).all(axis=1)
+    p = p[finite]
+    i = np.floor((p[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
+    j = np.floor((p[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
+    inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
+    flat = (j * grid.nx + i)[inside]
+    z = p[inside, 2].astype(np.float64)
+    n = grid.nx * grid.ny
+    count = np.bincount(flat, minlength=n)
+    # shift by a reference height so the variance sums do not lose digits
+    z0 = float(np.median(z)) if len(z) else 0.0
+    dz = z - z0
+    s1 = np.bincount(flat, dz, minlength=n)
+    s2 = np.bincount(flat, dz * dz, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = s1 / count
+        var = np.maximum(s2 / count - mean * mean, 0.0)
+    mean = np.where(count > 0, mean + z0, np.nan)
+    var = np.where(count > 0, var, np.nan)
+    shape = (grid.ny, grid.nx)
+    out = HeightGrid(grid, mean.reshape(shape), count.reshape(shape), var.reshape(shape))
+    if extrema:
+        lo = np.full(n, np.inf)
+        hi = np.full(n, -np.inf)
+        np.minimum.at(lo, flat, z)
+        np.maximum.at(hi, flat, z)
+        out.min = np.where(count > 0, lo, np.nan).reshape(shape)
+        out.max = np.where(count > 0, hi, np.nan).reshape(shape)
+    return out
+
+
+def elevation_points(points: np.ndarray, cell: float, min_count: int = 3) -> np.ndarray:
+    """(N,3) noisy points -> (M,3) cell centres with their mean height, where >= min_count points fell.
+
+    Averaging first lets a point-to-plane registration see the surface, not the per-point depth noise.
+    """
+    p = np.asarray(points, float)
+    if len(p) == 0:
+        return np.zeros((0, 3))
+    g = Grid.covering(p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max(), cell)
+    h = rasterize_heights(p, g)
+    X, Y = g.centres()
+    ok = h.count >= min_count
+    return np.stack([X[ok], Y[ok], h.mean[ok]], 1)
+
+
+def fill_holes(hg: HeightGrid, mask: np.ndarray) -> HeightGrid:
+    """Interpolate unknown cells inside `mask` from the known cells (linear, nearest at the rim).
+
+    The result says which cells were filled (`filled`), and gives them the mean variance of their
+    neighbours so the volume uncertainty does not pretend they were measured.
+    """
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+    known = hg.known
+    holes = mask & ~known
+    out = HeightGrid(hg.grid, hg.mean.copy(), hg.count.copy(), hg.var.copy(), hg.min, hg.max,
+                     np.zeros_like(known))
+    if not holes.any() or known.sum() < 3:
+        return out
+    X, Y = hg.grid.centres()
+    # interpolate from a ring of known cells around the holes, not the whole grid
+    from scipy.ndimage import binary_dilation
+    support = binary_dilation(holes, iterations=4) & known
+    if support.sum() < 3:
+        support = known
+    pts = np.stack([X[support], Y[support]], 1)
+    q = np.stack([X[holes], Y[holes]], 1)
+    vals = LinearNDInterpolator(pts, hg.mean[support])(q)
+    bad = ~np.isfinite(vals)
+    if bad.any():
+        vals[bad] = NearestNDInterpolator(pts, hg.mean[support])(q[bad])
+    out.mean[holes] = vals
+    v = hg.var[support] / np.maximum(hg.count[support], 1)
+    out.var[holes] = float(np.nanmean(v)) if v.size else 0.0
+    out.count[holes] = 1
+    out.filled = holes
+    return out

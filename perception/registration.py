@@ -1,0 +1,45 @@
+"""Rigid registration of point clouds behind one interface (point-to-plane ICP now; NDT, CPD later)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+METHODS = ("icp_point_to_plane",)
+
+
+@dataclass
+class Registration:
+    """transform: 4x4 that maps source into target; fitness: inlier fraction; rmse: of inliers, m."""
+    transform: np.ndarray
+    fitness: float
+    rmse: float
+    method: str
+
+
+def _cloud(points: np.ndarray):
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
+    return pc
+
+
+def register(source: np.ndarray, target: np.ndarray, method: str = "icp_point_to_plane",
+             init: np.ndarray | None = None, max_distance: float = 0.05, voxel: float = 0.02,
+             iterations: int = 60) -> Registration:
+    """Align (N,3) source to (M,3) target (m); returns the transform, fitness and RMSE."""
+    import open3d as o3d
+    if method not in METHODS:
+        raise ValueError(f"register: unknown method '{method}' (known: {', '.join(METHODS)})")
+    for name, p in (("source", source), ("target", target)):
+        if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) < 10:
+            raise ValueError(f"register: {name} needs at least 10 points as an (N, 3) array")
+    init = np.eye(4) if init is None else np.asarray(init, float)
+    src = _cloud(source).voxel_down_sample(voxel)
+    tgt = _cloud(target).voxel_down_sample(voxel)
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                                             max_iteration=iterations)
+    res = o3d.pipelines.registration.registration_icp(src, tgt, max_distance, init, est, crit)
+    return Registration(np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse), method)

@@ -1,0 +1,106 @@
+"""ZED-like stereo camera, ray-cast on the CPU (no GPU, no display).
+
+Depth comes from casting one ray per left-image pixel against the terrain mesh (Open3D RaycastingScene);
+stereo matching is modelled by its error, not performed: the depth of a pixel gets the disparity noise
+sigma_z = z^2 sigma_d / (f b), and pixels whose image texture is too poor to match drop out. The image is
+the terrain's procedural material texture, shaded by the sun.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from sim.frames import optical_frame
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole model of the left camera, pixels; baseline in m."""
+    width: int = 640
+    height: int = 360
+    fx: float = 350.0
+    fy: float = 350.0
+    cx: float = 319.5
+    cy: float = 179.5
+    baseline: float = 0.12
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+def terrain_mesh(height: np.ndarray, x0: float, y0: float, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle mesh through the cell centres of a height grid: (V,3) vertices, (F,3) faces."""
+    ny, nx = height.shape
+    X, Y = np.meshgrid(x0 + np.arange(nx) * cell, y0 + np.arange(ny) * cell)
+    v = np.stack([X.ravel(), Y.ravel(), height.ravel()], 1)
+    idx = np.arange(ny * nx).reshape(ny, nx)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return v, f
+
+
+class StereoCamera:
+    """The stereo camera on its post; pose jitter models the post's sway between captures."""
+
+    def __init__(self, cfg, intr: Intrinsics | None = None):
+        self.cfg = cfg
+        self.K = intr or Intrinsics(width=cfg.width, height=cfg.height, fx=cfg.fx, fy=cfg.fx,
+                                    cx=(cfg.width - 1) / 2.0, cy=(cfg.height - 1) / 2.0, baseline=cfg.baseline)
+        self.R = optical_frame(cfg.position, cfg.look_at, cfg.roll_deg)  # world <- optical, nominal
+        self.t = np.asarray(cfg.position, float)
+        u, v = np.meshgrid(np.arange(self.K.width), np.arange(self.K.height))
+        self.dirs = np.stack([(u - self.K.cx) / self.K.fx, (v - self.K.cy) / self.K.fy,
+                              np.ones_like(u, float)], -1).reshape(-1, 3)  # optical frame, z = 1
+
+    def true_pose(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Nominal pose perturbed by the post's sway (cfg.jitter_m, cfg.jitter_deg, 1 sigma)."""
+        w = rng.normal(0.0, math.radians(self.cfg.jitter_deg), 3)
+        th = float(np.linalg.norm(w))
+        Rj = np.eye(3)
+        if th > 0:
+            k = w / th
+            Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            Rj = np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+        return Rj @ self.R, self.t + rng.normal(0.0, self.cfg.jitter_m, 3)
+
+    def capture(self, scene: o3d.t.geometry.RaycastingScene, colour_of, pose, rng: np.random.Generator):
+        """One frame: (N,3) float32 points in the optical frame, (N,3) uint8 colours, (H,W,3) uint8 left image.
+
+        colour_of((P,3) world points, (P,3) world normals) -> (P,3) float RGB in 0..1.
+        """
+        R, t = pose
+        K = self.K
+        d_world = self.dirs @ R.T
+        rays = np.concatenate([np.broadcast_to(t, d_world.shape), d_world], 1).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        s = hit["t_hit"].numpy()  # along d_world, whose optical z component is 1: s is the depth z
+        ok = np.isfinite(s) & (s < self.cfg.max_range)
+        normals = hit["primitive_normals"].numpy()
+        pts_w = t + d_world * s[:, None]
+        rgb = np.zeros((len(s), 3))
+        rgb[ok] = colour_of(pts_w[ok], normals[ok])
+        img = (np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(K.height, K.width, 3)
+        # stereo matching fails on poor texture: drop pixels whose local intensity gradient is weak
+        gray = img.astype(float).mean(axis=2)
+        gx = np.zeros_like(gray)
+        gy = np.zeros_like(gray)
+        gx[:, 1:-1] = gray[:, 2:] - gray[:, :-2]
+        gy[1:-1] = gray[2:] - gray[:-2]
+        grad = np.hypot(gx, gy).ravel()
+        p_drop = np.clip(1.0 - grad / self.cfg.texture_threshold, 0.0, 1.0) * self.cfg.dropout_max
+        ok &= rng.random(len(s)) >= p_drop
+        z = s[ok]
+        sigma = z * z * self.cfg.disparity_sigma_px / (K.fx * K.baseline)
+        z_noisy = z + rng.normal(0.0, 1.0, len(z)) * sigma
+        pts = (self.dirs[ok] * z_noisy[:, None]).astype(np.float32)
+        return pts, img.reshape(-1, 3)[ok], img
+
+
+def shade(base_rgb: np.ndarray, normals: np.ndarray, sun=(0.3, -0.4, 0.87)) -> np.ndarray:
+    """Lambert shading of a base colour under a sun plus sky light."""
+    sun = np.asarray(sun) / np.linalg.norm(sun)
+    lam = np.clip(np.abs(normals @ sun), 0.0, 1.0)
+    return base_rgb * (0.35 + 0.65 * lam[:, None])

@@ -42,4 +42,7 @@ def register(source: np.ndarray, target: np.ndarray, method: str = "icp_point_to
     crit = o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                              max_iteration=iterations)
     res = o3d.pipelines.registration.registration_icp(src, tgt, max_distance, init, est, crit)
-    return Registration(np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse), method)
+    # Open3D's parallel sums differ run to run in the last bits (~1e-18); rounding far below any physical
+    # meaning (1e-12 m, rad) makes reruns of the same data bit-identical
+    T = np.round(np.asarray(res.transformation), 12)
+    return Registration(T, round(float(res.fitness), 12), round(float(res.inlier_rmse), 12), method)

@@ -47,24 +47,30 @@ class HeightGrid:
 
 
 def rasterize_heights(points: np.ndarray, grid: Grid, extrema: bool = False) -> HeightGrid:
-    """(N,3) points in world, m -> per-cell mean, count, variance (and min, max) of z on `grid`."""
+    """(N,3) points in world, m -> per-cell mean, count, variance (and min, max) of z on `grid`.
+
+    Points outside the grid or with a non-finite coordinate are ignored.
+    """
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError(f"points: expected an (N, 3) array, got shape {p.shape}")
-    finite = np.isfinite(p[:, :3]).all(axis=1)
-    p = p[finite]
-    i = np.floor((p[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
-    j = np.floor((p[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
-    inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
-    flat = (j * grid.nx + i)[inside]
-    z = p[inside, 2].astype(np.float64)
+    inv = 1.0 / grid.cell
+    with np.errstate(invalid="ignore"):
+        fi = (p[:, 0] - grid.x0) * inv + 0.5
+        fj = (p[:, 1] - grid.y0) * inv + 0.5
+        z = np.ascontiguousarray(p[:, 2], dtype=np.float64)
+        # NaN compares false, so non-finite points drop out here too
+        valid = (fi >= 0) & (fi < grid.nx) & (fj >= 0) & (fj < grid.ny) & np.isfinite(z)
     n = grid.nx * grid.ny
-    count = np.bincount(flat, minlength=n)
-    # shift by a reference height so the variance sums do not lose digits
-    z0 = float(np.median(z)) if len(z) else 0.0
-    dz = z - z0
-    s1 = np.bincount(flat, dz, minlength=n)
-    s2 = np.bincount(flat, dz * dz, minlength=n)
+    # invalid points go to an extra bin n that is dropped: no masked copies of the cloud
+    flat = np.where(valid, fj.astype(np.int64) * grid.nx + fi.astype(np.int64), n)
+    sample = z[::max(len(z) // 1000, 1)]
+    sample = sample[np.isfinite(sample)]
+    z0 = float(sample.mean()) if sample.size else 0.0  # shift so the variance sums keep their digits
+    dz = np.where(valid, z - z0, 0.0)
+    count = np.bincount(flat, minlength=n + 1)[:n]
+    s1 = np.bincount(flat, dz, minlength=n + 1)[:n]
+    s2 = np.bincount(flat, dz * dz, minlength=n + 1)[:n]
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s1 / count
         var = np.maximum(s2 / count - mean * mean, 0.0)
@@ -73,12 +79,12 @@ def rasterize_heights(points: np.ndarray, grid: Grid, extrema: bool = False) -> 
     shape = (grid.ny, grid.nx)
     out = HeightGrid(grid, mean.reshape(shape), count.reshape(shape), var.reshape(shape))
     if extrema:
-        lo = np.full(n, np.inf)
-        hi = np.full(n, -np.inf)
-        np.minimum.at(lo, flat, z)
-        np.maximum.at(hi, flat, z)
-        out.min = np.where(count > 0, lo, np.nan).reshape(shape)
-        out.max = np.where(count > 0, hi, np.nan).reshape(shape)
+        lo = np.full(n + 1, np.inf)
+        hi = np.full(n + 1, -np.inf)
+        np.minimum.at(lo, flat, np.where(valid, z, np.inf))
+        np.maximum.at(hi, flat, np.where(valid, z, -np.inf))
+        out.min = np.where(count > 0, lo[:n], np.nan).reshape(shape)
+        out.max = np.where(count > 0, hi[:n], np.nan).reshape(shape)
     return out
 
 

@@ -92,6 +92,8 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
 
 def read_metadata(path: str | Path) -> dict:
     """The 'extwin' metadata record (scenario, seed, dig region, machine), JSON-decoded; {} if absent."""
+    if not Path(path).is_file():
+        raise RecordingError(f"{path}: no such recording")
     with open(path, "rb") as fh:
         try:
             for rec in StreamReader(fh, skip_magic=False).records:

@@ -14,7 +14,8 @@ from conftest import SHORT, write_scenario
 from pipeline.recording import RecordingError, iter_messages, load_proprio, read_metadata
 
 ROOT = Path(__file__).resolve().parents[1]
-TOPICS = {"/excavator/joint_states", "/tf_static", "/tf", "/events/dig"} | {
+TOPICS = {"/excavator/joint_states", "/tf_static", "/tf", "/events/dig", "/stereo/points", "/stereo/left/image_raw",
+          "/stereo/left/camera_info"} | {
     f"/hydraulics/{c}/{s}_pressure" for c in ("boom", "arm", "bucket") for s in ("head", "rod")}
 
 
@@ -44,12 +45,14 @@ def test_metadata_carries_scenario_and_dig_region(short_run):
 
 
 def test_truncated_recording_reads_up_to_the_last_complete_message(short_run, tmp_path):
-    full = (short_run["dir"] / "recording.mcap").read_bytes()
-    n_full = sum(1 for _ in iter_messages(short_run["dir"] / "recording.mcap"))
+    rec = short_run["dir"] / "recording.mcap"
+    full = rec.read_bytes()
+    whole = [(m.topic, m.t) for m in iter_messages(rec)]
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(full[: len(full) * 6 // 10 + 13])  # mid-record
-    n_cut = sum(1 for _ in iter_messages(cut))
-    assert 0.5 * n_full < n_cut < 0.7 * n_full
+    part = [(m.topic, m.t) for m in iter_messages(cut)]
+    assert 0 < len(part) < len(whole)
+    assert part == whole[: len(part)]  # a clean prefix: nothing garbled, nothing skipped
     p = load_proprio(cut)
     assert len(p.t) > 0 and np.all(np.diff(p.t) > 0)
 
@@ -60,14 +63,20 @@ def test_killed_simulation_leaves_a_readable_recording(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "sim", str(sc), "--out", str(out), "--quiet"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     partial = out / "recording.mcap.partial"
-    deadline = time.time() + 60
-    while time.time() < deadline and (not partial.exists() or partial.stat().st_size < 200_000):
-        time.sleep(0.2)
+    deadline = time.time() + 90
+    n = 0
+    while time.time() < deadline and n < 300:
+        time.sleep(0.5)
+        if partial.exists():
+            try:
+                n = len(load_proprio(partial).t)
+            except RecordingError:
+                n = 0
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert partial.exists()
     p = load_proprio(partial)
-    assert len(p.t) > 100
+    assert len(p.t) >= 300
     assert not (out / "truth.json").exists()
 
 

@@ -1,0 +1,130 @@
+"""Height grids and cut/fill volumes on analytic shapes, from noisy clouds with holes."""
+import numpy as np
+import pytest
+
+from perception.heightmap import Grid, elevation_points, fill_holes, rasterize_heights
+from perception.volume import cut_fill_volume, polygon_mask
+
+CELL = 0.02
+
+
+def ground_cloud(height_fn, rng, n=600_000, half=2.0, noise=0.005, holes=()):
+    """Uniform random points over a square, z = height_fn(x, y) + noise, minus circular holes."""
+    xy = rng.uniform(-half, half, (n, 2))
+    keep = np.ones(n, bool)
+    for cx, cy, r in holes:
+        keep &= np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) > r
+    xy = xy[keep]
+    z = height_fn(xy[:, 0], xy[:, 1]) + rng.normal(0, noise, len(xy))
+    return np.column_stack([xy, z])
+
+
+def flat(x, y):
+    return np.zeros_like(x)
+
+
+def box_pit(x, y):
+    return np.where((np.abs(x) <= 0.5) & (np.abs(y) <= 0.5), -0.4, 0.0)   # 1 x 1 x 0.4 = 0.4 m3
+
+
+def cone(x, y):
+    return np.clip(0.6 * (1 - np.hypot(x, y) / 1.0), 0, None)           # pi r^2 h / 3 = 0.6283 m3
+
+
+def paraboloid(x, y):
+    r2 = x * x + y * y
+    return np.where(r2 <= 1.0, -0.5 * (1 - r2), 0.0)                     # pi r^2 h / 2 = 0.7854 m3
+
+
+HOLES = ((0.2, 0.1, 0.08), (-0.6, 0.6, 0.1), (0.9, -0.3, 0.06), (-0.1, -0.7, 0.07))
+
+
+@pytest.mark.parametrize("shape, volume", [(box_pit, 0.4), (cone, -np.pi * 0.6 / 3), (paraboloid, np.pi / 4)])
+def test_analytic_volumes_within_one_percent(shape, volume):
+    rng = np.random.default_rng(11)
+    grid = Grid.covering(-1.5, 1.5, -1.5, 1.5, CELL)
+    ref = rasterize_heights(ground_cloud(flat, rng, holes=HOLES[:2]), grid)
+    cur = rasterize_heights(ground_cloud(shape, rng, holes=HOLES[2:]), grid)
+    roi = np.ones(ref.mean.shape, bool)
+    assert (~ref.known).sum() > 50 and (~cur.known).sum() > 30  # the holes are real
+    ref_f, cur_f = fill_holes(ref, roi), fill_holes(cur, roi)
+    v = cut_fill_volume(ref_f, cur_f, roi)
+    assert v.coverage == 1.0
+    assert v.filled_cells > 0
+    assert v.net_m3 == pytest.approx(volume, rel=0.01)
+    assert 0 < v.sigma_m3 < 0.01 * abs(volume)
+    # without the hole fill the holes are left out, and said so by the coverage
+    raw = cut_fill_volume(ref, cur, roi)
+    assert raw.coverage < 1.0 and raw.filled_cells == 0
+
+
+def test_cut_and_fill_separate():
+    rng = np.random.default_rng(2)
+    grid = Grid.covering(-1.5, 1.5, -1.5, 1.5, CELL)
+    ref = rasterize_heights(ground_cloud(flat, rng, noise=0.0), grid)
+    both = lambda x, y: box_pit(x - 0.7, y) + cone(x + 0.7, y) * 0.5
+    cur = rasterize_heights(ground_cloud(both, rng, noise=0.0), grid)
+    v = cut_fill_volume(ref, cur)
+    assert v.cut_m3 == pytest.approx(0.4, rel=0.01)
+    assert v.fill_m3 == pytest.approx(np.pi * 0.3 / 3, rel=0.02)
+    assert v.net_m3 == pytest.approx(v.cut_m3 - v.fill_m3)
+
+
+def test_rasterisation_statistics_are_exact():
+    rng = np.random.default_rng(5)
+    grid = Grid(0.0, 0.0, 0.1, 5, 4)
+    pts = np.column_stack([rng.uniform(-0.05, 0.45, 2000), rng.uniform(-0.05, 0.35, 2000), rng.normal(3, 1, 2000)])
+    g = rasterize_heights(pts, grid, extrema=True)
+    i = np.floor(pts[:, 0] / 0.1 + 0.5).astype(int)
+    j = np.floor(pts[:, 1] / 0.1 + 0.5).astype(int)
+    for jj in range(4):
+        for ii in range(5):
+            z = pts[(i == ii) & (j == jj), 2]
+            assert g.count[jj, ii] == len(z)
+            assert g.mean[jj, ii] == pytest.approx(z.mean(), abs=1e-12)
+            assert g.var[jj, ii] == pytest.approx(z.var(), abs=1e-9)
+            assert g.min[jj, ii] == z.min() and g.max[jj, ii] == z.max()
+    assert g.count.sum() == len(pts)
+
+
+def test_unknown_cells_stay_nan_and_outside_points_are_ignored():
+    grid = Grid(0.0, 0.0, 0.1, 3, 3)
+    pts = np.array([[0.0, 0.0, 1.0], [0.2, 0.2, 2.0], [5.0, 5.0, 9.0], [np.nan, 0.0, 1.0]])
+    g = rasterize_heights(pts, grid)
+    assert g.count.sum() == 2
+    assert np.isnan(g.mean[1, 1]) and g.mean[0, 0] == 1.0 and g.mean[2, 2] == 2.0
+    assert g.known.sum() == 2
+
+
+def test_rasterisation_is_order_invariant_and_additive():
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(0, 1, (5000, 3))
+    grid = Grid.covering(0, 1, 0, 1, 0.05)
+    a = rasterize_heights(pts, grid)
+    b = rasterize_heights(pts[rng.permutation(len(pts))], grid)
+    assert np.array_equal(a.count, b.count)
+    assert np.allclose(a.mean, b.mean, equal_nan=True, atol=1e-12)
+    # a constant shift of z shifts the means and leaves the variances
+    c = rasterize_heights(pts + [0, 0, 10.0], grid)
+    assert np.allclose(c.mean, a.mean + 10.0, equal_nan=True)
+    assert np.allclose(c.var, a.var, equal_nan=True, atol=1e-9)
+
+
+def test_elevation_points_average_the_noise():
+    rng = np.random.default_rng(3)
+    pts = ground_cloud(flat, rng, n=200_000, noise=0.02)
+    e = elevation_points(pts, 0.05)
+    assert np.std(e[:, 2]) < 0.02 / 4
+
+
+def test_polygon_mask():
+    x, y = np.meshgrid(np.linspace(0, 1, 11), np.linspace(0, 1, 11))
+    m = polygon_mask(x, y, [[0.25, 0.25], [0.75, 0.25], [0.75, 0.75], [0.25, 0.75]])
+    assert m.sum() == 25
+
+
+def test_different_grids_are_refused():
+    a = rasterize_heights(np.zeros((3, 3)), Grid(0, 0, 0.1, 3, 3))
+    b = rasterize_heights(np.zeros((3, 3)), Grid(0, 0, 0.2, 3, 3))
+    with pytest.raises(ValueError, match="different grids"):
+        cut_fill_volume(a, b)

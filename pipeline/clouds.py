@@ -1,6 +1,7 @@
 """Point-cloud files (PLY, PCD, XYZ, LAS) and ROS 2 PointCloud2 messages -> (N,3) float64 arrays."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,9 @@ def read_cloud(path: str | Path) -> np.ndarray:
     ext = path.suffix.lower()
     try:
         if ext in (".xyz", ".txt", ".csv"):
-            pts = np.loadtxt(path, delimiter="," if ext == ".csv" else None, ndmin=2, usecols=(0, 1, 2))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # an empty file: reported below, on one line
+                pts = np.loadtxt(path, delimiter="," if ext == ".csv" else None, ndmin=2, usecols=(0, 1, 2))
         elif ext == ".las":
             import laspy
             las = laspy.read(path)

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-import open3d as o3d
 from tqdm import tqdm
 
 from perception.kinematics import Linkage
@@ -23,7 +22,7 @@ from sim.hydraulics import StrokeServo, chamber_pressures, net_force
 from sim.recording import RecordingWriter
 from sim.scenario import Scenario, to_dict
 from sim.sensors.proprio import read_lvdt, read_pressure, read_swing
-from sim.sensors.stereo import StereoCamera, shade, terrain_mesh
+from sim.sensors.stereo import StereoCamera, shade, terrain_scene
 from sim.soil import G, Soil, fee_resistance, load_materials
 from sim.terrain import HFIELD_BELOW, HFIELD_RANGE, build_soil, cell_centres
 
@@ -83,8 +82,9 @@ class SimResult:
 class Twin:
     """The excavator, its soil and its sensors, stepped together at the control rate."""
 
-    def __init__(self, sc: Scenario, record_path: Path | None = None):
+    def __init__(self, sc: Scenario, record_path: Path | None = None, cameras: bool = True):
         self.sc = sc
+        self.cameras = cameras
         self.machine = load_machine()
         self.lk = Linkage.from_machine(self.machine)
         self.cyl = cylinders(self.machine)
@@ -363,15 +363,12 @@ class Twin:
 
     def capture(self, kind: str, index: int) -> None:
         """A burst of stereo frames at the camera's rate, the machine holding still."""
+        if not self.cameras:
+            return
         cam = self.camera
         if self.writer is not None:
             self.writer.dig_event(self.t, index, kind)
-        v, f = terrain_mesh(self.soil.height(), self.soil.x0, self.soil.y0, self.soil.cell)
-        mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
-        mesh.triangle.indices = o3d.core.Tensor(f.astype(np.int32))
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(mesh)
+        scene = terrain_scene(self.soil.height(), self.soil.x0, self.soil.y0, self.soil.cell)
         pose = cam.true_pose(self.cam_rng)
         self.camera_poses.append({"kind": kind, "index": index, "t": self.t,
                                   "rotation": pose[0].tolist(), "position": pose[1].tolist()})
@@ -402,15 +399,19 @@ class Twin:
             self.writer.close()
 
 
-def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True) -> SimResult:
-    """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz."""
+def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,
+             cameras: bool = True) -> SimResult:
+    """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz.
+
+    cameras=False skips the stereo captures (for benchmarks of the physics and the soil alone).
+    """
     wall0 = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else None
     partial = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         partial = out / "recording.mcap.partial"
-    twin = Twin(sc, partial)
+    twin = Twin(sc, partial, cameras)
     lk = twin.lk
     plan.check_reachable(lk, sc.digs, sc.dump, twin.soil.height_at)
     twin.reset()

@@ -18,25 +18,16 @@ def camera_frame_time(n: int = 5) -> float:
     """Seconds per stereo frame of the ray-cast camera on the default terrain."""
     from sim import load_scenario
     from sim.run import Twin
+    from sim.sensors.stereo import terrain_scene
     tw = Twin(load_scenario(), None)
+    tw.reset()
     tw.capture("reference", 0)  # warm-up (scene build, first rays)
     cam = tw.camera
     t = time.perf_counter()
     for _ in range(n):
-        cam.capture(_scene(tw), tw._colour_of, cam.true_pose(np.random.default_rng(0)), np.random.default_rng(1))
+        scene = terrain_scene(tw.soil.height(), tw.soil.x0, tw.soil.y0, tw.soil.cell)
+        cam.capture(scene, tw._colour_of, cam.true_pose(np.random.default_rng(0)), np.random.default_rng(1))
     return (time.perf_counter() - t) / n
-
-
-def _scene(tw):
-    import open3d as o3d
-    from sim.sensors.stereo import terrain_mesh
-    v, f = terrain_mesh(tw.soil.height(), tw.soil.x0, tw.soil.y0, tw.soil.cell)
-    mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(f.astype(np.int32))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(mesh)
-    return scene
 
 
 def main() -> int:

@@ -2,7 +2,7 @@
 
 Runs the same scenario three ways in one process: physics only (the dig plan replayed without soil),
 physics + soil (the issue's target: >= 20x real time on the 2-core CI machine), and the full run with
-the MCAP recording. Ratios are against the physics-only run of this same process.
+the stereo camera and the MCAP recording. Ratios are against the physics-only run of this same process.
 
     python experiments/bench/bench_sim.py [SCENARIO]
 """
@@ -25,16 +25,16 @@ def main() -> int:
     saved_fee = run.fee_resistance
     run.fee_resistance = lambda *a, **k: 0.0
     t = time.perf_counter()
-    r = run.simulate(sc, None, progress=False)
+    r = run.simulate(sc, None, progress=False, cameras=False)
     results["physics only"] = (r.sim_time_s, time.perf_counter() - t)
     run.Twin._carve, run.fee_resistance = orig_carve, saved_fee
     t = time.perf_counter()
-    r = run.simulate(sc, None, progress=False)
+    r = run.simulate(sc, None, progress=False, cameras=False)
     results["physics + soil"] = (r.sim_time_s, time.perf_counter() - t)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         r = run.simulate(sc, d, progress=False)
-        results["full, with recording"] = (r.sim_time_s, time.perf_counter() - t)
+        results["full: cameras, recording"] = (r.sim_time_s, time.perf_counter() - t)
     ref = results["physics only"][1]
     print(f"scenario {sc.name}: {len(sc.digs)} digs")
     print(f"{'run':<24}{'sim s':>8}{'wall s':>8}{'RTF':>8}{'wall / physics-only':>22}")

@@ -42,6 +42,17 @@ def terrain_mesh(height: np.ndarray, x0: float, y0: float, cell: float) -> tuple
     return v, f
 
 
+def terrain_scene(height: np.ndarray, x0: float, y0: float, cell: float) -> o3d.t.geometry.RaycastingScene:
+    """A ray-casting scene of the terrain mesh (rebuilt after soil edits: ~30 ms for 250 x 250 cells)."""
+    v, f = terrain_mesh(height, x0, y0, cell)
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(f.astype(np.int32))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    return scene
+
+
 class StereoCamera:
     """The stereo camera on its post; pose jitter models the post's sway between captures."""
 

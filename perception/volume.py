@@ -36,8 +36,9 @@ def polygon_mask(x: np.ndarray, y: np.ndarray, poly) -> np.ndarray:
 
 
 def cut_fill_volume(ref: HeightGrid, cur: HeightGrid, roi: np.ndarray | None = None) -> VolumeResult:
-    """Sum of cell area x height change over the ROI cells known in both grids.
+    """Sum of cell area x height change over the ROI cells known (measured or filled) in both grids.
 
+    coverage: fraction of ROI cells measured in both; filled_cells: ROI cells interpolated in either.
     sigma: 1-sigma of the net volume from the per-cell variances of the means (var / count).
     """
     if ref.grid != cur.grid:
@@ -52,9 +53,10 @@ def cut_fill_volume(ref: HeightGrid, cur: HeightGrid, roi: np.ndarray | None = N
         v = np.where(both, ref.var / np.maximum(ref.count, 1) + cur.var / np.maximum(cur.count, 1), 0.0)
     sigma = float(area * np.sqrt(np.nansum(v)))
     n_roi = int(roi.sum())
-    filled = 0
+    interpolated = np.zeros_like(both)
     for g in (ref, cur):
         if g.filled is not None:
-            filled += int((g.filled & both).sum())
-    return VolumeResult(cut, fill, cut - fill, float(both.sum() / n_roi) if n_roi else 0.0, sigma,
-                        int(both.sum()), filled)
+            interpolated |= g.filled
+    measured = both & ~interpolated  # coverage counts what was seen, not what was filled in
+    return VolumeResult(cut, fill, cut - fill, float(measured.sum() / n_roi) if n_roi else 0.0, sigma,
+                        int(both.sum()), int((both & interpolated).sum()))

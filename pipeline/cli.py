@@ -147,7 +147,8 @@ def _volume(args) -> int:
         print(json.dumps(res))
     else:
         print(f"cut {v.cut_m3:.4f} m3   fill {v.fill_m3:.4f} m3   net (cut - fill) {v.net_m3:.4f} m3   "
-              f"coverage {v.coverage:.3f}   1-sigma {v.sigma_m3:.4f} m3   ({v.cells} cells of {args.cell} m)")
+              f"coverage {v.coverage:.3f}   1-sigma {v.sigma_m3:.4f} m3   ({v.cells} cells of {args.cell} m, "
+              f"{v.filled_cells} filled)")
     return 0
 
 

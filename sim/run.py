@@ -38,12 +38,13 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def default_dig_region(lk: Linkage, digs) -> list[list[float]]:
-    """Axis-aligned box around every dig's swept footprint, with a 0.3 m margin."""
+    """Axis-aligned box around every dig's swept footprint: the bucket's back reaches 0.35 m past the
+    entry point, its curl 0.2 m behind the drag's end; 0.3 m aside for the spill."""
     pts = []
     bf = float(lk.boom_foot[0])
     for d in digs:
         psi, r0 = plan.plane_coords(lk, d.x, d.y)
-        for r in (r0 + 0.1, r0 - d.drag_length - 0.2):
+        for r in (r0 + 0.35, r0 - d.drag_length - 0.2):
             for lat in (-0.3, 0.3):
                 pts.append(((bf + r) * math.cos(psi) - lat * math.sin(psi),
                             (bf + r) * math.sin(psi) + lat * math.cos(psi)))

@@ -49,13 +49,13 @@ def test_analytic_volumes_within_one_percent(shape, volume):
     assert (~ref.known).sum() > 50 and (~cur.known).sum() > 30  # the holes are real
     ref_f, cur_f = fill_holes(ref, roi), fill_holes(cur, roi)
     v = cut_fill_volume(ref_f, cur_f, roi)
-    assert v.coverage == 1.0
-    assert v.filled_cells > 0
+    raw = cut_fill_volume(ref, cur, roi)
+    assert v.cells == roi.sum() and v.filled_cells > 0
+    assert v.coverage == raw.coverage < 1.0  # filled cells are not counted as seen
     assert v.net_m3 == pytest.approx(volume, rel=0.01)
     assert 0 < v.sigma_m3 < 0.01 * abs(volume)
-    # without the hole fill the holes are left out, and said so by the coverage
-    raw = cut_fill_volume(ref, cur, roi)
-    assert raw.coverage < 1.0 and raw.filled_cells == 0
+    # without the hole fill the holes are left out
+    assert raw.filled_cells == 0 and raw.cells < v.cells
 
 
 def test_cut_and_fill_separate():

@@ -51,9 +51,13 @@ def test_plain_output_and_fill(tmp_path, capsys):
     rng = np.random.default_rng(2)
     ref = write(tmp_path / "r.xyz", surface(rng, FLAT, n=20_000))
     cur = write(tmp_path / "c.xyz", surface(rng, PIT, n=20_000))
-    assert main(["volume", str(ref), str(cur), "--cell", "0.02", "--fill"]) == 0
+    assert main(["volume", str(ref), str(cur), "--cell", "0.05", "--fill"]) == 0
     out = capsys.readouterr().out
-    assert "cut" in out and "net (cut - fill)" in out and "coverage 1.000" in out
+    assert "cut" in out and "net (cut - fill)" in out
+    filled = int(out.split(" filled)")[0].rsplit(" ", 1)[1])
+    assert filled > 0  # 20 k points on 3.6 k cells of 5 cm leave a few holes, filled and said so
+    net = float(out.split("net (cut - fill) ")[1].split()[0])
+    assert net == pytest.approx(0.24, rel=0.03)
 
 
 @pytest.mark.parametrize("case", ["missing", "empty", "nan", "outside", "format", "roi"])

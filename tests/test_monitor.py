@@ -87,3 +87,34 @@ def test_monitor_on_a_recording_without_camera_names_the_topic(short_run, tmp_pa
     w.close()
     assert main(["monitor", str(tmp_path / "p.mcap"), "--out", str(tmp_path / "o")]) == 2
     assert "/stereo/points" in capsys.readouterr().err
+
+
+def test_field_log_without_dig_markers(tmp_path):
+    """A field rig's log: only the camera extrinsic and clouds; the first cloud is the reference."""
+    from sim.frames import optical_frame, quat_from_matrix
+    from sim.recording import RecordingWriter
+    rng = np.random.default_rng(9)
+    R = optical_frame([0.0, -3.0, 3.0], [0.0, 0.0, 0.0], 0.0)
+    t = np.array([0.0, -3.0, 3.0])
+
+    def ground(pit: bool) -> np.ndarray:
+        xy = rng.uniform(-2.5, 2.5, (300_000, 2))
+        z = 0.05 * np.sin(1.3 * xy[:, 0]) * np.cos(0.9 * xy[:, 1]) + rng.normal(0, 0.003, len(xy))
+        if pit:
+            z -= np.where((np.abs(xy[:, 0]) < 0.4) & (np.abs(xy[:, 1]) < 0.3), 0.2, 0.0)  # 0.8 x 0.6 x 0.2 = 0.096 m3
+        return np.column_stack([xy, z])
+
+    w = RecordingWriter(tmp_path / "field.mcap", {})  # no scenario, no dig region in the metadata
+    w.tf(0.0, [("world", "stereo_left_optical", t, quat_from_matrix(R))], static=True)
+    for k, pit in enumerate((False, True)):
+        p_world = ground(pit)
+        w.pointcloud(1.0 + k, "/stereo/points", "stereo_left_optical", (p_world - t) @ R, None)
+    w.close()
+    out = tmp_path / "out"
+    assert main(["monitor", str(tmp_path / "field.mcap"), "--out", str(out),
+                 "--region=-0.8,-0.7;0.8,-0.7;0.8,0.7;-0.8,0.7"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert len(m["digs"]) == 1
+    assert m["digs"][0]["ground_volume_m3"] == pytest.approx(0.096, rel=0.02)
+    # and without a region it says what is missing
+    assert main(["monitor", str(tmp_path / "field.mcap"), "--out", str(tmp_path / "o2")]) == 2

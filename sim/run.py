@@ -128,9 +128,9 @@ class Twin:
         self.region_mask = polygon_mask(self.X, self.Y, self.region)
         self.t = 0.0
         self.physics_wall = 0.0
-        self.ref_height = self.soil.height()
+        self.mark_dig_start()
+        self.initial_mass = self.soil.total_mass()
         self.writer = None
-        self.record_path = record_path
         self.traj: list[np.ndarray] = []
         sens = sc.sensors
         self._next_sensor, self._next_tf = 0.0, 0.0
@@ -149,6 +149,11 @@ class Twin:
         self.camera_poses: list[dict] = []
 
     # --- setup ------------------------------------------------------------------------------------
+    def mark_dig_start(self) -> None:
+        """Remember the ground as a dig begins: the cutting resistance counts depth from it."""
+        self.ref_height = self.soil.height()
+        self.ref_mat = self.soil.top_material()
+        self.ref_loose = self.soil.loose_mass > 0
     def home(self) -> plan.Waypoint:
         return plan.Waypoint(0.0, 1.15, 0.05, plan.CURL_PHI)
 
@@ -414,11 +419,16 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
         partial = out / "recording.mcap.partial"
     twin = Twin(sc, partial, cameras)
     lk = twin.lk
-    plan.check_reachable(lk, sc.digs, sc.dump, twin.soil.height_at)
+    try:
+        plan.check_reachable(lk, sc.digs, sc.dump, twin.soil.height_at)
+    except plan.UnreachableDig:
+        twin.close()
+        if partial is not None:
+            partial.unlink()  # nothing was simulated: leave no stray file beside earlier outputs
+        raise
     twin.reset()
     twin.capture("reference", 0)
     soil = twin.soil
-    twin.initial_mass = soil.total_mass()
     h0 = soil.height()
     heights, mats = [h0], [soil.top_material()]
     truths: list[DigTruth] = []
@@ -426,9 +436,7 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
     try:
         for i, d in enumerate(sc.digs):
             tr = DigTruth(index=i, t_start=twin.t)
-            twin.ref_height = soil.height()
-            twin.ref_mat = soil.top_material()
-            twin.ref_loose = soil.loose_mass > 0
+            twin.mark_dig_start()
             dump_ground = twin.surface_max(sc.dump.x, sc.dump.y, 0.35)
             wps = plan.dig_waypoints(lk, d, soil.height_at,
                                      max(0.35, dump_ground - twin.surface_max(d.x, d.y) + 0.25))

@@ -107,6 +107,11 @@ def test_failed_run_keeps_the_previous_output(short_run, tmp_path, capsys):
     path = write_scenario(tmp_path / "bad.yaml", bad)
     assert main(["sim", str(path), "--out", str(out), "--quiet"]) == 2
     assert (out / "recording.mcap").read_bytes() == before
+    far = dict(SHORT, digs=[{"x": 2.9, "y": 0.0, "depth": 0.1, "drag_length": 0.3}])  # valid, out of reach
+    path = write_scenario(tmp_path / "far.yaml", far)
+    assert main(["sim", str(path), "--out", str(out), "--quiet"]) == 2
+    assert (out / "recording.mcap").read_bytes() == before
+    assert not (out / "recording.mcap.partial").exists()
 
 
 def test_cli_prints_the_per_dig_table(short_run, capsys, tmp_path):

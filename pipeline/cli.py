@@ -192,8 +192,21 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_volume)
     p = sub.add_parser("schema", help="print the scenario schema as a Markdown table")
     p.set_defaults(func=_schema)
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_glue_negative_values(sys.argv[1:] if argv is None else argv))
     return args.func(args)
+
+
+def _glue_negative_values(argv: list[str]) -> list[str]:
+    """Let `--roi -1,1,-1,1` through: argparse would take '-1,1,...' for an option."""
+    out, k = [], 0
+    while k < len(argv):
+        if argv[k] in ("--roi", "--region") and k + 1 < len(argv) and argv[k + 1].startswith("-"):
+            out.append(f"{argv[k]}={argv[k + 1]}")
+            k += 2
+        else:
+            out.append(argv[k])
+            k += 1
+    return out
 
 
 if __name__ == "__main__":

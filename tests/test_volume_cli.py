@@ -40,7 +40,7 @@ def test_box_pit_in_every_format(tmp_path, capsys, ext):
     rng = np.random.default_rng(1)
     ref = write(tmp_path / f"ref{ext}", surface(rng, FLAT))
     cur = write(tmp_path / f"cur{ext}", surface(rng, PIT))
-    assert main(["volume", str(ref), str(cur), "--cell", "0.05", "--roi=-1,1,-1,1", "--json"]) == 0
+    assert main(["volume", str(ref), str(cur), "--cell", "0.05", "--roi", "-1,1,-1,1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["net_m3"] == pytest.approx(0.24, rel=0.01)
     assert r["cut_m3"] >= r["net_m3"] and r["coverage"] == 1.0

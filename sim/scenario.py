@@ -15,6 +15,9 @@ import yaml
 from sim.soil import MATERIAL_KEYS
 
 
+MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh stay within a few GB
+
+
 class ScenarioError(ValueError):
     """A scenario that cannot be used; the message is one line naming the file and key."""
 
@@ -242,6 +245,10 @@ def _check(sc: Scenario, src: str) -> None:
             lo, hi = getattr(s, ax)
             if lo >= hi:
                 raise ScenarioError(f"{src}: terrain.segments[{i}].{ax}: min must be below max")
+    cells = (int(round(t.size_x / t.cell)) + 1) * (int(round(t.size_y / t.cell)) + 1)
+    if cells > MAX_CELLS:
+        raise ScenarioError(f"{src}: terrain.cell: {cells:,} cells exceed {MAX_CELLS:,}; use a larger cell "
+                            f"or a smaller terrain")
     x1, y1 = t.x0 + t.size_x, t.y0 + t.size_y
     for i, d in enumerate(sc.digs):
         if not (t.x0 <= d.x <= x1 and t.y0 <= d.y <= y1):

@@ -32,6 +32,7 @@ def run_cli(capsys, path, out):
     (lambda d: d.update(materials={"sand": {"densty": 1.0}}), "materials.sand.densty"),
     (lambda d: d.update(digs=[]), "digs"),
     (lambda d: d["piles"][0].update(material=7), "piles[0].material"),
+    (lambda d: d["terrain"].update(size_x=20.0, size_y=20.0, cell=0.005), "terrain.cell"),
 ])
 def test_bad_scenarios_fail_on_one_line(tmp_path, capsys, mutate, key):
     data = copy.deepcopy(SHORT)

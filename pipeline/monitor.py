@@ -57,7 +57,7 @@ def read_captures(path: str | Path) -> list[Capture]:
     """Stereo captures of a recording, in world coordinates (extrinsic from /tf_static)."""
     extr = None
     events: list[tuple[float, str, int]] = []
-    clouds: list[tuple[float, str, np.ndarray]] = []
+    clouds: list[tuple[float, np.ndarray]] = []
     for m in iter_messages(path, {"/tf_static", "/events/dig", "/stereo/points"}):
         if m.topic == "/tf_static":
             for tf in m.msg.transforms:
@@ -75,7 +75,7 @@ def read_captures(path: str | Path) -> list[Capture]:
             if m.msg.header.frame_id != CAMERA_FRAME:
                 raise RecordingError(f"{path}: /stereo/points: frame '{m.msg.header.frame_id}', "
                                      f"expected {CAMERA_FRAME}")
-            clouds.append((m.t, m.msg.header.frame_id, pointcloud2_xyz(m.msg)))
+            clouds.append((m.t, pointcloud2_xyz(m.msg)))
     if not clouds:
         raise RecordingError(f"{path}: topic /stereo/points is missing or empty")
     if extr is None:
@@ -84,14 +84,14 @@ def read_captures(path: str | Path) -> list[Capture]:
     caps: list[Capture] = []
     if not any(e[1] == "reference" for e in events):
         # a field log without markers: every cloud is a capture, the first the reference
-        for k, (tc, _, p) in enumerate(clouds):
+        for k, (tc, p) in enumerate(clouds):
             caps.append(Capture("reference" if k == 0 else "capture", k - 1 if k else 0, tc, p @ R.T + t, 1))
         return caps
     for k, (te, kind, idx) in enumerate(events):
         if kind == "other":
             continue
         t_next = events[k + 1][0] if k + 1 < len(events) else math.inf
-        pts = [p for tc, _, p in clouds if te <= tc < t_next]
+        pts = [p for tc, p in clouds if te <= tc < t_next]
         if pts:
             caps.append(Capture(kind, idx, te, np.concatenate(pts) @ R.T + t, len(pts)))
     return caps

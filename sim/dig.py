@@ -66,15 +66,16 @@ def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: fl
                 v_limit: np.ndarray, swing_speed: float, label: str) -> tuple[np.ndarray, np.ndarray]:
     """Joint trajectory from a to b with a cosine time law, slow enough for the flow-limited cylinders."""
     u = np.linspace(0.0, 1.0, 101)
-    sw, r, z, ph = (np.interp(u, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z", "phi"))
+    r, z, ph = (np.interp(u, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("r", "z", "phi"))
     ph = clip_bucket_angle(lk, r, z, ph)
     if np.any(np.isnan(ph)):
         k = int(np.argmax(np.isnan(ph)))
         raise UnreachableDig(f"{label}: tip position r={r[k]:.2f} m, z={z[k]:.2f} m is out of reach")
     q = lk.angles_from_tip(np.stack([r, z], 1), ph)
     s = lk.strokes(q)
-    rate = np.abs(np.diff(s, axis=0)).max(axis=0) * 100.0 / (STROKE_USE * v_limit)
-    need = [rate.max(), abs(b.swing - a.swing) / (STROKE_USE * swing_speed) * 1.0]
+    # stroke per unit of path parameter over the flow-limited speed: the duration each cylinder needs
+    rate = np.abs(np.diff(s, axis=0)).max(axis=0) * (len(u) - 1) / (STROKE_USE * v_limit)
+    need = [rate.max(), abs(b.swing - a.swing) / (STROKE_USE * swing_speed)]
     if tool_speed:
         need.append(math.hypot(b.r - a.r, b.z - a.z) / tool_speed)
     T = max(0.4, 0.5 * math.pi * max(need))

@@ -134,5 +134,6 @@ def struck_capacity(profile: np.ndarray, width: float) -> float:
 def heaped_capacity(profile: np.ndarray, width: float) -> float:
     """SAE J296-style heaped capacity: struck volume plus a 1:1 heap over the strike plane, m^3."""
     strike = float(np.linalg.norm(profile[-1] - profile[0]))
-    heap = strike * width ** 2 / 4.0 - width ** 3 / 12.0 if strike >= width else width * strike ** 2 / 4.0 - strike ** 3 / 12.0
+    long, short = max(strike, width), min(strike, width)
+    heap = long * short ** 2 / 4.0 - short ** 3 / 12.0  # a roof with 1:1 slopes over the opening
     return struck_capacity(profile, width) + heap

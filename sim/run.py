@@ -203,7 +203,7 @@ class Twin:
         mujoco.mj_step(self.model, self.ex.data, nstep=SUBSTEPS)
         self.physics_wall += time.perf_counter() - t0
 
-    def _external_forces(self, phase: str, truth: DigTruth | None) -> None:
+    def _external_forces(self, phase: str) -> None:
         """Weight of the bucket contents and the FEE cutting resistance, applied to the bucket body."""
         ex, d = self.ex, self.ex.data
         b = ex.body["bucket"]
@@ -297,7 +297,7 @@ class Twin:
         """One control period: servo references from the stroke targets (m), physics, soil, sensors."""
         s_ref, sw_ref = self.servo.update(s_target, swing_target, CTRL_DT)
         self._apply_ctrl(s_ref, sw_ref)
-        self._external_forces(phase, truth)
+        self._external_forces(phase)
         self._step_physics()
         self.t += CTRL_DT
         self._carve(truth)

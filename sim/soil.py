@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from scipy.ndimage import binary_dilation
 
 G = 9.81
 LOOSE_EPS = 1e-9  # m: a loose film thinner than this does not slide (it keeps its mass where it is)
-_DIRS = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,6 @@ def load_materials(path: str | Path | None = None, overrides: dict | None = None
 class CutResult:
     """What one carving step removed: bank volume (m^3) and mass per material (kg)."""
     bank_volume: float
-    loose_volume: float
     mass: np.ndarray
     cells: tuple[np.ndarray, np.ndarray]
     depth: np.ndarray
@@ -165,7 +164,7 @@ class Soil:
         nmat = len(self.materials)
         j, i, ok = self.cell_index(points[:, :2])
         if not np.any(ok):
-            return CutResult(0.0, 0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0), (j[:0], i[:0]))
+            return CutResult(0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0), (j[:0], i[:0]))
         ny, nx = self.shape
         flat = j[ok] * nx + i[ok]
         uniq, inv = np.unique(flat, return_inverse=True)
@@ -178,7 +177,7 @@ class Soil:
         cut = h - env
         sel = cut > 0.0
         if not np.any(sel):
-            return CutResult(0.0, 0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0), foot)
+            return CutResult(0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0), foot)
         jj, ii, cut, lt = jj[sel], ii[sel], cut[sel], lt[sel]
         d_loose = np.minimum(cut, lt)
         d_bank = cut - d_loose
@@ -190,7 +189,7 @@ class Soil:
         a = self.cell_area
         mass = (np.bincount(lm, m_loose * a, nmat) + np.bincount(bm, d_bank * self.rho_bank[bm] * a, nmat))
         self._sync_cells(jj, ii)
-        return CutResult(float(d_bank.sum() * a), float((m_loose / self.rho_loose[lm]).sum() * a), mass,
+        return CutResult(float(d_bank.sum() * a), mass,
                          (jj, ii), cut, foot)
 
     def _sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
@@ -217,13 +216,7 @@ class Soil:
         rows, cols = self.window(jj, ii, width)
         m = np.zeros((rows.stop - rows.start, cols.stop - cols.start), bool)
         m[jj - rows.start, ii - cols.start] = True
-        grown = m.copy()
-        for _ in range(width):
-            g = grown.copy()
-            for dj, di in _DIRS:
-                g |= _shift(grown, dj, di, False)
-            grown = g
-        rj, ri = np.nonzero(grown & ~m)
+        rj, ri = np.nonzero(binary_dilation(m, iterations=width) & ~m)
         return rj + rows.start, ri + cols.start
 
     def deposit_disk(self, xy: tuple[float, float], radius: float, mass: float, material: int) -> None:
@@ -342,15 +335,6 @@ def _neighbour_slices(shape: tuple[int, int]) -> list[tuple[tuple, tuple, float]
             src = (slice(max(-dj, 0), ny - max(dj, 0)), slice(max(-di, 0), nx - max(di, 0)))
             dst = (slice(max(dj, 0), ny - max(-dj, 0)), slice(max(di, 0), nx - max(-di, 0)))
             out.append((src, dst, math.hypot(dj, di)))
-    return out
-
-
-def _shift(a: np.ndarray, dj: int, di: int, fill) -> np.ndarray:
-    """out[j, i] = a[j + dj, i + di], `fill` outside."""
-    out = np.full_like(a, fill)
-    ny, nx = a.shape
-    out[max(-dj, 0):ny - max(dj, 0), max(-di, 0):nx - max(di, 0)] = \
-        a[max(dj, 0):ny - max(-dj, 0) or None, max(di, 0):nx - max(-di, 0) or None]
     return out
 
 

@@ -77,10 +77,8 @@ def test_monitor_bad_recording(tmp_path, capsys):
     assert main(["monitor", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "o")]) == 2
 
 
-def test_monitor_on_a_recording_without_camera_names_the_topic(short_run, tmp_path, capsys):
-    # the short run has stereo clouds; strip them by rewriting only proprioception
+def test_monitor_on_a_recording_without_camera_names_the_topic(tmp_path, capsys):
     from sim.recording import RecordingWriter
-    from pipeline.recording import iter_messages
     w = RecordingWriter(tmp_path / "p.mcap", {"scenario": "p", "dig_region": [[0, 0], [1, 0], [1, 1]]})
     for k in range(3):
         w.pressure(0.01 * k, "/hydraulics/boom/head_pressure", "boom_cylinder", 1e6, 4e8)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.machine import cylinders, load_machine, pin
+from perception.contract import CYLINDERS
+from perception.machine import Machine
 
 
 def _ang(v: np.ndarray) -> float:
@@ -65,24 +66,24 @@ class Linkage:
     @classmethod
     def default(cls) -> "Linkage":
         """The twin's machine, read from models/machine.yaml."""
-        return cls.from_machine(load_machine())
+        return cls.from_machine(Machine.load())
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Linkage":
         """A machine described by a parameter YAML of the same layout."""
-        return cls.from_machine(load_machine(path))
+        return cls.from_machine(Machine.load(path))
 
     @classmethod
-    def from_machine(cls, m: dict) -> "Linkage":
-        F, B = pin(m, "base", "F"), pin(m, "base", "B")
-        G, H, C = pin(m, "boom", "G"), pin(m, "boom", "H"), pin(m, "boom", "C")
-        K, L, N, D = pin(m, "arm", "K"), pin(m, "arm", "L"), pin(m, "arm", "N"), pin(m, "arm", "D")
-        M = pin(m, "side_link", "M") - pin(m, "side_link", "N")
-        Qb = pin(m, "bucket_link", "Q") - pin(m, "bucket_link", "M")
-        Q, T = pin(m, "bucket", "Q"), pin(m, "bucket", "T")
-        ca = pin(m, "arm", "C")
-        cyl = cylinders(m)
-        lim = np.radians([m["joint_limits_deg"][k] for k in ("boom", "arm", "bucket")])
+    def from_machine(cls, m: Machine) -> "Linkage":
+        pin = m.pin
+        F, B = pin("base", "F"), pin("base", "B")
+        G, H, C = pin("boom", "G"), pin("boom", "H"), pin("boom", "C")
+        K, L, N, D = pin("arm", "K"), pin("arm", "L"), pin("arm", "N"), pin("arm", "D")
+        M = pin("side_link", "M") - pin("side_link", "N")
+        Qb = pin("bucket_link", "Q") - pin("bucket_link", "M")
+        Q, T = pin("bucket", "Q"), pin("bucket", "T")
+        ca = pin("arm", "C")
+        lim = np.radians([m.joint_limits_deg[k] for k in CYLINDERS])
         nd = D - N
         return cls(
             FB=float(np.linalg.norm(B - F)), FG=float(np.linalg.norm(G - F)),
@@ -93,9 +94,9 @@ class Linkage:
             MQ=float(np.linalg.norm(Qb)), DQ=float(np.linalg.norm(Q)),
             lam=_ang(L - N) - _ang(nd), zeta=_ang(N - D), alpha_k=_ang(Q) - _ang(T),
             boom_c=C - F, arm_d=D - ca, bucket_t=T,
-            boom_foot=np.asarray(m["boom_foot_in_house"], dtype=float),
-            l0=np.array([cyl[k].l0 for k in ("boom", "arm", "bucket")]),
-            stroke_max=np.array([cyl[k].stroke_max for k in ("boom", "arm", "bucket")]),
+            boom_foot=m.boom_foot.copy(),
+            l0=m.cylinder_array("l0"),
+            stroke_max=m.cylinder_array("stroke_max"),
             limits=lim,
         )
 

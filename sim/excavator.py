@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from models import EXCAVATOR_XML
-from perception.machine import CYLINDERS
+from perception.contract import CYLINDERS
 
 HINGES = ("boom", "arm", "bucket")
 

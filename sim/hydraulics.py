@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.machine import CYLINDERS, Cylinder
+from perception.contract import CYLINDERS
+from perception.machine import Cylinder
 
 
 class StrokeServo:

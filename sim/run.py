@@ -13,7 +13,8 @@ import numpy as np
 from tqdm import tqdm
 
 from perception.kinematics import Linkage
-from perception.machine import CYLINDERS, cylinders, load_machine
+from perception.contract import CYLINDERS
+from perception.machine import Machine
 from perception.volume import polygon_mask
 from sim import dig as plan
 from sim.frames import optical_frame, quat_from_matrix, quat_hinge, quat_z, rpy_matrix
@@ -86,13 +87,13 @@ class Twin:
     def __init__(self, sc: Scenario, record_path: Path | None = None, cameras: bool = True):
         self.sc = sc
         self.cameras = cameras
-        self.machine = load_machine()
+        self.machine = Machine.load()
         self.lk = Linkage.from_machine(self.machine)
-        self.cyl = cylinders(self.machine)
+        self.cyl = self.machine.cylinders
         self.head_area = np.array([self.cyl[c].head_area for c in CYLINDERS])
         self.rod_area = np.array([self.cyl[c].rod_area for c in CYLINDERS])
-        hyd = self.machine["hydraulics"]
-        self.p_return = float(hyd["return_pressure"])
+        hyd = self.machine.hydraulics
+        self.p_return = hyd.return_pressure
         seed_seq = np.random.SeedSequence(sc.seed)
         terrain_ss, sensor_ss, camera_ss, texture_ss = seed_seq.spawn(4)
         self.rng = np.random.default_rng(sensor_ss)
@@ -105,8 +106,8 @@ class Twin:
         self.model = build_model(nx, ny, t.x0, t.y0, t.cell, z0, HFIELD_RANGE)
         self.ex = Excavator(self.model)
         self.soil.attach_hfield(self.model, self.ex.hfield_id, z0)
-        width = float(self.machine["link_lengths"]["bucket_width"])
-        self.profile = np.asarray(self.machine["bucket_profile"], float)
+        width = self.machine.bucket_width
+        self.profile = self.machine.bucket_profile
         self.capacity = heaped_capacity(self.profile, width)
         self.struck = struck_capacity(self.profile, width)
         self.width = width
@@ -121,7 +122,7 @@ class Twin:
                            if self.model.geom_contype[g] and self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
         self.load = np.zeros(len(self.materials))  # bucket contents, kg per material
         self._dumped = 0
-        self.servo = StrokeServo(self.cyl, float(hyd["swing_speed_max"]))
+        self.servo = StrokeServo(self.cyl, hyd.swing_speed_max)
         self.v_limit = np.minimum(self.servo.v_out, self.servo.v_in)
         self.X, self.Y = cell_centres(t)
         self.region = sc.dig_region or default_dig_region(self.lk, sc.digs)
@@ -136,7 +137,7 @@ class Twin:
         self._next_sensor, self._next_tf = 0.0, 0.0
         if record_path is not None:
             meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": self.region,
-                    "machine": {k: v for k, v in self.machine.items() if not k.startswith("_")},
+                    "machine": self.machine.raw,
                     "scenario_config": to_dict(sc), "units": "SI", "frame": "world"}
             self.writer = RecordingWriter(record_path, meta)
             self._write_static()

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import SHORT, write_scenario
 from perception.kinematics import Linkage
-from perception.machine import cylinders, load_machine
+from perception.machine import Machine
 from pipeline.cli import main
 from pipeline.recording import load_proprio
 
@@ -74,7 +74,7 @@ def test_tip_from_recorded_lvdt_within_5mm_rms(short_run):
 
 
 def test_pressures_give_the_cylinder_force(short_run):
-    cyl = cylinders(load_machine())["bucket"]
+    cyl = Machine.load().cylinders["bucket"]
     p = load_proprio(short_run["dir"] / "recording.mcap")
     f = p.pressure["bucket/head"] * cyl.head_area - p.pressure["bucket/rod"] * cyl.rod_area
     for dig in short_run["truth"]["digs"]:

@@ -5,7 +5,7 @@ import pytest
 from sim import load_scenario
 from sim.hydraulics import StrokeServo, chamber_pressures, net_force
 from sim.run import Twin
-from perception.machine import cylinders, load_machine
+from perception.machine import Machine
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def test_arm_collides_with_the_ground_and_bucket_does_not(twin):
 
 
 def test_pressures_reproduce_the_force_with_the_passive_side_at_return():
-    cyl = cylinders(load_machine())
+    cyl = Machine.load().cylinders
     ah = np.array([c.head_area for c in cyl.values()])
     ar = np.array([c.rod_area for c in cyl.values()])
     f = np.array([25e3, -12e3, 0.0])
@@ -46,7 +46,7 @@ def test_pressures_reproduce_the_force_with_the_passive_side_at_return():
 
 
 def test_servo_reference_respects_the_pump_flow():
-    cyl = cylinders(load_machine())
+    cyl = Machine.load().cylinders
     servo = StrokeServo(cyl, 0.6)
     servo.reset(np.full(3, 0.1), 0.0)
     ref, sw = servo.update(np.full(3, 0.3), 2.0, 0.1)

@@ -1,9 +1,21 @@
 """The digital twin: MuJoCo excavator, height-field soil, hydraulics, sensors, recording.
 
-The public entry points below are all that `pipeline/` may use; everything else is internal.
+The public entry points below are all that `pipeline/` may use; everything else is internal. The run
+loop (MuJoCo, Open3D) loads only when `simulate` is first used, so scenario validation and
+`extwin schema` stay light.
 """
 from sim.dig import UnreachableDig
-from sim.run import SimResult, simulate
 from sim.scenario import Scenario, ScenarioError, load_scenario, schema_rows
 
-__all__ = ["Scenario", "ScenarioError", "SimResult", "UnreachableDig", "load_scenario", "schema_rows", "simulate"]
+__all__ = ["InstabilityError", "Scenario", "ScenarioError", "SimResult", "UnreachableDig", "load_scenario",
+           "schema_rows", "simulate"]
+
+
+def __getattr__(name: str):
+    if name in ("simulate", "SimResult"):
+        from sim import run
+        return getattr(run, name)
+    if name == "InstabilityError":
+        from sim import world
+        return world.InstabilityError
+    raise AttributeError(f"module 'sim' has no attribute {name!r}")

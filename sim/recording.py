@@ -6,17 +6,16 @@ to its last complete message; the summary and footer are added on close.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-DIG_EVENT_TYPE = "extwin_msgs/msg/DigEvent"
-DIG_EVENT_DEF = """std_msgs/Header header
-uint32 index
-string phase
-"""
+from perception import contract as C
+from perception.contract import DIG_EVENT_DEF, DIG_EVENT_TYPE
+
 T0_NS = 1_700_000_000 * 1_000_000_000  # recordings start at a fixed epoch so runs are byte-identical
 
 
@@ -39,7 +38,7 @@ class RecordingWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._seq = 0
-        self._w.add_metadata("extwin", {k: json.dumps(v) for k, v in metadata.items()})
+        self._w.add_metadata(C.METADATA, {k: json.dumps(v) for k, v in metadata.items()})
         self.T = self.ts.types
         self._fh.flush()
 
@@ -76,7 +75,7 @@ class RecordingWriter:
         m = self.T["sensor_msgs/msg/JointState"](header=self.header(t, "house"), name=list(names),
                                                   position=np.asarray(position, np.float64),
                                                   velocity=np.zeros(0), effort=np.zeros(0))
-        self.write("/excavator/joint_states", "sensor_msgs/msg/JointState", t, m)
+        self.write(C.JOINT_STATES, "sensor_msgs/msg/JointState", t, m)
 
     def pressure(self, t: float, topic: str, frame: str, pa: float, variance: float) -> None:
         m = self.T["sensor_msgs/msg/FluidPressure"](header=self.header(t, frame), fluid_pressure=float(pa),
@@ -93,7 +92,7 @@ class RecordingWriter:
                 rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]),
                                                            w=float(q[0]))))
                 for parent, child, p, q in transforms]
-        self.write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage", t,
+        self.write(C.TF_STATIC if static else C.TF, "tf2_msgs/msg/TFMessage", t,
                    T["tf2_msgs/msg/TFMessage"](transforms=msgs))
 
     def pointcloud(self, t: float, topic: str, frame: str, xyz: np.ndarray, rgb: np.ndarray | None) -> None:
@@ -133,5 +132,92 @@ class RecordingWriter:
         self.write(topic, "sensor_msgs/msg/CameraInfo", t, m)
 
     def dig_event(self, t: float, index: int, phase: str) -> None:
-        m = self.T[DIG_EVENT_TYPE](header=self.header(t, "world"), index=int(index), phase=phase)
-        self.write("/events/dig", DIG_EVENT_TYPE, t, m)
+        m = self.T[DIG_EVENT_TYPE](header=self.header(t, C.WORLD), index=int(index), phase=phase)
+        self.write(C.DIG_EVENTS, DIG_EVENT_TYPE, t, m)
+
+    def write_message(self, m) -> None:
+        """Write one of the message records below."""
+        if isinstance(m, JointStateMsg):
+            self.joint_state(m.t, list(C.JOINT_NAMES), m.position)
+        elif isinstance(m, PressureMsg):
+            self.pressure(m.t, C.pressure_topic(m.cylinder, m.chamber), C.cylinder_frame(m.cylinder), m.pa,
+                          m.variance)
+        elif isinstance(m, TfMsg):
+            self.tf(m.t, m.transforms, m.static)
+        elif isinstance(m, CloudMsg):
+            self.pointcloud(m.t, m.topic, m.frame, m.xyz, m.rgb)
+        elif isinstance(m, ImageMsg):
+            self.image(m.t, m.topic, m.frame, m.img)
+        elif isinstance(m, CameraInfoMsg):
+            self.camera_info(m.t, m.topic, m.frame, m.K, m.width, m.height)
+        elif isinstance(m, DigEventMsg):
+            self.dig_event(m.t, m.index, m.phase)
+        else:
+            raise TypeError(f"not a recording message: {type(m).__name__}")
+
+
+# --- what sensors and the dig script hand to the recorder (times in s, SI units) -----------------------
+@dataclass
+class JointStateMsg:
+    t: float
+    position: np.ndarray   # in contract.JOINT_NAMES order: swing rad, strokes m
+
+
+@dataclass
+class PressureMsg:
+    t: float
+    cylinder: str
+    chamber: str
+    pa: float
+    variance: float
+
+
+@dataclass
+class TfMsg:
+    t: float
+    transforms: list       # (parent, child, translation xyz m, quaternion wxyz)
+    static: bool = False
+
+
+@dataclass
+class CloudMsg:
+    t: float
+    topic: str
+    frame: str
+    xyz: np.ndarray
+    rgb: np.ndarray | None
+
+
+@dataclass
+class ImageMsg:
+    t: float
+    topic: str
+    frame: str
+    img: np.ndarray
+
+
+@dataclass
+class CameraInfoMsg:
+    t: float
+    topic: str
+    frame: str
+    K: np.ndarray
+    width: int
+    height: int
+
+
+@dataclass
+class DigEventMsg:
+    t: float
+    index: int
+    phase: str
+
+
+@dataclass
+class CameraPoseNote:
+    """Truth only, never recorded: a camera's true pose at a capture."""
+    kind: str
+    index: int
+    t: float
+    rotation: list
+    position: list

@@ -88,7 +88,21 @@ class Soil:
         if np.any(self.bank_top <= self.datum):
             raise ValueError("terrain: ground reaches below the soil datum")
         self._hf: np.ndarray | None = None
+        self.version = 0  # counts edits: a ray-cast scene rebuilds only when it changed
         self.top = float(self.height().max())  # upper bound of the surface: a cheap "above ground" test
+
+    # --- state ------------------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray | float]:
+        """Copies of every evolving array (for snapshots)."""
+        return {"bank_top": self.bank_top.copy(), "bank_mat": self.bank_mat.copy(),
+                "loose_mass": self.loose_mass.copy(), "loose_mat": self.loose_mat.copy(), "top": self.top}
+
+    def set_state(self, st: dict) -> None:
+        """Return to a state() of this soil; the hfield follows."""
+        for k in ("bank_top", "bank_mat", "loose_mass", "loose_mat"):
+            getattr(self, k)[...] = st[k]
+        self.top = float(st["top"])
+        self.sync()
 
     # --- geometry ---------------------------------------------------------------------------------
     @property
@@ -150,6 +164,7 @@ class Soil:
 
     def sync(self, rows: slice = slice(None), cols: slice = slice(None)) -> None:
         """Copy the surface heights of a window into the hfield."""
+        self.version += 1
         if self._hf is None:
             return
         h = self.height(rows, cols)

@@ -4,32 +4,37 @@ import pytest
 
 from sim import load_scenario
 from sim.hydraulics import StrokeServo, chamber_pressures, net_force
-from sim.run import Twin
+from sim.cycle import home_pose
+from sim.world import Command, World
 from perception.machine import Machine
 
 
 @pytest.fixture(scope="module")
-def twin():
-    sc = load_scenario()
-    return Twin(sc, None)
+def world():
+    w = World(load_scenario())
+    w.reset(home=home_pose(w.lk))
+    return w
 
 
-def test_arm_collides_with_the_ground_and_bucket_does_not(twin):
-    lk, ex = twin.lk, twin.ex
+def hold(world, swing, q):
+    """Pose the machine and step once with the servos holding that pose."""
+    world.ex.set_pose(swing, q)
+    world.servo.reset(world.strokes(), swing)
+    world.step(Command(world.strokes(), swing))
+
+
+def test_arm_collides_with_the_ground_and_bucket_does_not(world):
+    lk, ex = world.lk, world.ex
     # wrist D 5 cm below the ground, bucket hanging: the arm capsule reaches into the soil
     q = lk.angles_from_tip(np.array([[1.6, -0.85]]), np.radians(-90.0))[0]
-    ex.set_pose(0.0, q)
-    twin.servo.reset(ex.cylinder_lengths() - lk.l0, 0.0)
-    twin._apply_ctrl(twin.servo.ref, 0.0)
-    twin._step_physics()
-    names = {twin.model.geom(c.geom1).name for c in ex.data.contact[: ex.data.ncon]} | \
-            {twin.model.geom(c.geom2).name for c in ex.data.contact[: ex.data.ncon]}
+    hold(world, 0.0, q)
+    names = {world.model.geom(c.geom1).name for c in ex.data.contact[: ex.data.ncon]} | \
+            {world.model.geom(c.geom2).name for c in ex.data.contact[: ex.data.ncon]}
     assert "arm" in names and "terrain" in names
     assert "bucket" not in names
     # high in the air, the culled links have no contacts and the state is unchanged by culling
     q = lk.angles_from_tip(np.array([[1.3, 0.8]]), np.radians(-150.0))[0]
-    ex.set_pose(0.0, q)
-    twin._step_physics()
+    hold(world, 0.0, q)
     assert ex.data.ncon == 0
 
 

@@ -3,7 +3,8 @@
 Depth comes from casting one ray per left-image pixel against the terrain mesh (Open3D RaycastingScene);
 stereo matching is modelled by its error, not performed: the depth of a pixel gets the disparity noise
 sigma_z = z^2 sigma_d / (f b), and pixels whose image texture is too poor to match drop out. The image is
-the terrain's procedural material texture, shaded by the sun.
+the scene's appearance (sim/scene.py). Frames come in bursts: `trigger()` starts one, `due()` says when
+each frame of it is.
 """
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from sim.frames import optical_frame
+from perception.contract import STEREO_FRAME, STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, WORLD
+from sim.frames import optical_frame, quat_from_matrix
+from sim.recording import CameraInfoMsg, CameraPoseNote, CloudMsg, ImageMsg
 
 
 @dataclass(frozen=True)
@@ -29,28 +32,6 @@ class Intrinsics:
 
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-
-def terrain_mesh(height: np.ndarray, x0: float, y0: float, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Triangle mesh through the cell centres of a height grid: (V,3) vertices, (F,3) faces."""
-    ny, nx = height.shape
-    X, Y = np.meshgrid(x0 + np.arange(nx) * cell, y0 + np.arange(ny) * cell)
-    v = np.stack([X.ravel(), Y.ravel(), height.ravel()], 1)
-    idx = np.arange(ny * nx).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return v, f
-
-
-def terrain_scene(height: np.ndarray, x0: float, y0: float, cell: float) -> o3d.t.geometry.RaycastingScene:
-    """A ray-casting scene of the terrain mesh (rebuilt after soil edits: ~30 ms for 250 x 250 cells)."""
-    v, f = terrain_mesh(height, x0, y0, cell)
-    mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(f.astype(np.int32))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(mesh)
-    return scene
 
 
 class StereoCamera:
@@ -110,8 +91,45 @@ class StereoCamera:
         return pts, img.reshape(-1, 3)[ok], img
 
 
-def shade(base_rgb: np.ndarray, normals: np.ndarray, sun=(0.3, -0.4, 0.87)) -> np.ndarray:
-    """Lambert shading of a base colour under a sun plus sky light."""
-    sun = np.asarray(sun) / np.linalg.norm(sun)
-    lam = np.clip(np.abs(normals @ sun), 0.0, 1.0)
-    return base_rgb * (0.35 + 0.65 * lam[:, None])
+class StereoSensor:
+    """The stereo camera as a sensor: a burst of `burst_frames` frames at `rate_hz` after each trigger."""
+
+    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float):
+        self.cam = StereoCamera(cfg)
+        self.scene = scene
+        self.rng = rng
+        # frames fall on control ticks: the period is a whole number of them
+        self.period = max(int(round(1.0 / (cfg.rate_hz * tick))), 1) * tick
+        self.left = 0
+        self.next = 0.0
+        self.pose = None
+
+    @property
+    def burst_s(self) -> float:
+        """Duration of one burst, s."""
+        return self.cam.cfg.burst_frames * self.period
+
+    def static_transforms(self) -> list:
+        c = self.cam.cfg
+        return [(WORLD, STEREO_FRAME, np.asarray(c.position), quat_from_matrix(self.cam.R))]
+
+    def trigger(self, kind: str, index: int, t: float) -> list:
+        """Start a burst at t s (the post has swayed since the last one); returns the truth note of its pose."""
+        self.pose = self.cam.true_pose(self.rng)
+        self.left = self.cam.cfg.burst_frames
+        self.next = t
+        return [CameraPoseNote(kind, index, t, self.pose[0].tolist(), self.pose[1].tolist())]
+
+    def due(self, t: float) -> bool:
+        if self.left > 0 and t + 1e-9 >= self.next:
+            self.left -= 1
+            self.next += self.period
+            return True
+        return False
+
+    def read(self, world, t: float) -> list:
+        cam = self.cam
+        pts, rgb, img = cam.capture(self.scene.raycaster(), self.scene.colour, self.pose, self.rng)
+        return [CameraInfoMsg(t, STEREO_INFO, STEREO_FRAME, cam.K.matrix(), cam.K.width, cam.K.height),
+                ImageMsg(t, STEREO_IMAGE, STEREO_FRAME, img),
+                CloudMsg(t, STEREO_POINTS, STEREO_FRAME, pts, rgb)]

@@ -1,0 +1,145 @@
+"""The dig-cycle script: for each dig, approach -> penetrate -> drag -> curl -> lift -> swing -> dump, then
+a camera capture; finally the return home. It drives the world only through World's API, polls the
+sensors after every tick and tells the truth recorder where in the cycle it is.
+"""
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from perception.contract import CAPTURE, REFERENCE
+from sim import dig as plan
+from sim.recording import DigEventMsg
+from sim.world import CTRL_DT, SOIL_PHASES, Command, World
+
+DIG_PHASES = ("approach", "penetrate", "drag", "curl", "lift", "swing", "dump")
+SETTLE_S = 0.3           # s the servos get to settle at the end of each phase
+
+
+def home_waypoint() -> plan.Waypoint:
+    """Where the machine starts and ends: bucket curled in, close to the house."""
+    return plan.Waypoint(0.0, 1.15, 0.05, plan.CURL_PHI)
+
+
+def home_pose(lk) -> tuple[float, np.ndarray]:
+    """(swing rad, joint angles rad) of the home waypoint."""
+    w = home_waypoint()
+    phi = plan.clip_bucket_angle(lk, w.r, w.z, w.phi)
+    return w.swing, lk.angles_from_tip(np.array([[w.r, w.z]]), phi)[0]
+
+
+class Loop:
+    """World, sensors, recorder and truth, advanced together one control tick at a time."""
+
+    def __init__(self, world: World, sensors: list, truth, outputs=None, cameras: list = ()):
+        self.world = world
+        self.sensors = sensors
+        self.truth = truth
+        self.outputs = outputs
+        self.cameras = list(cameras)
+
+    def emit(self, msgs: list) -> None:
+        if msgs:
+            self.truth.on_messages(msgs)
+            if self.outputs is not None:
+                self.outputs.write(msgs)
+
+    def poll(self, sensors: list | None = None) -> None:
+        """Every sensor (of `sensors`, default all) that is due now reads the world."""
+        t = self.world.t
+        wrote = False
+        for s in self.sensors if sensors is None else sensors:
+            if s.due(t):
+                self.emit(s.read(self.world, t))
+                wrote = True
+        if wrote and self.outputs is not None:
+            self.outputs.flush()
+
+    def tick(self, cmd: Command) -> None:
+        rep = self.world.step(cmd)
+        self.truth.on_step(rep)
+        self.poll()
+
+    def phase(self, name: str, index: int, swing: np.ndarray, angles: np.ndarray, settle: float = SETTLE_S) -> None:
+        """Follow a joint trajectory, then hold its end for `settle` s."""
+        w = self.world
+        self.emit([DigEventMsg(w.t, index, name)])
+        w.begin_phase()
+        strokes = w.lk.strokes(angles)
+        for k in range(len(swing)):
+            self.tick(Command(strokes[k], swing[k], name))
+        for _ in range(int(settle / CTRL_DT)):
+            self.tick(Command(strokes[-1], swing[-1], name))
+
+    def capture(self, kind: str, index: int) -> None:
+        """A burst of camera frames, the machine holding still."""
+        if not self.cameras:
+            return
+        w = self.world
+        self.emit([DigEventMsg(w.t, index, kind)])
+        for cam in self.cameras:
+            self.emit(cam.trigger(kind, index, w.t))
+        self.poll(self.cameras)  # the first frame now; the other sensors already read at this tick
+        hold, sw = w.strokes(), w.ex.swing()
+        n = int(round(max(cam.burst_s for cam in self.cameras) / CTRL_DT))
+        for _ in range(n):
+            self.tick(Command(hold, sw, kind))
+
+    def current_waypoint(self) -> plan.Waypoint:
+        w = self.world
+        q = w.ex.joint_angles()
+        r, z = w.lk.tip(q[None])[0]
+        return plan.Waypoint(w.ex.swing(), float(r), float(z), float(q.sum()))
+
+    def move(self, name: str, index: int, target: plan.Waypoint, label: str) -> None:
+        w = self.world
+        tool = plan.TOOL_SPEED if name in SOIL_PHASES else None
+        sw, q = plan.interpolate(w.lk, self.current_waypoint(), target, CTRL_DT, tool, w.v_limit,
+                                 w.servo.swing_speed, label)
+        self.phase(name, index, sw, q)
+
+
+def surface_max(world: World, x: float, y: float, radius: float = 0.3) -> float:
+    """Highest ground within radius m of world (x, y), m."""
+    s = world.soil
+    X = s.x0 + np.arange(s.shape[1]) * s.cell
+    Y = s.y0 + np.arange(s.shape[0]) * s.cell
+    d = np.hypot(X[None, :] - x, Y[:, None] - y) <= radius
+    return float(s.height()[d].max()) if d.any() else world.sc.terrain.ground_z
+
+
+def run_digs(loop: Loop, progress: bool = True) -> None:
+    """The scenario's digs, each followed by a capture, then back home."""
+    w, sc, truth = loop.world, loop.world.sc, loop.truth
+    lk = w.lk
+    truth.begin_phase("")
+    loop.capture(REFERENCE, 0)
+    bar = tqdm(total=len(sc.digs), unit="dig", disable=not progress, leave=False)
+    try:
+        for i, d in enumerate(sc.digs):
+            truth.begin_dig(i)
+            w.tool.mark_ground()
+            dump_ground = surface_max(w, sc.dump.x, sc.dump.y, 0.35)
+            wps = plan.dig_waypoints(lk, d, w.soil.height_at,
+                                     max(0.35, dump_ground - surface_max(w, d.x, d.y) + 0.25))
+            wps.update(plan.dump_waypoints(lk, sc.dump, dump_ground))
+            for name in DIG_PHASES:
+                truth.begin_phase(name)
+                loop.move(name, i, wps[name], f"digs[{i}] {name}")
+                bar.set_postfix_str(f"{name} t={w.t:.1f}s")
+                if name == "lift":
+                    truth.after_lift()
+            truth.begin_phase("")
+            w.empty_bucket()  # what still clings falls off as the bucket shakes
+            # the poured heap and anything pushed aside while digging slump to their angle of repose
+            dj, di, _ = w.soil.cell_index(np.array([[sc.dump.x, sc.dump.y]]))
+            w.settle_soil(dj, di, int(1.0 / w.soil.cell))
+            rj, ri = np.nonzero(truth.region_mask)
+            if len(rj):
+                w.settle_soil(rj, ri, 2)
+            loop.capture(CAPTURE, i)
+            truth.end_dig()
+            bar.update(1)
+        loop.move("return", len(sc.digs), home_waypoint(), "return")
+    finally:
+        bar.close()

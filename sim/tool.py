@@ -1,0 +1,150 @@
+"""Soil-tool interaction: the bucket cuts the soil, carries it, spills its overflow, resists, and dumps.
+
+The bucket never collides with the height field; the soil acts on it only through what is here: carving
+the cells above its cutting envelope, the weight of its contents, and the Fundamental Earthmoving
+Equation's resistance against the tip's motion.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.bucket import Bucket
+from sim.soil import G, Soil, fee_resistance
+
+DUMP_TIME = 0.6          # s to empty the bucket once it faces down
+TIPPED = -0.3            # the opening's world z component below which contents pour out
+SPILL_RING = 2           # cells around the bucket's footprint that take its overflow
+FEE_SPEED = 0.02         # m/s over which the resistance ramps up from standstill
+
+
+@dataclass
+class CutReport:
+    """What the bucket did to the soil in one tick: bank volume cut (m^3), masses per material (kg)."""
+    bank_volume: float
+    cut_mass: np.ndarray
+    spilled_mass: np.ndarray
+    released_kg: float = 0.0
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product without np.cross's per-call overhead (this runs every tick)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+class BucketTool:
+    """The bucket as a soil tool: its contents (kg per material) and what it does to the soil."""
+
+    def __init__(self, bucket: Bucket, soil: Soil, materials: list):
+        self.bucket = bucket
+        self.soil = soil
+        self.materials = materials
+        self.capacity = bucket.heaped_m3
+        self.envelope = bucket.envelope(0.7 * soil.cell)
+        lo, hi = self.envelope.min(0), self.envelope.max(0)
+        self.box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self.cavity_centre = bucket.cavity_centre
+        self.plate = bucket.floor_direction
+        p = bucket.profile
+        self.lip = np.array([(p[0, 0] + p[-1, 0]) / 2.0, 0.0, (p[0, 1] + p[-1, 1]) / 2.0])
+        self.load = np.zeros(len(materials))
+        self.pour_rate = 0.0
+        self.releases = 0
+        self.mark_ground()
+
+    # --- state ------------------------------------------------------------------------------------
+    def loose_volume(self) -> float:
+        """Loose volume of the contents, m^3."""
+        return float((self.load / self.soil.rho_loose).sum())
+
+    def mark_ground(self) -> None:
+        """Remember the ground as a dig begins: the cutting resistance counts depth from it."""
+        self.ref_height = self.soil.height()
+        self.ref_mat = self.soil.top_material()
+        self.ref_loose = self.soil.loose_mass > 0
+
+    def ground_ref_at(self, xy: np.ndarray) -> tuple[float, int, bool]:
+        """(height m, material, loose) of the remembered ground at world xy; -inf outside the grid."""
+        j, i, ok = self.soil.cell_index(xy[None])
+        if not ok[0]:
+            return -math.inf, 0, False
+        j, i = int(j[0]), int(i[0])
+        return float(self.ref_height[j, i]), int(self.ref_mat[j, i]), bool(self.ref_loose[j, i])
+
+    # --- forces -----------------------------------------------------------------------------------
+    def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
+               cutting: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Force and torque about the bucket's COM (N, N m): the contents' weight and, when cutting, FEE."""
+        force, torque = np.zeros(3), np.zeros(3)
+        mass = float(self.load.sum())
+        if mass > 0:
+            f = np.array([0.0, 0.0, -mass * G])
+            force += f
+            torque += cross3(p + R @ self.cavity_centre - com, f)
+        speed = float(np.linalg.norm(v))
+        if cutting and speed > 1e-6:
+            ref = self.ground_ref_at(tip[:2])
+            depth = ref[0] - tip[2]
+            if depth > 0:
+                mat = self.materials[ref[1]]
+                u = v / speed
+                rake = math.acos(float(np.clip(np.dot(R @ self.plate, u), -1.0, 1.0)))
+                q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
+                fee = fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref[2])
+                f = -u * fee * math.tanh(speed / FEE_SPEED)
+                force += f
+                torque += cross3(tip - com, f)
+        return force, torque
+
+    # --- cutting ----------------------------------------------------------------------------------
+    def carve(self, R: np.ndarray, p: np.ndarray) -> CutReport | None:
+        """Lower the cells above the bucket's envelope at pose (R, p); the cut enters the bucket."""
+        box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the full envelope
+        lo = box[:, 2].min()
+        s = self.soil
+        if lo >= s.top:
+            return None
+        j, i, ok = s.cell_index(np.stack([box[:, :2].min(0), box[:, :2].max(0)]))
+        ny, nx = s.shape
+        rows = slice(int(np.clip(j[0], 0, ny)), int(np.clip(j[1] + 1, 0, ny)))
+        cols = slice(int(np.clip(i[0], 0, nx)), int(np.clip(i[1] + 1, 0, nx)))
+        if rows.start >= rows.stop or cols.start >= cols.stop or lo >= s.height(rows, cols).max():
+            return None
+        cut = s.carve(self.envelope @ R.T + p)
+        if cut.mass.sum() <= 0:
+            return None
+        self.load += cut.mass
+        spill = np.zeros_like(self.load)
+        vol = self.loose_volume()
+        if vol > self.capacity:
+            spill = self.load * ((vol - self.capacity) / vol)
+            self.load -= spill
+            rj, ri = s.ring(*cut.footprint, SPILL_RING)
+            s.deposit(rj, ri, np.ones(len(rj)), float(spill.sum()), int(np.argmax(spill)))
+        return CutReport(cut.bank_volume, cut.mass, spill)
+
+    # --- dumping ----------------------------------------------------------------------------------
+    def pour(self, R: np.ndarray, p: np.ndarray, dt: float, rate_kg_s: float) -> float:
+        """Pour contents out for dt s at rate_kg_s while the opening faces down; returns kg released."""
+        opening = -R[:, 2]
+        if opening[2] > TIPPED or self.load.sum() <= 0:
+            return 0.0
+        return self.release(min(rate_kg_s * dt, float(self.load.sum())), R, p)
+
+    def release(self, kg: float, R: np.ndarray, p: np.ndarray) -> float:
+        """Let kg of the contents fall under the lip (a disk of loose material); returns kg released."""
+        if kg <= 0:
+            return 0.0
+        lip = p + R @ self.lip
+        part = self.load * (kg / float(self.load.sum()))
+        xy = (float(lip[0]), float(lip[1]))
+        self.soil.deposit_disk(xy, 0.12, float(part.sum()), int(np.argmax(part)))
+        self.releases += 1
+        if self.releases % 10 == 0:  # let the growing heap slump while it is poured, coarsely
+            j, i, _ = self.soil.cell_index(np.array([xy]))
+            self.soil.relax(*self.soil.window(j, i, 30), tol=2e-3, max_iter=200)
+        self.load -= part
+        self.load[self.load < 1e-12] = 0.0
+        return float(part.sum())

@@ -1,0 +1,158 @@
+"""Ground truth, tallied in one place from what the world reports each tick and what the script marks.
+
+Never written into the recording: truth.json, truth_terrain.npz and truth_trajectory.npz go beside it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.contract import CYLINDERS
+from perception.volume import polygon_mask
+from sim.hydraulics import net_force
+from sim.recording import CameraPoseNote, PressureMsg
+from sim.sensors.base import Schedule
+from sim.terrain import cell_centres
+from sim.world import StepReport, World
+
+CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
+BUCKET = CYLINDERS.index("bucket")
+
+
+@dataclass
+class DigTruth:
+    index: int
+    bank_volume_cut_m3: float = 0.0
+    cut_mass_kg: np.ndarray | None = None
+    loose_volume_carried_m3: float = 0.0
+    carried_mass_kg: float = 0.0
+    spilled_bank_m3: float = 0.0
+    contact_point: list = field(default_factory=lambda: [0.0, 0.0, math.inf])
+    contact_depth_m: float = 0.0
+    peak_bucket_force_n: float = 0.0
+    peak_bucket_net_force_measured_n: float = 0.0
+    ground_volume_truth_m3: float = 0.0
+    material: str = ""
+    t_start: float = 0.0
+    t_end: float = 0.0
+
+
+class TruthRecorder:
+    """Per-dig truth, the true terrain after each dig, the true trajectory and the cameras' true poses."""
+
+    def __init__(self, world: World, region: list, rate_hz: float):
+        self.world = world
+        self.region = region
+        X, Y = cell_centres(world.sc.terrain)
+        self.region_mask = polygon_mask(X, Y, region)
+        soil = world.soil
+        self.initial_mass = soil.total_mass()
+        self.h0 = soil.height()
+        self.heights, self.mats = [self.h0], [soil.top_material()]
+        self.digs: list[DigTruth] = []
+        self.current: DigTruth | None = None
+        self.phase = ""
+        self.camera_poses: list[dict] = []
+        self.traj: list[np.ndarray] = []
+        self.clock = Schedule(rate_hz)
+        m = world.machine.cylinders["bucket"]
+        self.bucket_areas = (m.head_area, m.rod_area)
+        self._pressure: dict[str, float] = {}
+
+    # --- marks from the script --------------------------------------------------------------------
+    def begin_dig(self, index: int) -> None:
+        self.current = DigTruth(index=index, t_start=self.world.t)
+        self.digs.append(self.current)
+
+    def begin_phase(self, name: str) -> None:
+        """A phase of the current dig starts (its cuts and forces count); "" for ticks outside any dig."""
+        self.phase = name
+
+    def after_lift(self) -> None:
+        """The bucket is out of the ground: what it carries now is the dig's load."""
+        w, tr = self.world, self.current
+        tr.loose_volume_carried_m3 = w.tool.loose_volume()
+        tr.carried_mass_kg = w.load_kg()
+        tr.spilled_bank_m3 = tr.bank_volume_cut_m3 - float((w.tool.load / w.soil.rho_bank).sum())
+
+    def end_dig(self) -> None:
+        """The dig's soil has settled: its ground volume, contact depth and material."""
+        w, tr, soil = self.world, self.current, self.world.soil
+        h = soil.height()
+        tr.ground_volume_truth_m3 = float(((self.h0 - h) * self.region_mask).sum() * soil.cell_area)
+        cp = np.asarray(tr.contact_point)
+        ref = w.tool.ground_ref_at(cp[:2])[0]
+        tr.contact_depth_m = float(ref - cp[2]) if np.isfinite(ref) else 0.0
+        tr.material = w.materials[int(np.argmax(tr.cut_mass_kg))].name if tr.cut_mass_kg is not None else ""
+        tr.t_end = w.t
+        self.heights.append(h)
+        self.mats.append(soil.top_material())
+
+    # --- what the world and the sensors report ------------------------------------------------------
+    def on_step(self, rep: StepReport) -> None:
+        w, tr = self.world, self.current
+        if tr is not None and self.phase:
+            if rep.cut is not None:
+                tr.bank_volume_cut_m3 += rep.cut.bank_volume
+                tr.cut_mass_kg = rep.cut.cut_mass if tr.cut_mass_kg is None else tr.cut_mass_kg + rep.cut.cut_mass
+            if self.phase in CONTACT_PHASES:
+                tip = w.ex.tip()
+                if tip[2] < tr.contact_point[2]:
+                    tr.contact_point = tip.tolist()
+                tr.peak_bucket_force_n = max(tr.peak_bucket_force_n, float(w.ex.cylinder_forces()[BUCKET]))
+        if self.clock.due(rep.t):
+            ex = w.ex
+            self.traj.append(np.concatenate([[rep.t, ex.swing()], ex.joint_angles(), ex.tip(), w.strokes()]))
+
+    def on_messages(self, msgs: list) -> None:
+        for m in msgs:
+            if isinstance(m, CameraPoseNote):
+                self.camera_poses.append({"kind": m.kind, "index": m.index, "t": m.t, "rotation": m.rotation,
+                                          "position": m.position})
+            elif isinstance(m, PressureMsg) and m.cylinder == "bucket":
+                self._pressure[m.chamber] = m.pa
+                if m.chamber == "rod" and self.current is not None and self.phase in CONTACT_PHASES:
+                    f = float(net_force(self._pressure["head"], m.pa, *self.bucket_areas))
+                    tr = self.current
+                    tr.peak_bucket_net_force_measured_n = max(tr.peak_bucket_net_force_measured_n, f)
+
+    # --- files --------------------------------------------------------------------------------------
+    def truth_json(self) -> dict:
+        w, soil, sc = self.world, self.world.soil, self.world.sc
+        digs, acc_bank = [], 0.0
+        for tr in self.digs:
+            acc_bank += tr.bank_volume_cut_m3
+            digs.append({
+                "index": tr.index, "material": tr.material,
+                "bank_volume_cut_m3": tr.bank_volume_cut_m3, "bank_volume_truth_m3": acc_bank,
+                "bucket_volume_truth_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
+                "spilled_bank_m3": tr.spilled_bank_m3,
+                "ground_volume_truth_m3": tr.ground_volume_truth_m3,
+                "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
+                "peak_bucket_force_n": tr.peak_bucket_force_n,
+                "peak_bucket_net_force_measured_n": tr.peak_bucket_net_force_measured_n,
+                "t_start_s": tr.t_start, "t_end_s": tr.t_end,
+            })
+        return {
+            "scenario": sc.name, "seed": sc.seed, "dig_region": self.region,
+            "bucket": {"struck_capacity_m3": w.bucket.struck_m3, "heaped_capacity_m3": w.bucket.heaped_m3},
+            "digs": digs,
+            "camera_poses": self.camera_poses,
+            "segments": [{"name": f"segment_{k}", "material": s.material, "x": s.x, "y": s.y}
+                         for k, s in enumerate(sc.terrain.segments)],
+            "materials": [m.name for m in w.materials],
+            "mass_kg": {"initial": self.initial_mass, "ground": soil.total_mass(), "bucket": w.load_kg()},
+            "duration_s": w.t,
+        }
+
+    def terrain_arrays(self) -> dict[str, np.ndarray]:
+        soil = self.world.soil
+        return {"x0": soil.x0, "y0": soil.y0, "cell": soil.cell, "height": np.stack(self.heights),
+                "material": np.stack(self.mats), "material_names": np.array([m.name for m in self.world.materials])}
+
+    def trajectory_arrays(self) -> dict[str, np.ndarray]:
+        traj = np.asarray(self.traj)
+        return {"t": traj[:, 0], "swing": traj[:, 1], "angles": traj[:, 2:5], "tip_world": traj[:, 5:8],
+                "strokes": traj[:, 8:11]}

@@ -1,0 +1,198 @@
+"""The steppable world: MuJoCo excavator, height-field soil, hydraulic servos and the bucket as a soil tool.
+
+`World.reset(seed)`, `step(command)` at the control rate, `snapshot()` / `restore()`. Sensors, the dig
+script, truth and outputs live elsewhere and use only this API.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from perception.bucket import Bucket
+from perception.contract import CYLINDERS
+from perception.kinematics import Linkage
+from perception.machine import Machine
+from sim.excavator import Excavator, build_model
+from sim.hydraulics import StrokeServo
+from sim.scenario import Scenario
+from sim.soil import Soil, load_materials
+from sim.terrain import HFIELD_BELOW, HFIELD_RANGE, build_soil, grid_shape
+from sim.tool import DUMP_TIME, BucketTool, CutReport
+
+CTRL_DT = 0.01          # s, control, soil and sensor tick
+SUBSTEPS = 10           # physics steps per tick (1 ms each)
+SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
+STREAMS = ("terrain", "proprio", "stereo", "texture")
+
+
+def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
+    """Independent seed sequences of one scenario seed, one per consumer of random draws."""
+    return dict(zip(STREAMS, np.random.SeedSequence(seed).spawn(len(STREAMS))))
+
+
+class InstabilityError(RuntimeError):
+    """The physics diverged (NaN or huge accelerations): the run cannot go on."""
+
+
+@dataclass
+class Command:
+    """Targets for one control period: LVDT strokes [boom, arm, bucket] (m) and swing angle (rad)."""
+    strokes: np.ndarray
+    swing: float
+    phase: str = ""
+
+
+@dataclass
+class StepReport:
+    """What one tick did: time after it (s), the soil cut (or None), kg poured out of the bucket."""
+    t: float
+    cut: CutReport | None
+    released_kg: float
+
+
+class World:
+    """The excavator, its soil and its hydraulics, stepped together at the control rate."""
+
+    def __init__(self, sc: Scenario, machine: Machine | None = None, bucket: Bucket | None = None):
+        self.sc = sc
+        self.machine = machine or Machine.load()
+        self.bucket = bucket or Bucket.load(self.machine)
+        self.lk = Linkage.from_machine(self.machine)
+        self.materials = load_materials(overrides=sc.materials)
+        t = sc.terrain
+        ny, nx = grid_shape(t)
+        self.hfield_z0 = t.ground_z - HFIELD_BELOW
+        self.model = build_model(nx, ny, t.x0, t.y0, t.cell, self.hfield_z0, HFIELD_RANGE)
+        self.ex = Excavator(self.model)
+        self.servo = StrokeServo(self.machine.cylinders, self.machine.hydraulics.swing_speed_max)
+        self.v_limit = np.minimum(self.servo.v_out, self.servo.v_in)
+        self.l0 = self.lk.l0
+        self._colliders = [(g, int(self.model.geom_contype[g])) for g in range(self.model.ngeom)
+                           if self.model.geom_contype[g] and self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+        self.soil: Soil | None = None
+        self.tool: BucketTool | None = None
+        self.t = 0.0
+        self.physics_wall = 0.0
+
+    # --- reset ------------------------------------------------------------------------------------
+    def build_ground(self, seed: int) -> None:
+        """The scenario's initial soil for this seed, mirrored into the hfield; the bucket empty."""
+        rng = np.random.default_rng(seed_streams(seed)["terrain"])
+        self.soil = build_soil(self.sc.terrain, self.sc.piles, self.materials, rng)
+        self.soil.attach_hfield(self.model, self.ex.hfield_id, self.hfield_z0)
+        self.tool = BucketTool(self.bucket, self.soil, self.materials)
+        self.t = 0.0
+
+    def reset(self, seed: int | None = None, home=None) -> None:
+        """New ground from the seed (default: the scenario's), machine at `home` (swing, angles), settled."""
+        self.build_ground(self.sc.seed if seed is None else seed)
+        mujoco.mj_resetData(self.model, self.ex.data)
+        if home is not None:
+            swing, q = home
+            self.ex.set_pose(swing, q)
+        s = self.strokes()
+        self.servo.reset(s, self.ex.swing())
+        self._apply_ctrl(s, self.ex.swing())
+        for _ in range(SETTLE_STEPS):
+            self._step_physics()
+
+    # --- state ------------------------------------------------------------------------------------
+    def strokes(self) -> np.ndarray:
+        """True cylinder strokes [boom, arm, bucket] from the physics, m."""
+        return self.ex.cylinder_lengths() - self.l0
+
+    def load_kg(self) -> float:
+        """Mass of the bucket's contents, kg."""
+        return float(self.tool.load.sum())
+
+    # --- stepping ---------------------------------------------------------------------------------
+    def step(self, cmd: Command) -> StepReport:
+        """One control period: servo references towards the command, physics, then the soil's answer."""
+        s_ref, sw_ref = self.servo.update(cmd.strokes, cmd.swing, CTRL_DT)
+        self._apply_ctrl(s_ref, sw_ref)
+        ex, d = self.ex, self.ex.data
+        b = ex.body["bucket"]
+        R, p = ex.bucket_frame()
+        force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(),
+                                         cmd.phase in SOIL_PHASES)
+        d.xfrc_applied[b, :3] = force
+        d.xfrc_applied[b, 3:] = torque
+        self._step_physics()
+        self.t += CTRL_DT
+        R, p = ex.bucket_frame()
+        cut = self.tool.carve(R, p)
+        released = 0.0
+        if cmd.phase == "dump":
+            released = self.tool.pour(R, p, CTRL_DT, self.pour_rate)
+        return StepReport(self.t, cut, released)
+
+    def begin_phase(self) -> None:
+        """Fix the pouring rate for the next phase from the current contents (the bucket empties in DUMP_TIME)."""
+        self.pour_rate = self.load_kg() / DUMP_TIME
+
+    def empty_bucket(self) -> float:
+        """Shake out whatever still clings to the bucket; returns kg released."""
+        R, p = self.ex.bucket_frame()
+        return self.tool.release(self.load_kg(), R, p)
+
+    def settle_soil(self, rows: np.ndarray, cols: np.ndarray, margin: int) -> None:
+        """Let loose material around cells (rows, cols), grown by margin cells, slump to its angle of repose."""
+        self.soil.settle(*self.soil.window(rows, cols, margin))
+
+    def _apply_ctrl(self, strokes: np.ndarray, swing: float) -> None:
+        d = self.ex.data
+        d.ctrl[self.ex.act["swing"]] = swing
+        for k, c in enumerate(CYLINDERS):
+            d.ctrl[self.ex.act[c]] = self.l0[k] + strokes[k]
+
+    def _cull_ground_contacts(self) -> None:
+        """Switch off a link's ground collision while it is entirely above the highest soil point.
+
+        Exact (no contact is possible there) and it matters: the hfield narrow phase costs per covered
+        cell, and would otherwise run for the boom on every step.
+        """
+        d, m = self.ex.data, self.model
+        top = self.soil.top + 0.1  # margin for the motion within one control period
+        for g, on in self._colliders:
+            r, half = m.geom_size[g, 0], m.geom_size[g, 1]
+            lowest = d.geom_xpos[g, 2] - abs(d.geom_xmat[g, 8]) * half - r
+            m.geom_contype[g] = on if lowest < top else 0
+
+    def _step_physics(self) -> None:
+        self._cull_ground_contacts()
+        t0 = time.perf_counter()
+        mujoco.mj_step(self.model, self.ex.data, nstep=SUBSTEPS)
+        self.physics_wall += time.perf_counter() - t0
+
+    # --- snapshot ---------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """Everything that evolves: MuJoCo integration state, servo references, soil, bucket contents."""
+        m, d = self.model, self.ex.data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, state, spec)
+        return {"mujoco": state, "t": self.t, "servo": (self.servo.ref.copy(), self.servo.swing_ref),
+                "soil": self.soil.state(), "load": self.tool.load.copy(), "pour_rate": self.pour_rate,
+                "releases": self.tool.releases,
+                "ground_ref": (self.tool.ref_height.copy(), self.tool.ref_mat.copy(), self.tool.ref_loose.copy())}
+
+    def restore(self, snap: dict) -> None:
+        """Return to a snapshot taken from this world."""
+        m, d = self.model, self.ex.data
+        mujoco.mj_setState(m, d, snap["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        self.t = snap["t"]
+        self.servo.ref, self.servo.swing_ref = snap["servo"][0].copy(), snap["servo"][1]
+        self.soil.set_state(snap["soil"])
+        self.tool.load = snap["load"].copy()
+        self.pour_rate = snap["pour_rate"]
+        self.tool.releases = snap["releases"]
+        h, mat, loose = snap["ground_ref"]
+        self.tool.ref_height, self.tool.ref_mat, self.tool.ref_loose = h.copy(), mat.copy(), loose.copy()
+
+
+SOIL_PHASES = ("penetrate", "drag", "curl", "lift")

@@ -10,7 +10,9 @@ from tqdm import tqdm
 from perception.contract import CAPTURE, REFERENCE
 from sim import dig as plan
 from sim.recording import DigEventMsg
-from sim.world import CTRL_DT, SOIL_PHASES, Command, World
+from sim.world import CTRL_DT, Command, World
+
+SOIL_PHASES = ("penetrate", "drag", "curl", "lift")  # planned at the tool speed, straight through the soil
 
 DIG_PHASES = ("approach", "penetrate", "drag", "curl", "lift", "swing", "dump")
 SETTLE_S = 0.3           # s the servos get to settle at the end of each phase
@@ -64,12 +66,11 @@ class Loop:
         """Follow a joint trajectory, then hold its end for `settle` s."""
         w = self.world
         self.emit([DigEventMsg(w.t, index, name)])
-        w.begin_phase()
         strokes = w.lk.strokes(angles)
         for k in range(len(swing)):
-            self.tick(Command(strokes[k], swing[k], name))
+            self.tick(Command(strokes[k], swing[k]))
         for _ in range(int(settle / CTRL_DT)):
-            self.tick(Command(strokes[-1], swing[-1], name))
+            self.tick(Command(strokes[-1], swing[-1]))
 
     def capture(self, kind: str, index: int) -> None:
         """A burst of camera frames, the machine holding still."""
@@ -83,7 +84,7 @@ class Loop:
         hold, sw = w.strokes(), w.ex.swing()
         n = int(round(max(cam.burst_s for cam in self.cameras) / CTRL_DT))
         for _ in range(n):
-            self.tick(Command(hold, sw, kind))
+            self.tick(Command(hold, sw))
 
     def current_waypoint(self) -> plan.Waypoint:
         w = self.world
@@ -92,11 +93,20 @@ class Loop:
         return plan.Waypoint(w.ex.swing(), float(r), float(z), float(q.sum()))
 
     def move(self, name: str, index: int, target: plan.Waypoint, label: str) -> None:
+        """One phase from where the bucket is to target; outside the soil phases, clear of the ground."""
         w = self.world
-        tool = plan.TOOL_SPEED if name in SOIL_PHASES else None
-        sw, q = plan.interpolate(w.lk, self.current_waypoint(), target, CTRL_DT, tool, w.v_limit,
-                                 w.servo.swing_speed, label)
-        self.phase(name, index, sw, q)
+        a = self.current_waypoint()
+        if name in SOIL_PHASES:
+            path, tool = [target], plan.TOOL_SPEED
+        else:
+            path, tool = plan.clear_path(w.lk, a, target, w.soil.height_at, w.bucket.profile, w.bucket.width), None
+        sws, qs = [], []
+        for b in path:
+            sw, q = plan.interpolate(w.lk, a, b, CTRL_DT, tool, w.v_limit, w.servo.swing_speed, label)
+            sws.append(sw)
+            qs.append(q)
+            a = b
+        self.phase(name, index, np.concatenate(sws), np.concatenate(qs))
 
 
 def surface_max(world: World, x: float, y: float, radius: float = 0.3) -> float:
@@ -112,7 +122,7 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
     """The scenario's digs, each followed by a capture, then back home."""
     w, sc, truth = loop.world, loop.world.sc, loop.truth
     lk = w.lk
-    truth.begin_phase("")
+    truth.begin_phase(REFERENCE)
     loop.capture(REFERENCE, 0)
     bar = tqdm(total=len(sc.digs), unit="dig", disable=not progress, leave=False)
     try:
@@ -129,7 +139,7 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
                 bar.set_postfix_str(f"{name} t={w.t:.1f}s")
                 if name == "lift":
                     truth.after_lift()
-            truth.begin_phase("")
+            truth.begin_phase(CAPTURE)
             w.empty_bucket()  # what still clings falls off as the bucket shakes
             # the poured heap and anything pushed aside while digging slump to their angle of repose
             dj, di, _ = w.soil.cell_index(np.array([[sc.dump.x, sc.dump.y]]))
@@ -140,6 +150,7 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
             loop.capture(CAPTURE, i)
             truth.end_dig()
             bar.update(1)
+        truth.begin_phase("return")
         loop.move("return", len(sc.digs), home_waypoint(), "return")
     finally:
         bar.close()

@@ -123,6 +123,46 @@ def dump_waypoints(lk: Linkage, dump, ground: float) -> dict[str, Waypoint]:
     return {"swing": Waypoint(psi, r, z, CURL_PHI), "dump": Waypoint(psi, r, z, DUMP_PHI)}
 
 
+def bucket_points(lk: Linkage, profile: np.ndarray, width: float, swing: np.ndarray, r: np.ndarray,
+                  z: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """(N, P, 3) world points on the bucket's cross-section (both sides and the middle) at N tip poses.
+
+    Tip at (r, z) in the boom plane, bucket chord at absolute angle phi, swing in rad; profile (P', 2) m.
+    """
+    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    px, pz = profile[:, 0] - lk.bucket_t[0], profile[:, 1] - lk.bucket_t[1]  # relative to the tip
+    x = r[:, None] + c * px - s * pz
+    zz = z[:, None] + s * px + c * pz
+    lat = np.array([-width / 2.0, 0.0, width / 2.0])
+    R = (float(lk.boom_foot[0]) + x)[:, :, None] + 0.0 * lat
+    Y = np.broadcast_to(lat, R.shape)
+    cs, sn = np.cos(swing)[:, None, None], np.sin(swing)[:, None, None]
+    Z = np.broadcast_to(zz[:, :, None], R.shape)
+    return np.stack([cs * R - sn * Y, sn * R + cs * Y, Z], -1).reshape(len(r), -1, 3)
+
+
+def clear_path(lk: Linkage, a: Waypoint, b: Waypoint, height_at, profile: np.ndarray, width: float,
+               margin: float = 0.05, clearance: float = 0.10) -> list[Waypoint]:
+    """Waypoints after a that take the bucket from a to b without touching the ground (heights m).
+
+    The straight path if it stays `margin` m above the ground under the bucket everywhere; otherwise up
+    from a, across at a height that clears everything under the way by `clearance` m, and down to b, as
+    an operator lifts the bucket over a trench wall or a pile.
+    """
+    u = np.linspace(0.0, 1.0, 41)
+    sw, r, z, ph = (np.interp(u, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z", "phi"))
+    pts = bucket_points(lk, profile, width, sw, r, z, ph)
+    ground = height_at(pts[..., :2].reshape(-1, 2)).reshape(pts.shape[:2])
+    gap = pts[..., 2] - ground  # NaN outside the terrain: nothing to hit there
+    if not np.any(gap < margin):
+        return [b]
+    # raise the tip until every sampled point is above the ground under it
+    need = np.nanmax(np.where(np.isfinite(gap), margin + clearance - gap, -np.inf), axis=1)
+    top = float(np.max(z + np.maximum(need, 0.0)))
+    top = max(top, a.z, b.z)
+    return [Waypoint(a.swing, a.r, top, a.phi), Waypoint(b.swing, b.r, top, b.phi), b]
+
+
 def check_reachable(lk: Linkage, digs, dump, height_at) -> None:
     """Fail before simulating if any dig's or the dump's waypoints are out of reach."""
     for i, d in enumerate(digs):

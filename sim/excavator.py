@@ -46,6 +46,15 @@ class Excavator:
         side = m.site("side_link_M").pos
         link = m.site("bucket_link_Q").pos
         self._nm, self._mq = float(np.linalg.norm(side)), float(np.linalg.norm(link))
+        if data is None:
+            # qpos0 leaves the bucket four-bar open and the joints outside their ranges: stepping from it
+            # tears the light links together (MuJoCo: "Nan, Inf or huge value in QACC at DOF 4" at 7 ms)
+            self.set_pose(0.0, self.mid_angles())
+
+    def mid_angles(self) -> np.ndarray:
+        """[boom, arm, bucket] at the middle of their ranges, rad: an assembled pose to start from."""
+        m = self.model
+        return np.array([float(np.mean(m.jnt_range[m.joint(n).id])) for n in HINGES])
 
     # --- pose ---------------------------------------------------------------------------------------
     def set_pose(self, swing: float, angles: np.ndarray) -> None:

@@ -48,16 +48,13 @@ def default_dig_region(lk: Linkage, digs) -> list[list[float]]:
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
 
 
-def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,
-             cameras: bool = True) -> SimResult:
-    """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz.
-
-    cameras=False skips the stereo captures (for benchmarks of the physics and the soil alone).
-    """
-    wall0 = time.perf_counter()
-    world = World(sc)
+def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = True,
+            soil_acts: bool = True) -> Loop:
+    """World reset from the scenario's seed, sensors, truth recorder and (with out_dir) the outputs, ready
+    for `run_digs`. Fails with UnreachableDig before any file is opened."""
+    world = World(sc, soil_acts=soil_acts)
     world.reset(sc.seed, home_pose(world.lk))
-    plan.check_reachable(world.lk, sc.digs, sc.dump, world.soil.height_at)  # before any file is opened
+    plan.check_reachable(world.lk, sc.digs, sc.dump, world.soil.height_at)
     streams = seed_streams(sc.seed)
     region = sc.dig_region or default_dig_region(world.lk, sc.digs)
     truth = TruthRecorder(world, region, sc.sensors.lvdt_rate_hz)
@@ -74,14 +71,26 @@ def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = T
         li = sc.sensors.lidar
         outputs.write([static_tf(sensors, [(WORLD, LIDAR_FRAME, np.asarray(li.position),
                                             quat_from_matrix(rpy_matrix(li.rpy_deg)))])])
-    loop = Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [])
+    return Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [])
+
+
+def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,
+             cameras: bool = True, soil_acts: bool = True) -> SimResult:
+    """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz.
+
+    cameras=False skips the stereo captures, soil_acts=False the soil's carving and resistance (for
+    benchmarks of the physics alone).
+    """
+    wall0 = time.perf_counter()
+    loop = prepare(sc, out_dir, cameras, soil_acts)
     try:
         run_digs(loop, progress)
     except BaseException:
-        if outputs is not None:
-            outputs.close()  # the partial recording stays readable up to its last message
+        if loop.outputs is not None:
+            loop.outputs.close()  # the partial recording stays readable up to its last message
         raise
-    if outputs is not None:
-        outputs.finish(truth)
-    return SimResult(truth.digs, world.t, time.perf_counter() - wall0, world.physics_wall,
+    if loop.outputs is not None:
+        loop.outputs.finish(loop.truth)
+    w = loop.world
+    return SimResult(loop.truth.digs, w.t, time.perf_counter() - wall0, w.physics_wall,
                      None if out_dir is None else Path(out_dir))

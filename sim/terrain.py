@@ -45,7 +45,8 @@ def build_soil(t: Terrain, piles: list, materials: list[Material], rng: np.rando
         jj, ii = np.nonzero(thick > 0.0)
         if len(jj) == 0:
             continue
-        soil.loose_mat[jj, ii] = k
-        soil.loose_mass[jj, ii] += thick[jj, ii] * materials[k].loose_density
+        w = thick[jj, ii]
+        # through Soil's own methods, so its surface bound and the hfield see the pile
+        soil.deposit(jj, ii, w, float(w.sum() * materials[k].loose_density * soil.cell_area), k)
         soil.relax(*soil.window(jj, ii, int(p.radius / t.cell) + 5))
     return soil

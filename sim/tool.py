@@ -50,7 +50,7 @@ class BucketTool:
         p = bucket.profile
         self.lip = np.array([(p[0, 0] + p[-1, 0]) / 2.0, 0.0, (p[0, 1] + p[-1, 1]) / 2.0])
         self.load = np.zeros(len(materials))
-        self.pour_rate = 0.0
+        self.pour_rate = 0.0  # kg/s while tipped over
         self.releases = 0
         self.mark_ground()
 
@@ -74,9 +74,19 @@ class BucketTool:
         return float(self.ref_height[j, i]), int(self.ref_mat[j, i]), bool(self.ref_loose[j, i])
 
     # --- forces -----------------------------------------------------------------------------------
+    def surface_ahead(self, tip: np.ndarray, u: np.ndarray) -> float | None:
+        """Ground height one cell ahead of the blade moving along unit u, if the blade meets soil there (m)."""
+        ahead = tip + u * self.soil.cell
+        h = float(self.soil.height_at(ahead[None, :2])[0])
+        return h if h > ahead[2] else None  # NaN (off the grid) compares False too
+
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
-               cutting: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Force and torque about the bucket's COM (N, N m): the contents' weight and, when cutting, FEE."""
+               resist: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Force and torque about the bucket's COM (N, N m): the contents' weight and the FEE resistance.
+
+        The resistance acts whenever the blade moves into soil, whatever the machine is doing, with the
+        depth of cut counted from the ground remembered at the dig's start.
+        """
         force, torque = np.zeros(3), np.zeros(3)
         mass = float(self.load.sum())
         if mass > 0:
@@ -84,12 +94,13 @@ class BucketTool:
             force += f
             torque += cross3(p + R @ self.cavity_centre - com, f)
         speed = float(np.linalg.norm(v))
-        if cutting and speed > 1e-6:
+        u = v / speed if speed > 1e-6 else v
+        h_ahead = self.surface_ahead(tip, u) if resist and speed > 1e-6 else None
+        if h_ahead is not None:
             ref = self.ground_ref_at(tip[:2])
-            depth = ref[0] - tip[2]
+            depth = max(ref[0], h_ahead) - tip[2]
             if depth > 0:
                 mat = self.materials[ref[1]]
-                u = v / speed
                 rake = math.acos(float(np.clip(np.dot(R @ self.plate, u), -1.0, 1.0)))
                 q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
                 fee = fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref[2])
@@ -126,12 +137,18 @@ class BucketTool:
         return CutReport(cut.bank_volume, cut.mass, spill)
 
     # --- dumping ----------------------------------------------------------------------------------
-    def pour(self, R: np.ndarray, p: np.ndarray, dt: float, rate_kg_s: float) -> float:
-        """Pour contents out for dt s at rate_kg_s while the opening faces down; returns kg released."""
+    def pour(self, R: np.ndarray, p: np.ndarray, dt: float) -> float:
+        """Pour contents out for dt s while the opening faces down; returns kg released.
+
+        The rate is fixed as the bucket tips over, so that a full bucket empties in DUMP_TIME.
+        """
         opening = -R[:, 2]
         if opening[2] > TIPPED or self.load.sum() <= 0:
+            self.pour_rate = 0.0
             return 0.0
-        return self.release(min(rate_kg_s * dt, float(self.load.sum())), R, p)
+        if self.pour_rate <= 0.0:
+            self.pour_rate = float(self.load.sum()) / DUMP_TIME
+        return self.release(min(self.pour_rate * dt, float(self.load.sum())), R, p)
 
     def release(self, kg: float, R: np.ndarray, p: np.ndarray) -> float:
         """Let kg of the contents fall under the lip (a disk of loose material); returns kg released."""

@@ -28,6 +28,7 @@ class DigTruth:
     cut_mass_kg: np.ndarray | None = None
     loose_volume_carried_m3: float = 0.0
     carried_mass_kg: float = 0.0
+    spilled_mass_kg: np.ndarray | None = None   # overflow pushed out of the full bucket, per material
     spilled_bank_m3: float = 0.0
     contact_point: list = field(default_factory=lambda: [0.0, 0.0, math.inf])
     contact_depth_m: float = 0.0
@@ -35,6 +36,7 @@ class DigTruth:
     peak_bucket_net_force_measured_n: float = 0.0
     ground_volume_truth_m3: float = 0.0
     material: str = ""
+    cut_by_phase_m3: dict = field(default_factory=dict)  # bank volume cut in each phase of the cycle
     t_start: float = 0.0
     t_end: float = 0.0
 
@@ -60,6 +62,7 @@ class TruthRecorder:
         m = world.machine.cylinders["bucket"]
         self.bucket_areas = (m.head_area, m.rod_area)
         self._pressure: dict[str, float] = {}
+        self.cut_before_digs_m3 = 0.0
 
     # --- marks from the script --------------------------------------------------------------------
     def begin_dig(self, index: int) -> None:
@@ -75,7 +78,9 @@ class TruthRecorder:
         w, tr = self.world, self.current
         tr.loose_volume_carried_m3 = w.tool.loose_volume()
         tr.carried_mass_kg = w.load_kg()
-        tr.spilled_bank_m3 = tr.bank_volume_cut_m3 - float((w.tool.load / w.soil.rho_bank).sum())
+        # the overflow in bank measure: what the full bucket pushed back onto the ground, never negative
+        if tr.spilled_mass_kg is not None:
+            tr.spilled_bank_m3 = float((tr.spilled_mass_kg / w.soil.rho_bank).sum())
 
     def end_dig(self) -> None:
         """The dig's soil has settled: its ground volume, contact depth and material."""
@@ -93,10 +98,15 @@ class TruthRecorder:
     # --- what the world and the sensors report ------------------------------------------------------
     def on_step(self, rep: StepReport) -> None:
         w, tr = self.world, self.current
-        if tr is not None and self.phase:
-            if rep.cut is not None:
+        if rep.cut is not None and tr is None:
+            self.cut_before_digs_m3 += rep.cut.bank_volume
+        if tr is not None:
+            if rep.cut is not None:  # whatever cuts soil counts, in whichever phase it happens
                 tr.bank_volume_cut_m3 += rep.cut.bank_volume
+                tr.cut_by_phase_m3[self.phase] = tr.cut_by_phase_m3.get(self.phase, 0.0) + rep.cut.bank_volume
                 tr.cut_mass_kg = rep.cut.cut_mass if tr.cut_mass_kg is None else tr.cut_mass_kg + rep.cut.cut_mass
+                sp = rep.cut.spilled_mass
+                tr.spilled_mass_kg = sp if tr.spilled_mass_kg is None else tr.spilled_mass_kg + sp
             if self.phase in CONTACT_PHASES:
                 tip = w.ex.tip()
                 if tip[2] < tr.contact_point[2]:
@@ -128,7 +138,7 @@ class TruthRecorder:
                 "index": tr.index, "material": tr.material,
                 "bank_volume_cut_m3": tr.bank_volume_cut_m3, "bank_volume_truth_m3": acc_bank,
                 "bucket_volume_truth_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
-                "spilled_bank_m3": tr.spilled_bank_m3,
+                "spilled_bank_m3": tr.spilled_bank_m3, "bank_volume_cut_by_phase_m3": tr.cut_by_phase_m3,
                 "ground_volume_truth_m3": tr.ground_volume_truth_m3,
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 "peak_bucket_force_n": tr.peak_bucket_force_n,
@@ -138,7 +148,7 @@ class TruthRecorder:
         return {
             "scenario": sc.name, "seed": sc.seed, "dig_region": self.region,
             "bucket": {"struck_capacity_m3": w.bucket.struck_m3, "heaped_capacity_m3": w.bucket.heaped_m3},
-            "digs": digs,
+            "digs": digs, "bank_volume_cut_before_digs_m3": self.cut_before_digs_m3,
             "camera_poses": self.camera_poses,
             "segments": [{"name": f"segment_{k}", "material": s.material, "x": s.x, "y": s.y}
                          for k, s in enumerate(sc.terrain.segments)],

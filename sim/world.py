@@ -21,7 +21,7 @@ from sim.hydraulics import StrokeServo
 from sim.scenario import Scenario
 from sim.soil import Soil, load_materials
 from sim.terrain import HFIELD_BELOW, HFIELD_RANGE, build_soil, grid_shape
-from sim.tool import DUMP_TIME, BucketTool, CutReport
+from sim.tool import BucketTool, CutReport
 
 CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
@@ -38,12 +38,20 @@ class InstabilityError(RuntimeError):
     """The physics diverged (NaN or huge accelerations): the run cannot go on."""
 
 
+def _keep_warning(msg: str) -> None:
+    # MuJoCo's default handler appends to MUJOCO_LOG.TXT in the working directory; the World raises instead
+    _warnings.append(msg)
+
+
+_warnings: list[str] = []
+mujoco.set_mju_user_warning(_keep_warning)
+
+
 @dataclass
 class Command:
     """Targets for one control period: LVDT strokes [boom, arm, bucket] (m) and swing angle (rad)."""
     strokes: np.ndarray
     swing: float
-    phase: str = ""
 
 
 @dataclass
@@ -57,8 +65,10 @@ class StepReport:
 class World:
     """The excavator, its soil and its hydraulics, stepped together at the control rate."""
 
-    def __init__(self, sc: Scenario, machine: Machine | None = None, bucket: Bucket | None = None):
+    def __init__(self, sc: Scenario, machine: Machine | None = None, bucket: Bucket | None = None,
+                 soil_acts: bool = True):
         self.sc = sc
+        self.soil_acts = soil_acts  # False: the bucket neither carves nor feels the soil (physics benchmarks)
         self.machine = machine or Machine.load()
         self.bucket = bucket or Bucket.load(self.machine)
         self.lk = Linkage.from_machine(self.machine)
@@ -91,9 +101,8 @@ class World:
         """New ground from the seed (default: the scenario's), machine at `home` (swing, angles), settled."""
         self.build_ground(self.sc.seed if seed is None else seed)
         mujoco.mj_resetData(self.model, self.ex.data)
-        if home is not None:
-            swing, q = home
-            self.ex.set_pose(swing, q)
+        swing, q = home if home is not None else (0.0, self.ex.mid_angles())
+        self.ex.set_pose(swing, q)
         s = self.strokes()
         self.servo.reset(s, self.ex.swing())
         self._apply_ctrl(s, self.ex.swing())
@@ -117,22 +126,14 @@ class World:
         ex, d = self.ex, self.ex.data
         b = ex.body["bucket"]
         R, p = ex.bucket_frame()
-        force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(),
-                                         cmd.phase in SOIL_PHASES)
+        force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(), self.soil_acts)
         d.xfrc_applied[b, :3] = force
         d.xfrc_applied[b, 3:] = torque
         self._step_physics()
         self.t += CTRL_DT
         R, p = ex.bucket_frame()
-        cut = self.tool.carve(R, p)
-        released = 0.0
-        if cmd.phase == "dump":
-            released = self.tool.pour(R, p, CTRL_DT, self.pour_rate)
-        return StepReport(self.t, cut, released)
-
-    def begin_phase(self) -> None:
-        """Fix the pouring rate for the next phase from the current contents (the bucket empties in DUMP_TIME)."""
-        self.pour_rate = self.load_kg() / DUMP_TIME
+        cut = self.tool.carve(R, p) if self.soil_acts else None
+        return StepReport(self.t, cut, self.tool.pour(R, p, CTRL_DT))
 
     def empty_bucket(self) -> float:
         """Shake out whatever still clings to the bucket; returns kg released."""
@@ -165,8 +166,13 @@ class World:
     def _step_physics(self) -> None:
         self._cull_ground_contacts()
         t0 = time.perf_counter()
-        mujoco.mj_step(self.model, self.ex.data, nstep=SUBSTEPS)
+        d = self.ex.data
+        mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
         self.physics_wall += time.perf_counter() - t0
+        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number + d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number
+        if bad:  # MuJoCo has already reset the state to qpos0: going on would simulate nonsense
+            msg = _warnings[-1] if _warnings else "bad accelerations"
+            raise InstabilityError(f"t={self.t:.2f} s: the physics diverged ({msg.split('.')[0]})")
 
     # --- snapshot ---------------------------------------------------------------------------------
     def snapshot(self) -> dict:
@@ -176,7 +182,7 @@ class World:
         state = np.empty(mujoco.mj_stateSize(m, spec))
         mujoco.mj_getState(m, d, state, spec)
         return {"mujoco": state, "t": self.t, "servo": (self.servo.ref.copy(), self.servo.swing_ref),
-                "soil": self.soil.state(), "load": self.tool.load.copy(), "pour_rate": self.pour_rate,
+                "soil": self.soil.state(), "load": self.tool.load.copy(), "pour_rate": self.tool.pour_rate,
                 "releases": self.tool.releases,
                 "ground_ref": (self.tool.ref_height.copy(), self.tool.ref_mat.copy(), self.tool.ref_loose.copy())}
 
@@ -189,10 +195,8 @@ class World:
         self.servo.ref, self.servo.swing_ref = snap["servo"][0].copy(), snap["servo"][1]
         self.soil.set_state(snap["soil"])
         self.tool.load = snap["load"].copy()
-        self.pour_rate = snap["pour_rate"]
+        self.tool.pour_rate = snap["pour_rate"]
         self.tool.releases = snap["releases"]
         h, mat, loose = snap["ground_ref"]
         self.tool.ref_height, self.tool.ref_mat, self.tool.ref_loose = h.copy(), mat.copy(), loose.copy()
 
-
-SOIL_PHASES = ("penetrate", "drag", "curl", "lift")

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from sim.scenario import Camera
-from sim.sensors.stereo import StereoCamera, terrain_scene
+from sim.scene import terrain_scene
+from sim.sensors.stereo import StereoCamera
 
 
 def flat_scene(z=0.0):

@@ -1,8 +1,8 @@
-"""Real-time factor of the twin on the default scenario (printed, not asserted).
+"""Wall time of the twin on one scenario, three ways, as ratios to the physics-only run (printed, not asserted).
 
-Runs the same scenario three ways in one process: physics only (the dig plan replayed without soil),
-physics + soil (the issue's target: >= 20x real time on the 2-core CI machine), and the full run with
-the stereo camera and the MCAP recording. Ratios are against the physics-only run of this same process.
+In one process: physics only (the dig plan replayed, the soil neither carved nor resisting), physics + soil,
+and the full run with the stereo camera and the MCAP recording. Targets (issue 6): physics + soil <= 1.7x
+and the full run <= 2.5x the physics-only wall time.
 
     python experiments/bench/bench_sim.py [SCENARIO]
 """
@@ -12,35 +12,26 @@ import sys
 import tempfile
 import time
 
-import sim.run as run
-from sim import load_scenario
+from sim import load_scenario, simulate
 
 
 def main() -> int:
     sc = load_scenario(sys.argv[1] if len(sys.argv) > 1 else None)
     results = {}
-    orig_carve = run.Twin._carve
-    # physics only: the same plan and servos, the soil neither carved nor resisting
-    run.Twin._carve = lambda self, truth: None
-    saved_fee = run.fee_resistance
-    run.fee_resistance = lambda *a, **k: 0.0
-    t = time.perf_counter()
-    r = run.simulate(sc, None, progress=False, cameras=False)
-    results["physics only"] = (r.sim_time_s, time.perf_counter() - t)
-    run.Twin._carve, run.fee_resistance = orig_carve, saved_fee
-    t = time.perf_counter()
-    r = run.simulate(sc, None, progress=False, cameras=False)
-    results["physics + soil"] = (r.sim_time_s, time.perf_counter() - t)
-    with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
-        r = run.simulate(sc, d, progress=False)
-        results["full: cameras, recording"] = (r.sim_time_s, time.perf_counter() - t)
+    runs = {"physics only": dict(cameras=False, soil_acts=False),
+            "physics + soil": dict(cameras=False),
+            "full: cameras, recording": dict()}
+    for name, kw in runs.items():
+        with tempfile.TemporaryDirectory() as d:
+            t = time.perf_counter()
+            r = simulate(sc, d if not kw else None, progress=False, **kw)
+            results[name] = (r.sim_time_s, time.perf_counter() - t, r.physics_wall_s)
     ref = results["physics only"][1]
     print(f"scenario {sc.name}: {len(sc.digs)} digs")
-    print(f"{'run':<24}{'sim s':>8}{'wall s':>8}{'RTF':>8}{'wall / physics-only':>22}")
-    for k, (s, w) in results.items():
-        print(f"{k:<24}{s:>8.1f}{w:>8.2f}{s / w:>8.1f}{w / ref:>22.2f}")
-    print("target: physics + soil RTF >= 20")
+    print(f"{'run':<26}{'sim s':>8}{'wall s':>8}{'mj_step s':>10}{'RTF':>8}{'wall / physics-only':>22}")
+    for k, (s, w, p) in results.items():
+        print(f"{k:<26}{s:>8.1f}{w:>8.2f}{p:>10.2f}{s / w:>8.1f}{w / ref:>22.2f}")
+    print("targets: physics + soil <= 1.7x, full <= 2.5x the physics-only wall time")
     return 0
 
 

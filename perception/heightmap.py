@@ -61,9 +61,9 @@ def rasterize_heights(points: np.ndarray, grid: Grid, extrema: bool = False) -> 
         z = np.ascontiguousarray(p[:, 2], dtype=np.float64)
         # NaN compares false, so non-finite points drop out here too
         valid = (fi >= 0) & (fi < grid.nx) & (fj >= 0) & (fj < grid.ny) & np.isfinite(z)
-    n = grid.nx * grid.ny
-    # invalid points go to an extra bin n that is dropped: no masked copies of the cloud
-    flat = np.where(valid, fj.astype(np.int64) * grid.nx + fi.astype(np.int64), n)
+        n = grid.nx * grid.ny
+        # invalid points go to an extra bin n that is dropped: no masked copies of the cloud
+        flat = np.where(valid, fj.astype(np.int64) * grid.nx + fi.astype(np.int64), n)
     sample = z[::max(len(z) // 1000, 1)]
     sample = sample[np.isfinite(sample)]
     z0 = float(sample.mean()) if sample.size else 0.0  # shift so the variance sums keep their digits

@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from perception.heightmap import HeightGrid
+from perception.heightmap import Grid, HeightGrid, fill_holes, rasterize_heights
 
 
 @dataclass
@@ -60,3 +60,46 @@ def cut_fill_volume(ref: HeightGrid, cur: HeightGrid, roi: np.ndarray | None = N
     measured = both & ~interpolated  # coverage counts what was seen, not what was filled in
     return VolumeResult(cut, fill, cut - fill, float(measured.sum() / n_roi) if n_roi else 0.0, sigma,
                         int(both.sum()), int((both & interpolated).sum()))
+
+
+def cloud_cut_fill(ref_pts: np.ndarray, cur_pts: np.ndarray, cell: float,
+                   roi: tuple[float, float, float, float] | None = None, fill: bool = False,
+                   names: tuple[str, str] = ("reference", "current")) -> VolumeResult:
+    """Cut/fill/net volume (m³) of cur against the earlier ref, (N,3) clouds in m, on a `cell` m grid.
+
+    roi is (xmin, xmax, ymin, ymax) in m; without it the region is the cells either cloud measured (their
+    joint footprint). fill interpolates the region's empty cells and counts them. Unusable input raises a
+    ValueError naming the cloud (by `names`) or the argument.
+    """
+    if not cell > 0:
+        raise ValueError(f"cell: must be positive, got {cell}")
+    clouds = []
+    for name, p in zip(names, (ref_pts, cur_pts)):
+        p = np.asarray(p, np.float64)
+        if p.ndim != 2 or p.shape[1] < 3:
+            raise ValueError(f"{name}: expected an (N, 3) array, got shape {p.shape}")
+        if len(p) == 0:
+            raise ValueError(f"{name}: the cloud is empty")
+        bad = ~np.isfinite(p[:, :3]).all(axis=1)
+        if bad.any():
+            raise ValueError(f"{name}: {int(bad.sum())} of {len(p)} points have NaN or infinite coordinates")
+        clouds.append(p)
+    ref, cur = clouds
+    if roi is not None:
+        x0, x1, y0, y1 = (float(v) for v in roi)
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError(f"roi: min must be below max, got {tuple(roi)}")
+    else:
+        both = np.vstack([ref[:, :2], cur[:, :2]])
+        (x0, y0), (x1, y1) = both.min(0), both.max(0)
+    grid = Grid.covering(x0, x1, y0, y1, cell)
+    X, Y = grid.centres()
+    box = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+    g_ref, g_cur = rasterize_heights(ref, grid), rasterize_heights(cur, grid)
+    for name, g in zip(names, (g_ref, g_cur)):
+        if not (g.known & box).any():
+            raise ValueError(f"{name}: no point inside the region of interest")
+    region = box if roi is not None else box & (g_ref.known | g_cur.known)
+    if fill:
+        g_ref, g_cur = fill_holes(g_ref, region), fill_holes(g_cur, region)
+    return cut_fill_volume(g_ref, g_cur, region)

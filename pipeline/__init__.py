@@ -1,1 +1,4 @@
-"""Monitoring pipeline: reads recordings (twin or field), runs perception, scores against truth."""
+"""Monitoring pipeline: a recording (twin or field log) through `monitor.STAGES` over a typed `state.RunState`.
+
+reading -> registration -> ground (estimation) -> scoring (only with a truth file) -> plots, report, metrics.
+"""

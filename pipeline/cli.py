@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any, Sequence
 
 
 def _sim(args) -> int:
@@ -24,8 +25,8 @@ def _sim(args) -> int:
     return 0
 
 
-def dig_table(digs) -> str:
-    """Per-dig truth as a plain-text table."""
+def dig_table(digs: Sequence[Any]) -> str:
+    """Per-dig truth of a simulation (sim.SimResult.digs) as a plain-text table: m³, m, N."""
     head = f"{'dig':>3} {'material':<18} {'bank cut m3':>11} {'loose carried m3':>16} {'contact depth m':>15} " \
            f"{'peak bucket F N':>15}"
     rows = [head, "-" * len(head)]
@@ -35,32 +36,10 @@ def dig_table(digs) -> str:
     return "\n".join(rows)
 
 
-def _volume_table(metrics: dict) -> str:
-    head = f"{'dig':>3} {'estimate m3':>11} {'truth m3':>9} {'error m3':>9} {'error %':>8} {'coverage':>8} {'ok':>4}"
-    rows = [head, "-" * len(head)]
-    for d in metrics["digs"]:
-        est, tru, err = d["ground_volume_m3"], d.get("ground_volume_truth_m3"), d.get("error_m3")
-        f = lambda v, w, nd=4: f"{v:>{w}.{nd}f}" if v is not None else f"{'-':>{w}}"
-        pct = 100 * err / tru if err is not None and tru else None
-        rows.append(f"{d['index']:>3} {f(est, 11)} {f(tru, 9)} {f(err, 9)} {f(pct, 8, 1)} "
-                    f"{f(d.get('coverage'), 8, 3)} {str(d.get('within_target', '-')):>4}")
-    return "\n".join(rows)
-
-
-def _monitor_into(recording: Path, truth: Path | None, out: Path, region=None, sim_s: float | None = None) -> dict:
-    from pipeline.monitor import MonitorConfig, monitor, write_metrics
-    from pipeline.report import write_report
-    out.mkdir(parents=True, exist_ok=True)
-    m = monitor(recording, truth, MonitorConfig(region=region))
-    if sim_s is not None:
-        m["timing_s"] = {"sim": sim_s, **m["timing_s"]}
-    write_report(m, out)
-    write_metrics(m, out)
-    return m
-
-
 def _run(args) -> int:
+    from pipeline.monitor import run_pipeline
     from pipeline.recording import RecordingError
+    from pipeline.report import volume_table
     from sim import ScenarioError, UnreachableDig, load_scenario, simulate
     try:
         sc = load_scenario(args.scenario)
@@ -68,30 +47,29 @@ def _run(args) -> int:
             sc.seed = args.seed
         out = Path(args.out or f"runs/{sc.name}")
         res = simulate(sc, out, progress=not args.quiet)
-        m = _monitor_into(out / "recording.mcap", out / "truth.json", out, sim_s=res.wall_time_s)
+        st = run_pipeline(out / "recording.mcap", out / "truth.json", out=out, sim_s=res.wall_time_s)
     except (ScenarioError, UnreachableDig, RecordingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
-          f"monitored in {m['timing_s']['pipeline']:.1f} s")
-    print(_volume_table(m))
-    print(f"wrote {out / 'metrics.json'}, {out / 'report.md'}, {out / 'plots'}")
+          f"monitored in {st.timing_s['pipeline']:.1f} s")
+    print(volume_table(st))
+    print(f"wrote {st.metrics_file}, {st.report}, {out / 'plots'}")
     return 0
 
 
 def _monitor(args) -> int:
+    from pipeline.monitor import MonitorConfig, run_pipeline
     from pipeline.recording import RecordingError
+    from pipeline.report import volume_table
     try:
         region = _parse_region(args.region) if args.region else None
-        truth = Path(args.truth) if args.truth else None
-        if truth is not None and not truth.is_file():
-            raise RecordingError(f"{truth}: no such truth file")
-        m = _monitor_into(Path(args.recording), truth, Path(args.out), region=region)
+        st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region), out=args.out)
     except (RecordingError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(_volume_table(m))
-    print(f"wrote {Path(args.out) / 'metrics.json'}, {Path(args.out) / 'report.md'}")
+    print(volume_table(st))
+    print(f"wrote {st.metrics_file}, {st.report}")
     return 0
 
 
@@ -107,36 +85,13 @@ def _parse_region(text: str) -> list[list[float]]:
 
 def _volume(args) -> int:
     import json
-    import numpy as np
-    from perception.heightmap import Grid, fill_holes, rasterize_heights
-    from perception.volume import cut_fill_volume
-    from pipeline.clouds import CloudError, read_cloud
+    from perception.volume import cloud_cut_fill
+    from pipeline.clouds import read_cloud
     try:
+        roi = _parse_roi(args.roi) if args.roi else None
         ref, cur = read_cloud(args.ref), read_cloud(args.cur)
-        if args.cell <= 0:
-            raise CloudError(f"--cell: must be positive, got {args.cell}")
-        if args.roi:
-            try:
-                x0, x1, y0, y1 = (float(v) for v in args.roi.split(","))
-            except ValueError:
-                raise CloudError(f"--roi: expected xmin,xmax,ymin,ymax, got '{args.roi}'") from None
-            if x1 <= x0 or y1 <= y0:
-                raise CloudError(f"--roi: min must be below max, got '{args.roi}'")
-        else:
-            both = np.vstack([ref[:, :2], cur[:, :2]])
-            (x0, y0), (x1, y1) = both.min(0), both.max(0)
-        grid = Grid.covering(x0, x1, y0, y1, args.cell)
-        X, Y = grid.centres()
-        box = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
-        g_ref, g_cur = rasterize_heights(ref, grid), rasterize_heights(cur, grid)
-        for name, g in ((args.ref, g_ref), (args.cur, g_cur)):
-            if not (g.known & box).any():
-                raise CloudError(f"{name}: no point inside the region of interest")
-        roi = box if args.roi else box & (g_ref.known | g_cur.known)
-        if args.fill:
-            g_ref, g_cur = fill_holes(g_ref, roi), fill_holes(g_cur, roi)
-        v = cut_fill_volume(g_ref, g_cur, roi)
-    except CloudError as exc:
+        v = cloud_cut_fill(ref, cur, args.cell, roi, args.fill, names=(args.ref, args.cur))
+    except ValueError as exc:  # CloudError is one
         print(f"error: {exc}", file=sys.stderr)
         return 2
     # the reference is the lower (earlier) surface: material above it is fill, below it cut
@@ -150,6 +105,14 @@ def _volume(args) -> int:
               f"coverage {v.coverage:.3f}   1-sigma {v.sigma_m3:.4f} m3   ({v.cells} cells of {args.cell} m, "
               f"{v.filled_cells} filled)")
     return 0
+
+
+def _parse_roi(text: str) -> tuple[float, float, float, float]:
+    try:
+        x0, x1, y0, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--roi: expected xmin,xmax,ymin,ymax, got '{text}'") from None
+    return x0, x1, y0, y1
 
 
 def _schema(args) -> int:

@@ -17,9 +17,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-CYLINDERS = ("boom", "arm", "bucket")
-JOINT_TOPIC = "/excavator/joint_states"
-JOINT_NAMES = ("swing", "boom_stroke", "arm_stroke", "bucket_stroke")
+from perception.contract import CHAMBERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, METADATA, PRESSURE_TOPICS
 
 
 class RecordingError(ValueError):
@@ -91,13 +89,13 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
 
 
 def read_metadata(path: str | Path) -> dict:
-    """The 'extwin' metadata record (scenario, seed, dig region, machine), JSON-decoded; {} if absent."""
+    """The contract's metadata record (scenario, seed, dig region, machine), JSON-decoded; {} if absent."""
     if not Path(path).is_file():
         raise RecordingError(f"{path}: no such recording")
     with open(path, "rb") as fh:
         try:
             for rec in StreamReader(fh, skip_magic=False).records:
-                if isinstance(rec, Metadata) and rec.name == "extwin":
+                if isinstance(rec, Metadata) and rec.name == METADATA:
                     return {k: json.loads(v) for k, v in rec.metadata.items()}
         except (McapError, EOFError, struct.error):
             pass
@@ -109,7 +107,7 @@ class Proprio:
     """Proprioceptive streams as arrays: times in s, strokes in m, swing in rad, pressures in Pa."""
     t: np.ndarray
     swing: np.ndarray
-    strokes: np.ndarray                       # (N, 3) boom, arm, bucket
+    strokes: np.ndarray                       # (N, 3) in contract.CYLINDERS order
     pressure_t: dict[str, np.ndarray] = field(default_factory=dict)
     pressure: dict[str, np.ndarray] = field(default_factory=dict)  # "<cyl>/head" -> (M,)
     events: list[tuple[float, int, str]] = field(default_factory=list)
@@ -117,37 +115,37 @@ class Proprio:
     def pressures_at(self, cyl: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Head and rod pressure of a cylinder interpolated at times t, Pa."""
         return tuple(np.interp(t, self.pressure_t[f"{cyl}/{side}"], self.pressure[f"{cyl}/{side}"])
-                     for side in ("head", "rod"))
+                     for side in CHAMBERS)
 
 
 def load_proprio(path: str | Path) -> Proprio:
     """Joint states, the six cylinder pressures and dig events of a recording."""
-    pres_topics = {f"/hydraulics/{c}/{s}_pressure": f"{c}/{s}" for c in CYLINDERS for s in ("head", "rod")}
+    pres_topics = {topic: f"{c}/{s}" for topic, (c, s) in PRESSURE_TOPICS.items()}
     t, rows = [], []
     pt: dict[str, list] = {k: [] for k in pres_topics.values()}
     pv: dict[str, list] = {k: [] for k in pres_topics.values()}
     events = []
     order = None
-    for m in iter_messages(path, {JOINT_TOPIC, "/events/dig", *pres_topics}):
-        if m.topic == JOINT_TOPIC:
+    for m in iter_messages(path, {JOINT_STATES, DIG_EVENTS, *pres_topics}):
+        if m.topic == JOINT_STATES:
             if order is None:
                 missing = [n for n in JOINT_NAMES if n not in m.msg.name]
                 if missing:
-                    raise RecordingError(f"{path}: {JOINT_TOPIC}: missing joints {', '.join(missing)}")
+                    raise RecordingError(f"{path}: {JOINT_STATES}: missing joints {', '.join(missing)}")
                 order = [list(m.msg.name).index(n) for n in JOINT_NAMES]
             t.append(m.t)
             rows.append(np.asarray(m.msg.position)[order])
-        elif m.topic == "/events/dig":
+        elif m.topic == DIG_EVENTS:
             events.append((m.t, int(m.msg.index), str(m.msg.phase)))
         else:
             k = pres_topics[m.topic]
             pt[k].append(m.t)
             pv[k].append(m.msg.fluid_pressure)
     if not rows:
-        raise RecordingError(f"{path}: topic {JOINT_TOPIC} is missing or empty")
-    for k, v in pv.items():
-        if not v:
-            raise RecordingError(f"{path}: topic /hydraulics/{k.replace('/', '/', 1)}_pressure is missing or empty")
+        raise RecordingError(f"{path}: topic {JOINT_STATES} is missing or empty")
+    for topic, k in pres_topics.items():
+        if not pv[k]:
+            raise RecordingError(f"{path}: topic {topic} is missing or empty")
     a = np.asarray(rows)
     return Proprio(np.asarray(t), a[:, 0], a[:, 1:], {k: np.asarray(v) for k, v in pt.items()},
                    {k: np.asarray(v) for k, v in pv.items()}, events)

@@ -11,12 +11,13 @@ import pytest
 from mcap_ros2.reader import read_ros2_messages
 
 from conftest import SHORT, write_scenario
+from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, PRESSURE_TOPICS,
+                                 STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC)
 from pipeline.recording import RecordingError, iter_messages, load_proprio, read_metadata
+from test_pipeline_fieldlog import FieldLog
 
 ROOT = Path(__file__).resolve().parents[1]
-TOPICS = {"/excavator/joint_states", "/tf_static", "/tf", "/events/dig", "/stereo/points", "/stereo/left/image_raw",
-          "/stereo/left/camera_info"} | {
-    f"/hydraulics/{c}/{s}_pressure" for c in ("boom", "arm", "bucket") for s in ("head", "rod")}
+TOPICS = {JOINT_STATES, TF_STATIC, TF, DIG_EVENTS, STEREO_POINTS, STEREO_IMAGE, STEREO_INFO} | set(PRESSURE_TOPICS)
 
 
 def test_independent_reader_sees_every_topic(short_run):
@@ -24,9 +25,9 @@ def test_independent_reader_sees_every_topic(short_run):
     counts = {}
     for m in read_ros2_messages(str(rec)):
         counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
-        if m.channel.topic == "/excavator/joint_states" and counts[m.channel.topic] == 1:
-            assert list(m.ros_msg.name) == ["swing", "boom_stroke", "arm_stroke", "bucket_stroke"]
-        if m.channel.topic == "/hydraulics/bucket/head_pressure" and counts[m.channel.topic] == 1:
+        if m.channel.topic == JOINT_STATES and counts[m.channel.topic] == 1:
+            assert tuple(m.ros_msg.name) == JOINT_NAMES
+        if m.channel.topic in PRESSURE_TOPICS and counts[m.channel.topic] == 1:
             assert 0.0 <= m.ros_msg.fluid_pressure <= 2.5e7
     assert set(counts) == TOPICS
     mine = {}
@@ -34,7 +35,7 @@ def test_independent_reader_sees_every_topic(short_run):
         mine[m.topic] = mine.get(m.topic, 0) + 1
     assert mine == counts
     dur = short_run["truth"]["duration_s"]
-    assert counts["/excavator/joint_states"] == pytest.approx(dur * 100, abs=2)
+    assert counts[JOINT_STATES] == pytest.approx(dur * 100, abs=2)
 
 
 def test_metadata_carries_scenario_and_dig_region(short_run):
@@ -88,15 +89,39 @@ def test_missing_topic_and_garbage_are_one_line_errors(tmp_path, short_run):
     with pytest.raises(RecordingError, match="no such recording"):
         load_proprio(tmp_path / "absent.mcap")
     # a recording without the joint-state topic
-    from sim.recording import RecordingWriter
-    w = RecordingWriter(tmp_path / "nojs.mcap", {"scenario": "x"})
+    w = FieldLog(tmp_path / "nojs.mcap", {"scenario": "x"})
     for k in range(5):
-        w.pressure(0.01 * k, "/hydraulics/boom/head_pressure", "boom_cylinder", 1e6, 4e8)
+        w.pressure(0.01 * k, 1e6)
     w.close()
-    with pytest.raises(RecordingError, match="/excavator/joint_states is missing"):
+    with pytest.raises(RecordingError, match=f"{JOINT_STATES} is missing"):
         load_proprio(tmp_path / "nojs.mcap")
     # cut inside the metadata, before any message
     small = tmp_path / "small.mcap"
     small.write_bytes((short_run["dir"] / "recording.mcap").read_bytes()[:300])
     with pytest.raises(RecordingError, match="truncated"):
         load_proprio(small)
+
+
+def test_proprio_of_a_field_log_in_contract_order_and_a_missing_pressure_named(tmp_path):
+    """A rig that publishes the joints in another order; one transducer silent."""
+    names = JOINT_NAMES[::-1]
+    for silent in (None, (CYLINDERS[-1], CHAMBERS[-1])):
+        w = FieldLog(tmp_path / "p.mcap")
+        for k in range(4):
+            w.joint_state(0.01 * k, names, [10 * k + j for j in range(len(names))])
+            for c in CYLINDERS:
+                for s in CHAMBERS:
+                    if (c, s) != silent:
+                        w.pressure(0.01 * k, 1e6 * (k + 1), c, s)
+        w.close()
+        if silent is None:
+            p = load_proprio(tmp_path / "p.mcap")
+            last = len(names) - 1
+            assert np.array_equal(p.swing, [10 * k + last for k in range(4)])      # swing was published last
+            assert np.array_equal(p.strokes[:, 0], [10 * k + last - 1 for k in range(4)])
+            head, rod = p.pressures_at(CYLINDERS[0], np.array([0.015]))
+            assert head[0] == pytest.approx(2.5e6) and rod[0] == pytest.approx(2.5e6)
+        else:
+            topic = next(t for t, cs in PRESSURE_TOPICS.items() if cs == silent)
+            with pytest.raises(RecordingError, match=f"{topic} is missing"):
+                load_proprio(tmp_path / "p.mcap")

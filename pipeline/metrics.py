@@ -1,0 +1,55 @@
+"""metrics.json from the run state (DESIGN.md keys); the metrics-writing output stage."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from perception.contract import DIG_KEYS, METRICS_KEYS
+from pipeline.scoring import TRUTH_FIELDS
+from pipeline.state import DigEstimate, RunState
+
+
+def dig_metrics(state: RunState, est: DigEstimate) -> dict:
+    """One dig's metrics row: estimates, then truth and score where they exist, then later keys as null."""
+    r, i = est.registration.result, est.index
+    row = {"index": i, "registration": {"method": r.method, "fitness": r.fitness, "rmse_m": r.rmse,
+                                        "accepted": est.registration.accepted, "transform": r.transform.tolist()},
+           "frames": est.capture.frames}
+    if est.ground is not None:
+        v = est.ground.volume
+        row.update(ground_volume_m3=v.net_m3, ground_volume_sigma_m3=v.sigma_m3, coverage=v.coverage,
+                   cut_m3=v.cut_m3, fill_m3=v.fill_m3, filled_cells=v.filled_cells)
+    else:
+        row.update(ground_volume_m3=None, ground_volume_sigma_m3=None, coverage=None, note=est.registration.note)
+    truth, score = state.truth_of(i), state.score_of(i)
+    if truth is not None:
+        row.update(asdict(truth))
+    if score is not None:
+        row.update(asdict(score))
+    for k in DIG_KEYS:
+        if k not in row and k not in TRUTH_FIELDS:
+            row[k] = None  # a capability not built yet: the key is there, the value null
+    return row
+
+
+def metrics_dict(state: RunState) -> dict:
+    """The metrics of a run (DESIGN.md keys; JSON-ready)."""
+    g = state.region.grid
+    m = {"scenario": state.metadata.scenario, "seed": state.metadata.seed, "dig_region": state.region.polygon,
+         "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny},
+         "digs": [dig_metrics(state, e) for e in state.estimates()]}
+    for k in METRICS_KEYS:
+        m.setdefault(k, None)
+    m["timing_s"] = dict(state.timing_s)
+    return m
+
+
+def write_metrics(state: RunState) -> Path:
+    """Output stage: out/metrics.json, written atomically (a reader never sees half a file)."""
+    state.out.mkdir(parents=True, exist_ok=True)
+    path = state.out / "metrics.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(metrics_dict(state), indent=1))
+    tmp.replace(path)
+    return path

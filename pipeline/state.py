@@ -1,0 +1,161 @@
+"""The typed state of one monitoring run: what each stage reads and the part it adds (see monitor.STAGES).
+
+Estimation fills metadata .. ground; truth and scores exist only when a truth file is given; the output
+stages record the files they wrote. A new capability adds its part here as one more optional field.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from perception.heightmap import Grid, HeightGrid
+from perception.registration import Registration
+from perception.volume import VolumeResult
+
+
+@dataclass
+class MonitorConfig:
+    """Defaults run with no configuration; lengths in m."""
+    cell: float = 0.02
+    registration: str = "icp_point_to_plane"
+    min_fitness: float = 0.6        # inlier fraction below which a registration is rejected
+    max_rmse: float = 0.03          # m
+    max_distance: float = 0.04      # m, ICP correspondence distance
+    registration_cell: float = 0.05  # m, the clouds are averaged into an elevation model this fine first
+    stable_margin: float = 0.25     # m kept clear around the dig region when registering
+    fill_holes: bool = True
+    region: list[list[float]] | None = None  # dig region polygon [[x, y], ...] m; default: the metadata's
+
+
+@dataclass(frozen=True)
+class Metadata:
+    """The recording's metadata record; a bare field log has none (scenario: the file's stem)."""
+    scenario: str
+    seed: int | None
+    dig_region: list[list[float]] | None
+    record: dict                    # the whole decoded record (machine, ...)
+
+
+@dataclass(frozen=True)
+class DigRegion:
+    """The dig region polygon in world (m), the grid covering it and its cells inside it (roi)."""
+    polygon: list[list[float]]
+    grid: Grid
+    roi: np.ndarray                 # (ny, nx) bool
+
+
+@dataclass
+class Capture:
+    """One stereo capture in world (m): the burst after a marker, or one cloud of a field log."""
+    kind: str                       # contract.REFERENCE or contract.CAPTURE
+    index: int                      # dig index; the reference's is 0
+    t: float                        # s since the recording's first message
+    points: np.ndarray              # (N, 3)
+    frames: int = 0
+
+
+@dataclass
+class Captures:
+    """The pre-excavation reference and the capture after each dig, in recording order."""
+    reference: Capture
+    digs: list[Capture]
+
+
+@dataclass(frozen=True)
+class RegistrationCheck:
+    """A capture registered to the reference, and whether it passed the fitness / RMSE gate."""
+    result: Registration
+    accepted: bool
+
+    @property
+    def note(self) -> str | None:
+        """Why the registration was rejected; None when accepted."""
+        r = self.result
+        return None if self.accepted else \
+            f"registration rejected (fitness {r.fitness:.2f}, rmse {r.rmse * 1000:.1f} mm)"
+
+
+@dataclass
+class GroundVolume:
+    """One dig's registered height grid and its cut / fill against the reference."""
+    grid: HeightGrid
+    volume: VolumeResult
+
+
+@dataclass
+class GroundVolumes:
+    """The reference height grid and, per accepted dig index, its ground volume."""
+    reference: HeightGrid
+    digs: dict[int, GroundVolume]
+
+
+@dataclass(frozen=True)
+class TruthDig:
+    """Truth of one dig as truth.json gives it: volumes accumulated in m³ (bucket: that dig's load)."""
+    ground_volume_truth_m3: float
+    bank_volume_truth_m3: float
+    bucket_volume_truth_m3: float
+    material: str
+
+
+@dataclass(frozen=True)
+class Truth:
+    """truth.json, per dig index."""
+    digs: dict[int, TruthDig]
+
+
+@dataclass(frozen=True)
+class DigScore:
+    """Ground-volume error (estimate - truth, m³) and whether it meets contract.GROUND_VOLUME."""
+    error_m3: float
+    within_target: bool
+
+
+@dataclass(frozen=True)
+class DigEstimate:
+    """One dig's estimates joined from the stages' parts (ground is None where registration failed)."""
+    capture: Capture
+    registration: RegistrationCheck
+    ground: GroundVolume | None
+
+    @property
+    def index(self) -> int:
+        return self.capture.index
+
+
+@dataclass
+class RunState:
+    """Inputs, then one field per stage, filled in STAGES order."""
+    recording: Path
+    truth_path: Path | None = None
+    cfg: MonitorConfig = field(default_factory=MonitorConfig)
+    out: Path | None = None
+    # estimation
+    metadata: Metadata | None = None
+    region: DigRegion | None = None
+    captures: Captures | None = None
+    registration: dict[int, RegistrationCheck] | None = None
+    ground: GroundVolumes | None = None
+    # scoring, only with a truth file
+    truth: Truth | None = None
+    scores: dict[int, DigScore] | None = None
+    # outputs, only with an output folder
+    plots: list[Path] | None = None
+    report: Path | None = None
+    metrics_file: Path | None = None
+    timing_s: dict[str, float] = field(default_factory=dict)
+
+    def estimates(self) -> list[DigEstimate]:
+        """Per-dig estimates in capture order."""
+        ground = self.ground.digs if self.ground else {}
+        return [DigEstimate(c, self.registration[c.index], ground.get(c.index)) for c in self.captures.digs]
+
+    def truth_of(self, index: int) -> TruthDig | None:
+        """Truth of a dig, None without a truth file or entry."""
+        return self.truth.digs.get(index) if self.truth else None
+
+    def score_of(self, index: int) -> DigScore | None:
+        """Score of a dig, None without truth or estimate."""
+        return self.scores.get(index) if self.scores else None

@@ -135,6 +135,15 @@ class Soil:
         ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
         return j, i, ok
 
+    def height_at_point(self, x: float, y: float) -> float:
+        """Surface height at one world point (nearest cell; NaN outside the grid), m: the per-tick scalar path."""
+        i = math.floor((x - self.x0) / self.cell + 0.5)
+        j = math.floor((y - self.y0) / self.cell + 0.5)
+        ny, nx = self.bank_top.shape
+        if not (0 <= i < nx and 0 <= j < ny):
+            return math.nan
+        return float(self.bank_top[j, i] + self.loose_mass[j, i] / self.rho_loose[self.loose_mat[j, i]])
+
     def height_at(self, xy: np.ndarray) -> np.ndarray:
         """Surface height at (P,2) world xy (nearest cell; NaN outside the grid), m."""
         j, i, ok = self.cell_index(np.atleast_2d(xy))
@@ -180,12 +189,15 @@ class Soil:
         j, i, ok = self.cell_index(points[:, :2])
         if not np.any(ok):
             return CutResult(0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0), (j[:0], i[:0]))
-        ny, nx = self.shape
-        flat = j[ok] * nx + i[ok]
-        uniq, inv = np.unique(flat, return_inverse=True)
-        env = np.full(len(uniq), np.inf)
-        np.minimum.at(env, inv, points[ok, 2])
-        jj, ii = uniq // nx, uniq % nx
+        j, i, z = j[ok], i[ok], points[ok, 2]
+        # lowest point per cell on the points' bounding window (cells come out in row-major order)
+        j0, i0 = int(j.min()), int(i.min())
+        w = int(i.max()) - i0 + 1
+        win = np.full((int(j.max()) - j0 + 1) * w, np.inf)
+        np.minimum.at(win, (j - j0) * w + (i - i0), z)
+        k = np.flatnonzero(win < np.inf)
+        env = win[k]
+        jj, ii = k // w + j0, k % w + i0
         foot = (jj, ii)
         lt = self.loose_mass[jj, ii] / self.rho_loose[self.loose_mat[jj, ii]]
         h = self.bank_top[jj, ii] + lt

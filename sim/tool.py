@@ -67,17 +67,19 @@ class BucketTool:
 
     def ground_ref_at(self, xy: np.ndarray) -> tuple[float, int, bool]:
         """(height m, material, loose) of the remembered ground at world xy; -inf outside the grid."""
-        j, i, ok = self.soil.cell_index(xy[None])
-        if not ok[0]:
+        s = self.soil
+        i = math.floor((float(xy[0]) - s.x0) / s.cell + 0.5)
+        j = math.floor((float(xy[1]) - s.y0) / s.cell + 0.5)
+        ny, nx = s.shape
+        if not (0 <= i < nx and 0 <= j < ny):
             return -math.inf, 0, False
-        j, i = int(j[0]), int(i[0])
         return float(self.ref_height[j, i]), int(self.ref_mat[j, i]), bool(self.ref_loose[j, i])
 
     # --- forces -----------------------------------------------------------------------------------
     def surface_ahead(self, tip: np.ndarray, u: np.ndarray) -> float | None:
         """Ground height one cell ahead of the blade moving along unit u, if the blade meets soil there (m)."""
         ahead = tip + u * self.soil.cell
-        h = float(self.soil.height_at(ahead[None, :2])[0])
+        h = self.soil.height_at_point(float(ahead[0]), float(ahead[1]))
         return h if h > ahead[2] else None  # NaN (off the grid) compares False too
 
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
@@ -113,15 +115,15 @@ class BucketTool:
     def carve(self, R: np.ndarray, p: np.ndarray) -> CutReport | None:
         """Lower the cells above the bucket's envelope at pose (R, p); the cut enters the bucket."""
         box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the full envelope
-        lo = box[:, 2].min()
+        lo = float(box[:, 2].min())
         s = self.soil
         if lo >= s.top:
             return None
-        j, i, ok = s.cell_index(np.stack([box[:, :2].min(0), box[:, :2].max(0)]))
+        (x0, y0), (x1, y1) = box[:, :2].min(0), box[:, :2].max(0)
         ny, nx = s.shape
-        rows = slice(int(np.clip(j[0], 0, ny)), int(np.clip(j[1] + 1, 0, ny)))
-        cols = slice(int(np.clip(i[0], 0, nx)), int(np.clip(i[1] + 1, 0, nx)))
-        if rows.start >= rows.stop or cols.start >= cols.stop or lo >= s.height(rows, cols).max():
+        i0, i1 = (min(max(math.floor((x - s.x0) / s.cell + 0.5) + k, 0), nx) for x, k in ((x0, 0), (x1, 1)))
+        j0, j1 = (min(max(math.floor((y - s.y0) / s.cell + 0.5) + k, 0), ny) for y, k in ((y0, 0), (y1, 1)))
+        if j0 >= j1 or i0 >= i1 or lo >= s.height(slice(j0, j1), slice(i0, i1)).max():
             return None
         cut = s.carve(self.envelope @ R.T + p)
         if cut.mass.sum() <= 0:

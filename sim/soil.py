@@ -279,20 +279,31 @@ class Soil:
         b = self.bank_top[rows, cols]
         m = self.loose_mass[rows, cols].copy()
         mat = self.loose_mat[rows, cols].copy()
+        ny, nx = b.shape
         nbrs = _neighbour_slices(b.shape)
-        E = np.zeros((len(nbrs),) + b.shape)
+        # a border of +inf around the heights: no cell has a lower neighbour outside the window
+        shifts = [(slice(1 + dj, ny + 1 + dj), slice(1 + di, nx + 1 + di))
+                  for dj in (-1, 0, 1) for di in (-1, 0, 1) if dj or di]
+        hp = np.full((ny + 2, nx + 2), np.inf)
+        h = hp[1:-1, 1:-1]
+        incp = np.zeros((ny + 2, nx + 2))
+        E = np.empty((len(nbrs),) + b.shape)
+        rho = tcd = None
         it = 0
         for it in range(1, max_iter + 1):
-            rho = self.rho_loose[mat]
-            h = b + m / rho
-            tc = self.tan_repose[mat] * self.cell
-            for k, (src, dst, dist) in enumerate(nbrs):
-                E[k][src] = h[src] - h[dst] - tc[src] * dist
+            if rho is None:  # the labels changed (or first pass): densities and repose steps per cell
+                rho = self.rho_loose[mat]
+                tc = self.tan_repose[mat] * self.cell
+                tcd = [tc * dist for _, _, dist in nbrs]
+            np.add(b, m / rho, out=h)
+            for k, sh in enumerate(shifts):
+                np.subtract(h, hp[sh], out=E[k])
+                E[k] -= tcd[k]
             np.maximum(E, 0.0, out=E)
             E *= m > LOOSE_EPS * rho
             if E.max() <= tol:
                 break
-            n_pos = (E > 0.0).sum(axis=0)
+            n_pos = np.count_nonzero(E, axis=0)
             # moving e/(n+1) to each of n lower neighbours levels an isolated cell exactly at repose
             move = E * (0.9 * rho / (n_pos + 1.0))
             total = move.sum(axis=0)
@@ -300,9 +311,10 @@ class Soil:
             if over.any():
                 move *= np.where(over, m / np.maximum(total, 1e-300), 1.0)
                 total = move.sum(axis=0)
-            inc = np.zeros_like(m)
-            for k, (src, dst, _) in enumerate(nbrs):
-                inc[dst] += move[k][src]
+            incp[...] = 0.0
+            for k, sh in enumerate(shifts):
+                incp[sh] += move[k]
+            inc = incp[1:-1, 1:-1]
             m_new = m - total
             newly = (m_new <= 0.0) & (inc > 0.0)
             if newly.any():  # bare cells take the label of the neighbour that poured the most into them
@@ -317,8 +329,8 @@ class Soil:
                     new_mat[take] = labels[take]
                     best = np.maximum(best, amount)
                 mat = new_mat
+                rho = None
             m = np.maximum(m_new + inc, 0.0)  # a drained cell may end at -1e-17 from round-off
-            E[:] = 0.0
         self.loose_mass[rows, cols] = m
         self.loose_mat[rows, cols] = mat
         self.sync(rows, cols)

@@ -25,6 +25,7 @@ from sim.tool import BucketTool, CutReport
 
 CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
+CULL_MARGIN = 0.1        # m a link may move within one control period, kept clear before culling its contacts
 SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
 STREAMS = ("terrain", "proprio", "stereo", "texture")
 
@@ -151,17 +152,29 @@ class World:
             d.ctrl[self.ex.act[c]] = self.l0[k] + strokes[k]
 
     def _cull_ground_contacts(self) -> None:
-        """Switch off a link's ground collision while it is entirely above the highest soil point.
+        """Switch off a link's ground collision while it is entirely above the soil beneath it.
 
         Exact (no contact is possible there) and it matters: the hfield narrow phase costs per covered
-        cell, and would otherwise run for the boom on every step.
+        cell, and would otherwise run for the boom on every step, or wherever a dump pile stands.
         """
-        d, m = self.ex.data, self.model
-        top = self.soil.top + 0.1  # margin for the motion within one control period
+        d, m, s = self.ex.data, self.model, self.soil
+        ny, nx = s.shape
         for g, on in self._colliders:
             r, half = m.geom_size[g, 0], m.geom_size[g, 1]
-            lowest = d.geom_xpos[g, 2] - abs(d.geom_xmat[g, 8]) * half - r
-            m.geom_contype[g] = on if lowest < top else 0
+            x, y, z = d.geom_xpos[g]
+            ax = d.geom_xmat[g]  # row-major: the capsule's axis is the third column
+            lowest = z - abs(ax[8]) * half - r
+            if lowest >= s.top + CULL_MARGIN:
+                m.geom_contype[g] = 0
+                continue
+            # the ground under the link's footprint, grown by what it can move in one control period
+            ex, ey = abs(ax[2]) * half + r + CULL_MARGIN, abs(ax[5]) * half + r + CULL_MARGIN
+            i0 = min(max(math.floor((x - ex - s.x0) / s.cell), 0), nx)
+            i1 = min(max(math.ceil((x + ex - s.x0) / s.cell) + 1, 0), nx)
+            j0 = min(max(math.floor((y - ey - s.y0) / s.cell), 0), ny)
+            j1 = min(max(math.ceil((y + ey - s.y0) / s.cell) + 1, 0), ny)
+            below = i0 < i1 and j0 < j1 and lowest < s.height(slice(j0, j1), slice(i0, i1)).max() + CULL_MARGIN
+            m.geom_contype[g] = on if below else 0
 
     def _step_physics(self) -> None:
         self._cull_ground_contacts()

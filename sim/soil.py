@@ -185,39 +185,17 @@ class Soil:
     # --- carving ----------------------------------------------------------------------------------
     def carve(self, points: np.ndarray) -> CutResult:
         """Lower every cell above the lowest of (P,3) world points falling in it (the bucket's envelope)."""
+        from sim.soil_kernels import carve_cells  # compiled on first use (numba, cached on disk)
         nmat = len(self.materials)
-        j, i, ok = self.cell_index(points[:, :2])
-        if not np.any(ok):
-            return CutResult(0.0, np.zeros(nmat), (j[:0], i[:0]), np.zeros(0), (j[:0], i[:0]))
-        j, i, z = j[ok], i[ok], points[ok, 2]
-        # lowest point per cell on the points' bounding window (cells come out in row-major order)
-        j0, i0 = int(j.min()), int(i.min())
-        w = int(i.max()) - i0 + 1
-        win = np.full((int(j.max()) - j0 + 1) * w, np.inf)
-        np.minimum.at(win, (j - j0) * w + (i - i0), z)
-        k = np.flatnonzero(win < np.inf)
-        env = win[k]
-        jj, ii = k // w + j0, k % w + i0
-        foot = (jj, ii)
-        lt = self.loose_mass[jj, ii] / self.rho_loose[self.loose_mat[jj, ii]]
-        h = self.bank_top[jj, ii] + lt
-        cut = h - env
-        sel = cut > 0.0
-        if not np.any(sel):
-            return CutResult(0.0, np.zeros(nmat), (jj[:0], ii[:0]), np.zeros(0), foot)
-        jj, ii, cut, lt = jj[sel], ii[sel], cut[sel], lt[sel]
-        d_loose = np.minimum(cut, lt)
-        d_bank = cut - d_loose
-        lm, bm = self.loose_mat[jj, ii], self.bank_mat[jj, ii]
-        m_loose = np.where(d_loose >= lt, self.loose_mass[jj, ii], d_loose * self.rho_loose[lm])
-        self.loose_mass[jj, ii] -= m_loose
-        self.loose_mass[jj, ii] = np.maximum(self.loose_mass[jj, ii], 0.0)
-        self.bank_top[jj, ii] -= d_bank
+        foot_j, foot_i, jj, ii, cut, d_bank, m_loose, lm, bm = carve_cells(
+            np.ascontiguousarray(points, float), self.x0, self.y0, self.cell, self.bank_top, self.loose_mass,
+            self.loose_mat, self.bank_mat, self.rho_loose)
+        if len(jj) == 0:
+            return CutResult(0.0, np.zeros(nmat), (jj, ii), cut, (foot_j, foot_i))
         a = self.cell_area
         mass = (np.bincount(lm, m_loose * a, nmat) + np.bincount(bm, d_bank * self.rho_bank[bm] * a, nmat))
         self._sync_cells(jj, ii)
-        return CutResult(float(d_bank.sum() * a), mass,
-                         (jj, ii), cut, foot)
+        return CutResult(float(d_bank.sum() * a), mass, (jj, ii), cut, (foot_j, foot_i))
 
     def _sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
         if len(jj):
@@ -276,61 +254,11 @@ class Soil:
 
         Converges to within tol m of height per neighbour step; returns the iterations used.
         """
-        b = self.bank_top[rows, cols]
-        m = self.loose_mass[rows, cols].copy()
-        mat = self.loose_mat[rows, cols].copy()
-        ny, nx = b.shape
-        nbrs = _neighbour_slices(b.shape)
-        # a border of +inf around the heights: no cell has a lower neighbour outside the window
-        shifts = [(slice(1 + dj, ny + 1 + dj), slice(1 + di, nx + 1 + di))
-                  for dj in (-1, 0, 1) for di in (-1, 0, 1) if dj or di]
-        hp = np.full((ny + 2, nx + 2), np.inf)
-        h = hp[1:-1, 1:-1]
-        incp = np.zeros((ny + 2, nx + 2))
-        E = np.empty((len(nbrs),) + b.shape)
-        rho = tcd = None
-        it = 0
-        for it in range(1, max_iter + 1):
-            if rho is None:  # the labels changed (or first pass): densities and repose steps per cell
-                rho = self.rho_loose[mat]
-                tc = self.tan_repose[mat] * self.cell
-                tcd = [tc * dist for _, _, dist in nbrs]
-            np.add(b, m / rho, out=h)
-            for k, sh in enumerate(shifts):
-                np.subtract(h, hp[sh], out=E[k])
-                E[k] -= tcd[k]
-            np.maximum(E, 0.0, out=E)
-            E *= m > LOOSE_EPS * rho
-            if E.max() <= tol:
-                break
-            n_pos = np.count_nonzero(E, axis=0)
-            # moving e/(n+1) to each of n lower neighbours levels an isolated cell exactly at repose
-            move = E * (0.9 * rho / (n_pos + 1.0))
-            total = move.sum(axis=0)
-            over = total > m
-            if over.any():
-                move *= np.where(over, m / np.maximum(total, 1e-300), 1.0)
-                total = move.sum(axis=0)
-            incp[...] = 0.0
-            for k, sh in enumerate(shifts):
-                incp[sh] += move[k]
-            inc = incp[1:-1, 1:-1]
-            m_new = m - total
-            newly = (m_new <= 0.0) & (inc > 0.0)
-            if newly.any():  # bare cells take the label of the neighbour that poured the most into them
-                best = np.zeros(m.shape)
-                new_mat = mat.copy()
-                for k, (src, dst, _) in enumerate(nbrs):
-                    amount = np.zeros(m.shape)
-                    amount[dst] = move[k][src]
-                    labels = np.zeros_like(mat)
-                    labels[dst] = mat[src]
-                    take = newly & (amount > best)
-                    new_mat[take] = labels[take]
-                    best = np.maximum(best, amount)
-                mat = new_mat
-                rho = None
-            m = np.maximum(m_new + inc, 0.0)  # a drained cell may end at -1e-17 from round-off
+        from sim.soil_kernels import relax_window  # compiled on first use (numba, cached on disk)
+        b = np.ascontiguousarray(self.bank_top[rows, cols])
+        m = np.ascontiguousarray(self.loose_mass[rows, cols])
+        mat = np.ascontiguousarray(self.loose_mat[rows, cols])
+        it = relax_window(b, m, mat, self.rho_loose, self.tan_repose, self.cell, LOOSE_EPS, tol, max_iter)
         self.loose_mass[rows, cols] = m
         self.loose_mat[rows, cols] = mat
         self.sync(rows, cols)

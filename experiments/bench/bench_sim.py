@@ -17,6 +17,11 @@ from sim import load_scenario, simulate
 
 def main() -> int:
     sc = load_scenario(sys.argv[1] if len(sys.argv) > 1 else None)
+    # warm-up: imports, the model compiler and the soil's compiled kernels are one-off costs, not per run
+    warm = load_scenario(sys.argv[1] if len(sys.argv) > 1 else None)
+    warm.digs = warm.digs[:1]
+    with tempfile.TemporaryDirectory() as d:
+        simulate(warm, d, progress=False)
     results = {}
     runs = {"physics only": dict(cameras=False, soil_acts=False),
             "physics + soil": dict(cameras=False),

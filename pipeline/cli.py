@@ -8,13 +8,13 @@ from typing import Any, Sequence
 
 
 def _sim(args) -> int:
-    from sim import ScenarioError, UnreachableDig, load_scenario, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig, load_scenario, simulate
     try:
         sc = load_scenario(args.scenario)
         if args.seed is not None:
             sc.seed = args.seed
         res = simulate(sc, args.out, progress=not args.quiet)
-    except (ScenarioError, UnreachableDig) as exc:
+    except (ScenarioError, UnreachableDig, InstabilityError) as exc:
         where = "" if isinstance(exc, ScenarioError) else f"{args.scenario or 'default scenario'}: "
         print(f"error: {where}{exc}", file=sys.stderr)
         return 2
@@ -40,7 +40,7 @@ def _run(args) -> int:
     from pipeline.monitor import run_pipeline
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
-    from sim import ScenarioError, UnreachableDig, load_scenario, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig, load_scenario, simulate
     try:
         sc = load_scenario(args.scenario)
         if args.seed is not None:
@@ -48,8 +48,9 @@ def _run(args) -> int:
         out = Path(args.out or f"runs/{sc.name}")
         res = simulate(sc, out, progress=not args.quiet)
         st = run_pipeline(out / "recording.mcap", out / "truth.json", out=out, sim_s=res.wall_time_s)
-    except (ScenarioError, UnreachableDig, RecordingError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ScenarioError, UnreachableDig, RecordingError, InstabilityError) as exc:
+        where = "" if isinstance(exc, (ScenarioError, RecordingError)) else f"{args.scenario or 'default scenario'}: "
+        print(f"error: {where}{exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
           f"monitored in {st.timing_s['pipeline']:.1f} s")

@@ -139,6 +139,8 @@ class TruthRecorder:
                 "bank_volume_cut_m3": tr.bank_volume_cut_m3, "bank_volume_truth_m3": acc_bank,
                 "bucket_volume_truth_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
                 "spilled_bank_m3": tr.spilled_bank_m3, "bank_volume_cut_by_phase_m3": tr.cut_by_phase_m3,
+                "cut_mass_kg": 0.0 if tr.cut_mass_kg is None else float(tr.cut_mass_kg.sum()),
+                "spilled_mass_kg": 0.0 if tr.spilled_mass_kg is None else float(tr.spilled_mass_kg.sum()),
                 "ground_volume_truth_m3": tr.ground_volume_truth_m3,
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 "peak_bucket_force_n": tr.peak_bucket_force_n,

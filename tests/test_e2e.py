@@ -9,7 +9,9 @@ from conftest import SHORT, write_scenario
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from pipeline.cli import main
+from perception.volume import polygon_mask
 from pipeline.recording import load_proprio
+from sim.soil import load_materials
 
 
 def test_outputs_and_mass_conservation(short_run):
@@ -22,42 +24,36 @@ def test_outputs_and_mass_conservation(short_run):
     assert m["bucket"] == 0.0  # everything was dumped
 
 
-def test_per_dig_volumes_are_plausible_for_a_15_inch_bucket(short_run):
-    truth = short_run["truth"]
-    cap = truth["bucket"]["heaped_capacity_m3"]
-    assert 0.025 < cap < 0.045
-    for dig, spec in zip(truth["digs"], SHORT["digs"]):
-        # a trench of the bucket's width, the asked depth and drag length, plus penetration and curl
-        nominal = 0.381 * spec["depth"] * spec["drag_length"]
-        assert 0.7 * nominal < dig["bank_volume_cut_m3"] < 3.0 * nominal
-        assert 0.0 < dig["bucket_volume_truth_m3"] <= cap + 1e-12
+def test_ground_lost_in_the_region_is_the_bank_cut(short_run):
+    """Two truths computed apart agree: the carve tally and the true terrain before and after each dig."""
+    t, truth = short_run["terrain"], short_run["truth"]
+    h = t["height"]
+    assert h.shape[0] == len(truth["digs"]) + 1
+    ny, nx = h.shape[1:]
+    X, Y = np.meshgrid(t["x0"] + np.arange(nx) * t["cell"], t["y0"] + np.arange(ny) * t["cell"])
+    region = polygon_mask(X, Y, truth["dig_region"])
+    rho = {m.name: m for m in load_materials()}
+    for k, dig in enumerate(truth["digs"]):
+        lost = float(((h[k] - h[k + 1]) * region).sum() * t["cell"] ** 2)
+        # the overflow, loose, may stay in the region: the loss lies between cut - spill (loose) and cut
+        spill_loose = dig["spilled_bank_m3"] * rho[dig["material"]].swell
+        assert dig["bank_volume_cut_m3"] - spill_loose - 1e-9 <= lost <= dig["bank_volume_cut_m3"] + 1e-9
+        if dig["spilled_bank_m3"] == 0.0:
+            assert lost == pytest.approx(dig["bank_volume_cut_m3"], rel=1e-9)
+        assert 0.0 < dig["bucket_volume_truth_m3"] <= truth["bucket"]["heaped_capacity_m3"] + 1e-12
+        spec = SHORT["digs"][k]
         assert dig["contact_depth_m"] == pytest.approx(spec["depth"], abs=0.03)
-        assert 1e3 < dig["peak_bucket_force_n"] < 40448.0 + 1.0  # below the relief-limited force
     assert truth["digs"][0]["material"] == "natural_ground_2"
     assert truth["digs"][1]["material"] == "sand"
 
 
-def test_carried_mass_is_the_cut_mass_when_nothing_spills(short_run):
-    dig = short_run["truth"]["digs"][0]
-    rho = {"natural_ground_2": 1900.0}[dig["material"]]
-    if dig["spilled_bank_m3"] > 1e-9:
-        pytest.skip("bucket overflowed")
-    assert dig["bucket_mass_kg"] == pytest.approx(dig["bank_volume_cut_m3"] * rho, rel=1e-9)
-
-
-def test_truth_volumes_are_cell_sums(short_run):
-    t, truth = short_run["terrain"], short_run["truth"]
-    h = t["height"]
-    assert h.shape[0] == len(truth["digs"]) + 1
-    from perception.volume import polygon_mask
-    ny, nx = h.shape[1:]
-    X, Y = np.meshgrid(t["x0"] + np.arange(nx) * t["cell"], t["y0"] + np.arange(ny) * t["cell"])
-    mask = polygon_mask(X, Y, truth["dig_region"])
-    for k, dig in enumerate(truth["digs"]):
-        v = ((h[0] - h[k + 1]) * mask).sum() * t["cell"] ** 2
-        assert dig["ground_volume_truth_m3"] == pytest.approx(v, rel=1e-12)
-    # the ground lost what the bucket carried away, in the dig region
-    assert truth["digs"][-1]["ground_volume_truth_m3"] > 0.5 * sum(d["bank_volume_cut_m3"] for d in truth["digs"])
+def test_carried_plus_spilled_is_what_was_cut(short_run):
+    for dig in short_run["truth"]["digs"]:
+        assert dig["spilled_bank_m3"] >= 0.0 and dig["spilled_mass_kg"] >= 0.0
+        # loose material picked up on the way counts in the cut mass, not in the bank volume
+        assert dig["bucket_mass_kg"] + dig["spilled_mass_kg"] == pytest.approx(dig["cut_mass_kg"], rel=1e-9)
+        rho = {m.name: m.density for m in load_materials()}[dig["material"]]
+        assert dig["cut_mass_kg"] >= dig["bank_volume_cut_m3"] * rho * (1 - 1e-9)
 
 
 def test_tip_from_recorded_lvdt_within_5mm_rms(short_run):
@@ -74,16 +70,21 @@ def test_tip_from_recorded_lvdt_within_5mm_rms(short_run):
 
 
 def test_pressures_give_the_cylinder_force(short_run):
-    cyl = Machine.load().cylinders["bucket"]
+    m = Machine.load()
+    cyl = m.cylinders["bucket"]
     p = load_proprio(short_run["dir"] / "recording.mcap")
     f = p.pressure["bucket/head"] * cyl.head_area - p.pressure["bucket/rod"] * cyl.rod_area
+    tp = p.pressure_t["bucket/head"]
+    starts = {(i, ph): t for t, i, ph in p.events}
     for dig in short_run["truth"]["digs"]:
-        sel = (p.pressure_t["bucket/head"] >= dig["t_start_s"]) & (p.pressure_t["bucket/head"] <= dig["t_end_s"])
+        # the truth's peak is taken while the bucket is in contact: from penetration to the lift
+        sel = (tp >= starts[(dig["index"], "penetrate")]) & (tp < starts[(dig["index"], "lift")])
         assert f[sel].max() == pytest.approx(dig["peak_bucket_force_n"], rel=0.05, abs=300.0)
-    # the passive side sits at the return pressure (0.3 MPa) give or take the sensor noise
+        assert 0.0 < dig["peak_bucket_force_n"] <= m.hydraulics.relief_pressure * cyl.head_area
+    # the passive side sits at the return pressure give or take the sensor noise
     head, rod = p.pressure["bucket/head"], p.pressure["bucket/rod"]
     passive = np.where(head * cyl.head_area > rod * cyl.rod_area, rod, head)
-    assert np.median(passive) == pytest.approx(3e5, abs=2e4)
+    assert np.median(passive) == pytest.approx(m.hydraulics.return_pressure, abs=2e4)
 
 
 def test_same_seed_same_bytes_other_seed_other_numbers(short_run, tmp_path):

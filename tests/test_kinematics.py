@@ -41,8 +41,9 @@ def test_tip_and_strokes_match_mujoco_over_the_workspace(lk, ex):
         d = ex.data
         gap = d.site_xpos[ex.model.site("bucket_link_Q").id] - d.site_xpos[ex.model.site("bucket_Q").id]
         assert np.linalg.norm(gap) < 1e-9
-    assert tip_err <= 1e-3
-    assert stroke_err <= 1e-3
+    # the README states agreement with MuJoCo's sites to better than 1e-12 m
+    assert tip_err <= 1e-12
+    assert stroke_err <= 1e-12
 
 
 def test_tip_from_strokes_under_physics(lk, ex):

@@ -26,17 +26,18 @@ def slab(x0, x1, y0, y1, z, step=0.005):
 
 
 def test_carve_removes_exactly_the_cells_above_the_envelope():
-    s = flat_soil(rng=np.random.default_rng(0))
+    s = flat_soil()
     before = s.height()
-    cut = s.carve(slab(0.5, 0.9, 0.4, 0.8, -0.5))
+    # a slab whose sample points fall in the cells centred 0.50..0.88 m (x) and 0.40..0.78 m (y):
+    # 20 x 20 cells of 2 cm, lowered from -0.40 to -0.50 m: analytically 0.016 m^3
+    cut = s.carve(slab(0.495, 0.8851, 0.395, 0.7851, -0.5))
     after = s.height()
-    assert np.all(after <= before + 1e-15)
-    lowered = before - after
-    assert cut.bank_volume == pytest.approx(lowered.sum() * s.cell_area, rel=1e-12)
-    assert np.allclose(after[lowered > 0], -0.5)
+    assert np.all(after <= before)
+    assert cut.bank_volume == pytest.approx(20 * 20 * 0.02 ** 2 * 0.1, rel=1e-12)
+    lowered = before - after > 0
+    assert lowered.sum() == 400 and np.all(after[lowered] == -0.5)
     rho = MATS[NAMES.index("natural_ground_1")].density
-    assert cut.mass.sum() == pytest.approx(cut.bank_volume * rho, rel=1e-12)
-    assert cut.bank_volume == pytest.approx(0.4 * 0.4 * 0.1, rel=0.15)
+    assert cut.mass.sum() == pytest.approx(0.016 * rho, rel=1e-12)
 
 
 def test_mass_is_conserved_through_carve_deposit_relax():
@@ -124,8 +125,20 @@ def test_fee_bank_resists_more_than_loose_and_grows_with_depth():
     assert f[0] < f[1] < f[2]
     assert fee_resistance(m, 0.1, 0.381, rake, 0.0, loose=True) < 0.5 * f[1]
     assert fee_resistance(m, 0.0, 0.381, rake, 0.0, loose=False) == 0.0
-    # order of magnitude for a 15 in bucket 10 cm deep in cohesive ground: kN, not N or MN
-    assert 300.0 < f[1] < 20000.0
+
+
+def test_fee_of_a_smooth_vertical_blade_is_rankine_passive_pressure():
+    """With rake 90 deg and no wall friction the FEE minimum is Rankine's passive force (analytic)."""
+    import dataclasses
+    base = MATS[NAMES.index("natural_ground_2")]
+    for c in (0.0, 8000.0):
+        m = dataclasses.replace(base, wall_friction_deg=0.0, cohesion=c)
+        phi = math.radians(m.friction_deg)
+        kp = math.tan(math.pi / 4 + phi / 2) ** 2
+        d, w, gamma = 0.15, 0.381, m.density * 9.81
+        rankine = w * (0.5 * gamma * d ** 2 * kp + 2.0 * c * d * math.sqrt(kp))
+        # the failure-plane angle is scanned in 0.5 deg steps: the minimum is found to 1e-3
+        assert fee_resistance(m, d, w, math.radians(90.0), 0.0, loose=False) == pytest.approx(rankine, rel=1e-3)
 
 
 def test_material_overrides_apply():

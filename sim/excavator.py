@@ -12,7 +12,7 @@ import numpy as np
 from models import EXCAVATOR_XML
 from perception.contract import CYLINDERS
 
-HINGES = ("boom", "arm", "bucket")
+HINGES = CYLINDERS  # the MJCF names each hinge joint after the cylinder that drives it
 
 
 def build_model(nx: int, ny: int, x0: float, y0: float, cell: float, z0: float, dz: float) -> mujoco.MjModel:

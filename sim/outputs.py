@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from sim.recording import CameraPoseNote, RecordingWriter
 
 RECORDING = "recording.mcap"
+FLUSH_S = 0.1  # wall s: how long written messages may wait in memory before they go to disk
 
 
 def atomic_write(path: Path, write) -> None:
@@ -28,6 +30,7 @@ class RunOutputs:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.partial = self.dir / (RECORDING + ".partial")
         self.writer = RecordingWriter(self.partial, metadata)
+        self._flushed = time.monotonic()
 
     def write(self, msgs: list) -> None:
         """Record the messages (truth notes are not part of the log)."""
@@ -36,7 +39,12 @@ class RunOutputs:
                 self.writer.write_message(m)
 
     def flush(self) -> None:
-        self.writer.flush()
+        """The messages so far to disk, whole, at most FLUSH_S s of wall time after they were written (a
+        flush per control tick would cost more than the writing)."""
+        now = time.monotonic()
+        if now - self._flushed >= FLUSH_S:
+            self.writer.flush()
+            self._flushed = now
 
     def close(self) -> None:
         """Close the recording; a run that stops here leaves recording.mcap.partial (readable)."""

@@ -10,6 +10,16 @@ import numpy as np
 import open3d as o3d
 
 
+def matmul_rows(a: np.ndarray, b: np.ndarray, rows: int = 2048) -> np.ndarray:
+    """a @ b for a tall a (P,k) and a small b (k,m) or (k,), in blocks of rows: the same numbers as one
+    matmul, but each block below BLAS's threading threshold, so no thread hand-off that stalls on a busy
+    machine (a one-shot 230 400 x 3 product could take 1 ms or 90 ms)."""
+    out = np.empty((len(a),) + b.shape[1:], np.result_type(a, b))
+    for k in range(0, len(a), rows):
+        np.matmul(a[k:k + rows], b, out=out[k:k + rows])
+    return out
+
+
 def terrain_mesh(height: np.ndarray, x0: float, y0: float, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Triangle mesh through the cell centres of a height grid: (V,3) vertices, (F,3) faces."""
     ny, nx = height.shape
@@ -35,7 +45,7 @@ def terrain_scene(height: np.ndarray, x0: float, y0: float, cell: float) -> o3d.
 def shade(base_rgb: np.ndarray, normals: np.ndarray, sun=(0.3, -0.4, 0.87)) -> np.ndarray:
     """Lambert shading of a base colour under a sun plus sky light."""
     sun = np.asarray(sun) / np.linalg.norm(sun)
-    lam = np.clip(np.abs(normals @ sun), 0.0, 1.0)
+    lam = np.clip(np.abs(matmul_rows(normals, sun)), 0.0, 1.0)
     return base_rgb * (0.35 + 0.65 * lam[:, None])
 
 
@@ -50,14 +60,15 @@ class Scene:
         self.mat_contrast = np.array([m.texture_contrast for m in materials])
         self._scene = None
         self._version = -1
-        self._top = None
+        self._base = None  # (ny, nx, 3) unshaded colour of each cell's surface material and texture
 
     def raycaster(self) -> o3d.t.geometry.RaycastingScene:
         """The ray-casting scene of the current world (rebuilt only if the soil changed)."""
         s = self.soil
         if self._scene is None or self._version != s.version:
             self._scene = terrain_scene(s.height(), s.x0, s.y0, s.cell)
-            self._top = s.top_material()
+            top = s.top_material()
+            self._base = self.mat_rgb[top] * (1.0 + self.mat_contrast[top] * self.texture)[..., None]
             self._version = s.version
         return self._scene
 
@@ -66,6 +77,4 @@ class Scene:
         s = self.soil
         j, i, _ = s.cell_index(pts[:, :2])
         j, i = np.clip(j, 0, s.shape[0] - 1), np.clip(i, 0, s.shape[1] - 1)
-        mat = self._top[j, i]
-        base = self.mat_rgb[mat] * (1.0 + self.mat_contrast[mat] * self.texture[j, i])[:, None]
-        return shade(base, normals)
+        return shade(self._base[j, i], normals)

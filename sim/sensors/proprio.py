@@ -11,15 +11,20 @@ from sim.hydraulics import chamber_pressures
 from sim.recording import JointStateMsg, PressureMsg, TfMsg
 from sim.sensors.base import Schedule
 
+try:  # np.clip's own ufunc: the same numbers without np.clip's Python layers (a few us a call, 3 calls a tick)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # pragma: no cover
+    _clip = np.clip
+
 
 def read_lvdt(strokes: np.ndarray, stroke_max: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """LVDT strokes with Gaussian noise, clipped to [0, stroke_max], m."""
-    return np.clip(strokes + rng.normal(0.0, sigma, np.shape(strokes)), 0.0, stroke_max)
+    return _clip(strokes + rng.normal(0.0, sigma, np.shape(strokes)), 0.0, stroke_max)
 
 
 def read_pressure(p: np.ndarray, sigma: float, p_max: float, rng: np.random.Generator) -> np.ndarray:
     """Pressure transducer reading with noise, clipped to its range [0, p_max], Pa."""
-    return np.clip(p + rng.normal(0.0, sigma, np.shape(p)), 0.0, p_max)
+    return _clip(p + rng.normal(0.0, sigma, np.shape(p)), 0.0, p_max)
 
 
 def read_swing(angle: float, sigma: float, rng: np.random.Generator) -> float:
@@ -55,9 +60,9 @@ class ProprioSensor:
         pr = read_pressure(pr, cfg.pressure_noise_pa, cfg.pressure_max_pa, rng)
         var = cfg.pressure_noise_pa ** 2
         out = [JointStateMsg(t, np.array([swing, *lvdt]))]
-        for k, c in enumerate(CYLINDERS):
-            for side, p in zip(CHAMBERS, (ph, pr)):
-                out.append(PressureMsg(t, c, side, float(p[k]), var))
+        for c, h, r in zip(CYLINDERS, ph.tolist(), pr.tolist()):
+            for side, p in zip(CHAMBERS, (h, r)):
+                out.append(PressureMsg(t, c, side, p, var))
         if self.tf_clock.due(t):
             out.append(self.link_transforms(t, swing, lvdt))
         return out

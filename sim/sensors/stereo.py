@@ -4,7 +4,9 @@ Depth comes from casting one ray per left-image pixel against the terrain mesh (
 stereo matching is modelled by its error, not performed: the depth of a pixel gets the disparity noise
 sigma_z = z^2 sigma_d / (f b), and pixels whose image texture is too poor to match drop out. The image is
 the scene's appearance (sim/scene.py). Frames come in bursts: `trigger()` starts one, `due()` says when
-each frame of it is.
+each frame of it is. The camera holds one pose for a whole burst and the ground holds still, so the ray
+cast, the image and the texture dropout map are rendered once per burst (`render`, a View) and each frame
+only draws its dropouts and its depth noise (`measure`), in the same order from the same generator.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import open3d as o3d
 from perception.contract import STEREO_FRAME, STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, WORLD
 from sim.frames import optical_frame, quat_from_matrix
 from sim.recording import CameraInfoMsg, CameraPoseNote, CloudMsg, ImageMsg
+from sim.scene import matmul_rows
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,15 @@ class Intrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
+@dataclass
+class View:
+    """What a camera at one pose sees of one scene before stereo matching, per left-image pixel (row-major)."""
+    depth: np.ndarray   # (N,) float32 depth z of the ray's hit, inf where none
+    valid: np.ndarray   # (N,) bool: a hit within the camera's range
+    p_drop: np.ndarray  # (N,) probability that matching fails there (poor texture)
+    img: np.ndarray     # (H,W,3) uint8 left image
+
+
 class StereoCamera:
     """The stereo camera on its post; pose jitter models the post's sway between captures."""
 
@@ -46,6 +58,7 @@ class StereoCamera:
         u, v = np.meshgrid(np.arange(self.K.width), np.arange(self.K.height))
         self.dirs = np.stack([(u - self.K.cx) / self.K.fx, (v - self.K.cy) / self.K.fy,
                               np.ones_like(u, float)], -1).reshape(-1, 3)  # optical frame, z = 1
+        self._dx, self._dy = self.dirs[:, 0].copy(), self.dirs[:, 1].copy()
 
     def true_pose(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Nominal pose perturbed by the post's sway (cfg.jitter_m, cfg.jitter_deg, 1 sigma)."""
@@ -63,18 +76,25 @@ class StereoCamera:
 
         colour_of((P,3) world points, (P,3) world normals) -> (P,3) float RGB in 0..1.
         """
+        return self.measure(self.render(scene, colour_of, pose), rng)
+
+    def render(self, scene: o3d.t.geometry.RaycastingScene, colour_of, pose) -> View:
+        """What the camera at pose sees of the scene, before matching: the same for every frame of a burst."""
         R, t = pose
         K = self.K
-        d_world = self.dirs @ R.T
-        rays = np.concatenate([np.broadcast_to(t, d_world.shape), d_world], 1).astype(np.float32)
+        n = len(self.dirs)
+        d_world = matmul_rows(self.dirs, R.T)
+        rays = np.empty((n, 6), np.float32)
+        rays[:, :3] = t
+        rays[:, 3:] = d_world
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         s = hit["t_hit"].numpy()  # along d_world, whose optical z component is 1: s is the depth z
         ok = np.isfinite(s) & (s < self.cfg.max_range)
         normals = hit["primitive_normals"].numpy()
-        pts_w = t + d_world * s[:, None]
-        rgb = np.zeros((len(s), 3))
-        rgb[ok] = colour_of(pts_w[ok], normals[ok])
-        img = (np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(K.height, K.width, 3)
+        pts_w = t + d_world[ok] * s[ok][:, None]
+        img = np.zeros((n, 3), np.uint8)  # black where nothing is hit
+        img[ok] = (np.clip(colour_of(pts_w, normals[ok]), 0, 1) * 255).astype(np.uint8)
+        img = img.reshape(K.height, K.width, 3)
         # stereo matching fails on poor texture: drop pixels whose local intensity gradient is weak
         gray = img.astype(float).mean(axis=2)
         gx = np.zeros_like(gray)
@@ -83,12 +103,21 @@ class StereoCamera:
         gy[1:-1] = gray[2:] - gray[:-2]
         grad = np.hypot(gx, gy).ravel()
         p_drop = np.clip(1.0 - grad / self.cfg.texture_threshold, 0.0, 1.0) * self.cfg.dropout_max
-        ok &= rng.random(len(s)) >= p_drop
-        z = s[ok]
+        return View(s, ok, p_drop, img)
+
+    def measure(self, view: View, rng: np.random.Generator):
+        """One frame of a view: texture dropouts and disparity noise drawn; as capture()."""
+        K = self.K
+        ok = np.flatnonzero(view.valid & (rng.random(len(view.depth)) >= view.p_drop))
+        z = view.depth[ok]
         sigma = z * z * self.cfg.disparity_sigma_px / (K.fx * K.baseline)
         z_noisy = z + rng.normal(0.0, 1.0, len(z)) * sigma
-        pts = (self.dirs[ok] * z_noisy[:, None]).astype(np.float32)
-        return pts, img.reshape(-1, 3)[ok], img
+        # dirs * z_noisy per column (the directions' z is 1), rounded to float32
+        pts = np.empty((len(ok), 3), np.float32)
+        pts[:, 0] = self._dx[ok] * z_noisy
+        pts[:, 1] = self._dy[ok] * z_noisy
+        pts[:, 2] = z_noisy
+        return pts, view.img.reshape(-1, 3)[ok], view.img
 
 
 class StereoSensor:
@@ -103,6 +132,7 @@ class StereoSensor:
         self.left = 0
         self.next = 0.0
         self.pose = None
+        self._view = None   # (scene, View) of the current burst's pose: its frames differ only by noise
 
     @property
     def burst_s(self) -> float:
@@ -116,6 +146,7 @@ class StereoSensor:
     def trigger(self, kind: str, index: int, t: float) -> list:
         """Start a burst at t s (the post has swayed since the last one); returns the truth note of its pose."""
         self.pose = self.cam.true_pose(self.rng)
+        self._view = None
         self.left = self.cam.cfg.burst_frames
         self.next = t
         return [CameraPoseNote(kind, index, t, self.pose[0].tolist(), self.pose[1].tolist())]
@@ -129,7 +160,10 @@ class StereoSensor:
 
     def read(self, world, t: float) -> list:
         cam = self.cam
-        pts, rgb, img = cam.capture(self.scene.raycaster(), self.scene.colour, self.pose, self.rng)
+        scene = self.scene.raycaster()
+        if self._view is None or self._view[0] is not scene:  # a new pose, or the ground changed
+            self._view = (scene, cam.render(scene, self.scene.colour, self.pose))
+        pts, rgb, img = cam.measure(self._view[1], self.rng)
         return [CameraInfoMsg(t, STEREO_INFO, STEREO_FRAME, cam.K.matrix(), cam.K.width, cam.K.height),
                 ImageMsg(t, STEREO_IMAGE, STEREO_FRAME, img),
                 CloudMsg(t, STEREO_POINTS, STEREO_FRAME, pts, rgb)]

@@ -22,6 +22,12 @@ class VolumeResult:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    def summary(self) -> str:
+        """One line for people: the reference is the earlier surface, so cut is what was removed."""
+        return (f"cut {self.cut_m3:.4f} m3   fill {self.fill_m3:.4f} m3   net (cut - fill) {self.net_m3:.4f} m3   "
+                f"coverage {self.coverage:.3f}   1-sigma {self.sigma_m3:.4f} m3   ({self.cells} cells, "
+                f"{self.filled_cells} filled)")
+
 
 def polygon_mask(x: np.ndarray, y: np.ndarray, poly) -> np.ndarray:
     """Even-odd point-in-polygon test for arrays of points; poly is [[x, y], ...] in m."""

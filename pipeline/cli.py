@@ -95,16 +95,8 @@ def _volume(args) -> int:
     except ValueError as exc:  # CloudError is one
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    # the reference is the lower (earlier) surface: material above it is fill, below it cut
-    res = {"cut_m3": v.cut_m3, "fill_m3": v.fill_m3, "net_m3": v.net_m3, "added_m3": -v.net_m3,
-           "coverage": v.coverage, "sigma_m3": v.sigma_m3, "cells": v.cells, "filled_cells": v.filled_cells,
-           "cell_m": args.cell, "points": [len(ref), len(cur)]}
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"cut {v.cut_m3:.4f} m3   fill {v.fill_m3:.4f} m3   net (cut - fill) {v.net_m3:.4f} m3   "
-              f"coverage {v.coverage:.3f}   1-sigma {v.sigma_m3:.4f} m3   ({v.cells} cells of {args.cell} m, "
-              f"{v.filled_cells} filled)")
+    res = {**v.as_dict(), "added_m3": -v.net_m3, "cell_m": args.cell, "points": [len(ref), len(cur)]}
+    print(json.dumps(res) if args.json else f"{v.summary()}   (cells of {args.cell} m)")
     return 0
 
 

@@ -11,20 +11,15 @@ from sim.hydraulics import chamber_pressures
 from sim.recording import JointStateMsg, PressureMsg, TfMsg
 from sim.sensors.base import Schedule
 
-try:  # np.clip's own ufunc: the same numbers without np.clip's Python layers (a few us a call, 3 calls a tick)
-    from numpy._core.umath import clip as _clip
-except ImportError:  # pragma: no cover
-    _clip = np.clip
-
 
 def read_lvdt(strokes: np.ndarray, stroke_max: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """LVDT strokes with Gaussian noise, clipped to [0, stroke_max], m."""
-    return _clip(strokes + rng.normal(0.0, sigma, np.shape(strokes)), 0.0, stroke_max)
+    return np.clip(strokes + rng.normal(0.0, sigma, np.shape(strokes)), 0.0, stroke_max)
 
 
 def read_pressure(p: np.ndarray, sigma: float, p_max: float, rng: np.random.Generator) -> np.ndarray:
     """Pressure transducer reading with noise, clipped to its range [0, p_max], Pa."""
-    return _clip(p + rng.normal(0.0, sigma, np.shape(p)), 0.0, p_max)
+    return np.clip(p + rng.normal(0.0, sigma, np.shape(p)), 0.0, p_max)
 
 
 def read_swing(angle: float, sigma: float, rng: np.random.Generator) -> float:

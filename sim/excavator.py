@@ -116,33 +116,3 @@ class Excavator:
         b = self.body["bucket"]
         return self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy()
 
-
-def bucket_envelope(profile: np.ndarray, width: float, spacing: float) -> np.ndarray:
-    """Points on the bucket's closed cross-section boundary, extruded over its width (bucket frame), m."""
-    closed = np.vstack([profile, profile[:1]])
-    pts = []
-    for a, b in zip(closed[:-1], closed[1:]):
-        n = max(int(math.ceil(np.linalg.norm(b - a) / spacing)), 1)
-        t = np.arange(n) / n
-        pts.append(a + t[:, None] * (b - a))
-    xz = np.vstack(pts)
-    ny = max(int(math.ceil(width / spacing)), 1) + 1
-    ys = np.linspace(-width / 2.0, width / 2.0, ny)
-    X = np.repeat(xz[:, 0], ny)
-    Z = np.repeat(xz[:, 1], ny)
-    Y = np.tile(ys, len(xz))
-    return np.stack([X, Y, Z], axis=1)
-
-
-def struck_capacity(profile: np.ndarray, width: float) -> float:
-    """Volume below the strike plane: profile area times width, m^3."""
-    x, z = profile[:, 0], profile[:, 1]
-    return abs(0.5 * (np.dot(x, np.roll(z, -1)) - np.dot(z, np.roll(x, -1)))) * width
-
-
-def heaped_capacity(profile: np.ndarray, width: float) -> float:
-    """SAE J296-style heaped capacity: struck volume plus a 1:1 heap over the strike plane, m^3."""
-    strike = float(np.linalg.norm(profile[-1] - profile[0]))
-    long, short = max(strike, width), min(strike, width)
-    heap = long * short ** 2 / 4.0 - short ** 3 / 12.0  # a roof with 1:1 slopes over the opening
-    return struck_capacity(profile, width) + heap

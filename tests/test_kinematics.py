@@ -133,10 +133,9 @@ def test_generated_model_files_are_current(tmp_path, monkeypatch):
 
 def test_bucket_mesh_is_open_and_closes_to_its_struck_capacity():
     import trimesh
-    from models import BUCKET_STL, MACHINE_YAML
-    from sim.excavator import struck_capacity
-    m = yaml.safe_load(MACHINE_YAML.read_text())
-    width = m["link_lengths"]["bucket_width"]
+    from models import BUCKET_STL
+    from perception.bucket import Bucket
+    b = Bucket.load()
     mesh = trimesh.load(BUCKET_STL, force="mesh")
     assert not mesh.is_watertight  # open top
     assert mesh.extents[1] == pytest.approx(0.381, abs=1e-6)
@@ -145,9 +144,24 @@ def test_bucket_mesh_is_open_and_closes_to_its_struck_capacity():
     closed = trimesh.util.concatenate([mesh, cap])
     closed.merge_vertices()
     assert closed.is_watertight
-    vol = abs(closed.volume)
-    assert vol == pytest.approx(struck_capacity(np.asarray(m["bucket_profile"]), width), rel=1e-6)
-    assert 0.015 <= vol <= 0.05  # struck capacity of a 1-t class, 15 in bucket
+    # three ways: trimesh's volume of the closed solid, the shoelace area of the profile x width, Bucket's
+    x, z = b.profile[:, 0], b.profile[:, 1]
+    shoelace = abs(0.5 * (np.dot(x, np.roll(z, -1)) - np.dot(z, np.roll(x, -1)))) * b.width
+    assert abs(closed.volume) == pytest.approx(shoelace, rel=1e-6)  # the STL stores float32
+    assert b.struck_m3 == pytest.approx(shoelace, rel=1e-6)
+
+
+def test_heaped_capacity_is_a_1_to_1_heap_over_the_opening():
+    from perception.bucket import Bucket
+    b = Bucket.load()
+    length = float(np.linalg.norm(b.profile[-1] - b.profile[0]))
+    # numerically: over the opening, the heap is as high as the distance to the nearest edge
+    n = 801
+    u, v = np.meshgrid((np.arange(n) + 0.5) / n * length, (np.arange(n) + 0.5) / n * b.width)
+    height = np.minimum.reduce([u, length - u, v, b.width - v])
+    heap = height.sum() * (length / n) * (b.width / n)
+    assert b.heaped_m3 - b.struck_m3 == pytest.approx(heap, rel=1e-4)
+    assert np.allclose(b.cutting_edge[:, 0], 0.4) and np.allclose(np.abs(b.cutting_edge[:, 1]), 0.1905)
 
 
 def _strike_cap(mesh):

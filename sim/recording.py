@@ -285,15 +285,7 @@ class RecordingWriter:
     def _put(self, f, ns: int, values) -> None:
         """One fixed-layout message at ns: values fill its struct after the record fields and the header."""
         cid, s, n, _ = f
-        m = self._m
-        m.pending.append(s.pack(Opcode.MESSAGE, n, cid, self._seq, ns, ns, _ENC, *values))
-        m.pos += n + 9
-        if m.n_messages == 0 or ns < m.t_start:
-            m.t_start = ns
-        if ns > m.t_end:
-            m.t_end = ns
-        m.counts[cid] = m.counts.get(cid, 0) + 1
-        m.n_messages += 1
+        self._m.message([s.pack(Opcode.MESSAGE, n, cid, self._seq, ns, ns, _ENC, *values)], n + 9, cid, ns)
         self._seq += 1
 
     def _stamp(self, t: float) -> tuple[int, int, int]:
@@ -323,7 +315,7 @@ class RecordingWriter:
             lay.values("i", 1, 4)
             lay.values("I", 1, 4)
             c = lay.cdr()
-            c.string("house")
+            c.string(C.LINKS[0])
             c.u32(len(names))
             for k in names:
                 c.string(k)

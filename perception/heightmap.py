@@ -1,9 +1,14 @@
 """Rasterise point clouds into world-aligned height grids (2.5D), vectorised with bincount."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+# largest grid any height map may have: 5000 x 5000 cells (250 m x 250 m at 5 cm) keeps each of the few
+# per-cell arrays of a rasterisation at 200 MB
+MAX_GRID_CELLS = 25_000_000
 
 
 @dataclass(frozen=True)
@@ -17,17 +22,41 @@ class Grid:
 
     @classmethod
     def covering(cls, xmin: float, xmax: float, ymin: float, ymax: float, cell: float) -> "Grid":
-        """Smallest grid of cell-aligned squares covering a box, m."""
-        if not (cell > 0 and np.isfinite([xmin, xmax, ymin, ymax]).all() and xmax >= xmin and ymax >= ymin):
+        """Smallest grid of cell-aligned squares covering a box, m.
+
+        Refuses (ValueError, one line saying how to go on) a grid of more than MAX_GRID_CELLS cells.
+        """
+        if not (np.isfinite([xmin, xmax, ymin, ymax, cell]).all() and cell > 0 and xmax >= xmin
+                and ymax >= ymin):
             raise ValueError(f"grid: bad extent or cell ({xmin}, {xmax}, {ymin}, {ymax}, {cell})")
-        x0 = np.floor(xmin / cell + 0.5) * cell
-        y0 = np.floor(ymin / cell + 0.5) * cell
-        return cls(float(x0), float(y0), float(cell), int(np.floor((xmax - x0) / cell + 0.5)) + 1,
-                   int(np.floor((ymax - y0) / cell + 0.5)) + 1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            x0 = np.floor(xmin / cell + 0.5) * cell
+            y0 = np.floor(ymin / cell + 0.5) * cell
+            fx = np.floor((xmax - x0) / cell + 0.5) + 1
+            fy = np.floor((ymax - y0) / cell + 0.5) + 1
+        if not (np.isfinite([x0, y0, fx, fy]).all() and fx * fy <= MAX_GRID_CELLS):
+            w, h = float(xmax) - float(xmin), float(ymax) - float(ymin)
+            raise ValueError(f"grid: {w:.4g} m x {h:.4g} m in cells of {cell:g} m is {float(fx) * float(fy):.3g} "
+                             f"cells, more than {MAX_GRID_CELLS:,}; use a coarser cell (at least "
+                             f"{_cell_for(w, h, MAX_GRID_CELLS):.2g} m) or a smaller region (ROI)")
+        return cls(float(x0), float(y0), float(cell), int(fx), int(fy))
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """World x, y of every cell centre, each (ny, nx), m."""
         return np.meshgrid(self.x0 + np.arange(self.nx) * self.cell, self.y0 + np.arange(self.ny) * self.cell)
+
+
+def _cell_for(w: float, h: float, cells: int) -> float:
+    """The smallest cell, m, at which a w x h m box needs at most `cells` cells: (w/c + 1)(h/c + 1) <= cells,
+    rounded up to two significant digits."""
+    scale = max(w, h)
+    if not (math.isfinite(scale) and scale > 0):
+        return math.inf
+    a, b, m = (w / scale) * (h / scale), (w + h) / scale, cells - 1.0
+    u = 2.0 * m / (b + math.sqrt(b * b + 4.0 * a * m))  # scale / cell, the positive root
+    x = scale / u * 1.01  # a margin for the rounding of the cell-aligned origin
+    step = 10.0 ** (math.floor(math.log10(x)) - 1)
+    return math.ceil(x / step) * step
 
 
 @dataclass

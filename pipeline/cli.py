@@ -2,21 +2,50 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+SEED_MAX = 2 ** 32 - 1  # the scenario schema's limit for `seed`
+
+
+def _scenario(args):
+    """The validated scenario of `extwin sim/run`, with --seed applied and its recording size checked."""
+    from sim import check_recording_size, load_scenario
+    sc = load_scenario(args.scenario)
+    if args.seed is not None:
+        sc.seed = args.seed
+    if not args.allow_large:
+        check_recording_size(sc, str(args.scenario or "default scenario"))
+    return sc
+
+
+def _scenario_error(exc: Exception, args) -> int:
+    """One line naming the scenario file (a ScenarioError names it already); exit code 2."""
+    from sim import ScenarioError
+    where = "" if isinstance(exc, ScenarioError) else f"{args.scenario or 'default scenario'}: "
+    print(f"error: {where}{exc}", file=sys.stderr)
+    return 2
+
+
+def _default_out(sc) -> Path:
+    """runs/<name>: the scenario name is a plain file name (sim.scenario.NAME_RE), never a path."""
+    out = Path("runs") / sc.name
+    if out.parent != Path("runs") or sc.name in ("", ".", ".."):
+        raise ValueError(f"name: {sc.name!r} cannot name a folder under runs/; give --out")
+    return out
+
 
 def _sim(args) -> int:
-    from sim import InstabilityError, ScenarioError, UnreachableDig, load_scenario, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
     try:
-        sc = load_scenario(args.scenario)
-        if args.seed is not None:
-            sc.seed = args.seed
-        res = simulate(sc, args.out, progress=not args.quiet)
+        sc = _scenario(args)
+        res = simulate(sc, args.out, progress=not args.quiet, allow_large=True)
     except (ScenarioError, UnreachableDig, InstabilityError) as exc:
-        where = "" if isinstance(exc, ScenarioError) else f"{args.scenario or 'default scenario'}: "
-        print(f"error: {where}{exc}", file=sys.stderr)
+        return _scenario_error(exc, args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): {res.sim_time_s:.1f} s simulated in {res.wall_time_s:.1f} s "
           f"({res.sim_time_s / res.wall_time_s:.1f}x real time)")
@@ -40,17 +69,20 @@ def _run(args) -> int:
     from pipeline.monitor import run_pipeline
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
-    from sim import InstabilityError, ScenarioError, UnreachableDig, load_scenario, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
     try:
-        sc = load_scenario(args.scenario)
-        if args.seed is not None:
-            sc.seed = args.seed
-        out = Path(args.out or f"runs/{sc.name}")
-        res = simulate(sc, out, progress=not args.quiet)
+        sc = _scenario(args)
+        out = Path(args.out) if args.out else _default_out(sc)
+        res = simulate(sc, out, progress=not args.quiet, allow_large=True)
+    except (ScenarioError, UnreachableDig, InstabilityError) as exc:
+        return _scenario_error(exc, args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
         st = run_pipeline(out / "recording.mcap", out / "truth.json", out=out, sim_s=res.wall_time_s)
-    except (ScenarioError, UnreachableDig, RecordingError, InstabilityError) as exc:
-        where = "" if isinstance(exc, (ScenarioError, RecordingError)) else f"{args.scenario or 'default scenario'}: "
-        print(f"error: {where}{exc}", file=sys.stderr)
+    except (RecordingError, ValueError) as exc:  # RecordingError names the file; a grid too large is a ValueError
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
           f"monitored in {st.timing_s['pipeline']:.1f} s")
@@ -78,9 +110,11 @@ def _parse_region(text: str) -> list[list[float]]:
     try:
         pts = [[float(v) for v in p.split(",")] for p in text.split(";")]
     except ValueError:
-        raise ValueError(f"--region: expected 'x,y;x,y;x,y', got '{text}'") from None
+        raise ValueError(f"--region: expected 'x,y;x,y;x,y', got {text!r}") from None
     if len(pts) < 3 or any(len(p) != 2 for p in pts):
-        raise ValueError(f"--region: expected at least 3 'x,y' points, got '{text}'")
+        raise ValueError(f"--region: expected at least 3 'x,y' points, got {text!r}")
+    if not all(math.isfinite(v) for p in pts for v in p):
+        raise ValueError(f"--region: expected finite numbers, got {text!r}")
     return pts
 
 
@@ -104,8 +138,42 @@ def _parse_roi(text: str) -> tuple[float, float, float, float]:
     try:
         x0, x1, y0, y1 = (float(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"--roi: expected xmin,xmax,ymin,ymax, got '{text}'") from None
+        raise ValueError(f"--roi: expected xmin,xmax,ymin,ymax, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x0, x1, y0, y1)):
+        raise ValueError(f"--roi: expected finite numbers, got {text!r}")
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"--roi: min must be below max, got {text!r}")
     return x0, x1, y0, y1
+
+
+def _seed(text: str) -> int:
+    """--seed: an integer in the scenario schema's range [0, 2**32 - 1]."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text} is out of range [0, {SEED_MAX}]")
+    return v
+
+
+def _cell(text: str) -> float:
+    """--cell: a finite length > 0, m."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite cell size > 0 m, got {text!r}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors on one line (argparse prints the usage first): 'error: ... (see extwin CMD --help)'."""
+
+    def error(self, message: str):
+        print(f"error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def _schema(args) -> int:
@@ -117,19 +185,23 @@ def _schema(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="extwin", description="Excavation digital twin and monitoring pipeline")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="extwin", description="Excavation digital twin and monitoring pipeline")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     p = sub.add_parser("sim", help="simulate a scenario: recording.mcap + truth files")
     p.add_argument("scenario", nargs="?", default=None, help="scenario YAML (default: the bundled default.yaml)")
     p.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=_seed, default=None, help="override the scenario's seed (0 to 2**32-1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--allow-large", action="store_true",
+                   help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
     p.set_defaults(func=_sim)
     p = sub.add_parser("run", help="simulate a scenario and monitor it: metrics.json, report.md, plots/")
     p.add_argument("scenario", nargs="?", default=None, help="scenario YAML (default: the bundled default.yaml)")
     p.add_argument("--out", default=None, help="output folder (default: runs/<scenario name>)")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=_seed, default=None, help="override the scenario's seed (0 to 2**32-1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--allow-large", action="store_true",
+                   help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
     p.set_defaults(func=_run)
     p = sub.add_parser("monitor", help="monitor a recording (twin or field log)")
     p.add_argument("recording", help="recording.mcap")
@@ -141,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("volume", help="cut/fill volume between two point clouds (PLY, PCD, XYZ, LAS)")
     p.add_argument("ref", help="reference (earlier) cloud")
     p.add_argument("cur", help="current (later) cloud")
-    p.add_argument("--cell", type=float, default=0.05, help="grid cell in m (default 0.05)")
+    p.add_argument("--cell", type=_cell, default=0.05, help="grid cell in m (default 0.05)")
     p.add_argument("--roi", default=None, help="xmin,xmax,ymin,ymax in m (default: the clouds' footprint)")
     p.add_argument("--fill", action="store_true", help="interpolate empty cells inside the ROI (reported)")
     p.add_argument("--json", action="store_true", help="print JSON")

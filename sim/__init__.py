@@ -5,10 +5,11 @@ loop (MuJoCo, Open3D) loads only when `simulate` is first used, so scenario vali
 `extwin schema` stay light.
 """
 from sim.dig import UnreachableDig
-from sim.scenario import Scenario, ScenarioError, load_scenario, schema_rows
+from sim.scenario import (RecordingEstimate, Scenario, ScenarioError, check_recording_size,
+                          estimate_recording_size, load_scenario, schema_rows)
 
-__all__ = ["InstabilityError", "Scenario", "ScenarioError", "SimResult", "UnreachableDig", "load_scenario",
-           "schema_rows", "simulate"]
+__all__ = ["InstabilityError", "RecordingEstimate", "Scenario", "ScenarioError", "SimResult", "UnreachableDig",
+           "check_recording_size", "estimate_recording_size", "load_scenario", "schema_rows", "simulate"]
 
 
 def __getattr__(name: str):

@@ -23,9 +23,16 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
 
 
 def optical_frame(position, look_at, roll_deg: float) -> np.ndarray:
-    """Rotation (columns x right, y down, z forward: REP-103 optical) of a camera looking at a point."""
+    """Rotation (columns x right, y down, z forward: REP-103 optical) of a camera looking at a point.
+
+    A vertical optical axis is defined (image x along -y world); a camera at its look_at point is not.
+    """
     z = np.asarray(look_at, float) - np.asarray(position, float)
-    z /= np.linalg.norm(z)
+    n = np.linalg.norm(z)
+    if not (np.isfinite(n) and n > 1e-9 and np.isfinite(roll_deg)):
+        raise ValueError(f"optical frame: undefined for position {list(position)}, look_at {list(look_at)}, "
+                         f"roll {roll_deg}")
+    z /= n
     x = np.cross(z, [0.0, 0.0, 1.0])
     if np.linalg.norm(x) < 1e-9:
         x = np.array([0.0, -1.0, 0.0])

@@ -14,7 +14,7 @@ from sim import dig as plan
 from sim.cycle import Loop, home_pose, run_digs
 from sim.frames import quat_from_matrix, rpy_matrix
 from sim.outputs import RunOutputs
-from sim.scenario import Scenario, to_dict
+from sim.scenario import Scenario, check_recording_size, to_dict
 from sim.scene import Scene
 from sim.sensors.base import static_tf
 from sim.sensors.proprio import ProprioSensor
@@ -75,12 +75,15 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
 
 
 def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,
-             cameras: bool = True, soil_acts: bool = True) -> SimResult:
+             cameras: bool = True, soil_acts: bool = True, allow_large: bool = False) -> SimResult:
     """Run every dig of a scenario; with out_dir, write recording.mcap, truth.json, truth_terrain.npz.
 
     cameras=False skips the stereo captures, soil_acts=False the soil's carving and resistance (for
-    benchmarks of the physics alone).
+    benchmarks of the physics alone). A recording estimated above the scenario's limits.max_recording_gb
+    raises ScenarioError before anything starts, unless allow_large.
     """
+    if out_dir is not None and not allow_large:
+        check_recording_size(sc, f"scenario '{sc.name}'")
     wall0 = time.perf_counter()
     loop = prepare(sc, out_dir, cameras, soil_acts)
     try:

@@ -6,6 +6,8 @@ them (the README's table is checked against it). Errors name the file and the ke
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +18,18 @@ from sim.soil import MATERIAL_KEYS
 
 
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh stay within a few GB
+MAX_FILE_BYTES = 1_000_000  # a scenario is a few kB of YAML; anything far larger is not one
+MIN_CAMERA_AXIS_M = 0.05   # the camera's look_at must lie at least this far from its position
+
+# a scenario name is also the default output folder runs/<name>: a plain file name, never a path
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+# YAML 1.1 reads 1e6 and 2e-2 (no dot, or no sign in the exponent) as strings: such strings are numbers
+NUMERIC_RE = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+# material keys: (lowest, highest, lowest excluded); color is 3 numbers in [0, 1]
+MATERIAL_RANGES = {"density": (0.0, 20000.0, True), "swell": (1.0, 5.0, False), "cohesion": (0.0, 1e7, False),
+                   "friction_deg": (0.0, 89.9, False), "wall_friction_deg": (0.0, 89.9, False),
+                   "repose_deg": (0.0, 89.9, True), "reflectivity": (0.0, 100.0, False),
+                   "texture_contrast": (0.0, 10.0, False)}
 
 
 class ScenarioError(ValueError):
@@ -112,6 +126,12 @@ class Sensors:
 
 
 @dataclass
+class Limits:
+    max_recording_gb: float = _f(2.0, "GB", "largest recording a run may write, estimated before it starts "
+                                 "(extwin run/sim --allow-large goes on anyway)", 0.001, 10000.0)
+
+
+@dataclass
 class Scenario:
     name: str = _f("unnamed", "-", "scenario name (goes into the recording and metrics)")
     seed: int = _f(0, "-", "seed of every random draw", 0, 2 ** 32 - 1)
@@ -119,13 +139,23 @@ class Scenario:
     piles: list = field(default_factory=list, metadata={"item": Pile, "unit": "-", "doc": "static cone piles of loose material"})
     digs: list = field(default_factory=list, metadata={"item": Dig, "unit": "-", "doc": "dig cycles, in order"})
     dump: Dump = field(default_factory=Dump, metadata={"unit": "-", "doc": "where the bucket is emptied"})
-    dig_region: list = _f([], "m", "polygon [[x, y], ...] in world scored for volume (default: box around the digs)")
+    dig_region: list = field(default_factory=list, metadata={
+        "unit": "m", "doc": "polygon [[x, y], ...] in world scored for volume (default: box around the digs)",
+        "points": 2})
     materials: dict = field(default_factory=dict, metadata={"unit": "-", "doc": "overrides: {name: {key: value}} of the material table"})
     sensors: Sensors = field(default_factory=Sensors, metadata={"unit": "-", "doc": "sensor rates, noise and mounts"})
+    limits: Limits = field(default_factory=Limits, metadata={"unit": "-", "doc": "guards checked before a run starts"})
 
 
-def _type_name(tp) -> str:
-    return {float: "a number", int: "an integer", str: "a string", list: "a list", dict: "a mapping"}.get(tp, str(tp))
+def _show(v, limit: int = 40) -> str:
+    """A value for a one-line message: repr, newlines escaped, long ones cut."""
+    r = repr(v)
+    return r if len(r) <= limit else r[:limit - 3] + "..."
+
+
+def _key(k) -> str:
+    """A mapping key for a one-line message: plain names as they are, anything else as its repr."""
+    return k if isinstance(k, str) and k.isprintable() and k.strip() == k and k else _show(k)
 
 
 def _build(cls, raw, where: str, src: str):
@@ -137,7 +167,7 @@ def _build(cls, raw, where: str, src: str):
     known = {f.name: f for f in dataclasses.fields(cls)}
     for key in raw:
         if key not in known:
-            raise ScenarioError(f"{src}: {where + '.' if where else ''}{key}: unknown key "
+            raise ScenarioError(f"{src}: {where + '.' if where else ''}{_key(key)}: unknown key "
                                 f"(expected one of: {', '.join(known)})")
     kwargs = {}
     for name, f in known.items():
@@ -148,63 +178,91 @@ def _build(cls, raw, where: str, src: str):
     return cls(**kwargs)
 
 
+def _number(v, path: str, src: str, integer: bool = False):
+    """A finite number (an integer for integer keys); numeric-looking strings such as '1e6' count."""
+    want = "an integer" if integer else "a number"
+    if isinstance(v, str) and NUMERIC_RE.fullmatch(v.strip()):
+        v = float(v) if any(c in v for c in ".eE") else int(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ScenarioError(f"{src}: {path}: expected {want}, got {_show(v)}")
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond any float
+        x = math.inf
+    if not math.isfinite(x):
+        raise ScenarioError(f"{src}: {path}: expected a finite number, got {_show(v)}")
+    if not integer:
+        return x
+    if isinstance(v, float):
+        if not v.is_integer():
+            raise ScenarioError(f"{src}: {path}: expected an integer, got {_show(v)}")
+        v = int(v)
+    return v
+
+
 def _value(tp, meta, v, path: str, src: str):
     if dataclasses.is_dataclass(tp):
         return _build(tp, v, path, src)
     if tp is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ScenarioError(f"{src}: {path}: expected a number, got {v!r}")
-        v = float(v)
+        v = _number(v, path, src)
     elif tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ScenarioError(f"{src}: {path}: expected an integer, got {v!r}")
+        v = _number(v, path, src, integer=True)
     elif tp is str:
         if not isinstance(v, str):
-            raise ScenarioError(f"{src}: {path}: expected a string, got {v!r}")
+            raise ScenarioError(f"{src}: {path}: expected a string, got {_show(v)}")
+        if not v.isprintable():
+            raise ScenarioError(f"{src}: {path}: expected one line of printable text, got {_show(v)}")
     elif tp is dict:
         if not isinstance(v, dict):
-            raise ScenarioError(f"{src}: {path}: expected a mapping, got {v!r}")
+            raise ScenarioError(f"{src}: {path}: expected a mapping, got {_show(v)}")
         return _materials(v, path, src)
     elif tp is list:
         if not isinstance(v, list):
-            raise ScenarioError(f"{src}: {path}: expected a list, got {v!r}")
+            raise ScenarioError(f"{src}: {path}: expected a list, got {_show(v)}")
         if "item" in meta:
             return [_build(meta["item"], item, f"{path}[{i}]", src) for i, item in enumerate(v)]
+        if "points" in meta:
+            return [_numbers(p, f"{path}[{i}]", src, meta["points"]) for i, p in enumerate(v)]
         if meta.get("len") and len(v) != meta["len"]:
             raise ScenarioError(f"{src}: {path}: expected {meta['len']} numbers, got {len(v)}")
-        return [_numbers(x, f"{path}[{i}]", src) for i, x in enumerate(v)]
+        return [_number(x, f"{path}[{i}]", src) for i, x in enumerate(v)]
     lo, hi = meta.get("lo"), meta.get("hi")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise ScenarioError(f"{src}: {path}: {v} is out of range [{lo}, {hi}]")
     return v
 
 
-def _numbers(x, path, src):
-    if isinstance(x, list):
-        return [_numbers(y, f"{path}[{i}]", src) for i, y in enumerate(x)]
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
-        raise ScenarioError(f"{src}: {path}: expected a number, got {x!r}")
-    return float(x)
+def _numbers(x, path: str, src: str, n: int) -> list[float]:
+    """A flat list of n finite numbers."""
+    if not isinstance(x, list) or len(x) != n:
+        raise ScenarioError(f"{src}: {path}: expected a list of {n} numbers, got {_show(x)}")
+    return [_number(y, f"{path}[{i}]", src) for i, y in enumerate(x)]
 
 
 def _materials(v: dict, path: str, src: str) -> dict:
     out = {}
     for name, over in v.items():
+        where = f"{path}.{_key(name)}"
+        if not isinstance(name, str) or not name or not name.isprintable():
+            raise ScenarioError(f"{src}: {where}: a material name must be a non-empty string")
         if not isinstance(over, dict):
-            raise ScenarioError(f"{src}: {path}.{name}: expected a mapping of material keys")
+            raise ScenarioError(f"{src}: {where}: expected a mapping of material keys")
+        out[name] = {}
         for k, x in over.items():
             if k not in MATERIAL_KEYS:
-                raise ScenarioError(f"{src}: {path}.{name}.{k}: unknown material key "
+                raise ScenarioError(f"{src}: {where}.{_key(k)}: unknown material key "
                                     f"(expected one of: {', '.join(MATERIAL_KEYS)})")
             if k == "color":
-                x = _numbers(x, f"{path}.{name}.{k}", src)
-                if not isinstance(x, list) or len(x) != 3 or not all(0.0 <= c <= 1.0 for c in x):
-                    raise ScenarioError(f"{src}: {path}.{name}.{k}: expected 3 numbers in [0, 1]")
+                x = _numbers(x, f"{where}.{k}", src, 3)
+                if not all(0.0 <= c <= 1.0 for c in x):
+                    raise ScenarioError(f"{src}: {where}.{k}: expected 3 numbers in [0, 1]")
             else:
-                x = _numbers(x, f"{path}.{name}.{k}", src)
-                if x < 0 or (k == "swell" and x < 1.0) or (k.endswith("_deg") and x >= 90.0):
-                    raise ScenarioError(f"{src}: {path}.{name}.{k}: {x} is out of range")
-            out.setdefault(name, {})[k] = x
+                x = _number(x, f"{where}.{k}", src)
+                lo, hi, open_lo = MATERIAL_RANGES[k]
+                if x < lo or x > hi or (open_lo and x == lo):
+                    raise ScenarioError(f"{src}: {where}.{k}: {x} is out of range "
+                                        f"{'(' if open_lo else '['}{lo}, {hi}]")
+            out[name][k] = x
     return out
 
 
@@ -215,15 +273,22 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         path = SCENARIOS_DIR / "default.yaml"
     path = Path(path)
     try:
+        if not path.exists():
+            raise ScenarioError(f"{path}: no such scenario file")
+        if not path.is_file():  # a folder, or a FIFO that would block the read
+            raise ScenarioError(f"{path}: not a regular file")
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{path}: {path.stat().st_size:,} bytes is too large for a scenario "
+                                f"(at most {MAX_FILE_BYTES:,})")
         raw = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark else ""
         raise ScenarioError(f"{path}: not valid YAML{at}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested too deeply to be a scenario") from None
     sc = _build(Scenario, raw, "", str(path))
     _check(sc, str(path))
     return sc
@@ -232,6 +297,10 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 def _check(sc: Scenario, src: str) -> None:
     """Cross-field rules that the per-key ranges cannot express."""
     from sim.soil import load_materials
+    if not NAME_RE.fullmatch(sc.name):
+        raise ScenarioError(f"{src}: name: {_show(sc.name)} is not a plain name (1-64 letters, digits, '.', "
+                            f"'_' or '-', starting with a letter or digit): it names the output folder runs/<name>")
+    _check_materials(sc, src)
     names = {m.name for m in load_materials(overrides=sc.materials)}
     t = sc.terrain
     uses = [("terrain.material", t.material)] + [(f"terrain.segments[{i}].material", s.material)
@@ -239,7 +308,7 @@ def _check(sc: Scenario, src: str) -> None:
     uses += [(f"piles[{i}].material", p.material) for i, p in enumerate(sc.piles)]
     for key, name in uses:
         if name not in names:
-            raise ScenarioError(f"{src}: {key}: unknown material '{name}' (known: {', '.join(sorted(names))})")
+            raise ScenarioError(f"{src}: {key}: unknown material {_show(name)} (known: {', '.join(sorted(names))})")
     for i, s in enumerate(t.segments):
         for ax in ("x", "y"):
             lo, hi = getattr(s, ax)
@@ -255,10 +324,102 @@ def _check(sc: Scenario, src: str) -> None:
             raise ScenarioError(f"{src}: digs[{i}]: ({d.x}, {d.y}) lies outside the terrain")
     if not (t.x0 <= sc.dump.x <= x1 and t.y0 <= sc.dump.y <= y1):
         raise ScenarioError(f"{src}: dump: ({sc.dump.x}, {sc.dump.y}) lies outside the terrain")
-    if sc.dig_region and (len(sc.dig_region) < 3 or any(len(p) != 2 for p in sc.dig_region)):
-        raise ScenarioError(f"{src}: dig_region: expected a polygon of at least 3 [x, y] points")
+    if sc.dig_region:
+        _check_region(sc.dig_region, t, src)
+    _check_camera(sc.sensors.stereo, "sensors.stereo", src)
     if not sc.digs:
         raise ScenarioError(f"{src}: digs: at least one dig is needed")
+
+
+def _check_materials(sc: Scenario, src: str) -> None:
+    """A material that the table does not have needs every key."""
+    from sim.soil import load_materials
+    table = {m.name for m in load_materials()}
+    for name, over in sc.materials.items():
+        missing = [k for k in MATERIAL_KEYS if k not in over]
+        if name not in table and missing:
+            raise ScenarioError(f"{src}: materials.{_key(name)}: a new material needs every key; missing: "
+                                f"{', '.join(missing)}")
+
+
+def _check_region(region: list, t: Terrain, src: str) -> None:
+    """A polygon of at least 3 points, inside the terrain, enclosing some area."""
+    if len(region) < 3:
+        raise ScenarioError(f"{src}: dig_region: expected a polygon of at least 3 [x, y] points")
+    x1, y1 = t.x0 + t.size_x, t.y0 + t.size_y
+    for i, (x, y) in enumerate(region):
+        if not (t.x0 <= x <= x1 and t.y0 <= y <= y1):
+            raise ScenarioError(f"{src}: dig_region[{i}]: ({x}, {y}) lies outside the terrain "
+                                f"[{t.x0}, {x1}] x [{t.y0}, {y1}]")
+    xs, ys = [p[0] for p in region], [p[1] for p in region]
+    area = 0.5 * abs(sum(xs[k - 1] * ys[k] - xs[k] * ys[k - 1] for k in range(len(region))))
+    if area < t.cell ** 2:
+        raise ScenarioError(f"{src}: dig_region: the polygon encloses {area:.3g} m2, less than one terrain cell")
+
+
+def _check_camera(cam: Camera, key: str, src: str) -> None:
+    """The optical axis must be defined: look_at apart from the position (a vertical axis is fine:
+    sim.frames.optical_frame picks the image x axis then)."""
+    d = math.dist(cam.position, cam.look_at)
+    if d < MIN_CAMERA_AXIS_M:
+        raise ScenarioError(f"{src}: {key}.look_at: {d:.3g} m from {key}.position; the optical axis needs "
+                            f"at least {MIN_CAMERA_AXIS_M} m")
+
+
+# Recording size model, calibrated on the default scenario (5 digs, 640 x 360, 3 frames a burst, 100 Hz):
+# 149 s simulated, 82.3 MB written; the estimate below gives 93 MB (every pixel counted as a point).
+CONTROL_HZ = 100.0       # sim.world.CTRL_DT: sensors read at most once per control tick
+DIG_S = 32.0             # s of one dig cycle (measured: 29.8 s on the default, scenario1 and scenario2)
+RETURN_S = 5.0           # s of the final return home
+RECORD_BYTES = 31        # MCAP message record overhead (opcode, length, channel, sequence, two times)
+PIXEL_BYTES = 3 + 16     # one rgb8 image pixel + one xyz/rgb float32 point (a hit on every pixel: an upper bound)
+FRAME_BYTES = 64 + 373 + 96 + 3 * RECORD_BYTES  # image and cloud headers, camera_info
+PROPRIO_BYTES = 140 + 6 * 52 + 7 * RECORD_BYTES  # joint state and six pressures per sample
+TF_BYTES = 364 + RECORD_BYTES
+
+
+@dataclass(frozen=True)
+class RecordingEstimate:
+    """What a run of a scenario will write to recording.mcap, estimated before it starts (GB = 1e9 bytes)."""
+    duration_s: float     # simulated time
+    frames: int           # stereo frames: burst_frames x (one capture before the digs + one after each)
+    camera_bytes: int
+    proprio_bytes: int
+
+    @property
+    def bytes(self) -> int:
+        return self.camera_bytes + self.proprio_bytes
+
+    @property
+    def gb(self) -> float:
+        return self.bytes / 1e9
+
+
+def estimate_recording_size(sc: Scenario) -> RecordingEstimate:
+    """Recording size of a scenario's run: camera frames x resolution, proprio rate x the run's duration."""
+    cam, se = sc.sensors.stereo, sc.sensors
+    tick = 1.0 / CONTROL_HZ
+    period = max(round(1.0 / (cam.rate_hz * tick)), 1) * tick  # frames fall on control ticks
+    captures = len(sc.digs) + 1
+    frames = captures * cam.burst_frames
+    duration = len(sc.digs) * DIG_S + RETURN_S + captures * cam.burst_frames * period
+    camera = frames * (cam.width * cam.height * PIXEL_BYTES + FRAME_BYTES)
+    rate = min(se.lvdt_rate_hz, CONTROL_HZ)
+    proprio = duration * (rate * PROPRIO_BYTES + min(se.tf_rate_hz, rate) * TF_BYTES)
+    return RecordingEstimate(duration, frames, int(camera), int(proprio))
+
+
+def check_recording_size(sc: Scenario, src: str) -> RecordingEstimate:
+    """The estimate, or a ScenarioError (one line, saying how to go on) above limits.max_recording_gb."""
+    est = estimate_recording_size(sc)
+    limit = sc.limits.max_recording_gb
+    if est.gb > limit:
+        cam = sc.sensors.stereo
+        raise ScenarioError(
+            f"{src}: limits.max_recording_gb: the recording would be about {est.gb:.3g} GB ({est.frames} frames "
+            f"of {cam.width} x {cam.height} px, {est.duration_s:.0f} s), above the limit of {limit:g} GB; use "
+            f"fewer pixels, burst_frames or digs, raise limits.max_recording_gb, or pass --allow-large")
+    return est
 
 
 def schema_rows(cls=Scenario, prefix: str = "") -> list[tuple[str, str, str, str]]:

@@ -83,7 +83,12 @@ def test_defaults_fill_in_and_bundled_scenarios_load():
         load_scenario(p)
 
 
-def test_readme_documents_every_scenario_key():
+def test_readme_documents_every_scenario_key(capsys):
     readme = (ROOT / "README.md").read_text()
     for key, unit, default, doc in schema_rows():
         assert f"`{key}`" in readme, key
+    assert main(["schema"]) == 0
+    table = capsys.readouterr().out.strip().splitlines()
+    lines = readme.splitlines()
+    start = lines.index(table[0])
+    assert lines[start:start + len(table)] == table  # the README's table is `extwin schema`'s, row for row

@@ -1,10 +1,15 @@
-"""Ground-volume stage: registered captures rasterised over the dig region, cut / fill against the reference."""
+"""Ground-volume stage: registered captures rasterised over the dig region, cut / fill against the reference.
+
+No volume without coverage: a region the reference does not see at all is an error; a dig whose capture
+measures less than cfg.min_coverage of the region gets no volume, and a note saying why.
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from perception.heightmap import HeightGrid, fill_holes, rasterize_heights
 from perception.volume import cut_fill_volume
+from pipeline.recording import RecordingError
 from pipeline.state import DigRegion, GroundVolume, GroundVolumes, MonitorConfig, RunState
 
 
@@ -15,15 +20,26 @@ def height_grid(points: np.ndarray, region: DigRegion, cfg: MonitorConfig) -> He
 
 
 def ground_volumes(state: RunState) -> GroundVolumes:
-    """The reference grid and, per dig with an accepted registration, its grid and volume (m³)."""
+    """The reference grid and, per dig with an accepted registration and enough coverage, its grid and volume."""
     cfg, region, caps = state.cfg, state.region, state.captures
-    ref = height_grid(caps.reference.points, region, cfg)
-    digs = {}
+    raw = rasterize_heights(caps.reference.points, region.grid)
+    seen = float((raw.known & region.roi).sum() / region.roi.sum())
+    if seen == 0.0:
+        source = "--region" if cfg.region is not None else "the metadata's dig region"
+        raise RecordingError(f"{state.recording}: {source}: no reference point falls inside it (outside what "
+                             f"the camera saw, or outside the terrain)")
+    ref = fill_holes(raw, region.roi) if cfg.fill_holes else raw
+    digs, notes = {}, {}
     for cap in caps.digs:
         check = state.registration[cap.index]
         if not check.accepted:
             continue  # a wrong alignment would give a wrong volume: none is better
         T = check.result.transform
         g = height_grid(cap.points @ T[:3, :3].T + T[:3, 3], region, cfg)
-        digs[cap.index] = GroundVolume(g, cut_fill_volume(ref, g, region.roi))
-    return GroundVolumes(ref, digs)
+        v = cut_fill_volume(ref, g, region.roi, cfg.lod_k)
+        if v.coverage < cfg.min_coverage:
+            notes[cap.index] = (f"coverage {v.coverage:.3f} of the dig region is below {cfg.min_coverage}: "
+                                f"no volume")
+            continue
+        digs[cap.index] = GroundVolume(g, v)
+    return GroundVolumes(ref, digs, notes)

@@ -19,9 +19,10 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
     if est.ground is not None:
         v = est.ground.volume
         row.update(ground_volume_m3=v.net_m3, ground_volume_sigma_m3=v.sigma_m3, coverage=v.coverage,
-                   cut_m3=v.cut_m3, fill_m3=v.fill_m3, filled_cells=v.filled_cells)
+                   cut_m3=v.cut_m3, fill_m3=v.fill_m3, lod_k=v.lod_k, below_lod_cells=v.below_lod_cells,
+                   filled_cells=v.filled_cells)
     else:
-        row.update(ground_volume_m3=None, ground_volume_sigma_m3=None, coverage=None, note=est.registration.note)
+        row.update(ground_volume_m3=None, ground_volume_sigma_m3=None, coverage=None, note=est.note)
     truth, score = state.truth_of(i), state.score_of(i)
     if truth is not None:
         row.update(asdict(truth))
@@ -33,11 +34,22 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
     return row
 
 
+def recording_metrics(state: RunState) -> dict | None:
+    """Where the readable part of the recording ends, whether it was truncated or corrupt, digs read."""
+    st = state.recording_status
+    if st is None:
+        return None
+    return {**st.as_dict(), "digs_planned": state.metadata.digs if state.metadata else None,
+            "digs_read": len(state.captures.digs) if state.captures else None,
+            "captures_cut_off": list(state.captures.cut_off) if state.captures else []}
+
+
 def metrics_dict(state: RunState) -> dict:
     """The metrics of a run (DESIGN.md keys; JSON-ready)."""
     g = state.region.grid
     m = {"scenario": state.metadata.scenario, "seed": state.metadata.seed, "dig_region": state.region.polygon,
          "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny},
+         "recording": recording_metrics(state),
          "digs": [dig_metrics(state, e) for e in state.estimates()]}
     for k in METRICS_KEYS:
         m.setdefault(k, None)

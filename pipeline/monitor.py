@@ -27,6 +27,7 @@ class Stage:
 
 
 STAGES: tuple[Stage, ...] = (
+    Stage("recording_status", reading.recording_status),
     Stage("metadata", reading.metadata),
     Stage("region", reading.dig_region),
     Stage("captures", reading.captures),

@@ -1,7 +1,9 @@
-"""Reading stages: the recording's metadata, the dig region and its grid, the stereo captures in world.
+"""Reading stages: the recording's integrity and metadata, the dig region and its grid, the stereo captures.
 
-Captures are the burst of clouds after each dig marker; a field log without markers makes every cloud a
-capture, the first the reference. The camera extrinsic comes from /tf_static.
+The file is checked first (what is readable, truncated or corrupt: `recording.check_recording`). Captures are
+the burst of clouds after each dig marker; a field log without markers makes every cloud a capture, the first
+the reference. A capture the markers announce but the file lacks is an error, unless the file was cut short
+during it (then it is dropped and said so). The camera extrinsic comes from /tf_static.
 """
 from __future__ import annotations
 
@@ -13,37 +15,71 @@ import numpy as np
 
 from perception.contract import CAPTURE, DIG_EVENTS, REFERENCE, STEREO_FRAME, STEREO_POINTS, TF_STATIC, WORLD
 from perception.heightmap import Grid
-from perception.volume import polygon_mask
-from pipeline.clouds import pointcloud2_xyz
-from pipeline.recording import RecordingError, iter_messages, read_metadata
+from perception.volume import polygon_area, polygon_mask
+from pipeline.clouds import CloudError, pointcloud2_xyz
+from pipeline.recording import RecordingError, RecordingStatus, check_recording, iter_messages, read_metadata
 from pipeline.state import Capture, Captures, DigRegion, Metadata, RunState
 
+MAX_RANGE_M = 1000.0  # no camera measures this far: a point beyond it is corrupt data, not ground
 GRID_PAD_CELLS = 4  # cells of margin around the dig region, so its rim cells have neighbours to fill from
 
 
+def recording_status(state: RunState) -> RecordingStatus:
+    """The recording's framing walked through first: a file that is not MCAP or has nothing readable ends
+    here, before anything is read from it."""
+    return check_recording(state.recording)
+
+
 def metadata(state: RunState) -> Metadata:
-    """The recording's metadata record (scenario, seed, dig region)."""
+    """The recording's metadata record (scenario, seed, dig region, dig count)."""
     meta = read_metadata(state.recording)
+    digs = meta.get("scenario_config", {}).get("digs") if isinstance(meta.get("scenario_config"), dict) else None
     return Metadata(meta.get("scenario", Path(state.recording).stem), meta.get("seed"), meta.get("dig_region"),
-                    meta)
+                    meta, len(digs) if isinstance(digs, list) else None)
+
+
+def _polygon(polygon: Any, where: str) -> np.ndarray:
+    """A dig region as an (N, 2) array of finite m with a positive area, or a one-line error."""
+    try:
+        p = np.asarray(polygon, float)
+    except (TypeError, ValueError):
+        raise RecordingError(f"{where}: expected [[x, y], ...] in m") from None
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3:
+        raise RecordingError(f"{where}: expected at least 3 [x, y] points, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise RecordingError(f"{where}: a coordinate is NaN or infinite")
+    if polygon_area(p) <= 0:
+        raise RecordingError(f"{where}: the polygon has zero area")
+    return p
 
 
 def dig_region(state: RunState) -> DigRegion:
     """The configured or recorded dig region (m), with a grid of cfg.cell m covering it."""
-    polygon = state.cfg.region or state.metadata.dig_region
+    given = state.cfg.region is not None
+    polygon = state.cfg.region if given else state.metadata.dig_region
     if not polygon:
         raise RecordingError(f"{state.recording}: no dig region in the metadata; give one with --region")
-    p = np.asarray(polygon, float)
+    where = "--region" if given else f"{state.recording}: metadata dig_region"
+    p = _polygon(polygon, where)
     pad = GRID_PAD_CELLS * state.cfg.cell
-    grid = Grid.covering(p[:, 0].min() - pad, p[:, 0].max() + pad, p[:, 1].min() - pad, p[:, 1].max() + pad,
-                         state.cfg.cell)
+    try:
+        grid = Grid.covering(p[:, 0].min() - pad, p[:, 0].max() + pad, p[:, 1].min() - pad, p[:, 1].max() + pad,
+                             state.cfg.cell)
+    except ValueError as exc:
+        raise RecordingError(f"{where}: {exc}") from None
     X, Y = grid.centres()
-    return DigRegion(polygon, grid, polygon_mask(X, Y, polygon))
+    roi = polygon_mask(X, Y, p)
+    if not roi.any():
+        raise RecordingError(f"{where}: the polygon holds no cell centre of the {state.cfg.cell} m grid")
+    return DigRegion(polygon, grid, roi)
 
 
 def captures(state: RunState) -> Captures:
-    """The reference and per-dig stereo captures of the recording, in world (m)."""
-    return read_captures(state.recording)
+    """The reference and per-dig stereo captures of the recording, in world (m); at least one dig."""
+    caps = read_captures(state.recording, state.recording_status)
+    if not caps.digs:
+        raise RecordingError(f"{state.recording}: no dig capture after the reference{_why(state.recording_status)}")
+    return caps
 
 
 def quat_matrix(q: Any) -> np.ndarray:
@@ -54,8 +90,12 @@ def quat_matrix(q: Any) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
-def read_captures(path: str | Path) -> Captures:
-    """Stereo captures of a recording in world coordinates (m), extrinsic from /tf_static."""
+def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Captures:
+    """Stereo captures of a recording in world coordinates (m), extrinsic from /tf_static.
+
+    status: the recording's check (check_recording), which says whether a missing capture was cut off by a
+    truncation; without it the file is taken as whole.
+    """
     extr = None
     events: list[tuple[float, str | None, int]] = []   # phase None: a marker that only ends a burst
     clouds: list[tuple[float, np.ndarray]] = []
@@ -65,21 +105,34 @@ def read_captures(path: str | Path) -> Captures:
                 if tf.child_frame_id == STEREO_FRAME:
                     if tf.header.frame_id != WORLD:
                         raise RecordingError(f"{path}: {TF_STATIC}: {STEREO_FRAME} is not given in {WORLD}")
-                    tr = tf.transform.translation
-                    extr = (quat_matrix(tf.transform.rotation), np.array([tr.x, tr.y, tr.z]))
+                    tr, q = tf.transform.translation, tf.transform.rotation
+                    v = np.array([tr.x, tr.y, tr.z, q.w, q.x, q.y, q.z])
+                    if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
+                        raise RecordingError(f"{path}: {TF_STATIC}: {STEREO_FRAME}: not a finite rigid transform")
+                    extr = (quat_matrix(q), v[:3])
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
         else:
             if m.msg.header.frame_id != STEREO_FRAME:
                 raise RecordingError(f"{path}: {STEREO_POINTS}: frame '{m.msg.header.frame_id}', "
                                      f"expected {STEREO_FRAME}")
-            clouds.append((m.t, pointcloud2_xyz(m.msg)))
+            try:
+                p = pointcloud2_xyz(m.msg)
+            except CloudError as exc:
+                raise RecordingError(f"{path}: {STEREO_POINTS} at {m.t:.3f} s: {exc}") from None
+            far = int((np.abs(p) > MAX_RANGE_M).any(axis=1).sum())
+            if far:
+                raise RecordingError(f"{path}: {STEREO_POINTS} at {m.t:.3f} s: {far} of {len(p)} points lie "
+                                     f"beyond {MAX_RANGE_M:g} m of the camera: the message is corrupt")
+            clouds.append((m.t, p))
     if not clouds:
-        raise RecordingError(f"{path}: topic {STEREO_POINTS} is missing or empty")
+        raise RecordingError(f"{path}: topic {STEREO_POINTS} is missing or empty{_why(status)}")
     if extr is None:
-        raise RecordingError(f"{path}: {TF_STATIC} has no transform {WORLD} -> {STEREO_FRAME}")
+        raise RecordingError(f"{path}: {TF_STATIC} has no transform {WORLD} -> {STEREO_FRAME}{_why(status)}")
     R, t = extr
     caps: list[Capture] = []
+    cut_off: list[int] = []
+    truncated = status is not None and status.truncated
     if not any(e[1] == REFERENCE for e in events):
         for k, (tc, p) in enumerate(clouds):
             caps.append(Capture(REFERENCE if k == 0 else CAPTURE, k - 1 if k else 0, tc, p @ R.T + t, 1))
@@ -91,13 +144,36 @@ def read_captures(path: str | Path) -> Captures:
             pts = [p for tc, p in clouds if te <= tc < t_next]
             if pts:
                 caps.append(Capture(kind, idx, te, np.concatenate(pts) @ R.T + t, len(pts)))
+            elif kind == CAPTURE:
+                if t_next == math.inf and truncated:
+                    cut_off.append(idx)   # the file ends during this burst
+                else:
+                    raise RecordingError(f"{path}: {DIG_EVENTS}: the capture after dig {idx} marked at {te:.3f} s "
+                                         f"has no {STEREO_POINTS} cloud{_why(status)}")
+        _check_announced(path, events, caps, cut_off, status)
     ref = next((c for c in caps if c.kind == REFERENCE), None)
     if ref is None:
-        raise RecordingError(f"{path}: no reference capture before the first dig")
+        raise RecordingError(f"{path}: no reference capture before the first dig{_why(status)}")
     digs = [c for c in caps if c.kind == CAPTURE]
     seen: set[int] = set()
     for c in digs:
         if c.index in seen:
             raise RecordingError(f"{path}: {DIG_EVENTS}: two captures for dig {c.index}")
         seen.add(c.index)
-    return Captures(ref, digs)
+    return Captures(ref, digs, cut_off)
+
+
+def _why(status: RecordingStatus | None) -> str:
+    notice = None if status is None else status.notice()
+    return f" ({notice})" if notice else ""
+
+
+def _check_announced(path, events, caps: list[Capture], cut_off: list[int], status) -> None:
+    """A dig whose cycle markers are followed by a later dig's (or the return) must have its capture."""
+    have = {c.index for c in caps if c.kind == CAPTURE} | set(cut_off)
+    later = -1
+    for te, kind, idx in reversed(events):  # the highest dig index marked after each marker
+        if kind != REFERENCE and idx < later and idx not in have:
+            raise RecordingError(f"{path}: {DIG_EVENTS}: dig {idx} was followed by dig {later}'s markers but "
+                                 f"its capture is missing{_why(status)}")
+        later = max(later, idx)

@@ -1,27 +1,256 @@
 """Read ROS 2 MCAP recordings (the twin's or a field rig's) into messages and arrays.
 
 Message types are decoded from the schemas stored in the file, so a field log with the same topics
-needs nothing from the simulator. A truncated file (a killed run) is read up to its last complete message.
+needs nothing from the simulator. The file's framing is checked record by record (opcode, length, the
+chunks' CRCs, the summary's message count): a file cut short (a killed run) is read up to its last complete
+message and said to be truncated; a bad record followed by more readable records is corruption: reading
+resumes at the next valid record and the file is said to be corrupt. `check_recording` reports both
+(`RecordingStatus`); anything unusable is a `RecordingError`, one line naming the file.
 """
 from __future__ import annotations
 
+import io
 import json
+import mmap
+import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import UnsupportedCompressionError
+from mcap.records import Channel, Chunk, Metadata, Schema, Statistics
+from mcap.stream_reader import get_chunk_data_stream
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from perception.contract import CHAMBERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, METADATA, PRESSURE_TOPICS
 
+MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")          # record opcode and content length
+_MSG = struct.Struct("<HIQQ")         # message record: channel id, sequence, log time, publish time
+_OPCODES = frozenset(int(o) for o in Opcode)
+_PRIVATE = 0x80                       # opcodes 0x80-0xFF are private records: skipped
+_CHAIN = 3                            # valid records in a row that resynchronise after a bad one
+_MAX_CHUNK = 1 << 31                  # a chunk claiming more uncompressed bytes is corrupt
+_CANDIDATE = re.compile(rb"(?=[\x01-\x0f][\x00-\xff]{4}\x00\x00\x00\x00)", re.S)  # opcode + a length < 4 GiB
+ENCODING, SCHEMA_ENCODING = "cdr", "ros2msg"
+
 
 class RecordingError(ValueError):
     """A recording that cannot be used; one line naming the file and what is wrong."""
+
+
+@dataclass
+class RecordingStatus:
+    """How much of a recording is readable: byte and time extents, truncation and corruption found."""
+    path: str
+    size_bytes: int
+    messages: int = 0                          # message records read
+    messages_expected: int | None = None       # the summary's count, where the file has one
+    first_ns: int | None = None
+    last_ns: int | None = None
+    readable_bytes: int = 0                    # offset where reading stopped
+    footer: bool = False
+    truncated: bool = False                    # the file stops before its footer
+    corrupt: bool = False                      # a bad record with readable data after it, or lost messages
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def readable_until_s(self) -> float | None:
+        """Log time of the last readable message, s from the first; None without a message."""
+        return None if self.first_ns is None else (self.last_ns - self.first_ns) * 1e-9
+
+    def t_of(self, ns: int) -> float:
+        return (ns - self.first_ns) * 1e-9 if self.first_ns is not None else 0.0
+
+    def problem(self, text: str, corrupt: bool = True) -> None:
+        self.corrupt |= corrupt
+        if len(self.problems) < 20:
+            self.problems.append(text)
+
+    def as_dict(self) -> dict:
+        """metrics.json's `recording` entry."""
+        return {"readable_until_s": self.readable_until_s, "truncated": self.truncated, "corrupt": self.corrupt,
+                "messages": self.messages, "messages_expected": self.messages_expected,
+                "size_bytes": self.size_bytes, "readable_bytes": self.readable_bytes, "problems": list(self.problems)}
+
+    def notice(self) -> str | None:
+        """One line for people when the file is not whole; None when it is."""
+        if not (self.truncated or self.corrupt):
+            return None
+        until = "nothing" if self.readable_until_s is None else f"{self.readable_until_s:.3f} s"
+        what = " and ".join(w for w, on in (("truncated", self.truncated), ("corrupt", self.corrupt)) if on)
+        return f"recording {what}: readable until {until} (byte {self.readable_bytes} of {self.size_bytes})" + \
+            "".join(f"; {p}" for p in self.problems[:3]) + ("; ..." if len(self.problems) > 3 else "")
+
+
+def _head(buf, pos: int, n: int) -> tuple[int, int] | None:
+    """(opcode, length) of a record that fits in the file at pos, or None."""
+    if n - pos < 9:
+        return None
+    op, length = _HEAD.unpack_from(buf, pos)
+    if not (op in _OPCODES or op >= _PRIVATE) or pos + 9 + length > n:
+        return None
+    if (op == Opcode.MESSAGE and length < _MSG.size) or (op == Opcode.FOOTER and length != 20):
+        return None
+    return op, length
+
+
+def _resync(buf, start: int, n: int) -> int | None:
+    """Offset of the first record at or after start that begins _CHAIN valid records (or ends the file)."""
+    for m in _CANDIDATE.finditer(buf, start):
+        p = q = m.start()
+        for _ in range(_CHAIN):
+            h = _head(buf, p, n)
+            if h is None:
+                break
+            p += 9 + h[1]
+            if p == n or h[0] == Opcode.FOOTER:
+                return q
+        else:
+            return q
+    return None
+
+
+def _read(cls, data: bytes):
+    """A record class's read() over its content bytes; None if the content is not a valid record."""
+    try:
+        return cls.read(ReadDataStream(io.BytesIO(data)))
+    except Exception:  # short strings, bad UTF-8, lengths past the end: a corrupt record
+        return None
+
+
+def _chunk_records(data: bytes, at: int, path, status: RecordingStatus) -> Iterator[tuple]:
+    """The schema, channel and message records inside a chunk record's content (at: its file offset)."""
+    ch = _read(Chunk, data)
+    if ch is None or ch.uncompressed_size > _MAX_CHUNK:
+        status.problem(f"chunk at byte {at}: unreadable")
+        return
+    if ch.compression not in ("", "zstd", "lz4"):
+        raise RecordingError(f"{path}: chunk at byte {at}: compression '{ch.compression}' is not supported")
+    try:
+        stream, size = get_chunk_data_stream(ch, validate_crc=True)
+        inner = stream.read(size)
+    except UnsupportedCompressionError as exc:
+        raise RecordingError(f"{path}: chunk at byte {at}: {exc} (install its package to read this file)") from None
+    except Exception as exc:  # CRC mismatch, a broken compressed frame
+        status.problem(f"chunk at byte {at}: {exc.__class__.__name__}")
+        return
+    n, pos = len(inner), 0
+    while pos < n:
+        h = _head(inner, pos, n)
+        if h is None:
+            status.problem(f"chunk at byte {at}: bad record at offset {pos}")
+            return
+        op, length = h
+        yield from _record(op, inner, pos + 9, pos + 9 + length, at, path, status)
+        pos += 9 + length
+
+
+def _record(op: int, buf, a: int, b: int, at: int, path, status: RecordingStatus) -> Iterator[tuple]:
+    """Parsed record of content buf[a:b] (file offset at): ("message", channel, log ns, a, b) or an object."""
+    if op == Opcode.MESSAGE:
+        cid, _, log_ns, _ = _MSG.unpack_from(buf, a)
+        status.messages += 1
+        if status.first_ns is None:
+            status.first_ns = status.last_ns = log_ns
+        status.last_ns = max(status.last_ns, log_ns)
+        yield "message", cid, log_ns, buf, a + _MSG.size, b
+    elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.STATISTICS):
+        cls = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata,
+               Opcode.STATISTICS: Statistics}[op]
+        rec = _read(cls, buf[a:b])
+        if rec is None:
+            status.problem(f"{cls.__name__.lower()} record at byte {at}: unreadable")
+        else:
+            if op == Opcode.STATISTICS:
+                status.messages_expected = rec.message_count
+            yield (rec,)
+    elif op == Opcode.CHUNK:
+        yield from _chunk_records(buf[a:b], at, path, status)
+
+
+def _records(buf, path, status: RecordingStatus) -> Iterator[tuple]:
+    """Every readable record of a whole MCAP file in buf, checking framing; fills status as it goes."""
+    n = len(buf)
+    pos = len(MAGIC)
+    while True:
+        if pos >= n:
+            status.truncated = True
+            status.problem(f"no footer: the file ends at byte {n}", corrupt=False)
+            break
+        h = _head(buf, pos, n)
+        if h is None:
+            q = _resync(buf, pos + 1, n)
+            after = "" if status.last_ns is None else f" (after {status.t_of(status.last_ns):.3f} s)"
+            if q is None:
+                status.truncated = True
+                op = buf[pos]
+                if op in _OPCODES or op >= _PRIVATE:
+                    status.problem(f"cut inside a record at byte {pos}{after}", corrupt=False)
+                else:
+                    status.problem(f"bytes {pos}-{n} are not MCAP records{after}")
+                break
+            status.problem(f"bytes {pos}-{q} unreadable{after}")
+            pos = q
+            continue
+        op, length = h
+        yield from _record(op, buf, pos + 9, pos + 9 + length, pos, path, status)
+        pos += 9 + length
+        if op == Opcode.FOOTER:
+            status.footer = True
+            if buf[pos:pos + len(MAGIC)] == MAGIC:
+                pos += len(MAGIC)
+            else:
+                status.problem(f"no closing magic after the footer at byte {pos}", corrupt=False)
+            break
+    status.readable_bytes = pos
+
+
+class _Open:
+    """The file mapped read-only, its magic checked; a context manager."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise RecordingError(f"{path}: no such recording")
+        self.fh = open(self.path, "rb")
+        size = self.path.stat().st_size
+        if size < len(MAGIC) or self.fh.read(len(MAGIC)) != MAGIC:
+            self.fh.close()
+            raise RecordingError(f"{path}: not an MCAP file (bad magic)" if size else f"{path}: empty file")
+        self.buf = mmap.mmap(self.fh.fileno(), 0, access=mmap.ACCESS_READ)
+        self.status = RecordingStatus(str(path), size)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.buf.close()
+        self.fh.close()
+
+    def records(self) -> Iterator[tuple]:
+        yield from _records(self.buf, self.path, self.status)
+        st = self.status
+        if st.footer and st.messages_expected is not None and st.messages_expected != st.messages:
+            st.problem(f"{st.messages_expected - st.messages} of {st.messages_expected} messages unreadable")
+
+
+def check_recording(path: str | Path) -> RecordingStatus:
+    """Walk a recording's records without decoding messages: what is readable, truncated or corrupt.
+
+    Raises RecordingError for a file that is not MCAP or has no readable message before its damage.
+    """
+    with _Open(path) as f:
+        for _ in f.records():
+            pass
+        st = f.status
+    if st.messages == 0 and (st.truncated or st.corrupt):
+        raise RecordingError(f"{path}: truncated or corrupt before its first message ({st.problems[0]})")
+    return st
 
 
 def _register(ts, schema: Schema) -> None:
@@ -50,55 +279,81 @@ class Stamped:
 
 
 def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[Stamped]:
-    """Decoded messages in file order; t in s from the first message's log time."""
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingError(f"{path}: no such recording")
+    """Decoded messages in file order; t in s from the first message's log time.
+
+    A truncated file ends at its last complete message; after a corrupt stretch reading goes on at the next
+    valid record (check_recording says what was found). A message that cannot be decoded, or a channel in
+    another encoding, is a RecordingError.
+    """
     ts = get_typestore(Stores.ROS2_HUMBLE)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    t0 = None
-    with open(path, "rb") as fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise RecordingError(f"{path}: not an MCAP file (bad magic)")
-        fh.seek(0)
+    ready: set[int] = set()     # channels whose type is registered
+    with _Open(path) as f:
+        st = f.status
+        for rec in f.records():
+            if rec[0] != "message":
+                r = rec[0]
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    channels[r.id] = r
+                continue
+            _, cid, log_ns, buf, a, b = rec
+            ch = channels.get(cid)
+            if ch is None:
+                if st.corrupt:
+                    continue  # its channel record was lost with the corrupt bytes
+                raise RecordingError(f"{path}: message on unknown channel {cid}")
+            if topics is not None and ch.topic not in topics:
+                continue
+            t = st.t_of(log_ns)
+            if cid not in ready:
+                _prepare(ts, ch, schemas, path, st)
+                ready.add(cid)
+            try:
+                msg = ts.deserialize_cdr(buf[a:b], schemas[ch.schema_id].name)
+            except Exception as exc:
+                raise RecordingError(f"{path}: {ch.topic}: the message at {t:.3f} s cannot be decoded "
+                                     f"({exc.__class__.__name__}): the recording is corrupt") from None
+            yield Stamped(ch.topic, t, msg)
+    if st.messages == 0 and (st.truncated or st.corrupt):
+        raise RecordingError(f"{path}: truncated or corrupt before its first message ({st.problems[0]})")
+
+
+def _prepare(ts, ch: Channel, schemas: dict[int, Schema], path, st: RecordingStatus) -> None:
+    """Check a channel's encodings and register its message type."""
+    if ch.message_encoding != ENCODING:
+        raise RecordingError(f"{path}: {ch.topic}: message encoding '{ch.message_encoding}', expected {ENCODING}")
+    sch = schemas.get(ch.schema_id)
+    if sch is None:
+        raise RecordingError(f"{path}: {ch.topic}: no schema for its channel"
+                             + (" (lost in a corrupt stretch)" if st.corrupt else ""))
+    if sch.encoding != SCHEMA_ENCODING:
+        raise RecordingError(f"{path}: {ch.topic}: schema encoding '{sch.encoding}', expected {SCHEMA_ENCODING}")
+    if sch.name not in ts.types:
         try:
-            reader = StreamReader(fh, skip_magic=False)
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        raise RecordingError(f"{path}: message on unknown channel {rec.channel_id}")
-                    if t0 is None:
-                        t0 = rec.log_time
-                    if topics is not None and ch.topic not in topics:
-                        continue
-                    sch = schemas[ch.schema_id]
-                    if sch.name not in ts.types:
-                        _register(ts, sch)
-                    yield Stamped(ch.topic, (rec.log_time - t0) * 1e-9, ts.deserialize_cdr(rec.data, sch.name))
-        except (McapError, EOFError, struct.error) as exc:
-            if t0 is None:
-                raise RecordingError(f"{path}: truncated or corrupt before its first message "
-                                     f"({exc.__class__.__name__})") from None
-            return  # truncated tail: everything complete so far has been yielded
+            _register(ts, sch)
+        except Exception as exc:
+            raise RecordingError(f"{path}: {ch.topic}: schema {sch.name} cannot be parsed "
+                                 f"({exc.__class__.__name__})") from None
+    if sch.name not in ts.types:
+        raise RecordingError(f"{path}: {ch.topic}: schema {sch.name} does not define its type")
 
 
 def read_metadata(path: str | Path) -> dict:
     """The contract's metadata record (scenario, seed, dig region, machine), JSON-decoded; {} if absent."""
-    if not Path(path).is_file():
-        raise RecordingError(f"{path}: no such recording")
-    with open(path, "rb") as fh:
-        try:
-            for rec in StreamReader(fh, skip_magic=False).records:
-                if isinstance(rec, Metadata) and rec.name == METADATA:
-                    return {k: json.loads(v) for k, v in rec.metadata.items()}
-        except (McapError, EOFError, struct.error):
-            pass
+    with _Open(path) as f:
+        for rec in f.records():
+            r = rec[0]
+            if isinstance(r, Metadata) and r.name == METADATA:
+                out = {}
+                for k, v in r.metadata.items():
+                    try:
+                        out[k] = json.loads(v)
+                    except ValueError:
+                        raise RecordingError(f"{path}: metadata '{METADATA}': key '{k}' is not JSON") from None
+                return out
     return {}
 
 

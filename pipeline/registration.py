@@ -10,6 +10,7 @@ import numpy as np
 from perception.heightmap import elevation_points
 from perception.registration import register
 from perception.volume import polygon_mask
+from perception.contract import REFERENCE
 from pipeline.recording import RecordingError
 from pipeline.state import RegistrationCheck, RunState
 
@@ -24,14 +25,23 @@ def stable_points(points: np.ndarray, polygon: list[list[float]], margin: float)
     return points[~polygon_mask(points[:, 0], points[:, 1], grown)]
 
 
+def _elevation(state: RunState, cap, polygon) -> np.ndarray:
+    """The capture's stable ground as elevation points; a cloud too wide to grid is the recording's error."""
+    cfg = state.cfg
+    try:
+        return elevation_points(stable_points(cap.points, polygon, cfg.stable_margin), cfg.registration_cell)
+    except ValueError as exc:
+        what = "the reference capture" if cap.kind == REFERENCE else f"the capture after dig {cap.index}"
+        raise RecordingError(f"{state.recording}: {what}: {exc}") from None
+
+
 def registrations(state: RunState) -> dict[int, RegistrationCheck]:
     """Per dig index: the capture's registration to the reference and the fitness / RMSE (m) verdict."""
     cfg, caps, polygon = state.cfg, state.captures, state.region.polygon
-    target = elevation_points(stable_points(caps.reference.points, polygon, cfg.stable_margin),
-                              cfg.registration_cell)
+    target = _elevation(state, caps.reference, polygon)
     out = {}
     for cap in caps.digs:
-        src = elevation_points(stable_points(cap.points, polygon, cfg.stable_margin), cfg.registration_cell)
+        src = _elevation(state, cap, polygon)
         if len(src) < MIN_POINTS or len(target) < MIN_POINTS:
             raise RecordingError(f"{state.recording}: capture after dig {cap.index} sees too little ground "
                                  f"outside the dig region to register")

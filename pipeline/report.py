@@ -45,8 +45,22 @@ def volume_table(state: RunState) -> str:
         est, tru, err, pct, ok = _numbers(state, e)
         cov = None if e.ground is None else e.ground.volume.coverage
         rows.append(f"{e.index:>3} {f(est, 11)} {f(tru, 9)} {f(err, 9)} {f(pct, 8, 1)} {f(cov, 8, 3)} "
-                    f"{str('-' if ok is None else ok):>4}")
-    return "\n".join(rows)
+                    f"{str('-' if ok is None else ok):>4}" + (f"  {e.note}" if e.note else ""))
+    return "\n".join(rows + notices(state))
+
+
+def notices(state: RunState) -> list[str]:
+    """Lines about the recording when it is not whole: where its readable part ends, what is missing."""
+    st = state.recording_status
+    out = []
+    if st is not None and st.notice():
+        out.append(st.notice())
+    caps, md = state.captures, state.metadata
+    if caps is not None and caps.cut_off:
+        out.append(f"capture of dig {', '.join(map(str, caps.cut_off))} cut off by the end of the file")
+    if caps is not None and md is not None and md.digs is not None and len(caps.digs) < md.digs:
+        out.append(f"{len(caps.digs)} of the scenario's {md.digs} digs are in the recording")
+    return out
 
 
 def write_report(state: RunState) -> Path:
@@ -59,7 +73,7 @@ def write_report(state: RunState) -> Path:
              "point-to-plane ICP on the ground outside the dig region, height grids, cut − fill against the "
              "pre-excavation reference.", "",
              f"Target (DESIGN.md): accumulated ground volume within {head} of truth{', ' + tail if tail else ''}.",
-             "", *dig_rows(state), ""]
+             "", *dig_rows(state), "", *[f"**Note:** {n}" for n in notices(state)], ""]
     for p in state.plots or []:
         lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines.append("Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in state.timing_s.items()))

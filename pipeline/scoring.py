@@ -1,10 +1,12 @@
 """Scoring stages, apart from estimation: read truth.json, compare the estimates with it.
 
-They run only when a truth file is given; a field log never reaches them.
+They run only when a truth file is given; a field log never reaches them. The truth file must belong to the
+recording: its scenario name, seed and dig count are checked against the recording's metadata.
 """
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import fields
 
 from perception.contract import GROUND_VOLUME
@@ -14,14 +16,55 @@ from pipeline.state import DigScore, RunState, Truth, TruthDig
 TRUTH_FIELDS = tuple(f.name for f in fields(TruthDig))  # per-dig truth.json fields, copied into metrics
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def parse_truth(path, data) -> Truth:
+    """Per-dig truth from a decoded truth.json; a RecordingError naming the file and the field otherwise."""
+    if not isinstance(data, dict):
+        raise RecordingError(f"{path}: expected a JSON object with 'digs', got {type(data).__name__}")
+    digs = data.get("digs")
+    if not isinstance(digs, list):
+        raise RecordingError(f"{path}: digs: " + ("missing" if digs is None else "expected a list"))
+    out = {}
+    for k, d in enumerate(digs):
+        if not isinstance(d, dict):
+            raise RecordingError(f"{path}: digs[{k}]: expected an object")
+        for key in ("index", *TRUTH_FIELDS):
+            if key not in d:
+                raise RecordingError(f"{path}: digs[{k}].{key}: missing")
+            v = d[key]
+            ok = isinstance(v, str) if key == "material" else \
+                (isinstance(v, int) and not isinstance(v, bool) and v >= 0) if key == "index" else _number(v)
+            if not ok:
+                raise RecordingError(f"{path}: digs[{k}].{key}: not a valid value ({v!r})")
+        if d["index"] in out:
+            raise RecordingError(f"{path}: digs[{k}].index: dig {d['index']} appears twice")
+        out[d["index"]] = TruthDig(**{key: d[key] for key in TRUTH_FIELDS})
+    return Truth(out)
+
+
 def read_truth(state: RunState) -> Truth:
-    """Per-dig truth from the truth file."""
+    """Per-dig truth from the truth file, refused when it belongs to another scenario, seed or dig count."""
     path = state.truth_path
     try:
-        digs = json.loads(path.read_text())["digs"]
-        return Truth({int(d["index"]): TruthDig(**{k: d[k] for k in TRUTH_FIELDS}) for d in digs})
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise RecordingError(f"{path}: not a usable truth file ({exc.__class__.__name__}: {exc})") from None
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read the truth file ({exc.strerror or exc.__class__.__name__})") \
+            from None
+    except ValueError as exc:  # bad JSON or bad UTF-8
+        raise RecordingError(f"{path}: not valid JSON ({str(exc).splitlines()[0]})") from None
+    truth = parse_truth(path, data)
+    md = state.metadata
+    checks = (("scenario", data.get("scenario"), md.scenario if "scenario" in md.record else None),
+              ("seed", data.get("seed"), md.seed),
+              ("dig count", len(truth.digs), md.digs))
+    for name, theirs, ours in checks:
+        if theirs is not None and ours is not None and theirs != ours:
+            raise RecordingError(f"{path}: {name} {theirs!r} does not match the recording {state.recording} "
+                                 f"({ours!r}): truth of another run")
+    return truth
 
 
 def scores(state: RunState) -> dict[int, DigScore]:

@@ -12,7 +12,8 @@ import numpy as np
 
 from perception.heightmap import Grid, HeightGrid
 from perception.registration import Registration
-from perception.volume import VolumeResult
+from perception.volume import LOD_K, VolumeResult
+from pipeline.recording import RecordingStatus
 
 
 @dataclass
@@ -26,6 +27,8 @@ class MonitorConfig:
     registration_cell: float = 0.05  # m, the clouds are averaged into an elevation model this fine first
     stable_margin: float = 0.25     # m kept clear around the dig region when registering
     fill_holes: bool = True
+    lod_k: float = LOD_K            # cut / fill count a cell beyond lod_k standard errors of its height change
+    min_coverage: float = 0.5       # a dig whose region is measured less than this has no volume, a note
     region: list[list[float]] | None = None  # dig region polygon [[x, y], ...] m; default: the metadata's
 
 
@@ -36,6 +39,7 @@ class Metadata:
     seed: int | None
     dig_region: list[list[float]] | None
     record: dict                    # the whole decoded record (machine, ...)
+    digs: int | None = None         # digs the scenario plans (the twin's scenario_config); None for a field log
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,7 @@ class Captures:
     """The pre-excavation reference and the capture after each dig, in recording order."""
     reference: Capture
     digs: list[Capture]
+    cut_off: list[int] = field(default_factory=list)  # digs whose capture the file's truncation cut off
 
 
 @dataclass(frozen=True)
@@ -86,9 +91,10 @@ class GroundVolume:
 
 @dataclass
 class GroundVolumes:
-    """The reference height grid and, per accepted dig index, its ground volume."""
+    """The reference height grid and, per accepted dig index, its ground volume; why the others have none."""
     reference: HeightGrid
     digs: dict[int, GroundVolume]
+    notes: dict[int, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -119,10 +125,16 @@ class DigEstimate:
     capture: Capture
     registration: RegistrationCheck
     ground: GroundVolume | None
+    ground_note: str | None = None
 
     @property
     def index(self) -> int:
         return self.capture.index
+
+    @property
+    def note(self) -> str | None:
+        """Why the dig has no volume; None when it has one."""
+        return self.registration.note or self.ground_note
 
 
 @dataclass
@@ -133,6 +145,7 @@ class RunState:
     cfg: MonitorConfig = field(default_factory=MonitorConfig)
     out: Path | None = None
     # estimation
+    recording_status: RecordingStatus | None = None
     metadata: Metadata | None = None
     region: DigRegion | None = None
     captures: Captures | None = None
@@ -150,7 +163,9 @@ class RunState:
     def estimates(self) -> list[DigEstimate]:
         """Per-dig estimates in capture order."""
         ground = self.ground.digs if self.ground else {}
-        return [DigEstimate(c, self.registration[c.index], ground.get(c.index)) for c in self.captures.digs]
+        notes = self.ground.notes if self.ground else {}
+        return [DigEstimate(c, self.registration[c.index], ground.get(c.index), notes.get(c.index))
+                for c in self.captures.digs]
 
     def truth_of(self, index: int) -> TruthDig | None:
         """Truth of a dig, None without a truth file or entry."""

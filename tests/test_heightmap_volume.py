@@ -67,7 +67,9 @@ def test_cut_and_fill_separate():
     v = cut_fill_volume(ref, cur)
     assert v.cut_m3 == pytest.approx(0.4, rel=0.01)
     assert v.fill_m3 == pytest.approx(np.pi * 0.3 / 3, rel=0.02)
-    assert v.net_m3 == pytest.approx(v.cut_m3 - v.fill_m3)
+    every = cut_fill_volume(ref, cur, lod_k=0.0)  # no level of detection: every cell is cut or fill
+    assert every.net_m3 == pytest.approx(every.cut_m3 - every.fill_m3) and every.below_lod_cells == 0
+    assert v.net_m3 == every.net_m3  # the net is never thresholded
 
 
 def test_rasterisation_statistics_are_exact():

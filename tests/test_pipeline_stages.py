@@ -12,7 +12,7 @@ from perception.heightmap import HeightGrid
 from perception.volume import VolumeResult
 from pipeline.metrics import metrics_dict
 from pipeline.monitor import OUTPUT, SCORE, STAGES, MonitorConfig, RunState, monitor, run_pipeline
-from pipeline.recording import RecordingError
+from pipeline.recording import RecordingError, RecordingStatus
 from pipeline.scoring import TRUTH_FIELDS
 from pipeline.state import (Captures, DigRegion, DigScore, GroundVolumes, Metadata, RegistrationCheck, Truth,
                             TruthDig)
@@ -54,7 +54,7 @@ def test_stage_list_is_ordered_estimate_score_output_and_names_state_fields():
 
 def test_stages_run_in_order_and_each_adds_its_typed_part(log, tmp_path):
     rec, truth = log
-    expected = {"metadata": Metadata, "region": DigRegion, "captures": Captures, "registration": dict,
+    expected = {"recording_status": RecordingStatus, "metadata": Metadata, "region": DigRegion, "captures": Captures, "registration": dict,
                 "ground": GroundVolumes, "truth": Truth, "scores": dict, "plots": list, "report": Path,
                 "metrics_file": Path}
     seen = []

@@ -64,7 +64,7 @@ def test_without_roi_the_region_is_the_joint_footprint():
 
 
 @pytest.mark.parametrize("case, match", [
-    ("cell", "cell: must be positive"), ("empty", "current: the cloud is empty"),
+    ("cell", "cell: must be a finite number > 0"), ("empty", "current: the cloud is empty"),
     ("shape", r"reference: expected an \(N, 3\) array"), ("nan", "current: 1 of"),
     ("roi", "roi: min must be below max"), ("outside", "current: no point inside the region of interest")])
 def test_clear_errors(case, match):

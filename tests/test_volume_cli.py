@@ -53,10 +53,10 @@ def test_plain_output_and_fill(tmp_path, capsys):
     cur = write(tmp_path / "c.xyz", surface(rng, PIT, n=20_000))
     assert main(["volume", str(ref), str(cur), "--cell", "0.05", "--fill"]) == 0
     out = capsys.readouterr().out
-    assert "cut" in out and "net (cut - fill)" in out
+    assert "cut" in out and "net " in out and "beyond 1.96 sigma" in out
     filled = int(out.split(" filled)")[0].rsplit(" ", 1)[1])
     assert filled > 0  # 20 k points on 3.6 k cells of 5 cm leave a few holes, filled and said so
-    net = float(out.split("net (cut - fill) ")[1].split()[0])
+    net = float(out.split("net ")[1].split()[0])
     assert net == pytest.approx(0.24, rel=0.03)
 
 

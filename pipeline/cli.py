@@ -38,19 +38,22 @@ def _default_out(sc) -> Path:
 
 
 def _sim(args) -> int:
+    from pipeline.outdir import OutputError, staged_output
     from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
     try:
         sc = _scenario(args)
-        res = simulate(sc, args.out, progress=not args.quiet, allow_large=True)
+        args.target = Path(args.out)
+        with staged_output(args.target) as stage:
+            res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
     except (ScenarioError, UnreachableDig, InstabilityError) as exc:
         return _scenario_error(exc, args)
-    except ValueError as exc:
+    except (OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): {res.sim_time_s:.1f} s simulated in {res.wall_time_s:.1f} s "
           f"({res.sim_time_s / res.wall_time_s:.1f}x real time)")
     print(dig_table(res.digs))
-    print(f"wrote {Path(args.out) / 'recording.mcap'}, truth.json, truth_terrain.npz, truth_trajectory.npz")
+    print(f"wrote {args.target / 'recording.mcap'}, truth.json, truth_terrain.npz, truth_trajectory.npz")
     return 0
 
 
@@ -67,42 +70,44 @@ def dig_table(digs: Sequence[Any]) -> str:
 
 def _run(args) -> int:
     from pipeline.monitor import run_pipeline
+    from pipeline.outdir import OutputError, staged_output
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
     from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
     try:
         sc = _scenario(args)
-        out = Path(args.out) if args.out else _default_out(sc)
-        res = simulate(sc, out, progress=not args.quiet, allow_large=True)
+        args.target = Path(args.out) if args.out else _default_out(sc)
+        # the recording, the truth and the monitoring outputs land together or not at all
+        with staged_output(args.target) as stage:
+            res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
+            st = run_pipeline(stage / "recording.mcap", stage / "truth.json", out=stage, sim_s=res.wall_time_s)
     except (ScenarioError, UnreachableDig, InstabilityError) as exc:
         return _scenario_error(exc, args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        st = run_pipeline(out / "recording.mcap", out / "truth.json", out=out, sim_s=res.wall_time_s)
-    except (RecordingError, ValueError) as exc:  # RecordingError names the file; a grid too large is a ValueError
+    except (RecordingError, OutputError, ValueError) as exc:  # each names its file; a grid too large is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
           f"monitored in {st.timing_s['pipeline']:.1f} s")
     print(volume_table(st))
-    print(f"wrote {st.metrics_file}, {st.report}, {out / 'plots'}")
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}, {args.target / 'plots'}")
     return 0
 
 
 def _monitor(args) -> int:
     from pipeline.monitor import MonitorConfig, run_pipeline
+    from pipeline.outdir import OutputError, staged_output
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
     try:
         region = _parse_region(args.region) if args.region else None
-        st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region), out=args.out)
-    except (RecordingError, ValueError) as exc:
+        args.target = Path(args.out)
+        with staged_output(args.target) as stage:
+            st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region), out=stage)
+    except (RecordingError, OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(volume_table(st))
-    print(f"wrote {st.metrics_file}, {st.report}")
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}")
     return 0
 
 
@@ -221,7 +226,33 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("schema", help="print the scenario schema as a Markdown table")
     p.set_defaults(func=_schema)
     args = ap.parse_args(_glue_negative_values(sys.argv[1:] if argv is None else argv))
-    return args.func(args)
+    return _interruptible(args)
+
+
+def _interruptible(args) -> int:
+    """Run the command; SIGINT and SIGTERM end it in one line with the shell's codes (130, 143).
+
+    The run's recording is closed with its footer on the way out (sim.simulate), and its folder is set
+    aside as <out>.interrupted (pipeline.outdir): the earlier results stay as they were.
+    """
+    import signal
+    from pipeline.outdir import Interrupted
+
+    def on_term(signum, frame):
+        raise Interrupted("SIGTERM", 143)
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        return args.func(args)
+    except (KeyboardInterrupt, Interrupted) as exc:
+        name, code = (exc.name, exc.code) if isinstance(exc, Interrupted) else ("SIGINT", 130)
+        target = getattr(args, "target", None)
+        kept = f"; this run's partial output is in {target}.interrupted" if target is not None and \
+            Path(f"{target}.interrupted").exists() else ""
+        print(f"error: interrupted by {name}{kept}; earlier results are untouched", file=sys.stderr)
+        return code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _glue_negative_values(argv: list[str]) -> list[str]:

@@ -110,3 +110,31 @@ def test_an_interrupted_run_keeps_its_staging_aside(tmp_path):
     assert (tmp_path / "run.interrupted" / "recording.mcap.partial").read_text() == "up to the interrupt"
     assert not (tmp_path / ".run.lock").exists()
     assert os.getpid()  # the process goes on: the CLI turns this into one line and exit 143
+
+
+def test_extwin_run_failing_after_the_simulation_keeps_the_old_results(tmp_path, monkeypatch, capsys):
+    import pipeline.monitor
+    from conftest import SHORT, write_scenario
+    from pipeline.cli import main
+    from pipeline.recording import RecordingError
+    out = tmp_path / "run"
+    before = old_run(out)
+
+    def fail(*a, **k):
+        raise RecordingError("recording.mcap: the monitoring failed")
+
+    monkeypatch.setattr(pipeline.monitor, "run_pipeline", fail)
+    sc = write_scenario(tmp_path / "s.yaml", SHORT)
+    assert main(["run", str(sc), "--out", str(out), "--quiet"]) == 2
+    assert contents(out) == before  # no new recording or truth beside the old metrics
+    assert leftovers(tmp_path) == []
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_a_second_extwin_run_into_a_busy_folder_refuses_in_one_line(tmp_path, capsys):
+    from pipeline.cli import main
+    out = tmp_path / "run"
+    with staged_output(out):
+        assert main(["monitor", str(tmp_path / "any.mcap"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "another extwin run" in err

@@ -63,7 +63,8 @@ def test_killed_simulation_leaves_a_readable_recording(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "sim", str(sc), "--out", str(out), "--quiet"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    partial = out / "recording.mcap.partial"
+    # the run writes into its staging folder beside out until it has finished
+    partial = tmp_path / f".out.staging-{proc.pid}" / "recording.mcap.partial"
     deadline = time.time() + 90
     n = 0
     while time.time() < deadline and n < 300:
@@ -78,7 +79,32 @@ def test_killed_simulation_leaves_a_readable_recording(tmp_path):
     assert partial.exists()
     p = load_proprio(partial)
     assert len(p.t) >= 300
-    assert not (out / "truth.json").exists()
+    assert not out.exists()  # nothing half-done where the results go
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_an_interrupted_simulation_finishes_its_recording_and_says_so(tmp_path, sig, code):
+    from mcap.reader import make_reader
+    sc = write_scenario(tmp_path / "s.yaml", SHORT)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("earlier results")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "sim", str(sc), "--out", str(out), "--quiet"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    partial = tmp_path / f".out.staging-{proc.pid}" / "recording.mcap.partial"
+    deadline = time.time() + 90
+    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 2_000_000):
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert len(lines) == 1 and "interrupted" in lines[0] and "Traceback" not in err
+    kept = tmp_path / "out.interrupted" / "recording.mcap.partial"
+    with open(kept, "rb") as fh:  # the ordinary reader needs the summary and footer
+        summary = make_reader(fh).get_summary()
+    assert summary is not None and summary.statistics.message_count > 100
+    assert (out / "metrics.json").read_text() == "earlier results" and not (out / "recording.mcap").exists()
 
 
 def test_missing_topic_and_garbage_are_one_line_errors(tmp_path, short_run):

@@ -132,8 +132,19 @@ def elevation_points(points: np.ndarray, cell: float, min_count: int = 3) -> np.
     return np.stack([X[ok], Y[ok], h.mean[ok]], 1)
 
 
-def fill_holes(hg: HeightGrid, mask: np.ndarray) -> HeightGrid:
+EDGE_RADIUS = 2        # cells around a hole searched for a drop
+EDGE_RELIEF_SIGMAS = 4.0
+EDGE_RELIEF_MIN = 0.01  # m: a drop smaller than this is roughness, not a wall
+
+
+def fill_holes(hg: HeightGrid, mask: np.ndarray, edge_low: bool = True) -> HeightGrid:
     """Interpolate unknown cells inside `mask` from the known cells (linear, nearest at the rim).
+
+    With edge_low, a hole beside a drop (known heights within EDGE_RADIUS cells differing by more than
+    EDGE_RELIEF_SIGMAS cell-mean sigmas, and at least EDGE_RELIEF_MIN) takes the lowest of them when that
+    is below the interpolation: such a hole is ground hidden behind a rim from the camera (a trench floor
+    in its wall's shadow), which lies below the line of sight, so the blend with the rim reads it too
+    high and the excavated volume too low.
 
     The result says which cells were filled (`filled`), and gives them the mean variance of their
     neighbours so the volume uncertainty does not pretend they were measured.
@@ -157,6 +168,14 @@ def fill_holes(hg: HeightGrid, mask: np.ndarray) -> HeightGrid:
     bad = ~np.isfinite(vals)
     if bad.any():
         vals[bad] = NearestNDInterpolator(pts, hg.mean[support])(q[bad])
+    if edge_low:
+        from scipy.ndimage import grey_dilation, grey_erosion
+        size = (2 * EDGE_RADIUS + 1,) * 2
+        lo = grey_erosion(np.where(known, hg.mean, np.inf), size=size)[holes]
+        hi = grey_dilation(np.where(known, hg.mean, -np.inf), size=size)[holes]
+        sigma = float(np.nanmedian(np.sqrt(hg.var[known] / np.maximum(hg.count[known], 1))))
+        edge = np.isfinite(lo) & (hi - lo > max(EDGE_RELIEF_SIGMAS * sigma, EDGE_RELIEF_MIN))
+        vals[edge] = np.minimum(vals[edge], lo[edge])
     out.mean[holes] = vals
     v = hg.var[support] / np.maximum(hg.count[support], 1)
     out.var[holes] = float(np.nanmean(v)) if v.size else 0.0

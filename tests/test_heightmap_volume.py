@@ -130,3 +130,32 @@ def test_different_grids_are_refused():
     b = rasterize_heights(np.zeros((3, 3)), Grid(0, 0, 0.2, 3, 3))
     with pytest.raises(ValueError, match="different grids"):
         cut_fill_volume(a, b)
+
+
+def test_a_hole_in_a_walls_shadow_takes_the_floor_not_a_blend_with_the_rim():
+    """Issue 7, item 14: the hole-fill bias that read excavated volumes low."""
+    from perception.heightmap import Grid, fill_holes, rasterize_heights
+    rng = np.random.default_rng(4)
+    grid = Grid.covering(0.0, 1.0, 0.0, 1.0, 0.02)
+    X, Y = grid.centres()
+    depth = 0.10
+    trench = (X > 0.3) & (X < 0.7)
+    z = np.where(trench, -depth, 0.0)
+    pts = np.stack([np.repeat(X.ravel(), 8), np.repeat(Y.ravel(), 8), np.repeat(z.ravel(), 8)], 1)
+    pts[:, 2] += rng.normal(0, 0.003, len(pts))
+    # the camera cannot see the two cell columns of floor at the foot of the trench's far wall
+    shadow = trench & (X > 0.64)
+    j, i = np.floor(pts[:, 1] / 0.02 + 0.5).astype(int), np.floor(pts[:, 0] / 0.02 + 0.5).astype(int)
+    pts = pts[~shadow[j, i]]
+    # and texture dropouts on flat ground outside the trench
+    flat_holes = (X > 0.1) & (X < 0.16) & (Y > 0.4) & (Y < 0.46)
+    j, i = np.floor(pts[:, 1] / 0.02 + 0.5).astype(int), np.floor(pts[:, 0] / 0.02 + 0.5).astype(int)
+    pts = pts[~flat_holes[j, i]]
+    g = rasterize_heights(pts, grid)
+    roi = np.ones_like(shadow)
+    blend = fill_holes(g, roi, edge_low=False)
+    edge = fill_holes(g, roi)
+    assert np.mean(blend.mean[shadow]) > -depth + 0.02  # the old fill: well above the floor
+    assert np.abs(edge.mean[shadow] + depth).max() < 0.01  # the floor, within the noise
+    assert np.allclose(edge.mean[flat_holes], blend.mean[flat_holes])  # flat ground: interpolation as before
+    assert np.abs(edge.mean[flat_holes]).max() < 0.01

@@ -130,7 +130,8 @@ def _volume(args) -> int:
     try:
         roi = _parse_roi(args.roi) if args.roi else None
         ref, cur = read_cloud(args.ref), read_cloud(args.cur)
-        v = cloud_cut_fill(ref, cur, args.cell, roi, args.fill, names=(args.ref, args.cur))
+        kw = {} if args.lod_k is None else {"lod_k": args.lod_k}
+        v = cloud_cut_fill(ref, cur, args.cell, roi, args.fill, names=(args.ref, args.cur), **kw)
     except ValueError as exc:  # CloudError is one
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -159,6 +160,17 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if not 0 <= v <= SEED_MAX:
         raise argparse.ArgumentTypeError(f"{text} is out of range [0, {SEED_MAX}]")
+    return v
+
+
+def _lod_k(text: str) -> float:
+    """--lod-k: a finite number of standard errors >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite k >= 0, got {text!r}")
     return v
 
 
@@ -221,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cell", type=_cell, default=0.05, help="grid cell in m (default 0.05)")
     p.add_argument("--roi", default=None, help="xmin,xmax,ymin,ymax in m (default: the clouds' footprint)")
     p.add_argument("--fill", action="store_true", help="interpolate empty cells inside the ROI (reported)")
+    p.add_argument("--lod-k", type=_lod_k, default=None,
+                   help="level of detection: cut and fill count a cell only where its change exceeds k standard "
+                        "errors (default 1.96; 0 counts every change)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_volume)
     p = sub.add_parser("schema", help="print the scenario schema as a Markdown table")

@@ -94,3 +94,26 @@ def test_run_names_the_scenario_file_for_an_unreachable_dig(tmp_path, capsys):
         assert code == 2 and len(err.splitlines()) == 1, err
         assert str(path) in err and "digs[1]" in err and "out of reach" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_lod_k_reaches_the_volume_and_is_checked(tmp_path, capsys):
+    import json
+    import numpy as np
+    from pipeline.cli import main
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 2, (20000, 2))
+    ref = np.column_stack([xy, rng.normal(0, 0.003, len(xy))])
+    cur = np.column_stack([xy, rng.normal(0, 0.003, len(xy))])
+    for name, p in (("r.xyz", ref), ("c.xyz", cur)):
+        np.savetxt(tmp_path / name, p)
+    args = [str(tmp_path / "r.xyz"), str(tmp_path / "c.xyz"), "--cell", "0.1", "--json"]
+    assert main(["volume", *args, "--lod-k", "0"]) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert main(["volume", *args]) == 0
+    lod = json.loads(capsys.readouterr().out)
+    assert raw["lod_k"] == 0.0 and lod["lod_k"] == 1.96
+    assert lod["fill_m3"] < raw["fill_m3"]  # pure noise: the threshold removes most of the false fill
+    assert lod["net_m3"] == pytest.approx(raw["net_m3"])
+    with pytest.raises(SystemExit) as exit_:
+        main(["volume", *args, "--lod-k", "nan"])
+    assert exit_.value.code == 2 and capsys.readouterr().err.count("\n") == 1

@@ -25,7 +25,6 @@ def relax_window(b, m, mat, rho_tab, tan_tab, cell, eps, tol, max_iter):  # prag
     total = np.empty((ny, nx))
     inc = np.empty((ny, nx))
     m_new = np.empty((ny, nx))
-    best = np.empty((ny, nx))
     new_mat = mat.copy()
     e = np.empty(8)
     fresh = True

@@ -1,5 +1,4 @@
 """The recording: standard ROS 2 MCAP, read back by an independent reader, robust to truncation."""
-import os
 import signal
 import subprocess
 import sys

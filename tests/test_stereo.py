@@ -1,5 +1,4 @@
 """The stereo camera model: disparity noise sigma_z = z^2 sigma_d / (f b), texture dropouts, extrinsic."""
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,7 +15,6 @@ def flat_scene(z=0.0):
 
 def textured(contrast):
     def colour(pts, normals):
-        rng = np.random.default_rng(0)
         k = np.floor(pts[:, 0] / 0.02).astype(int) * 7919 + np.floor(pts[:, 1] / 0.02).astype(int)
         noise = np.sin(k * 12.9898) * 43758.5453 % 1.0 - 0.5  # fixed per 2 cm cell
         return np.clip(0.5 + contrast * noise[:, None] * np.ones(3), 0, 1)

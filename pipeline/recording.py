@@ -14,6 +14,7 @@ import json
 import mmap
 import re
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -198,6 +199,11 @@ def _records(buf, path, status: RecordingStatus) -> Iterator[tuple]:
             pos = q
             continue
         op, length = h
+        if op == Opcode.DATA_END and length >= 4:
+            crc = int.from_bytes(buf[pos + 9:pos + 13], "little")
+            # 0 means "not computed"; otherwise a mismatch is damage that kept the records' framing
+            if crc and zlib.crc32(buf[:pos]) != crc:
+                status.problem(f"data section CRC mismatch: bytes before {pos} were changed")
         yield from _record(op, buf, pos + 9, pos + 9 + length, pos, path, status)
         pos += 9 + length
         if op == Opcode.FOOTER:

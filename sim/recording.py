@@ -140,6 +140,7 @@ class _Mcap:
         self.counts: dict[int, int] = {}
         self.n_messages = 0
         self.t_start = self.t_end = 0
+        self.data_crc = 0
         self._raw(MCAP0_MAGIC)
         self._record(Header(profile, library))
 
@@ -185,11 +186,14 @@ class _Mcap:
 
     def drain(self) -> None:
         if self.pending:
-            self.fh.write(b"".join(self.pending))
+            data = b"".join(self.pending)
+            self.data_crc = zlib.crc32(data, self.data_crc)
+            self.fh.write(data)
             self.pending = []
 
     def finish(self) -> None:
-        self._record(DataEnd(0))
+        self.drain()  # the data section's CRC covers every byte before DataEnd: readers can check it
+        self._record(DataEnd(self.data_crc))
         self.drain()
         start = self.pos
         sb = RecordBuilder()

@@ -1,6 +1,8 @@
 """The recorder's own packing of messages and MCAP records gives the bytes of rosbags and mcap's Writer."""
 import json
 
+import zlib
+
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
@@ -110,4 +112,9 @@ def test_recorder_bytes_equal_rosbags_and_mcap_writer(tmp_path):
         if k % 7 == 0:
             w.flush()
     w.close()
-    assert (tmp_path / "mine.mcap").read_bytes() == (tmp_path / "ref.mcap").read_bytes()
+    mine, ref = (tmp_path / "mine.mcap").read_bytes(), (tmp_path / "ref.mcap").read_bytes()
+    # the same records byte for byte, except that ours fills in the data section's CRC (mcap's Writer
+    # leaves it 0, "not computed"): DataEnd is opcode 0x0F with a 4-byte CRC
+    end = ref.rindex(bytes([0x0F]) + (4).to_bytes(8, "little") + bytes(4))
+    assert len(mine) == len(ref) and mine[:end] == ref[:end] and mine[end + 13:] == ref[end + 13:]
+    assert int.from_bytes(mine[end + 9:end + 13], "little") == zlib.crc32(mine[:end])

@@ -185,6 +185,96 @@ def _cell(text: str) -> float:
     return v
 
 
+def _classify(args) -> int:
+    """Soil class and confidence per image, or (--train) a network trained on a folder of class folders."""
+    import json
+    from perception.soil_cnn import SoilClassifier, SoilCnnError, read_image
+    try:
+        if args.train is not None:
+            return _classify_train(args)
+        if not args.images:
+            raise SoilCnnError("classify: give IMAGE... to classify, or --train DIR --out WEIGHTS")
+        if args.out is not None:
+            raise SoilCnnError("classify: --out goes with --train DIR")
+        images = [read_image(p) for p in args.images]   # every file checked before the network loads
+        clf = SoilClassifier.load(args.weights)
+        probs = clf.probabilities(images)
+    except SoilCnnError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    rows = [{"image": str(p), "class": clf.classes[int(r.argmax())], "confidence": float(r.max()),
+             "probabilities": {c: float(v) for c, v in zip(clf.classes, r)}} for p, r in zip(args.images, probs)]
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        w = max(len(r["image"]) for r in rows)
+        for r in rows:
+            print(f"{r['image']:<{w}}  {r['class']:<18} {r['confidence']:.3f}")
+    return 0
+
+
+def _classify_train(args) -> int:
+    """extwin classify --train DIR --out WEIGHTS: DIR/<class>/images (or DIR/train and DIR/val trees)."""
+    import numpy as np
+    from tqdm import tqdm
+    from perception.soil_cnn import (SoilCnnError, TrainConfig, confusion, confusion_text, read_image_folder,
+                                     read_weights, save, train)
+    if args.out is None:
+        raise SoilCnnError("classify --train: give --out WEIGHTS (the file to write)")
+    if args.images:
+        raise SoilCnnError("classify --train: takes no IMAGE arguments")
+    root = Path(args.train)
+    cfg = TrainConfig(epochs=args.epochs, seed=args.seed or 0)
+    if (root / "train").is_dir() and (root / "val").is_dir():
+        tr = read_image_folder(root / "train")
+        va = read_image_folder(root / "val", tr.classes)
+        x_tr, y_tr = tr.images(cfg.input_size), tr.labels
+        x_va, y_va, held = va.images(cfg.input_size), va.labels, f"{root / 'val'}"
+    else:
+        tr = read_image_folder(root)
+        x, y = tr.images(cfg.input_size), tr.labels
+        # every 5th image of a class (in file order) is held out, where the class has five or more
+        rank = np.concatenate([np.arange((y == k).sum()) for k in range(len(tr.classes))])
+        hold = (rank % 5 == 4) & np.isin(y, [k for k in range(len(tr.classes)) if (y == k).sum() >= 5])
+        x_tr, y_tr = [a for a, h in zip(x, hold) if not h], y[~hold]
+        x_va, y_va = ([a for a, h in zip(x, hold) if h], y[hold]) if hold.any() else (x_tr, y_tr)
+        held = "every 5th image per class" if hold.any() else "the training images (too few to hold any out)"
+    if len(tr.classes) < 2:
+        raise SoilCnnError(f"{root}: one class folder ({tr.classes[0]}); training needs two or more")
+    init = read_weights(args.weights) if args.weights else None
+    if init is not None and "state_dict" in init:
+        init = init["state_dict"]
+    bar = tqdm(desc="training", unit="batch")
+
+    def progress(step, steps, loss, acc):
+        bar.total = steps
+        bar.set_postfix(loss=f"{loss:.3f}", acc=f"{acc:.3f}", refresh=False)
+        bar.update()
+
+    clf = train(x_tr, y_tr, tr.classes, cfg, init=init, init_where=str(args.weights), progress=progress)
+    bar.close()
+    pred = clf.probabilities(x_va).argmax(1)
+    m = confusion(y_va, pred, len(clf.classes))
+    clf.info = {"trained_on": str(root), "images": len(y_tr), "validation": held,
+                "val_accuracy": float(np.trace(m) / max(m.sum(), 1)), "confusion": m.tolist()}
+    save(clf, args.out)
+    print(f"confusion matrix on {held} ({len(y_va)} images):")
+    print(confusion_text(m, clf.classes))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _epochs(text: str) -> int:
+    """--epochs: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {text}")
+    return v
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors on one line (argparse prints the usage first): 'error: ... (see extwin CMD --help)'."""
 
@@ -238,6 +328,17 @@ def main(argv: list[str] | None = None) -> int:
                         "errors (default 1.96; 0 counts every change)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_volume)
+    p = sub.add_parser("classify", help="soil class of ground images (CNN); --train: train one on class folders")
+    p.add_argument("images", nargs="*", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
+    p.add_argument("--weights", default=None, help="weights file (default: the shipped models/soil_cnn.pt); "
+                                                   "with --train, the weights to start from")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--train", default=None, metavar="DIR", help="train on DIR/<class>/<images> "
+                                                                "(or DIR/train and DIR/val trees)")
+    p.add_argument("--out", default=None, metavar="WEIGHTS", help="with --train: the weights file to write")
+    p.add_argument("--epochs", type=_epochs, default=14, help="with --train: passes over the images (default 14)")
+    p.add_argument("--seed", type=_seed, default=None, help="with --train: seed of the training (default 0)")
+    p.set_defaults(func=_classify)
     p = sub.add_parser("schema", help="print the scenario schema as a Markdown table")
     p.set_defaults(func=_schema)
     args = ap.parse_args(_glue_negative_values(sys.argv[1:] if argv is None else argv))

@@ -44,13 +44,38 @@ def recording_metrics(state: RunState) -> dict | None:
             "captures_cut_off": list(state.captures.cut_off) if state.captures else []}
 
 
+def map5d_metrics(state: RunState) -> dict | None:
+    """map5d: the soil class of each terrain segment (DESIGN.md keys; the 5D-map issue fills path, intensity
+    and force index, null until then); material_truth only where a truth file gave the segments."""
+    sc = state.soil_classes
+    if sc is None:
+        return None
+    truth = state.soil_truth
+    segs = []
+    for s in sc.segments:
+        row = {"name": s.name, "polygon": s.polygon, "intensity_mean": None, "force_index_n": None,
+               "cnn_class": s.cnn_class, "cnn_confidence": s.cnn_confidence, "cnn_probabilities": s.probabilities,
+               "cnn_windows": s.windows, "cnn_window_px": s.window_px, "image_box": s.image_box}
+        if s.note:
+            row["note"] = s.note
+        if truth is not None:
+            row["material_truth"] = truth.get(s.name)
+            row["cnn_correct"] = None if s.cnn_class is None or s.name not in truth else s.cnn_class == truth[s.name]
+        segs.append(row)
+    out = {"path": None, "segments": segs, "soil_cnn": {"weights": sc.weights, "classes": sc.classes}}
+    if sc.note:
+        out["note"] = sc.note
+    return out
+
+
 def metrics_dict(state: RunState) -> dict:
     """The metrics of a run (DESIGN.md keys; JSON-ready)."""
     g = state.region.grid
     m = {"scenario": state.metadata.scenario, "seed": state.metadata.seed, "dig_region": state.region.polygon,
          "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny},
          "recording": recording_metrics(state),
-         "digs": [dig_metrics(state, e) for e in state.estimates()]}
+         "digs": [dig_metrics(state, e) for e in state.estimates()],
+         "map5d": map5d_metrics(state)}
     for k in METRICS_KEYS:
         m.setdefault(k, None)
     m["timing_s"] = dict(state.timing_s)

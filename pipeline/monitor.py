@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pipeline import ground, metrics, plots, reading, registration, report, scoring
+from pipeline import ground, metrics, plots, reading, registration, report, scoring, soil_classes
 from pipeline.recording import RecordingError
 from pipeline.state import MonitorConfig, RunState
 
@@ -33,9 +33,11 @@ STAGES: tuple[Stage, ...] = (
     Stage("captures", reading.captures),
     Stage("registration", registration.registrations),
     Stage("ground", ground.ground_volumes),
+    Stage("soil_classes", soil_classes.soil_classes),
     # new estimation stages (bucket volume, occlusion fill, force index, 5D map, ...) go here
     Stage("truth", scoring.read_truth, SCORE),
     Stage("scores", scoring.scores, SCORE),
+    Stage("soil_truth", soil_classes.soil_truth, SCORE),
     Stage("plots", plots.write_plots, OUTPUT),
     Stage("report", report.write_report, OUTPUT),
     Stage("metrics_file", metrics.write_metrics, OUTPUT),

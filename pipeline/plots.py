@@ -23,7 +23,41 @@ def write_plots(state: RunState) -> list[Path]:
         paths.append(_height_difference(state, plt, plots / "height_difference.png"))
     if state.captures.digs:
         paths.append(_clouds(state, plt, plots / "cloud_before_after.png"))
+    if state.soil_classes is not None and state.soil_classes.model_info.get("heldout"):
+        paths.append(_soil_confusion(state, plt, plots / "soil_confusion.png"))
     return paths
+
+
+def _soil_confusion(state: RunState, plt, path: Path) -> Path:
+    """The soil CNN's confusion matrix on its held-out images (from its weights file), and, with truth, the
+    segments of this run (true material vs CNN class) marked on it."""
+    sc = state.soil_classes
+    info = sc.model_info["heldout"]
+    m = np.asarray(info["confusion"], float)
+    classes = sc.classes
+    rec = m / np.maximum(m.sum(1, keepdims=True), 1)
+    fig, ax = plt.subplots(figsize=(1.1 * len(classes) + 3, 1.0 * len(classes) + 2))
+    ax.imshow(rec, cmap="Blues", vmin=0, vmax=1)
+    for i in range(len(classes)):
+        for j in range(len(classes)):
+            ax.text(j, i, f"{int(m[i, j])}", ha="center", va="center", color="white" if rec[i, j] > 0.5 else "black",
+                    fontsize=8)
+    truth = state.soil_truth or {}
+    for s in sc.segments:
+        t = truth.get(s.name)
+        if s.cnn_class in classes and t in classes:
+            ax.plot(classes.index(s.cnn_class), classes.index(t), "o", mfc="none", mec="red", ms=18, mew=1.5)
+    short = [c.replace("natural_ground_", "natural ").replace("sand_soil_mixture", "mixture") for c in classes]
+    ax.set_xticks(range(len(classes)), short, rotation=30, ha="right")
+    ax.set_yticks(range(len(classes)), short)
+    ax.set_xlabel("CNN class")
+    ax.set_ylabel("true material")
+    ax.set_title(f"soil CNN, held-out images: {info['accuracy'] * 100:.1f} % of {info['n']}"
+                 + ("\n(red: this run's segments)" if truth else ""), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _volume_vs_truth(state: RunState, plt, path: Path) -> Path:

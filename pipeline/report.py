@@ -6,6 +6,8 @@ from pathlib import Path
 from perception.contract import GROUND_VOLUME
 from pipeline.state import DigEstimate, RunState
 
+SOIL_PLOT = "soil_confusion.png"
+
 
 def _fmt(v, nd=4) -> str:
     return "—" if v is None else f"{v:.{nd}f}"
@@ -63,6 +65,32 @@ def notices(state: RunState) -> list[str]:
     return out
 
 
+def soil_rows(state: RunState) -> list[str]:
+    """The per-segment soil-class table (like the paper's), or the note why there is none."""
+    sc = state.soil_classes
+    if sc is None:
+        return []
+    lines = ["## Soil class per segment (CNN)", ""]
+    info = sc.model_info.get("heldout")
+    if sc.weights:
+        acc = f"; held-out accuracy {info['accuracy'] * 100:.1f} % (n {info['n']})" if info else ""
+        lines += [f"Weights {sc.weights}, classes {', '.join(sc.classes)}{acc}. Crops of the reference capture's "
+                  "left image inside each segment, probabilities averaged.", ""]
+    if sc.note:
+        lines += [f"**Note:** {sc.note}", ""]
+    if sc.segments:
+        truth = state.soil_truth
+        lines += ["| segment | CNN class | confidence | crops | true material | correct |", "|---|---|---|---|---|---|"]
+        for s in sc.segments:
+            t = None if truth is None else truth.get(s.name)
+            ok = "—" if t is None or s.cnn_class is None else ("yes" if t == s.cnn_class else "no")
+            cls = s.cnn_class or f"— ({s.note})"
+            crops = f"{s.windows} × {s.window_px} px" if s.windows else "—"
+            lines.append(f"| {s.name} | {cls} | {_fmt(s.cnn_confidence, 3)} | {crops} | {t or '—'} | {ok} |")
+        lines.append("")
+    return lines
+
+
 def write_report(state: RunState) -> Path:
     """Output stage: out/report.md, showing the figures the plots stage wrote."""
     md = state.metadata
@@ -75,7 +103,13 @@ def write_report(state: RunState) -> Path:
              f"Target (DESIGN.md): accumulated ground volume within {head} of truth{', ' + tail if tail else ''}.",
              "", *dig_rows(state), "", *[f"**Note:** {n}" for n in notices(state)], ""]
     for p in state.plots or []:
+        if p.name == SOIL_PLOT:
+            continue
         lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
+    lines += soil_rows(state)
+    for p in state.plots or []:
+        if p.name == SOIL_PLOT:
+            lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines.append("Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in state.timing_s.items()))
     state.out.mkdir(parents=True, exist_ok=True)
     path = state.out / "report.md"

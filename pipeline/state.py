@@ -30,6 +30,10 @@ class MonitorConfig:
     lod_k: float = LOD_K            # cut / fill count a cell beyond lod_k standard errors of its height change
     min_coverage: float = 0.5       # a dig whose region is measured less than this has no volume, a note
     region: list[list[float]] | None = None  # dig region polygon [[x, y], ...] m; default: the metadata's
+    # terrain segments to classify: [{"name", "x": [min, max], "y": [min, max]} or {"name", "polygon"}];
+    # default: the recording scenario's (a field log without them gets no segment classes, with a note)
+    segments: list[dict] | None = None
+    soil_weights: Path | None = None  # soil-CNN weights; default: the shipped models/soil_cnn.pt
 
 
 @dataclass(frozen=True)
@@ -137,6 +141,30 @@ class DigEstimate:
         return self.registration.note or self.ground_note
 
 
+@dataclass(frozen=True)
+class SegmentClass:
+    """One segment's class from the image: averaged over `windows` crops of `window_px` px."""
+    name: str
+    polygon: list[list[float]]          # world m
+    cnn_class: str | None
+    cnn_confidence: float | None
+    probabilities: dict[str, float] | None
+    windows: int = 0
+    window_px: int = 0
+    image_box: list[int] | None = None  # u0, v0, u1, v1 of its image area, px
+    note: str | None = None
+
+
+@dataclass(frozen=True)
+class SoilClasses:
+    """The soil-class part: per segment, the weights used and their reported held-out figures."""
+    segments: list[SegmentClass]
+    weights: str | None
+    classes: list[str]
+    model_info: dict
+    note: str | None = None
+
+
 @dataclass
 class RunState:
     """Inputs, then one field per stage, filled in STAGES order."""
@@ -151,9 +179,11 @@ class RunState:
     captures: Captures | None = None
     registration: dict[int, RegistrationCheck] | None = None
     ground: GroundVolumes | None = None
+    soil_classes: SoilClasses | None = None     # pipeline.soil_classes: CNN class per terrain segment
     # scoring, only with a truth file
     truth: Truth | None = None
     scores: dict[int, DigScore] | None = None
+    soil_truth: dict[str, str] | None = None      # segment name -> true material (truth.json segments)
     # outputs, only with an output folder
     plots: list[Path] | None = None
     report: Path | None = None

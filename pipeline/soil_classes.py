@@ -1,0 +1,190 @@
+"""Soil class per terrain segment from the reference capture's left image (paper §5.4, §6.4.4).
+
+Estimation stage `soil_classes`: the segments are the recording's scenario segments (`scenario_config` →
+`terrain.segments`, named `segment_<k>` as truth.json names them; their materials are never read) or, for a
+field log, `MonitorConfig.segments` ({"name", "x": [min, max], "y": [min, max]} boxes or {"name", "polygon"}).
+Each segment's outline, at the ground height the reference cloud measures inside it, is projected into the
+first left image of the reference burst (`/stereo/left/image_raw`, K from `/stereo/left/camera_info`, the
+extrinsic from `/tf_static`); square windows that lie wholly inside the segment's image area (a few pixels in
+from its edge, later segments cut out: they win, as in the scenario) are classified by the soil CNN and their
+probabilities averaged: `cnn_class`, `cnn_confidence`. A segment the camera does not see gets a note.
+Scoring stage `soil_truth`: each segment's material from truth.json's `segments`, only with a truth file.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from perception.contract import STEREO_FRAME, STEREO_IMAGE, STEREO_INFO, TF_STATIC, WORLD
+from perception.volume import polygon_mask
+from pipeline.recording import RecordingError, iter_messages
+from pipeline.state import RunState, SegmentClass, SoilClasses
+
+WINDOW_PX = 64      # the largest window (the shipped model's input size)
+MIN_WINDOW_PX = 20  # a segment whose image area holds no square this large is not classified
+EDGE_PX = 3         # windows keep this far inside a segment's projected outline
+MAX_WINDOWS = 24
+
+
+def _segments(state: RunState) -> tuple[list[tuple[str, np.ndarray]], str | None]:
+    """(name, (N, 2) polygon) per segment, from the configuration or the recording's scenario."""
+    given = state.cfg.segments
+    where = "segments (configuration)"
+    if given is None:
+        sc = state.metadata.record.get("scenario_config") if state.metadata else None
+        given = ((sc or {}).get("terrain") or {}).get("segments") if isinstance(sc, dict) else None
+        given = [{"name": f"segment_{k}", **{a: s.get(a) for a in ("x", "y")}} for k, s in enumerate(given or [])
+                 if isinstance(s, dict)]
+        where = f"{state.recording}: metadata scenario_config.terrain.segments"
+        if not given:
+            return [], "no terrain segments in the recording's scenario and none configured"
+    out = []
+    for k, s in enumerate(given):
+        try:
+            name = str(s.get("name", f"segment_{k}"))
+            if s.get("polygon") is not None:
+                p = np.asarray(s["polygon"], float)
+            else:
+                (x0, x1), (y0, y1) = np.asarray(s["x"], float), np.asarray(s["y"], float)
+                p = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+        except (TypeError, ValueError, KeyError, AttributeError):
+            raise RecordingError(f"{where}[{k}]: expected {{name, x: [min, max], y: [min, max]}} or "
+                                 "{name, polygon: [[x, y], ...]} in m") from None
+        if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.isfinite(p).all():
+            raise RecordingError(f"{where}[{k}]: expected at least 3 finite [x, y] points")
+        out.append((name, p))
+    return out, None
+
+
+def reference_image(path: Path, t_ref: float):
+    """(image (H, W, 3) uint8, K (3, 3), R world<-optical, t) of the first left image at or after t_ref s;
+    None where the recording has no images (a field log may carry clouds only)."""
+    from pipeline.reading import quat_matrix
+    extr = K = None
+    for m in iter_messages(path, {TF_STATIC, STEREO_INFO, STEREO_IMAGE}):
+        if m.topic == TF_STATIC:
+            for tf in m.msg.transforms:
+                if tf.child_frame_id == STEREO_FRAME and tf.header.frame_id == WORLD:
+                    tr = tf.transform.translation
+                    extr = (quat_matrix(tf.transform.rotation), np.array([tr.x, tr.y, tr.z]))
+        elif m.t + 1e-9 < t_ref:
+            continue
+        elif m.topic == STEREO_INFO:
+            K = np.asarray(m.msg.k, float).reshape(3, 3)
+        elif K is not None and extr is not None:
+            msg = m.msg
+            if msg.encoding != "rgb8":
+                raise RecordingError(f"{path}: {STEREO_IMAGE}: encoding '{msg.encoding}', expected rgb8")
+            h, w, step = int(msg.height), int(msg.width), int(msg.step)
+            data = np.asarray(msg.data, np.uint8)
+            if step < 3 * w or len(data) < step * h:
+                raise RecordingError(f"{path}: {STEREO_IMAGE} at {m.t:.3f} s: {len(data)} bytes for {w}x{h} rgb8")
+            img = data[:step * h].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
+            return img, K, extr[0], extr[1]
+    return None
+
+
+def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
+    """(M, 2) pixel outline of a world polygon at height z (edges densified); None if any of it is behind."""
+    pts = []
+    for a, b in zip(poly_xy, np.roll(poly_xy, -1, 0)):
+        for s in np.linspace(0, 1, 16, endpoint=False):
+            pts.append(a + s * (b - a))
+    p = np.column_stack([np.array(pts), np.full(len(pts), z)])
+    c = (p - t) @ R            # optical frame: R is world <- optical
+    if (c[:, 2] <= 0.05).any():
+        return None
+    return np.column_stack([K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2], K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]])
+
+
+def _windows(mask: np.ndarray) -> tuple[int, list[tuple[int, int]]]:
+    """(side, top-left corners) of up to MAX_WINDOWS square windows wholly inside mask."""
+    from scipy.ndimage import distance_transform_cdt
+    d = distance_transform_cdt(np.pad(mask, 1), metric="chessboard")[1:-1, 1:-1]  # square half-sides
+    side = int(min(WINDOW_PX, 2 * d.max() - 1))
+    if side < MIN_WINDOW_PX:
+        return side, []
+    r = side // 2
+    ok = d >= (side + 1) // 2 + (0 if side % 2 else 1)   # a side x side square centred here fits
+    vv, uu = np.nonzero(ok)
+    step = max(side // 2, 1)
+    keep = {}
+    for v, u in zip(vv, uu):
+        keep.setdefault((v // step, u // step), (v - r, u - r))
+    corners = [c for c in sorted(keep.values()) if c[0] >= 0 and c[1] >= 0
+               and mask[c[0]:c[0] + side, c[1]:c[1] + side].all()]
+    if len(corners) > MAX_WINDOWS:
+        corners = [corners[int(k)] for k in np.linspace(0, len(corners) - 1, MAX_WINDOWS).round()]
+    return side, corners
+
+
+def soil_classes(state: RunState) -> SoilClasses:
+    """Estimation stage: the CNN class of every segment in the reference capture's left image."""
+    from scipy.ndimage import binary_dilation, binary_erosion
+    from perception.soil_cnn import SoilClassifier, SoilCnnError
+    segs, note = _segments(state)
+    weights = state.cfg.soil_weights
+    try:
+        clf = SoilClassifier.load(weights)
+    except SoilCnnError as exc:
+        if weights is not None:   # a file the user named: an error of the run
+            raise RecordingError(str(exc)) from None
+        return SoilClasses([], None, [], {}, f"no soil classification: {exc}")
+    info = {k: clf.info[k] for k in ("heldout", "colour_baseline", "input_size") if k in clf.info}
+    wname = str(weights) if weights is not None else "models/soil_cnn.pt (shipped)"
+    if not segs:
+        return SoilClasses([], wname, clf.classes, info, note)
+    ref = state.captures.reference
+    got = reference_image(state.recording, ref.t)
+    if got is None:
+        return SoilClasses([SegmentClass(n, p.tolist(), None, None, None, note="no left image in the recording")
+                            for n, p in segs], wname, clf.classes, info, f"no {STEREO_IMAGE} in the recording")
+    img, K, R, t = got
+    h, w = img.shape[:2]
+    vv, uu = np.mgrid[0:h, 0:w]
+    ground = np.median(ref.points[:, 2]) if len(ref.points) else 0.0
+    masks = []
+    for name, p in segs:
+        inside = polygon_mask(ref.points[:, 0], ref.points[:, 1], p) if len(ref.points) else np.zeros(0, bool)
+        z = float(np.median(ref.points[inside, 2])) if inside.sum() >= 10 else float(ground)
+        outline = _project(p, z, K, R, t)
+        masks.append(np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline))
+    out = []
+    hit = img.any(axis=2)   # black: no ground hit
+    for k, (name, p) in enumerate(segs):
+        m = masks[k] & hit
+        for later in masks[k + 1:]:   # later segments win where they overlap
+            m &= ~binary_dilation(later, iterations=EDGE_PX)
+        m = binary_erosion(m, iterations=EDGE_PX)
+        if not m.any():
+            out.append(SegmentClass(name, p.tolist(), None, None, None, note="not in the camera's view"))
+            continue
+        box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
+               int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
+        side, corners = _windows(m)
+        if not corners:
+            out.append(SegmentClass(name, p.tolist(), None, None, None, image_box=box,
+                                    note=f"too small in the image (largest square {max(side, 0)} px)"))
+            continue
+        probs = clf.probabilities([img[v:v + side, u:u + side] for v, u in corners]).mean(0)
+        c = int(probs.argmax())
+        out.append(SegmentClass(name, p.tolist(), clf.classes[c], float(probs[c]),
+                                {n: float(v) for n, v in zip(clf.classes, probs)}, len(corners), side, box))
+    return SoilClasses(out, wname, clf.classes, info, note)
+
+
+def soil_truth(state: RunState) -> dict[str, str]:
+    """Scoring stage: the material of each segment by name, from truth.json's `segments` ({} if it has none)."""
+    try:
+        data = json.loads(state.truth_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RecordingError(f"{state.truth_path}: cannot read the truth file ({exc.__class__.__name__})") from None
+    segs = data.get("segments") if isinstance(data, dict) else None
+    out = {}
+    for k, s in enumerate(segs or []):
+        if not isinstance(s, dict) or not isinstance(s.get("name"), str) or not isinstance(s.get("material"), str):
+            raise RecordingError(f"{state.truth_path}: segments[{k}]: expected {{name, material, ...}}")
+        out[s["name"]] = s["material"]
+    return out

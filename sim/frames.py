@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 
 
@@ -17,6 +16,7 @@ def quat_hinge(a: float) -> np.ndarray:
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    import mujoco  # here, not at the top: scenario validation uses this module without the physics
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
     return q

@@ -409,7 +409,7 @@ class RecordingWriter:
             c.put("I", 1, align=4)
         c.put("B", 0, align=1)  # is_bigendian
         c.put("II", step, step * n, align=4)
-        c.uint8s(memoryview(arr).cast("B"))
+        c.uint8s(arr.reshape(-1).view(np.uint8))  # (a cast of an empty view would fail: a cloud may be empty)
         c.put("B", 1, align=1)  # is_dense
         self._write_cdr(topic, "sensor_msgs/msg/PointCloud2", ns, c)
 

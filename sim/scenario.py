@@ -327,6 +327,7 @@ def _check(sc: Scenario, src: str) -> None:
     if sc.dig_region:
         _check_region(sc.dig_region, t, src)
     _check_camera(sc.sensors.stereo, "sensors.stereo", src)
+    _check_camera_sees_digs(sc.sensors.stereo, "sensors.stereo", sc.digs, sc.terrain.ground_z, src)
     if not sc.digs:
         raise ScenarioError(f"{src}: digs: at least one dig is needed")
 
@@ -364,6 +365,24 @@ def _check_camera(cam: Camera, key: str, src: str) -> None:
     if d < MIN_CAMERA_AXIS_M:
         raise ScenarioError(f"{src}: {key}.look_at: {d:.3g} m from {key}.position; the optical axis needs "
                             f"at least {MIN_CAMERA_AXIS_M} m")
+
+
+def _check_camera_sees_digs(cam: Camera, key: str, digs: list, ground_z: float, src: str) -> None:
+    """Every dig's entry point, on the mean ground, must fall in the image and within max_range: a camera
+    aimed elsewhere would simulate the whole run for nothing to measure."""
+    import numpy as np
+    from sim.frames import optical_frame
+    R = optical_frame(cam.position, cam.look_at, cam.roll_deg)
+    for i, dg in enumerate(digs):
+        v = R.T @ (np.array([dg.x, dg.y, ground_z]) - np.asarray(cam.position))
+        u, w = (cam.fx * v[0] / v[2] + (cam.width - 1) / 2.0, cam.fx * v[1] / v[2] + (cam.height - 1) / 2.0) \
+            if v[2] > 0 else (math.inf, math.inf)
+        if not (v[2] > 0 and 0 <= u < cam.width and 0 <= w < cam.height):
+            raise ScenarioError(f"{src}: {key}: digs[{i}] ({dg.x}, {dg.y}) is outside the camera's view; aim "
+                                f"{key}.look_at at the dig area")
+        if v[2] >= cam.max_range:
+            raise ScenarioError(f"{src}: {key}: digs[{i}] ({dg.x}, {dg.y}) lies {v[2]:.1f} m deep in the view, "
+                                f"beyond {key}.max_range ({cam.max_range} m)")
 
 
 # Recording size model, calibrated on the default scenario (5 digs, 640 x 360, 3 frames a burst, 100 Hz):

@@ -299,3 +299,18 @@ def test_loader_ends_in_a_scenario_or_one_error_line(data):
 @given(st.text(alphabet="{}[]:,-#&*!|>'\"%@` \n\tab1e.9", max_size=60))
 def test_loader_on_arbitrary_text(text):
     _load_text(text)
+
+
+@pytest.mark.parametrize("stereo, says", [
+    ({"max_range": 0.5}, "beyond sensors.stereo.max_range"),
+    ({"look_at": [1.9, 0.0, 100.0]}, "outside the camera's view"),
+    ({"position": [1e6, 0.0, 1.0]}, "beyond sensors.stereo.max_range"),
+    ({"look_at": [1.9, 3.0, -0.4]}, "outside the camera's view"),
+])
+def test_a_camera_that_cannot_see_the_digs_is_refused_before_the_run(tmp_path, stereo, says):
+    from sim import ScenarioError, load_scenario
+    path = tmp_path / "cam.yaml"
+    path.write_text(yaml.safe_dump({"digs": [{"x": 2.0, "y": 0.0}], "sensors": {"stereo": stereo}}))
+    with pytest.raises(ScenarioError, match=says) as e:
+        load_scenario(path)
+    assert str(path) in str(e.value) and "\n" not in str(e.value)

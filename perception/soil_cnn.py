@@ -344,7 +344,8 @@ def train(images: Sequence[np.ndarray], labels: np.ndarray, classes: Sequence[st
             sched.step()
             step += 1
             acc = float((out.argmax(1) == y).float().mean())
-            run_loss = float(loss) if run_loss is None else 0.9 * run_loss + 0.1 * float(loss)
+            lv = float(loss.detach())
+            run_loss = lv if run_loss is None else 0.9 * run_loss + 0.1 * lv
             run_acc = acc if run_acc is None else 0.9 * run_acc + 0.1 * acc
             if progress is not None:
                 progress(step, steps, run_loss, run_acc)

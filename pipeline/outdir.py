@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -28,8 +29,25 @@ class Interrupted(BaseException):
         self.name, self.code = name, code
 
 
+SIM_OUTPUTS = ("recording.mcap", "truth.json", "truth_terrain.npz", "truth_trajectory.npz")
+MONITOR_OUTPUTS = ("metrics.json", "report.md", "plots")
+FRESH_LOCK_S = 5.0  # an empty lock file younger than this belongs to a run that is just starting
+
+
+def superseded(staged: set[str]) -> tuple[str, ...]:
+    """Earlier outputs that a run's new files make stale: a new recording supersedes everything derived
+    from the old one, new metrics the old monitoring outputs."""
+    if staged & set(SIM_OUTPUTS):
+        return SIM_OUTPUTS + MONITOR_OUTPUTS
+    if staged & set(MONITOR_OUTPUTS):
+        return MONITOR_OUTPUTS
+    return ()
+
+
 def check_target(target: Path) -> None:
     """Refuse a target that is a file or lies under one, before anything is written."""
+    if target.name in ("", ".", ".."):
+        raise OutputError(f"{str(target) or repr('')}: give --out a folder name (not the current or parent folder)")
     if target.exists() and not target.is_dir():
         raise OutputError(f"{target}: is a file, not a folder (choose another --out)")
     for p in target.parents:
@@ -55,11 +73,14 @@ def _lock(lock: Path, target: Path) -> None:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
             try:
-                pid = int(lock.read_text().strip() or "0")
+                text = lock.read_text().strip()
+                pid = int(text or "0")
+                young = not text and time.time() - lock.stat().st_mtime < FRESH_LOCK_S
             except (OSError, ValueError):
-                pid = 0
-            if pid and _pid_alive(pid):
-                raise OutputError(f"{target}: another extwin run (pid {pid}) is writing there; wait for it or "
+                pid, young = 0, True
+            if young or (pid and _pid_alive(pid)):
+                who = f"pid {pid}" if pid else "just starting"
+                raise OutputError(f"{target}: another extwin run ({who}) is writing there; wait for it or "
                                   f"choose another --out") from None
             lock.unlink(missing_ok=True)  # left by a killed run
             continue
@@ -74,8 +95,15 @@ def _commit(stage: Path, target: Path) -> None:
     files = sorted(p for p in stage.rglob("*") if p.is_file() and ".replaced" not in p.relative_to(stage).parts)
     aside = stage / ".replaced"
     moved: list[tuple[Path, Path | None]] = []
+    stale = [target / n for n in superseded({f.relative_to(stage).parts[0] for f in files})
+             if (target / n).exists()]
+    cleared: list[Path] = []
     try:
         target.mkdir(parents=True, exist_ok=True)
+        aside.mkdir(exist_ok=True)
+        for old in stale:  # earlier outputs of the same kind go aside: no mix of two runs' files
+            os.replace(old, aside / (".stale-" + old.name))
+            cleared.append(old)
         for src in files:
             rel = src.relative_to(stage)
             dest = target / rel
@@ -100,6 +128,8 @@ def _commit(stage: Path, target: Path) -> None:
                 os.replace(backup, dest)
             else:
                 dest.unlink(missing_ok=True)
+        for old in reversed(cleared):
+            os.replace(aside / (".stale-" + old.name), old)
         why = exc if isinstance(exc, OutputError) else exc.strerror or type(exc).__name__
         raise OutputError(f"{target}: cannot write the outputs ({why}); the earlier results are untouched") from None
 
@@ -117,8 +147,9 @@ def staged_output(target: str | Path) -> Iterator[Path]:
     lock = parent / f".{target.name}.lock"
     try:
         _lock(lock, target)
-    except PermissionError:
-        raise OutputError(f"{target}: cannot write beside it in {parent} (permission denied)") from None
+    except OSError as exc:  # permission, a read-only or full file system, a path under /proc ...
+        raise OutputError(f"{target}: cannot write beside it in {parent} ({exc.strerror or type(exc).__name__})") \
+            from None
     stage = parent / f".{target.name}.staging-{os.getpid()}"
     try:
         shutil.rmtree(stage, ignore_errors=True)
@@ -135,8 +166,3 @@ def staged_output(target: str | Path) -> Iterator[Path]:
         shutil.rmtree(stage, ignore_errors=True)
         lock.unlink(missing_ok=True)
 
-
-def stale_staging(target: str | Path) -> list[Path]:
-    """Staging folders beside target that a killed run left (for tools that want to find its partial log)."""
-    target = Path(target)
-    return sorted(target.parent.glob(f".{target.name}.staging-*"))

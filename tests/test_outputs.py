@@ -34,8 +34,42 @@ def test_a_good_run_replaces_its_files_and_keeps_the_others(tmp_path):
         assert contents(out)["metrics.json"] == "old metrics"  # nothing moves before the end
     assert (out / "metrics.json").read_text() == "new metrics"
     assert (out / "plots" / "a.png").read_text() == "png"
-    assert (out / "report.md").read_text() == "old report" and (out / "notes.txt").read_text() == "mine"
+    # the old report belonged to the old metrics: it goes with them; files that are not outputs stay
+    assert not (out / "report.md").exists() and (out / "notes.txt").read_text() == "mine"
     assert leftovers(tmp_path) == []
+
+
+def test_a_new_recording_supersedes_everything_derived_from_the_old_one(tmp_path):
+    out = tmp_path / "run"
+    old_run(out)
+    (out / "plots").mkdir()
+    (out / "plots" / "old.png").write_text("old plot")
+    (out / "recording.mcap").write_text("old recording")
+    with staged_output(out) as stage:  # what `extwin sim` writes
+        (stage / "recording.mcap").write_text("new recording")
+        (stage / "truth.json").write_text("new truth")
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "recording.mcap", "truth.json"]
+    with staged_output(out) as stage:  # what `extwin monitor` writes into the folder of its recording
+        (stage / "metrics.json").write_text("metrics")
+    assert (out / "recording.mcap").read_text() == "new recording"  # monitoring keeps its input
+    assert (out / "metrics.json").read_text() == "metrics"
+
+
+@pytest.mark.parametrize("target", ["", ".", "..", "/proc/sys/extwin_out"])
+def test_an_out_that_is_no_folder_of_its_own_is_one_line(tmp_path, monkeypatch, target):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(OutputError) as e:
+        with staged_output(target):
+            pass
+    assert "\n" not in str(e.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_empty_lock_of_a_run_just_starting_is_respected(tmp_path):
+    (tmp_path / ".run.lock").write_text("")
+    with pytest.raises(OutputError, match="another extwin run"):
+        with staged_output(tmp_path / "run"):
+            pass
 
 
 @pytest.mark.parametrize("fail", [ValueError("region has a NaN"), OSError("disk"), RuntimeError("diverged")])

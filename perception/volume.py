@@ -126,6 +126,46 @@ def _bbox(p: np.ndarray) -> tuple[float, float, float, float]:
     return float(x0), float(x1), float(y0), float(y1)
 
 
+COVER_SPACINGS = 3.0       # sub-cell size in point spacings: ~9 points each, so an empty one is a real gap
+COVER_MAX_SUBCELLS = 4_000_000
+
+
+def covered_area(ref: np.ndarray, cur: np.ndarray, grid: Grid,
+                 box: tuple[float, float, float, float]) -> np.ndarray | None:
+    """Per cell of `grid`, the area (m²) inside box (xmin, xmax, ymin, ymax; m) where both (N,3) clouds have
+    points; None when the cells are not much larger than the point spacing (then a cell counts whole).
+
+    Measured on k x k sub-cells of each grid cell, a few point spacings wide, so a cell much larger than
+    the point spacing counts by the part the clouds actually cover, whatever the footprint's shape.
+    """
+    x0, x1, y0, y1 = box
+    spacing = float(np.sqrt(max((x1 - x0) * (y1 - y0), 1e-12) / min(len(ref), len(cur))))
+    k = int(grid.cell // (COVER_SPACINGS * spacing))
+    n_sub = (x1 - x0) * (y1 - y0) / (grid.cell / max(k, 1)) ** 2
+    if n_sub > COVER_MAX_SUBCELLS:
+        k = int(k / np.sqrt(n_sub / COVER_MAX_SUBCELLS))
+    if k < 2:
+        return None
+    sub = grid.cell / k
+    ox, oy = grid.x0 - grid.cell / 2, grid.y0 - grid.cell / 2  # the sub-cell lattice of the grid's cells
+    i0, j0 = int(np.floor((x0 - ox) / sub)), int(np.floor((y0 - oy) / sub))
+    nx, ny = int(np.ceil((x1 - ox) / sub)) - i0 or 1, int(np.ceil((y1 - oy) / sub)) - j0 or 1
+    covered = np.ones(ny * nx, bool)
+    for p in (ref, cur):
+        i = np.clip(np.floor((p[:, 0] - ox) / sub).astype(np.int64) - i0, 0, nx - 1)
+        j = np.clip(np.floor((p[:, 1] - oy) / sub).astype(np.int64) - j0, 0, ny - 1)
+        covered &= np.bincount(j * nx + i, minlength=covered.size) > 0
+    # each covered sub-cell's area, clipped to the box, goes to the grid cell it belongs to
+    left, bottom = ox + (i0 + np.arange(nx)) * sub, oy + (j0 + np.arange(ny)) * sub
+    wx = np.clip(np.minimum(left + sub, x1) - np.maximum(left, x0), 0, None)
+    wy = np.clip(np.minimum(bottom + sub, y1) - np.maximum(bottom, y0), 0, None)
+    gi = np.clip((i0 + np.arange(nx)) // k, 0, grid.nx - 1)
+    gj = np.clip((j0 + np.arange(ny)) // k, 0, grid.ny - 1)
+    flat = (gj[:, None] * grid.nx + gi[None, :]).ravel()
+    w = (wy[:, None] * wx[None, :]).ravel()
+    return np.bincount(flat[covered], w[covered], minlength=grid.nx * grid.ny).reshape(grid.ny, grid.nx)
+
+
 def cloud_cut_fill(ref_pts: np.ndarray, cur_pts: np.ndarray, cell: float,
                    roi: tuple[float, float, float, float] | None = None, fill: bool = False,
                    names: tuple[str, str] = ("reference", "current"), lod_k: float = LOD_K) -> VolumeResult:
@@ -157,6 +197,12 @@ def cloud_cut_fill(ref_pts: np.ndarray, cur_pts: np.ndarray, cell: float,
             raise ValueError(f"roi: must be finite, got {tuple(roi)}")
         if not (x1 > x0 and y1 > y0):
             raise ValueError(f"roi: min must be below max, got {tuple(roi)}")
+        # only points inside the ROI: a cell larger than it must not average ground outside it
+        inside = [(p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1) for p in (ref, cur)]
+        for name, k in zip(names, inside):
+            if not k.any():
+                raise ValueError(f"{name}: no point inside the region of interest")
+        ref, cur = ref[inside[0]], cur[inside[1]]
     else:
         x0, x1, y0, y1 = _bbox(np.vstack([ref[:, :2], cur[:, :2]]))
     # the box both clouds span inside the region: where a height change can be measured at all
@@ -180,6 +226,9 @@ def cloud_cut_fill(ref_pts: np.ndarray, cur_pts: np.ndarray, cell: float,
                          f"{cy0:.3f}..{cy1:.3f})")
     area = np.clip(np.minimum(X + h, sx1) - np.maximum(X - h, sx0), 0, None) * \
         np.clip(np.minimum(Y + h, sy1) - np.maximum(Y - h, sy0), 0, None)
+    cover = covered_area(ref, cur, grid, (sx0, sx1, sy0, sy1))
+    if cover is not None:
+        area = cover
     region = in_region if roi is not None else in_region & (g_ref.known | g_cur.known)
     if not (region & g_ref.known & g_cur.known).any():
         raise ValueError(f"{names[0]}, {names[1]}: no cell of {cell} m is measured in both clouds")

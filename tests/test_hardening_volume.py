@@ -192,3 +192,19 @@ def test_a_las_header_that_claims_more_points_than_the_file_holds(tmp_path):
     p.write_bytes(bytes(b))
     with pytest.raises(CloudError, match="more than its"):
         read_cloud(p)
+
+
+@pytest.mark.parametrize("cell", [0.05, 0.3, 3.0, 10.0, 1e6])
+def test_cells_past_a_round_footprint_count_by_the_covered_area(cell):
+    """A disk-shaped site (no rectangle to clip to) with a 0.1 m^3 pit: cells count by what the clouds cover."""
+    from perception.volume import cloud_cut_fill
+    rng = np.random.default_rng(3)
+    n = 150_000
+    r, a = np.sqrt(rng.uniform(0, 1, n)), rng.uniform(0, 2 * np.pi, n)
+    xy = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    pit = (np.abs(xy[:, 0]) < 0.25) & (np.abs(xy[:, 1]) < 0.2)  # 0.5 x 0.4 x 0.5 m
+    ref = np.column_stack([xy, np.zeros(n)])
+    cur = np.column_stack([xy, np.where(pit, -0.5, 0.0)])
+    assert cloud_cut_fill(ref, cur, cell).net_m3 == pytest.approx(0.1, rel=0.03)
+    # an ROI smaller than one cell: only the points inside it count
+    assert cloud_cut_fill(ref, cur, cell, roi=(-0.5, 0.5, -0.5, 0.5)).net_m3 == pytest.approx(0.1, rel=0.03)

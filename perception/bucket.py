@@ -15,6 +15,8 @@ import numpy as np
 
 from perception.machine import Machine
 
+PROFILE_TOLERANCE = 0.01  # relative: mesh and profile volumes of one bucket agree to float32 round-off
+
 
 @dataclass(frozen=True)
 class Bucket:
@@ -43,6 +45,12 @@ class Bucket:
             raise ValueError(f"{mesh_path}: not a triangle mesh")
         opening = opening_corners(mesh)
         struck = volume_under_opening(mesh, opening)
+        # carving and loads use the machine file's profile: it must describe the same bucket as the mesh
+        x, z = machine.bucket_profile[:, 0], machine.bucket_profile[:, 1]
+        profile_m3 = abs(0.5 * (np.dot(x, np.roll(z, -1)) - np.dot(z, np.roll(x, -1)))) * machine.bucket_width
+        if not abs(struck - profile_m3) <= PROFILE_TOLERANCE * max(profile_m3, 1e-12):
+            raise ValueError(f"{mesh_path}: holds {struck:.4f} m3 under its opening, but the machine file's "
+                             f"bucket_profile x bucket_width is {profile_m3:.4f} m3: not the same bucket")
         t = machine.pin("bucket", "T")
         hw = machine.cutting_edge_half_width
         edge = np.array([[t[0], -hw, t[1]], [t[0], hw, t[1]]])

@@ -181,3 +181,23 @@ def test_snapshot_restore_replays_the_same_steps():
     w.restore(snap)
     b = run()
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+
+
+def test_in_the_trench_the_wall_resists_and_the_open_cut_does_not(trench):
+    loop, _ = trench
+    w = loop.world
+    soil, tool = w.soil, w.tool
+    i = int(round((2.0 - soil.x0) / soil.cell))
+    ys = soil.y0 + np.arange(soil.shape[0]) * soil.cell
+    h = soil.height()[:, i]
+    floor = h.min()
+    j_floor = int(np.argmin(h))
+    j_wall = j_floor + int(np.argmax(h[j_floor:] > floor + 0.15))  # the first cell of the side wall
+    assert j_wall > j_floor
+    tip = np.array([2.0, ys[j_wall] - 0.5 * soil.cell, floor + 0.05])
+    R, p = w.ex.bucket_frame()
+    com = p.copy()
+    into_wall = tool.wrench(R, p, com, tip, np.array([0.0, 0.2, 0.0]))[0]
+    assert into_wall[1] < -100.0  # sideways into the wall, in no soil phase at all
+    up = tool.wrench(R, p, com, np.array([2.0, ys[j_floor], floor + 0.01]), np.array([0.0, 0.0, 0.2]))[0]
+    assert abs(up[2] + tool.load.sum() * 9.81) < 1e-9  # lifting out of the open cut: only the load's weight

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import SHORT, write_scenario
+from perception.contract import TIP_NOISE_FREE_M, TIP_RMS_WITH_NOISE_M
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from pipeline.cli import main
@@ -63,10 +64,10 @@ def test_tip_from_recorded_lvdt_within_5mm_rms(short_run):
     est = lk.tip_world(lk.joint_angles(p.strokes), p.swing)
     true = np.stack([np.interp(p.t, tr["t"], tr["tip_world"][:, k]) for k in range(3)], 1)
     err = np.linalg.norm(est - true, axis=1)
-    assert np.sqrt(np.mean(err ** 2)) <= 5e-3
+    assert np.sqrt(np.mean(err ** 2)) <= TIP_RMS_WITH_NOISE_M
     # noise-free strokes from the physics reproduce the MuJoCo tip to 1 mm
     exact = lk.tip_world(lk.joint_angles(tr["strokes"]), tr["swing"])
-    assert np.abs(exact - tr["tip_world"]).max() <= 1e-3
+    assert np.abs(exact - tr["tip_world"]).max() <= TIP_NOISE_FREE_M
 
 
 def test_pressures_give_the_cylinder_force(short_run):

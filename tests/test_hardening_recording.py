@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from perception.contract import (CAPTURE, JOINT_NAMES, REFERENCE, STEREO_FRAME, STEREO_POINTS,
+from perception.contract import (CAPTURE, JOINT_NAMES, JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_POINTS,
                                  WORLD)
 from pipeline.cli import main
 from pipeline.monitor import STAGES, run_pipeline
@@ -190,7 +190,7 @@ def test_a_truncated_file_is_a_clean_prefix_and_a_corrupt_one_reads_on(rec, tmp_
     got = [(m.topic, m.t) for m in iter_messages(over)]
     lost = set(whole) - set(got)
     assert got[-1] == whole[-1] and 0 < len(lost) < 60 and set(got) <= set(whole)
-    assert {t for t, _ in lost} == {"/excavator/joint_states"}
+    assert {t for t, _ in lost} == {JOINT_STATES}
 
 
 def test_a_capture_announced_by_the_markers_may_not_be_missing(tmp_path):

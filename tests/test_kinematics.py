@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
+from perception.contract import CYLINDERS, TIP_NOISE_FREE_M
 from perception.kinematics import Linkage
 from sim.excavator import Excavator, build_model
 
@@ -56,7 +57,7 @@ def test_tip_from_strokes_under_physics(lk, ex):
         mujoco.mj_step(ex.model, ex.data, nstep=300)
         measured = ex.cylinder_lengths() - lk.l0
         est = lk.tip_world(lk.joint_angles(measured[None]), ex.swing())[0]
-        assert np.linalg.norm(est - ex.tip()) <= 1e-3
+        assert np.linalg.norm(est - ex.tip()) <= TIP_NOISE_FREE_M
 
 
 def test_round_trips(lk):
@@ -112,7 +113,7 @@ def test_machine_table_is_the_shared_kinematics():
     for body in ("base", "boom", "arm", "side_link", "bucket_link", "bucket"):
         for name, xy in ref[body].items():
             assert mine["pins"][body][name] == xy
-    for c in ("boom", "arm", "bucket"):
+    for c in CYLINDERS:
         for k in ("from", "to", "l0", "stroke_max"):
             assert mine["cylinders"][c][k] == ref["cylinders"][c][k]
 
@@ -161,7 +162,11 @@ def test_heaped_capacity_is_a_1_to_1_heap_over_the_opening():
     height = np.minimum.reduce([u, length - u, v, b.width - v])
     heap = height.sum() * (length / n) * (b.width / n)
     assert b.heaped_m3 - b.struck_m3 == pytest.approx(heap, rel=1e-4)
-    assert np.allclose(b.cutting_edge[:, 0], 0.4) and np.allclose(np.abs(b.cutting_edge[:, 1]), 0.1905)
+    from perception.machine import Machine
+    m = Machine.load()  # the edge runs through the tip pin T, over the machine file's half width
+    hw = m.cutting_edge_half_width
+    assert np.allclose(b.cutting_edge[:, [0, 2]], m.pin("bucket", "T"))
+    assert np.allclose(np.sort(b.cutting_edge[:, 1]), [-hw, hw])
 
 
 def _strike_cap(mesh):
@@ -176,3 +181,19 @@ def _strike_cap(mesh):
     top = hull.vertices[:, 2] > -5e-4
     faces = [f for f in hull.faces if top[f].all()]
     return hull.vertices, np.asarray(faces)
+
+
+def test_a_cad_mesh_of_another_bucket_is_refused(tmp_path):
+    import trimesh
+    from models import BUCKET_STL
+    from perception.bucket import Bucket
+    mesh = trimesh.load(BUCKET_STL, force="mesh")
+    mesh.apply_scale(1.2)  # 73 % more volume than the machine file's profile
+    path = tmp_path / "other.stl"
+    mesh.export(path)
+    with pytest.raises(ValueError, match="not the same bucket") as e:
+        Bucket.load(mesh_path=path)
+    assert str(path) in str(e.value)
+    (tmp_path / "junk.stl").write_text("not a mesh")
+    with pytest.raises(ValueError, match="junk.stl"):
+        Bucket.load(mesh_path=tmp_path / "junk.stl")

@@ -26,7 +26,7 @@ def test_default_run_within_the_accuracy_target(default_run):
         assert GROUND_VOLUME.within(d["ground_volume_m3"], truth), d["index"]
         assert d["within_target"] is True
         assert d["coverage"] >= 0.99
-        assert 0 < d["ground_volume_sigma_m3"] < 0.002
+        assert 0 < d["ground_volume_sigma_m3"] < GROUND_VOLUME.abs  # the noise alone stays within the target
         assert d["registration"]["accepted"]
         assert truth > prev  # each dig adds volume
         prev = truth

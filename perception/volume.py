@@ -36,8 +36,9 @@ class VolumeResult:
 
     def summary(self) -> str:
         """One line for people: the reference is the earlier surface, so cut is what was removed."""
-        return (f"cut {self.cut_m3:.4f} m3   fill {self.fill_m3:.4f} m3   (beyond {self.lod_k:g} sigma)   "
-                f"net {self.net_m3:.4f} m3   coverage {self.coverage:.3f}   1-sigma {self.sigma_m3:.4f} m3   "
+        m3 = lambda v: f"{v:.4f}".replace("-0.0000", "0.0000")  # no negative zero for people
+        return (f"cut {m3(self.cut_m3)} m3   fill {m3(self.fill_m3)} m3   (beyond {self.lod_k:g} sigma)   "
+                f"net {m3(self.net_m3)} m3   coverage {self.coverage:.3f}   1-sigma {m3(self.sigma_m3)} m3   "
                 f"({self.cells} cells, {self.below_lod_cells} below detection, {self.filled_cells} filled)")
 
 

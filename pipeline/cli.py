@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -39,22 +40,32 @@ def _default_out(sc) -> Path:
 
 def _sim(args) -> int:
     from pipeline.outdir import OutputError, staged_output
-    from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig
     try:
         sc = _scenario(args)
         args.target = Path(args.out)
+    except (ScenarioError, ValueError) as exc:
+        return _scenario_error(exc, args)
+    from sim import simulate  # the physics loads only for a valid scenario
+    try:
         with staged_output(args.target) as stage:
             res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
-    except (ScenarioError, UnreachableDig, InstabilityError) as exc:
+    except (UnreachableDig, InstabilityError) as exc:
         return _scenario_error(exc, args)
-    except (OutputError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except OutputError as exc:
+        return _error(exc, args)
     print(f"scenario {sc.name} (seed {sc.seed}): {res.sim_time_s:.1f} s simulated in {res.wall_time_s:.1f} s "
           f"({res.sim_time_s / res.wall_time_s:.1f}x real time)")
     print(dig_table(res.digs))
     print(f"wrote {args.target / 'recording.mcap'}, truth.json, truth_terrain.npz, truth_trajectory.npz")
     return 0
+
+
+def _error(exc: Exception, args) -> int:
+    """One line, exit code 2; a path inside the run's staging folder is named by where it was going."""
+    text = re.sub(r"[^\s:]*\.[^/\s]+\.staging-\d+", str(getattr(args, "target", "")), str(exc))
+    print(f"error: {text}", file=sys.stderr)
+    return 2
 
 
 def dig_table(digs: Sequence[Any]) -> str:
@@ -73,19 +84,25 @@ def _run(args) -> int:
     from pipeline.outdir import OutputError, staged_output
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
-    from sim import InstabilityError, ScenarioError, UnreachableDig, simulate
+    from sim import InstabilityError, ScenarioError, UnreachableDig
     try:
         sc = _scenario(args)
         args.target = Path(args.out) if args.out else _default_out(sc)
+    except (ScenarioError, ValueError) as exc:
+        return _scenario_error(exc, args)
+    from sim import simulate  # the physics loads only for a valid scenario
+    try:
         # the recording, the truth and the monitoring outputs land together or not at all
         with staged_output(args.target) as stage:
             res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
-            st = run_pipeline(stage / "recording.mcap", stage / "truth.json", out=stage, sim_s=res.wall_time_s)
-    except (ScenarioError, UnreachableDig, InstabilityError) as exc:
+            try:
+                st = run_pipeline(stage / "recording.mcap", stage / "truth.json", out=stage, sim_s=res.wall_time_s)
+            except ValueError as exc:  # the pipeline's own refusals (a grid too large, a region unseen)
+                raise RecordingError(str(exc)) from None
+    except (UnreachableDig, InstabilityError) as exc:
         return _scenario_error(exc, args)
-    except (RecordingError, OutputError, ValueError) as exc:  # each names its file; a grid too large is a ValueError
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except (RecordingError, OutputError) as exc:
+        return _error(exc, args)
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
           f"monitored in {st.timing_s['pipeline']:.1f} s")
     print(volume_table(st))

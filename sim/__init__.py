@@ -5,6 +5,7 @@ loop (MuJoCo, Open3D) loads only when `simulate` is first used, so scenario vali
 `extwin schema` stay light.
 """
 from sim.dig import UnreachableDig
+from sim.errors import InstabilityError
 from sim.scenario import (RecordingEstimate, Scenario, ScenarioError, check_recording_size,
                           estimate_recording_size, load_scenario, schema_rows)
 
@@ -16,7 +17,4 @@ def __getattr__(name: str):
     if name in ("simulate", "SimResult"):
         from sim import run
         return getattr(run, name)
-    if name == "InstabilityError":
-        from sim import world
-        return world.InstabilityError
     raise AttributeError(f"module 'sim' has no attribute {name!r}")

@@ -103,9 +103,13 @@ def dig_waypoints(lk: Linkage, dig, height_at, clearance: float) -> dict[str, Wa
     lat = np.array([-0.15, 0.0, 0.15])
     R, L = np.meshgrid(bf + rr, lat, indexing="ij")
     h = height_at(np.stack([R * c - L * s, R * s + L * c], -1).reshape(-1, 2)).reshape(len(rr), len(lat))
-    z0, z1 = float(np.median(h[:6])), float(np.median(h[5:]))
     ra = bf + np.array([r0, r0 + 0.1, r0 + 0.2])
-    z_front = float(np.nanmax(height_at(np.stack([ra * c, ra * s], 1))))
+    front = height_at(np.stack([ra * c, ra * s], 1))
+    if not (np.isfinite(h).all() and np.isfinite(front).all()):
+        raise UnreachableDig(f"dig at ({dig.x}, {dig.y}): its drag path (length {dig.drag_length} m towards the "
+                             f"machine) runs off the terrain")
+    z0, z1 = float(np.median(h[:6])), float(np.median(h[5:]))
+    z_front = float(np.max(front))
     top = float(np.nanmax(h)) + clearance
     return {
         "approach": Waypoint(psi, r0 + 0.05, max(z0, z_front) + 0.20, PEN_PHI),
@@ -166,7 +170,10 @@ def clear_path(lk: Linkage, a: Waypoint, b: Waypoint, height_at, profile: np.nda
 def check_reachable(lk: Linkage, digs, dump, height_at) -> None:
     """Fail before simulating if any dig's or the dump's waypoints are out of reach."""
     for i, d in enumerate(digs):
-        wps = dig_waypoints(lk, d, height_at, 0.35)
+        try:
+            wps = dig_waypoints(lk, d, height_at, 0.35)
+        except UnreachableDig as exc:
+            raise UnreachableDig(f"digs[{i}]: {exc}") from None
         for name, w in wps.items():
             if np.isnan(clip_bucket_angle(lk, w.r, w.z, w.phi)).any():
                 raise UnreachableDig(f"digs[{i}] ({d.x}, {d.y}, depth {d.depth}): the {name} point "

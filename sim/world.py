@@ -16,6 +16,7 @@ from perception.bucket import Bucket
 from perception.contract import CYLINDERS
 from perception.kinematics import Linkage
 from perception.machine import Machine
+from sim.errors import InstabilityError
 from sim.excavator import Excavator, build_model
 from sim.hydraulics import StrokeServo
 from sim.scenario import Scenario
@@ -35,16 +36,12 @@ def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
     return dict(zip(STREAMS, np.random.SeedSequence(seed).spawn(len(STREAMS))))
 
 
-class InstabilityError(RuntimeError):
-    """The physics diverged (NaN or huge accelerations): the run cannot go on."""
-
-
 def _keep_warning(msg: str) -> None:
     # MuJoCo's default handler appends to MUJOCO_LOG.TXT in the working directory; the World raises instead
-    _warnings.append(msg)
+    _last_warning[:] = [msg]
 
 
-_warnings: list[str] = []
+_last_warning: list[str] = []  # only the latest: the World that diverged reads it at once
 mujoco.set_mju_user_warning(_keep_warning)
 
 
@@ -184,7 +181,7 @@ class World:
         self.physics_wall += time.perf_counter() - t0
         bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number + d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number
         if bad:  # MuJoCo has already reset the state to qpos0: going on would simulate nonsense
-            msg = _warnings[-1] if _warnings else "bad accelerations"
+            msg = _last_warning[0] if _last_warning else "bad accelerations"
             raise InstabilityError(f"t={self.t:.2f} s: the physics diverged ({msg.split('.')[0]})")
 
     # --- snapshot ---------------------------------------------------------------------------------

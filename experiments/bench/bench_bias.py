@@ -2,7 +2,8 @@
 
 Each seed is a new terrain roughness, sensor noise and camera sway. For every dig the signed relative error
 of the accumulated ground volume against the simulator's truth is collected; the mean over all runs and its
-standard error are printed per dig and overall. Target (issue 7): the mean within +-0.3 % of truth.
+standard error are printed per dig and overall (overall, over the per-run means: the digs of one run share
+its reference and registration, so they are not independent). Target (issue 7): the mean within +-0.3 % of truth.
 
     python experiments/bench/bench_bias.py [SCENARIO] [--seeds 20] [--noise-scale 1.0] [--out DIR]
 """
@@ -50,8 +51,10 @@ def main() -> int:
     for k in range(e.shape[1]):
         print(f"{k:>4}{mean[k]:>14.3f}{se[k]:>11.3f}{int(np.sum(e[:, k] < 0)):>7}")
     flat = e[np.isfinite(e)]
-    print(f"all {flat.mean():>13.3f}{flat.std(ddof=1) / np.sqrt(flat.size):>11.3f}{int(np.sum(flat < 0)):>7}"
-          f"  of {flat.size}; target: mean within +-0.3 %")
+    # one run's digs share its reference capture and registration: the runs, not the digs, are independent
+    runs = np.nanmean(e, axis=1)
+    print(f"all {flat.mean():>13.3f}{runs.std(ddof=1) / np.sqrt(len(runs)):>11.3f}{int(np.sum(flat < 0)):>7}"
+          f"  of {flat.size} digs; standard error over the {len(runs)} run means; target: mean within +-0.3 %")
     if args.out:
         Path(args.out).write_text(json.dumps({"relative_error_pct": e.tolist()}))
     return 0

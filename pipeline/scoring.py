@@ -9,6 +9,8 @@ import json
 import math
 from dataclasses import fields
 
+import numpy as np
+
 from perception.contract import GROUND_VOLUME
 from pipeline.recording import RecordingError
 from pipeline.state import DigScore, RunState, Truth, TruthDig
@@ -64,7 +66,20 @@ def read_truth(state: RunState) -> Truth:
         if theirs is not None and ours is not None and theirs != ours:
             raise RecordingError(f"{path}: {name} {theirs!r} does not match the recording {state.recording} "
                                  f"({ours!r}): truth of another run")
+    # same name, seed and dig count can still be another scenario: the twin writes its dig region to both
+    theirs, ours = data.get("dig_region"), md.record.get("dig_region")
+    if theirs is not None and ours is not None and not _same_polygon(theirs, ours):
+        raise RecordingError(f"{path}: dig_region does not match the recording {state.recording}'s: truth of "
+                             f"another run")
     return truth
+
+
+def _same_polygon(a, b) -> bool:
+    try:
+        pa, pb = np.asarray(a, float), np.asarray(b, float)
+    except (TypeError, ValueError):
+        return False
+    return pa.shape == pb.shape and bool(np.allclose(pa, pb, atol=1e-9))
 
 
 def scores(state: RunState) -> dict[int, DigScore]:

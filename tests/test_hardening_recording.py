@@ -335,3 +335,13 @@ def test_fuzz_random_files(tmp_path, data, magic):
     p = tmp_path / "r.mcap"
     p.write_bytes((b"\x89MCAP0\r\n" if magic else b"") + data)
     read_everything(p)
+
+
+def test_truth_of_another_scenario_with_the_same_name_seed_and_digs_is_refused(tmp_path, short_run):
+    from pipeline.monitor import run_pipeline
+    from pipeline.recording import RecordingError
+    truth = json.loads((short_run["dir"] / "truth.json").read_text())
+    truth["dig_region"] = [[x + 0.5, y] for x, y in truth["dig_region"]]
+    (tmp_path / "truth.json").write_text(json.dumps(truth))
+    with pytest.raises(RecordingError, match="dig_region does not match"):
+        run_pipeline(short_run["dir"] / "recording.mcap", tmp_path / "truth.json")

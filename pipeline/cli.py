@@ -180,26 +180,25 @@ def _seed(text: str) -> int:
     return v
 
 
-def _lod_k(text: str) -> float:
-    """--lod-k: a finite number of standard errors >= 0."""
+def _number(text: str, what: str, allow_zero: bool) -> float:
+    """A finite number > 0 (or >= 0 with allow_zero) for an option, or argparse's one-line error."""
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite k >= 0, got {text!r}")
+    if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+        raise argparse.ArgumentTypeError(f"expected a finite {what}, got {text!r}")
     return v
+
+
+def _lod_k(text: str) -> float:
+    """--lod-k: a finite number of standard errors >= 0."""
+    return _number(text, "k >= 0", allow_zero=True)
 
 
 def _cell(text: str) -> float:
     """--cell: a finite length > 0, m."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite cell size > 0 m, got {text!r}")
-    return v
+    return _number(text, "cell size > 0 m", allow_zero=False)
 
 
 def _classify(args) -> int:

@@ -121,19 +121,33 @@ def test_resistance_acts_wherever_the_blade_meets_soil():
     assert np.allclose(up, 0.0)
 
 
-def test_a_dig_into_a_static_pile_carves_it(tmp_path):
+def test_a_dig_into_a_static_pile_carves_it(tmp_path, monkeypatch):
     from conftest import write_scenario
-    from sim import load_scenario, simulate
+    from sim import load_scenario
+    from sim.cycle import run_digs
+    from sim.run import prepare
+    from sim.truth import TruthRecorder
     sc = {"name": "pile", "seed": 1, "terrain": {"material": "natural_ground_1"},
           "piles": [{"x": 2.0, "y": 0.0, "height": 0.35, "radius": 0.7, "material": "sand"}],
           "digs": [{"x": 2.0, "y": 0.0, "depth": 0.1, "drag_length": 0.3}], "dump": {"x": 0.3, "y": 1.9}}
-    r = simulate(load_scenario(write_scenario(tmp_path / "pile.yaml", sc)), None, progress=False, cameras=False)
-    d = r.digs[0]
+    loop = prepare(load_scenario(write_scenario(tmp_path / "pile.yaml", sc)), cameras=False)
+    soil = loop.world.soil
+    masses = {"start": soil.total_mass()}
+    after_lift = TruthRecorder.after_lift
+
+    def weigh_after_lift(self):
+        masses["lift"] = soil.total_mass()  # the ground's own books, apart from the truth's tally
+        after_lift(self)
+
+    monkeypatch.setattr(TruthRecorder, "after_lift", weigh_after_lift)
+    run_digs(loop, progress=False)
+    d = loop.truth.digs[0]
     assert d.material == "sand"
+    # what left the ground by the lift is what the bucket holds: nothing pours before it tips
+    assert masses["start"] - masses["lift"] == pytest.approx(d.carried_mass_kg, rel=1e-9)
     assert d.carried_mass_kg > 10.0
     sand = NAMES.index("sand")
     assert d.cut_mass_kg[sand] > 0.9 * d.cut_mass_kg.sum()  # the pile, not the ground under it
-
 
 def test_a_fresh_model_is_assembled_and_steps_stably(tmp_path, monkeypatch):
     import mujoco

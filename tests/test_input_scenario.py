@@ -202,7 +202,8 @@ def test_recording_estimate_matches_the_measured_default():
     est = estimate_recording_size(load_scenario())
     assert isinstance(est, RecordingEstimate)
     assert 0.082 <= est.gb <= 0.11
-    assert 149 <= est.duration_s <= 180
+    simulated_s = est.duration_s  # simulated seconds of the run, not a wall-clock timing
+    assert 149 <= simulated_s <= 180
     assert est.frames == 18
     big = load_scenario()
     big.sensors.stereo.width = big.sensors.stereo.height = 4096

@@ -22,6 +22,8 @@ STEREO_POINTS = "/stereo/points"
 STEREO_IMAGE = "/stereo/left/image_raw"
 STEREO_INFO = "/stereo/left/camera_info"
 BUCKET_CAM_POINTS = "/bucket_cam/points"
+BUCKET_CAM_IMAGE = "/bucket_cam/left/image_raw"
+BUCKET_CAM_INFO = "/bucket_cam/left/camera_info"
 LIDAR_POINTS = "/lidar/points"
 
 
@@ -35,6 +37,7 @@ PRESSURE_TOPICS = {pressure_topic(c, s): (c, s) for c in CYLINDERS for s in CHAM
 # --- frames ------------------------------------------------------------------------------------------
 WORLD = "world"
 STEREO_FRAME = "stereo_left_optical"
+BUCKET_CAM_FRAME = "bucket_cam_left_optical"
 LIDAR_FRAME = "lidar"
 
 
@@ -51,13 +54,14 @@ string phase
 """
 REFERENCE = "reference"   # phase of the camera burst before the first dig
 CAPTURE = "capture"       # phase of the camera burst after each dig
+SHOW = "show"             # phase of each bucket-camera hold of a dig: the loaded bucket held in its view
 METADATA = "extwin"       # name of the MCAP metadata record (scenario, seed, dig region, machine)
 
 # --- metrics.json ------------------------------------------------------------------------------------
 METRICS_KEYS = ("scenario", "seed", "digs", "calibration", "occlusion", "map5d", "timing_s")
 DIG_KEYS = ("index", "ground_volume_m3", "ground_volume_truth_m3", "bank_volume_truth_m3",
-            "ground_volume_sigma_m3", "coverage", "bucket_volume_m3", "bucket_volume_truth_m3",
-            "bucket_volume_accumulated_m3", "force_index_n", "contact_point", "material")
+            "ground_volume_sigma_m3", "coverage", "bucket_volume_m3", "bucket_volume_sigma_m3",
+            "bucket_volume_truth_m3", "bucket_volume_accumulated_m3", "bucket_registration", "force_index_n", "contact_point", "material")
 
 
 # --- accuracy targets --------------------------------------------------------------------------------
@@ -82,5 +86,8 @@ CALIBRATED_GROUND_VOLUME = Target(0.05, 0.0, "5 %")
 OCCLUDED_VOLUME = Target(0.0, 0.002, "0.002 m³")
 TIP_NOISE_FREE_M = 1e-3
 TIP_RMS_WITH_NOISE_M = 5e-3
+BUCKET_POSE_ROTATION_DEG = 0.2       # bucket pose after registration to the CAD mesh
+BUCKET_POSE_TRANSLATION_M = 2e-3
+PAPER_CALIBRATION_OFFSET_M3 = 0.018  # the paper's Table 2: average ground - bucket offset
 REGISTRATION_ROTATION_DEG = 0.1
 REGISTRATION_TRANSLATION_M = 5e-3

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.bucket_volume import BucketVolume
 from perception.heightmap import Grid, HeightGrid
 from perception.registration import Registration
 from perception.volume import LOD_K, VolumeResult
@@ -34,6 +35,10 @@ class MonitorConfig:
     # default: the recording scenario's (a field log without them gets no segment classes, with a note)
     segments: list[dict] | None = None
     soil_weights: Path | None = None  # soil-CNN weights; default: the shipped models/soil_cnn.pt
+    bucket_mesh: Path | None = None   # the bucket's CAD mesh; default: the project's models/meshes/bucket.stl
+    # a calibration fitted on another run (its metrics.json, or a JSON with slope and offset_m3): ground
+    # volume is then predicted from this run's bucket volumes alone and scored (paper §6.2.3)
+    calibration: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,61 @@ class GroundVolumes:
     reference: HeightGrid
     digs: dict[int, GroundVolume]
     notes: dict[int, str] = field(default_factory=dict)
+
+
+@dataclass
+class BucketScan:
+    """One dig's bucket-camera frames, merged in the bucket frame that the kinematics gives (m)."""
+    index: int                      # dig index
+    t: float                        # s since the recording's first message, of its first frame
+    points: np.ndarray              # (N, 3) in the kinematic bucket frame (perception.bucket's convention)
+    pose: np.ndarray                # (4, 4) kinematic bucket -> world at the first frame
+    frames: int
+    holds: int                      # show markers (bucket poses) the frames came from
+
+
+@dataclass(frozen=True)
+class BucketEstimate:
+    """One dig's loose volume in the bucket; volume is None without a scan (note says why)."""
+    index: int
+    volume: BucketVolume | None
+    accumulated_m3: float | None    # sum of the bucket volumes of this and the earlier digs (None once one is missing)
+    frames: int = 0
+    pose: np.ndarray | None = None  # (4, 4) registered bucket -> world at the first frame
+    note: str | None = None
+
+    @property
+    def volume_m3(self) -> float | None:
+        return None if self.volume is None else self.volume.volume_m3
+
+
+@dataclass(frozen=True)
+class BucketVolumes:
+    """The bucket-volume part, per dig index that had a show (or was expected to have one)."""
+    digs: dict[int, BucketEstimate]
+    mesh: str                       # the CAD mesh used
+    note: str | None = None         # e.g. the recording has no bucket camera
+
+
+@dataclass(frozen=True)
+class CalibrationFit:
+    """Least squares ground = slope * bucket_accumulated + offset_m3 (m³) over n digs, its r²; swell = 1/slope - 1."""
+    slope: float
+    offset_m3: float
+    r2: float
+    n: int
+    swell: float
+    source: str                     # "this run" or the file it was read from
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The ground-vs-bucket calibration: this run's own fit, the one applied (given, or else this run's), and per
+    dig the ground volume predicted from bucket volumes alone with it (m³)."""
+    fit: CalibrationFit | None
+    applied: CalibrationFit | None
+    predicted_m3: dict[int, float]
+    note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +239,9 @@ class RunState:
     captures: Captures | None = None
     registration: dict[int, RegistrationCheck] | None = None
     ground: GroundVolumes | None = None
+    bucket_scans: dict[int, BucketScan] | None = None   # pipeline.bucket: the merged bucket-camera scans
+    bucket: BucketVolumes | None = None                 # pipeline.bucket: the loose volume in the bucket
+    calibration: Calibration | None = None              # pipeline.calibration: ground vs bucket volume
     soil_classes: SoilClasses | None = None     # pipeline.soil_classes: CNN class per terrain segment
     # scoring, only with a truth file
     truth: Truth | None = None

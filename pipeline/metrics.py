@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict
 from pathlib import Path
 
-from perception.contract import DIG_KEYS, METRICS_KEYS
+from perception.contract import DIG_KEYS, METRICS_KEYS, PAPER_CALIBRATION_OFFSET_M3
+from pipeline import calibration as cal
 from pipeline.scoring import TRUTH_FIELDS
-from pipeline.state import DigEstimate, RunState
+from pipeline.state import CalibrationFit, DigEstimate, RunState
 
 
 def dig_metrics(state: RunState, est: DigEstimate) -> dict:
@@ -28,10 +30,64 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
         row.update(asdict(truth))
     if score is not None:
         row.update(asdict(score))
+    row.update(bucket_metrics(state, i))
     for k in DIG_KEYS:
         if k not in row and k not in TRUTH_FIELDS:
             row[k] = None  # a capability not built yet: the key is there, the value null
     return row
+
+
+def bucket_metrics(state: RunState, index: int) -> dict:
+    """One dig's bucket-volume keys (m³): estimate, 1σ, accumulated, registration, coverage, a note when null;
+    with truth, the accumulated truth and the error / BUCKET_VOLUME verdict (null where there is no estimate)."""
+    b = state.bucket.digs.get(index) if state.bucket else None
+    v = None if b is None else b.volume
+    row = {"bucket_volume_m3": None if v is None else v.volume_m3,
+           "bucket_volume_sigma_m3": None if v is None else v.sigma_m3,
+           "bucket_volume_accumulated_m3": None if b is None else b.accumulated_m3,
+           "bucket_registration": None if v is None else {"fitness": v.fitness, "rmse_m": v.rmse_m,
+                                                          "accepted": v.accepted, "transform": v.transform.tolist()},
+           "bucket_coverage": None if v is None else v.coverage,
+           "bucket_frames": None if b is None else b.frames}
+    if row["bucket_volume_m3"] is None:
+        if b is not None:
+            why = b.note or (None if v is None else v.note)
+        else:
+            why = None if state.bucket is None else state.bucket.note or "no bucket scan of this dig"
+        row["bucket_note"] = why or "no bucket camera"
+    if state.truth_of(index) is not None:
+        score = cal.bucket_score(state, index)
+        row["bucket_volume_accumulated_truth_m3"] = cal.accumulated_bucket_truth(state).get(index)
+        row["bucket_error_m3"] = None if score is None else score.error_m3
+        row["bucket_within_target"] = None if score is None else score.within_target
+    return row
+
+
+def _finite(v):
+    return v if not isinstance(v, float) or math.isfinite(v) else None
+
+
+def fit_metrics(fit: CalibrationFit | None) -> dict | None:
+    """A calibration fit as JSON: slope, offset_m3 (m³), r2, n, swell, source; non-finite numbers as null."""
+    return None if fit is None else {k: _finite(v) for k, v in asdict(fit).items()}
+
+
+def calibration_metrics(state: RunState) -> dict | None:
+    """metrics.json `calibration`: this run's fit, the applied one, per-dig predictions (scored with truth), the
+    truth fit, the Table 2 average difference (estimated, true) beside the paper's; None before the stage runs."""
+    c = state.calibration
+    if c is None:
+        return None
+    rows = cal.table2_rows(state)
+    return {"fit": fit_metrics(c.fit), "applied": fit_metrics(c.applied),
+            "in_sample": None if c.applied is None else c.applied.source == cal.THIS_RUN,
+            "predicted": [asdict(p) for p in cal.predictions(state)],
+            "truth_fit": fit_metrics(cal.truth_fit(state)),
+            "mean_difference_m3": cal.mean_difference([r["ground_m3"] for r in rows],
+                                                      [r["bucket_accumulated_m3"] for r in rows]),
+            "mean_difference_truth_m3": cal.mean_difference([r["ground_truth_m3"] for r in rows],
+                                                            [r["bucket_accumulated_truth_m3"] for r in rows]),
+            "paper_offset_m3": PAPER_CALIBRATION_OFFSET_M3, "note": c.note}
 
 
 def recording_metrics(state: RunState) -> dict | None:
@@ -75,7 +131,7 @@ def metrics_dict(state: RunState) -> dict:
          "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny},
          "recording": recording_metrics(state),
          "digs": [dig_metrics(state, e) for e in state.estimates()],
-         "map5d": map5d_metrics(state)}
+         "map5d": map5d_metrics(state), "calibration": calibration_metrics(state)}
     for k in METRICS_KEYS:
         m.setdefault(k, None)
     m["timing_s"] = dict(state.timing_s)

@@ -6,9 +6,11 @@ from pathlib import Path
 import numpy as np
 
 from perception.contract import GROUND_VOLUME
+from pipeline import calibration as cal
 from pipeline.state import RunState
 
 CLOUD_SAMPLE = 60000  # points per scatter panel: enough to see the ground, quick to draw
+MESH_SAMPLE = 20000   # points sampled on the bucket's CAD mesh for the registration figure
 
 
 def write_plots(state: RunState) -> list[Path]:
@@ -23,9 +25,150 @@ def write_plots(state: RunState) -> list[Path]:
         paths.append(_height_difference(state, plt, plots / "height_difference.png"))
     if state.captures.digs:
         paths.append(_clouds(state, plt, plots / "cloud_before_after.png"))
+    paths += bucket_plots(state, plt, plots)
     if state.soil_classes is not None and state.soil_classes.model_info.get("heldout"):
         paths.append(_soil_confusion(state, plt, plots / "soil_confusion.png"))
     return paths
+
+
+def bucket_plots(state: RunState, plt, folder: Path) -> list[Path]:
+    """The bucket figures that have data: ground vs accumulated bucket per dig (paper Figs 18-19), the calibration
+    fit (Fig. 20), a scan registered to the CAD mesh (Figs 13-14); none without a bucket volume."""
+    bv = state.bucket
+    if bv is None or not any(b.volume_m3 is not None for b in bv.digs.values()):
+        return []
+    paths = [_bucket_vs_ground(state, plt, folder / "bucket_vs_ground.png")]
+    c = state.calibration
+    if (c is not None and (c.fit is not None or c.applied is not None)) or cal.truth_fit(state) is not None:
+        paths.append(_calibration_fit(state, plt, folder / "calibration_fit.png"))
+    shown = [i for i, b in sorted(bv.digs.items())
+             if b.volume is not None and b.volume.accepted and state.bucket_scans and i in state.bucket_scans
+             and len(state.bucket_scans[i].points)]
+    if shown:
+        paths.append(_bucket_registration(state, plt, shown[-1], folder / "bucket_registration.png"))
+    return paths
+
+
+def _series(values) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def _bucket_vs_ground(state: RunState, plt, path: Path) -> Path:
+    """Per dig: ground estimate and accumulated bucket estimate (±2σ), the ground predicted from the bucket volumes
+    with the applied calibration, and the truths (m³)."""
+    rows = cal.table2_rows(state)
+    idx = [r["index"] + 1 for r in rows]
+    ground = {e.index: e.ground for e in state.estimates()}
+    gsig = [0.0 if ground.get(r["index"]) is None else ground[r["index"]].volume.sigma_m3 for r in rows]
+    var, bsig = 0.0, {}
+    for i, b in sorted(state.bucket.digs.items()):  # the accumulated bucket volume's σ: the digs' σ in quadrature
+        var += (b.volume.sigma_m3 or 0.0) ** 2 if b.volume is not None and b.volume_m3 is not None else 0.0
+        bsig[i] = np.sqrt(var)
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    ax.errorbar(idx, _series(r["ground_m3"] for r in rows), yerr=2 * np.array(gsig), marker="o", capsize=3,
+                color="C0", label="ground estimate (stereo, ±2σ)")
+    ax.errorbar(idx, _series(r["bucket_accumulated_m3"] for r in rows),
+                yerr=2 * np.array([bsig.get(r["index"], 0.0) for r in rows]), marker="o", capsize=3, color="C1",
+                label="accumulated bucket estimate (±2σ)")
+    c = state.calibration
+    if c is not None and c.predicted_m3:
+        ax.plot(idx, _series(c.predicted_m3.get(r["index"]) for r in rows), "^:", color="C2",
+                label="ground predicted from bucket" + (" (in sample)" if c.applied is c.fit else ""))
+    gt = _series(r["ground_truth_m3"] for r in rows)
+    if np.isfinite(gt).any():
+        ax.plot(idx, gt, "s--", color="C0", mfc="none", label="ground truth")
+        ax.plot(idx, _series(r["bucket_accumulated_truth_m3"] for r in rows), "s--", color="C1", mfc="none",
+                label="accumulated bucket truth (loose)")
+    ax.set_xlabel("dig")
+    ax.set_ylabel("accumulated volume (m³)")
+    ax.set_xticks(idx)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Ground vs accumulated bucket volume — {state.metadata.scenario}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _calibration_fit(state: RunState, plt, path: Path) -> Path:
+    """Ground vs accumulated bucket volume (m³): the estimates with this run's fit line, the applied fit where it is
+    another run's, the truths with the twin's exact fit."""
+    rows = cal.table2_rows(state)
+    c, tf = state.calibration, cal.truth_fit(state)
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    xs = [v for r in rows for v in (r["bucket_accumulated_m3"], r["bucket_accumulated_truth_m3"]) if v is not None]
+    x = np.linspace(0.0, max(xs) * 1.05 if xs else 1.0, 50)
+    ax.plot(_series(r["bucket_accumulated_m3"] for r in rows), _series(r["ground_m3"] for r in rows), "o",
+            color="C0", label="estimates")
+    lines = [(None if c is None else c.fit, "C0", "-", "fit")]
+    if c is not None and c.applied is not None and c.applied is not c.fit:
+        lines.append((c.applied, "C2", "-.", f"applied ({Path(c.applied.source).name})"))
+    if tf is not None:
+        ax.plot(_series(r["bucket_accumulated_truth_m3"] for r in rows), _series(r["ground_truth_m3"] for r in rows),
+                "s", color="C1", mfc="none", label="truth")
+        lines.append((tf, "C1", "--", "truth fit"))
+    for f, colour, style, name in lines:
+        if f is not None:
+            r2 = "" if f.r2 != f.r2 else f", r² {f.r2:.3f}"
+            ax.plot(x, cal.predict_ground(f, x), style, color=colour,
+                    label=f"{name}: {f.slope:.3f}·b {'+' if f.offset_m3 >= 0 else '−'} {abs(f.offset_m3):.4f}{r2}")
+    ax.plot(x, x, ":", color="grey", lw=0.8, label="ground = bucket")
+    ax.set_xlabel("accumulated bucket volume (m³, loose)")
+    ax.set_ylabel("ground volume (m³)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Ground vs accumulated bucket volume")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def scan_in_bucket_frame(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """(N, 3) scan points (m) into the registered bucket frame: inv(T) p, T the registration's bucket -> scan."""
+    Ti = np.linalg.inv(np.asarray(transform, float))
+    return np.asarray(points, float) @ Ti[:3, :3].T + Ti[:3, 3]
+
+
+def _bucket_registration(state: RunState, plt, index: int, path: Path) -> Path:
+    """One dig's merged bucket scan, mapped into the registered bucket frame (inverse of bucket -> scan), over
+    points sampled on the CAD mesh: side (x-z) and opening (x-y) views, m."""
+    import trimesh
+
+    from perception.bucket import Bucket
+    est, scan = state.bucket.digs[index], state.bucket_scans[index]
+    T = np.asarray(est.volume.transform, float)
+    mesh = Bucket.load(mesh_path=state.cfg.bucket_mesh).mesh
+    model, _ = trimesh.sample.sample_surface(mesh, MESH_SAMPLE, seed=0)
+    rng = np.random.default_rng(0)
+    p = scan.points[np.all(np.isfinite(scan.points), axis=1)]
+    p = p[rng.choice(len(p), min(len(p), CLOUD_SAMPLE), replace=False)]
+    p = scan_in_bucket_frame(p, T)
+    v = est.volume
+    # the side view is a slice across the middle of the width (a cross-section), the other looks into the opening
+    y0, y1 = mesh.bounds[:, 1]
+    band = 0.08 * (y1 - y0)
+    mid = lambda q: np.abs(q[:, 1] - 0.5 * (y0 + y1)) < band
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), layout="constrained")
+    views = (((0, 2), mid, f"cross-section: a {2 * band * 100:.0f} cm slice across the middle (x–z)"),
+             ((0, 1), lambda q: np.ones(len(q), bool), "into the opening (x–y)"))
+    for ax, ((a, b), keep, title) in zip(axes, views):
+        m, q = model[keep(model)], p[keep(p)]
+        ax.scatter(m[:, a], m[:, b], s=0.5, c="0.55", alpha=0.5, label="CAD model (sampled)")
+        sc = ax.scatter(q[:, a], q[:, b], s=0.6, c=q[:, 2], cmap="viridis", label="scan, registered")
+        ax.set_xlabel("xyz"[a] + " (m, bucket frame)")
+        ax.set_ylabel("xyz"[b] + " (m, bucket frame)")
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(fontsize=7, markerscale=10, loc="best")
+    fig.colorbar(sc, ax=axes, label="scan z (m, bucket frame)", shrink=0.8)
+    vol = "—" if v.volume_m3 is None else f"{v.volume_m3:.4f} m³"
+    fig.suptitle(f"Bucket scan of dig {index} registered to the CAD mesh: fitness {v.fitness:.3f}, "
+                 f"RMSE {v.rmse_m * 1000:.1f} mm, {scan.frames} frames; volume {vol}", fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _soil_confusion(state: RunState, plt, path: Path) -> Path:

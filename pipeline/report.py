@@ -3,10 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from perception.contract import GROUND_VOLUME
-from pipeline.state import DigEstimate, RunState
+from perception.contract import (BUCKET_VOLUME, CALIBRATED_GROUND_VOLUME, GROUND_VOLUME,
+                                  PAPER_CALIBRATION_OFFSET_M3)
+from pipeline import calibration as cal
+from pipeline.state import CalibrationFit, DigEstimate, RunState
 
 SOIL_PLOT = "soil_confusion.png"
+BUCKET_PLOTS = ("bucket_vs_ground.png", "calibration_fit.png", "bucket_registration.png")  # plots.py writes them
 
 
 def _fmt(v, nd=4) -> str:
@@ -91,6 +94,98 @@ def soil_rows(state: RunState) -> list[str]:
     return lines
 
 
+def _within(text: str) -> str:
+    """A target's text as a phrase: "within 5 % or 0.001 m³ of truth, whichever is larger"."""
+    head, _, tail = text.partition(", ")
+    return f"within {head} of truth{', ' + tail if tail else ''}"
+
+
+def _has_bucket(state: RunState) -> bool:
+    return state.bucket is not None and bool(state.bucket.digs)
+
+
+def _yes(ok) -> str:
+    return "—" if ok is None else ("yes" if ok else "no")
+
+
+def _fit_row(name: str, f: CalibrationFit | None) -> str:
+    if f is None:
+        return f"| {name} | — | — | — | — | — |"
+    g = lambda v, nd: _fmt(v if v == v else None, nd)  # NaN (not given, or no swell explains the slope): —
+    return f"| {name} | {f.slope:.4f} | {f.offset_m3:.4f} | {g(f.r2, 4)} | {f.n or '—'} | {g(f.swell, 3)} |"
+
+
+def bucket_rows(state: RunState) -> list[str]:
+    """The bucket-volume section (paper §6.2.1, §6.2.3): per-dig bucket volume, the Table 2 analogue, the
+    calibration fits beside the paper's offset, the ground predicted from bucket volumes; one line without it."""
+    if not _has_bucket(state):
+        why = state.bucket.note if state.bucket is not None and state.bucket.note else \
+            "no bucket camera in this recording"
+        return [f"**Bucket volume:** {why}: no bucket volume and no ground-vs-bucket calibration.", ""]
+    bv = state.bucket
+    lines = ["## Bucket volume (paper §6.2.1)", "",
+             f"Bucket-camera scans after each dig, registered to the CAD mesh {bv.mesh}; loose volume between the "
+             f"soil surface and the bucket's inner surface. Target: {_within(BUCKET_VOLUME.text)}.", "",
+             "| dig | bucket m³ | truth m³ | error m³ | error % | 1σ m³ | coverage | registration fitness / RMSE mm | "
+             "frames | within target |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for i in sorted(bv.digs):
+        b, truth, score = bv.digs[i], state.truth_of(i), cal.bucket_score(state, i)
+        v = b.volume
+        tru = None if truth is None else truth.bucket_volume_truth_m3
+        err = None if score is None else score.error_m3
+        pct = 100.0 * err / tru if err is not None and tru else None
+        reg = "—" if v is None else f"{v.fitness:.3f} / {v.rmse_m * 1000:.1f}{'' if v.accepted else ' (rejected)'}"
+        est = _fmt(b.volume_m3) if b.volume_m3 is not None else f"— ({b.note or (v.note if v else 'no scan')})"
+        lines.append(f"| {i} | {est} | {_fmt(tru)} | {_fmt(err)} | {_fmt(pct, 1)} | "
+                     f"{_fmt(None if v is None else v.sigma_m3)} | {_fmt(None if v is None else v.coverage, 3)} | "
+                     f"{reg} | {b.frames} | {_yes(None if score is None else score.within_target)} |")
+    rows = cal.table2_rows(state)
+    lines += ["", "## Ground vs accumulated bucket volume (paper Table 2, §6.2.3)", "",
+              "Accumulated since the reference, m³; difference = ground − accumulated bucket. Truth: the twin's true "
+              "ground volume and the sum of the true loose volumes in the bucket.", "",
+              "| dig | ground estimate | ground truth | accumulated bucket estimate | accumulated bucket truth | "
+              "difference estimate | difference truth |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['index']} | {_fmt(r['ground_m3'])} | {_fmt(r['ground_truth_m3'])} | "
+                     f"{_fmt(r['bucket_accumulated_m3'])} | {_fmt(r['bucket_accumulated_truth_m3'])} | "
+                     f"{_fmt(r['difference_m3'])} | {_fmt(r['difference_truth_m3'])} |")
+    mean = cal.mean_difference([r["ground_m3"] for r in rows], [r["bucket_accumulated_m3"] for r in rows])
+    mean_t = cal.mean_difference([r["ground_truth_m3"] for r in rows],
+                                 [r["bucket_accumulated_truth_m3"] for r in rows])
+    lines += [f"| average | | | | | {_fmt(mean)} | {_fmt(mean_t)} |", "",
+              f"Average difference: the paper's Table 2 gives {PAPER_CALIBRATION_OFFSET_M3:.3f} m³ (ground above the "
+              "accumulated bucket volume).", ""]
+    c = state.calibration
+    if c is None:
+        return lines
+    lines += ["### Calibration: ground = slope × accumulated bucket + offset", "",
+              "slope = 1 / (1 + swell) when the ground loses only what the bucket carries (loose volume = bank "
+              "volume × (1 + swell)); the offset (cumulative m³) is a one-time loss; a loss repeated every dig "
+              "(carry-back, spill per dig) shows as slope.", "",
+              "| fit | slope | offset m³ | r² | digs | swell |", "|---|---|---|---|---|---|",
+              _fit_row("this run (estimates)", c.fit), _fit_row("truth (the twin, exact)", cal.truth_fit(state))]
+    if c.applied is not None and c.applied is not c.fit:
+        lines.append(_fit_row(f"applied: {c.applied.source}", c.applied))
+    lines += [f"| paper, Table 2 (average difference; slope not given) | — | {PAPER_CALIBRATION_OFFSET_M3:.3f} | — | "
+              "15 | — |", ""]
+    if c.note:
+        lines += [f"**Note:** {c.note}", ""]
+    preds = cal.predictions(state)
+    if preds:
+        sample = "in sample: fitted on this run" if c.applied is c.fit else f"out of sample: fitted on " \
+                                                                            f"{c.applied.source}"
+        lines += [f"### Ground volume predicted from bucket volumes alone ({sample})", "",
+                  f"Target: {_within(CALIBRATED_GROUND_VOLUME.text)} (the true ground volume).", "",
+                  "| dig | accumulated bucket m³ | predicted ground m³ | ground estimate (stereo) m³ | truth m³ | "
+                  "error m³ | error % | within target |", "|---|---|---|---|---|---|---|---|"]
+        for p in preds:
+            lines.append(f"| {p.index} | {_fmt(p.bucket_accumulated_m3)} | {_fmt(p.ground_predicted_m3)} | "
+                         f"{_fmt(p.ground_estimate_m3)} | {_fmt(p.ground_volume_truth_m3)} | {_fmt(p.error_m3)} | "
+                         f"{_fmt(p.error_pct, 1)} | {_yes(p.within_target)} |")
+        lines.append("")
+    return lines
+
+
 def write_report(state: RunState) -> Path:
     """Output stage: out/report.md, showing the figures the plots stage wrote."""
     md = state.metadata
@@ -103,9 +198,13 @@ def write_report(state: RunState) -> Path:
              f"Target (DESIGN.md): accumulated ground volume within {head} of truth{', ' + tail if tail else ''}.",
              "", *dig_rows(state), "", *[f"**Note:** {n}" for n in notices(state)], ""]
     for p in state.plots or []:
-        if p.name == SOIL_PLOT:
+        if p.name == SOIL_PLOT or p.name in BUCKET_PLOTS:
             continue
         lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
+    lines += bucket_rows(state)
+    for p in state.plots or []:
+        if p.name in BUCKET_PLOTS:
+            lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines += soil_rows(state)
     for p in state.plots or []:
         if p.name == SOIL_PLOT:

@@ -155,6 +155,22 @@ class Linkage:
         c, s = np.cos(sw), np.sin(sw)
         return np.stack([c * r - s * y, s * r + c * y, self.boom_foot[2] + xz[:, 1]], axis=1)
 
+    def bucket_pose(self, angles: np.ndarray, swing: np.ndarray) -> np.ndarray:
+        """(N,3) joint angles and (N,) swing angles in rad -> (N,4,4) bucket body frame (origin at pin D, the
+        CAD mesh's frame) -> `world`: the hinge turns the bucket chord by the summed angle about -y."""
+        q = _as_n3(angles, "angles")
+        sw = np.broadcast_to(np.asarray(swing, dtype=float), (len(q),))
+        a3 = q.sum(axis=1)
+        c, s, cz, sz = np.cos(a3), np.sin(a3), np.cos(sw), np.sin(sw)
+        T = np.zeros((len(q), 4, 4))
+        # Rz(swing) @ Ry(-a3)
+        T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = cz * c, -sz, -cz * s
+        T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = sz * c, cz, -sz * s
+        T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = s, 0.0, c
+        T[:, :3, 3] = self.plane_to_world(self.wrist(q), sw)
+        T[:, 3, 3] = 1.0
+        return T
+
     def tip_world(self, angles: np.ndarray, swing: np.ndarray) -> np.ndarray:
         """(N,3) joint angles and (N,) swing angles in rad -> (N,3) tip positions in `world`, m."""
         return self.plane_to_world(self.tip(angles), swing)

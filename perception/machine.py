@@ -73,6 +73,14 @@ class Machine:
             raise ValueError(f"{path}: malformed machine parameters ({exc.__class__.__name__}: {exc})") from None
 
     @classmethod
+    def from_dict(cls, d: dict, source: str = "machine record") -> "Machine":
+        """Machine parameters from their decoded YAML mapping (e.g. a recording's metadata record)."""
+        try:
+            return cls._from_dict(Path(source), d)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(f"{source}: malformed machine parameters ({exc.__class__.__name__}: {exc})") from None
+
+    @classmethod
     def _from_dict(cls, path: Path, d: dict) -> "Machine":
         pins = {body: {name: np.asarray(xy, float) for name, xy in table.items()} for body, table in d["pins"].items()}
         cyl = {}

@@ -135,7 +135,7 @@ def load_calibration(path: str | Path) -> CalibrationFit:
 
 def _pairs(state: RunState) -> list[tuple[int, float | None, float | None]]:
     """(index, ground estimate m³, accumulated bucket estimate m³) per dig of the run, in capture order."""
-    digs = state.bucket.digs if state.bucket else {}
+    digs = state.bucket_volumes.digs if state.bucket_volumes else {}
     out = []
     for e in state.estimates() if state.captures else []:
         b = digs.get(e.index)
@@ -148,7 +148,7 @@ def calibration(state: RunState) -> Calibration:
     """Estimation stage: this run's ground-vs-accumulated-bucket fit, the one applied (the configured file's, else
     this run's: in sample) and per dig the ground volume (m³) predicted from the bucket volumes with it."""
     given = None if state.cfg.calibration is None else load_calibration(state.cfg.calibration)
-    bucket = state.bucket
+    bucket = state.bucket_volumes
     if bucket is None or not any(b.volume_m3 is not None for b in bucket.digs.values()):
         why = "no bucket camera" if bucket is None else (bucket.note or "no dig has a bucket volume")
         return Calibration(None, given, {}, f"{why}: no ground-vs-bucket calibration")
@@ -188,7 +188,7 @@ def accumulated_bucket_truth(state: RunState) -> dict[int, float]:
 def bucket_score(state: RunState, index: int) -> DigScore | None:
     """One dig's bucket-volume error (estimate - truth, m³) and the BUCKET_VOLUME verdict; None without either."""
     truth = state.truth_of(index)
-    b = state.bucket.digs.get(index) if state.bucket else None
+    b = state.bucket_volumes.digs.get(index) if state.bucket_volumes else None
     if truth is None or b is None or b.volume_m3 is None:
         return None
     return DigScore(b.volume_m3 - truth.bucket_volume_truth_m3,
@@ -230,7 +230,7 @@ def predictions(state: RunState) -> list[Prediction]:
     cal = state.calibration
     if cal is None:
         return []
-    acc = {b.index: b.accumulated_m3 for b in state.bucket.digs.values()} if state.bucket else {}
+    acc = {b.index: b.accumulated_m3 for b in state.bucket_volumes.digs.values()} if state.bucket_volumes else {}
     ground = {i: g for i, g, _ in _pairs(state)}
     out = []
     for i in sorted(cal.predicted_m3):

@@ -40,7 +40,7 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
 def bucket_metrics(state: RunState, index: int) -> dict:
     """One dig's bucket-volume keys (m³): estimate, 1σ, accumulated, registration, coverage, a note when null;
     with truth, the accumulated truth and the error / BUCKET_VOLUME verdict (null where there is no estimate)."""
-    b = state.bucket.digs.get(index) if state.bucket else None
+    b = state.bucket_volumes.digs.get(index) if state.bucket_volumes else None
     v = None if b is None else b.volume
     row = {"bucket_volume_m3": None if v is None else v.volume_m3,
            "bucket_volume_sigma_m3": None if v is None else v.sigma_m3,
@@ -53,7 +53,7 @@ def bucket_metrics(state: RunState, index: int) -> dict:
         if b is not None:
             why = b.note or (None if v is None else v.note)
         else:
-            why = None if state.bucket is None else state.bucket.note or "no bucket scan of this dig"
+            why = None if state.bucket_volumes is None else state.bucket_volumes.note or "no bucket scan of this dig"
         row["bucket_note"] = why or "no bucket camera"
     if state.truth_of(index) is not None:
         score = cal.bucket_score(state, index)

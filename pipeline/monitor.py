@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pipeline import ground, metrics, plots, reading, registration, report, scoring, soil_classes
+from pipeline import bucket, calibration, ground, metrics, plots, reading, registration, report, scoring, soil_classes
 from pipeline.recording import RecordingError
 from pipeline.state import MonitorConfig, RunState
 
@@ -34,6 +34,9 @@ STAGES: tuple[Stage, ...] = (
     Stage("registration", registration.registrations),
     Stage("ground", ground.ground_volumes),
     Stage("soil_classes", soil_classes.soil_classes),
+    Stage("bucket_scans", bucket.bucket_scans),
+    Stage("bucket_volumes", bucket.bucket_volumes),
+    Stage("calibration", calibration.calibration),
     # new estimation stages (bucket volume, occlusion fill, force index, 5D map, ...) go here
     Stage("truth", scoring.read_truth, SCORE),
     Stage("scores", scoring.scores, SCORE),

@@ -34,7 +34,7 @@ def write_plots(state: RunState) -> list[Path]:
 def bucket_plots(state: RunState, plt, folder: Path) -> list[Path]:
     """The bucket figures that have data: ground vs accumulated bucket per dig (paper Figs 18-19), the calibration
     fit (Fig. 20), a scan registered to the CAD mesh (Figs 13-14); none without a bucket volume."""
-    bv = state.bucket
+    bv = state.bucket_volumes
     if bv is None or not any(b.volume_m3 is not None for b in bv.digs.values()):
         return []
     paths = [_bucket_vs_ground(state, plt, folder / "bucket_vs_ground.png")]
@@ -61,7 +61,7 @@ def _bucket_vs_ground(state: RunState, plt, path: Path) -> Path:
     ground = {e.index: e.ground for e in state.estimates()}
     gsig = [0.0 if ground.get(r["index"]) is None else ground[r["index"]].volume.sigma_m3 for r in rows]
     var, bsig = 0.0, {}
-    for i, b in sorted(state.bucket.digs.items()):  # the accumulated bucket volume's σ: the digs' σ in quadrature
+    for i, b in sorted(state.bucket_volumes.digs.items()):  # the accumulated bucket volume's σ: the digs' σ in quadrature
         var += (b.volume.sigma_m3 or 0.0) ** 2 if b.volume is not None and b.volume_m3 is not None else 0.0
         bsig[i] = np.sqrt(var)
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -137,7 +137,7 @@ def _bucket_registration(state: RunState, plt, index: int, path: Path) -> Path:
     import trimesh
 
     from perception.bucket import Bucket
-    est, scan = state.bucket.digs[index], state.bucket_scans[index]
+    est, scan = state.bucket_volumes.digs[index], state.bucket_scans[index]
     T = np.asarray(est.volume.transform, float)
     mesh = Bucket.load(mesh_path=state.cfg.bucket_mesh).mesh
     model, _ = trimesh.sample.sample_surface(mesh, MESH_SAMPLE, seed=0)

@@ -101,7 +101,7 @@ def _within(text: str) -> str:
 
 
 def _has_bucket(state: RunState) -> bool:
-    return state.bucket is not None and bool(state.bucket.digs)
+    return state.bucket_volumes is not None and bool(state.bucket_volumes.digs)
 
 
 def _yes(ok) -> str:
@@ -119,10 +119,10 @@ def bucket_rows(state: RunState) -> list[str]:
     """The bucket-volume section (paper §6.2.1, §6.2.3): per-dig bucket volume, the Table 2 analogue, the
     calibration fits beside the paper's offset, the ground predicted from bucket volumes; one line without it."""
     if not _has_bucket(state):
-        why = state.bucket.note if state.bucket is not None and state.bucket.note else \
+        why = state.bucket_volumes.note if state.bucket_volumes is not None and state.bucket_volumes.note else \
             "no bucket camera in this recording"
         return [f"**Bucket volume:** {why}: no bucket volume and no ground-vs-bucket calibration.", ""]
-    bv = state.bucket
+    bv = state.bucket_volumes
     lines = ["## Bucket volume (paper §6.2.1)", "",
              f"Bucket-camera scans after each dig, registered to the CAD mesh {bv.mesh}; loose volume between the "
              f"soil surface and the bucket's inner surface. Target: {_within(BUCKET_VOLUME.text)}.", "",

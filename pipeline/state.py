@@ -35,6 +35,7 @@ class MonitorConfig:
     # default: the recording scenario's (a field log without them gets no segment classes, with a note)
     segments: list[dict] | None = None
     soil_weights: Path | None = None  # soil-CNN weights; default: the shipped models/soil_cnn.pt
+    bucket_noise_m: float = 0.003      # bucket-camera depth noise (1 sigma) at the bucket, m
     bucket_mesh: Path | None = None   # the bucket's CAD mesh; default: the project's models/meshes/bucket.stl
     # a calibration fitted on another run (its metrics.json, or a JSON with slope and offset_m3): ground
     # volume is then predicted from this run's bucket volumes alone and scored (paper §6.2.3)
@@ -240,7 +241,7 @@ class RunState:
     registration: dict[int, RegistrationCheck] | None = None
     ground: GroundVolumes | None = None
     bucket_scans: dict[int, BucketScan] | None = None   # pipeline.bucket: the merged bucket-camera scans
-    bucket: BucketVolumes | None = None                 # pipeline.bucket: the loose volume in the bucket
+    bucket_volumes: BucketVolumes | None = None         # pipeline.bucket: the loose volume in the bucket
     calibration: Calibration | None = None              # pipeline.calibration: ground vs bucket volume
     soil_classes: SoilClasses | None = None     # pipeline.soil_classes: CNN class per terrain segment
     # scoring, only with a truth file

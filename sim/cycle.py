@@ -1,5 +1,6 @@
-"""The dig-cycle script: for each dig, approach -> penetrate -> drag -> curl -> lift -> swing -> dump, then
-a camera capture; finally the return home. It drives the world only through World's API, polls the
+"""The dig-cycle script: for each dig, approach -> penetrate -> drag -> curl -> lift -> show -> swing -> dump,
+then a camera capture; finally the return home. In the show phase (with a bucket camera) the loaded bucket is
+held, opening up, at each of the bucket camera's show swing angles for a burst of its frames. It drives the world only through World's API, polls the
 sensors after every tick and tells the truth recorder where in the cycle it is.
 """
 from __future__ import annotations
@@ -7,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from perception.contract import CAPTURE, REFERENCE
+from perception.contract import CAPTURE, REFERENCE, SHOW
 from sim import dig as plan
 from sim.recording import DigEventMsg
 from sim.world import CTRL_DT, Command, World
@@ -33,12 +34,13 @@ def home_pose(lk) -> tuple[float, np.ndarray]:
 class Loop:
     """World, sensors, recorder and truth, advanced together one control tick at a time."""
 
-    def __init__(self, world: World, sensors: list, truth, outputs=None, cameras: list = ()):
+    def __init__(self, world: World, sensors: list, truth, outputs=None, cameras: list = (), bucket_cam=None):
         self.world = world
         self.sensors = sensors
         self.truth = truth
         self.outputs = outputs
         self.cameras = list(cameras)
+        self.bucket_cam = bucket_cam  # a BucketCamSensor, shown the bucket after each dig; None: no show phase
 
     def emit(self, msgs: list) -> None:
         if msgs:
@@ -72,19 +74,30 @@ class Loop:
         for _ in range(int(settle / CTRL_DT)):
             self.tick(Command(strokes[-1], swing[-1]))
 
-    def capture(self, kind: str, index: int) -> None:
-        """A burst of camera frames, the machine holding still."""
-        if not self.cameras:
+    def capture(self, kind: str, index: int, cameras: list | None = None, marker: bool = True) -> None:
+        """A burst of frames of `cameras` (default: the ground cameras), the machine holding still."""
+        cameras = self.cameras if cameras is None else cameras
+        if not cameras:
             return
         w = self.world
-        self.emit([DigEventMsg(w.t, index, kind)])
-        for cam in self.cameras:
+        if marker:
+            self.emit([DigEventMsg(w.t, index, kind)])
+        for cam in cameras:
             self.emit(cam.trigger(kind, index, w.t))
-        self.poll(self.cameras)  # the first frame now; the other sensors already read at this tick
+        self.poll(cameras)  # the first frame now; the other sensors already read at this tick
         hold, sw = w.strokes(), w.ex.swing()
-        n = int(round(max(cam.burst_s for cam in self.cameras) / CTRL_DT))
+        n = int(round(max(cam.burst_s for cam in cameras) / CTRL_DT))
         for _ in range(n):
             self.tick(Command(hold, sw))
+
+    def show(self, index: int) -> None:
+        """The show phase: the loaded bucket held at each show swing angle, a bucket-camera burst at each."""
+        cam = self.bucket_cam
+        if cam is None:
+            return
+        for wp in show_waypoints(self.world.lk, cam.cam.cfg):
+            self.move(SHOW, index, wp, f"digs[{index}] show")  # emits the show marker of this hold
+            self.capture(SHOW, index, [cam], marker=False)
 
     def current_waypoint(self) -> plan.Waypoint:
         w = self.world
@@ -107,6 +120,15 @@ class Loop:
             qs.append(q)
             a = b
         self.phase(name, index, np.concatenate(sws), np.concatenate(qs))
+
+
+def show_waypoints(lk, cfg) -> list[plan.Waypoint]:
+    """The bucket camera's show holds: tip at (show_reach, show_height), the opening level (the bucket chord,
+    which lies in the opening's plane, horizontal and pointing back at the machine: -pi) tilted by
+    show_tilt_deg, at each show swing angle."""
+    phi = -np.pi + np.radians(cfg.show_tilt_deg)
+    return [plan.Waypoint(float(np.radians(sw)), cfg.show_reach, cfg.show_height, float(phi))
+            for sw in cfg.show_swing_deg]
 
 
 def surface_max(world: World, x: float, y: float, radius: float = 0.3) -> float:
@@ -139,6 +161,9 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
                 bar.set_postfix_str(f"{name} t={w.t:.1f}s")
                 if name == "lift":
                     truth.after_lift()
+                    if loop.bucket_cam is not None:
+                        truth.begin_phase(SHOW)
+                        loop.show(i)
             truth.begin_phase(CAPTURE)
             w.empty_bucket()  # what still clings falls off as the bucket shakes
             # the poured heap and anything pushed aside while digging slump to their angle of repose

@@ -111,6 +111,13 @@ class Excavator:
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.site["bucket_T"], v, 0)
         return v[3:].copy()
 
+    def bucket_rgb(self) -> tuple[float, float, float]:
+        """The bucket geom's colour in the MJCF (its material's rgb, 0..1)."""
+        m = self.model
+        g = [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.body["bucket"] and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH][0]
+        mat = m.geom_matid[g]
+        return tuple(float(x) for x in (m.mat_rgba[mat, :3] if mat >= 0 else m.geom_rgba[g, :3]))
+
     def bucket_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Rotation and origin of the bucket body in world."""
         b = self.body["bucket"]

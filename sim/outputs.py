@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.recording import CameraPoseNote, RecordingWriter
+from sim.recording import TRUTH_NOTES, RecordingWriter
 
 RECORDING = "recording.mcap"
 FLUSH_S = 0.1  # wall s: how long written messages may wait in memory before they go to disk
@@ -35,7 +35,7 @@ class RunOutputs:
     def write(self, msgs: list) -> None:
         """Record the messages (truth notes are not part of the log)."""
         for m in msgs:
-            if not isinstance(m, CameraPoseNote):
+            if not isinstance(m, TRUTH_NOTES):
                 self.writer.write_message(m)
 
     def flush(self) -> None:

@@ -516,6 +516,20 @@ class CameraPoseNote:
     position: list
 
 
+@dataclass
+class BucketShowNote:
+    """Truth only, never recorded: the bucket's true pose (bucket -> world) and loose load as a bucket-camera
+    frame saw them."""
+    index: int
+    t: float
+    rotation: list
+    position: list
+    loose_volume_m3: float
+
+
+TRUTH_NOTES = (CameraPoseNote, BucketShowNote)  # what the recorder routes to truth.json, never to the log
+
+
 _PRESSURE_TOPIC: dict[tuple[str, str], tuple[str, str]] = {}
 
 

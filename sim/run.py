@@ -17,6 +17,7 @@ from sim.outputs import RunOutputs
 from sim.scenario import Scenario, check_recording_size, to_dict
 from sim.scene import Scene
 from sim.sensors.base import static_tf
+from sim.sensors.bucket_cam import BucketCamSensor
 from sim.sensors.proprio import ProprioSensor
 from sim.sensors.stereo import StereoSensor
 from sim.truth import DigTruth, TruthRecorder
@@ -59,10 +60,15 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
     region = sc.dig_region or default_dig_region(world.lk, sc.digs)
     truth = TruthRecorder(world, region, sc.sensors.lvdt_rate_hz)
     sensors = [ProprioSensor(sc.sensors, world.machine, np.random.default_rng(streams["proprio"]))]
-    stereo = StereoSensor(sc.sensors.stereo, Scene(world.soil, world.materials,
-                                                   np.random.default_rng(streams["texture"])),
-                          np.random.default_rng(streams["stereo"]), CTRL_DT)
+    scene = Scene(world.soil, world.materials, np.random.default_rng(streams["texture"]), world.bucket,
+                  world.ex.bucket_rgb())
+    stereo = StereoSensor(sc.sensors.stereo, scene, np.random.default_rng(streams["stereo"]), CTRL_DT)
     sensors.append(stereo)
+    bucket_cam = None
+    if cameras and sc.sensors.bucket_cam.enabled:
+        bucket_cam = BucketCamSensor(sc.sensors.bucket_cam, scene, np.random.default_rng(streams["bucket_cam"]),
+                                     CTRL_DT)
+        sensors.append(bucket_cam)
     outputs = None
     if out_dir is not None:
         meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": region, "machine": world.machine.raw,
@@ -71,7 +77,7 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
         li = sc.sensors.lidar
         outputs.write([static_tf(sensors, [(WORLD, LIDAR_FRAME, np.asarray(li.position),
                                             quat_from_matrix(rpy_matrix(li.rpy_deg)))])])
-    return Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [])
+    return Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [], bucket_cam=bucket_cam)
 
 
 def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,

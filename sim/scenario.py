@@ -108,6 +108,24 @@ class Camera:
 
 
 @dataclass
+class BucketCamera(Camera):
+    """The bucket camera: the stereo camera's model on a post beside the swing path (DESIGN.md), shown the
+    loaded bucket after each dig at `show_swing_deg` holds that differ only by the swing."""
+    enabled: bool = _f(True, "-", "show the loaded bucket to this camera after each dig (the 'show' phase)")
+    position: list = _f([1.55, 1.95, 1.3], "m", "camera position in world (on a post beside the swing path)",
+                        length=3)
+    look_at: list = _f([1.2, 1.05, 0.2], "m", "world point on the optical axis (the bucket at the show)",
+                       length=3)
+    jitter_m: float = _f(0.0, "m", "post sway between shows, translation (1 sigma)", 0.0, 0.5)
+    jitter_deg: float = _f(0.0, "deg", "post sway between shows, rotation (1 sigma)", 0.0, 10.0)
+    show_swing_deg: list = _f([35.0, 50.0], "deg", "swing angle of each show hold (1 to 4 holds)")
+    show_reach: float = _f(1.0, "m", "tip x in the boom plane (from the boom foot) during the show", 0.2, 3.0)
+    show_height: float = _f(0.35, "m", "world z of the bucket tip during the show", -1.0, 3.0)
+    show_tilt_deg: float = _f(0.0, "deg", "the opening tilted from level about the boom-plane normal "
+                              "(positive: tip up)", -30.0, 30.0)
+
+
+@dataclass
 class Lidar:
     position: list = _f([0.0, -1.2, 1.6], "m", "LiDAR origin in world", length=3)
     rpy_deg: list = _f([0.0, 15.0, 60.0], "deg", "roll, pitch, yaw of the LiDAR frame in world", length=3)
@@ -122,6 +140,8 @@ class Sensors:
     pressure_max_pa: float = _f(2.5e7, "Pa", "pressure transducer full scale", 1e6, 1e8)
     tf_rate_hz: float = _f(50.0, "Hz", "rate of /tf (from the measured strokes)", 1.0, 1000.0)
     stereo: Camera = field(default_factory=Camera, metadata={"unit": "-", "doc": "stereo camera mount"})
+    bucket_cam: BucketCamera = field(default_factory=BucketCamera,
+                                     metadata={"unit": "-", "doc": "bucket camera mount and show poses"})
     lidar: Lidar = field(default_factory=Lidar, metadata={"unit": "-", "doc": "LiDAR mount"})
 
 
@@ -203,6 +223,10 @@ def _number(v, path: str, src: str, integer: bool = False):
 def _value(tp, meta, v, path: str, src: str):
     if dataclasses.is_dataclass(tp):
         return _build(tp, v, path, src)
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ScenarioError(f"{src}: {path}: expected true or false, got {_show(v)}")
+        return v
     if tp is float:
         v = _number(v, path, src)
     elif tp is int:
@@ -330,6 +354,12 @@ def _check(sc: Scenario, src: str) -> None:
     _check_camera_sees_digs(sc.sensors.stereo, "sensors.stereo", sc.digs, sc.terrain.ground_z, src)
     if not sc.digs:
         raise ScenarioError(f"{src}: digs: at least one dig is needed")
+    bc = sc.sensors.bucket_cam
+    if bc.enabled:
+        _check_camera(bc, "sensors.bucket_cam", src)
+        if not 1 <= len(bc.show_swing_deg) <= 4:
+            raise ScenarioError(f"{src}: sensors.bucket_cam.show_swing_deg: expected 1 to 4 swing angles, "
+                                f"got {len(bc.show_swing_deg)}")
 
 
 def _check_materials(sc: Scenario, src: str) -> None:

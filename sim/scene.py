@@ -1,8 +1,14 @@
 """What the cameras (and later the LiDAR) see: one ray-casting scene of the world, and its appearance.
 
-Today the scene is the terrain mesh through the soil's cell centres (Open3D RaycastingScene, ~30 ms to
-build for 250 x 250 cells); it is rebuilt only when the soil has changed since the last build. The
-appearance is each material's procedural texture, fixed per cell, Lambert-shaded.
+The scene is the terrain mesh through the soil's cell centres (Open3D RaycastingScene, ~30 ms to build for
+250 x 250 cells), rebuilt only when the soil has changed since the last build, and the bucket: its CAD mesh
+at its true pose with the free surface of its load (sim.bucket_load), a small second scene (~1k triangles)
+rebuilt only when the bucket has moved or its load changed. A ray takes the nearer of the two hits.
+The appearance is each material's procedural texture, fixed per cell on the ground and per bucket-frame
+position on the bucket and its load (so it moves with the bucket), Lambert-shaded.
+
+The whole machine enters the scene with the occlusion work (issue 9); until then only the bucket does, and
+only for the sensors that ask for it (the bucket camera): the ground camera's pipeline has no self-filter yet.
 """
 from __future__ import annotations
 
@@ -49,11 +55,28 @@ def shade(base_rgb: np.ndarray, normals: np.ndarray, sun=(0.3, -0.4, 0.87)) -> n
     return base_rgb * (0.35 + 0.65 * lam[:, None])
 
 
-class Scene:
-    """The world as the ray-casting sensors see it; up to date with the soil at each `raycaster()` call."""
+BUCKET_TEXTURE_CONTRAST = 0.35   # worn paint, scratches and caked soil: enough texture for stereo matching
+TEXTURE_CELL_M = 0.01            # grain of the bucket's and the load's texture, m
+MOVED_M = 1e-4                   # the bucket scene is rebuilt once the bucket has moved more than this, m
 
-    def __init__(self, soil, materials: list, texture_rng: np.random.Generator):
+
+class Scene:
+    """The world as the ray-casting sensors see it; up to date with the soil at each `raycaster()` call and
+    with the bucket at each `place_bucket()` call."""
+
+    def __init__(self, soil, materials: list, texture_rng: np.random.Generator, bucket=None,
+                 bucket_rgb=(0.95, 0.65, 0.05)):
         self.soil = soil
+        self.materials = materials
+        self.bucket = bucket
+        self.bucket_rgb = np.asarray(bucket_rgb, float)
+        self._bucket_scene = None
+        self._bucket_key = None       # (R, p, loose volume, material) of the current bucket scene
+        self.bucket_version = 0
+        self.bucket_pose = None       # (R, p) of the bucket as the scene holds it
+        self.bucket_load_m3 = 0.0
+        # a fixed 3D texture in the bucket's frame: the pattern moves with the bucket
+        self._btex = texture_rng.standard_normal((64, 64, 64))
         # a fixed texture per cell: the ground's pattern stays put while the camera looks again
         self.texture = texture_rng.standard_normal(soil.shape)
         self.mat_rgb = np.array([m.color for m in materials])
@@ -71,6 +94,76 @@ class Scene:
             self._base = self.mat_rgb[top] * (1.0 + self.mat_contrast[top] * self.texture)[..., None]
             self._version = s.version
         return self._scene
+
+    @property
+    def terrain_version(self) -> int:
+        """The soil edit counter the terrain scene was built at (-1 before the first build)."""
+        return self._version
+
+    def place_bucket(self, R: np.ndarray, p: np.ndarray, loose_volume_m3: float, material: int) -> None:
+        """Put the bucket (bucket -> world rotation R, origin p, m) with `loose_volume_m3` m^3 of `material`
+        in it into the scene; rebuilt only if it moved more than MOVED_M or its load changed."""
+        from sim.bucket_load import load_surface
+        R, p = np.asarray(R, float), np.asarray(p, float)
+        key = self._bucket_key
+        if key is not None and abs(key[2] - loose_volume_m3) < 1e-9 and key[3] == material and \
+                np.abs(key[1] - p).max() < MOVED_M and np.abs(key[0] - R).max() * 0.5 < MOVED_M:
+            return
+        b = self.bucket
+        sc = o3d.t.geometry.RaycastingScene()
+        sc.add_triangles(o3d.core.Tensor((np.asarray(b.mesh.vertices) @ R.T + p).astype(np.float32)),
+                         o3d.core.Tensor(np.asarray(b.mesh.faces, np.uint32)))
+        v = 0.0
+        if loose_volume_m3 > 1e-7:
+            try:
+                surf = load_surface(b, min(loose_volume_m3, b.heaped_m3), self.materials[material].repose_deg, R)
+            except ValueError:  # tipped past where a load can rest: it is pouring out, no surface to show
+                surf = None
+            if surf is not None and len(surf.faces):
+                sc.add_triangles(o3d.core.Tensor((np.asarray(surf.vertices) @ R.T + p).astype(np.float32)),
+                                 o3d.core.Tensor(np.asarray(surf.faces, np.uint32)))
+                v = loose_volume_m3
+        self._bucket_scene = sc
+        self._bucket_key = (R.copy(), p.copy(), loose_volume_m3, material)
+        self.bucket_pose = (R.copy(), p.copy())
+        self.bucket_load_m3 = v
+        self.bucket_version += 1
+
+    def cast(self, rays: np.ndarray, with_bucket: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Cast (N,6) float32 rays (origin, direction) m: per ray the hit distance (inf where none, in units of
+        the direction's length) and the (N,3) RGB 0..1 of what it hit (shaded)."""
+        terrain = self.raycaster()
+        hit = terrain.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy()
+        normals = hit["primitive_normals"].numpy()
+        on_bucket = np.zeros(len(t), bool)
+        on_load = np.zeros(len(t), bool)
+        if with_bucket and self._bucket_scene is not None:
+            bh = self._bucket_scene.cast_rays(o3d.core.Tensor(rays))
+            tb = bh["t_hit"].numpy()
+            nearer = tb < t
+            t = np.where(nearer, tb, t)
+            normals = np.where(nearer[:, None], bh["primitive_normals"].numpy(), normals)
+            gid = bh["geometry_ids"].numpy()
+            on_bucket, on_load = nearer & (gid == 0), nearer & (gid == 1)
+        ok = np.isfinite(t)
+        rgb = np.zeros((len(t), 3))
+        pts = rays[ok, :3] + rays[ok, 3:] * t[ok, None]
+        ground = ok & ~on_bucket & ~on_load
+        rgb[ground] = self.colour(pts[ground[ok]], normals[ground])
+        for mask, base, contrast in ((on_bucket, self.bucket_rgb, BUCKET_TEXTURE_CONTRAST),
+                                     (on_load, None, None)):
+            if not mask.any():
+                continue
+            R, p = self.bucket_pose
+            pb = (pts[mask[ok]] - p) @ R
+            idx = np.floor(pb / TEXTURE_CELL_M).astype(int) % self._btex.shape[0]
+            tex = self._btex[idx[:, 0], idx[:, 1], idx[:, 2]]
+            if base is None:
+                m = self.materials[self._bucket_key[3]]
+                base, contrast = np.asarray(m.color, float), m.texture_contrast
+            rgb[mask] = shade(base[None, :] * (1.0 + contrast * tex)[:, None], normals[mask])
+        return t, rgb
 
     def colour(self, pts: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """(P,3) RGB in 0..1 of world points on the ground with their normals."""

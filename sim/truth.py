@@ -12,7 +12,7 @@ import numpy as np
 from perception.contract import CYLINDERS
 from perception.volume import polygon_mask
 from sim.hydraulics import net_force
-from sim.recording import CameraPoseNote, PressureMsg
+from sim.recording import BucketShowNote, CameraPoseNote, PressureMsg
 from sim.sensors.base import Schedule
 from sim.terrain import cell_centres
 from sim.world import StepReport, World
@@ -39,6 +39,8 @@ class DigTruth:
     cut_by_phase_m3: dict = field(default_factory=dict)  # bank volume cut in each phase of the cycle
     t_start: float = 0.0
     t_end: float = 0.0
+    loose_volume_shown_m3: float | None = None  # in the bucket at the bucket camera's first frame
+    show: list = field(default_factory=list)    # per bucket-camera frame: t, true bucket pose, loose volume
 
 
 class TruthRecorder:
@@ -118,7 +120,14 @@ class TruthRecorder:
 
     def on_messages(self, msgs: list) -> None:
         for m in msgs:
-            if isinstance(m, CameraPoseNote):
+            if isinstance(m, BucketShowNote):
+                tr = self.digs[m.index] if m.index < len(self.digs) else None
+                if tr is not None:
+                    if not tr.show:  # the loose volume the bucket camera saw, at its first frame
+                        tr.loose_volume_shown_m3 = m.loose_volume_m3
+                    tr.show.append({"t": m.t, "rotation": m.rotation, "position": m.position,
+                                    "loose_volume_m3": m.loose_volume_m3})
+            elif isinstance(m, CameraPoseNote):
                 self.camera_poses.append({"kind": m.kind, "index": m.index, "t": m.t, "rotation": m.rotation,
                                           "position": m.position})
             elif isinstance(m, PressureMsg) and m.cylinder == "bucket":
@@ -137,7 +146,11 @@ class TruthRecorder:
             digs.append({
                 "index": tr.index, "material": tr.material,
                 "bank_volume_cut_m3": tr.bank_volume_cut_m3, "bank_volume_truth_m3": acc_bank,
-                "bucket_volume_truth_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
+                # the load as the bucket camera saw it, where there was a show; else as the lift ended
+                "bucket_volume_truth_m3": (tr.loose_volume_carried_m3 if tr.loose_volume_shown_m3 is None
+                                           else tr.loose_volume_shown_m3),
+                "bucket_volume_after_lift_m3": tr.loose_volume_carried_m3, "bucket_mass_kg": tr.carried_mass_kg,
+                "bucket_show": tr.show,
                 "spilled_bank_m3": tr.spilled_bank_m3, "bank_volume_cut_by_phase_m3": tr.cut_by_phase_m3,
                 "cut_mass_kg": 0.0 if tr.cut_mass_kg is None else float(tr.cut_mass_kg.sum()),
                 "spilled_mass_kg": 0.0 if tr.spilled_mass_kg is None else float(tr.spilled_mass_kg.sum()),

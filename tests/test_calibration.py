@@ -140,7 +140,7 @@ def scenario(name, bucket_loose, slope, offset, noise=0.0, seed=0, ground_est=No
                   metadata=Metadata(name, 1, [[0, 0], [0.4, 0], [0.4, 0.4]], {}, digs=n),
                   region=DigRegion([[0, 0], [0.4, 0], [0.4, 0.4]], GRID, np.ones((4, 4), bool)),
                   captures=Captures(Capture(REFERENCE, 0, 0.0, pts), caps), registration=reg, ground=ground,
-                  bucket=bucket)
+                  bucket_volumes=bucket)
     if truth:
         st.truth = Truth({i: TruthDig(float(ground_t[i]), float(ground_t[i]), float(bucket_loose[i]), "soil")
                           for i in range(n)})
@@ -179,7 +179,7 @@ def test_fitted_on_one_scenario_applied_to_another_out_of_sample(tmp_path):
     b.calibration = c
     assert c.applied.source == str(metrics_a) and c.applied.slope == a.calibration.fit.slope
     assert c.fit.slope != c.applied.slope and "out of sample" in c.note
-    acc = np.array([b.bucket.digs[i].accumulated_m3 for i in range(6)])
+    acc = np.array([b.bucket_volumes.digs[i].accumulated_m3 for i in range(6)])
     expected = a.calibration.fit.slope * acc + a.calibration.fit.offset_m3
     assert [c.predicted_m3[i] for i in range(6)] == pytest.approx(expected, rel=1e-12)
     preds = cal.predictions(b)
@@ -198,10 +198,10 @@ def test_fitted_on_one_scenario_applied_to_another_out_of_sample(tmp_path):
 
 def test_stage_without_bucket_part_too_few_digs_or_a_bad_file(tmp_path):
     st = scenario("a", LOOSE_A, 0.8, 0.01)
-    st.bucket = None
+    st.bucket_volumes = None
     c = cal.calibration(st)
     assert c.fit is None and c.applied is None and c.predicted_m3 == {} and "no bucket camera" in c.note
-    st.bucket = BucketVolumes({}, mesh="m.stl", note="the recording has no bucket camera")
+    st.bucket_volumes = BucketVolumes({}, mesh="m.stl", note="the recording has no bucket camera")
     assert "the recording has no bucket camera" in cal.calibration(st).note
     one = scenario("one", LOOSE_A[:1], 0.8, 0.01)
     c = cal.calibration(one)
@@ -226,15 +226,15 @@ def test_ground_hidden_is_still_predicted_from_the_bucket():
 
 def test_metrics_bucket_keys_and_calibration():
     st = scenario("a", LOOSE_A, 0.8, 0.01, noise=0.02, seed=4)
-    st.bucket.digs[2] = BucketEstimate(2, None, None, note="no show of this dig")
-    st.bucket.digs[3] = dataclasses.replace(st.bucket.digs[3], accumulated_m3=None)
-    st.bucket.digs[4] = dataclasses.replace(st.bucket.digs[4], accumulated_m3=None)
+    st.bucket_volumes.digs[2] = BucketEstimate(2, None, None, note="no show of this dig")
+    st.bucket_volumes.digs[3] = dataclasses.replace(st.bucket_volumes.digs[3], accumulated_m3=None)
+    st.bucket_volumes.digs[4] = dataclasses.replace(st.bucket_volumes.digs[4], accumulated_m3=None)
     st.calibration = cal.calibration(st)
     m = metrics_dict(st)
     json.dumps(m, allow_nan=False)
     d0, d2 = m["digs"][0], m["digs"][2]
     assert set(DIG_KEYS) <= set(d0)
-    b0 = st.bucket.digs[0]
+    b0 = st.bucket_volumes.digs[0]
     assert d0["bucket_volume_m3"] == b0.volume_m3 and d0["bucket_volume_sigma_m3"] == 2e-4
     assert d0["bucket_volume_accumulated_m3"] == b0.accumulated_m3 and d0["bucket_coverage"] == 0.97
     assert d0["bucket_registration"]["fitness"] == 0.9 and d0["bucket_registration"]["rmse_m"] == 0.0015
@@ -252,13 +252,13 @@ def test_metrics_bucket_keys_and_calibration():
     assert [p["index"] for p in c["predicted"]] == [0, 1]  # only digs with an accumulated bucket volume
     assert c["truth_fit"]["slope"] == pytest.approx(0.8) and c["truth_fit"]["n"] == 5
     ground = [st.ground.digs[i].volume.net_m3 for i in (0, 1)]
-    acc = [st.bucket.digs[i].accumulated_m3 for i in (0, 1)]
+    acc = [st.bucket_volumes.digs[i].accumulated_m3 for i in (0, 1)]
     assert c["mean_difference_m3"] == pytest.approx(np.mean(np.subtract(ground, acc)))
 
 
 def test_metrics_without_bucket_part_have_the_keys_null_and_estimates_do_not_depend_on_truth():
     st = scenario("a", LOOSE_A, 0.8, 0.01, truth=False)
-    st.bucket = None
+    st.bucket_volumes = None
     st.calibration = cal.calibration(st)
     m = metrics_dict(st)
     json.dumps(m, allow_nan=False)
@@ -292,7 +292,7 @@ def test_report_has_the_table2_rows_the_fits_and_the_out_of_sample_table(tmp_pat
     text = write_report(b).read_text()
     assert "## Ground vs accumulated bucket volume (paper Table 2" in text
     for i in range(6):
-        g, acc = b.ground.digs[i].volume.net_m3, b.bucket.digs[i].accumulated_m3
+        g, acc = b.ground.digs[i].volume.net_m3, b.bucket_volumes.digs[i].accumulated_m3
         gt = b.truth.digs[i].ground_volume_truth_m3
         bt = sum(LOOSE_B[:i + 1])
         assert f"| {i} | {g:.4f} | {gt:.4f} | {acc:.4f} | {bt:.4f} | {g - acc:.4f} | {gt - bt:.4f} |" in text
@@ -308,7 +308,7 @@ def test_report_has_the_table2_rows_the_fits_and_the_out_of_sample_table(tmp_pat
 
 def test_report_without_a_bucket_camera_says_so_in_one_line(tmp_path):
     st = scenario("a", LOOSE_A, 0.8, 0.01)
-    st.bucket, st.out = None, tmp_path
+    st.bucket_volumes, st.out = None, tmp_path
     st.calibration = cal.calibration(st)
     text = write_report(st).read_text()
     assert "Table 2" not in text and "Calibration" not in text and "## Bucket" not in text
@@ -351,10 +351,10 @@ def test_plots_are_written_only_where_there_is_data(tmp_path):
     st = scenario("a", LOOSE_A, 0.8, 0.01, noise=0.01)
     st.calibration = cal.calibration(st)
     T = _rot_z(2.0, [0.01, 0.0, 0.0])
-    st.bucket.digs[4] = dataclasses.replace(st.bucket.digs[4], volume=dataclasses.replace(
-        st.bucket.digs[4].volume, transform=T))
-    st.bucket.digs[3] = dataclasses.replace(st.bucket.digs[3], volume=dataclasses.replace(
-        st.bucket.digs[3].volume, accepted=False, volume_m3=None))
+    st.bucket_volumes.digs[4] = dataclasses.replace(st.bucket_volumes.digs[4], volume=dataclasses.replace(
+        st.bucket_volumes.digs[4].volume, transform=T))
+    st.bucket_volumes.digs[3] = dataclasses.replace(st.bucket_volumes.digs[3], volume=dataclasses.replace(
+        st.bucket_volumes.digs[3].volume, accepted=False, volume_m3=None))
     st.bucket_scans = {3: _bucket_scan(st, 3, T)[0], 4: _bucket_scan(st, 4, T)[0]}
     st.out = tmp_path / "full"
     paths = write_plots(st)
@@ -371,7 +371,7 @@ def test_plots_are_written_only_where_there_is_data(tmp_path):
     st.bucket_scans, st.out = None, tmp_path / "noscan"
     assert {p.name for p in write_plots(st)} & BUCKET_PLOTS == BUCKET_PLOTS - {"bucket_registration.png"}
     # no bucket part: today's three figures, nothing else
-    st.bucket, st.out = None, tmp_path / "none"
+    st.bucket_volumes, st.out = None, tmp_path / "none"
     st.calibration = cal.calibration(st)
     assert len(write_plots(st)) == 3 and not (set(p.name for p in (tmp_path / "none" / "plots").iterdir())
                                               & BUCKET_PLOTS)
@@ -380,15 +380,14 @@ def test_plots_are_written_only_where_there_is_data(tmp_path):
 # --- in the pipeline ----------------------------------------------------------------------------------------
 
 def test_the_stage_in_the_pipeline_on_a_log_without_a_bucket_camera(tmp_path):
-    """Inserted after the estimation stages (as monitor.STAGES will hold it): a calibration part with its note,
+    """After the bucket stage in monitor.STAGES: a calibration part with its note,
     metrics keys null, the report's one line; a bad calibration file stops the run with a one-line ValueError."""
-    from pipeline.monitor import ESTIMATE, STAGES, Stage, run_pipeline
+    from pipeline.monitor import STAGES, run_pipeline
     from test_pipeline_fieldlog import REGION, write_field_log
     rec = write_field_log(tmp_path / "rec.mcap", pits=(False, True), markers=True,
                           metadata={"scenario": "pit", "seed": 5, "dig_region": REGION})
-    last = max(k for k, s in enumerate(STAGES) if s.kind == ESTIMATE)
-    stages = [*STAGES[:last + 1], Stage("calibration", cal.calibration), *STAGES[last + 1:]]
-    st = run_pipeline(rec, out=tmp_path / "o", stages=stages)
+    assert [s.adds for s in STAGES].index("calibration") > [s.adds for s in STAGES].index("bucket_volumes")
+    st = run_pipeline(rec, out=tmp_path / "o")
     assert st.calibration.fit is None and "no bucket camera" in st.calibration.note
     m = json.loads(st.metrics_file.read_text())
     assert m["calibration"]["fit"] is None and m["calibration"]["paper_offset_m3"] == PAPER_CALIBRATION_OFFSET_M3
@@ -398,4 +397,4 @@ def test_the_stage_in_the_pipeline_on_a_log_without_a_bucket_camera(tmp_path):
     bad = tmp_path / "cal.json"
     bad.write_text(json.dumps({"slope": 0}))
     with pytest.raises(ValueError, match=r"cal\.json: slope: expected a finite positive number"):
-        run_pipeline(rec, cfg=MonitorConfig(calibration=bad), stages=stages)
+        run_pipeline(rec, cfg=MonitorConfig(calibration=bad))

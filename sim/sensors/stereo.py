@@ -78,22 +78,35 @@ class StereoCamera:
         """
         return self.measure(self.render(scene, colour_of, pose), rng)
 
-    def render(self, scene: o3d.t.geometry.RaycastingScene, colour_of, pose) -> View:
-        """What the camera at pose sees of the scene, before matching: the same for every frame of a burst."""
+    def rays(self, pose) -> np.ndarray:
+        """(N,6) float32 rays of the left image's pixels (row-major) from the camera at pose, in world."""
         R, t = pose
-        K = self.K
-        n = len(self.dirs)
-        d_world = matmul_rows(self.dirs, R.T)
-        rays = np.empty((n, 6), np.float32)
+        rays = np.empty((len(self.dirs), 6), np.float32)
         rays[:, :3] = t
-        rays[:, 3:] = d_world
+        rays[:, 3:] = matmul_rows(self.dirs, R.T)
+        return rays
+
+    def render(self, scene: o3d.t.geometry.RaycastingScene, colour_of, pose) -> View:
+        """What the camera at pose sees of an Open3D scene coloured by colour_of((P,3) world points, (P,3)
+        normals) -> (P,3) RGB 0..1, before matching: the same for every frame of a burst."""
+        rays = self.rays(pose)
         hit = scene.cast_rays(o3d.core.Tensor(rays))
-        s = hit["t_hit"].numpy()  # along d_world, whose optical z component is 1: s is the depth z
+        s = hit["t_hit"].numpy()  # along the ray, whose optical z component is 1: s is the depth z
+        ok = np.isfinite(s)
+        rgb = np.zeros((len(s), 3))
+        rgb[ok] = colour_of(rays[ok, :3] + rays[ok, 3:] * s[ok][:, None], hit["primitive_normals"].numpy()[ok])
+        return self.view(s, rgb)
+
+    def render_scene(self, scene, pose, with_bucket: bool = False) -> View:
+        """What the camera at pose sees of a sim.scene.Scene (with the bucket in it or not)."""
+        s, rgb = scene.cast(self.rays(pose), with_bucket)
+        return self.view(s, rgb)
+
+    def view(self, s: np.ndarray, rgb: np.ndarray) -> View:
+        """A View from per-pixel depths s (m, inf where nothing is hit) and RGB 0..1 of the hits."""
+        K = self.K
         ok = np.isfinite(s) & (s < self.cfg.max_range)
-        normals = hit["primitive_normals"].numpy()
-        pts_w = t + d_world[ok] * s[ok][:, None]
-        img = np.zeros((n, 3), np.uint8)  # black where nothing is hit
-        img[ok] = (np.clip(colour_of(pts_w, normals[ok]), 0, 1) * 255).astype(np.uint8)
+        img = (np.clip(np.where(ok[:, None], rgb, 0.0), 0, 1) * 255).astype(np.uint8)  # black where no hit
         img = img.reshape(K.height, K.width, 3)
         # stereo matching fails on poor texture: drop pixels whose local intensity gradient is weak
         gray = img.astype(float).mean(axis=2)
@@ -122,6 +135,8 @@ class StereoCamera:
 
 class StereoSensor:
     """The stereo camera as a sensor: a burst of `burst_frames` frames at `rate_hz` after each trigger."""
+    frame, points_topic, image_topic, info_topic = STEREO_FRAME, STEREO_POINTS, STEREO_IMAGE, STEREO_INFO
+    sees_bucket = False  # the ground camera's pipeline has no self-filter yet (issue 9)
 
     def __init__(self, cfg, scene, rng: np.random.Generator, tick: float):
         self.cam = StereoCamera(cfg)
@@ -141,7 +156,7 @@ class StereoSensor:
 
     def static_transforms(self) -> list:
         c = self.cam.cfg
-        return [(WORLD, STEREO_FRAME, np.asarray(c.position), quat_from_matrix(self.cam.R))]
+        return [(WORLD, self.frame, np.asarray(c.position), quat_from_matrix(self.cam.R))]
 
     def trigger(self, kind: str, index: int, t: float) -> list:
         """Start a burst at t s (the post has swayed since the last one); returns the truth note of its pose."""
@@ -160,10 +175,15 @@ class StereoSensor:
 
     def read(self, world, t: float) -> list:
         cam = self.cam
-        scene = self.scene.raycaster()
-        if self._view is None or self._view[0] is not scene:  # a new pose, or the ground changed
-            self._view = (scene, cam.render(scene, self.scene.colour, self.pose))
+        key = self.scene_key(world)
+        if self._view is None or self._view[0] != key:  # a new pose, or the ground (or bucket) changed
+            self._view = (key, cam.render_scene(self.scene, self.pose, self.sees_bucket))
         pts, rgb, img = cam.measure(self._view[1], self.rng)
-        return [CameraInfoMsg(t, STEREO_INFO, STEREO_FRAME, cam.K.matrix(), cam.K.width, cam.K.height),
-                ImageMsg(t, STEREO_IMAGE, STEREO_FRAME, img),
-                CloudMsg(t, STEREO_POINTS, STEREO_FRAME, pts, rgb)]
+        return [CameraInfoMsg(t, self.info_topic, self.frame, cam.K.matrix(), cam.K.width, cam.K.height),
+                ImageMsg(t, self.image_topic, self.frame, img),
+                CloudMsg(t, self.points_topic, self.frame, pts, rgb)]
+
+    def scene_key(self, world) -> tuple:
+        """What the view depends on besides the camera's pose: the scene's ground (and bucket) versions."""
+        self.scene.raycaster()
+        return (self.scene.terrain_version,)

@@ -124,11 +124,10 @@ class Loop:
 
 def show_waypoints(lk, cfg) -> list[plan.Waypoint]:
     """The bucket camera's show holds: tip at (show_reach, show_height), the opening level (the bucket chord,
-    which lies in the opening's plane, horizontal and pointing back at the machine: -pi) tilted by
-    show_tilt_deg, at each show swing angle."""
-    phi = -np.pi + np.radians(cfg.show_tilt_deg)
-    return [plan.Waypoint(float(np.radians(sw)), cfg.show_reach, cfg.show_height, float(phi))
-            for sw in cfg.show_swing_deg]
+    which lies in the opening's plane, horizontal and pointing back at the machine: -pi) tilted by each
+    hold's tilt, at its swing angle."""
+    return [plan.Waypoint(float(np.radians(sw)), cfg.show_reach, cfg.show_height, float(-np.pi + np.radians(tilt)))
+            for sw, tilt in cfg.show_holds]
 
 
 def surface_max(world: World, x: float, y: float, radius: float = 0.3) -> float:

@@ -110,19 +110,23 @@ class Camera:
 @dataclass
 class BucketCamera(Camera):
     """The bucket camera: the stereo camera's model on a post beside the swing path (DESIGN.md), shown the
-    loaded bucket after each dig at `show_swing_deg` holds that differ only by the swing."""
+    loaded bucket after each dig at its `show_holds`. The default holds differ only by the bucket's tilt:
+    one shows the bucket's outer shell and rim (what registers it), one its opening (the soil)."""
     enabled: bool = _f(True, "-", "show the loaded bucket to this camera after each dig (the 'show' phase)")
-    position: list = _f([1.55, 1.95, 1.3], "m", "camera position in world (on a post beside the swing path)",
-                        length=3)
-    look_at: list = _f([1.2, 1.05, 0.2], "m", "world point on the optical axis (the bucket at the show)",
+    position: list = _f([1.91, 1.10, 1.10], "m", "camera position in world (on a post beside the swing path, "
+                        "outside the bucket's reach)", length=3)
+    look_at: list = _f([1.15, 0.96, 0.25], "m", "world point on the optical axis (the bucket at the show)",
                        length=3)
+    max_range: float = _f(2.0, "m", "depth beyond which no match is reported (the ground behind the bucket "
+                          "is not wanted)", 0.5, 100.0)
     jitter_m: float = _f(0.0, "m", "post sway between shows, translation (1 sigma)", 0.0, 0.5)
     jitter_deg: float = _f(0.0, "deg", "post sway between shows, rotation (1 sigma)", 0.0, 10.0)
-    show_swing_deg: list = _f([35.0, 50.0], "deg", "swing angle of each show hold (1 to 4 holds)")
+    show_holds: list = field(default_factory=lambda: [[40.0, -20.0], [40.0, 15.0]], metadata={
+        "unit": "deg", "doc": "[swing, tilt] of each show hold (1 to 4): the bucket held at that swing angle with "
+        "its opening tilted from level by tilt about the boom-plane normal (positive: tip down, the opening "
+        "turned towards the machine)", "points": 2})
     show_reach: float = _f(1.0, "m", "tip x in the boom plane (from the boom foot) during the show", 0.2, 3.0)
     show_height: float = _f(0.35, "m", "world z of the bucket tip during the show", -1.0, 3.0)
-    show_tilt_deg: float = _f(0.0, "deg", "the opening tilted from level about the boom-plane normal "
-                              "(positive: tip up)", -30.0, 30.0)
 
 
 @dataclass
@@ -357,9 +361,13 @@ def _check(sc: Scenario, src: str) -> None:
     bc = sc.sensors.bucket_cam
     if bc.enabled:
         _check_camera(bc, "sensors.bucket_cam", src)
-        if not 1 <= len(bc.show_swing_deg) <= 4:
-            raise ScenarioError(f"{src}: sensors.bucket_cam.show_swing_deg: expected 1 to 4 swing angles, "
-                                f"got {len(bc.show_swing_deg)}")
+        if not 1 <= len(bc.show_holds) <= 4:
+            raise ScenarioError(f"{src}: sensors.bucket_cam.show_holds: expected 1 to 4 [swing, tilt] holds, "
+                                f"got {len(bc.show_holds)}")
+        for i, (_, tilt) in enumerate(bc.show_holds):
+            if not -40.0 <= tilt <= 40.0:
+                raise ScenarioError(f"{src}: sensors.bucket_cam.show_holds[{i}]: tilt {tilt} deg is out of range "
+                                    f"[-40, 40] (the load would pour out)")
 
 
 def _check_materials(sc: Scenario, src: str) -> None:
@@ -420,6 +428,7 @@ def _check_camera_sees_digs(cam: Camera, key: str, digs: list, ground_z: float, 
 CONTROL_HZ = 100.0       # sim.world.CTRL_DT: sensors read at most once per control tick
 DIG_S = 32.0             # s of one dig cycle (measured: 29.8 s on the default, scenario1 and scenario2)
 RETURN_S = 5.0           # s of the final return home
+SHOW_MOVE_S = 2.4        # s of the move to one show hold and its settling (measured on the default: 2.4 s)
 RECORD_BYTES = 31        # MCAP message record overhead (opcode, length, channel, sequence, two times)
 PIXEL_BYTES = 3 + 16     # one rgb8 image pixel + one xyz/rgb float32 point (a hit on every pixel: an upper bound)
 FRAME_BYTES = 64 + 373 + 96 + 3 * RECORD_BYTES  # image and cloud headers, camera_info
@@ -431,7 +440,8 @@ TF_BYTES = 364 + RECORD_BYTES
 class RecordingEstimate:
     """What a run of a scenario will write to recording.mcap, estimated before it starts (GB = 1e9 bytes)."""
     duration_s: float     # simulated time
-    frames: int           # stereo frames: burst_frames x (one capture before the digs + one after each)
+    frames: int           # stereo frames: burst_frames x (one capture before the digs + one after each), and
+                          # bucket-camera frames: burst_frames x show holds x digs
     camera_bytes: int
     proprio_bytes: int
 
@@ -453,6 +463,13 @@ def estimate_recording_size(sc: Scenario) -> RecordingEstimate:
     frames = captures * cam.burst_frames
     duration = len(sc.digs) * DIG_S + RETURN_S + captures * cam.burst_frames * period
     camera = frames * (cam.width * cam.height * PIXEL_BYTES + FRAME_BYTES)
+    bc = sc.sensors.bucket_cam
+    if bc.enabled:
+        holds = len(sc.digs) * len(bc.show_holds)
+        b_period = max(round(1.0 / (bc.rate_hz * tick)), 1) * tick
+        frames += holds * bc.burst_frames
+        duration += holds * (SHOW_MOVE_S + bc.burst_frames * b_period)
+        camera += holds * bc.burst_frames * (bc.width * bc.height * PIXEL_BYTES + FRAME_BYTES)
     rate = min(se.lvdt_rate_hz, CONTROL_HZ)
     proprio = duration * (rate * PROPRIO_BYTES + min(se.tf_rate_hz, rate) * TF_BYTES)
     return RecordingEstimate(duration, frames, int(camera), int(proprio))

@@ -1,0 +1,162 @@
+"""The bucket camera and the show phase (issue 8, items 1, 2 and 4): the bucket and its load in the ray-cast
+scene, the show holds in the dig cycle, the truth of each show, the bucket pose from the recorded strokes,
+and the pipeline's bucket volume against the simulator's loose volume."""
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from perception.bucket import Bucket
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, BUCKET_POSE_ROTATION_DEG,
+                                 BUCKET_POSE_TRANSLATION_M, BUCKET_VOLUME, DIG_EVENTS, SHOW, TF_STATIC)
+from pipeline.recording import iter_messages
+from sim import dig as plan
+from sim.cycle import home_pose, show_waypoints
+from sim.scenario import load_scenario
+from sim.scene import Scene
+from sim.world import World
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = World(load_scenario())
+    w.reset(0, home_pose(w.lk))
+    return w
+
+
+def pose_at(w, wp):
+    """Put the machine kinematically (no physics) at a waypoint; the bucket's (R, p) in world."""
+    ph = plan.clip_bucket_angle(w.lk, wp.r, wp.z, wp.phi)
+    w.ex.set_pose(wp.swing, w.lk.angles_from_tip(np.array([[wp.r, wp.z]]), ph)[0])
+    mujoco.mj_forward(w.model, w.ex.data)
+    return w.ex.bucket_frame()
+
+
+def pose_error(T, T_true, vertices):
+    """(deg, m): rotation angle and the largest displacement of the mesh's vertices between two poses."""
+    D = np.linalg.inv(T_true) @ T
+    ang = math.degrees(math.acos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return ang, float(np.linalg.norm(vertices @ D[:3, :3].T + D[:3, 3] - vertices, axis=1).max())
+
+
+def test_kinematic_bucket_pose_is_the_mujoco_body_frame(world):
+    w = world
+    for wp in show_waypoints(w.lk, w.sc.sensors.bucket_cam) + [plan.Waypoint(-0.4, 1.6, -0.2, plan.DRAG_PHI)]:
+        R, p = pose_at(w, wp)
+        T = w.lk.bucket_pose(w.ex.joint_angles()[None], w.ex.swing())[0]
+        assert np.abs(T[:3, :3] - R).max() < 1e-9 and np.abs(T[:3, 3] - p).max() < 1e-9
+
+
+def test_show_holds_tilt_the_opening_as_asked_and_swing_moves_the_bucket_rigidly(world):
+    w = world
+    cfg = w.sc.sensors.bucket_cam
+    poses = [pose_at(w, wp) for wp in show_waypoints(w.lk, cfg)]
+    assert len(poses) == len(cfg.show_holds) >= 2
+    for (R, _), (sw, tilt) in zip(poses, cfg.show_holds):
+        opening = -R[:, 2]
+        assert opening[2] == pytest.approx(math.cos(math.radians(tilt)), abs=1e-9)
+        radial = np.array([math.cos(math.radians(sw)), math.sin(math.radians(sw)), 0.0])
+        assert np.sign(-opening @ radial) == np.sign(tilt) or tilt == 0  # positive: towards the machine
+    # the same hold at another swing angle: the bucket turned rigidly about the swing axis
+    a = math.radians(17.0)
+    (R0, p0) = poses[0]
+    wp = show_waypoints(w.lk, cfg)[0]
+    R1, p1 = pose_at(w, plan.Waypoint(wp.swing + a, wp.r, wp.z, wp.phi))
+    Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    assert np.abs(Rz @ R0 - R1).max() < 1e-9 and np.abs(Rz @ p0 - p1).max() < 1e-9
+
+
+def test_scene_holds_the_bucket_and_its_load_nearest_hit_first(world):
+    """A ray straight down into the opening meets the load's surface (level at the height that holds the
+    volume), a ray beside the bucket the ground; with the load gone the same ray reaches the floor."""
+    w = world
+    R, p = pose_at(w, show_waypoints(w.lk, w.sc.sensors.bucket_cam)[0])
+    bucket = w.bucket
+    sc = Scene(w.soil, w.materials, np.random.default_rng(0), bucket, (0.3, 0.3, 0.3))
+    centre = p + R @ np.array([0.22, 0.0, 0.0])     # on the strike plane over the cavity
+    rays = np.array([[*(centre + [0, 0, 1.0]), 0, 0, -1], [*(p + [0, 0.8, 1.0]), 0, 0, -1]], np.float32)
+    t_ground, _ = sc.cast(rays, with_bucket=False)
+    for v in (0.012, 0.020):  # below the strike plane: a flat surface
+        sc.place_bucket(R, p, v, 0)
+        t, rgb = sc.cast(rays, with_bucket=True)
+        from sim.bucket_load import load_volume
+        from scipy.optimize import brentq
+        level = brentq(lambda h: load_volume(bucket, w.materials[0].repose_deg, h, R) - v, -0.3, 0.0)
+        assert centre[2] + 1.0 - t[0] == pytest.approx(p[2] + level, abs=1e-4)   # world z of the surface
+        assert t[1] == pytest.approx(t_ground[1], abs=1e-6) and np.all(rgb[0] > 0)
+    sc.place_bucket(R, p, 0.0, 0)
+    t_empty, _ = sc.cast(rays, with_bucket=True)
+    floor = bucket.mesh.bounds[1][2]  # the floor is the cavity's deepest point, bucket z up to it
+    assert t_empty[0] > t[0] and centre[2] + 1.0 - t_empty[0] > centre[2] - floor - 0.01
+    version = sc.bucket_version
+    sc.place_bucket(R, p + 1e-6, 0.0, 0)  # a servo's tremor: not a new scene
+    assert sc.bucket_version == version
+
+
+def test_show_phase_in_the_recording_and_truth(short_run):
+    """Per dig: one show marker per hold, bucket-camera frames after them in the camera's own frame on
+    /tf_static, and truth of each frame's bucket pose and the loose volume shown."""
+    rec, truth = short_run["dir"] / "recording.mcap", short_run["truth"]
+    sc = load_scenario(short_run["scenario"])
+    holds, frames = len(sc.sensors.bucket_cam.show_holds), sc.sensors.bucket_cam.burst_frames
+    shows, clouds, static = [], [], set()
+    for m in iter_messages(rec, {DIG_EVENTS, BUCKET_CAM_POINTS, TF_STATIC}):
+        if m.topic == DIG_EVENTS and m.msg.phase == SHOW:
+            shows.append(int(m.msg.index))
+        elif m.topic == BUCKET_CAM_POINTS:
+            assert m.msg.header.frame_id == BUCKET_CAM_FRAME
+            clouds.append(m.t)
+        elif m.topic == TF_STATIC:
+            static |= {tf.child_frame_id for tf in m.msg.transforms}
+    assert BUCKET_CAM_FRAME in static
+    n = len(truth["digs"])
+    assert shows == [i for i in range(n) for _ in range(holds)] and len(clouds) == n * holds * frames
+    for d in truth["digs"]:
+        assert len(d["bucket_show"]) == holds * frames
+        assert d["bucket_volume_truth_m3"] == d["bucket_show"][0]["loose_volume_m3"] > 0.005
+        # nothing pours out between the lift and the show: the bucket is held level
+        assert d["bucket_volume_truth_m3"] == pytest.approx(d["bucket_volume_after_lift_m3"], abs=1e-9)
+        for sh, (_, tilt) in zip(d["bucket_show"][::frames], sc.sensors.bucket_cam.show_holds):
+            R = np.asarray(sh["rotation"])
+            assert -R[2, 2] == pytest.approx(math.cos(math.radians(tilt)), abs=0.01)  # the opening as planned
+
+
+@pytest.fixture(scope="module")
+def monitored(short_run):
+    from pipeline.monitor import run_pipeline
+    d = short_run["dir"]
+    return run_pipeline(d / "recording.mcap", d / "truth.json")
+
+
+def test_bucket_volume_and_pose_against_truth(monitored, short_run):
+    """The pipeline's loose volume per dig within contract.BUCKET_VOLUME of the simulator's, and the registered
+    bucket pose within the contract's 2 mm / 0.2 deg of the true one (the kinematics alone is worse)."""
+    st, truth = monitored, short_run["truth"]
+    V = np.asarray(Bucket.load().mesh.vertices)
+    acc = 0.0
+    for d in truth["digs"]:
+        e = st.bucket_volumes.digs[d["index"]]
+        assert e.volume is not None and e.volume.accepted, e.note
+        v_true = d["bucket_volume_truth_m3"]
+        assert BUCKET_VOLUME.within(e.volume_m3, v_true), (e.volume_m3, v_true)
+        acc += e.volume_m3
+        assert e.accumulated_m3 == pytest.approx(acc, rel=1e-12)
+        sh = d["bucket_show"][0]
+        T_true = np.eye(4)
+        T_true[:3, :3], T_true[:3, 3] = sh["rotation"], sh["position"]
+        ang, dmax = pose_error(e.pose, T_true, V)
+        assert ang <= BUCKET_POSE_ROTATION_DEG and dmax <= BUCKET_POSE_TRANSLATION_M, (ang, dmax)
+        assert 0 < e.volume.sigma_m3 < BUCKET_VOLUME.tolerance(v_true)
+
+
+def test_metrics_carry_the_bucket_keys(monitored):
+    from pipeline.metrics import metrics_dict
+    m = metrics_dict(monitored)
+    for row in m["digs"]:
+        assert row["bucket_volume_m3"] > 0 and row["bucket_volume_sigma_m3"] > 0
+        assert row["bucket_registration"]["accepted"] is True and row["bucket_registration"]["rmse_m"] < 0.006
+    assert m["digs"][-1]["bucket_volume_accumulated_m3"] == pytest.approx(
+        sum(r["bucket_volume_m3"] for r in m["digs"]), rel=1e-12)
+    cal = m["calibration"]
+    assert cal["fit"]["n"] == len(m["digs"]) and cal["paper_offset_m3"] == 0.018

@@ -198,13 +198,19 @@ def test_a_recording_estimated_above_the_limit_is_refused_before_the_run(tmp_pat
 
 
 def test_recording_estimate_matches_the_measured_default():
-    """The default run (5 digs, 640 x 360, 3 frames a burst) wrote 82.3 MB in 149 s of simulated time."""
+    """The default run (5 digs, 640 x 360, 3 frames a burst, two bucket-camera holds a dig) wrote 150.2 MB in
+    173.8 s of simulated time; without the bucket camera 82.3 MB in 149 s. The estimate is an upper bound (every
+    pixel a point) within 1.6x of what was written."""
     est = estimate_recording_size(load_scenario())
     assert isinstance(est, RecordingEstimate)
-    assert 0.082 <= est.gb <= 0.11
+    assert 0.150 <= est.gb <= 0.24
     simulated_s = est.duration_s  # simulated seconds of the run, not a wall-clock timing
-    assert 149 <= simulated_s <= 180
-    assert est.frames == 18
+    assert 173 <= simulated_s <= 200
+    assert est.frames == 18 + 5 * 2 * 3
+    no_show = load_scenario()
+    no_show.sensors.bucket_cam.enabled = False
+    est = estimate_recording_size(no_show)
+    assert 0.082 <= est.gb <= 0.11 and 149 <= est.duration_s <= 180 and est.frames == 18
     big = load_scenario()
     big.sensors.stereo.width = big.sensors.stereo.height = 4096
     big.sensors.stereo.burst_frames = 100

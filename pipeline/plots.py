@@ -142,9 +142,12 @@ def _bucket_registration(state: RunState, plt, index: int, path: Path) -> Path:
     mesh = Bucket.load(mesh_path=state.cfg.bucket_mesh).mesh
     model, _ = trimesh.sample.sample_surface(mesh, MESH_SAMPLE, seed=0)
     rng = np.random.default_rng(0)
-    p = scan.points[np.all(np.isfinite(scan.points), axis=1)]
+    p = scan_in_bucket_frame(scan.points[np.all(np.isfinite(scan.points), axis=1)], T)
+    # only what lies around the bucket (the camera also sees the ground behind it): the mesh's box grown by
+    # the heap's height above the opening
+    lo, hi = mesh.bounds
+    p = p[np.all((p >= lo - [0.05, 0.05, 0.3]) & (p <= hi + 0.05), axis=1)]
     p = p[rng.choice(len(p), min(len(p), CLOUD_SAMPLE), replace=False)]
-    p = scan_in_bucket_frame(p, T)
     v = est.volume
     # the side view is a slice across the middle of the width (a cross-section), the other looks into the opening
     y0, y1 = mesh.bounds[:, 1]

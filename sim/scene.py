@@ -77,6 +77,7 @@ class Scene:
         self.bucket_load_m3 = 0.0
         # a fixed 3D texture in the bucket's frame: the pattern moves with the bucket
         self._btex = texture_rng.standard_normal((64, 64, 64))
+        self._surface_key, self._surface = None, None  # the load surface in the bucket frame, and its (volume, material)
         # a fixed texture per cell: the ground's pattern stays put while the camera looks again
         self.texture = texture_rng.standard_normal(soil.shape)
         self.mat_rgb = np.array([m.color for m in materials])
@@ -103,7 +104,6 @@ class Scene:
     def place_bucket(self, R: np.ndarray, p: np.ndarray, loose_volume_m3: float, material: int) -> None:
         """Put the bucket (bucket -> world rotation R, origin p, m) with `loose_volume_m3` m^3 of `material`
         in it into the scene; rebuilt only if it moved more than MOVED_M or its load changed."""
-        from sim.bucket_load import load_surface
         R, p = np.asarray(R, float), np.asarray(p, float)
         key = self._bucket_key
         if key is not None and abs(key[2] - loose_volume_m3) < 1e-9 and key[3] == material and \
@@ -114,20 +114,36 @@ class Scene:
         sc.add_triangles(o3d.core.Tensor((np.asarray(b.mesh.vertices) @ R.T + p).astype(np.float32)),
                          o3d.core.Tensor(np.asarray(b.mesh.faces, np.uint32)))
         v = 0.0
-        if loose_volume_m3 > 1e-7:
-            try:
-                surf = load_surface(b, min(loose_volume_m3, b.heaped_m3), self.materials[material].repose_deg, R)
-            except ValueError:  # tipped past where a load can rest: it is pouring out, no surface to show
-                surf = None
-            if surf is not None and len(surf.faces):
-                sc.add_triangles(o3d.core.Tensor((np.asarray(surf.vertices) @ R.T + p).astype(np.float32)),
-                                 o3d.core.Tensor(np.asarray(surf.faces, np.uint32)))
-                v = loose_volume_m3
+        surf = self._load_surface(R, loose_volume_m3, material)
+        if surf is not None:
+            sc.add_triangles(o3d.core.Tensor((np.asarray(surf.vertices) @ R.T + p).astype(np.float32)),
+                             o3d.core.Tensor(np.asarray(surf.faces, np.uint32)))
+            v = loose_volume_m3
         self._bucket_scene = sc
         self._bucket_key = (R.copy(), p.copy(), loose_volume_m3, material)
         self.bucket_pose = (R.copy(), p.copy())
         self.bucket_load_m3 = v
         self.bucket_version += 1
+
+    def _load_surface(self, R: np.ndarray, loose_volume_m3: float, material: int):
+        """The load's free surface in the bucket frame. It settles level when the load changes and is then
+        carried rigidly: soil at rest within its angle of repose does not reflow as the bucket turns a little
+        (so the show's holds see one surface); None when empty or tipped past where a load can rest."""
+        from sim.bucket_load import load_surface
+        key = (round(loose_volume_m3, 12), material)
+        if self._surface_key == key:
+            return self._surface
+        surf = None
+        if loose_volume_m3 > 1e-7:
+            try:
+                surf = load_surface(self.bucket, min(loose_volume_m3, self.bucket.heaped_m3),
+                                    self.materials[material].repose_deg, R)
+            except ValueError:  # tipped past where a load can rest: it is pouring out, no surface to show
+                surf = None
+            if surf is not None and not len(surf.faces):
+                surf = None
+        self._surface_key, self._surface = key, surf
+        return surf
 
     def cast(self, rays: np.ndarray, with_bucket: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Cast (N,6) float32 rays (origin, direction) m: per ray the hit distance (inf where none, in units of

@@ -82,7 +82,7 @@ def test_scene_holds_the_bucket_and_its_load_nearest_hit_first(world):
         t, rgb = sc.cast(rays, with_bucket=True)
         from sim.bucket_load import load_volume
         from scipy.optimize import brentq
-        level = brentq(lambda h: load_volume(bucket, w.materials[0].repose_deg, h, R) - v, -0.3, 0.0)
+        level = brentq(lambda h: load_volume(bucket, w.materials[0].repose_deg, h, R) - v, -0.5, 0.5)
         assert centre[2] + 1.0 - t[0] == pytest.approx(p[2] + level, abs=1e-4)   # world z of the surface
         assert t[1] == pytest.approx(t_ground[1], abs=1e-6) and np.all(rgb[0] > 0)
     sc.place_bucket(R, p, 0.0, 0)

@@ -368,6 +368,7 @@ def _check(sc: Scenario, src: str) -> None:
             if not -40.0 <= tilt <= 40.0:
                 raise ScenarioError(f"{src}: sensors.bucket_cam.show_holds[{i}]: tilt {tilt} deg is out of range "
                                     f"[-40, 40] (the load would pour out)")
+        _check_camera_sees_show(bc, src)
 
 
 def _check_materials(sc: Scenario, src: str) -> None:
@@ -421,6 +422,38 @@ def _check_camera_sees_digs(cam: Camera, key: str, digs: list, ground_z: float, 
         if v[2] >= cam.max_range:
             raise ScenarioError(f"{src}: {key}: digs[{i}] ({dg.x}, {dg.y}) lies {v[2]:.1f} m deep in the view, "
                                 f"beyond {key}.max_range ({cam.max_range} m)")
+
+
+def _check_camera_sees_show(cam: BucketCamera, src: str) -> None:
+    """Each show hold must be reachable and the whole bucket (its profile's corners) in the bucket camera's
+    image and depth range: a camera that misses the bucket would simulate every show for nothing."""
+    import numpy as np
+    from perception.kinematics import Linkage
+    from perception.machine import Machine
+    from sim.frames import optical_frame
+    m = Machine.load()
+    lk = Linkage.from_machine(m)
+    prof, hw = np.asarray(m.bucket_profile, float), m.bucket_width / 2.0
+    corners = np.vstack([np.column_stack([prof[:, 0], np.full(len(prof), y), prof[:, 1]]) for y in (-hw, hw)])
+    Rc = optical_frame(cam.position, cam.look_at, cam.roll_deg)
+    key = "sensors.bucket_cam.show_holds"
+    for i, (sw, tilt) in enumerate(cam.show_holds):
+        q = lk.angles_from_tip(np.array([[cam.show_reach, cam.show_height]]), -math.pi + math.radians(tilt))
+        if not (np.isfinite(q).all() and lk.within_limits(q)[0]):
+            raise ScenarioError(f"{src}: {key}[{i}]: the bucket cannot reach this hold (tip {cam.show_reach} m out, "
+                                f"{cam.show_height} m high, tilt {tilt} deg) within its joint and stroke limits")
+        T = lk.bucket_pose(q, math.radians(sw))[0]
+        v = (corners @ T[:3, :3].T + T[:3, 3] - np.asarray(cam.position)) @ Rc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = cam.fx * v[:, 0] / v[:, 2] + (cam.width - 1) / 2.0
+            w = cam.fx * v[:, 1] / v[:, 2] + (cam.height - 1) / 2.0
+        inside = (v[:, 2] > 0) & (u >= 0) & (u < cam.width) & (w >= 0) & (w < cam.height)
+        if not inside.all():
+            raise ScenarioError(f"{src}: sensors.bucket_cam: the bucket at {key}[{i}] is (partly) outside the "
+                                f"camera's view; aim sensors.bucket_cam.look_at at it")
+        if v[:, 2].max() >= cam.max_range:
+            raise ScenarioError(f"{src}: sensors.bucket_cam: the bucket at {key}[{i}] lies {v[:, 2].max():.2f} m "
+                                f"deep in the view, beyond sensors.bucket_cam.max_range ({cam.max_range} m)")
 
 
 # Recording size model, calibrated on the default scenario (5 digs, 640 x 360, 3 frames a burst, 100 Hz):

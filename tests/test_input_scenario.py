@@ -124,6 +124,29 @@ def test_degenerate_camera_mounts_are_refused_at_validation(tmp_path, capsys, st
     refused(tmp_path, capsys, data, key)
 
 
+@pytest.mark.parametrize("bucket_cam, key, words", [
+    ({"look_at": [3.0, -2.0, 0.2]}, "sensors.bucket_cam", "outside the camera's view"),
+    ({"max_range": 0.8}, "sensors.bucket_cam", "beyond sensors.bucket_cam.max_range"),
+    ({"show_holds": [[40.0, 15.0]], "show_reach": 2.9, "show_height": 2.5}, "sensors.bucket_cam.show_holds[0]",
+     "cannot reach"),
+    ({"show_holds": [[40.0, 60.0]]}, "sensors.bucket_cam.show_holds[0]", "pour out"),
+    ({"show_holds": []}, "sensors.bucket_cam.show_holds", "1 to 4"),
+    ({"show_holds": [[40.0]]}, "sensors.bucket_cam.show_holds[0]", "2 numbers"),
+    ({"enabled": "yes"}, "sensors.bucket_cam.enabled", "true or false"),
+    ({"position": [1.15, 0.96, 0.25]}, "sensors.bucket_cam.look_at", "optical axis"),
+])
+def test_bucket_camera_that_cannot_see_the_show_is_refused(tmp_path, capsys, bucket_cam, key, words):
+    err = refused(tmp_path, capsys, short(sensors={"bucket_cam": bucket_cam}), key)
+    assert words in err, err
+
+
+def test_bucket_camera_can_be_switched_off(tmp_path):
+    from sim.scenario import load_scenario as load
+    sc = load(write_scenario(tmp_path / "s.yaml", short(sensors={"bucket_cam": {"enabled": False,
+                                                                               "look_at": [3.0, -2.0, 0.2]}})))
+    assert sc.sensors.bucket_cam.enabled is False  # an unused camera's mount is not checked
+
+
 def test_optical_frame_defined_for_a_vertical_axis_and_refused_when_degenerate():
     from sim.frames import optical_frame
     R = optical_frame([2.0, 0.0, 2.0], [2.0, 0.0, -0.4], 10.0)  # straight down: still a proper rotation

@@ -110,18 +110,18 @@ class Camera:
 @dataclass
 class BucketCamera(Camera):
     """The bucket camera: the stereo camera's model on a post beside the swing path (DESIGN.md), shown the
-    loaded bucket after each dig at its `show_holds`. The default holds differ only by the bucket's tilt:
-    one shows the bucket's outer shell and rim (what registers it), one its opening (the soil)."""
+    loaded bucket after each dig at its `show_holds`. The default holds differ only by the swing, so the two
+    views merge through a pose change that the kinematics gets right to about a millimetre."""
     enabled: bool = _f(True, "-", "show the loaded bucket to this camera after each dig (the 'show' phase)")
-    position: list = _f([1.91, 1.10, 1.10], "m", "camera position in world (on a post beside the swing path, "
+    position: list = _f([2.08, 1.20, 1.60], "m", "camera position in world (on a post beside the swing path, "
                         "outside the bucket's reach)", length=3)
-    look_at: list = _f([1.15, 0.96, 0.25], "m", "world point on the optical axis (the bucket at the show)",
+    look_at: list = _f([1.19, 0.91, 0.25], "m", "world point on the optical axis (the bucket at the show)",
                        length=3)
     max_range: float = _f(2.0, "m", "depth beyond which no match is reported (the ground behind the bucket "
                           "is not wanted)", 0.5, 100.0)
     jitter_m: float = _f(0.0, "m", "post sway between shows, translation (1 sigma)", 0.0, 0.5)
     jitter_deg: float = _f(0.0, "deg", "post sway between shows, rotation (1 sigma)", 0.0, 10.0)
-    show_holds: list = field(default_factory=lambda: [[40.0, -20.0], [40.0, 15.0]], metadata={
+    show_holds: list = field(default_factory=lambda: [[25.0, 10.0], [50.0, 10.0]], metadata={
         "unit": "deg", "doc": "[swing, tilt] of each show hold (1 to 4): the bucket held at that swing angle with "
         "its opening tilted from level by tilt about the boom-plane normal (positive: tip down, the opening "
         "turned towards the machine)", "points": 2})

@@ -160,3 +160,43 @@ def test_metrics_carry_the_bucket_keys(monitored):
         sum(r["bucket_volume_m3"] for r in m["digs"]), rel=1e-12)
     cal = m["calibration"]
     assert cal["fit"]["n"] == len(m["digs"]) and cal["paper_offset_m3"] == 0.018
+
+
+CAL_SITE = {"terrain": {"x0": -0.5, "y0": -1.0, "size_x": 3.5, "size_y": 3.5, "material": "natural_ground_2"},
+            "dump": {"x": 0.3, "y": 1.9}}
+CAL_FIT = {**CAL_SITE, "name": "cal_fit", "seed": 11,
+           "digs": [{"x": 2.0, "y": -0.45, "depth": 0.08, "drag_length": 0.40},
+                    {"x": 2.0, "y": -0.05, "depth": 0.05, "drag_length": 0.30},
+                    {"x": 2.05, "y": 0.35, "depth": 0.11, "drag_length": 0.45}]}
+CAL_APPLY = {**CAL_SITE, "name": "cal_apply", "seed": 12,
+             "digs": [{"x": 2.1, "y": 0.3, "depth": 0.06, "drag_length": 0.35},
+                      {"x": 1.95, "y": -0.35, "depth": 0.10, "drag_length": 0.40}]}
+
+
+def test_calibration_fitted_on_one_run_predicts_another_out_of_sample(tmp_path_factory):
+    """The paper's Scenario 3 procedure in small: fit ground against accumulated bucket volume on one run, then
+    predict another run's ground volume (same site, other digs) from its bucket volumes alone, within
+    contract.CALIBRATED_GROUND_VOLUME of the truth; the fitted slope is the twin's true one within a few %."""
+    import json
+    from conftest import write_scenario
+    from perception.contract import CALIBRATED_GROUND_VOLUME
+    from pipeline.calibration import predictions
+    from pipeline.cli import main
+    from pipeline.monitor import MonitorConfig, run_pipeline
+    d = tmp_path_factory.mktemp("cal")
+    runs = {}
+    for data in (CAL_FIT, CAL_APPLY):
+        out = d / data["name"]
+        assert main(["sim", str(write_scenario(d / f"{data['name']}.yaml", data)), "--out", str(out), "--quiet"]) == 0
+        runs[data["name"]] = out
+    fit_state = run_pipeline(runs["cal_fit"] / "recording.mcap", runs["cal_fit"] / "truth.json", out=d / "fit_mon")
+    fit, truth_fit = fit_state.calibration.fit, json.loads(fit_state.metrics_file.read_text())["calibration"]["truth_fit"]
+    assert fit.n == 3 and fit.r2 > 0.99
+    assert fit.slope == pytest.approx(truth_fit["slope"], rel=0.05)
+    st = run_pipeline(runs["cal_apply"] / "recording.mcap", runs["cal_apply"] / "truth.json",
+                      MonitorConfig(calibration=fit_state.metrics_file))
+    assert st.calibration.applied.slope == pytest.approx(fit.slope, rel=1e-12) and "out of sample" in st.calibration.note
+    preds = predictions(st)
+    assert len(preds) == 2
+    for p in preds:
+        assert p.within_target, (p.ground_predicted_m3, p.ground_volume_truth_m3, CALIBRATED_GROUND_VOLUME.text)

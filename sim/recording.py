@@ -33,6 +33,11 @@ _RECORD = "<BQHIQQ"                      # MCAP message record: opcode, length, 
 _RECORD_HEAD = struct.Struct(_RECORD)
 _RECORD_FIELDS = 22                      # record length before the message data
 _NS = 1_000_000_000
+# the Velodyne driver's XYZIRT point (packed, 22 bytes) and its PointField datatypes (FLOAT32 7, UINT16 4)
+LIDAR_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
+                        "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+                        "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
+LIDAR_FIELDS = (("x", 7), ("y", 7), ("z", 7), ("intensity", 7), ("ring", 4), ("time", 7))
 
 
 def typestore():
@@ -413,6 +418,31 @@ class RecordingWriter:
         c.put("B", 1, align=1)  # is_dense
         self._write_cdr(topic, "sensor_msgs/msg/PointCloud2", ns, c)
 
+    def lidar_cloud(self, t: float, topic: str, frame: str, xyz: np.ndarray, intensity: np.ndarray,
+                    ring: np.ndarray, time: np.ndarray) -> None:
+        """Unorganised PointCloud2 in the Velodyne driver's XYZIRT layout (22 bytes a point): float32 x, y, z (m),
+        float32 intensity (0-255), uint16 ring, float32 time (s from the scan's start)."""
+        n = len(xyz)
+        arr = np.empty(n, LIDAR_DTYPE)
+        xyz = np.asarray(xyz, np.float32).reshape(n, 3)
+        arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        arr["intensity"], arr["ring"], arr["time"] = intensity, ring, time
+        ns = stamp_ns(t)
+        c = Cdr()
+        c.header(ns, frame)
+        c.put("II", 1, n, align=4)  # height, width
+        c.u32(len(LIDAR_FIELDS))
+        for name, datatype in LIDAR_FIELDS:
+            c.string(name)
+            c.put("I", LIDAR_DTYPE.fields[name][1], align=4)
+            c.put("B", datatype, align=1)
+            c.put("I", 1, align=4)
+        c.put("B", 0, align=1)  # is_bigendian
+        c.put("II", LIDAR_DTYPE.itemsize, LIDAR_DTYPE.itemsize * n, align=4)
+        c.uint8s(arr.view(np.uint8) if n else b"")
+        c.put("B", 1, align=1)  # is_dense
+        self._write_cdr(topic, "sensor_msgs/msg/PointCloud2", ns, c)
+
     def image(self, t: float, topic: str, frame: str, img: np.ndarray) -> None:
         h, w = img.shape[:2]
         ns = stamp_ns(t)
@@ -482,6 +512,17 @@ class CloudMsg:
 
 
 @dataclass
+class LidarCloudMsg:
+    t: float
+    topic: str
+    frame: str
+    xyz: np.ndarray        # (N,3) float32, m, in frame
+    intensity: np.ndarray  # (N,) 0-255
+    ring: np.ndarray       # (N,) laser index by elevation, 0 = lowest
+    time: np.ndarray       # (N,) s from the scan's start
+
+
+@dataclass
 class ImageMsg:
     t: float
     topic: str
@@ -546,6 +587,7 @@ _WRITE = {
     PressureMsg: _write_pressure,
     TfMsg: lambda w, m: w.tf(m.t, m.transforms, m.static),
     CloudMsg: lambda w, m: w.pointcloud(m.t, m.topic, m.frame, m.xyz, m.rgb),
+    LidarCloudMsg: lambda w, m: w.lidar_cloud(m.t, m.topic, m.frame, m.xyz, m.intensity, m.ring, m.time),
     ImageMsg: lambda w, m: w.image(m.t, m.topic, m.frame, m.img),
     CameraInfoMsg: lambda w, m: w.camera_info(m.t, m.topic, m.frame, m.K, m.width, m.height),
     DigEventMsg: lambda w, m: w.dig_event(m.t, m.index, m.phase),

@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.contract import LIDAR_FRAME, WORLD
+from perception.contract import WORLD
 from perception.kinematics import Linkage
 from sim import dig as plan
 from sim.cycle import Loop, home_pose, run_digs
-from sim.frames import quat_from_matrix, rpy_matrix
 from sim.outputs import RunOutputs
 from sim.scenario import Scenario, check_recording_size, to_dict
 from sim.scene import Scene
 from sim.sensors.base import static_tf
 from sim.sensors.bucket_cam import BucketCamSensor
+from sim.sensors.lidar import LidarSensor
 from sim.sensors.proprio import ProprioSensor
 from sim.sensors.stereo import StereoSensor
 from sim.truth import DigTruth, TruthRecorder
@@ -69,14 +69,14 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
         bucket_cam = BucketCamSensor(sc.sensors.bucket_cam, scene, np.random.default_rng(streams["bucket_cam"]),
                                      CTRL_DT)
         sensors.append(bucket_cam)
+    if cameras and sc.sensors.lidar.enabled:  # an exteroceptive sensor like the cameras: off for physics benches
+        sensors.append(LidarSensor(sc.sensors.lidar, scene, np.random.default_rng(streams["lidar"]), CTRL_DT))
     outputs = None
     if out_dir is not None:
         meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": region, "machine": world.machine.raw,
                 "scenario_config": to_dict(sc), "units": "SI", "frame": WORLD}
         outputs = RunOutputs(out_dir, meta)
-        li = sc.sensors.lidar
-        outputs.write([static_tf(sensors, [(WORLD, LIDAR_FRAME, np.asarray(li.position),
-                                            quat_from_matrix(rpy_matrix(li.rpy_deg)))])])
+        outputs.write([static_tf(sensors)])  # the LiDAR's mount comes with the sensor, as the cameras' do
     return Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [], bucket_cam=bucket_cam)
 
 

@@ -20,6 +20,7 @@ from sim.soil import MATERIAL_KEYS
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh stay within a few GB
 MAX_FILE_BYTES = 1_000_000  # a scenario is a few kB of YAML; anything far larger is not one
 MIN_CAMERA_AXIS_M = 0.05   # the camera's look_at must lie at least this far from its position
+MAX_LIDAR_RAYS = 2_000_000  # rays of one LiDAR scan (a VLP-16: 28 800): a few hundred MB of ray arrays at most
 
 # a scenario name is also the default output folder runs/<name>: a plain file name, never a path
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -131,8 +132,25 @@ class BucketCamera(Camera):
 
 @dataclass
 class Lidar:
-    position: list = _f([0.0, -1.2, 1.6], "m", "LiDAR origin in world", length=3)
-    rpy_deg: list = _f([0.0, 15.0, 60.0], "deg", "roll, pitch, yaw of the LiDAR frame in world", length=3)
+    """A VLP-16-like spinning LiDAR (sim/sensors/lidar.py: beam pattern, range noise, intensity model)."""
+    enabled: bool = _f(True, "-", "record the LiDAR's scans on /lidar/points")
+    position: list = _f([3.0, 0.0, 2.6], "m", "LiDAR origin in world (on the stereo camera's post, above the "
+                        "camera)", length=3)
+    rpy_deg: list = _f([15.0, 70.0, 180.0], "deg", "roll, pitch, yaw of the LiDAR frame in world (x forward, z "
+                       "the spin axis; R = Rz(yaw) Ry(pitch) Rx(roll)): facing the machine, pitched down at the dig "
+                       "area, rolled so that the rings cross it obliquely", length=3)
+    rate_hz: float = _f(10.0, "Hz", "revolutions per second, one scan each (emitted at the control tick it "
+                        "falls on)", 1.0, 50.0)
+    channels: int = _f(16, "-", "lasers, evenly spaced over fov_deg, fired in the VLP-16's interleaved order",
+                       1, 128)
+    fov_deg: list = _f([-15.0, 15.0], "deg", "elevation of the lowest and the highest laser", length=2)
+    azimuth_step_deg: float = _f(0.2, "deg", "azimuth between firings (a VLP-16: 0.2 at 10 Hz); 360 / step "
+                                 "is rounded to whole firings", 0.01, 10.0)
+    range_sigma_m: float = _f(0.03, "m", "range noise along the beam (1 sigma)", 0.0, 1.0)
+    max_range_m: float = _f(100.0, "m", "returns beyond this range are dropped", 0.5, 300.0)
+    intensity_ref_range_m: float = _f(3.0, "m", "range up to which intensity = reflectivity x cos(incidence); "
+                                      "beyond, it falls as (ref / range)^2", 0.1, 300.0)
+    intensity_sigma: float = _f(1.0, "count", "intensity noise (1 sigma) before quantisation to 0-255", 0.0, 50.0)
 
 
 @dataclass
@@ -146,7 +164,7 @@ class Sensors:
     stereo: Camera = field(default_factory=Camera, metadata={"unit": "-", "doc": "stereo camera mount"})
     bucket_cam: BucketCamera = field(default_factory=BucketCamera,
                                      metadata={"unit": "-", "doc": "bucket camera mount and show poses"})
-    lidar: Lidar = field(default_factory=Lidar, metadata={"unit": "-", "doc": "LiDAR mount"})
+    lidar: Lidar = field(default_factory=Lidar, metadata={"unit": "-", "doc": "LiDAR mount, beams and noise"})
 
 
 @dataclass
@@ -358,6 +376,7 @@ def _check(sc: Scenario, src: str) -> None:
     _check_camera_sees_digs(sc.sensors.stereo, "sensors.stereo", sc.digs, sc.terrain.ground_z, src)
     if not sc.digs:
         raise ScenarioError(f"{src}: digs: at least one dig is needed")
+    _check_lidar(sc.sensors.lidar, "sensors.lidar", src)
     bc = sc.sensors.bucket_cam
     if bc.enabled:
         _check_camera(bc, "sensors.bucket_cam", src)
@@ -395,6 +414,18 @@ def _check_region(region: list, t: Terrain, src: str) -> None:
     area = 0.5 * abs(sum(xs[k - 1] * ys[k] - xs[k] * ys[k - 1] for k in range(len(region))))
     if area < t.cell ** 2:
         raise ScenarioError(f"{src}: dig_region: the polygon encloses {area:.3g} m2, less than one terrain cell")
+
+
+def _check_lidar(li: Lidar, key: str, src: str) -> None:
+    """Elevations within +-90 deg, lowest below highest (one laser: equal), and a scan of bounded size."""
+    lo, hi = li.fov_deg
+    if not (-90.0 <= lo <= hi <= 90.0) or (li.channels > 1 and lo == hi):
+        raise ScenarioError(f"{src}: {key}.fov_deg: expected [lowest, highest] elevations in [-90, 90] deg, the "
+                            f"lowest below the highest, got {li.fov_deg}")
+    rays = li.channels * max(int(round(360.0 / li.azimuth_step_deg)), 1)
+    if rays > MAX_LIDAR_RAYS:
+        raise ScenarioError(f"{src}: {key}.azimuth_step_deg: {rays:,} rays a scan exceed {MAX_LIDAR_RAYS:,}; use "
+                            f"a coarser step or fewer channels")
 
 
 def _check_camera(cam: Camera, key: str, src: str) -> None:
@@ -467,6 +498,8 @@ PIXEL_BYTES = 3 + 16     # one rgb8 image pixel + one xyz/rgb float32 point (a h
 FRAME_BYTES = 64 + 373 + 96 + 3 * RECORD_BYTES  # image and cloud headers, camera_info
 PROPRIO_BYTES = 140 + 6 * 52 + 7 * RECORD_BYTES  # joint state and six pressures per sample
 TF_BYTES = 364 + RECORD_BYTES
+LIDAR_POINT_BYTES = 22   # x, y, z, intensity float32, ring uint16, time float32 (sim.recording.LIDAR_DTYPE)
+LIDAR_SCAN_BYTES = 189 + RECORD_BYTES  # PointCloud2 header with its six fields (measured: 220 bytes empty)
 
 
 @dataclass(frozen=True)
@@ -477,10 +510,12 @@ class RecordingEstimate:
                           # bucket-camera frames: burst_frames x show holds x digs
     camera_bytes: int
     proprio_bytes: int
+    lidar_bytes: int = 0
+    scans: int = 0        # LiDAR scans: the rate x the run's duration
 
     @property
     def bytes(self) -> int:
-        return self.camera_bytes + self.proprio_bytes
+        return self.camera_bytes + self.proprio_bytes + self.lidar_bytes
 
     @property
     def gb(self) -> float:
@@ -505,7 +540,29 @@ def estimate_recording_size(sc: Scenario) -> RecordingEstimate:
         camera += holds * bc.burst_frames * (bc.width * bc.height * PIXEL_BYTES + FRAME_BYTES)
     rate = min(se.lvdt_rate_hz, CONTROL_HZ)
     proprio = duration * (rate * PROPRIO_BYTES + min(se.tf_rate_hz, rate) * TF_BYTES)
-    return RecordingEstimate(duration, frames, int(camera), int(proprio))
+    scans, lidar = 0, 0
+    li = se.lidar
+    if li.enabled:
+        l_period = max(round(1.0 / (li.rate_hz * tick)), 1) * tick  # scans fall on control ticks
+        scans = int(duration / l_period) + 1
+        lidar = scans * (lidar_returns(li, sc.terrain) * LIDAR_POINT_BYTES + LIDAR_SCAN_BYTES)
+    return RecordingEstimate(duration, frames, int(camera), int(proprio), int(lidar), scans)
+
+
+def lidar_returns(li: Lidar, t: Terrain) -> int:
+    """Returns of one LiDAR scan on the flat mean ground of the terrain (its rays that meet the plane
+    z = ground_z within the terrain and max_range_m): within a few per cent of a scan of the real ground."""
+    import numpy as np
+    from sim.frames import rpy_matrix
+    from sim.sensors.lidar import beam_directions
+    d = beam_directions(li.channels, li.fov_deg, li.azimuth_step_deg)[0] @ rpy_matrix(li.rpy_deg).T
+    p = np.asarray(li.position, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (t.ground_z - p[2]) / d[:, 2]
+    ok = np.isfinite(s) & (s > 0) & (s <= li.max_range_m)
+    x, y = p[0] + s[ok] * d[ok, 0], p[1] + s[ok] * d[ok, 1]
+    inside = (x >= t.x0) & (x <= t.x0 + t.size_x) & (y >= t.y0) & (y <= t.y0 + t.size_y)
+    return int(inside.sum())
 
 
 def check_recording_size(sc: Scenario, src: str) -> RecordingEstimate:

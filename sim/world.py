@@ -28,7 +28,7 @@ CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
 CULL_MARGIN = 0.1        # m a link may move within one control period, kept clear before culling its contacts
 SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
-STREAMS = ("terrain", "proprio", "stereo", "texture", "bucket_cam")  # append only: earlier streams keep their seeds
+STREAMS = ("terrain", "proprio", "stereo", "texture", "bucket_cam", "lidar")  # append only: earlier streams keep their seeds
 
 
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:

@@ -221,17 +221,20 @@ def test_a_recording_estimated_above_the_limit_is_refused_before_the_run(tmp_pat
 
 
 def test_recording_estimate_matches_the_measured_default():
-    """The default run (5 digs, 640 x 360, 3 frames a burst, two bucket-camera holds a dig) wrote 150.2 MB in
-    173.8 s of simulated time; without the bucket camera 82.3 MB in 149 s. The estimate is an upper bound (every
-    pixel a point) within 1.6x of what was written."""
+    """The default run (5 digs, 640 x 360, 3 frames a burst, two bucket-camera holds a dig, the LiDAR at 10 Hz)
+    wrote 364.6 MB in 175.4 s of simulated time, 242.2 MB of it in 1754 LiDAR scans (122.4 MB without them);
+    without the bucket camera and the LiDAR 82.3 MB in 149 s. The estimate is an upper bound (every pixel a point,
+    the duration rounded up) within 1.6x of what was written."""
     est = estimate_recording_size(load_scenario())
     assert isinstance(est, RecordingEstimate)
-    assert 0.150 <= est.gb <= 0.24
+    assert 0.365 <= est.gb <= 0.58
     simulated_s = est.duration_s  # simulated seconds of the run, not a wall-clock timing
-    assert 173 <= simulated_s <= 200
+    assert 175 <= simulated_s <= 200
     assert est.frames == 18 + 5 * 2 * 3
+    assert 1754 <= est.scans <= 2000 and 0.242 <= est.lidar_bytes / 1e9 <= 0.30
     no_show = load_scenario()
     no_show.sensors.bucket_cam.enabled = False
+    no_show.sensors.lidar.enabled = False
     est = estimate_recording_size(no_show)
     assert 0.082 <= est.gb <= 0.11 and 149 <= est.duration_s <= 180 and est.frames == 18
     big = load_scenario()

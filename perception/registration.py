@@ -1,20 +1,45 @@
-"""Rigid registration of point clouds behind one interface (point-to-plane ICP now; NDT, CPD later)."""
+"""Rigid registration of point clouds behind one interface: `register(source, target, method=...)`.
+
+Methods (METHODS), each returning the 4x4 transform that maps source into target:
+- icp_point_to_plane (the default): Open3D point-to-plane ICP, coarse to fine with a Tukey kernel;
+- icp_point_to_point: Open3D point-to-point ICP over the same stages;
+- gicp: generalized ICP (Segal 2009) by small_gicp, plain distance threshold then a tight one;
+- ndt: the point-to-distribution normal distributions transform (Magnusson 2009), here in numpy: a voxel grid
+  of Gaussians over the target, the source's points scored by the Gaussian + uniform-outlier likelihood of the
+  voxels around them, maximised by Gauss-Newton steps (iteratively reweighted least squares on the NDT kernel),
+  coarse grid to fine;
+- cpd: rigid coherent point drift (Myronenko & Song 2010) by probreg, an optional extra
+  (`pip install '.[cpd]'`, README); without it, `cpd` is a reported failure, not an import error.
+
+A method that fails (a library error, a diverged or non-finite result) returns a Registration with
+`converged=False`, fitness 0 and a one-line `note`, never a traceback; bad input is a one-line ValueError.
+"""
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-METHODS = ("icp_point_to_plane",)
+METHODS = ("icp_point_to_plane", "icp_point_to_point", "gicp", "ndt", "cpd")
+THREADS = min(os.cpu_count() or 1, 4)  # small_gicp's worker threads
+CPD_MAX_POINTS = 1500   # CPD costs N x M per iteration: ~1 s at 1.5k points a cloud, ~40 s at 5k (DEPENDENCIES.md)
+NDT_MIN_POINTS = 5      # points a voxel needs for a Gaussian
+NDT_OUTLIER = 0.55      # NDT's outlier ratio (Magnusson 2009; PCL's default)
+NDT_NEIGHBOURS = 5      # voxel Gaussians a source point is scored against (the nearest means within a cell)
 
 
 @dataclass
 class Registration:
-    """transform: 4x4 that maps source into target; fitness: inlier fraction; rmse: of inliers, m."""
+    """transform: 4x4 that maps source into target; fitness: inlier fraction; rmse: of inliers, m;
+    converged: False when the method failed (then note says why, in one line)."""
     transform: np.ndarray
     fitness: float
     rmse: float
     method: str
+    converged: bool = True
+    note: str | None = None
 
 
 def _cloud(points: np.ndarray):
@@ -24,22 +49,51 @@ def _cloud(points: np.ndarray):
     return pc
 
 
+def _check(name: str, p) -> np.ndarray:
+    """An (N>=10, 3) finite float array, or a one-line ValueError naming the argument."""
+    if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) < 10:
+        raise ValueError(f"register: {name} needs at least 10 points as an (N, 3) array")
+    a = np.asarray(p, float)
+    if not np.isfinite(a).all():
+        raise ValueError(f"register: {name} has {int((~np.isfinite(a)).any(axis=1).sum())} points with NaN or "
+                         f"infinite coordinates")
+    return a
+
+
 def register(source: np.ndarray, target: np.ndarray, method: str = "icp_point_to_plane",
              init: np.ndarray | None = None, max_distance: float = 0.05, voxel: float = 0.02,
              iterations: int = 60) -> Registration:
-    """Align (N,3) source to (M,3) target (m); returns the transform, fitness and RMSE.
+    """Align (N,3) source to (M,3) target (m) with `method` (METHODS); returns the transform, fitness and RMSE.
 
-    Point-to-plane ICP, coarse to fine: plain least squares within max_distance, then two rounds with a
-    Tukey kernel (scales 2 and 1 voxels) so that what changed between the clouds — a growing dump pile,
-    spill, the dig itself if it was not masked — stops pulling on the fit.
+    max_distance (m) is the widest correspondence (ICP, GICP) or the coarsest NDT cell's half; voxel (m) the
+    down-sampling grid; iterations per stage. The default, point-to-plane ICP, runs coarse to fine: plain least
+    squares within max_distance, then two rounds with a Tukey kernel (scales 2 and 1 voxels) so that what changed
+    between the clouds — a growing dump pile, spill, the dig itself if it was not masked — stops pulling on the
+    fit. For every method fitness and RMSE are those of the last stage's distance, min(max_distance, 0.6 voxel).
     """
-    import open3d as o3d
     if method not in METHODS:
         raise ValueError(f"register: unknown method '{method}' (known: {', '.join(METHODS)})")
-    for name, p in (("source", source), ("target", target)):
-        if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) < 10:
-            raise ValueError(f"register: {name} needs at least 10 points as an (N, 3) array")
+    source, target = _check("source", source), _check("target", target)
     T = np.eye(4) if init is None else np.asarray(init, float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError("register: init must be a finite 4x4 transform")
+    if not (max_distance > 0 and voxel > 0 and iterations >= 1):
+        raise ValueError("register: max_distance and voxel must be > 0 m, iterations >= 1")
+    if method == "icp_point_to_plane":
+        return _icp_point_to_plane(source, target, T, max_distance, voxel, iterations)
+    try:
+        T1 = _METHODS[method](source, target, T, max_distance, voxel, iterations)
+    except (RuntimeError, ValueError, np.linalg.LinAlgError, MemoryError, ImportError) as exc:
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return Registration(T, 0.0, math.inf, method, False, f"{method} failed: {why}")
+    if not np.isfinite(T1).all() or abs(np.linalg.det(T1[:3, :3]) - 1.0) > 1e-6:
+        return Registration(T, 0.0, math.inf, method, False, f"{method} diverged (non-finite or non-rigid result)")
+    fit, rmse = _evaluate(source, target, T1, min(max_distance, 0.6 * voxel), voxel)
+    return Registration(np.round(T1, 12), round(fit, 12), round(rmse, 12), method)
+
+
+def _icp_point_to_plane(source, target, T, max_distance, voxel, iterations) -> Registration:
+    import open3d as o3d
     src = _cloud(source).voxel_down_sample(voxel)
     tgt = _cloud(target).voxel_down_sample(voxel)
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
@@ -54,4 +108,211 @@ def register(source: np.ndarray, target: np.ndarray, method: str = "icp_point_to
         T = np.asarray(res.transformation)
     # Open3D's parallel sums differ run to run in the last bits (~1e-18); rounding far below any physical
     # meaning (1e-12 m, rad) makes reruns of the same data bit-identical
-    return Registration(np.round(T, 12), round(float(res.fitness), 12), round(float(res.inlier_rmse), 12), method)
+    return Registration(np.round(T, 12), round(float(res.fitness), 12), round(float(res.inlier_rmse), 12),
+                        "icp_point_to_plane")
+
+
+def _evaluate(source, target, T, dist, voxel) -> tuple[float, float]:
+    """Fitness (inlier fraction) and inlier RMSE (m) of T on the down-sampled clouds within dist m."""
+    import open3d as o3d
+    r = o3d.pipelines.registration.evaluate_registration(
+        _cloud(source).voxel_down_sample(voxel), _cloud(target).voxel_down_sample(voxel), dist, T)
+    return float(r.fitness), float(r.inlier_rmse)
+
+
+def _icp_point_to_point(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
+    import open3d as o3d
+    src = _cloud(source).voxel_down_sample(voxel)
+    # the target finer than the source: two clouds of voxel means each sit on their own frame's grid, and
+    # point-to-point pairs them grid to grid, locking the estimate near the identity (2 deg -> 0.9 deg found)
+    tgt = _cloud(target).voxel_down_sample(voxel / 4)
+    reg = o3d.pipelines.registration
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations)
+    for dist in (max_distance, min(max_distance, 0.8 * voxel), min(max_distance, 0.6 * voxel)):
+        T = np.asarray(reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPoint(),
+                                            crit).transformation)
+    return T
+
+
+def _gicp(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
+    import small_gicp
+    tgt, tree = small_gicp.preprocess_points(target, downsampling_resolution=voxel, num_neighbors=20,
+                                             num_threads=THREADS)
+    src, _ = small_gicp.preprocess_points(source, downsampling_resolution=voxel, num_neighbors=20,
+                                          num_threads=THREADS)
+    # a wide first stage for the capture range, then one within two voxels so changed ground stops pulling
+    for dist in (max_distance, min(max_distance, 2.0 * voxel)):
+        r = small_gicp.align(tgt, src, tree, init_T_target_source=T, registration_type="GICP",
+                             max_correspondence_distance=dist, num_threads=THREADS, max_iterations=iterations,
+                             rotation_epsilon=1e-5, translation_epsilon=1e-6)
+        T = np.asarray(r.T_target_source)
+    return T
+
+
+# --- NDT ------------------------------------------------------------------------------------------------
+def _voxel_keys(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per point the index of its voxel (of size m) among the occupied ones, and the voxels' point counts."""
+    ijk = np.floor(points / size).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    _, inv, n = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_inverse=True,
+                          return_counts=True)
+    return inv.ravel(), n
+
+
+def _voxel_means(points: np.ndarray, size: float) -> np.ndarray:
+    """(M,3) means of the points in each occupied voxel of the given size (m): a deterministic down-sample."""
+    inv, n = _voxel_keys(points, size)
+    return np.stack([np.bincount(inv, points[:, k]) / n for k in range(3)], 1)
+
+
+@dataclass
+class NdtGrid:
+    """The target as voxel Gaussians: means (V,3) m, inverse covariances (V,3,3) 1/m^2, the cell m."""
+    means: np.ndarray
+    icov: np.ndarray
+    cell: float
+
+    @classmethod
+    def build(cls, points: np.ndarray, cell: float) -> "NdtGrid":
+        """Gaussians of the voxels (cell m) with at least NDT_MIN_POINTS points; each covariance's eigenvalues
+        are kept above 1 % of its largest (Magnusson's regularisation: a flat patch would be singular)."""
+        inv, n = _voxel_keys(points, cell)
+        ok = n >= NDT_MIN_POINTS
+        keep = ok[inv]
+        inv, p = inv[keep], points[keep]
+        remap = np.cumsum(ok) - 1
+        inv = remap[inv]
+        m = int(ok.sum())
+        if m == 0:
+            raise ValueError(f"ndt: no voxel of {cell:.3g} m holds {NDT_MIN_POINTS} target points")
+        cnt = np.bincount(inv, minlength=m).astype(float)
+        mean = np.stack([np.bincount(inv, p[:, k], m) for k in range(3)], 1) / cnt[:, None]
+        d = p - mean[inv]
+        cov = np.zeros((m, 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                cov[:, a, b] = cov[:, b, a] = np.bincount(inv, d[:, a] * d[:, b], m) / (cnt - 1)
+        w, v = np.linalg.eigh(cov)
+        w = np.maximum(w, np.maximum(0.01 * w[:, 2:], 1e-10))
+        icov = np.einsum("nij,nj,nkj->nik", v, 1.0 / w, v)
+        return cls(mean, icov, cell)
+
+
+def _ndt_constants(cell: float) -> tuple[float, float]:
+    """d1, d2 of the Gaussian + uniform likelihood fitted to a Gaussian (Magnusson 2009, eq. 6.8)."""
+    c1 = 10.0 * (1.0 - NDT_OUTLIER)
+    c2 = NDT_OUTLIER / cell ** 3
+    d3 = -math.log(c2)
+    d1 = -math.log(c1 + c2) - d3
+    d2 = -2.0 * math.log((-math.log(c1 * math.exp(-0.5) + c2) - d3) / d1)
+    return d1, d2
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N,3,3) cross-product matrices [v]x of (N,3) vectors: [v]x a = v x a."""
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return K
+
+
+def _exp_se3(xi: np.ndarray) -> np.ndarray:
+    """4x4 of a twist (rho m, phi rad) applied on the left: rotation exp([phi]x), translation rho."""
+    rho, phi = xi[:3], xi[3:]
+    th = float(np.linalg.norm(phi))
+    K = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+    R = np.eye(3) + K if th < 1e-12 else \
+        np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * K @ K
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rho
+    return T
+
+
+def ndt_align(source: np.ndarray, target: np.ndarray, init: np.ndarray, cells: list[float], voxel: float,
+              iterations: int = 30, tol: float = 1e-6) -> tuple[np.ndarray, float]:
+    """P2D-NDT of (N,3) source onto (M,3) target (m) from init (4x4), one stage per NDT cell size (m, coarse
+    first); returns the 4x4 transform and the final score per scored point (lower is better, <= 0)."""
+    from scipy.spatial import cKDTree
+    src = _voxel_means(source, voxel)
+    T = np.asarray(init, float).copy()
+    score = 0.0
+    for cell in cells:
+        g = NdtGrid.build(target, cell)
+        tree = cKDTree(g.means)
+        d1, d2 = _ndt_constants(cell)
+        k = min(NDT_NEIGHBOURS, len(g.means))
+        for _ in range(iterations):
+            q = src @ T[:3, :3].T + T[:3, 3]
+            dist, idx = tree.query(q, k=k, distance_upper_bound=cell)
+            dist, idx = dist.reshape(len(q), -1), idx.reshape(len(q), -1)
+            pi, vi = np.nonzero(np.isfinite(dist))
+            if len(pi) < 6:
+                raise ValueError(f"ndt: fewer than 6 source points lie within {cell:.3g} m of a target Gaussian")
+            vox = idx[pi, vi]
+            qp = q[pi]
+            x = qp - g.means[vox]
+            C = g.icov[vox]
+            Cx = (C @ x[:, :, None])[:, :, 0]
+            e = np.exp(-0.5 * d2 * (x * Cx).sum(1))
+            score = float(d1 * e.sum() / len(src))  # d1 < 0: the more likely, the lower
+            w = -d1 * d2 * e  # > 0: the NDT kernel's weight of each point-Gaussian pair
+            # Gauss-Newton on sum w x^T C x with the left perturbation q' = q + rho + phi x q, whose Jacobian is
+            # J = [I, -[q]x]: J^T C x = [Cx, q x Cx] and J^T C J = [[C, -C K], [K C, -K C K]], K = [q]x
+            wC = w[:, None, None] * C
+            K = _skew(qp)
+            wCK = wC @ K
+            H = np.empty((6, 6))
+            H[:3, :3] = wC.sum(0)
+            H[:3, 3:] = -wCK.sum(0)
+            H[3:, :3] = H[:3, 3:].T
+            H[3:, 3:] = -(K @ wCK).sum(0)
+            b = np.concatenate([(w[:, None] * Cx).sum(0), (w[:, None] * np.cross(qp, Cx)).sum(0)])
+            xi = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), b)
+            T = _exp_se3(xi) @ T
+            if np.linalg.norm(xi[:3]) < tol and np.linalg.norm(xi[3:]) < tol:
+                break
+    return T, score
+
+
+def _ndt(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
+    # the coarsest cell spans the widest correspondence; halved down to four voxels (a Gaussian needs points)
+    cells = [max(2.0 * max_distance, 4.0 * voxel)]
+    while cells[-1] / 2 >= 4.0 * voxel:
+        cells.append(cells[-1] / 2)
+    return ndt_align(source, target, T, cells, voxel, iterations)[0]
+
+
+# --- CPD ------------------------------------------------------------------------------------------------
+def _thin(points: np.ndarray, cap: int) -> np.ndarray:
+    """At most cap of the points, every k-th in their order (deterministic; not voxel means, whose grids
+    would lock a point-to-point method such as CPD to the identity, as for point-to-point ICP)."""
+    return points[::max(1, -(-len(points) // cap))]
+
+
+def _cpd(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
+    try:
+        from probreg import cpd
+    except ImportError:
+        raise ImportError("probreg is not installed (the optional extra: pip install '.[cpd]', README)") from None
+    src = _thin(source @ T[:3, :3].T + T[:3, 3], CPD_MAX_POINTS)
+    tgt = _thin(target, CPD_MAX_POINTS)
+    # probreg 0.3.8's fixed-scale M-step updates sigma^2 with tr(A^T R) where 2 tr(A^T R) belongs, so sigma^2
+    # never shrinks and the fit stalls (sigma^2 ~1 m^2 on a terrain): the scaled variant converges, and its scale
+    # (1 within ~1e-4 on terrain) is dropped about the source's centroid
+    res = cpd.RigidCPD(src, update_scale=True, use_cuda=False).registration(tgt, w=0.1, maxiter=iterations,
+                                                                            tol=1e-6)
+    tf = res.transformation
+    R, s = np.asarray(tf.rot), float(tf.scale)
+    D = np.eye(4)
+    D[:3, :3], D[:3, 3] = R, np.asarray(tf.t) + (s - 1.0) * R @ src.mean(axis=0)
+    return D @ T
+
+
+_METHODS = {"icp_point_to_point": _icp_point_to_point, "gicp": _gicp, "ndt": _ndt, "cpd": _cpd}
+
+
+def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """Angle of R_est^T R_true, degrees."""
+    c = (np.trace(np.asarray(R_est).T @ np.asarray(R_true)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

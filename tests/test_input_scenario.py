@@ -133,7 +133,7 @@ def test_degenerate_camera_mounts_are_refused_at_validation(tmp_path, capsys, st
     ({"show_holds": []}, "sensors.bucket_cam.show_holds", "1 to 4"),
     ({"show_holds": [[40.0]]}, "sensors.bucket_cam.show_holds[0]", "2 numbers"),
     ({"enabled": "yes"}, "sensors.bucket_cam.enabled", "true or false"),
-    ({"position": [1.15, 0.96, 0.25]}, "sensors.bucket_cam.look_at", "optical axis"),
+    ({"position": [1.19, 0.91, 0.25]}, "sensors.bucket_cam.look_at", "optical axis"),
 ])
 def test_bucket_camera_that_cannot_see_the_show_is_refused(tmp_path, capsys, bucket_cam, key, words):
     err = refused(tmp_path, capsys, short(sensors={"bucket_cam": bucket_cam}), key)

@@ -10,14 +10,14 @@ import pytest
 from mcap_ros2.reader import read_ros2_messages
 
 from conftest import SHORT, write_scenario
-from perception.contract import (BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CHAMBERS, CYLINDERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, PRESSURE_TOPICS,
+from perception.contract import (BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, LIDAR_POINTS, CHAMBERS, CYLINDERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, PRESSURE_TOPICS,
                                  STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC)
 from pipeline.recording import RecordingError, iter_messages, load_proprio, read_metadata
 from test_pipeline_fieldlog import FieldLog
 
 ROOT = Path(__file__).resolve().parents[1]
 TOPICS = ({JOINT_STATES, TF_STATIC, TF, DIG_EVENTS, STEREO_POINTS, STEREO_IMAGE, STEREO_INFO, BUCKET_CAM_POINTS,
-           BUCKET_CAM_IMAGE, BUCKET_CAM_INFO} | set(PRESSURE_TOPICS))
+           BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, LIDAR_POINTS} | set(PRESSURE_TOPICS))
 
 
 def test_independent_reader_sees_every_topic(short_run):

@@ -2,35 +2,92 @@
 soil's surface in it, and the loose volume between that surface and the bucket's inner surface.
 
 Frames: the bucket body frame of perception/bucket.py (opening on z = 0, cavity at z > 0, the opening faces
--z). `transform` maps the bucket frame into the scan's frame (p_scan = T p_bucket).
+-z, y across the width). `transform` maps the bucket frame into the scan's frame (p_scan = T p_bucket).
 
-Registration uses the bucket, not the soil: point-to-plane ICP against points sampled on the mesh, with a
-correspondence distance shrinking from the initial pose's uncertainty to a few noise widths, so that the
-soil (farther from any wall than that) drops out of the fit, and a Tukey kernel down-weights what is left.
-The soil's surface is then rasterised on a grid over the opening; cells where the scan sees bare bucket are
-on the floor (no load), holes are filled by linear interpolation over a Delaunay triangulation of the
-observed cells, and each column of the cavity (its floor and its near wall from ray casts of the mesh)
-holds the soil between the floor and that surface, plus any heap above the opening.
+Crop: the scan is first cut to the mesh's bounding box in the guessed frame, grown by the guess's
+uncertainty `max_offset_m` plus a margin (and by HEAP_MAX_M more on the opening's side, where a heap can
+stand), so that ground, walls and the machine around the bucket neither pull the fit nor lower its fitness.
+After registration, fitness counts only what lies in the bucket's own box.
+
+Registration uses the bucket, not the soil: ICP against the mesh's own triangles (exact closest points, no
+sampling error) on voxel means of the scan, with a correspondence distance shrinking from the guess's
+uncertainty to a few noise widths and a Tukey kernel at that distance. The residual is the distance to the
+face along its normal, or, past a face's edge by more than the noise explains (RIM_SLACK, EDGE_SLACK), the
+distance to that edge: a plate seen alone then fixes its in-plane position by its outline, which for a
+full bucket (soil over every inner wall) is what pins the pose along the tip's outer facet. Soil is kept
+out by the scan's local normals, which must agree with the face's (past a rim, where soil can lie; past an
+edge between two faces lies only the outside of a convex corner), and, while the pose is coarse, by taking
+only the side plates inside the cavity (a thin load lies near the floor and parallel to it), then by
+leaving out what lies deeper inside the cavity or over the opening than the current distance. The mesh is
+a shell without thickness, as the twin's bucket.
+
+Volume: the soil's surface is rasterised on a grid over the opening; a point on the floor's own face says
+the column is bare, a point off the mesh is the soil's surface, and a column that shows soil takes the
+soil's points. A shell's outside seen from beside or behind the bucket lies on the same floor as its
+inside: with the sensor's `viewpoints` only floor seen from the cavity's side counts as bare; without them,
+only floor that faces the opening (BARE_FLOOR_COS). Holes are filled by triangulation, as the issue asks:
+linear interpolation over the Delaunay triangulation of the seen cells (scipy's qhull; a trimesh of the
+seen surface would be the same triangles), of the surface's height and, apart, of whether it is bare
+floor, so that a hole in a bare, curved floor is not filled with a chord above it; cells outside the
+triangulation take the nearest seen cell's values. Each column of the cavity (its floor and its near wall
+from ray casts of the mesh) then holds the soil between the floor and that surface, plus any heap above
+the opening, over the part of the cell inside the mesh's footprint.
+
+No number where it would be a guess: a bucket partly out of view (every strip across the opening's length
+and across its width must hold registered points; where the bucket hides its own floor, or a heap hides a
+rim, the walls and the soil still fill them, and a quarter of the opening at least must be seen), a scan
+noisier on the bucket than `noise_m` says (its gates and the soil's segmentation assume it), a poor fit.
 """
 from __future__ import annotations
 
+import hashlib
+import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from perception.bucket import Bucket
 
 MIN_POINTS = 200            # a scan with fewer finite points is not a bucket scan
 MIN_BUCKET_POINTS = 150     # registered points on the mesh needed to trust the fit
 MAX_RMSE_M = 0.008          # rejected above: the scan does not match the mesh
 MIN_FITNESS = 0.6           # rejected below: much of what should be bucket is not
-MIN_COVERAGE = 0.5          # below: the opening is partly out of view, no number
-MODEL_POINTS = 40_000
+MAX_NOISE_RATIO = 1.6       # rejected above: the scan is this much noisier on the bucket than noise_m says
+MIN_COVERAGE = 0.25         # below: too little of the opening seen to say what it holds
+FOOTPRINT_BINS = 8          # strips along the opening's length and across its width, each to be seen
+FOOTPRINT_MIN_POINTS = 5
+REGISTRATION_SIGMA_M = 5e-4  # the registered pose's error along the opening's normal, 1 sigma, at the least
+BARE_FLOOR_COS = 0.7        # without viewpoints, floor steeper than 45 deg from the opening is no evidence
+FILL_SLOPE = 0.25           # a filled cell's surface is uncertain by this times its distance to a seen cell
+MIN_NORMAL_SPREAD = 1e-6    # below: the matched faces are one plane or two (numerically 0), which fix no pose
 HEAP_MAX_M = 0.25           # points farther above the opening than this are not soil in the bucket
+CROP_MARGIN_M = 0.02        # beyond the guess's uncertainty: noise, and the mesh's own round-off
+DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in voxels of DENSE_VOXEL_M first
+DENSE_VOXEL_M = 0.002
+VOXEL_M = 0.003             # registration works on the scan averaged in voxels of this size
+NORMAL_RADIUS_M = 0.012     # neighbourhood for the scan's normals: several voxels, less than a facet
+NORMAL_NEIGHBOURS = 16
+PLANARITY = 0.25            # a normal only where the neighbours' least spread is well below the next
+NORMAL_GATE_DEG = (30.0, 20.0)  # scan and mesh normals must agree: while coarse, and in the last stages
+COARSE_POINTS = 3000        # voxels used while the pose is coarse (a seeded random subset),
+FINE_POINTS = 12000         # as it gets close,
+LAST_POINTS = 40000         # and in the last stage
+STAGE_ITERATIONS = 8
+LAST_ITERATIONS = 12
+RIM_SLACK = 1.5             # noise widths past a rim that do not pull it
+EDGE_SLACK = 1.5            # and past an edge between two faces
+STEP_M = 1e-5              # converged: no point of the mesh moves more than this in a step
 
 
 @dataclass(frozen=True)
 class BucketVolume:
     """Loose volume in the bucket (m^3, None when rejected) with its 1-sigma, opening coverage (0..1),
-    registration fitness (0..1) and RMSE (m), the bucket -> scan transform (4x4) and a one-line note."""
+    registration fitness (0..1) and RMSE (m), the bucket -> scan transform (4x4), a one-line note and a
+    status: "ok", "partial" (registered, the opening partly out of view), "rejected" (a poor fit) or
+    "no_bucket" (nothing in the scan constrains a bucket at the guessed pose)."""
     volume_m3: float | None
     sigma_m3: float | None
     coverage: float
@@ -39,95 +96,397 @@ class BucketVolume:
     transform: np.ndarray
     accepted: bool
     note: str
+    status: str = "ok"
 
 
-def estimate_bucket_volume(scan: np.ndarray, bucket, init: np.ndarray | None = None, cell: float = 0.005,
-                           noise_m: float = 0.003, max_offset_m: float = 0.05) -> BucketVolume:
+def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray | None = None, cell: float = 0.005,
+                           noise_m: float = 0.003, max_offset_m: float = 0.05,
+                           viewpoints: np.ndarray | None = None) -> BucketVolume:
     """Loose soil volume (m^3) in a scanned bucket: (N,3) points (m) in the scan frame, `init` the 4x4 guess of
-    bucket -> scan (None: the scan is in the bucket frame), `noise_m` the depth noise (m)."""
-    pts = _validate(scan)
+    bucket -> scan (None: the scan is in the bucket frame), `noise_m` the depth noise (m), `max_offset_m` how
+    far (m) any point of the bucket may be from where `init` puts it (rotation included), `viewpoints` the
+    sensor's position (m, scan frame) for each point (N,3) or for all (3,), None if unknown."""
+    a = np.asarray(scan, dtype=float)
+    pts, finite = _validate(a)
+    vp = _viewpoints(viewpoints, a.shape[0], finite)
     T0 = np.eye(4) if init is None else np.asarray(init, float)
     if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
         raise ValueError("bucket volume: init must be a finite 4x4 transform (bucket -> scan)")
+    for name, v in (("cell", cell), ("noise_m", noise_m), ("max_offset_m", max_offset_m)):
+        if not (math.isfinite(float(v)) and float(v) > 0):
+            raise ValueError(f"bucket volume: {name} must be a finite number > 0 (got {v})")
     pb = (pts - T0[:3, 3]) @ T0[:3, :3]  # into the guessed bucket frame
+    model = _model(bucket)
+    lo, hi = model.bounds
+    grow = max_offset_m + max(CROP_MARGIN_M, 3.0 * noise_m)
+    box = _in_box(pb, lo, hi, grow, model.z_open - HEAP_MAX_M)
+    pb = pb[box]
+    if vp is not None:
+        vp = (vp[box] - T0[:3, 3]) @ T0[:3, :3]
+    elif len(pb) > DENSE_POINTS:
+        # a dense scan: its means in voxels far below the cell and the noise say as much, in less time
+        pb = _cell_means(pb, DENSE_VOXEL_M)
+    if len(pb) < MIN_BUCKET_POINTS:
+        return _refused(T0, "no_bucket", f"registration rejected: no bucket in view ({len(pb)} of {len(pts)} "
+                                         f"points lie within {grow:.3f} m of where the bucket should be)")
     grid = _cavity_grid(bucket, cell)
-    T_icp = _register(pb, bucket, grid, noise_m, max_offset_m)
+    T_icp, spread = _register(pb, model, grid, noise_m, max_offset_m)
     T = T0 @ np.linalg.inv(T_icp)
     p = pb @ T_icp[:3, :3].T + T_icp[:3, 3]  # in the registered bucket frame
-    d = _distance_to_mesh(bucket, p)
     d_in = max(3.0 * noise_m, 0.006)
+    # the pose is known now: what lies beyond the bucket's own box (by the noise) is background, not a miss
+    box = _in_box(p, lo, hi, d_in, model.z_open - HEAP_MAX_M)
+    p = p[box]
+    if vp is not None:
+        vp = vp[box] @ T_icp[:3, :3].T + T_icp[:3, 3]
+    d, face_n = _closest(model, p)
     on_mesh = d < d_in
     inside = grid.in_load_region(p)
     n_in = int(on_mesh.sum())
     rmse = float(np.sqrt(np.mean(d[on_mesh] ** 2))) if n_in else float("inf")
     should_be_bucket = ~inside | on_mesh
     fitness = n_in / max(int(should_be_bucket.sum()), 1)
-    if n_in < MIN_BUCKET_POINTS or rmse > MAX_RMSE_M or fitness < MIN_FITNESS:
-        return BucketVolume(None, None, 0.0, round(fitness, 6), round(rmse, 6), T, False,
-                            f"registration rejected: {n_in} points on the bucket, fitness {fitness:.2f}, "
-                            f"rmse {rmse * 1000:.1f} mm")
-    vol, sigma, coverage = grid.volume(p, on_mesh, noise_m, rmse, n_in)
-    if coverage < MIN_COVERAGE:
-        return BucketVolume(None, None, round(coverage, 4), round(fitness, 6), round(rmse, 6), T, True,
-                            f"the opening is partly out of view ({coverage:.0%} of it seen): no volume")
-    return BucketVolume(vol, sigma, round(coverage, 4), round(fitness, 6), round(rmse, 6), T, True, "ok")
+    fit = f"{n_in} points on the bucket, fitness {fitness:.2f}, rmse {rmse * 1000:.1f} mm"
+    # a bucket in view puts thousands of points on the mesh; a few hundred on one plane or two are background
+    if n_in < MIN_BUCKET_POINTS or (spread < MIN_NORMAL_SPREAD and n_in < 10 * MIN_BUCKET_POINTS):
+        return _refused(T, "no_bucket", f"registration rejected: no bucket in view ({fit})", fitness, rmse)
+    if spread < MIN_NORMAL_SPREAD:
+        return _refused(T, "rejected", f"registration rejected: what matches the bucket does not fix its pose "
+                                       f"(one plane or two); {fit}", fitness, rmse)
+    if rmse > MAX_RMSE_M or fitness < MIN_FITNESS:
+        return _refused(T, "rejected", f"registration rejected: {fit}", fitness, rmse)
+    # the gates and the soil's segmentation assume noise_m: a noisier scan would pass them with a wrong number
+    near = ~inside & (d < 4.0 * noise_m)
+    sigma_seen = float(np.median(d[near]) / 0.6745) if near.sum() >= MIN_BUCKET_POINTS else 0.0
+    if sigma_seen > MAX_NOISE_RATIO * noise_m:
+        return _refused(T, "rejected", f"registration rejected: the scan's noise on the bucket is about "
+                                       f"{sigma_seen * 1000:.1f} mm, above the {noise_m * 1000:.1f} mm assumed "
+                                       f"(noise_m); {fit}", fitness, rmse)
+    s = grid.volume(p, on_mesh, face_n, d_in, noise_m, rmse, n_in, vp)
+    strips = _footprint_seen(bucket, p)
+    cov = round(s.coverage, 4)
+    fitness, rmse = round(fitness, 6), round(rmse, 6)
+    if strips < 1.0 or s.coverage < MIN_COVERAGE:
+        return BucketVolume(None, None, cov, fitness, rmse, T, True,
+                            f"the bucket is partly out of view ({strips:.0%} of its length or width seen, "
+                            f"{s.coverage:.0%} of the opening): no volume", "partial")
+    return BucketVolume(s.volume_m3, s.sigma_m3, cov, fitness, rmse, T, True, "ok")
 
 
-def _validate(scan) -> np.ndarray:
-    a = np.asarray(scan, dtype=float)
+def _footprint_seen(bucket, p: np.ndarray) -> float:
+    """Least fraction, along the opening's length or its width, of FOOTPRINT_BINS strips across the opening
+    that hold registered points (bucket or soil): where the camera's view cuts the bucket, strips go empty;
+    where the bucket hides its own floor or the heap hides a rim, none does (the walls and soil fill them)."""
+    op = np.asarray(bucket.opening, float)
+    fr = []
+    for a in (0, 1):
+        lo, hi = op[:, a].min(), op[:, a].max()
+        k = np.floor((p[:, a] - lo) / (hi - lo) * FOOTPRINT_BINS).astype(int)
+        k = k[(k >= 0) & (k < FOOTPRINT_BINS)]
+        fr.append(float((np.bincount(k, minlength=FOOTPRINT_BINS) >= FOOTPRINT_MIN_POINTS).mean()))
+    return min(fr)
+
+
+def _refused(T, status: str, note: str, fitness: float = 0.0, rmse: float = float("inf")) -> BucketVolume:
+    return BucketVolume(None, None, 0.0, round(fitness, 6), round(rmse, 6) if math.isfinite(rmse) else rmse,
+                        T, False, note, status)
+
+
+def offset_bound(bucket: "Bucket", translation_m: float, rotation_deg: float) -> float:
+    """How far (m) a point of the bucket's mesh moves at most when its pose is off by `translation_m` m and
+    `rotation_deg` degrees about its origin: the `max_offset_m` of a guess that good."""
+    r = float(np.linalg.norm(np.asarray(bucket.mesh.vertices, float), axis=1).max())
+    return float(translation_m) + 2.0 * r * math.sin(math.radians(float(rotation_deg)) / 2.0)
+
+
+def pose_from_xyz_rpy(x: float, y: float, z: float, roll_deg: float, pitch_deg: float,
+                      yaw_deg: float) -> np.ndarray:
+    """4x4 transform from a translation (m) and roll, pitch, yaw (degrees; extrinsic x-y-z: R = Rz Ry Rx)."""
+    r, p, w = (math.radians(float(a)) for a in (roll_deg, pitch_deg, yaw_deg))
+    cr, sr, cp, sp, cw, sw = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(w), math.sin(w)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cw, -sw, 0], [sw, cw, 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = Rz @ Ry @ Rx
+    T[:3, 3] = [float(x), float(y), float(z)]
+    return T
+
+
+def xyz_rpy_from_pose(T: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """Translation (m) and roll, pitch, yaw (degrees; extrinsic x-y-z, R = Rz Ry Rx) of a 4x4 transform."""
+    R = np.asarray(T, float)[:3, :3]
+    pitch = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))
+    if abs(R[2, 0]) < 1.0 - 1e-12:
+        roll, yaw = math.atan2(R[2, 1], R[2, 2]), math.atan2(R[1, 0], R[0, 0])
+    else:  # pitch +-90 deg: only roll - yaw (or their sum) is defined; put it all in roll
+        roll, yaw = math.atan2(-R[1, 2], R[1, 1]), 0.0
+    x, y, z = (float(v) for v in np.asarray(T, float)[:3, 3])
+    return x, y, z, math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+def bucket_from_mesh(mesh_path: str | Path) -> "Bucket":
+    """A perception.bucket.Bucket from a CAD mesh alone (STL, PLY, OBJ; m; an open-topped shell in the bucket
+    frame: opening on z = 0 facing -z), for a bucket that the machine file does not describe."""
+    import trimesh
+    from perception.bucket import Bucket, hip_roof_volume, opening_corners, volume_under_opening
+    if not Path(mesh_path).is_file():
+        raise ValueError(f"{mesh_path}: no such file")
+    try:
+        mesh = trimesh.load_mesh(str(mesh_path), process=True)
+    except Exception as exc:  # trimesh raises many kinds; one line naming the file
+        raise ValueError(f"{mesh_path}: cannot read the bucket mesh ({exc.__class__.__name__})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{mesh_path}: not a triangle mesh")
+    v = np.asarray(mesh.vertices, float)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{mesh_path}: the mesh has non-finite vertices")
+    size = float(np.ptp(v, axis=0).max())
+    if not 0.05 <= size <= 10.0:
+        raise ValueError(f"{mesh_path}: the mesh is {size:g} across; a bucket in metres is 0.05 to 10 m")
+    try:
+        opening = opening_corners(mesh)
+    except ValueError as exc:
+        raise ValueError(f"{mesh_path}: {exc}") from None
+    z0, tol = float(opening[:, 2].mean()), 1e-3 * size
+    if np.ptp(opening[:, 2]) > tol or abs(z0) > tol or v[:, 2].min() < z0 - tol or v[:, 2].max() <= z0 + tol:
+        raise ValueError(f"{mesh_path}: not in the bucket frame: its opening must lie on z = 0 with the cavity "
+                         f"at z > 0 (opening corners at z {opening[:, 2].min():.3f}..{opening[:, 2].max():.3f} m, "
+                         f"mesh z {v[:, 2].min():.3f}..{v[:, 2].max():.3f} m)")
+    struck = volume_under_opening(mesh, opening)
+    yc = float(opening[:, 1].mean())
+    width = float(np.ptp(opening[:, 1]))
+    profile = None
+    for dy in (0.0, 1e-4 * size, -1e-4 * size):  # a plane through a vertex row can miss: nudge it
+        sec = mesh.section(plane_origin=[0.0, yc + dy, 0.0], plane_normal=[0.0, 1.0, 0.0])
+        if sec is not None and len(sec.entities):
+            ent = max(sec.entities, key=lambda e: len(e.points))
+            profile = np.asarray(sec.vertices, float)[ent.points][:, [0, 2]]
+            break
+    if profile is None or len(profile) < 3:
+        raise ValueError(f"{mesh_path}: no cross-section at mid-width (y = {yc:.3f} m): not a bucket shell")
+    if profile[0, 0] > profile[-1, 0]:  # as the machine file: from the back, next to pin D, to the tip
+        profile = profile[::-1]
+    far = opening[np.argsort(opening[:, 0])[-2:]]
+    edge = far[np.argsort(far[:, 1])]
+    return Bucket(mesh=mesh, profile=profile, width=width, struck_m3=struck,
+                  heaped_m3=struck + hip_roof_volume(opening), opening=opening, cutting_edge=edge)
+
+
+def _validate(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's finite points, and which rows they were."""
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"bucket volume: the scan must be an (N, 3) array of points (got shape {a.shape})")
-    a = a[np.all(np.isfinite(a), axis=1)]
-    if len(a) < MIN_POINTS:
-        raise ValueError(f"bucket volume: the scan has {len(a)} finite points, at least {MIN_POINTS} are needed")
-    return a
+    finite = np.all(np.isfinite(a), axis=1)
+    if finite.sum() < MIN_POINTS:
+        raise ValueError(f"bucket volume: the scan has {int(finite.sum())} finite points, at least {MIN_POINTS} "
+                         f"are needed")
+    return a[finite], finite
+
+
+def _viewpoints(viewpoints, n: int, finite: np.ndarray) -> np.ndarray | None:
+    """(M,3) sensor positions of the finite points, from one (3,) or one per point (N,3); None if unknown."""
+    if viewpoints is None:
+        return None
+    v = np.asarray(viewpoints, dtype=float)
+    if v.shape == (3,):
+        v = np.broadcast_to(v, (n, 3))
+    if v.shape != (n, 3) or not np.all(np.isfinite(v[finite])):
+        raise ValueError(f"bucket volume: viewpoints must be a finite (3,) or (N, 3) array, N = {n} points (got "
+                         f"shape {v.shape})")
+    return np.array(v[finite])
+
+
+def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, grow: float, z_heap: float) -> np.ndarray:
+    """Points within `grow` m of the box lo..hi, the box reaching up (-z) to z_heap over the opening."""
+    lo = np.array([lo[0], lo[1], min(lo[2], z_heap)]) - grow
+    hi = np.asarray(hi, float) + grow
+    return np.all((p >= lo) & (p <= hi), axis=1)
+
+
+@dataclass
+class _Model:
+    """The mesh as the estimator uses it: triangles in a ray-casting scene, their normals, its box."""
+    scene: object
+    normals: np.ndarray
+    free: np.ndarray        # (F, 3) bool: face edge v0v1, v1v2, v2v0 is a free edge (a rim)
+    bounds: np.ndarray
+    z_open: float
+    size: float
 
 
 _CACHE: dict = {}
 
 
-def _model(bucket):
-    """Points on the CAD mesh with its face normals, and a ray-casting scene of it (cached per mesh)."""
-    key = ("model", id(bucket.mesh))
+def _key(bucket) -> str:
+    """The mesh's content, not its id(): a freed mesh's id can come back for another mesh."""
+    m = bucket.mesh
+    h = hashlib.sha1(np.ascontiguousarray(m.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(m.faces, np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _model(bucket) -> _Model:
+    """The ray-casting scene of the CAD mesh, with its face normals (cached per mesh)."""
+    key = ("model", _key(bucket))
     if key not in _CACHE:
         import open3d as o3d
         import trimesh
-        pts, fi = trimesh.sample.sample_surface(bucket.mesh, MODEL_POINTS, seed=0)
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pts, float)))
-        pc.normals = o3d.utility.Vector3dVector(np.asarray(bucket.mesh.face_normals[fi], float))
         sc = o3d.t.geometry.RaycastingScene()
         sc.add_triangles(np.asarray(bucket.mesh.vertices, np.float32), np.asarray(bucket.mesh.faces, np.uint32))
-        _CACHE[key] = (pc, sc)
+        bounds = np.asarray(bucket.mesh.bounds, float)
+        mesh = bucket.mesh
+        free = np.zeros(3 * len(mesh.faces), bool)  # mesh.edges: face f's edge k is row 3 f + k
+        free[trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)] = True
+        fn = np.asarray(mesh.face_normals, float)
+        _CACHE[key] = _Model(sc, fn, free.reshape(-1, 3), bounds,
+                             float(np.mean(np.asarray(bucket.opening)[:, 2])),
+                             float(np.linalg.norm(bounds[1] - bounds[0]) / 2.0))
     return _CACHE[key]
 
 
-def _distance_to_mesh(bucket, p: np.ndarray) -> np.ndarray:
+def _closest(model: _Model, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) of each point to the mesh, and the normal of the face it is closest to."""
     import open3d as o3d
-    _, sc = _model(bucket)
-    return sc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy().astype(float)
+    r = model.scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
+    d = np.linalg.norm(p - r["points"].numpy().astype(float), axis=1)
+    return d, model.normals[r["primitive_ids"].numpy().astype(np.int64)]
 
 
-def _register(pb: np.ndarray, bucket, grid, noise_m: float, max_offset_m: float) -> np.ndarray:
-    """4x4 taking the scan (in the guessed bucket frame) onto the mesh; soil falls out as the distance shrinks."""
+def _downsample(pb: np.ndarray, voxel: float, cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most `cap` means of the scan in voxels of `voxel` m (a seeded random order: any prefix is a fair
+    sample) and their normals (unit, unoriented; nan where the neighbourhood is no plane).
+
+    Plain numpy and scipy, single-threaded: Open3D's OpenMP loops stall when other processes hold the cores."""
+    allv = _cell_means(pb, voxel)
+    v = allv[np.random.default_rng(0).permutation(len(allv))[:cap]]
+    return v, _normals(*_neighbours(v, allv, max(NORMAL_RADIUS_M, 3.0 * voxel), NORMAL_NEIGHBOURS))
+
+
+def _neighbours(v: np.ndarray, allv: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, k, 3) neighbours in allv of each point of v within `radius` m, and which of them are real."""
+    from scipy.spatial import cKDTree
+    dist, idx = cKDTree(allv).query(v, k=k, distance_upper_bound=radius, workers=-1)  # threads, no OpenMP
+    return allv[np.minimum(idx, len(allv) - 1)], np.isfinite(dist)
+
+
+def _normals(nb: np.ndarray, have: np.ndarray) -> np.ndarray:
+    """Unit normals (unoriented) of each point's neighbours (N, k, 3; `have` marks the real ones); nan where
+    they make no plane: a strip (a patch cut by a rim) or a blob, whose correspondences are left out."""
+    cnt = have.sum(axis=1)
+    mean = (nb * have[..., None]).sum(axis=1) / np.maximum(cnt, 1)[:, None]
+    d = (nb - mean[:, None, :]) * have[..., None]
+    lam, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d))
+    nrm = vec[:, :, 0]  # the least-spread direction of the neighbours
+    nrm[(cnt < 6) | (lam[:, 0] > PLANARITY * lam[:, 1])] = np.nan
+    return nrm
+
+
+def _cells(p: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """Index of each point's cube of `size` m, and how many cubes hold points."""
+    k = np.floor((p - p.min(axis=0)) / size).astype(np.int64)
+    n = k.max(axis=0) + 1
+    _, inv = np.unique((k[:, 0] * n[1] + k[:, 1]) * n[2] + k[:, 2], return_inverse=True)
+    inv = inv.ravel()
+    return inv, int(inv.max()) + 1
+
+
+def _cell_means(p: np.ndarray, size: float) -> np.ndarray:
+    """Mean of the points in each cube of `size` m that holds any."""
+    inv, m = _cells(p, size)
+    cnt = np.bincount(inv, minlength=m)
+    return np.stack([np.bincount(inv, p[:, a], m) for a in range(3)], 1) / cnt[:, None]
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
+              max_offset_m: float) -> tuple[np.ndarray, float]:
+    """4x4 taking the scan (in the guessed bucket frame) onto the mesh, and how the directions of its residuals
+    spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most)."""
     import open3d as o3d
-    target, _ = _model(bucket)
-    src_all = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pb))
-                         .voxel_down_sample(max(noise_m, 0.003)).points)
-    reg = o3d.pipelines.registration
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=40)
+    # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,
+    # all of them at the end, where the directions that only a plate's outline or a narrow facet fixes need
+    # every point there is
+    src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS)
     T = np.eye(4)
     floor = max(2.5 * noise_m, 0.005)
     dists = [max_offset_m, 0.6 * max_offset_m, 0.35 * max_offset_m, 0.2 * max_offset_m, floor * 1.6, floor]
-    for dist in sorted(set(max(x, floor) for x in dists), reverse=True):
-        # soil candidates out: points deeper than the pose's uncertainty inside the cavity or over the opening
-        cur = src_all @ T[:3, :3].T + T[:3, 3]
-        keep = ~grid.in_load_region(cur, erode=dist)
-        if keep.sum() < MIN_BUCKET_POINTS:
-            keep[:] = True
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src_all[keep]))
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2.0))
-        T = np.asarray(reg.registration_icp(src, target, dist, T, est, crit).transformation)
-    return np.round(T, 12)  # Open3D's parallel sums vary in the last bits: reruns stay bit-identical
+    stages = sorted(set(max(x, floor) for x in dists), reverse=True)
+    for k, dist in enumerate(stages):
+        last = k == len(stages) - 1
+        coarse = dist > 2.0 * floor
+        cap = LAST_POINTS if last else COARSE_POINTS if coarse else FINE_POINTS
+        src, nrm = src_all[:cap], nrm_all[:cap]
+        cos_gate = math.cos(math.radians(NORMAL_GATE_DEG[0] if coarse else NORMAL_GATE_DEG[1]))
+        for _ in range(LAST_ITERATIONS if last else STAGE_ITERATIONS):
+            p = src @ T[:3, :3].T + T[:3, 3]
+            r = model.scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
+            q = r["points"].numpy().astype(float)
+            fid = r["primitive_ids"].numpy().astype(np.int64)
+            n = model.normals[fid]
+            dv = p - q
+            res = np.einsum("ij,ij->i", dv, n)
+            tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
+            agree = np.abs(np.einsum("ij,ij->i", nrm @ T[:3, :3].T, n)) > cos_gate
+            # past a face's edge the residual is the distance to the edge, along the line to it: the outline
+            # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies
+            # soil, so the normals must agree; past an edge between two faces lies only the outside of a
+            # convex corner, where the scan's normal belongs to either face
+            edge = tang > 1e-6
+            full = np.sqrt(res ** 2 + tang ** 2)
+            m = np.where(edge[:, None], dv / np.maximum(full, 1e-12)[:, None], n)
+            uv = r["primitive_uvs"].numpy().astype(float)
+            on = np.stack([uv[:, 1] < 1e-6, uv.sum(axis=1) > 1 - 1e-6, uv[:, 0] < 1e-6], axis=1)
+            rim = (on & model.free[fid]).any(axis=1)
+            ok = (full < dist) & (agree | (edge & ~rim))
+            # past a rim only what noise cannot explain pulls: otherwise the points that noise throws past it,
+            # with none thrown back, would pull the rim out by about the noise
+            slack = np.where(edge & rim, RIM_SLACK * noise_m, np.where(edge, EDGE_SLACK * noise_m, 0.0))
+            ok &= ~edge | (full > slack)
+            res = np.where(edge, full - slack, res)
+            if coarse:
+                # inside the cavity only the side plates: a thin load lies within `dist` of the floor and may
+                # be parallel to it, never (in a bucket that holds soil) to the side plates
+                ok &= ~grid.in_load_region(p) | (np.abs(n[:, 1]) > 0.9)
+            elif not last:
+                # soil candidates out: deeper than the pose's uncertainty inside the cavity or over the opening
+                ok &= ~grid.in_load_region(p, erode=dist)
+            if ok.sum() < 12:
+                return T, 0.0
+            c = p[ok].mean(axis=0)
+            J = np.hstack([np.cross(p[ok] - c, m[ok]), m[ok]])
+            w = (1.0 - (res[ok] / dist) ** 2) ** 2  # Tukey's biweight at the correspondence distance
+            H = J.T @ (J * w[:, None])
+            g = J.T @ (w * res[ok])
+            # a direction that the points leave free (a plate seen alone) gets no step, not an arbitrary one
+            x = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), g)
+            # a trust region: a linearised step is only good for small motions, and the gates change under it
+            x *= min(1.0, math.radians(2.0) / max(np.linalg.norm(x[:3]), 1e-300),
+                     0.5 * dist / max(np.linalg.norm(x[3:]), 1e-300))
+            dT = np.eye(4)
+            dT[:3, :3] = _rodrigues(x[:3])
+            dT[:3, 3] = c + x[3:] - dT[:3, :3] @ c  # the rotation is about the points' centroid
+            T = dT @ T
+            if np.linalg.norm(x[:3]) * model.size < STEP_M and np.linalg.norm(x[3:]) < STEP_M:
+                break
+    mm = m[ok]  # the directions the residuals pull along: the faces' normals, and towards the edges
+    spread = float(np.linalg.eigvalsh(mm.T @ mm / len(mm))[0])
+    return np.round(T, 12), spread  # reruns stay bit-identical whatever the summation order
+
+
+@dataclass(frozen=True)
+class _Soil:
+    volume_m3: float
+    sigma_m3: float
+    coverage: float         # seen fraction of the opening's inner cells
 
 
 @dataclass
@@ -136,10 +495,13 @@ class _Grid:
     xs: np.ndarray
     ys: np.ndarray
     hi: np.ndarray          # (nx, ny) the floor's z; nan: no cavity in the column
-    lo: np.ndarray          # (nx, ny) the near side's z: 0 where the column opens through the opening
+    lo: np.ndarray          # (nx, ny) the near side's z: the opening's where the column opens through it
     opening: np.ndarray     # (nx, ny) bool
     cell: float
     margin: float
+    z_open: float
+    area: np.ndarray        # (nx, ny) m^2 of each cell over the mesh's footprint
+    floor_n: np.ndarray     # (nx, ny, 3) the floor's unit normal, pointing into the cavity
 
     def index(self, p: np.ndarray):
         i = np.floor((p[:, 0] - self.xs[0]) / self.cell + 0.5).astype(int)
@@ -153,7 +515,7 @@ class _Grid:
         hi, lo, op = self.hi[i, j], self.lo[i, j], self.opening[i, j]
         with np.errstate(invalid="ignore"):
             r = ok & np.isfinite(hi) & (p[:, 2] <= hi - erode) & (
-                (p[:, 2] >= lo + erode) | (op & (p[:, 2] >= -HEAP_MAX_M)))
+                (p[:, 2] >= lo + erode) | (op & (p[:, 2] >= self.z_open - HEAP_MAX_M)))
         if erode > 0:
             erode = min(erode, 0.01)  # across the rims only a little: the heap next to them is soil too
             xo = self.xs[self.opening.any(axis=1)]
@@ -161,9 +523,9 @@ class _Grid:
                   & (p[:, 1] > self.ys[0] + erode) & (p[:, 1] < self.ys[-1] - erode))
         return r
 
-    def volume(self, p, on_mesh, noise_m, rmse, n_in):
-        """Volume (m^3), its 1-sigma and the opening's observed fraction from registered points."""
-        from scipy.interpolate import griddata
+    def volume(self, p, on_mesh, face_n, d_in, noise_m, rmse, n_in, vp=None) -> _Soil:
+        """Volume (m^3), its 1-sigma and how well the opening was seen, from registered points."""
+        from scipy.spatial import cKDTree
         i, j, ok = self.index(p)
         x0, x1 = self.xs[self.opening.any(axis=1)][[0, -1]]
         y0, y1 = self.ys[0], self.ys[-1]
@@ -172,66 +534,127 @@ class _Grid:
         use = (ok & self.opening[i, j] & (p[:, 0] > x0 + m) & (p[:, 0] < x1 - m) & (p[:, 1] > y0 + m)
                & (p[:, 1] < y1 - m) & self.in_load_region(p))
         i, j = i[use], j[use]
-        # a bare-bucket point puts the surface on the floor; a soil point is the surface
-        z = np.where(on_mesh[use], self.hi[i, j], np.minimum(p[use, 2], self.hi[i, j]))
+        # a soil point is the surface, also next to a wall; a bare-floor point puts it on the floor, unless the
+        # column shows soil too. The mesh is a shell: its outside, seen from beside or behind the bucket, lies
+        # on the same floor, and only a point seen from the cavity's side says the floor is bare there. Where
+        # the viewpoints are unknown, only floor that faces the opening counts: the outside seen from above
+        # the opening is that of the steep walls (the back, the tip)
+        hi = self.hi[i, j]
+        fn = self.floor_n[i, j]
+        if vp is not None:
+            inward = np.einsum("ij,ij->i", vp[use] - p[use], fn) > 0
+        else:
+            inward = -fn[:, 2] > BARE_FLOOR_COS
+        # on the floor's own face, not on a side plate where it meets the floor
+        on_floor = np.abs(np.einsum("ij,ij->i", face_n[use], fn)) > 0.9
+        bare = on_mesh[use] & on_floor & (p[use, 2] > hi - d_in) & inward
+        soil = ~on_mesh[use]  # on a wall, above the floor: bare wall, or soil against it; either way no evidence
         shape = self.hi.shape
-        n = np.zeros(shape)
-        s = np.zeros(shape)
-        np.add.at(n, (i, j), 1.0)
-        np.add.at(s, (i, j), z)
+        flat = i * shape[1] + j
+        n_soil = np.bincount(flat[soil], minlength=self.hi.size).reshape(shape).astype(float)
+        s_soil = np.bincount(flat[soil], p[use, 2][soil], minlength=self.hi.size).reshape(shape)
+        n_bare = np.bincount(flat[bare], minlength=self.hi.size).reshape(shape).astype(float)
+        n = np.where(n_soil > 0, n_soil, n_bare)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_cell = np.where(n_soil > 0, np.minimum(s_soil / n_soil, self.hi), self.hi)
         X, Y = np.meshgrid(self.xs, self.ys, indexing="ij")
         target = self.opening & (X > x0 + m) & (X < x1 - m) & (Y > y0 + m) & (Y < y1 - m)
+        n_target = max(int(target.sum()), 1)
         seen = n > 0
-        coverage = float((seen & target).sum() / max(int(target.sum()), 1))
+        coverage = float((seen & target).sum() / n_target)
         if not seen.any():
-            return 0.0, 0.0, coverage
-        zs = np.full(shape, np.nan)
-        zs[seen] = s[seen] / n[seen]
-        pts, val = np.column_stack([X[seen], Y[seen]]), zs[seen]
+            return _Soil(0.0, 0.0, coverage)
+        src = np.argwhere(seen)
+        # the surface's height, and whether the cell is bare floor, filled apart: a floor is no plane, and a
+        # height interpolated across a bare, curved floor would stand above it
+        zs, bare = _linear_fill(src, np.column_stack([z_cell[seen], n_soil[seen] == 0]), shape)
         need = np.isfinite(self.hi) & ~seen
-        q = np.column_stack([X[need], Y[need]])
-        if len(q) and len(pts) >= 3:
-            lin = griddata(pts, val, q, method="linear")
-            near = griddata(pts, val, q, method="nearest")
-            zs[need] = np.where(np.isfinite(lin), lin, near)
-        elif len(q):
-            zs[need] = np.nanmean(val)
+        outside = need & ~np.isfinite(zs)
+        gap = np.zeros(shape)
+        if need.any():
+            dk, k = cKDTree(src).query(np.argwhere(need))
+            gap[need] = dk * self.cell
+            o = outside[need]  # beyond the triangulation: the nearest seen cell's value
+            kk = src[k[o]]
+            zs[outside], bare[outside] = zs[kk[:, 0], kk[:, 1]], bare[kk[:, 0], kk[:, 1]]
         col = np.isfinite(self.hi)
         base = np.where(self.opening, -np.inf, self.lo)  # an opening column also holds the heap above it
-        thick = np.where(col, np.clip(self.hi - np.maximum(base, zs), 0.0, None), 0.0)
-        a = self.cell ** 2
-        vol = float(thick.sum() * a)
+        thick = np.where(col & (bare < 0.5), np.clip(self.hi - np.maximum(base, zs), 0.0, None), 0.0)
+        a = self.area
+        vol = float((thick * a).sum())
         loaded = thick > 0
-        # 1 sigma: depth noise per observed cell (independent), a shared offset of the registered surface over
-        # the loaded area, and the filled cells' surface taken as uncertain by a few noise widths (correlated)
-        var_cells = float(((noise_m ** 2 / np.maximum(n, 1)) * (seen & loaded)).sum() * a * a)
-        var_reg = (loaded.sum() * a * rmse / np.sqrt(max(n_in, 1))) ** 2
-        var_fill = ((need & loaded).sum() * a * 2.0 * noise_m) ** 2
-        return vol, float(np.sqrt(var_cells + var_reg + var_fill)), coverage
+        # 1 sigma: depth noise per observed cell (independent); a shared offset of the registered surface over
+        # the loaded area (the pose's error along the opening's normal, which the fit's own statistics
+        # understate: not below what the tests measure); the filled cells' surface, uncertain by a few noise
+        # widths plus a slope times the distance to the nearest seen cell (all correlated: a hole is a guess)
+        var_cells = float(((noise_m ** 2 / np.maximum(n, 1)) * (seen & loaded) * a * a).sum())
+        var_reg = (float(a[loaded].sum()) * max(rmse / np.sqrt(max(n_in, 1)), REGISTRATION_SIGMA_M)) ** 2
+        var_fill = float((a * (2.0 * noise_m + FILL_SLOPE * gap))[need & loaded].sum()) ** 2
+        return _Soil(vol, float(np.sqrt(var_cells + var_reg + var_fill)), coverage)
+
+
+def _linear_fill(ij: np.ndarray, val: np.ndarray, shape: tuple[int, int]) -> list[np.ndarray]:
+    """Grids (shape) of each column of `val` (K, m) given at the cells `ij` (K, 2 indices), interpolated
+    linearly over their Delaunay triangulation in between; nan outside it."""
+    from scipy.spatial import Delaunay
+    out = np.full(shape + (val.shape[1],), np.nan)
+    out[ij[:, 0], ij[:, 1]] = val
+    try:
+        tri = Delaunay(ij.astype(float))
+    except Exception:  # fewer than 3 cells, or all on a line: no triangulation, every fill extrapolates
+        return [out[..., k] for k in range(val.shape[1])]
+    P = ij[tri.simplices]  # (S, 3, 2) integer corners
+    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+    area2 = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    # Pick's theorem: a triangle on cell centres covers a cell other than its corners only if its area > 1/2;
+    # rasterising just those is what scipy's find_simplex would do, without its slow search outside the hull
+    for s in np.flatnonzero(area2 > 1):
+        a, b, c = P[s].astype(float)
+        lo, hi = P[s].min(axis=0), P[s].max(axis=0)
+        I, J = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+        M = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
+        l12 = np.linalg.solve(M, np.stack([I.ravel() - a[0], J.ravel() - a[1]]))
+        lam = np.vstack([1.0 - l12.sum(axis=0), l12])
+        k = np.all(lam >= -1e-9, axis=0)
+        out[I.ravel()[k], J.ravel()[k]] = (val[tri.simplices[s]].T @ lam[:, k]).T
+    return [out[..., k] for k in range(val.shape[1])]
 
 
 def _cavity_grid(bucket, cell: float) -> _Grid:
-    key = ("grid", id(bucket.mesh), cell)
+    key = ("grid", _key(bucket), cell)
     if key in _CACHE:
         return _CACHE[key]
     import open3d as o3d
-    _, sc = _model(bucket)
-    lo_b, hi_b = bucket.mesh.bounds
-    xs = np.arange(lo_b[0] + cell / 2, hi_b[0], cell)
-    ys = np.arange(lo_b[1] + cell / 2, hi_b[1], cell)
-    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    model = _model(bucket)
+    lo_b, hi_b = model.bounds
+    axes, weights = [], []
+    mids = []
+    for a in (0, 1):
+        # cells centred on the mesh's extent; an edge cell counts for the part of it over the mesh, its column
+        # cast through the middle of that part, so that the grid's cavity is the mesh's, not a cell short
+        k = max(int(math.ceil((hi_b[a] - lo_b[a]) / cell - 1e-4)), 1)  # float32 vertices: 74.0000002 is 74
+        c = 0.5 * (lo_b[a] + hi_b[a]) + (np.arange(k) - (k - 1) / 2.0) * cell
+        c0, c1 = np.maximum(c - cell / 2, lo_b[a]), np.minimum(c + cell / 2, hi_b[a])
+        axes.append(c)
+        weights.append(np.clip((c1 - c0) / cell, 0.0, 1.0))
+        mids.append(0.5 * (c0 + c1))
+    xs, ys = axes
+    X, Y = np.meshgrid(mids[0], mids[1], indexing="ij")
     n = X.size
     top, bot = hi_b[2] + 1.0, lo_b[2] - 1.0
     rays_dn = np.column_stack([X.ravel(), Y.ravel(), np.full(n, top), np.zeros(n), np.zeros(n), -np.ones(n)])
     rays_up = np.column_stack([X.ravel(), Y.ravel(), np.full(n, bot), np.zeros(n), np.zeros(n), np.ones(n)])
-    t_dn = sc.cast_rays(o3d.core.Tensor(rays_dn.astype(np.float32)))["t_hit"].numpy().astype(float)
-    t_up = sc.cast_rays(o3d.core.Tensor(rays_up.astype(np.float32)))["t_hit"].numpy().astype(float)
+    t_dn = model.scene.cast_rays(o3d.core.Tensor(rays_dn.astype(np.float32)))["t_hit"].numpy().astype(float)
+    t_up = model.scene.cast_rays(o3d.core.Tensor(rays_up.astype(np.float32)))["t_hit"].numpy().astype(float)
     hi = np.where(np.isfinite(t_dn), top - t_dn, np.nan).reshape(X.shape)
+    fid = model.scene.cast_rays(o3d.core.Tensor(rays_dn.astype(np.float32)))["primitive_ids"].numpy()
+    fn = model.normals[np.minimum(fid, len(model.normals) - 1).astype(np.int64)]
+    floor_n = (fn * np.where(fn[:, 2] > 0, -1.0, 1.0)[:, None]).reshape(X.shape + (3,))  # towards the cavity
     first = (bot + t_up).reshape(X.shape)
-    z_open = float(np.mean(bucket.opening[:, 2]))
     # the mesh is a shell: a ray from outside the opening reaches the floor first, one behind a wall meets the wall
     opening = np.isfinite(hi) & (np.abs(first - hi) < 1e-5)
-    lo = np.where(opening, z_open, first)
-    g = _Grid(xs, ys, hi, lo, opening, cell, margin=max(1.6 * cell, 0.008))
+    lo = np.where(opening, model.z_open, first)
+    g = _Grid(xs, ys, hi, lo, opening, cell, margin=max(1.6 * cell, 0.008), z_open=model.z_open,
+              area=np.outer(weights[0], weights[1]) * cell ** 2, floor_n=floor_n)
     _CACHE[key] = g
     return g

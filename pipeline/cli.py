@@ -169,6 +169,61 @@ def _parse_roi(text: str) -> tuple[float, float, float, float]:
     return x0, x1, y0, y1
 
 
+def _bucket(args) -> int:
+    """extwin bucket SCAN: the loose soil volume (m³) in one scanned bucket, the scan registered to the mesh.
+
+    Exit 0 with a volume, or with volume null and the note (a rejected registration, a bucket partly out of
+    view); exit 2, one line on stderr, for bad input: a file that cannot be read, a cloud with NaNs, a
+    malformed --init or mesh, and a scan with no bucket in view where --init puts it."""
+    import json
+    import numpy as np
+    from perception.bucket_volume import (bucket_from_mesh, estimate_bucket_volume, offset_bound,
+                                          pose_from_xyz_rpy, xyz_rpy_from_pose)
+    from pipeline.clouds import read_cloud
+    try:
+        init = None
+        if args.init is not None:
+            try:
+                vals = [float(v) for v in args.init.split(",")]
+            except ValueError:
+                vals = []
+            if len(vals) != 6 or not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"--init: expected six finite numbers x,y,z,roll_deg,pitch_deg,yaw_deg, "
+                                 f"got {args.init!r}")
+            init = pose_from_xyz_rpy(*vals)
+        if args.model is None:
+            from perception.bucket import Bucket
+            bucket = Bucket.load()
+        else:
+            bucket = bucket_from_mesh(args.model)
+        pts = read_cloud(args.scan)
+        # the guess (--init, or the scan in the mesh's frame) is taken to be within 5 cm and 5 deg
+        r = estimate_bucket_volume(pts, bucket, init, noise_m=args.noise, max_offset_m=offset_bound(bucket, 0.05, 5.0))
+    except ValueError as exc:  # CloudError is one
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if r.status == "no_bucket":
+        print(f"error: {args.scan}: {r.note}", file=sys.stderr)
+        return 2
+    finite = lambda v: float(v) if v is not None and math.isfinite(v) else None
+    res = {"scan": str(args.scan), "points": int(len(pts)), "volume_m3": finite(r.volume_m3),
+           "sigma_m3": finite(r.sigma_m3), "coverage": r.coverage, "status": r.status, "note": r.note,
+           "registration": {"fitness": r.fitness, "rmse_m": finite(r.rmse_m), "accepted": r.accepted,
+                            "transform": np.asarray(r.transform, float).tolist()}}
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    x, y, z, roll, pitch, yaw = xyz_rpy_from_pose(r.transform)
+    reg = (f"registration fitness {r.fitness:.3f}, rmse {r.rmse_m * 1000:.1f} mm; mesh in the scan at "
+           f"x,y,z {x:.4f},{y:.4f},{z:.4f} m, roll,pitch,yaw {roll:.2f},{pitch:.2f},{yaw:.2f} deg")
+    if r.volume_m3 is None:
+        print(f"no volume: {r.note}\n{reg}")
+    else:
+        print(f"loose soil in the bucket {r.volume_m3:.4f} m3 +- {r.sigma_m3:.4f} (1 sigma), "
+              f"{r.coverage:.0%} of the opening seen\n{reg}")
+    return 0
+
+
 def _seed(text: str) -> int:
     """--seed: an integer in the scenario schema's range [0, 2**32 - 1]."""
     try:
@@ -344,6 +399,23 @@ def main(argv: list[str] | None = None) -> int:
                         "errors (default 1.96; 0 counts every change)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_volume)
+    p = sub.add_parser("bucket", help="loose soil volume in one scanned bucket (PLY, PCD, XYZ, LAS), the scan "
+                                      "registered to the bucket's mesh",
+                       description="Exit 0 with the volume, or with volume null and a note where the registration "
+                                   "is rejected or the bucket is partly out of view; exit 2 (one line on stderr) "
+                                   "for bad input and for a scan with no bucket where the guess puts it.")
+    p.add_argument("scan", help="the scan of the bucket (m)")
+    p.add_argument("--model", default=None, metavar="MESH",
+                   help="the bucket's mesh (STL, PLY, OBJ; m; an open-topped shell in the bucket frame: opening "
+                        "on z = 0, cavity at z > 0; default: the project's models/meshes/bucket.stl)")
+    p.add_argument("--init", default=None, metavar="x,y,z,roll_deg,pitch_deg,yaw_deg",
+                   help="guess of the mesh's pose in the scan's frame (mesh -> scan), m and degrees, rotations "
+                        "extrinsic x-y-z (R = Rz Ry Rx), within 5 cm and 5 deg; write --init=-0.1,... when "
+                        "the first value is negative (default: the scan is roughly in the mesh's frame)")
+    p.add_argument("--noise", type=lambda t: _number(t, "noise > 0 m", allow_zero=False), default=0.003,
+                   metavar="M", help="the scan's depth noise, 1 sigma in m (default 0.003)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_bucket)
     p = sub.add_parser("classify", help="soil class of ground images (CNN); --train: train one on class folders")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     p.add_argument("--weights", default=None, help="weights file (default: the shipped models/soil_cnn.pt); "

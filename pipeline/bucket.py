@@ -3,8 +3,8 @@ kinematics gives, and the loose volume in the bucket from its registration to th
 
 Each /bucket_cam/points frame goes to world through the camera's /tf_static extrinsic, then into the bucket's
 body frame through the pose that the recorded LVDT strokes and swing give at that frame (perception.kinematics,
-the same chain a field rig's robot_state_publisher uses), the joint states averaged over the frame's
-+-FRAME_WINDOW_S since the bucket is held still. The frames of all holds of one show then form one scan of
+the same chain a field rig's robot_state_publisher uses), the joint states interpolated at the frame's time
+(the bucket still settles during a burst: averaging over a window put frames up to 7 mm apart). The frames of all holds of one show then form one scan of
 the bucket from several sides; the registration to the mesh corrects what the kinematics got wrong.
 """
 from __future__ import annotations
@@ -15,7 +15,8 @@ import numpy as np
 
 from perception.bucket import Bucket
 from perception.bucket_volume import estimate_bucket_volume
-from perception.contract import BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, DIG_EVENTS, SHOW, TF_STATIC, WORLD
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS, SHOW,
+                                 TF_STATIC, WORLD)
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from pipeline.clouds import CloudError, pointcloud2_xyz
@@ -23,7 +24,8 @@ from pipeline.reading import MAX_RANGE_M, quat_matrix
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 
-FRAME_WINDOW_S = 0.1   # joint states within this of a frame give its bucket pose (the bucket is held still)
+MAX_GAP_S = 0.05       # a frame farther than this from its nearest joint state has no bucket pose
+DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket camera_info, m
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
 
 
@@ -53,8 +55,11 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     shows: list[tuple[float, int]] = []       # (t, dig index) of each show marker
     ends: list[float] = []                    # any other marker ends a show
     frames: list[tuple[float, np.ndarray]] = []
-    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, BUCKET_CAM_POINTS}):
-        if m.topic == TF_STATIC:
+    fx = None
+    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, BUCKET_CAM_POINTS, BUCKET_CAM_INFO}):
+        if m.topic == BUCKET_CAM_INFO:
+            fx = float(m.msg.k[0]) if fx is None else fx
+        elif m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == BUCKET_CAM_FRAME:
                     extr = _extrinsic(tf, path)
@@ -94,21 +99,38 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
                 groups.setdefault(idx, []).append((tf_, p, k))
     out: dict[int, BucketScan] = {}
     for idx, fr in groups.items():
-        pts, pose0 = [], None
+        pts, views, depth, pose0 = [], [], [], None
         for tf_, p, _ in fr:
-            sel = np.abs(pro.t - tf_) <= FRAME_WINDOW_S
-            if not sel.any():
-                raise RecordingError(f"{path}: no joint state within {FRAME_WINDOW_S} s of the {BUCKET_CAM_POINTS} "
+            k = int(np.searchsorted(pro.t, tf_))
+            gap = min(abs(pro.t[min(k, len(pro.t) - 1)] - tf_), abs(pro.t[max(k - 1, 0)] - tf_))
+            if gap > MAX_GAP_S:
+                raise RecordingError(f"{path}: no joint state within {MAX_GAP_S} s of the {BUCKET_CAM_POINTS} "
                                      f"frame at {tf_:.3f} s: no bucket pose for it")
-            q = lk.joint_angles(pro.strokes[sel].mean(axis=0)[None])
-            T = lk.bucket_pose(q, float(np.mean(pro.swing[sel])))[0]
+            strokes = np.array([np.interp(tf_, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])])
+            T = lk.bucket_pose(lk.joint_angles(strokes[None]), float(np.interp(tf_, pro.t, pro.swing)))[0]
             if not np.isfinite(T).all():
                 raise RecordingError(f"{path}: the strokes at {tf_:.3f} s are outside the linkage: no bucket pose")
             pose0 = T if pose0 is None else pose0
             pw = p @ R.T + t
             pts.append((pw - T[:3, 3]) @ T[:3, :3])
-        out[idx] = BucketScan(idx, fr[0][0], np.concatenate(pts), pose0, len(fr), len({k for *_, k in fr}))
+            views.append(np.broadcast_to((t - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
+            depth.append(p[:, 2])
+        noise = None
+        if fx is not None and fx > 0:
+            lo, hi = _bucket_box()
+            P = np.concatenate(pts)
+            near = np.all((P > lo - 0.1) & (P < hi + 0.1), axis=1)  # the bucket's points, not the ground behind
+            if near.any():
+                z = float(np.median(np.concatenate(depth)[near]))
+                noise = z * z * state.cfg.bucket_disparity_sigma_px / (fx * state.cfg.bucket_baseline_m)
+        out[idx] = BucketScan(idx, fr[0][0], np.concatenate(pts), pose0, len(fr), len({k for *_, k in fr}),
+                              np.concatenate(views), noise)
     return out
+
+
+def _bucket_box() -> tuple[np.ndarray, np.ndarray]:
+    """The project bucket mesh's bounds in its frame, m (a generous crop for the noise estimate only)."""
+    return tuple(np.asarray(b) for b in Bucket.load().mesh.bounds)
 
 
 def bucket_volumes(state: RunState) -> BucketVolumes:
@@ -129,7 +151,8 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
             digs[i] = BucketEstimate(i, None, None, note="no bucket-camera frames for this dig")
             continue
         try:
-            v = estimate_bucket_volume(sc.points, bucket, np.eye(4), noise_m=state.cfg.bucket_noise_m)
+            noise = state.cfg.bucket_noise_m or sc.noise_m or DEFAULT_NOISE_M
+            v = estimate_bucket_volume(sc.points, bucket, np.eye(4), noise_m=noise, viewpoints=sc.viewpoints)
         except ValueError as exc:
             acc = None
             digs[i] = BucketEstimate(i, None, None, sc.frames, note=str(exc))

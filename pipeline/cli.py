@@ -117,9 +117,14 @@ def _monitor(args) -> int:
     from pipeline.report import volume_table
     try:
         region = _parse_region(args.region) if args.region else None
+        cal = None
+        if args.calibration:
+            from pipeline.calibration import load_calibration
+            load_calibration(args.calibration)  # a bad file fails now, before the slow stages
+            cal = Path(args.calibration)
         args.target = Path(args.out)
         with staged_output(args.target) as stage:
-            st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region), out=stage)
+            st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region, calibration=cal), out=stage)
     except (RecordingError, OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -387,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--region", default=None, help="dig region 'x,y;x,y;x,y;...' in world m "
                                                    "(default: the recording's metadata)")
+    p.add_argument("--calibration", default=None,
+                   help="a ground-vs-bucket calibration fitted on another run (its metrics.json, or a JSON with "
+                        "slope and offset_m3): predicts this run's ground volume from its bucket volumes alone")
     p.set_defaults(func=_monitor)
     p = sub.add_parser("volume", help="cut/fill volume between two point clouds (PLY, PCD, XYZ, LAS)")
     p.add_argument("ref", help="reference (earlier) cloud")
@@ -460,10 +468,10 @@ def _interruptible(args) -> int:
 
 
 def _glue_negative_values(argv: list[str]) -> list[str]:
-    """Let `--roi -1,1,-1,1` through: argparse would take '-1,1,...' for an option."""
+    """Let `--roi -1,1,-1,1` (and --region, --init) through: argparse would take '-1,1,...' for an option."""
     out, k = [], 0
     while k < len(argv):
-        if argv[k] in ("--roi", "--region") and k + 1 < len(argv) and argv[k + 1].startswith("-"):
+        if argv[k] in ("--roi", "--region", "--init") and k + 1 < len(argv) and argv[k + 1].startswith("-"):
             out.append(f"{argv[k]}={argv[k + 1]}")
             k += 2
         else:

@@ -35,7 +35,10 @@ class MonitorConfig:
     # default: the recording scenario's (a field log without them gets no segment classes, with a note)
     segments: list[dict] | None = None
     soil_weights: Path | None = None  # soil-CNN weights; default: the shipped models/soil_cnn.pt
-    bucket_noise_m: float = 0.003      # bucket-camera depth noise (1 sigma) at the bucket, m
+    bucket_noise_m: float | None = None  # bucket-camera depth noise (1 sigma) at the bucket, m; default: from the
+    # stereo model sigma_z = z^2 sigma_d / (f b) at the scan's median depth, f from camera_info
+    bucket_disparity_sigma_px: float = 0.1  # the bucket camera's disparity noise, px (a ZED's)
+    bucket_baseline_m: float = 0.12          # the bucket camera's stereo baseline, m (a ZED's)
     bucket_mesh: Path | None = None   # the bucket's CAD mesh; default: the project's models/meshes/bucket.stl
     # a calibration fitted on another run (its metrics.json, or a JSON with slope and offset_m3): ground
     # volume is then predicted from this run's bucket volumes alone and scored (paper §6.2.3)
@@ -116,6 +119,8 @@ class BucketScan:
     pose: np.ndarray                # (4, 4) kinematic bucket -> world at the first frame
     frames: int
     holds: int                      # show markers (bucket poses) the frames came from
+    viewpoints: np.ndarray | None = None   # (N, 3) the camera's position for each point, same frame, m
+    noise_m: float | None = None    # depth noise (1 sigma) at the bucket from the stereo model, m
 
 
 @dataclass(frozen=True)

@@ -155,12 +155,15 @@ def contract_strings():
 
 
 def code_strings(path):
-    """String constants of a module that are not docstrings (nor argparse's program name, the CLI's own)."""
+    """String constants of a module that are not docstrings (nor argparse's program name or a subcommand's
+    name, the CLI's own words: `extwin bucket` names a command, not the bucket link)."""
     tree = ast.parse(path.read_text())
     docs = {id(n.body[0].value) for n in ast.walk(tree)
             if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef)) and n.body
             and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
     docs |= {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.keyword) and n.arg == "prog"}
+    docs |= {id(n.args[0]) for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+             and n.func.attr == "add_parser" and n.args and isinstance(n.args[0], ast.Constant)}
     return [(n.lineno, n.value) for n in ast.walk(tree)
             if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs]
 

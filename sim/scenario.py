@@ -118,6 +118,8 @@ class BucketCamera(Camera):
                         "outside the bucket's reach)", length=3)
     look_at: list = _f([1.19, 0.91, 0.25], "m", "world point on the optical axis (the bucket at the show)",
                        length=3)
+    fx: float = _f(700.0, "px", "focal length (a 49 deg horizontal field: the bucket fills more pixels and the "
+                   "depth noise z^2 sigma_d / (f b) halves against the ground camera's 350 px)", 10.0, 10000.0)
     max_range: float = _f(2.0, "m", "depth beyond which no match is reported (the ground behind the bucket "
                           "is not wanted)", 0.5, 100.0)
     jitter_m: float = _f(0.0, "m", "post sway between shows, translation (1 sigma)", 0.0, 0.5)

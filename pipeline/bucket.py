@@ -19,24 +19,13 @@ from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_P
                                  TF_STATIC, WORLD)
 from perception.kinematics import Linkage
 from perception.machine import Machine
-from pipeline.clouds import CloudError, pointcloud2_xyz
-from pipeline.reading import MAX_RANGE_M, quat_matrix
+from pipeline.reading import camera_cloud, static_extrinsic
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 
 MAX_GAP_S = 0.05       # a frame farther than this from its nearest joint state has no bucket pose
 DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket camera_info, m
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
-
-
-def _extrinsic(tf, path) -> tuple[np.ndarray, np.ndarray]:
-    if tf.header.frame_id != WORLD:
-        raise RecordingError(f"{path}: {TF_STATIC}: {BUCKET_CAM_FRAME} is not given in {WORLD}")
-    tr, q = tf.transform.translation, tf.transform.rotation
-    v = np.array([tr.x, tr.y, tr.z, q.w, q.x, q.y, q.z])
-    if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
-        raise RecordingError(f"{path}: {TF_STATIC}: {BUCKET_CAM_FRAME}: not a finite rigid transform")
-    return quat_matrix(q), v[:3]
 
 
 def _machine(state: RunState) -> Machine:
@@ -62,24 +51,14 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
         elif m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == BUCKET_CAM_FRAME:
-                    extr = _extrinsic(tf, path)
+                    extr = static_extrinsic(tf, path)
         elif m.topic == DIG_EVENTS:
             if m.msg.phase == SHOW:
                 shows.append((m.t, int(m.msg.index)))
             else:
                 ends.append(m.t)
         else:
-            if m.msg.header.frame_id != BUCKET_CAM_FRAME:
-                raise RecordingError(f"{path}: {BUCKET_CAM_POINTS}: frame '{m.msg.header.frame_id}', "
-                                     f"expected {BUCKET_CAM_FRAME}")
-            try:
-                p = pointcloud2_xyz(m.msg)
-            except CloudError as exc:
-                raise RecordingError(f"{path}: {BUCKET_CAM_POINTS} at {m.t:.3f} s: {exc}") from None
-            if (np.abs(p) > MAX_RANGE_M).any():
-                raise RecordingError(f"{path}: {BUCKET_CAM_POINTS} at {m.t:.3f} s: points beyond "
-                                     f"{MAX_RANGE_M:g} m of the camera: the message is corrupt")
-            frames.append((m.t, p))
+            frames.append((m.t, camera_cloud(m, path, BUCKET_CAM_POINTS, BUCKET_CAM_FRAME)))
     if not frames:
         return None
     if extr is None:

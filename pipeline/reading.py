@@ -90,6 +90,34 @@ def quat_matrix(q: Any) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def static_extrinsic(tf: Any, path) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of a camera's /tf_static transform (world <- camera, m), or a one-line RecordingError."""
+    child = tf.child_frame_id
+    if tf.header.frame_id != WORLD:
+        raise RecordingError(f"{path}: {TF_STATIC}: {child} is not given in {WORLD}")
+    tr, q = tf.transform.translation, tf.transform.rotation
+    v = np.array([tr.x, tr.y, tr.z, q.w, q.x, q.y, q.z])
+    if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
+        raise RecordingError(f"{path}: {TF_STATIC}: {child}: not a finite rigid transform")
+    return quat_matrix(q), v[:3]
+
+
+def camera_cloud(m: Any, path, topic: str, frame: str) -> np.ndarray:
+    """(N, 3) points (m, camera frame) of one recorded camera cloud; a wrong frame, an unreadable cloud or points
+    no camera measures are a one-line RecordingError."""
+    if m.msg.header.frame_id != frame:
+        raise RecordingError(f"{path}: {topic}: frame '{m.msg.header.frame_id}', expected {frame}")
+    try:
+        p = pointcloud2_xyz(m.msg)
+    except CloudError as exc:
+        raise RecordingError(f"{path}: {topic} at {m.t:.3f} s: {exc}") from None
+    far = int((np.abs(p) > MAX_RANGE_M).any(axis=1).sum())
+    if far:
+        raise RecordingError(f"{path}: {topic} at {m.t:.3f} s: {far} of {len(p)} points lie beyond "
+                             f"{MAX_RANGE_M:g} m of the camera: the message is corrupt")
+    return p
+
+
 def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Captures:
     """Stereo captures of a recording in world coordinates (m), extrinsic from /tf_static.
 
@@ -103,28 +131,11 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == STEREO_FRAME:
-                    if tf.header.frame_id != WORLD:
-                        raise RecordingError(f"{path}: {TF_STATIC}: {STEREO_FRAME} is not given in {WORLD}")
-                    tr, q = tf.transform.translation, tf.transform.rotation
-                    v = np.array([tr.x, tr.y, tr.z, q.w, q.x, q.y, q.z])
-                    if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
-                        raise RecordingError(f"{path}: {TF_STATIC}: {STEREO_FRAME}: not a finite rigid transform")
-                    extr = (quat_matrix(q), v[:3])
+                    extr = static_extrinsic(tf, path)
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
         else:
-            if m.msg.header.frame_id != STEREO_FRAME:
-                raise RecordingError(f"{path}: {STEREO_POINTS}: frame '{m.msg.header.frame_id}', "
-                                     f"expected {STEREO_FRAME}")
-            try:
-                p = pointcloud2_xyz(m.msg)
-            except CloudError as exc:
-                raise RecordingError(f"{path}: {STEREO_POINTS} at {m.t:.3f} s: {exc}") from None
-            far = int((np.abs(p) > MAX_RANGE_M).any(axis=1).sum())
-            if far:
-                raise RecordingError(f"{path}: {STEREO_POINTS} at {m.t:.3f} s: {far} of {len(p)} points lie "
-                                     f"beyond {MAX_RANGE_M:g} m of the camera: the message is corrupt")
-            clouds.append((m.t, p))
+            clouds.append((m.t, camera_cloud(m, path, STEREO_POINTS, STEREO_FRAME)))
     if not clouds:
         raise RecordingError(f"{path}: topic {STEREO_POINTS} is missing or empty{_why(status)}")
     if extr is None:

@@ -32,17 +32,11 @@ class Bucket:
     @classmethod
     def load(cls, machine: Machine | None = None, mesh_path: str | Path | None = None) -> "Bucket":
         """The twin's bucket (default) or a field machine's: parameter file plus CAD mesh (STL, PLY, OBJ)."""
-        import trimesh
         machine = machine or Machine.load()
         if mesh_path is None:
             from models import BUCKET_STL
             mesh_path = BUCKET_STL
-        try:
-            mesh = trimesh.load_mesh(str(mesh_path), process=True)
-        except Exception as exc:  # trimesh raises many kinds; one line naming the file
-            raise ValueError(f"{mesh_path}: cannot read the bucket mesh ({exc.__class__.__name__})") from None
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ValueError(f"{mesh_path}: not a triangle mesh")
+        mesh = load_mesh(mesh_path)
         opening = opening_corners(mesh)
         struck = volume_under_opening(mesh, opening)
         # carving and loads use the machine file's profile: it must describe the same bucket as the mesh
@@ -86,6 +80,18 @@ class Bucket:
         ny = max(int(math.ceil(self.width / spacing)), 1) + 1
         ys = np.linspace(-self.width / 2.0, self.width / 2.0, ny)
         return np.stack([np.repeat(xz[:, 0], ny), np.tile(ys, len(xz)), np.repeat(xz[:, 1], ny)], axis=1)
+
+
+def load_mesh(mesh_path: str | Path):
+    """A bucket CAD mesh (any format trimesh reads, m) as a trimesh.Trimesh, or a one-line ValueError."""
+    import trimesh
+    try:
+        mesh = trimesh.load_mesh(str(mesh_path), process=True)
+    except Exception as exc:  # trimesh raises many kinds; one line naming the file
+        raise ValueError(f"{mesh_path}: cannot read the bucket mesh ({exc.__class__.__name__})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{mesh_path}: not a triangle mesh")
+    return mesh
 
 
 def opening_corners(mesh) -> np.ndarray:

@@ -228,16 +228,10 @@ def xyz_rpy_from_pose(T: np.ndarray) -> tuple[float, float, float, float, float,
 def bucket_from_mesh(mesh_path: str | Path) -> "Bucket":
     """A perception.bucket.Bucket from a CAD mesh alone (STL, PLY, OBJ; m; an open-topped shell in the bucket
     frame: opening on z = 0 facing -z), for a bucket that the machine file does not describe."""
-    import trimesh
-    from perception.bucket import Bucket, hip_roof_volume, opening_corners, volume_under_opening
+    from perception.bucket import Bucket, hip_roof_volume, load_mesh, opening_corners, volume_under_opening
     if not Path(mesh_path).is_file():
         raise ValueError(f"{mesh_path}: no such file")
-    try:
-        mesh = trimesh.load_mesh(str(mesh_path), process=True)
-    except Exception as exc:  # trimesh raises many kinds; one line naming the file
-        raise ValueError(f"{mesh_path}: cannot read the bucket mesh ({exc.__class__.__name__})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError(f"{mesh_path}: not a triangle mesh")
+    mesh = load_mesh(mesh_path)
     v = np.asarray(mesh.vertices, float)
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{mesh_path}: the mesh has non-finite vertices")

@@ -236,7 +236,8 @@ def test_recording_estimate_matches_the_measured_default():
     no_show.sensors.bucket_cam.enabled = False
     no_show.sensors.lidar.enabled = False
     est = estimate_recording_size(no_show)
-    assert 0.082 <= est.gb <= 0.11 and 149 <= est.duration_s <= 180 and est.frames == 18
+    simulated_s = est.duration_s  # simulated seconds, not a wall-clock timing
+    assert 0.082 <= est.gb <= 0.11 and 149 <= simulated_s <= 180 and est.frames == 18
     big = load_scenario()
     big.sensors.stereo.width = big.sensors.stereo.height = 4096
     big.sensors.stereo.burst_frames = 100

@@ -573,7 +573,10 @@ class _Grid:
             zs[outside], bare[outside] = zs[kk[:, 0], kk[:, 1]], bare[kk[:, 0], kk[:, 1]]
         col = np.isfinite(self.hi)
         base = np.where(self.opening, -np.inf, self.lo)  # an opening column also holds the heap above it
-        thick = np.where(col & (bare < 0.5), np.clip(self.hi - np.maximum(base, zs), 0.0, None), 0.0)
+        # a filled cell is bare only when every seen cell around it is: between bare floor and soil the
+        # interpolated surface height already runs down to the floor
+        bare_cell = np.where(need, bare > 1.0 - 1e-6, bare >= 0.5)
+        thick = np.where(col & ~bare_cell, np.clip(self.hi - np.maximum(base, zs), 0.0, None), 0.0)
         a = self.area
         vol = float((thick * a).sum())
         loaded = thick > 0

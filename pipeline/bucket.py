@@ -77,6 +77,8 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
             if ts <= tf_ < t_next:
                 groups.setdefault(idx, []).append((tf_, p, k))
     out: dict[int, BucketScan] = {}
+    # the bucket's box in its frame: which points are the bucket's (for the noise estimate), not the ground's
+    lo, hi = (np.asarray(b) for b in Bucket.load(_machine(state), mesh_path=state.cfg.bucket_mesh).mesh.bounds)
     for idx, fr in groups.items():
         pts, views, depth, pose0 = [], [], [], None
         for tf_, p, _ in fr:
@@ -94,22 +96,15 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
             pts.append((pw - T[:3, 3]) @ T[:3, :3])
             views.append(np.broadcast_to((t - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
             depth.append(p[:, 2])
-        noise = None
+        noise, P = None, np.concatenate(pts)
         if fx is not None and fx > 0:
-            lo, hi = _bucket_box()
-            P = np.concatenate(pts)
             near = np.all((P > lo - 0.1) & (P < hi + 0.1), axis=1)  # the bucket's points, not the ground behind
             if near.any():
                 z = float(np.median(np.concatenate(depth)[near]))
                 noise = z * z * state.cfg.bucket_disparity_sigma_px / (fx * state.cfg.bucket_baseline_m)
-        out[idx] = BucketScan(idx, fr[0][0], np.concatenate(pts), pose0, len(fr), len({k for *_, k in fr}),
+        out[idx] = BucketScan(idx, fr[0][0], P, pose0, len(fr), len({k for *_, k in fr}),
                               np.concatenate(views), noise)
     return out
-
-
-def _bucket_box() -> tuple[np.ndarray, np.ndarray]:
-    """The project bucket mesh's bounds in its frame, m (a generous crop for the noise estimate only)."""
-    return tuple(np.asarray(b) for b in Bucket.load().mesh.bounds)
 
 
 def bucket_volumes(state: RunState) -> BucketVolumes:

@@ -79,12 +79,18 @@ def _bucket_vs_ground(state: RunState, plt, path: Path) -> Path:
         ax.plot(idx, gt, "s--", color="C0", mfc="none", label="ground truth")
         ax.plot(idx, _series(r["bucket_accumulated_truth_m3"] for r in rows), "s--", color="C1", mfc="none",
                 label="accumulated bucket truth (loose)")
+    return _save_per_dig(plt, fig, ax, idx, "accumulated volume (m³)",
+                         f"Ground vs accumulated bucket volume — {state.metadata.scenario}", path, fontsize=8)
+
+
+def _save_per_dig(plt, fig, ax, idx, ylabel: str, title: str, path: Path, **legend) -> Path:
+    """Label a per-dig volume plot (x: dig index), write it to path and close it."""
     ax.set_xlabel("dig")
-    ax.set_ylabel("accumulated volume (m³)")
+    ax.set_ylabel(ylabel)
     ax.set_xticks(idx)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(f"Ground vs accumulated bucket volume — {state.metadata.scenario}")
+    ax.legend(**legend)
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -219,16 +225,8 @@ def _volume_vs_truth(state: RunState, plt, path: Path) -> Path:
         ax.plot(idx, truth, "s--", label="truth (simulator)")
         tol = [GROUND_VOLUME.tolerance(t) for t in truth]
         ax.fill_between(idx, np.subtract(truth, tol), np.add(truth, tol), alpha=0.2, label="target band")
-    ax.set_xlabel("dig")
-    ax.set_ylabel("accumulated ground volume (m³)")
-    ax.set_xticks(idx)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title(f"Ground excavation volume — {state.metadata.scenario}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_per_dig(plt, fig, ax, idx, "accumulated ground volume (m³)",
+                         f"Ground excavation volume — {state.metadata.scenario}", path)
 
 
 def _height_difference(state: RunState, plt, path: Path) -> Path:

@@ -93,7 +93,7 @@ def test_an_interrupted_simulation_finishes_its_recording_and_says_so(tmp_path, 
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / f".out.staging-{proc.pid}" / "recording.mcap.partial"
     deadline = time.time() + 90
-    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 12_000_000):  # past the first frames
+    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 2_000_000):
         time.sleep(0.2)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +25,29 @@ def atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+@contextmanager
+def signals_deferred():
+    """Hold SIGINT and SIGTERM while the block runs, then deliver them: a record goes to the file whole.
+
+    Why: a signal during the write(2) of a large camera record runs its handler mid-write (Python retries
+    EINTR only when the handler returns), so the raised KeyboardInterrupt left half a record behind and the
+    footer written after it could not be read. Outside the main thread signals cannot be handled anyway.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: held.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for s in dict.fromkeys(held):
+            signal.raise_signal(s)
+
+
 class RunOutputs:
     """The recorder of one run: messages into the MCAP as they come, truth files at the end."""
 
@@ -34,21 +60,24 @@ class RunOutputs:
 
     def write(self, msgs: list) -> None:
         """Record the messages (truth notes are not part of the log)."""
-        for m in msgs:
-            if not isinstance(m, TRUTH_NOTES):
-                self.writer.write_message(m)
+        with signals_deferred():
+            for m in msgs:
+                if not isinstance(m, TRUTH_NOTES):
+                    self.writer.write_message(m)
 
     def flush(self) -> None:
         """The messages so far to disk, whole, at most FLUSH_S s of wall time after they were written (a
         flush per control tick would cost more than the writing)."""
         now = time.monotonic()
         if now - self._flushed >= FLUSH_S:
-            self.writer.flush()
+            with signals_deferred():
+                self.writer.flush()
             self._flushed = now
 
     def close(self) -> None:
         """Close the recording; a run that stops here leaves recording.mcap.partial (readable)."""
-        self.writer.close()
+        with signals_deferred():
+            self.writer.close()
 
     def finish(self, truth) -> None:
         """Close the recording under its final name and write the truth files beside it."""

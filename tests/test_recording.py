@@ -93,7 +93,7 @@ def test_an_interrupted_simulation_finishes_its_recording_and_says_so(tmp_path, 
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / f".out.staging-{proc.pid}" / "recording.mcap.partial"
     deadline = time.time() + 90
-    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 2_000_000):
+    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 12_000_000):
         time.sleep(0.2)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
@@ -151,3 +151,44 @@ def test_proprio_of_a_field_log_in_contract_order_and_a_missing_pressure_named(t
             topic = next(t for t, cs in PRESSURE_TOPICS.items() if cs == silent)
             with pytest.raises(RecordingError, match=f"{topic} is missing"):
                 load_proprio(tmp_path / "p.mcap")
+
+
+class _InterruptedWrite:
+    """A file whose first large write is cut in two by a SIGINT, as a signal landing during the write(2) of a
+    camera frame does: without deferral the handler's KeyboardInterrupt leaves half a record behind."""
+
+    def __init__(self, fh):
+        self.fh, self.fired = fh, False
+
+    def write(self, b) -> int:
+        if self.fired or len(b) < 64:
+            return self.fh.write(b)
+        self.fired = True
+        mv = memoryview(b)
+        n = self.fh.write(mv[: len(b) // 2])
+        signal.raise_signal(signal.SIGINT)
+        return n + self.fh.write(mv[len(b) // 2:])
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+
+def test_a_signal_during_a_write_still_leaves_a_readable_recording(tmp_path):
+    from mcap.reader import make_reader
+    from sim.outputs import RunOutputs
+    from sim.recording import PressureMsg
+    out = RunOutputs(tmp_path, {"scenario": "x"})
+    out.writer._fh = out.writer._m.fh = _InterruptedWrite(out.writer._fh)
+    msgs = [PressureMsg(0.01 * k, "boom", "head", 1e6 + k, 1.0) for k in range(50)]
+    with pytest.raises(KeyboardInterrupt):
+        out.write(msgs)
+        out._flushed = -1e9  # due: the write goes to the file now
+        out.flush()
+    assert out.writer._fh.fired
+    out.close()
+    with open(out.partial, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary.statistics.message_count == 50
+    got = [m.fluid_pressure for m in
+           (r.ros_msg for r in read_ros2_messages(str(out.partial)))]
+    assert got == [1e6 + k for k in range(50)]

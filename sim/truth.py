@@ -32,6 +32,9 @@ class DigTruth:
     spilled_bank_m3: float = 0.0
     contact_point: list = field(default_factory=lambda: [0.0, 0.0, math.inf])
     contact_depth_m: float = 0.0
+    contact_time_s: float = math.nan          # when the tip was at the contact point (the lowest of CONTACT_PHASES)
+    force_index_truth_n: float = math.nan     # true bucket-cylinder net force (the physics) at contact_time_s
+    drag_forces_n: list = field(default_factory=list)  # true bucket-cylinder net force at each drag tick
     peak_bucket_force_n: float = 0.0
     peak_bucket_net_force_measured_n: float = 0.0
     ground_volume_truth_m3: float = 0.0
@@ -41,6 +44,11 @@ class DigTruth:
     t_end: float = 0.0
     loose_volume_shown_m3: float | None = None  # in the bucket at the bucket camera's first frame
     show: list = field(default_factory=list)    # per bucket-camera frame: t, true bucket pose, loose volume
+
+
+def _finite_or_none(x: float) -> float | None:
+    """x, or None where it is NaN (truth.json stays strict JSON)."""
+    return None if math.isnan(x) else float(x)
 
 
 class TruthRecorder:
@@ -111,9 +119,14 @@ class TruthRecorder:
                 tr.spilled_mass_kg = sp if tr.spilled_mass_kg is None else tr.spilled_mass_kg + sp
             if self.phase in CONTACT_PHASES:
                 tip = w.ex.tip()
+                f_true = float(w.ex.cylinder_forces()[BUCKET])  # what the noise-free pressures give by eq. 14
                 if tip[2] < tr.contact_point[2]:
                     tr.contact_point = tip.tolist()
-                tr.peak_bucket_force_n = max(tr.peak_bucket_force_n, float(w.ex.cylinder_forces()[BUCKET]))
+                    tr.contact_time_s = rep.t
+                    tr.force_index_truth_n = f_true
+                if self.phase == "drag":
+                    tr.drag_forces_n.append(f_true)
+                tr.peak_bucket_force_n = max(tr.peak_bucket_force_n, f_true)
         if self.clock.due(rep.t):
             ex = w.ex
             self.traj.append(np.concatenate([[rep.t, ex.swing()], ex.joint_angles(), ex.tip(), w.strokes()]))
@@ -156,6 +169,10 @@ class TruthRecorder:
                 "spilled_mass_kg": 0.0 if tr.spilled_mass_kg is None else float(tr.spilled_mass_kg.sum()),
                 "ground_volume_truth_m3": tr.ground_volume_truth_m3,
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
+                # None (JSON null) for a dig that never reached a contact phase
+                "contact_time_s": _finite_or_none(tr.contact_time_s),
+                "force_index_truth_n": _finite_or_none(tr.force_index_truth_n),
+                "force_drag_median_truth_n": float(np.median(tr.drag_forces_n)) if tr.drag_forces_n else None,
                 "peak_bucket_force_n": tr.peak_bucket_force_n,
                 "peak_bucket_net_force_measured_n": tr.peak_bucket_net_force_measured_n,
                 "t_start_s": tr.t_start, "t_end_s": tr.t_end,

@@ -1,0 +1,560 @@
+"""The 5D map (paper §5, §6.4): a layered grid, elevation_mapping / grid_map style.
+
+One world-aligned grid (perception.heightmap.Grid: cell (j, i) centred at (x0 + i*cell, y0 + j*cell)) carries
+named float layers of shape (ny, nx):
+
+    elevation       mean z of the points in the cell, m (NaN: never seen)
+    count           points seen in the cell
+    variance        sample variance of z, m^2 (NaN below 2 points)
+    intensity_mean  reflectivity estimate after range and incidence correction, VLP-16 counts 0-100
+    intensity_std   weighted spread of the per-point estimates in the cell, counts
+    force_index     the bucket cylinder's net force at the contact point of the dig that cut the cell, N
+                    (NaN: not dug)
+    soil_class      CNN class code, -1 unknown (stored as float; the CNN issue fills it)
+
+Running moments (Chan's parallel merge of Welford's sums, so a scan is one vectorised update) live in
+Grid5D.acc, not among the layers.
+
+The LiDAR model inverted here is the simulator's (sim/sensors/lidar.py, and a VLP-16's calibrated
+reflectivity): I = clip(round(rho cos(theta) g(r) + n), 0, 255), g(r) = min(1, (r_ref / r)^2).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from perception.heightmap import Grid
+
+LAYERS = ("elevation", "count", "variance", "intensity_mean", "intensity_std", "force_index", "soil_class")
+UNKNOWN_CLASS = -1
+
+# Points whose gain cos(theta) g(r) is below this are dropped from the intensity layers. The per-point estimate
+# rho_hat = I / gain has noise sigma_I / gain, and I is clipped at 0: at gain 0.2 a dark surface (rho 14, the
+# darkest of Table 3) still returns 2.8 sigma (sigma_I = 1 count) above the clip, so the clip's bias is under
+# 0.001 count, and the noise is amplified at most 5x. Grazing or far points below it carry mostly noise.
+MIN_GAIN = 0.2
+
+# Classification: the stated sigma of each feature's Gaussian likelihood (classify_segments).
+SIGMA_INTENSITY = 3.0     # counts: the per-segment target (a segment mean within +-3 of the reflectivity)
+SIGMA_FORCE_N = 100.0     # N: Table 3's force indices of different grounds lie 50-350 N apart
+SIGMA_DEPTH_M = 0.10      # m: Table 3's dig depths are 'surface' (dumped) or 0.55-0.65 m (natural ground)
+CNN_P_CLIP = (0.02, 0.98)  # a CNN confidence never makes a material impossible or certain
+INTENSITY_ONLY = ("intensity",)
+FUSED = ("intensity", "force", "depth", "cnn")
+
+
+@dataclass
+class Grid5D:
+    """A grid with named (ny, nx) float layers and the running moments behind them."""
+    grid: Grid
+    layers: dict[str, np.ndarray] = field(default_factory=dict)
+    acc: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ny, nx), cells."""
+        return (self.grid.ny, self.grid.nx)
+
+
+def add_layer(g: Grid5D, name: str, fill: float = math.nan) -> np.ndarray:
+    """Add (or reset) a float layer filled with `fill`; returns it."""
+    g.layers[name] = np.full(g.shape, fill, dtype=np.float64)
+    return g.layers[name]
+
+
+def make_grid(x_range: tuple[float, float], y_range: tuple[float, float], cell: float) -> Grid5D:
+    """An empty 5D map covering x_range x y_range, m, in square cells of `cell` m."""
+    g = Grid5D(Grid.covering(float(x_range[0]), float(x_range[1]), float(y_range[0]), float(y_range[1]),
+                             float(cell)))
+    for name in LAYERS:
+        add_layer(g, name, 0.0 if name == "count" else UNKNOWN_CLASS if name == "soil_class" else math.nan)
+    for name in ("z_m2", "w", "i_mean", "i_m2"):
+        g.acc[name] = np.zeros(g.shape)
+    return g
+
+
+# ---------------------------------------------------------------------------------------------- validation
+
+def _points(a, name: str) -> np.ndarray:
+    p = np.asarray(a, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (N, 3) array, got shape {p.shape}")
+    if len(p) == 0:
+        raise ValueError(f"{name}: empty cloud")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{name}: {int((~np.isfinite(p).all(1)).sum())} points with NaN or inf")
+    return p
+
+
+def _vector(a, name: str, n: int | None = None, finite: bool = True) -> np.ndarray:
+    v = np.asarray(a, dtype=np.float64)
+    if v.ndim != 1:
+        raise ValueError(f"{name}: expected a 1-D array, got shape {v.shape}")
+    if n is not None and len(v) != n:
+        raise ValueError(f"{name}: length {len(v)} does not match the {n} points")
+    if finite and not np.isfinite(v).all():
+        raise ValueError(f"{name}: NaN or inf in {int((~np.isfinite(v)).sum())} entries")
+    return v
+
+
+def _positive(x, name: str) -> float:
+    x = float(x)
+    if not (math.isfinite(x) and x > 0):
+        raise ValueError(f"{name}: must be a positive finite number, got {x}")
+    return x
+
+
+# ---------------------------------------------------------------------------------------------- intensity
+
+def range_gain(ranges_m: np.ndarray, ref_range_m: float) -> np.ndarray:
+    """g(r) = min(1, (r_ref / r)^2) of the LiDAR model, dimensionless (r, r_ref in m)."""
+    r = np.asarray(ranges_m, dtype=np.float64)
+    return np.minimum(1.0, (ref_range_m / np.maximum(r, 1e-9)) ** 2)
+
+
+def corrected_intensity(intensity: np.ndarray, ranges_m: np.ndarray, cos_incidence: np.ndarray,
+                        ref_range_m: float, min_gain: float = MIN_GAIN) -> np.ndarray:
+    """Reflectivity estimate rho_hat = I / (|cos theta| g(r)), counts 0-100; NaN where the gain < min_gain."""
+    i = _vector(intensity, "intensity")
+    r = _vector(ranges_m, "ranges_m", len(i))
+    c = _vector(cos_incidence, "cos_incidence", len(i))
+    gain = np.abs(c) * range_gain(r, _positive(ref_range_m, "ref_range_m"))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(gain >= min_gain, i / gain, np.nan)
+
+
+def intensity_weight(ranges_m: np.ndarray, cos_incidence: np.ndarray, ref_range_m: float,
+                     min_gain: float = MIN_GAIN) -> np.ndarray:
+    """Inverse-variance weight (cos theta g(r))^2 of each rho_hat (its noise is sigma_I / gain); 0 below min_gain."""
+    gain = np.abs(np.asarray(cos_incidence, float)) * range_gain(ranges_m, ref_range_m)
+    return np.where(gain >= min_gain, gain * gain, 0.0)
+
+
+def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1) -> np.ndarray:
+    """(ny, nx, 3) unit upward surface normals from the elevation layer's gradients (m, cell in m).
+
+    Central differences where both neighbours are known, one-sided at a known one, flat where neither (an
+    unknown slope reads as level ground). The slopes are then averaged over a (2 smooth + 1)^2 box of known
+    cells: a cell's mean z carries the range noise, and the slope of a difference of two noisy means is
+    noisier still.
+    """
+    z = np.asarray(elevation, dtype=np.float64)
+    known = np.isfinite(z)
+
+    def slope(axis: int) -> np.ndarray:
+        zp = np.pad(z, [(1, 1) if a == axis else (0, 0) for a in range(2)], constant_values=np.nan)
+        sl = [slice(None)] * 2
+        sl[axis] = slice(2, None)
+        fwd = zp[tuple(sl)]
+        sl[axis] = slice(0, -2)
+        bwd = zp[tuple(sl)]
+        central = (fwd - bwd) / (2 * cell)
+        s = np.where(np.isfinite(central), central, (fwd - z) / cell)
+        s = np.where(np.isfinite(s), s, (z - bwd) / cell)
+        return np.where(np.isfinite(s), s, 0.0)
+
+    sx, sy = slope(1), slope(0)
+    if smooth > 0:
+        k = 2 * smooth + 1
+        w = ndimage.uniform_filter(known.astype(float), k, mode="constant")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sx = np.where(w > 0, ndimage.uniform_filter(np.where(known, sx, 0.0), k, mode="constant") / w, 0.0)
+            sy = np.where(w > 0, ndimage.uniform_filter(np.where(known, sy, 0.0), k, mode="constant") / w, 0.0)
+    n = np.stack([-sx, -sy, np.ones_like(sx)], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------------------------- accumulation
+
+def cell_index(grid: Grid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row j, column i, inside mask) of each (N, 2) world xy, m; j, i are clipped where outside."""
+    i = np.floor((xy[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
+    j = np.floor((xy[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
+    inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
+    return np.clip(j, 0, grid.ny - 1), np.clip(i, 0, grid.nx - 1), inside
+
+
+def _merge(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
+    """Chan et al.'s merge of (weight, mean, M2) moments; weights may be counts or sums of weights."""
+    n = n_a + n_b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        delta = np.where(n_b > 0, mean_b - np.nan_to_num(mean_a), 0.0)
+        frac = np.where(n > 0, n_b / n, 0.0)
+    mean = np.where(n_a > 0, np.nan_to_num(mean_a) + delta * frac, mean_b)
+    m2 = m2_a + m2_b + delta * delta * n_a * frac
+    return n, np.where(n > 0, mean, np.nan), m2
+
+
+def _cell_moments(flat: np.ndarray, values: np.ndarray, weights: np.ndarray, ncell: int):
+    """Per-cell (weight sum, weighted mean, weighted M2) of one batch, flat cell ids."""
+    w = np.bincount(flat, weights, minlength=ncell)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.bincount(flat, weights * values, minlength=ncell) / w
+    dev = values - mean[flat]
+    m2 = np.bincount(flat, weights * dev * dev, minlength=ncell)
+    return w, np.where(w > 0, mean, np.nan), m2
+
+
+def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, sensor_origin: np.ndarray,
+                    ref_range_m: float, min_gain: float = MIN_GAIN) -> Grid5D:
+    """Add one registered scan ((N,3) world points, m; (N,) raw intensity, counts; sensor origin in world, m).
+
+    Geometry first: the scan's z updates elevation/count/variance; then the incidence of each beam is taken
+    against the normals of the updated elevation layer, and the corrected intensities update
+    intensity_mean/std with inverse-variance weights. Points outside the grid are ignored; cells keep the
+    normals of the scan that saw them (earlier scans are not re-corrected). Updates g in place and returns it.
+    """
+    p = _points(points_world, "points_world")
+    inten = _vector(intensity, "intensity", len(p))
+    o = np.asarray(sensor_origin, dtype=np.float64).reshape(-1)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise ValueError(f"sensor_origin: expected 3 finite numbers, got {np.asarray(sensor_origin).tolist()}")
+    ref = _positive(ref_range_m, "ref_range_m")
+    j, i, inside = cell_index(g.grid, p[:, :2])
+    if not inside.any():
+        return g
+    p, inten, j, i = p[inside], inten[inside], j[inside], i[inside]
+    ncell = g.grid.nx * g.grid.ny
+    flat = j * g.grid.nx + i
+    L, A = g.layers, g.acc
+
+    # geometry
+    nb, mb, m2b = _cell_moments(flat, p[:, 2], np.ones(len(p)), ncell)
+    n, mean, m2 = _merge(L["count"].ravel(), L["elevation"].ravel(), A["z_m2"].ravel(), nb, mb, m2b)
+    L["count"] = n.reshape(g.shape)
+    L["elevation"] = mean.reshape(g.shape)
+    A["z_m2"] = m2.reshape(g.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L["variance"] = np.where(L["count"] >= 2, A["z_m2"] / (L["count"] - 1), np.nan)
+
+    # intensity, against the updated surface
+    normals = elevation_normals(L["elevation"], g.grid.cell)[j, i]
+    d = p - o
+    r = np.linalg.norm(d, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", d, normals)) / np.maximum(r, 1e-9)
+    w = intensity_weight(r, cos_inc, ref, min_gain)
+    keep = w > 0
+    if keep.any():
+        rho = corrected_intensity(inten[keep], r[keep], cos_inc[keep], ref, min_gain)
+        wb, mb, m2b = _cell_moments(flat[keep], rho, w[keep], ncell)
+        wt, mean, m2 = _merge(A["w"].ravel(), A["i_mean"].ravel(), A["i_m2"].ravel(), wb, mb, m2b)
+        A["w"], A["i_mean"], A["i_m2"] = wt.reshape(g.shape), mean.reshape(g.shape), m2.reshape(g.shape)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L["intensity_mean"] = np.where(A["w"] > 0, A["i_mean"], np.nan)
+            L["intensity_std"] = np.where(A["w"] > 0, np.sqrt(np.maximum(A["i_m2"] / A["w"], 0.0)), np.nan)
+    return g
+
+
+# ---------------------------------------------------------------------------------------------- force index
+
+def polygon_mask(grid: Grid, polygon_xy: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: cells whose centre lies inside a world polygon ((K,2) vertices, m)."""
+    from matplotlib.path import Path as MplPath  # a point-in-polygon test without a new dependency
+
+    poly = np.asarray(polygon_xy, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
+        raise ValueError(f"polygon_xy: expected (K>=3, 2) finite vertices, got shape {poly.shape}")
+    X, Y = grid.centres()
+    return MplPath(poly).contains_points(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+
+
+def assign_force_index(g: Grid5D, cells: np.ndarray, force_n: float) -> Grid5D:
+    """Write one dig's force index, N, to the cells it cut: an (ny, nx) bool mask or a (K,2) world polygon, m.
+
+    A later dig over the same cells overwrites them: the map holds the ground's latest resistance.
+    """
+    f = float(force_n)
+    if not math.isfinite(f):
+        raise ValueError(f"force_n: must be finite, got {force_n}")
+    c = np.asarray(cells)
+    if c.dtype == bool:
+        if c.shape != g.shape:
+            raise ValueError(f"cells: mask shape {c.shape} does not match the grid {g.shape}")
+        mask = c
+    else:
+        mask = polygon_mask(g.grid, c)
+    g.layers["force_index"] = np.where(mask, f, g.layers["force_index"])
+    return g
+
+
+# ---------------------------------------------------------------------------------------------- segmentation
+
+def _nan_median3(v: np.ndarray) -> np.ndarray:
+    """3x3 median of the known cells around each known cell (edge-preserving smoothing); NaN stays NaN."""
+    vp = np.pad(v, 1, constant_values=np.nan)
+    ny, nx = v.shape
+    stack = np.stack([vp[a:a + ny, b:b + nx] for a in range(3) for b in range(3)])
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out = np.nanmedian(stack, axis=0)
+    return np.where(np.isfinite(v), out, np.nan)
+
+
+def intensity_levels(values: np.ndarray, min_cells: int, separation: float, bin_width: float = 0.5) -> np.ndarray:
+    """Modes of the cell-intensity histogram, counts: peaks at least `separation` apart holding >= min_cells."""
+    from scipy.signal import find_peaks
+
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return np.zeros(0)
+    lo, hi = math.floor(v.min()) - 2 * separation, math.ceil(v.max()) + 2 * separation
+    edges = np.arange(lo, hi + bin_width, bin_width)
+    h, _ = np.histogram(v, edges)
+    # smooth by a quarter of the separation: a patch's spread of cell means becomes one peak
+    hs = ndimage.gaussian_filter1d(h.astype(float), max(separation / 4 / bin_width, 1.0))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    peaks, _ = find_peaks(hs, distance=max(int(separation / bin_width), 1))
+    peaks = [k for k in peaks if np.abs(v - centres[k]).__lt__(separation / 2).sum() >= min_cells]
+    return centres[np.asarray(peaks, dtype=int)]
+
+
+def _components(levels: np.ndarray, breaks_x: np.ndarray, breaks_y: np.ndarray) -> np.ndarray:
+    """Connected components of equal level codes (-1: no cell), 4-connected, never across a break."""
+    ny, nx = levels.shape
+    idx = np.arange(ny * nx).reshape(ny, nx)
+    ex = (levels[:, :-1] == levels[:, 1:]) & (levels[:, :-1] >= 0) & ~breaks_x
+    ey = (levels[:-1, :] == levels[1:, :]) & (levels[:-1, :] >= 0) & ~breaks_y
+    a = np.concatenate([idx[:, :-1][ex], idx[:-1, :][ey]])
+    b = np.concatenate([idx[:, 1:][ex], idx[1:, :][ey]])
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(ny * nx, ny * nx))
+    _, lab = connected_components(graph, directed=False)
+    lab = lab.reshape(ny, nx)
+    lab = np.where(levels >= 0, lab, -1)
+    # dense labels 0..K-1 in raster order of first appearance: deterministic
+    u, first = np.unique(lab[lab >= 0], return_index=True)
+    order = u[np.argsort(first)]
+    remap = np.full(ny * nx, -1)
+    remap[order] = np.arange(len(order))
+    return np.where(lab >= 0, remap[np.maximum(lab, 0)], -1)
+
+
+def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.ndarray:
+    """Merge every region whose core (itself eroded by one cell) is under min_cells into the touching region of
+    nearest mean intensity; smallest first, repeated until none is left. The core test also folds thin strips (a patch's mixed boundary row,
+    the ramp of a dumped layer's edge) that are long enough to pass a plain cell count."""
+    lab = labels.copy()
+    four = ndimage.generate_binary_structure(2, 1)
+    while True:
+        ids = np.unique(lab[lab >= 0])
+        if ids.size == 0:
+            return lab
+        objs = ndimage.find_objects(lab + 1)
+        cores = {}
+        for k in ids:
+            sl = objs[k]
+            sl = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
+            m = lab[sl] == k
+            cores[k] = int(ndimage.binary_erosion(m, four, border_value=1).sum())
+        small = sorted((c, k) for k, c in cores.items() if c < min_cells)
+        merged = False
+        for _, k in small:
+            m = lab == k
+            ring = ndimage.binary_dilation(m, four) & ~m & (lab >= 0)
+            nbrs = np.unique(lab[ring])
+            if nbrs.size == 0:
+                continue
+            mk = np.nanmean(values[m]) if np.isfinite(values[m]).any() else np.nan
+            means = np.array([np.nanmean(values[lab == q]) for q in nbrs])
+            best = nbrs[np.nanargmin(np.abs(means - mk))] if np.isfinite(mk) and np.isfinite(means).any() \
+                else nbrs[np.argmax([np.sum(lab[ring] == q) for q in nbrs])]
+            lab[m] = best
+            merged = True
+        if not merged:
+            break
+    # isolated tiny regions (no neighbour) stay unsegmented; relabel densely
+    for k in np.unique(lab[lab >= 0]):
+        m = lab == k
+        if int(ndimage.binary_erosion(m, four, border_value=1).sum()) < min_cells and m.sum() < min_cells:
+            lab[m] = -1
+    u, first = np.unique(lab[lab >= 0], return_index=True)
+    out = np.full_like(lab, -1)
+    for new, old in enumerate(u[np.argsort(first)]):
+        out[lab == old] = new
+    return out
+
+
+def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
+                      max_slope: float | None = None, split_by: np.ndarray | None = None) -> np.ndarray:
+    """(ny, nx) int segment label from the map alone (-1: no intensity); connected regions of one intensity level.
+
+    1. smooth intensity_mean with a 3x3 median (keeps the edges of patches);
+    2. levels: modes of the cells' histogram at least `separation` counts apart (4: the issue's targets
+       separate reflectivities >= 5 apart), each cell to its nearest level;
+    3. connected components of equal level, never across an edge whose slope |dz| / cell exceeds
+       `max_slope` between two undug cells (the edge of a dumped layer; a dig's own pit, where the force index
+       is set, does not split), nor between cells of different non-negative `split_by` codes (e.g. the CNN's
+       soil_class); both optional;
+    4. regions whose one-cell-eroded core has fewer than `min_cells` cells merge into the touching region of
+       nearest intensity.
+    """
+    v = _nan_median3(g.layers["intensity_mean"])
+    known = np.isfinite(v)
+    if not known.any():
+        raise ValueError("intensity_mean: no cell has an intensity; accumulate a scan first")
+    lv = intensity_levels(v, min_cells, separation)
+    levels = np.full(g.shape, -1)
+    levels[known] = np.argmin(np.abs(v[known][:, None] - lv[None, :]), axis=1)
+    bx = np.zeros((g.shape[0], g.shape[1] - 1), bool)
+    by = np.zeros((g.shape[0] - 1, g.shape[1]), bool)
+    if max_slope is not None:
+        z = g.layers["elevation"]
+        undug = ~np.isfinite(g.layers["force_index"])
+        step = max_slope * g.grid.cell
+        with np.errstate(invalid="ignore"):
+            bx |= (np.abs(z[:, 1:] - z[:, :-1]) > step) & undug[:, 1:] & undug[:, :-1]
+            by |= (np.abs(z[1:, :] - z[:-1, :]) > step) & undug[1:, :] & undug[:-1, :]
+    if split_by is not None:
+        s = np.asarray(split_by)
+        if s.shape != g.shape:
+            raise ValueError(f"split_by: shape {s.shape} does not match the grid {g.shape}")
+        bx |= (s[:, 1:] != s[:, :-1]) & (s[:, 1:] >= 0) & (s[:, :-1] >= 0)
+        by |= (s[1:, :] != s[:-1, :]) & (s[1:, :] >= 0) & (s[:-1, :] >= 0)
+    return _merge_small(_components(levels, bx, by), v, min_cells)
+
+
+def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = None,
+                     class_names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """Per segment k (label k): columns of (K,) arrays, units in the names.
+
+    cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points of
+    the segment's interior (itself eroded by one cell, if that holds any), inverse-variance weighted, counts; force_index_n: median over the segment's dug cells, NaN if none;
+    depth_m: reference_z minus the 5th-percentile elevation of its dug cells (a dig's bottom: Table 3's digging
+    depth), of all its cells when none was dug, NaN without a reference; cnn_class: the majority known
+    soil_class code (-1 none) and cnn_confidence its share of the segment's classified cells; cnn_name where
+    class_names is given.
+    """
+    lab = np.asarray(labels)
+    if lab.shape != g.shape:
+        raise ValueError(f"labels: shape {lab.shape} does not match the grid {g.shape}")
+    K = int(lab.max()) + 1 if (lab >= 0).any() else 0
+    X, Y = g.grid.centres()
+    L, A = g.layers, g.acc
+    out = {k: np.full(K, np.nan) for k in ("intensity_mean", "intensity_std", "force_index_n", "depth_m",
+                                             "cnn_confidence")}
+    out["label"] = np.arange(K)
+    out["cells"] = np.zeros(K, int)
+    out["centroid_xy"] = np.full((K, 2), np.nan)
+    out["cnn_class"] = np.full(K, UNKNOWN_CLASS)
+    for k in range(K):
+        m = lab == k
+        out["cells"][k] = int(m.sum())
+        out["centroid_xy"][k] = X[m].mean(), Y[m].mean()
+        # intensity from the interior (the segment eroded by one cell) where it has one: a boundary cell's
+        # returns straddle two materials
+        core = ndimage.binary_erosion(m, ndimage.generate_binary_structure(2, 1), border_value=1)
+        mi = core if (core & (A["w"] > 0)).any() else m
+        w, mu, m2 = A["w"][mi], A["i_mean"][mi], A["i_m2"][mi]
+        ok = w > 0
+        if ok.any():
+            W = w[ok].sum()
+            mean = (w[ok] * mu[ok]).sum() / W
+            out["intensity_mean"][k] = mean
+            # pooled: within-cell spread plus the spread of the cell means
+            out["intensity_std"][k] = math.sqrt(max((m2[ok].sum() + (w[ok] * (mu[ok] - mean) ** 2).sum()) / W, 0))
+        f = L["force_index"][m]
+        dug = np.isfinite(f)
+        if dug.any():
+            out["force_index_n"][k] = float(np.median(f[dug]))
+        if reference_z is not None:
+            z = L["elevation"][m & np.isfinite(L["force_index"])] if dug.any() else L["elevation"][m]
+            z = z[np.isfinite(z)]
+            if z.size:
+                out["depth_m"][k] = float(reference_z) - float(np.percentile(z, 5 if dug.any() else 50))
+        c = L["soil_class"][m]
+        c = c[c >= 0].astype(int)
+        if c.size:
+            counts = np.bincount(c)
+            out["cnn_class"][k] = int(np.argmax(counts))
+            out["cnn_confidence"][k] = counts.max() / c.size
+    if class_names is not None:
+        out["cnn_name"] = np.array([class_names[c] if 0 <= c < len(class_names) else "" for c in out["cnn_class"]],
+                                   dtype=object)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- classification
+
+def load_material_table(path: str | Path) -> dict[str, dict]:
+    """name -> fields (reflectivity, and optional force_index_n, depth_m, cnn_class) from a materials YAML."""
+    import yaml
+
+    raw = yaml.safe_load(Path(path).read_text())
+    if not isinstance(raw, dict) or not raw:
+        raise ValueError(f"material table: {path} holds no materials")
+    for name, f in raw.items():
+        if not isinstance(f, dict) or "reflectivity" not in f:
+            raise ValueError(f"material table: {name} has no reflectivity")
+    return raw
+
+
+def _interval(v) -> tuple[float, float]:
+    """An expectation as [lo, hi]: a scalar is a point, a pair a range."""
+    a = np.asarray(v, dtype=float).reshape(-1)
+    return (float(a[0]), float(a[-1])) if a.size in (1, 2) else (math.nan, math.nan)
+
+
+def _gauss_ll(x: np.ndarray, lo: float, hi: float, sigma: float) -> np.ndarray:
+    """log of an unnormalised Gaussian in the distance from x to [lo, hi]; 0 where x is unknown."""
+    d = np.where(x < lo, lo - x, np.where(x > hi, x - hi, 0.0))
+    return np.where(np.isfinite(x), -0.5 * (d / sigma) ** 2, 0.0)
+
+
+def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dict],
+                           use: tuple[str, ...] = FUSED, sigmas: dict[str, float] | None = None) -> np.ndarray:
+    """(K, M) log-likelihood of each segment under each material of the table (materials in table order).
+
+    Independent features, each a Gaussian of stated sigma in the distance to the material's expectation
+    (a scalar or a [lo, hi] range): 'intensity' against reflectivity (SIGMA_INTENSITY), 'force' against
+    force_index_n (SIGMA_FORCE_N), 'depth' against depth_m (SIGMA_DEPTH_M); 'cnn': log p with p the CNN's
+    confidence where the material's cnn_class is the segment's cnn_name, 1 - p where it is another, clipped
+    to CNN_P_CLIP. A feature the segment lacks (NaN) or the material does not state adds 0: no evidence.
+    """
+    s = {"intensity": SIGMA_INTENSITY, "force": SIGMA_FORCE_N, "depth": SIGMA_DEPTH_M, **(sigmas or {})}
+    bad = set(use) - {"intensity", "force", "depth", "cnn"}
+    if bad:
+        raise ValueError(f"use: unknown features {sorted(bad)}")
+    if not table:
+        raise ValueError("material table: empty")
+    K = len(features["intensity_mean"])
+    ll = np.zeros((K, len(table)))
+    cols = {"intensity": ("intensity_mean", "reflectivity"), "force": ("force_index_n", "force_index_n"),
+            "depth": ("depth_m", "depth_m")}
+    for m, (name, f) in enumerate(table.items()):
+        for feat in use:
+            if feat == "cnn":
+                if "cnn_class" not in f or "cnn_name" not in features:
+                    continue
+                p = np.clip(np.nan_to_num(features["cnn_confidence"], nan=0.5), *CNN_P_CLIP)
+                names = features["cnn_name"]
+                known = np.array([bool(n) for n in names])
+                match = np.array([n == f["cnn_class"] for n in names])
+                ll[:, m] += np.where(known, np.log(np.where(match, p, 1 - p)), 0.0)
+                continue
+            col, key = cols[feat]
+            if key not in f or f[key] is None:
+                continue
+            lo, hi = _interval(f[key])
+            ll[:, m] += _gauss_ll(np.asarray(features[col], float), lo, hi, s[feat])
+    return ll
+
+
+def classify_segments(features: dict[str, np.ndarray], table: dict[str, dict], use: tuple[str, ...] = FUSED,
+                      sigmas: dict[str, float] | None = None) -> tuple[list[str], np.ndarray]:
+    """Maximum-likelihood material per segment and the (K, M) posterior over the table (equal priors).
+
+    use=INTENSITY_ONLY is the corrected-intensity classifier; FUSED adds force index, depth and the CNN.
+    Ties go to the material listed first, so equal reflectivities under intensity alone are not separated.
+    """
+    ll = segment_log_likelihood(features, table, use, sigmas)
+    names = list(table)
+    post = np.exp(ll - ll.max(axis=1, keepdims=True)) if len(ll) else ll
+    post = post / post.sum(axis=1, keepdims=True) if len(ll) else post
+    return [names[k] for k in np.argmax(ll, axis=1)], post

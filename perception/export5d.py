@@ -82,8 +82,8 @@ def write_las(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_in
     header.scales = np.full(3, LAS_SCALE_M)
     header.offsets = np.floor(p.min(axis=0))
     header.add_extra_dims([
-        laspy.ExtraBytesParams("force_index", "float32", "bucket net force at contact, N (NaN: no dig)"),
-        laspy.ExtraBytesParams("soil_class", "int8", "CNN soil class code, -1 unknown"),
+        laspy.ExtraBytesParams("force_index", "float32", "net force at dig contact, N"),
+        laspy.ExtraBytesParams("soil_class", "int8", "CNN soil class, -1 unknown"),
     ])
     las = laspy.LasData(header)
     las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]

@@ -426,8 +426,8 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
 
     cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points of
     the segment's interior (itself eroded by one cell, if that holds any), inverse-variance weighted, counts; force_index_n: median over the segment's dug cells, NaN if none;
-    depth_m: reference_z minus the 5th-percentile elevation of its dug cells (a dig's bottom: Table 3's digging
-    depth), of all its cells when none was dug, NaN without a reference; cnn_class: the majority known
+    depth_m: reference_z minus the lowest elevation of its dug cells (the dig's bottom: Table 3's digging
+    depth; a cell's mean of tens of returns is steady to about a cm), the median of all its cells when none was dug, NaN without a reference; cnn_class: the majority known
     soil_class code (-1 none) and cnn_confidence its share of the segment's classified cells; cnn_name where
     class_names is given.
     """
@@ -467,7 +467,7 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
             z = L["elevation"][m & np.isfinite(L["force_index"])] if dug.any() else L["elevation"][m]
             z = z[np.isfinite(z)]
             if z.size:
-                out["depth_m"][k] = float(reference_z) - float(np.percentile(z, 5 if dug.any() else 50))
+                out["depth_m"][k] = float(reference_z) - float(z.min() if dug.any() else np.median(z))
         c = L["soil_class"][m]
         c = c[c >= 0].astype(int)
         if c.size:

@@ -106,3 +106,261 @@ def world():
     feats = M.segment_features(g, labels, reference_z=0.0)
     X, Y = g.grid.centres()
     return g, labels, feats, patch_of(X, Y)
+
+
+def truth_match(labels, truth):
+    """Majority true patch of each segment, and the share of cells whose segment's majority is their patch."""
+    maj = np.array([np.bincount(truth[labels == k] + 1).argmax() - 1 for k in range(labels.max() + 1)])
+    pred = np.where(labels >= 0, maj[np.maximum(labels, 0)], -2)
+    return maj, float((pred == truth).mean())
+
+
+# ------------------------------------------------------------------------------------------- layers
+
+def test_layers_and_geometry(world):
+    g, *_ = world
+    L = g.layers
+    assert set(M.LAYERS) <= set(L) and all(a.shape == g.shape for a in L.values())
+    X, Y = g.grid.centres()
+    seen = L["count"] > 0
+    assert seen.mean() > 0.99
+    # the elevation is the mean of the points: off the cell-centre surface by the range noise and the slope
+    # inside the cell; flat cells within 1 cm
+    flat = np.abs(true_normals(X, Y)[..., 2]) > 0.995
+    err = np.abs(L["elevation"] - surface(X, Y))[seen & flat]
+    assert np.median(err) < 0.005 and np.percentile(err, 95) < 0.012
+    # variance: the range noise's vertical part, a few cm^2 at most on flat cells
+    assert 1e-5 < np.nanmedian(L["variance"][flat]) < 2e-3
+    assert L["soil_class"].min() == L["soil_class"].max() == M.UNKNOWN_CLASS
+
+
+def test_normals_from_the_elevation_layer(world):
+    g, *_ = world
+    X, Y = g.grid.centres()
+    n = M.elevation_normals(g.layers["elevation"], CELL)
+    ang = np.degrees(np.arccos(np.clip((n * true_normals(X, Y)).sum(-1), -1, 1)))
+    gentle = true_normals(X, Y)[..., 2] > math.cos(math.radians(10))
+    # the 3x3 slope average halves the noise (2.4 deg median unsmoothed) at the price of a bias on the pits'
+    # steep walls
+    assert np.median(ang) < 1.5 and np.median(ang[gentle]) < 1.5 and np.median(ang[~gentle]) < 12.0
+    flat = M.elevation_normals(np.zeros((5, 5)), CELL)
+    np.testing.assert_allclose(flat[..., 2], 1.0)
+
+
+def test_corrected_intensity_inverts_the_model():
+    rho, r, c = np.array([70.0, 14.0, 27.0, 27.0]), np.array([2.0, 6.0, 4.0, 30.0]), np.array([1.0, 0.9, 0.5, 0.9])
+    g = np.minimum(1, (REF_RANGE_M / r) ** 2)
+    est = M.corrected_intensity(rho * c * g, r, c, REF_RANGE_M)
+    np.testing.assert_allclose(est[:3], rho[:3], rtol=1e-12)
+    assert np.isnan(est[3])  # gain 0.009: below MIN_GAIN, dropped
+    assert M.intensity_weight(r, c, REF_RANGE_M)[3] == 0.0
+
+
+def test_per_patch_intensity_within_3(world):
+    g, labels, feats, truth = world
+    maj, _ = truth_match(labels, truth)
+    for k, t in enumerate(maj):
+        assert abs(feats["intensity_mean"][k] - PATCHES[t][1]) <= 3.0, (PATCHES[t][0], feats["intensity_mean"][k])
+
+
+def test_incidence_correction_matters():
+    """Without the incidence and range terms the raw means of a patch spread far beyond +-3."""
+    rng = np.random.default_rng(3)
+    pts, inten = scan(SENSORS[0], rng)
+    sand = patch_of(pts[:, 0], pts[:, 1]) == 0
+    assert abs(inten[sand].mean() - 70) > 10
+
+
+def test_multiple_scans_accumulate():
+    rng = np.random.default_rng(11)
+    g = M.make_grid((0.0, 6.0), (0.0, 4.0), CELL)
+    pts, inten = scan(SENSORS[0], rng)
+    M.accumulate_scan(g, pts, inten, SENSORS[0], REF_RANGE_M)
+    n1 = g.layers["count"].sum()
+    inside = (pts[:, 0] > -0.05) & (pts[:, 0] < 6.05) & (pts[:, 1] > -0.05) & (pts[:, 1] < 4.05)
+    assert n1 == inside.sum()  # outside points ignored
+    pts2, inten2 = scan(SENSORS[1], rng)
+    M.accumulate_scan(g, pts2, inten2, SENSORS[1], REF_RANGE_M)
+    inside2 = (pts2[:, 0] > -0.05) & (pts2[:, 0] < 6.05) & (pts2[:, 1] > -0.05) & (pts2[:, 1] < 4.05)
+    assert g.layers["count"].sum() == n1 + inside2.sum()
+    # the merged moments equal those of one batch of both scans
+    both = M.make_grid((0.0, 6.0), (0.0, 4.0), CELL)
+    allp = np.vstack([pts, pts2])
+    j, i, ok = M.cell_index(both.grid, allp[:, :2])
+    k = (j * both.grid.nx + i)[ok]
+    cnt = np.bincount(k, minlength=both.grid.nx * both.grid.ny)
+    mean = np.bincount(k, allp[ok, 2], minlength=cnt.size) / np.maximum(cnt, 1)
+    np.testing.assert_allclose(g.layers["elevation"].ravel()[cnt > 0], mean[cnt > 0], atol=1e-12)
+
+
+def test_force_index_assignment(world):
+    g, *_ = world
+    f = g.layers["force_index"]
+    X, Y = g.grid.centres()
+    for *_, force, _, box in PATCHES:
+        cx, cy = dig_centre(box)
+        assert abs(np.nanmedian(f[(np.abs(X - cx) < 0.3) & (np.abs(Y - cy) < 0.2)]) - force) < 120
+    assert np.isnan(f[(np.abs(X - 2.0) < 0.1)]).all()  # between the digs: no force index
+    g2 = M.make_grid((0, 1), (0, 1), 0.1)
+    mask = np.zeros(g2.shape, bool)
+    mask[2:4, 3:5] = True
+    M.assign_force_index(g2, mask, 2100.0)
+    assert np.nansum(g2.layers["force_index"]) == 4 * 2100.0 and np.isfinite(g2.layers["force_index"]).sum() == 4
+
+
+# ------------------------------------------------------------------------------------------- segments
+
+def test_segmentation_recovers_the_patches(world):
+    g, labels, feats, truth = world
+    maj, agree = truth_match(labels, truth)
+    assert labels.max() + 1 == len(PATCHES)
+    assert sorted(maj) == list(range(len(PATCHES)))  # one segment per patch
+    assert agree >= 0.95, agree
+    for k, t in enumerate(maj):
+        assert np.isfinite(feats["force_index_n"][k])
+        assert abs(feats["force_index_n"][k] - PATCHES[t][2]) < 120
+        if PATCHES[t][0] in DUMPED:
+            assert feats["depth_m"][k] < 0.0  # the dug surface lies above the natural ground
+        else:
+            assert abs(feats["depth_m"][k] - PATCHES[t][3]) < 0.12
+        # against the true surface: reference 0 minus the dig's true bottom on the cell centres
+        X, Y = g.grid.centres()
+        dug = (labels == k) & np.isfinite(g.layers["force_index"])
+        assert abs(feats["depth_m"][k] - (-surface(X[dug], Y[dug]).min())) < 0.03
+
+
+def test_equal_reflectivities_merge_without_the_layer_edge(world):
+    """Intensity alone cannot tell the mixture from natural ground 2 (both 27): without the slope break they
+    form one region."""
+    g, _, _, truth = world
+    labels = M.segment_intensity(g)
+    maj, _ = truth_match(labels, truth)
+    assert labels.max() + 1 == len(PATCHES) - 1
+
+
+def test_intensity_alone_fails_on_equal_reflectivity_fused_gets_all(world):
+    g, labels, feats, truth = world
+    maj, _ = truth_match(labels, truth)
+    names = [PATCHES[t][0] for t in maj]
+    alone, _ = M.classify_segments(feats, TABLE, M.INTENSITY_ONLY)
+    fused, post = M.classify_segments(feats, TABLE, M.FUSED)
+    wrong = {n for n, e in zip(names, alone) if n != e}
+    assert wrong == {"natural_ground_2"}  # classed as the mixture: same reflectivity, listed first
+    assert fused == names
+    assert post.shape == (6, 6) and np.allclose(post.sum(1), 1) and post.max(1).min() > 0.5
+
+
+def test_cnn_class_enters_the_fusion(world):
+    """Two materials the other features cannot separate: the CNN's class decides."""
+    g, labels, feats, truth = world
+    table = {"a": {"reflectivity": 27.0, "cnn_class": "sand_soil_mixture"}, "b": {"reflectivity": 27.0,
+                                                                                  "cnn_class": "soil"}}
+    f = {k: v[:1] for k, v in feats.items()}
+    f["intensity_mean"] = np.array([27.0])
+    f["cnn_name"], f["cnn_confidence"] = np.array(["soil"], dtype=object), np.array([0.9])
+    assert M.classify_segments(f, table)[0] == ["b"]
+    assert M.classify_segments(f, table, M.INTENSITY_ONLY)[0] == ["a"]
+    # the soil_class layer feeds cnn_class / cnn_confidence
+    g2 = M.make_grid((0, 1), (0, 1), 0.1)
+    g2.layers["soil_class"][:] = 2
+    g2.layers["soil_class"][0, :3] = 1
+    feats2 = M.segment_features(g2, np.zeros(g2.shape, int), class_names=("sand", "sand_soil_mixture", "soil"))
+    assert feats2["cnn_name"][0] == "soil" and abs(feats2["cnn_confidence"][0] - (121 - 3) / 121) < 1e-12
+
+
+def test_same_seed_same_numbers():
+    a, b, c = build(5), build(5), build(6)
+    for name in M.LAYERS:
+        np.testing.assert_array_equal(a.layers[name], b.layers[name])
+    assert not np.array_equal(a.layers["intensity_mean"], c.layers["intensity_mean"], equal_nan=True)
+    np.testing.assert_array_equal(M.segment_intensity(a, max_slope=0.4), M.segment_intensity(b, max_slope=0.4))
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("pts, inten, origin, field", [
+    (np.zeros((0, 3)), np.zeros(0), np.zeros(3), "points_world"),
+    (np.array([[0.0, 0.0, np.nan]]), np.zeros(1), np.zeros(3), "points_world"),
+    (np.zeros((5, 2)), np.zeros(5), np.zeros(3), "points_world"),
+    (np.zeros((5, 3)), np.zeros(4), np.zeros(3), "intensity"),
+    (np.zeros((5, 3)), np.full(5, np.nan), np.zeros(3), "intensity"),
+    (np.zeros((5, 3)), np.zeros(5), np.zeros(2), "sensor_origin"),
+])
+def test_bad_scan_input(pts, inten, origin, field):
+    g = M.make_grid((0, 1), (0, 1), 0.1)
+    with pytest.raises(ValueError, match=field):
+        M.accumulate_scan(g, pts, inten, origin, REF_RANGE_M)
+
+
+def test_bad_other_input(tmp_path):
+    g = M.make_grid((0, 1), (0, 1), 0.1)
+    with pytest.raises(ValueError, match="ref_range_m"):
+        M.accumulate_scan(g, np.zeros((3, 3)), np.zeros(3), np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="ranges_m"):
+        M.corrected_intensity(np.ones(3), np.ones(2), np.ones(3), REF_RANGE_M)
+    with pytest.raises(ValueError, match="intensity_mean"):
+        M.segment_intensity(g)
+    with pytest.raises(ValueError, match="force_n"):
+        M.assign_force_index(g, np.zeros(g.shape, bool), math.nan)
+    with pytest.raises(ValueError, match="cells"):
+        M.assign_force_index(g, np.zeros((2, 2), bool), 1.0)
+    with pytest.raises(ValueError, match="labels"):
+        M.segment_features(g, np.zeros((2, 2), int))
+    with pytest.raises(ValueError, match="soil_class"):
+        write_las(tmp_path / "a.las", np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError, match="xyz"):
+        write_ply(tmp_path / "a.ply", np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
+
+
+# ------------------------------------------------------------------------------------------- export
+
+@pytest.fixture(scope="module")
+def cloud(world):
+    g, labels, *_ = world
+    g.layers["soil_class"][:] = np.where(labels >= 0, labels % 3, M.UNKNOWN_CLASS)
+    return grid_to_points(g)
+
+
+def test_grid_to_points(world, cloud):
+    g, *_ = world
+    assert len(cloud["xyz"]) == int((g.layers["count"] > 0).sum())
+    assert np.isfinite(cloud["force_index"]).sum() == np.isfinite(g.layers["force_index"]).sum()
+
+
+def test_las_round_trip(tmp_path, cloud):
+    path = write_las(tmp_path / "map5d.las", **cloud)
+    las = laspy.read(path)
+    assert str(las.header.version) == "1.4" and las.header.point_format.id == 6
+    assert {"force_index", "soil_class"} <= set(las.point_format.extra_dimension_names)
+    np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), cloud["xyz"], atol=0.0005 + 1e-9)
+    i = np.nan_to_num(cloud["intensity"])
+    np.testing.assert_allclose(np.asarray(las.intensity) / LAS_INTENSITY_SCALE, i, atol=0.5 / LAS_INTENSITY_SCALE)
+    np.testing.assert_array_equal(np.asarray(las.force_index), cloud["force_index"].astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(las.soil_class), cloud["soil_class"])
+    assert (np.asarray(las.classification) == 2).all()
+
+
+def test_ply_round_trip(tmp_path, cloud):
+    path = write_ply(tmp_path / "map5d.ply", **cloud)
+    back = read_ply(path)
+    np.testing.assert_array_equal(back["xyz"], cloud["xyz"])
+    np.testing.assert_array_equal(back["intensity"], cloud["intensity"].astype(np.float32))
+    np.testing.assert_array_equal(back["force_index"], cloud["force_index"].astype(np.float32))
+    np.testing.assert_array_equal(back["soil_class"], cloud["soil_class"])
+    import open3d as o3d  # an independent reader sees the same vertices
+    pc = o3d.t.io.read_point_cloud(str(path))
+    np.testing.assert_allclose(pc.point.positions.numpy(), cloud["xyz"], atol=1e-9)
+
+
+def test_failed_write_keeps_the_old_file(tmp_path, cloud, monkeypatch):
+    path = write_las(tmp_path / "map5d.las", **cloud)
+    before = path.read_bytes()
+
+    def boom(self, *a, **k):
+        raise OSError("disk full")
+    monkeypatch.setattr(laspy.LasData, "write", boom)
+    with pytest.raises(OSError):
+        write_las(path, cloud["xyz"][:10], cloud["intensity"][:10], cloud["force_index"][:10],
+                  cloud["soil_class"][:10])
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map5d.las"]  # no temporary left behind

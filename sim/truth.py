@@ -18,6 +18,7 @@ from sim.terrain import cell_centres
 from sim.world import StepReport, World
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
+CONTACT_WINDOW_S = 0.15  # s either side of the contact time over which the force index's median is taken
 BUCKET = CYLINDERS.index("bucket")
 
 
@@ -35,6 +36,7 @@ class DigTruth:
     contact_time_s: float = math.nan          # when the tip was at the contact point (the lowest of CONTACT_PHASES)
     force_index_truth_n: float = math.nan     # true bucket-cylinder net force (the physics) at contact_time_s
     drag_forces_n: list = field(default_factory=list)  # true bucket-cylinder net force at each drag tick
+    contact_forces: list = field(default_factory=list)  # (t s, true net force N) at each contact-phase tick
     peak_bucket_force_n: float = 0.0
     peak_bucket_net_force_measured_n: float = 0.0
     ground_volume_truth_m3: float = 0.0
@@ -49,6 +51,15 @@ class DigTruth:
 def _finite_or_none(x: float) -> float | None:
     """x, or None where it is NaN (truth.json stays strict JSON)."""
     return None if math.isnan(x) else float(x)
+
+
+def _window_median(samples: list, t_c: float) -> float | None:
+    """Median force (N) of (t, F) samples within CONTACT_WINDOW_S of t_c (s); None without any."""
+    if math.isnan(t_c) or not samples:
+        return None
+    a = np.asarray(samples)
+    near = np.abs(a[:, 0] - t_c) <= CONTACT_WINDOW_S + 1e-9
+    return float(np.median(a[near, 1])) if near.any() else None
 
 
 class TruthRecorder:
@@ -124,6 +135,7 @@ class TruthRecorder:
                     tr.contact_point = tip.tolist()
                     tr.contact_time_s = rep.t
                     tr.force_index_truth_n = f_true
+                tr.contact_forces.append((rep.t, f_true))
                 if self.phase == "drag":
                     tr.drag_forces_n.append(f_true)
                 tr.peak_bucket_force_n = max(tr.peak_bucket_force_n, f_true)
@@ -171,7 +183,10 @@ class TruthRecorder:
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 # None (JSON null) for a dig that never reached a contact phase
                 "contact_time_s": _finite_or_none(tr.contact_time_s),
-                "force_index_truth_n": _finite_or_none(tr.force_index_truth_n),
+                # the median of the true force within CONTACT_WINDOW_S of the contact time, as the pipeline takes
+                # it from the pressures: one tick's force swings by kN at the drag's ends
+                "force_index_truth_n": _window_median(tr.contact_forces, tr.contact_time_s),
+                "force_index_truth_instant_n": _finite_or_none(tr.force_index_truth_n),
                 "force_drag_median_truth_n": float(np.median(tr.drag_forces_n)) if tr.drag_forces_n else None,
                 "peak_bucket_force_n": tr.peak_bucket_force_n,
                 "peak_bucket_net_force_measured_n": tr.peak_bucket_net_force_measured_n,

@@ -1,0 +1,139 @@
+"""The 5D map's force index (paper §6.4.2, eq. 14): the bucket cylinder's net force at the dig's contact point.
+
+F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
+point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
+kinematics); the force index is F at that moment. A robust alternative is the median of F over the drag,
+which one pressure spike or an ambiguous lowest point (a flat drag) cannot move much.
+Pure functions on arrays: no simulator, no recording reader.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from perception.kinematics import Linkage
+
+CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
+CONTACT_WINDOW_S = 0.15  # s: the contact force is the median within this of the contact time (0: interpolated)
+
+
+def _finite_1d(x, what: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError(f"{what}: expected a non-empty 1-D array, got shape {np.shape(x)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what}: contains NaN or inf")
+    return a
+
+
+def net_force(p_head, p_rod, a_head: float, a_rod: float) -> np.ndarray:
+    """Paper eq. (14): cylinder net force F = P_H·A_H − P_R·A_R in N (pressures Pa, areas m²)."""
+    ph, pr = np.asarray(p_head, dtype=float), np.asarray(p_rod, dtype=float)
+    if ph.shape != pr.shape:
+        raise ValueError(f"net_force: head pressures {ph.shape} and rod pressures {pr.shape} differ in shape")
+    if ph.size == 0:
+        raise ValueError("net_force: no pressure samples")
+    if not (np.all(np.isfinite(ph)) and np.all(np.isfinite(pr))):
+        raise ValueError("net_force: pressures contain NaN or inf")
+    if not (np.isfinite(a_head) and np.isfinite(a_rod) and a_head > 0 and a_rod > 0):
+        raise ValueError(f"net_force: areas must be positive, got A_H={a_head}, A_R={a_rod}")
+    return ph * a_head - pr * a_rod
+
+
+def phase_mask(t, events: list[tuple[float, int, str]], dig: int,
+               phases: tuple[str, ...] = CONTACT_PHASES) -> np.ndarray:
+    """(N,) bool: samples at times t (s) inside `phases` of dig `dig`, from (t s, dig index, phase) events.
+
+    A phase runs from its marker (exclusive: that sample belongs to the phase before) to the next marker
+    (inclusive: the last tick of the phase is stamped with the next marker's time).
+    """
+    tt = _finite_1d(t, "phase_mask: t")
+    ev = sorted(events, key=lambda e: e[0])
+    mask = np.zeros(len(tt), dtype=bool)
+    for k, (t0, idx, name) in enumerate(ev):
+        if idx != dig or name not in phases:
+            continue
+        t1 = ev[k + 1][0] if k + 1 < len(ev) else np.inf
+        eps = 1e-6  # the markers' and the samples' stamps are the same clock, rounded to ns
+        mask |= (tt > t0 + eps) & (tt <= t1 + eps)
+    return mask
+
+
+def tip_positions(lk: Linkage, strokes, swing) -> np.ndarray:
+    """(N,3) bucket-tip positions in `world` (m) from (N,3) LVDT strokes (m) and (N,) swing angles (rad)."""
+    s = np.asarray(strokes, dtype=float)
+    sw = _finite_1d(swing, "tip_positions: swing")
+    if s.ndim != 2 or s.shape != (len(sw), 3):
+        raise ValueError(f"tip_positions: strokes {s.shape} must be ({len(sw)}, 3) to match swing")
+    return lk.tip_world(lk.joint_angles(s), sw)
+
+
+def contact_point(t, tip_xyz, mask) -> tuple[np.ndarray, float, int]:
+    """(contact point xyz m, its time s, its sample index): the lowest tip point among the masked samples."""
+    tt = _finite_1d(t, "contact_point: t")
+    tip = np.asarray(tip_xyz, dtype=float)
+    m = np.asarray(mask, dtype=bool)
+    if tip.shape != (len(tt), 3) or m.shape != tt.shape:
+        raise ValueError(f"contact_point: t {tt.shape}, tip {tip.shape} and mask {m.shape} do not match")
+    if not m.any():
+        raise ValueError("contact_point: no sample inside the contact phases")
+    z = np.where(m, tip[:, 2], np.inf)
+    if not np.all(np.isfinite(tip[m])):
+        raise ValueError("contact_point: tip positions in the contact phases contain NaN or inf")
+    k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
+    return tip[k].copy(), float(tt[k]), k
+
+
+def force_at(t_force, force, t_query: float) -> float:
+    """Force (N) at time t_query (s), linearly interpolated between its samples (times s, increasing)."""
+    tf, f = _finite_1d(t_force, "force_at: times"), _finite_1d(force, "force_at: force")
+    if tf.shape != f.shape:
+        raise ValueError(f"force_at: times {tf.shape} and forces {f.shape} differ in shape")
+    if np.any(np.diff(tf) < 0):
+        raise ValueError("force_at: times must be non-decreasing")
+    if not (tf[0] - 1e-9 <= t_query <= tf[-1] + 1e-9):
+        raise ValueError(f"force_at: {t_query:.3f} s lies outside the force samples [{tf[0]:.3f}, {tf[-1]:.3f}] s")
+    return float(np.interp(t_query, tf, f))
+
+
+def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0) -> tuple[float, np.ndarray, float]:
+    """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
+
+    window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the median of the
+    force samples within window_s s of it, which a single pressure sample's noise cannot move.
+    """
+    cp, tc, _ = contact_point(t, tip_xyz, mask)
+    if window_s <= 0.0:
+        return force_at(t_force, force, tc), cp, tc
+    tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
+    if tf.shape != f.shape:
+        raise ValueError(f"force_index: times {tf.shape} and forces {f.shape} differ in shape")
+    near = np.abs(tf - tc) <= window_s + 1e-9
+    if not near.any():
+        return force_at(tf, f, tc), cp, tc
+    return float(np.median(f[near])), cp, tc
+
+
+def force_index_median(t_force, force, drag_mask) -> float:
+    """Robust force index: median of the net force (N) over the drag samples (mask over t_force)."""
+    f = _finite_1d(force, "force_index_median: force")
+    m = np.asarray(drag_mask, dtype=bool)
+    if m.shape != f.shape or np.shape(t_force) != f.shape:
+        raise ValueError(f"force_index_median: times {np.shape(t_force)}, forces {f.shape} and mask {m.shape} "
+                         f"do not match")
+    if not m.any():
+        raise ValueError("force_index_median: no force sample inside the drag")
+    return float(np.median(f[m]))
+
+
+def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
+                    events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S) -> dict:
+    """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n.
+
+    t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
+    cylinder's transducers; events as (t s, dig index, phase).
+    """
+    tip = tip_positions(lk, strokes, swing)
+    f = net_force(p_head, p_rod, a_head, a_rod)
+    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), t_pressure, f, window_s)
+    med = force_index_median(t_pressure, f, phase_mask(t_pressure, events, dig, ("drag",)))
+    return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med}

@@ -12,8 +12,9 @@ named float layers of shape (ny, nx):
                     (NaN: not dug)
     soil_class      CNN class code, -1 unknown (stored as float; the CNN issue fills it)
 
-Running moments (Chan's parallel merge of Welford's sums, so a scan is one vectorised update) live in
-Grid5D.acc, not among the layers.
+Running sums live in Grid5D.acc, not among the layers: z moments merged per scan with Chan's parallel form of
+Welford's update (one vectorised step per scan), and per-cell intensity sums that do not depend on the normal
+(refresh_intensity re-corrects every cell with the latest elevation's normals).
 
 The LiDAR model inverted here is the simulator's (sim/sensors/lidar.py, and a VLP-16's calibrated
 reflectivity): I = clip(round(rho cos(theta) g(r) + n), 0, 255), g(r) = min(1, (r_ref / r)^2).
@@ -74,8 +75,10 @@ def make_grid(x_range: tuple[float, float], y_range: tuple[float, float], cell: 
                              float(cell)))
     for name in LAYERS:
         add_layer(g, name, 0.0 if name == "count" else UNKNOWN_CLASS if name == "soil_class" else math.nan)
-    for name in ("z_m2", "w", "i_mean", "i_m2"):
+    for name in ("z_m2", "ii", "w", "ai"):
         g.acc[name] = np.zeros(g.shape)
+    g.acc["b"] = np.zeros(g.shape + (3,))
+    g.acc["C"] = np.zeros(g.shape + (6,))
     return g
 
 
@@ -201,14 +204,37 @@ def _cell_moments(flat: np.ndarray, values: np.ndarray, weights: np.ndarray, nce
     return w, np.where(w > 0, mean, np.nan), m2
 
 
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # the 6 entries of a symmetric 3x3, as stored
+
+
+def refresh_intensity(g: Grid5D) -> Grid5D:
+    """Recompute intensity_mean / intensity_std (counts) from the stored sums with the current elevation's
+    normals; in place, returns g."""
+    A, L = g.acc, g.layers
+    n = elevation_normals(L["elevation"], g.grid.cell)
+    C = A["C"]
+    quad = (n[..., 0] ** 2 * C[..., 0] + n[..., 1] ** 2 * C[..., 1] + n[..., 2] ** 2 * C[..., 2]
+            + 2 * (n[..., 0] * n[..., 1] * C[..., 3] + n[..., 0] * n[..., 2] * C[..., 4]
+                   + n[..., 1] * n[..., 2] * C[..., 5]))
+    A["w"] = quad                                   # sum a^2
+    A["ai"] = -np.einsum("...k,...k->...", n, A["b"])  # sum a I
+    ok = A["w"] > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = A["ai"] / A["w"]
+        var = (A["ii"] - 2 * mean * A["ai"] + mean * mean * A["w"]) / A["w"]
+    L["intensity_mean"] = np.where(ok, mean, np.nan)
+    L["intensity_std"] = np.where(ok, np.sqrt(np.maximum(var, 0.0)), np.nan)
+    return g
+
+
 def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, sensor_origin: np.ndarray,
                     ref_range_m: float, min_gain: float = MIN_GAIN) -> Grid5D:
     """Add one registered scan ((N,3) world points, m; (N,) raw intensity, counts; sensor origin in world, m).
 
-    Geometry first: the scan's z updates elevation/count/variance; then the incidence of each beam is taken
-    against the normals of the updated elevation layer, and the corrected intensities update
-    intensity_mean/std with inverse-variance weights. Points outside the grid are ignored; cells keep the
-    normals of the scan that saw them (earlier scans are not re-corrected). Updates g in place and returns it.
+    Geometry first: the scan's z updates elevation/count/variance. Then each point's gain cos(theta) g(r) is
+    taken against the normals of the updated elevation layer; points under min_gain are dropped, the others
+    add to per-cell sums from which intensity_mean/std are recomputed with the current normals (all scans so
+    far, refresh_intensity). Points outside the grid are ignored. Updates g in place and returns it.
     """
     p = _points(points_world, "points_world")
     inten = _vector(intensity, "intensity", len(p))
@@ -233,21 +259,26 @@ def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, 
     with np.errstate(invalid="ignore", divide="ignore"):
         L["variance"] = np.where(L["count"] >= 2, A["z_m2"] / (L["count"] - 1), np.nan)
 
-    # intensity, against the updated surface
+    # intensity: per point, its gain a = -(d . n) g(r) against the cell's normal n; the cell's estimate is the
+    # inverse-variance (a^2) weighted mean of rho_hat = I / a, i.e. sum(a I) / sum(a^2). Both sums are linear
+    # and quadratic in n: n . sum(g I d) and n^T sum(g^2 d d^T) n. Keeping those sums lets every cell be
+    # re-corrected with the normals of the latest (better) elevation, not only those of the scan that saw it.
     normals = elevation_normals(L["elevation"], g.grid.cell)[j, i]
     d = p - o
     r = np.linalg.norm(d, axis=1)
-    cos_inc = np.abs(np.einsum("ij,ij->i", d, normals)) / np.maximum(r, 1e-9)
-    w = intensity_weight(r, cos_inc, ref, min_gain)
-    keep = w > 0
+    d = d / np.maximum(r, 1e-9)[:, None]
+    gain = -np.einsum("ij,ij->i", d, normals) * range_gain(r, ref)  # > 0 facing the sensor
+    keep = gain >= min_gain  # also drops surfaces the map says face away
     if keep.any():
-        rho = corrected_intensity(inten[keep], r[keep], cos_inc[keep], ref, min_gain)
-        wb, mb, m2b = _cell_moments(flat[keep], rho, w[keep], ncell)
-        wt, mean, m2 = _merge(A["w"].ravel(), A["i_mean"].ravel(), A["i_m2"].ravel(), wb, mb, m2b)
-        A["w"], A["i_mean"], A["i_m2"] = wt.reshape(g.shape), mean.reshape(g.shape), m2.reshape(g.shape)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            L["intensity_mean"] = np.where(A["w"] > 0, A["i_mean"], np.nan)
-            L["intensity_std"] = np.where(A["w"] > 0, np.sqrt(np.maximum(A["i_m2"] / A["w"], 0.0)), np.nan)
+        fk, dk, gr, ik = flat[keep], d[keep], range_gain(r[keep], ref), inten[keep]
+        gi = gr * ik
+        for c in range(3):
+            A["b"][..., c] += np.bincount(fk, gi * dk[:, c], minlength=ncell).reshape(g.shape)
+        g2 = gr * gr
+        for c, (u, v) in enumerate(_SYM):
+            A["C"][..., c] += np.bincount(fk, g2 * dk[:, u] * dk[:, v], minlength=ncell).reshape(g.shape)
+        A["ii"] += np.bincount(fk, ik * ik, minlength=ncell).reshape(g.shape)
+    refresh_intensity(g)
     return g
 
 
@@ -451,14 +482,12 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
         # returns straddle two materials
         core = ndimage.binary_erosion(m, ndimage.generate_binary_structure(2, 1), border_value=1)
         mi = core if (core & (A["w"] > 0)).any() else m
-        w, mu, m2 = A["w"][mi], A["i_mean"][mi], A["i_m2"][mi]
-        ok = w > 0
-        if ok.any():
-            W = w[ok].sum()
-            mean = (w[ok] * mu[ok]).sum() / W
+        W, AI, II = A["w"][mi].sum(), A["ai"][mi].sum(), A["ii"][mi].sum()
+        if W > 0:
+            mean = AI / W
             out["intensity_mean"][k] = mean
-            # pooled: within-cell spread plus the spread of the cell means
-            out["intensity_std"][k] = math.sqrt(max((m2[ok].sum() + (w[ok] * (mu[ok] - mean) ** 2).sum()) / W, 0))
+            # pooled over the points: sum w (rho_hat - mean)^2 = sum (I - mean a)^2
+            out["intensity_std"][k] = math.sqrt(max((II - 2 * mean * AI + mean * mean * W) / W, 0.0))
         f = L["force_index"][m]
         dug = np.isfinite(f)
         if dug.any():

@@ -364,3 +364,60 @@ def test_failed_write_keeps_the_old_file(tmp_path, cloud, monkeypatch):
                   cloud["soil_class"][:10])
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map5d.las"]  # no temporary left behind
+
+
+# ------------------------------------------------------------------------------------------- the simulator's LiDAR
+
+class _TwoMaterialSoil:
+    """What sim.sensors.lidar.Lidar.trace asks of the soil: cell lookup and the top material (0: x < 1.5 m)."""
+    x0, y0, cell, shape = -5.0, -5.0, 0.1, (101, 141)
+
+    def cell_index(self, xy):
+        i = np.floor((xy[:, 0] - self.x0) / self.cell + 0.5).astype(np.int64)
+        j = np.floor((xy[:, 1] - self.y0) / self.cell + 0.5).astype(np.int64)
+        return j, i, None
+
+    def top_material(self):
+        X = self.x0 + np.arange(self.shape[1]) * self.cell
+        return np.broadcast_to(np.where(X < 1.5, 0, 1), self.shape)
+
+
+def test_inverts_the_simulators_lidar():
+    """Scans of the simulator's own VLP-16 model (default mount, ray-cast on a flat ground of sand | soil),
+    registered with its true pose: each material's corrected intensity within +-3, raw far off."""
+    import open3d as o3d
+    from sim.scenario import Lidar as LidarCfg
+    from sim.sensors.lidar import Lidar
+
+    cfg = LidarCfg()
+    box = o3d.geometry.TriangleMesh.create_box(14, 10, 0.1).translate((-5, -5, -0.1))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    lidar = Lidar(cfg)
+    trace = lidar.trace(scene, _TwoMaterialSoil(), np.array([70.0, 14.0]))
+    rng = np.random.default_rng(2)
+    g = M.make_grid((-2, 6), (-4, 4), 0.1)
+    raw = []
+    for _ in range(10):
+        xyz, inten, _, _ = lidar.measure(trace, rng)
+        pw = xyz.astype(float) @ lidar.R.T + lidar.t
+        M.accumulate_scan(g, pw, inten, lidar.t, cfg.intensity_ref_range_m)
+        raw.append(inten[pw[:, 0] < 1.4])
+    X, _ = g.grid.centres()
+    im = g.layers["intensity_mean"]
+    sand, soil = np.nanmean(im[X < 1.4]), np.nanmean(im[X > 1.6])
+    assert abs(sand - 70) <= 3 and abs(soil - 14) <= 3, (sand, soil)
+    assert abs(np.concatenate(raw).mean() - 70) > 20
+    # with the true (flat) normals the estimate is unbiased: what remains above is the normals' noise
+    g.layers["elevation"][np.isfinite(g.layers["elevation"])] = 0.0
+    im = M.refresh_intensity(g).layers["intensity_mean"]
+    assert abs(np.nanmean(im[X < 1.4]) - 70) < 0.6 and abs(np.nanmean(im[X > 1.6]) - 14) < 0.3
+
+
+def test_material_table_loader():
+    from pathlib import Path
+    table = M.load_material_table(Path(__file__).resolve().parents[1] / "models" / "materials.yaml")
+    assert table["sand"]["reflectivity"] == 70.0 and table["natural_ground_2"]["reflectivity"] == 27.0
+    f = {"intensity_mean": np.array([69.0, 15.0]), "force_index_n": np.full(2, np.nan), "depth_m": np.full(2, np.nan)}
+    assert M.classify_segments(f, table, M.INTENSITY_ONLY)[0] == ["sand", "soil"]
+    assert M.classify_segments(f, table)[0] == ["sand", "soil"]  # no force index, no depth: intensity decides

@@ -79,6 +79,7 @@ def write_las(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_in
 
     p, inten, force, cls = _columns(xyz, intensity, force_index, soil_class)
     header = laspy.LasHeader(point_format=LAS_POINT_FORMAT, version=LAS_VERSION)
+    header.global_encoding.wkt = True  # LAS 1.4 requires the WKT bit for point formats 6-10 (no CRS is written)
     header.scales = np.full(3, LAS_SCALE_M)
     header.offsets = np.floor(p.min(axis=0))
     header.add_extra_dims([
@@ -90,6 +91,8 @@ def write_las(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_in
     i = np.nan_to_num(inten.astype(np.float64), nan=0.0)
     las.intensity = np.clip(np.rint(i * LAS_INTENSITY_SCALE), 0, 65535).astype(np.uint16)
     las.classification = np.full(len(p), LAS_GROUND, np.uint8)
+    las.return_number = np.ones(len(p), np.uint8)   # one synthetic return per cell: readers reject 0
+    las.number_of_returns = np.ones(len(p), np.uint8)
     las.force_index = force.astype(np.float32)
     las.soil_class = np.clip(cls.astype(np.int64), -128, 127).astype(SOIL_CLASS_DTYPE)
     return _atomic(path, lambda tmp: las.write(str(tmp)))

@@ -176,7 +176,7 @@ def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1) -> np
 # ---------------------------------------------------------------------------------------------- accumulation
 
 def cell_index(grid: Grid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(row j, column i, inside mask) of each (N, 2) world xy, m; j, i are clipped where outside."""
+    """(row j, column i, inside mask) of each (N, 2) world xy, m; j, i are clipped to the grid where outside."""
     i = np.floor((xy[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
     j = np.floor((xy[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
     inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
@@ -321,12 +321,9 @@ def _nan_median3(v: np.ndarray) -> np.ndarray:
     vp = np.pad(v, 1, constant_values=np.nan)
     ny, nx = v.shape
     stack = np.stack([vp[a:a + ny, b:b + nx] for a in range(3) for b in range(3)])
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out = np.nanmedian(stack, axis=0)
-    return np.where(np.isfinite(v), out, np.nan)
+    # an unknown cell's neighbourhood may be all NaN: nanmedian warns there, and the result is masked anyway
+    stack[4] = np.where(np.isfinite(v), v, 0.0)
+    return np.where(np.isfinite(v), np.nanmedian(stack, axis=0), np.nan)
 
 
 def intensity_levels(values: np.ndarray, min_cells: int, separation: float, bin_width: float = 0.5) -> np.ndarray:
@@ -343,8 +340,11 @@ def intensity_levels(values: np.ndarray, min_cells: int, separation: float, bin_
     hs = ndimage.gaussian_filter1d(h.astype(float), max(separation / 4 / bin_width, 1.0))
     centres = 0.5 * (edges[:-1] + edges[1:])
     peaks, _ = find_peaks(hs, distance=max(int(separation / bin_width), 1))
-    peaks = [k for k in peaks if np.abs(v - centres[k]).__lt__(separation / 2).sum() >= min_cells]
-    return centres[np.asarray(peaks, dtype=int)]
+    held = [int((np.abs(v - centres[k]) < separation / 2).sum()) for k in peaks]
+    keep = [k for k, n in zip(peaks, held) if n >= min_cells]
+    if not keep:  # no level holds min_cells: the map is one region at its busiest level
+        keep = [peaks[int(np.argmax(held))]] if len(peaks) else [int(np.argmax(hs))]
+    return centres[np.asarray(keep, dtype=int)]
 
 
 def _components(levels: np.ndarray, breaks_x: np.ndarray, breaks_y: np.ndarray) -> np.ndarray:
@@ -414,7 +414,8 @@ def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.n
 
 def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
                       max_slope: float | None = None, split_by: np.ndarray | None = None) -> np.ndarray:
-    """(ny, nx) int segment label from the map alone (-1: no intensity); connected regions of one intensity level.
+    """(ny, nx) int segment label from the map alone: connected regions of one intensity level (-1: no
+    intensity, or an isolated region under min_cells).
 
     1. smooth intensity_mean with a 3x3 median (keeps the edges of patches);
     2. levels: modes of the cells' histogram at least `separation` counts apart (4: the issue's targets

@@ -337,7 +337,9 @@ def test_las_round_trip(tmp_path, cloud):
     np.testing.assert_allclose(np.asarray(las.intensity) / LAS_INTENSITY_SCALE, i, atol=0.5 / LAS_INTENSITY_SCALE)
     np.testing.assert_array_equal(np.asarray(las.force_index), cloud["force_index"].astype(np.float32))
     np.testing.assert_array_equal(np.asarray(las.soil_class), cloud["soil_class"])
-    assert (np.asarray(las.classification) == 2).all()
+    assert (np.asarray(las.classification) == 2).all() and las.header.global_encoding.wkt
+    assert (np.asarray(las.return_number) == 1).all() and (np.asarray(las.number_of_returns) == 1).all()
+    assert las.header.point_count == len(cloud["xyz"])
 
 
 def test_ply_round_trip(tmp_path, cloud):
@@ -421,3 +423,23 @@ def test_material_table_loader():
     f = {"intensity_mean": np.array([69.0, 15.0]), "force_index_n": np.full(2, np.nan), "depth_m": np.full(2, np.nan)}
     assert M.classify_segments(f, table, M.INTENSITY_ONLY)[0] == ["sand", "soil"]
     assert M.classify_segments(f, table)[0] == ["sand", "soil"]  # no force index, no depth: intensity decides
+
+
+def test_las_bytes_by_the_spec(tmp_path, cloud):
+    """An independent reading of the header and the extra-bytes VLR straight from the LAS 1.4 spec's layout."""
+    import struct
+    b = write_las(tmp_path / "map5d.las", **cloud).read_bytes()
+    assert b[:4] == b"LASF" and (b[24], b[25]) == (1, 4)
+    header_size, = struct.unpack_from("<H", b, 94)
+    n_vlr, fmt, rec_len = struct.unpack_from("<IBH", b, 100)
+    assert fmt == 6 and rec_len == 30 + 4 + 1  # format 6 plus float32 force_index and int8 soil_class
+    assert struct.unpack_from("<Q", b, 247)[0] == len(cloud["xyz"])  # LAS 1.4 64-bit point count
+    off, dims = header_size, {}
+    for _ in range(n_vlr):
+        user, rid, length = struct.unpack_from("<2x16sHH", b, off)
+        if user.rstrip(b"\0") == b"LASF_Spec" and rid == 4:
+            for k in range(length // 192):
+                dtype, name = struct.unpack_from("<2xB1x32s", b, off + 54 + 192 * k)
+                dims[name.rstrip(b"\0").decode()] = dtype
+        off += 54 + length
+    assert dims == {"force_index": 9, "soil_class": 2}  # spec types: 9 float, 2 char (int8)

@@ -46,6 +46,11 @@ SIGMA_INTENSITY = 3.0     # counts: the per-segment target (a segment mean withi
 SIGMA_FORCE_N = 100.0     # N: Table 3's force indices of different grounds lie 50-350 N apart
 SIGMA_DEPTH_M = 0.10      # m: Table 3's dig depths are 'surface' (dumped) or 0.55-0.65 m (natural ground)
 CNN_P_CLIP = (0.02, 0.98)  # a CNN confidence never makes a material impossible or certain
+# Segmentation: an edge steeper than this between two undug cells splits regions. A dumped layer's edge stands
+# at its repose angle (34-39 deg in models/materials.yaml: slope 0.67-0.81); undisturbed ground and the map's
+# noise stay well below 0.4 (22 deg).
+LAYER_EDGE_SLOPE = 0.4
+EDGE_SIGMAS = 3.0  # ... and only where the step is this many sigmas of its own noise (cell variance / count)
 INTENSITY_ONLY = ("intensity",)
 FUSED = ("intensity", "force", "depth", "cnn")
 
@@ -413,7 +418,8 @@ def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.n
 
 
 def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
-                      max_slope: float | None = None, split_by: np.ndarray | None = None) -> np.ndarray:
+                      max_slope: float | None = LAYER_EDGE_SLOPE,
+                      split_by: np.ndarray | None = None) -> np.ndarray:
     """(ny, nx) int segment label from the map alone: connected regions of one intensity level (-1: no
     intensity, or an isolated region under min_cells).
 
@@ -422,8 +428,9 @@ def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
        separate reflectivities >= 5 apart), each cell to its nearest level;
     3. connected components of equal level, never across an edge whose slope |dz| / cell exceeds
        `max_slope` between two undug cells (the edge of a dumped layer; a dig's own pit, where the force index
-       is set, does not split), nor between cells of different non-negative `split_by` codes (e.g. the CNN's
-       soil_class); both optional;
+       is set, does not split) by more than EDGE_SIGMAS of the step's noise (cells of one or few returns never
+       split), nor between cells of different non-negative `split_by` codes (e.g. the CNN's soil_class);
+       max_slope=None and split_by=None turn either off;
     4. regions whose one-cell-eroded core has fewer than `min_cells` cells merge into the touching region of
        nearest intensity.
     """
@@ -439,10 +446,17 @@ def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
     if max_slope is not None:
         z = g.layers["elevation"]
         undug = ~np.isfinite(g.layers["force_index"])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s2 = g.layers["variance"] / g.layers["count"]  # squared standard error of each cell's mean z
         step = max_slope * g.grid.cell
-        with np.errstate(invalid="ignore"):
-            bx |= (np.abs(z[:, 1:] - z[:, :-1]) > step) & undug[:, 1:] & undug[:, :-1]
-            by |= (np.abs(z[1:, :] - z[:-1, :]) > step) & undug[1:, :] & undug[:-1, :]
+
+        def breaks(za, zb, sa, sb, ua, ub):
+            with np.errstate(invalid="ignore"):
+                dz = np.abs(zb - za)
+                return (dz > step) & (dz > EDGE_SIGMAS * np.sqrt(sa + sb)) & ua & ub  # NaN: no evidence
+
+        bx |= breaks(z[:, :-1], z[:, 1:], s2[:, :-1], s2[:, 1:], undug[:, :-1], undug[:, 1:])
+        by |= breaks(z[:-1, :], z[1:, :], s2[:-1, :], s2[1:, :], undug[:-1, :], undug[1:, :])
     if split_by is not None:
         s = np.asarray(split_by)
         if s.shape != g.shape:

@@ -102,7 +102,7 @@ def build(seed=7):
 @pytest.fixture(scope="module")
 def world():
     g = build()
-    labels = M.segment_intensity(g, max_slope=0.4)
+    labels = M.segment_intensity(g)
     feats = M.segment_features(g, labels, reference_z=0.0)
     X, Y = g.grid.centres()
     return g, labels, feats, patch_of(X, Y)
@@ -233,7 +233,7 @@ def test_equal_reflectivities_merge_without_the_layer_edge(world):
     """Intensity alone cannot tell the mixture from natural ground 2 (both 27): without the slope break they
     form one region."""
     g, _, _, truth = world
-    labels = M.segment_intensity(g)
+    labels = M.segment_intensity(g, max_slope=None)
     maj, _ = truth_match(labels, truth)
     assert labels.max() + 1 == len(PATCHES) - 1
 
@@ -273,7 +273,7 @@ def test_same_seed_same_numbers():
     for name in M.LAYERS:
         np.testing.assert_array_equal(a.layers[name], b.layers[name])
     assert not np.array_equal(a.layers["intensity_mean"], c.layers["intensity_mean"], equal_nan=True)
-    np.testing.assert_array_equal(M.segment_intensity(a, max_slope=0.4), M.segment_intensity(b, max_slope=0.4))
+    np.testing.assert_array_equal(M.segment_intensity(a), M.segment_intensity(b))
 
 
 # ------------------------------------------------------------------------------------------- bad input
@@ -443,3 +443,18 @@ def test_las_bytes_by_the_spec(tmp_path, cloud):
                 dims[name.rstrip(b"\0").decode()] = dtype
         off += 54 + length
     assert dims == {"force_index": 9, "soil_class": 2}  # spec types: 9 float, 2 char (int8)
+
+
+@pytest.mark.parametrize("count, var, segments", [(30, 1e-4, 2), (1, np.nan, 1), (3, 0.05, 1)])
+def test_layer_edge_splits_only_when_measured(count, var, segments):
+    """Equal intensity both sides of a 0.2 m step: split where the cells' means are sure, not on one noisy return."""
+    g = M.make_grid((0, 2), (0, 2), 0.1)
+    X, _ = g.grid.centres()
+    g.acc["w"][:] = 1.0
+    g.layers["intensity_mean"][:] = 27.0
+    g.layers["elevation"] = np.where(X < 1.0, 0.0, 0.2)
+    g.layers["count"][:] = count
+    g.layers["variance"][:] = var
+    assert M.segment_intensity(g).max() + 1 == segments
+    g.layers["force_index"][:] = 2000.0  # a dig's own relief never splits
+    assert M.segment_intensity(g).max() + 1 == 1

@@ -374,8 +374,8 @@ def _components(levels: np.ndarray, breaks_x: np.ndarray, breaks_y: np.ndarray) 
 
 def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.ndarray:
     """Merge every region whose core (itself eroded by one cell) is under min_cells into the touching region of
-    nearest mean intensity; smallest first, repeated until none is left. The core test also folds thin strips (a patch's mixed boundary row,
-    the ramp of a dumped layer's edge) that are long enough to pass a plain cell count."""
+    nearest mean intensity, smallest first, until none is left. The core test also folds thin strips (a
+    patch's mixed boundary row, the ramp of a dumped layer's edge) long enough to pass a plain cell count."""
     lab = labels.copy()
     four = ndimage.generate_binary_structure(2, 1)
     while True:
@@ -470,12 +470,13 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
                      class_names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """Per segment k (label k): columns of (K,) arrays, units in the names.
 
-    cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points of
-    the segment's interior (itself eroded by one cell, if that holds any), inverse-variance weighted, counts; force_index_n: median over the segment's dug cells, NaN if none;
-    depth_m: reference_z minus the lowest elevation of its dug cells (the dig's bottom: Table 3's digging
-    depth; a cell's mean of tens of returns is steady to about a cm), the median of all its cells when none was dug, NaN without a reference; cnn_class: the majority known
-    soil_class code (-1 none) and cnn_confidence its share of the segment's classified cells; cnn_name where
-    class_names is given.
+    cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points
+    of the segment's interior (itself eroded by one cell, if that holds any), inverse-variance weighted,
+    counts; force_index_n: median over the segment's dug cells, NaN if none; depth_m: reference_z minus the
+    lowest elevation of its dug cells (the dig's bottom: Table 3's digging depth; a cell's mean of tens of
+    returns is steady to about a cm), or the median of all its cells when none was dug, NaN without a
+    reference; cnn_class: the majority known soil_class code (-1 none) and cnn_confidence its share of the
+    segment's classified cells; cnn_name (class_names[code], "" unknown) where class_names is given.
     """
     lab = np.asarray(labels)
     if lab.shape != g.shape:

@@ -1,6 +1,7 @@
 """The 5D map core on synthetic truth: six patches of Table 3 materials in the paper's Fig. 10 layout (dumped
-materials in the upper row as a 0.15 m layer, natural grounds below), one dig per patch, LiDAR-like returns
-drawn analytically with the simulator's intensity model (sim/sensors/lidar.py) from a seeded Generator."""
+materials in the upper row as a 0.15 m layer, natural grounds below; also shuffled layouts), one dig per patch,
+LiDAR-like returns drawn analytically with the simulator's intensity model (sim/sensors/lidar.py) from a seeded
+Generator, and scans of the simulator's own LiDAR."""
 import math
 
 import laspy
@@ -40,19 +41,26 @@ def dig_centre(box):
     return (x0 + x1) / 2, (y0 + y1) / 2
 
 
-def patch_of(x, y):
+def patch_of(x, y, patches=PATCHES):
     """Index of the patch holding each (x, y); -1 outside."""
     out = np.full(np.shape(x), -1)
-    for k, (*_, (x0, x1, y0, y1)) in enumerate(PATCHES):
+    for k, (*_, (x0, x1, y0, y1)) in enumerate(patches):
         out[(x >= x0) & (x < x1) & (y >= y0) & (y < y1)] = k
     return out
 
 
-def surface(x, y):
-    """True ground z, m: a gentle tilt and swell, the dumped layer with its ramp, and a cos^2 pit per patch."""
+def surface(x, y, patches=PATCHES):
+    """True ground z, m: a gentle tilt and swell, the dumped layers with their ramps (rising from the nearest
+    natural ground), and a cos^2 pit per patch."""
     z = 0.01 * x + 0.005 * y + 0.015 * np.sin(2 * np.pi * x / 3.0) * np.cos(2 * np.pi * y / 2.5)
-    z = z + LAYER_M * np.clip((y - YE[1]) / RAMP_M, 0.0, 1.0)
-    for *_, depth, box in PATCHES:
+    natural = [b for n, *_, b in patches if n not in DUMPED]
+    dist = np.full(np.shape(x), np.inf)
+    for x0, x1, y0, y1 in natural:
+        dist = np.minimum(dist, np.hypot(np.maximum(np.maximum(x0 - x, x - x1), 0),
+                                         np.maximum(np.maximum(y0 - y, y - y1), 0)))
+    dumped = np.isin(patch_of(x, y, patches), [k for k, p in enumerate(patches) if p[0] in DUMPED])
+    z = z + np.where(dumped, LAYER_M * np.clip(dist / RAMP_M, 0.0, 1.0), 0.0)
+    for *_, depth, box in patches:
         cx, cy = dig_centre(box)
         u, v = (x - cx) / DIG[0], (y - cy) / DIG[1]
         inside = (np.abs(u) < 0.5) & (np.abs(v) < 0.5)
@@ -60,38 +68,38 @@ def surface(x, y):
     return z
 
 
-def true_normals(x, y, h=1e-4):
-    n = np.stack([-(surface(x + h, y) - surface(x - h, y)) / (2 * h),
-                  -(surface(x, y + h) - surface(x, y - h)) / (2 * h), np.ones_like(x)], -1)
+def true_normals(x, y, patches=PATCHES, h=1e-4):
+    n = np.stack([-(surface(x + h, y, patches) - surface(x - h, y, patches)) / (2 * h),
+                  -(surface(x, y + h, patches) - surface(x, y - h, patches)) / (2 * h), np.ones_like(x)], -1)
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def scan(origin, rng, n=60_000):
+def scan(origin, rng, n=60_000, patches=PATCHES):
     """One scan: world points, raw intensity (the simulator's model), from `origin`; a margin lies off the grid."""
     x = rng.uniform(-0.5, 6.5, n)
     y = rng.uniform(-0.3, 4.3, n)
-    p = np.column_stack([x, y, surface(x, y)])
+    p = np.column_stack([x, y, surface(x, y, patches)])
     d = p - origin
     r = np.linalg.norm(d, axis=1)
     d /= r[:, None]
-    dn = np.einsum("ij,ij->i", d, true_normals(x, y))
+    dn = np.einsum("ij,ij->i", d, true_normals(x, y, patches))
     vis = dn < 0  # back-facing pit walls are not seen
-    k = patch_of(np.clip(x, XE[0], XE[-1] - 1e-6), np.clip(y, YE[0], YE[-1] - 1e-6))
-    rho = np.where(k >= 0, np.array([pt[1] for pt in PATCHES], float)[k], 50.0)
+    k = patch_of(np.clip(x, XE[0], XE[-1] - 1e-6), np.clip(y, YE[0], YE[-1] - 1e-6), patches)
+    rho = np.where(k >= 0, np.array([pt[1] for pt in patches], float)[k], 50.0)
     g = np.minimum(1.0, (REF_RANGE_M / r) ** 2)
     inten = np.clip(np.rint(rho * np.abs(dn) * g + SIGMA_I * rng.standard_normal(n)), 0, 255)
     meas = origin + d * (r + SIGMA_R * rng.standard_normal(n))[:, None]
     return meas[vis], inten[vis]
 
 
-def build(seed=7):
+def build(seed=7, patches=PATCHES):
     """The map of two scans with every patch's dig written in."""
     rng = np.random.default_rng(seed)
     g = M.make_grid((0.0, 6.0), (0.0, 4.0), CELL)
     for o in SENSORS:
-        pts, inten = scan(o, rng)
+        pts, inten = scan(o, rng, patches=patches)
         M.accumulate_scan(g, pts, inten, o, REF_RANGE_M)
-    for name, _, force, _, box in PATCHES:
+    for name, _, force, _, box in patches:
         cx, cy = dig_centre(box)
         poly = [(cx - DIG[0] / 2, cy - DIG[1] / 2), (cx + DIG[0] / 2, cy - DIG[1] / 2),
                 (cx + DIG[0] / 2, cy + DIG[1] / 2), (cx - DIG[0] / 2, cy + DIG[1] / 2)]
@@ -458,3 +466,19 @@ def test_layer_edge_splits_only_when_measured(count, var, segments):
     assert M.segment_intensity(g).max() + 1 == segments
     g.layers["force_index"][:] = 2000.0  # a dig's own relief never splits
     assert M.segment_intensity(g).max() + 1 == 1
+
+
+@pytest.mark.parametrize("order", [(1, 4, 0, 2, 3, 5), (5, 3, 0, 1, 4, 2)])
+def test_other_layouts(order):
+    """The materials shuffled over the six places (the mixture beside natural ground 2 in the first): still one
+    segment per patch, each intensity within +-3, the fused classes all right."""
+    patches = [PATCHES[p][:4] + (PATCHES[k][4],) for k, p in enumerate(order)]
+    g = build(3, patches)
+    labels = M.segment_intensity(g)
+    X, Y = g.grid.centres()
+    maj, agree = truth_match(labels, patch_of(X, Y, patches))
+    assert labels.max() + 1 == 6 and sorted(maj) == list(range(6)) and agree >= 0.95, agree
+    feats = M.segment_features(g, labels, reference_z=0.0)
+    for k, t in enumerate(maj):
+        assert abs(feats["intensity_mean"][k] - patches[t][1]) <= 3.0
+    assert M.classify_segments(feats, TABLE)[0] == [patches[t][0] for t in maj]

@@ -13,7 +13,8 @@ import numpy as np
 from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
-CONTACT_WINDOW_S = 0.15  # s: the contact force is the median within this of the contact time (0: interpolated)
+CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean within this of the contact time (0: interpolated)
+TIP_SMOOTH_S = 0.05      # s: half-width of the moving average of the tip height before its lowest point is taken
 
 
 def _finite_1d(x, what: str) -> np.ndarray:
@@ -67,8 +68,23 @@ def tip_positions(lk: Linkage, strokes, swing) -> np.ndarray:
     return lk.tip_world(lk.joint_angles(s), sw)
 
 
-def contact_point(t, tip_xyz, mask) -> tuple[np.ndarray, float, int]:
-    """(contact point xyz m, its time s, its sample index): the lowest tip point among the masked samples."""
+def _moving_average(x: np.ndarray, half: int) -> np.ndarray:
+    """Centred moving average over 2*half+1 samples, shrinking at the ends (no padding bias)."""
+    if half <= 0:
+        return x
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    k = np.arange(len(x))
+    lo, hi = np.maximum(k - half, 0), np.minimum(k + half + 1, len(x))
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0) -> tuple[np.ndarray, float, int]:
+    """(contact point xyz m, its time s, its sample index): the lowest tip point among the masked samples.
+
+    smooth_s > 0 averages the tip height over +-smooth_s s first: on a flat drag the lowest point differs from
+    its neighbours by less than the LVDT noise moves the computed tip, and the average keeps the choice
+    where the tip truly was lowest. The point returned is the measured (unsmoothed) tip.
+    """
     tt = _finite_1d(t, "contact_point: t")
     tip = np.asarray(tip_xyz, dtype=float)
     m = np.asarray(mask, dtype=bool)
@@ -76,9 +92,16 @@ def contact_point(t, tip_xyz, mask) -> tuple[np.ndarray, float, int]:
         raise ValueError(f"contact_point: t {tt.shape}, tip {tip.shape} and mask {m.shape} do not match")
     if not m.any():
         raise ValueError("contact_point: no sample inside the contact phases")
-    z = np.where(m, tip[:, 2], np.inf)
     if not np.all(np.isfinite(tip[m])):
         raise ValueError("contact_point: tip positions in the contact phases contain NaN or inf")
+    z = tip[:, 2].copy()
+    if smooth_s > 0.0 and len(tt) > 1:
+        dt = float(np.median(np.diff(tt)))
+        half = int(round(smooth_s / dt)) if dt > 0 else 0
+        zm = np.where(m, z, 0.0)
+        # average only over contact-phase samples: the approach above the ground must not lift the ends
+        z = _moving_average(zm, half) / np.maximum(_moving_average(m.astype(float), half), 1e-12)
+    z = np.where(m, z, np.inf)
     k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
     return tip[k].copy(), float(tt[k]), k
 
@@ -95,13 +118,15 @@ def force_at(t_force, force, t_query: float) -> float:
     return float(np.interp(t_query, tf, f))
 
 
-def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0) -> tuple[float, np.ndarray, float]:
+def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0,
+                smooth_s: float = 0.0) -> tuple[float, np.ndarray, float]:
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
-    window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the median of the
-    force samples within window_s s of it, which a single pressure sample's noise cannot move.
+    window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
+    force samples within window_s s of it (the impulse-average force, which neither one pressure sample's
+    noise nor the blade's tick-to-tick chatter against the soil can move much). smooth_s: see contact_point.
     """
-    cp, tc, _ = contact_point(t, tip_xyz, mask)
+    cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
     if window_s <= 0.0:
         return force_at(t_force, force, tc), cp, tc
     tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
@@ -110,7 +135,7 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0) -> tupl
     near = np.abs(tf - tc) <= window_s + 1e-9
     if not near.any():
         return force_at(tf, f, tc), cp, tc
-    return float(np.median(f[near])), cp, tc
+    return float(np.mean(f[near])), cp, tc
 
 
 def force_index_median(t_force, force, drag_mask) -> float:
@@ -126,14 +151,20 @@ def force_index_median(t_force, force, drag_mask) -> float:
 
 
 def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
-                    events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S) -> dict:
+                    events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S,
+                    smooth_s: float = TIP_SMOOTH_S) -> dict:
     """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n.
 
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
-    cylinder's transducers; events as (t s, dig index, phase).
+    cylinder's transducers; events as (t s, dig index, phase). The window around the contact time takes
+    only force samples inside the contact phases.
     """
     tip = tip_positions(lk, strokes, swing)
     f = net_force(p_head, p_rod, a_head, a_rod)
-    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), t_pressure, f, window_s)
-    med = force_index_median(t_pressure, f, phase_mask(t_pressure, events, dig, ("drag",)))
+    tp = _finite_1d(t_pressure, "dig_force_index: pressure times")
+    fmask = phase_mask(tp, events, dig)
+    if not fmask.any():
+        raise ValueError(f"dig_force_index: dig {dig} has no pressure sample inside its contact phases")
+    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s)
+    med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
     return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med}

@@ -18,7 +18,7 @@ from sim.terrain import cell_centres
 from sim.world import StepReport, World
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
-CONTACT_WINDOW_S = 0.15  # s either side of the contact time over which the force index's median is taken
+CONTACT_WINDOW_S = 0.10  # s either side of the contact time over which the force index is averaged
 BUCKET = CYLINDERS.index("bucket")
 
 
@@ -53,13 +53,13 @@ def _finite_or_none(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
 
-def _window_median(samples: list, t_c: float) -> float | None:
-    """Median force (N) of (t, F) samples within CONTACT_WINDOW_S of t_c (s); None without any."""
+def _window_mean(samples: list, t_c: float) -> float | None:
+    """Mean force (N) of (t, F) samples within CONTACT_WINDOW_S of t_c (s); None without any."""
     if math.isnan(t_c) or not samples:
         return None
     a = np.asarray(samples)
     near = np.abs(a[:, 0] - t_c) <= CONTACT_WINDOW_S + 1e-9
-    return float(np.median(a[near, 1])) if near.any() else None
+    return float(np.mean(a[near, 1])) if near.any() else None
 
 
 class TruthRecorder:
@@ -183,9 +183,9 @@ class TruthRecorder:
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 # None (JSON null) for a dig that never reached a contact phase
                 "contact_time_s": _finite_or_none(tr.contact_time_s),
-                # the median of the true force within CONTACT_WINDOW_S of the contact time, as the pipeline takes
-                # it from the pressures: one tick's force swings by kN at the drag's ends
-                "force_index_truth_n": _window_median(tr.contact_forces, tr.contact_time_s),
+                # the mean true force within CONTACT_WINDOW_S of the contact time, as the pipeline takes it from
+                # the pressures: one tick's force swings by kN where the blade chatters against the soil
+                "force_index_truth_n": _window_mean(tr.contact_forces, tr.contact_time_s),
                 "force_index_truth_instant_n": _finite_or_none(tr.force_index_truth_n),
                 "force_drag_median_truth_n": float(np.median(tr.drag_forces_n)) if tr.drag_forces_n else None,
                 "peak_bucket_force_n": tr.peak_bucket_force_n,

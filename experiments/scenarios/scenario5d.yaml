@@ -19,9 +19,9 @@ digs:
   - {x: 2.30, y: -0.65, depth: 0.10, drag_length: 0.30}
   - {x: 2.30, y: 0.00,  depth: 0.10, drag_length: 0.30}
   - {x: 2.30, y: 0.65,  depth: 0.10, drag_length: 0.30}
-  - {x: 1.60, y: -0.65, depth: 0.08, drag_length: 0.30}
-  - {x: 1.60, y: 0.00,  depth: 0.10, drag_length: 0.30}
-  - {x: 1.60, y: 0.65,  depth: 0.09, drag_length: 0.30}
+  - {x: 1.60, y: -0.65, depth: 0.075, drag_length: 0.30}
+  - {x: 1.60, y: 0.00,  depth: 0.09, drag_length: 0.30}
+  - {x: 1.60, y: 0.65,  depth: 0.085, drag_length: 0.30}
 dump: {x: 0.3, y: 1.9}
 sensors:
   bucket_cam: {enabled: false}

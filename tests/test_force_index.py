@@ -1,0 +1,128 @@
+"""The force index (perception/force_index.py): exact answers on synthetic arrays, and one short simulated dig
+against the twin's truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.force_index import (contact_point, dig_force_index, force_at, force_index, force_index_median,
+                                    net_force, phase_mask, tip_positions)
+from perception.kinematics import Linkage
+from perception.machine import Machine
+
+
+def test_net_force_is_eq_14():
+    f = net_force(np.array([2e6, 1e6]), np.array([3e5, 5e5]), 2e-3, 1e-3)
+    np.testing.assert_allclose(f, [2e6 * 2e-3 - 3e5 * 1e-3, 1e6 * 2e-3 - 5e5 * 1e-3])
+
+
+@pytest.mark.parametrize("args", [([], [], 1e-3, 1e-3), ([1.0, 2.0], [1.0], 1e-3, 1e-3),
+                                  ([np.nan], [1.0], 1e-3, 1e-3), ([1.0], [1.0], 0.0, 1e-3)])
+def test_net_force_rejects_bad_input(args):
+    with pytest.raises(ValueError):
+        net_force(*args)
+
+
+def test_phase_mask_follows_the_markers():
+    t = np.arange(0.0, 1.0, 0.1)
+    ev = [(0.0, 0, "approach"), (0.2, 0, "penetrate"), (0.4, 0, "drag"), (0.6, 0, "curl"), (0.7, 0, "lift")]
+    # a phase's marker sample belongs to the phase before; the next marker's sample to this phase
+    np.testing.assert_array_equal(np.nonzero(phase_mask(t, ev, 0))[0], [3, 4, 5, 6, 7])
+    np.testing.assert_array_equal(np.nonzero(phase_mask(t, ev, 0, ("drag",)))[0], [5, 6])
+    assert not phase_mask(t, ev, 1).any()
+
+
+def test_contact_point_is_the_lowest_masked_tip_and_the_force_interpolates():
+    t = np.linspace(0.0, 1.0, 11)
+    tip = np.zeros((11, 3))
+    tip[:, 2] = [0, -1, -2, -3, -2, -5, -1, 0, 0, 0, 0]
+    tip[:, 0] = np.arange(11)
+    mask = np.zeros(11, bool)
+    mask[1:5] = True  # the deeper point at 5 lies outside the contact phases
+    cp, tc, k = contact_point(t, tip, mask)
+    assert k == 3 and tc == pytest.approx(0.3) and cp.tolist() == [3.0, 0.0, -3.0]
+    tf = np.array([0.25, 0.35])  # force sampled off the tip's clock: interpolated at the contact time
+    fi, cp2, tc2 = force_index(t, tip, mask, tf, np.array([1000.0, 2000.0]))
+    assert fi == pytest.approx(1500.0) and tc2 == tc
+    fw, _, _ = force_index(t, tip, mask, np.array([0.1, 0.2, 0.3, 0.4, 0.9]), np.array([9e3, 1.0, 2.0, 3.0, 9e3]),
+                           window_s=0.15)
+    assert fw == pytest.approx(2.0)  # median of the samples within 0.15 s of 0.3 s
+
+
+def test_contact_point_and_force_reject_bad_input():
+    t = np.linspace(0.0, 1.0, 5)
+    tip = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="no sample"):
+        contact_point(t, tip, np.zeros(5, bool))
+    with pytest.raises(ValueError, match="do not match"):
+        contact_point(t, tip[:4], np.ones(5, bool))
+    bad = tip.copy()
+    bad[2, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        contact_point(t, bad, np.ones(5, bool))
+    with pytest.raises(ValueError, match="outside"):
+        force_at([0.0, 1.0], [1.0, 2.0], 2.0)
+    with pytest.raises(ValueError, match="empty"):
+        force_at([], [], 0.0)
+    with pytest.raises(ValueError, match="no force sample"):
+        force_index_median(t, np.ones(5), np.zeros(5, bool))
+
+
+def test_force_index_median_over_the_drag():
+    f = np.array([9e3, 1.0, 5.0, 3.0, -9e3])
+    assert force_index_median(np.arange(5.0), f, np.array([0, 1, 1, 1, 0], bool)) == 3.0
+
+
+def test_tip_positions_round_trip_the_kinematics():
+    lk = Linkage.default()
+    q = np.array([[0.3, -1.2, -1.0], [0.1, -1.5, -0.5]])
+    sw = np.array([0.2, -0.4])
+    np.testing.assert_allclose(tip_positions(lk, lk.strokes(q), sw), lk.tip_world(q, sw), atol=1e-9)
+    with pytest.raises(ValueError):
+        tip_positions(lk, lk.strokes(q), sw[:1])
+
+
+# --- one short simulated dig against truth ---------------------------------------------------------------------
+SCENARIO = """
+name: force_index_short
+seed: 3
+terrain:
+  material: natural_ground_3
+  segments:
+    - {material: sand, x: [1.95, 2.50], y: [-0.30, 0.30], thickness: 0.20}
+digs:
+  - {x: 2.30, y: 0.0, depth: 0.10, drag_length: 0.30}
+  - {x: 1.60, y: 0.65, depth: 0.09, drag_length: 0.30}
+dump: {x: 0.3, y: 1.9}
+sensors:
+  bucket_cam: {enabled: false}
+  lidar: {enabled: false}
+  stereo: {burst_frames: 1}
+"""
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    import json
+
+    from pipeline.recording import load_proprio
+    from sim import load_scenario, simulate
+    d = tmp_path_factory.mktemp("fi")
+    (d / "sc.yaml").write_text(SCENARIO)
+    simulate(load_scenario(d / "sc.yaml"), d / "run", progress=False)
+    return json.loads((d / "run/truth.json").read_text()), load_proprio(d / "run/recording.mcap")
+
+
+def test_force_index_of_a_simulated_dig_matches_truth(short_run):
+    truth, p = short_run
+    m = Machine.load()
+    lk, c = Linkage.from_machine(m), m.cylinders["bucket"]
+    for d in truth["digs"]:
+        r = dig_force_index(lk, p.t, p.strokes, p.swing, p.pressure_t["bucket/head"], p.pressure["bucket/head"],
+                            p.pressure["bucket/rod"], c.head_area, c.rod_area, p.events, d["index"])
+        # the contact point from the noisy LVDTs lands on the true one within a few mm (tip noise <= 5 mm RMS)
+        assert np.linalg.norm(np.subtract(r["contact_point"], d["contact_point"])) < 0.01, (d["index"], r)
+        # the median over the drag: the robust index, against the true force's median over the drag
+        assert r["force_drag_median_n"] == pytest.approx(d["force_drag_median_truth_n"], rel=0.03)
+        # the recalibrated materials put a surface dig's drag force in the paper's 1.9-2.3 kN
+        assert 1900.0 <= r["force_drag_median_n"] <= 2300.0, (d["material"], r["force_drag_median_n"])

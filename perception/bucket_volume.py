@@ -61,6 +61,7 @@ FOOTPRINT_BINS = 8          # strips along the opening's length and across its w
 FOOTPRINT_MIN_POINTS = 5
 REGISTRATION_SIGMA_M = 5e-4  # the registered pose's error along the opening's normal, 1 sigma, at the least
 BARE_FLOOR_COS = 0.7        # without viewpoints, floor steeper than 45 deg from the opening is no evidence
+BARE_VIEW_COS = 0.5         # with viewpoints, floor seen at more than 60 deg from its normal is no evidence
 FILL_SLOPE = 0.25           # a filled cell's surface is uncertain by this times its distance to a seen cell
 MIN_NORMAL_SPREAD = 1e-6    # below: the matched faces are one plane or two (numerically 0), which fix no pose
 HEAP_MAX_M = 0.25           # points farther above the opening than this are not soil in the bucket
@@ -536,7 +537,10 @@ class _Grid:
         hi = self.hi[i, j]
         fn = self.floor_n[i, j]
         if vp is not None:
-            inward = np.einsum("ij,ij->i", vp[use] - p[use], fn) > 0
+            # seen from the cavity's side, and not at grazing incidence: a ray grazing the outside of a steep
+            # wall lands, with a few mm of noise, in the next column over, where it looks like bare floor
+            ray = vp[use] - p[use]
+            inward = np.einsum("ij,ij->i", ray, fn) > BARE_VIEW_COS * np.linalg.norm(ray, axis=1)
         else:
             inward = -fn[:, 2] > BARE_FLOOR_COS
         # on the floor's own face, not on a side plate where it meets the floor

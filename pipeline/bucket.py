@@ -25,6 +25,9 @@ from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 
 MAX_GAP_S = 0.05       # a frame farther than this from its nearest joint state has no bucket pose
 DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket camera_info, m
+HOLD_MARGIN_S = 0.05    # joint states this far before the first and after the last frame of a hold are averaged
+SLOW_STROKE_M = 3e-3    # a hold whose strokes move more than this across its frames is not fitted by a line
+SLOW_SWING_RAD = 3e-3
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
 
 
@@ -81,21 +84,15 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     lo, hi = (np.asarray(b) for b in Bucket.load(_machine(state), mesh_path=state.cfg.bucket_mesh).mesh.bounds)
     for idx, fr in groups.items():
         pts, views, depth, pose0 = [], [], [], None
-        for tf_, p, _ in fr:
-            k = int(np.searchsorted(pro.t, tf_))
-            gap = min(abs(pro.t[min(k, len(pro.t) - 1)] - tf_), abs(pro.t[max(k - 1, 0)] - tf_))
-            if gap > MAX_GAP_S:
-                raise RecordingError(f"{path}: no joint state within {MAX_GAP_S} s of the {BUCKET_CAM_POINTS} "
-                                     f"frame at {tf_:.3f} s: no bucket pose for it")
-            strokes = np.array([np.interp(tf_, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])])
-            T = lk.bucket_pose(lk.joint_angles(strokes[None]), float(np.interp(tf_, pro.t, pro.swing)))[0]
-            if not np.isfinite(T).all():
-                raise RecordingError(f"{path}: the strokes at {tf_:.3f} s are outside the linkage: no bucket pose")
-            pose0 = T if pose0 is None else pose0
-            pw = p @ R.T + t
-            pts.append((pw - T[:3, 3]) @ T[:3, :3])
-            views.append(np.broadcast_to((t - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
-            depth.append(p[:, 2])
+        for k in sorted({k for *_, k in fr}):
+            times = np.array([tf_ for tf_, _, kk in fr if kk == k])
+            poses = _hold_poses(pro, lk, times, path)
+            for (tf_, p, _), T in zip([f for f in fr if f[2] == k], poses):
+                pose0 = T if pose0 is None else pose0
+                pw = p @ R.T + t
+                pts.append((pw - T[:3, 3]) @ T[:3, :3])
+                views.append(np.broadcast_to((t - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
+                depth.append(p[:, 2])
         noise, P = None, np.concatenate(pts)
         if fx is not None and fx > 0:
             near = np.all((P > lo - 0.1) & (P < hi + 0.1), axis=1)  # the bucket's points, not the ground behind
@@ -105,6 +102,43 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
         out[idx] = BucketScan(idx, fr[0][0], P, pose0, len(fr), len({k for *_, k in fr}),
                               np.concatenate(views), noise)
     return out
+
+
+def _hold_poses(pro, lk: Linkage, times: np.ndarray, path) -> list[np.ndarray]:
+    """Bucket -> world (4x4) at each frame time of one hold (s): from the strokes and swing averaged over the
+    hold (a straight line through them) while the bucket holds about still, else interpolated at each frame.
+
+    Why: LVDT noise of 0.1 mm on the boom and arm reaches the bucket amplified by their levers, so poses
+    from single samples scattered the frames of one hold by 2-6 mm; averaging HOLD_WINDOW_S's samples
+    brings that down by their square root. A bucket moving faster is followed sample by sample instead.
+    """
+    for tf_ in times:
+        k = int(np.searchsorted(pro.t, tf_))
+        gap = min(abs(pro.t[min(k, len(pro.t) - 1)] - tf_), abs(pro.t[max(k - 1, 0)] - tf_))
+        if gap > MAX_GAP_S:
+            raise RecordingError(f"{path}: no joint state within {MAX_GAP_S} s of the {BUCKET_CAM_POINTS} "
+                                 f"frame at {tf_:.3f} s: no bucket pose for it")
+    t0, t1 = times.min() - HOLD_MARGIN_S, times.max() + HOLD_MARGIN_S
+    w = (pro.t >= t0) & (pro.t <= t1)
+    q = np.column_stack([pro.strokes[w], pro.swing[w]])
+    slow = False
+    if w.sum() >= 4:
+        tm = float(pro.t[w].mean())
+        tt = pro.t[w] - tm
+        slope = (tt @ (q - q.mean(0))) / max(float(tt @ tt), 1e-12)
+        moved = np.abs(slope) * (t1 - t0)
+        slow = bool(np.all(moved[:-1] < SLOW_STROKE_M) and moved[-1] < SLOW_SWING_RAD)
+    if slow:  # a line through the window's samples: their noise averaged, a slow drift followed
+        qs = q.mean(0) + (times - tm)[:, None] * slope
+    else:
+        qs = np.column_stack([np.interp(times, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])]
+                             + [np.interp(times, pro.t, pro.swing)])
+    T = np.stack([lk.bucket_pose(lk.joint_angles(qq[None, :-1]), float(qq[-1]))[0] for qq in qs])
+    bad = ~np.isfinite(T).all(axis=(1, 2))
+    if bad.any():
+        raise RecordingError(f"{path}: the strokes at {times[bad][0]:.3f} s are outside the linkage: "
+                             "no bucket pose")
+    return list(T)
 
 
 def bucket_volumes(state: RunState) -> BucketVolumes:

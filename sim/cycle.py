@@ -41,6 +41,7 @@ class Loop:
         self.outputs = outputs
         self.cameras = list(cameras)
         self.bucket_cam = bucket_cam  # a BucketCamSensor, shown the bucket after each dig; None: no show phase
+        self.command: Command | None = None  # the last command: what a hold keeps
 
     def emit(self, msgs: list) -> None:
         if msgs:
@@ -60,6 +61,7 @@ class Loop:
             self.outputs.flush()
 
     def tick(self, cmd: Command) -> None:
+        self.command = cmd
         rep = self.world.step(cmd)
         self.truth.on_step(rep)
         self.poll()
@@ -85,10 +87,12 @@ class Loop:
         for cam in cameras:
             self.emit(cam.trigger(kind, index, w.t))
         self.poll(cameras)  # the first frame now; the other sensors already read at this tick
-        hold, sw = w.strokes(), w.ex.swing()
+        # keep the last command: the measured strokes sag below it under the load (the servo's steady-state
+        # error), and commanding them dropped the shown bucket 17 mm during its burst
+        hold = self.command or Command(w.strokes(), w.ex.swing())
         n = int(round(max(cam.burst_s for cam in cameras) / CTRL_DT))
         for _ in range(n):
-            self.tick(Command(hold, sw))
+            self.tick(hold)
 
     def show(self, index: int) -> None:
         """The show phase: the loaded bucket held at each show swing angle, a bucket-camera burst at each."""

@@ -415,3 +415,26 @@ def test_xyz_rpy_round_trip(xyzrpy):
     # extrinsic x-y-z: roll about x first, then pitch about the fixed y, then yaw about the fixed z
     R = rot([0, 0, 1], xyzrpy[5]) @ rot([0, 1, 0], xyzrpy[4]) @ rot([1, 0, 0], xyzrpy[3])
     np.testing.assert_allclose(T[:3, :3], R, atol=1e-12)
+
+
+# --- a defect: grazing views of the back wall's outside read as bare floor ---------------------------------
+# The default show (scenario1, dig 1): a partial load settled while the opening faced 9 deg off up, seen from
+# the two holds' camera positions (bucket frame), both low behind the back wall. A ray grazing the outside of
+# the steep back wall, moved a few mm along itself by the depth noise, landed in the next column over, in
+# front of that column's floor and seen from its cavity side: one such point made the column "bare floor",
+# and the fill carried that to the 700 unseen cells behind the soil: 0.0015 m3 (8 %) low.
+GRAZING_VIEWS = ((-0.885, 0.209, -1.06), (-0.751, -0.822, -1.082))
+SETTLED_TILTED = rot([0, 1, 0], 9.2) @ UP
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_partial_load_seen_past_the_back_wall_is_not_read_as_bare(bucket, seed):
+    rng = np.random.default_rng(seed)
+    v = 0.0188
+    sc = scene(bucket, v, SETTLED_TILTED)
+    views = [np.asarray(c) for c in GRAZING_VIEWS for _ in range(3)]  # a burst of three frames per hold
+    parts = [view(bucket, np.eye(4), v, rng, 0.003, c, w=1280, h=720, f=700.0, sc=sc) for c in views]
+    vp = np.vstack([np.broadcast_to(c, (len(p), 3)) for c, p in zip(views, parts)])
+    r = estimate_bucket_volume(np.vstack(parts), bucket, np.eye(4), noise_m=0.003, viewpoints=vp)
+    assert r.status == "ok", r.note
+    assert BUCKET_VOLUME.within(r.volume_m3, v), (r.volume_m3, v)

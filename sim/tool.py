@@ -101,13 +101,13 @@ class BucketTool:
         if h_ahead is not None:
             ref = self.ground_ref_at(tip[:2])
             depth = max(ref[0], h_ahead) - tip[2]
-            # the plate runs from the edge back into the bucket: the blade cuts only while the edge leads
-            # (the plate points against the travel); moving back into its own cut it meets no new soil.
-            # McKyes' rake is the plate's angle to the travel direction behind the edge: acos(-plate.u).
+            # the plate runs from the edge back into the bucket: moving back along it (into its own cut) the
+            # blade meets no new soil; leading with the edge, or sideways (the side plates, as a 90 deg blade),
+            # it cuts. McKyes' rake is the plate's angle to the travel direction behind the edge: acos(-plate.u).
             # Resisting any motion (and with acos(+plate.u), a 90 deg blade at every cut) made the explicit
             # 10 ms force reverse the tip every tick: a 50 Hz chatter of several kN in the cylinder force.
             lead = -float(np.dot(R @ self.plate, u))
-            if depth > 0 and lead > 0.0:
+            if depth > 0 and lead >= 0.0:
                 mat = self.materials[ref[1]]
                 rake = math.acos(min(lead, 1.0))
                 q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)

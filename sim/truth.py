@@ -112,6 +112,10 @@ class TruthRecorder:
         ref = w.tool.ground_ref_at(cp[:2])[0]
         tr.contact_depth_m = float(ref - cp[2]) if np.isfinite(ref) else 0.0
         tr.material = w.materials[int(np.argmax(tr.cut_mass_kg))].name if tr.cut_mass_kg is not None else ""
+        # overflow after the lift counts too (the full bucket grazing a trench wall on its swing spills what it
+        # cuts), so that spilled_bank_m3 stays the bank measure of spilled_mass_kg
+        if tr.spilled_mass_kg is not None:
+            tr.spilled_bank_m3 = float((tr.spilled_mass_kg / soil.rho_bank).sum())
         tr.t_end = w.t
         self.heights.append(h)
         self.mats.append(soil.top_material())

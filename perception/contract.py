@@ -10,6 +10,7 @@ from dataclasses import dataclass
 # --- the machine's streams --------------------------------------------------------------------------
 CYLINDERS = ("boom", "arm", "bucket")            # order of every per-cylinder array
 CHAMBERS = ("head", "rod")
+FORCE_INDEX_CYLINDER = "bucket"  # the 5D map's force index is this cylinder's net force (paper eq. 14)
 JOINT_NAMES = ("swing", "boom_stroke", "arm_stroke", "bucket_stroke")  # /excavator/joint_states order
 LINKS = ("house", "boom", "arm", "bucket")        # /tf children, parent first
 

@@ -103,16 +103,26 @@ def pointcloud2_xyz(msg) -> np.ndarray:
 
     x, y and z must be single FLOAT32 or FLOAT64 fields inside the point; anything else is a CloudError.
     """
+    return pointcloud2_fields(msg)["xyz"]
+
+
+def pointcloud2_fields(msg, extra: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """{"xyz": (N,3), and each of `extra` (e.g. "intensity", "ring"): (N,)} float64 arrays of a PointCloud2,
+    points with a non-finite coordinate dropped. Every field must be one number of a known type inside the
+    point; a missing or malformed field is a CloudError naming it."""
     fields = {f.name: f for f in msg.fields}
     n = int(msg.width) * int(msg.height)
     step = int(msg.point_step)
-    for k in ("x", "y", "z"):
+    names = ("x", "y", "z") + tuple(extra)
+    for k in names:
         f = fields.get(k)
         if f is None:
             raise CloudError(f"PointCloud2 has no field '{k}'")
-        if f.datatype not in _PC2_FLOATS:
+        if k in "xyz" and f.datatype not in _PC2_FLOATS:
             name = _PC2_NAMES.get(f.datatype, f"unknown datatype {f.datatype}")
             raise CloudError(f"PointCloud2 field '{k}' is {name}, expected FLOAT32 or FLOAT64")
+        if f.datatype not in _PC2_TYPES:
+            raise CloudError(f"PointCloud2 field '{k}' has unknown datatype {f.datatype}")
         if f.count != 1 or f.offset + _PC2_TYPES[f.datatype]().itemsize > step:
             raise CloudError(f"PointCloud2 field '{k}' (offset {f.offset}, count {f.count}) does not fit "
                              f"a point of {step} bytes")
@@ -120,15 +130,15 @@ def pointcloud2_xyz(msg) -> np.ndarray:
     if n and (msg.row_step * msg.height > len(data) or msg.width * step > msg.row_step):
         raise CloudError(f"PointCloud2 of {msg.width} x {msg.height} points of {step} bytes (rows of "
                          f"{msg.row_step}) needs more than its {len(data)} bytes of data")
-    dt = np.dtype({"names": ["x", "y", "z"],
-                   "formats": [_PC2_TYPES[fields[k].datatype] for k in ("x", "y", "z")],
-                   "offsets": [fields[k].offset for k in ("x", "y", "z")], "itemsize": step})
+    if n == 0:
+        return {"xyz": np.zeros((0, 3)), **{k: np.zeros(0) for k in extra}}
+    dt = np.dtype({"names": list(names), "formats": [_PC2_TYPES[fields[k].datatype] for k in names],
+                   "offsets": [fields[k].offset for k in names], "itemsize": step})
     if msg.is_bigendian:
         dt = dt.newbyteorder(">")
-    if n == 0:
-        return np.zeros((0, 3))
     rows = data[:msg.row_step * msg.height].reshape(msg.height, msg.row_step)[:, :msg.width * step]
     rec = np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dt, count=n)
     with np.errstate(invalid="ignore", over="ignore"):
         pts = np.stack([rec["x"], rec["y"], rec["z"]], 1).astype(np.float64)
-    return pts[np.isfinite(pts).all(axis=1)]
+    ok = np.isfinite(pts).all(axis=1)
+    return {"xyz": pts[ok], **{k: rec[k].astype(np.float64)[ok] for k in extra}}

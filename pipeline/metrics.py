@@ -31,6 +31,7 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
     if score is not None:
         row.update(asdict(score))
     row.update(bucket_metrics(state, i))
+    row.update(force_metrics(state, i))
     for k in DIG_KEYS:
         if k not in row and k not in TRUTH_FIELDS:
             row[k] = None  # a capability not built yet: the key is there, the value null
@@ -60,6 +61,28 @@ def bucket_metrics(state: RunState, index: int) -> dict:
         row["bucket_volume_accumulated_truth_m3"] = cal.accumulated_bucket_truth(state).get(index)
         row["bucket_error_m3"] = None if score is None else score.error_m3
         row["bucket_within_target"] = None if score is None else score.within_target
+    return row
+
+
+def force_metrics(state: RunState, index: int) -> dict:
+    """One dig's force index (N) at its contact point (world, m), the drag's median (N), the map cells it was
+    assigned to; with truth, the true force at the true contact point and the errors."""
+    mp = state.map5d
+    f = mp.forces.get(index) if mp is not None else None
+    if f is None:
+        return {"force_index_n": None, "contact_point": None,
+                "force_note": (mp.note if mp is not None and mp.note else "no 5D map")}
+    row = {"force_index_n": f.force_index_n, "contact_point": f.contact_point, "contact_time_s": f.contact_time_s,
+           "force_drag_median_n": f.force_drag_median_n, "force_cells": f.cells}
+    if f.note:
+        row["force_note"] = f.note
+    t = state.map5d_truth
+    if t is not None and f.force_index_n is not None:
+        ft, cp = t["force_index_n"].get(index), t["contact_point"].get(index)
+        row["force_index_truth_n"] = ft
+        row["force_index_error_pct"] = None if not ft else 100.0 * (f.force_index_n - ft) / abs(ft)
+        row["contact_point_error_m"] = None if cp is None else \
+            float(math.dist(f.contact_point, cp))
     return row
 
 
@@ -101,27 +124,60 @@ def recording_metrics(state: RunState) -> dict | None:
 
 
 def map5d_metrics(state: RunState) -> dict | None:
-    """map5d: the soil class of each terrain segment (DESIGN.md keys; the 5D-map issue fills path, intensity
-    and force index, null until then); material_truth only where a truth file gave the segments."""
+    """map5d (DESIGN.md keys): the LAS file, the map's segments (intensity, force index, depth, CNN class,
+    material from intensity alone and fused; with truth, the true material and both accuracies), and the CNN
+    class of each configured terrain segment."""
+    mp, sc = state.map5d, state.soil_classes
+    if mp is None and sc is None:
+        return None
+    out: dict = {"path": None, "segments": [], "terrain_segments": terrain_segment_metrics(state)}
+    if sc is not None:
+        out["soil_cnn"] = {"weights": sc.weights, "classes": sc.classes}
+    if mp is None or mp.grid is None:
+        out["note"] = mp.note if mp is not None else None
+        return out
+    g = mp.grid.grid
+    out.update(path=None if mp.las is None else mp.las.name, ply=None if mp.ply is None else mp.ply.name,
+               grid={"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny}, scans=mp.scans,
+               reference_scans=mp.reference_scans, coverage=mp.coverage)
+    truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
+    hits = {"intensity_only": 0, "fused": 0}
+    for s in mp.segments:
+        row = {"name": f"map_segment_{s.label}", **asdict(s)}
+        row.pop("label")
+        if truth is not None:
+            row["material_truth"] = truth.get(s.label)
+            row["correct"] = row["material_truth"] == s.material_estimate
+            row["correct_intensity_only"] = row["material_truth"] == s.material_intensity
+            hits["fused"] += row["correct"]
+            hits["intensity_only"] += row["correct_intensity_only"]
+        out["segments"].append(row)
+    if truth is not None and mp.segments:
+        out["accuracy"] = {k: v / len(mp.segments) for k, v in hits.items()}
+    if mp.note:
+        out["note"] = mp.note
+    return out
+
+
+def terrain_segment_metrics(state: RunState) -> list[dict]:
+    """The soil CNN's class of each configured (or the scenario's) terrain segment; material_truth only where
+    a truth file gave the segments."""
     sc = state.soil_classes
     if sc is None:
-        return None
+        return []
     truth = state.soil_truth
     segs = []
     for s in sc.segments:
-        row = {"name": s.name, "polygon": s.polygon, "intensity_mean": None, "force_index_n": None,
-               "cnn_class": s.cnn_class, "cnn_confidence": s.cnn_confidence, "cnn_probabilities": s.probabilities,
-               "cnn_windows": s.windows, "cnn_window_px": s.window_px, "image_box": s.image_box}
+        row = {"name": s.name, "polygon": s.polygon, "cnn_class": s.cnn_class, "cnn_confidence": s.cnn_confidence,
+               "cnn_probabilities": s.probabilities, "cnn_windows": s.windows, "cnn_window_px": s.window_px,
+               "image_box": s.image_box}
         if s.note:
             row["note"] = s.note
         if truth is not None:
             row["material_truth"] = truth.get(s.name)
             row["cnn_correct"] = None if s.cnn_class is None or s.name not in truth else s.cnn_class == truth[s.name]
         segs.append(row)
-    out = {"path": None, "segments": segs, "soil_cnn": {"weights": sc.weights, "classes": sc.classes}}
-    if sc.note:
-        out["note"] = sc.note
-    return out
+    return segs
 
 
 def metrics_dict(state: RunState) -> dict:

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pipeline import bucket, calibration, ground, metrics, plots, reading, registration, report, scoring, soil_classes
+from pipeline import (bucket, calibration, ground, map5d, metrics, plots, reading, registration, report, scoring,
+                      soil_classes)
 from pipeline.recording import RecordingError
 from pipeline.state import MonitorConfig, RunState
 
@@ -37,10 +38,13 @@ STAGES: tuple[Stage, ...] = (
     Stage("bucket_scans", bucket.bucket_scans),
     Stage("bucket_volumes", bucket.bucket_volumes),
     Stage("calibration", calibration.calibration),
-    # new estimation stages (bucket volume, occlusion fill, force index, 5D map, ...) go here
+    Stage("map5d", map5d.map5d),
+    # new estimation stages (occlusion fill, ...) go here
     Stage("truth", scoring.read_truth, SCORE),
     Stage("scores", scoring.scores, SCORE),
     Stage("soil_truth", soil_classes.soil_truth, SCORE),
+    Stage("map5d_truth", map5d.map5d_truth, SCORE),
+    Stage("map5d_files", map5d.write_map5d, OUTPUT),
     Stage("plots", plots.write_plots, OUTPUT),
     Stage("report", report.write_report, OUTPUT),
     Stage("metrics_file", metrics.write_metrics, OUTPUT),

@@ -12,6 +12,7 @@ import numpy as np
 
 from perception.bucket_volume import BucketVolume
 from perception.heightmap import Grid, HeightGrid
+from perception.map5d import Grid5D
 from perception.registration import Registration
 from perception.volume import LOD_K, VolumeResult
 from pipeline.recording import RecordingStatus
@@ -43,6 +44,13 @@ class MonitorConfig:
     # a calibration fitted on another run (its metrics.json, or a JSON with slope and offset_m3): ground
     # volume is then predicted from this run's bucket volumes alone and scored (paper §6.2.3)
     calibration: Path | None = None
+    # the 5D map (pipeline.map5d): its cell, how far it reaches past the dig region, and which LiDAR scans it
+    # takes: those within map5d_window_s after the reference capture (the reference) and the last capture
+    map5d_cell: float = 0.1          # m: a VLP-16 scan of the work area hits 97 % of 0.1 m cells, 18 % of 0.02 m
+    map5d_margin_m: float = 0.5
+    map5d_window_s: float = 1.0      # s: ten scans at 10 Hz
+    lidar_ref_range_m: float | None = None  # the LiDAR's intensity reference range; default: the recording's
+    materials: Path | None = None    # material table (reflectivity, ...); default: models/materials.yaml
 
 
 @dataclass(frozen=True)
@@ -232,6 +240,50 @@ class SoilClasses:
 
 
 @dataclass
+class DigForce:
+    """One dig's force index (N) at its contact point (world, m), and the drag's median (N)."""
+    index: int
+    force_index_n: float | None
+    contact_point: list | None
+    contact_time_s: float | None
+    force_drag_median_n: float | None
+    cells: int = 0                  # map cells the bucket's edge swept in the contact phases
+    note: str | None = None
+
+
+@dataclass
+class Segment5D:
+    """One segment of the final map: its fused layers and materials (names from the material table)."""
+    label: int
+    cells: int
+    centroid_xy: list
+    intensity_mean: float | None
+    intensity_std: float | None
+    force_index_n: float | None
+    depth_m: float | None
+    cnn_class: str | None
+    cnn_confidence: float | None
+    material_intensity: str
+    material_estimate: str
+    posterior: dict
+
+
+@dataclass
+class Map5D:
+    """The final 5D map (perception.map5d.Grid5D), its segment labels (-1: none) and per-dig forces."""
+    grid: Grid5D | None
+    labels: np.ndarray | None
+    segments: list[Segment5D] = field(default_factory=list)
+    forces: dict[int, DigForce] = field(default_factory=dict)
+    scans: int = 0
+    reference_scans: int = 0
+    coverage: float | None = None   # observed fraction of the dig region's map cells
+    note: str | None = None
+    las: Path | None = None
+    ply: Path | None = None
+
+
+@dataclass
 class RunState:
     """Inputs, then one field per stage, filled in STAGES order."""
     recording: Path
@@ -249,12 +301,15 @@ class RunState:
     bucket_volumes: BucketVolumes | None = None         # pipeline.bucket: the loose volume in the bucket
     calibration: Calibration | None = None              # pipeline.calibration: ground vs bucket volume
     soil_classes: SoilClasses | None = None     # pipeline.soil_classes: CNN class per terrain segment
+    map5d: Map5D | None = None                          # pipeline.map5d: the 5D map, its segments and dig forces
     # scoring, only with a truth file
     truth: Truth | None = None
     scores: dict[int, DigScore] | None = None
     soil_truth: dict[str, str] | None = None      # segment name -> true material (truth.json segments)
+    map5d_truth: dict[int, str] | None = None     # 5D-map segment label -> true material (truth_terrain.npz)
     # outputs, only with an output folder
     plots: list[Path] | None = None
+    map5d_files: list[Path] | None = None         # map5d.las, map5d.ply
     report: Path | None = None
     metrics_file: Path | None = None
     timing_s: dict[str, float] = field(default_factory=dict)

@@ -17,6 +17,7 @@ SOIL_PHASES = ("penetrate", "drag", "curl", "lift")  # planned at the tool speed
 
 DIG_PHASES = ("approach", "penetrate", "drag", "curl", "lift", "swing", "dump")
 SETTLE_S = 0.3           # s the servos get to settle at the end of each phase
+SHOW_SETTLE_S = 0.6      # s a show hold settles before its burst: after 0.3 s the loaded bucket still moved 6 mm/s
 
 
 def home_waypoint() -> plan.Waypoint:
@@ -100,7 +101,7 @@ class Loop:
         if cam is None:
             return
         for wp in show_waypoints(self.world.lk, cam.cam.cfg):
-            self.move(SHOW, index, wp, f"digs[{index}] show")  # emits the show marker of this hold
+            self.move(SHOW, index, wp, f"digs[{index}] show", SHOW_SETTLE_S)  # emits this hold's show marker
             self.capture(SHOW, index, [cam], marker=False)
 
     def current_waypoint(self) -> plan.Waypoint:
@@ -109,7 +110,7 @@ class Loop:
         r, z = w.lk.tip(q[None])[0]
         return plan.Waypoint(w.ex.swing(), float(r), float(z), float(q.sum()))
 
-    def move(self, name: str, index: int, target: plan.Waypoint, label: str) -> None:
+    def move(self, name: str, index: int, target: plan.Waypoint, label: str, settle: float = SETTLE_S) -> None:
         """One phase from where the bucket is to target; outside the soil phases, clear of the ground."""
         w = self.world
         a = self.current_waypoint()
@@ -123,7 +124,7 @@ class Loop:
             sws.append(sw)
             qs.append(q)
             a = b
-        self.phase(name, index, np.concatenate(sws), np.concatenate(qs))
+        self.phase(name, index, np.concatenate(sws), np.concatenate(qs), settle)
 
 
 def show_waypoints(lk, cfg) -> list[plan.Waypoint]:

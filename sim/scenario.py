@@ -494,7 +494,7 @@ def _check_camera_sees_show(cam: BucketCamera, src: str) -> None:
 CONTROL_HZ = 100.0       # sim.world.CTRL_DT: sensors read at most once per control tick
 DIG_S = 32.0             # s of one dig cycle (measured: 29.8 s on the default, scenario1 and scenario2)
 RETURN_S = 5.0           # s of the final return home
-SHOW_MOVE_S = 2.4        # s of the move to one show hold and its settling (measured on the default: 2.4 s)
+SHOW_MOVE_S = 2.7        # s of the move to one show hold and its settling (measured on the default: 2.4 s + 0.3 s)
 RECORD_BYTES = 31        # MCAP message record overhead (opcode, length, channel, sequence, two times)
 PIXEL_BYTES = 3 + 16     # one rgb8 image pixel + one xyz/rgb float32 point (a hit on every pixel: an upper bound)
 FRAME_BYTES = 64 + 373 + 96 + 3 * RECORD_BYTES  # image and cloud headers, camera_info

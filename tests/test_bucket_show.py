@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from perception.bucket import Bucket
-from perception.contract import BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, BUCKET_VOLUME, DIG_EVENTS, SHOW, TF_STATIC
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, BUCKET_POSE_ROTATION_DEG, BUCKET_POSE_TRANSLATION_M,
+                                 BUCKET_VOLUME, DIG_EVENTS, SHOW, TF_STATIC)
 from pipeline.recording import iter_messages
 from sim import dig as plan
 from sim.cycle import home_pose, show_waypoints
@@ -116,9 +117,13 @@ def test_show_phase_in_the_recording_and_truth(short_run):
         assert d["bucket_volume_truth_m3"] == d["bucket_show"][0]["loose_volume_m3"] > 0.005
         # nothing pours out between the lift and the show: the bucket is held level
         assert d["bucket_volume_truth_m3"] == pytest.approx(d["bucket_volume_after_lift_m3"], abs=1e-9)
-        for sh, (_, tilt) in zip(d["bucket_show"][::frames], sc.sensors.bucket_cam.show_holds):
-            R = np.asarray(sh["rotation"])
+        for k, (_, tilt) in enumerate(sc.sensors.bucket_cam.show_holds):
+            hold = d["bucket_show"][k * frames:(k + 1) * frames]
+            R = np.asarray(hold[0]["rotation"])
             assert -R[2, 2] == pytest.approx(math.cos(math.radians(tilt)), abs=0.01)  # the opening as planned
+            # held still through its burst (it once sagged 17 mm: the hold commanded the sagged strokes)
+            p = np.array([sh["position"] for sh in hold])
+            assert np.abs(p - p[0]).max() < 0.001, np.abs(p - p[0]).max()
 
 
 @pytest.fixture(scope="module")
@@ -128,19 +133,9 @@ def monitored(short_run):
     return run_pipeline(d / "recording.mcap", d / "truth.json")
 
 
-# the registered pose in the twin, with its one bucket camera on a post (measured on Scenario 2: 0.01-0.15 deg,
-# 0.8-2.1 mm, on the 2-dig test run up to 0.26 deg, 2.7 mm; the kinematics alone 1.1-2.3 mm): about the contract's
-# 2 mm / 0.2 deg, which holds on two-sided synthetic scans (tests/test_bucket_volume.py); with this view a full
-# bucket shows only its side plates and rims
-TWIN_POSE_DEG, TWIN_POSE_M = 0.3, 0.003
-# loads well under the strike plane, seen from the post, read low: measured -0.0011 to -0.0016 m3 on Scenarios 1-3
-# (the target allows 0.001 m3 there); not yet understood, so bounded here rather than hidden
-PARTIAL_LOAD_BIAS_M3 = 0.002
-
-
 def test_bucket_volume_and_pose_against_truth(monitored, short_run):
-    """The pipeline's loose volume per dig within contract.BUCKET_VOLUME of the simulator's for full loads (partial
-    ones within PARTIAL_LOAD_BIAS_M3 low), and the registered bucket pose within TWIN_POSE_* of the true one."""
+    """The pipeline's loose volume per dig within contract.BUCKET_VOLUME of the simulator's, and the registered
+    bucket pose within the contract's 2 mm / 0.2 deg of the true one."""
     st, truth = monitored, short_run["truth"]
     V = np.asarray(Bucket.load().mesh.vertices)
     acc = 0.0
@@ -148,17 +143,14 @@ def test_bucket_volume_and_pose_against_truth(monitored, short_run):
         e = st.bucket_volumes.digs[d["index"]]
         assert e.volume is not None and e.volume.accepted, e.note
         v_true = d["bucket_volume_truth_m3"]
-        if v_true >= 0.9 * Bucket.load().struck_m3:
-            assert BUCKET_VOLUME.within(e.volume_m3, v_true), (e.volume_m3, v_true)
-        else:  # a known defect (issue 8 note): loads well under the strike plane read 0.001-0.0016 m3 low
-            assert -PARTIAL_LOAD_BIAS_M3 <= e.volume_m3 - v_true <= BUCKET_VOLUME.tolerance(v_true), (e.volume_m3, v_true)
+        assert BUCKET_VOLUME.within(e.volume_m3, v_true), (e.volume_m3, v_true)
         acc += e.volume_m3
         assert e.accumulated_m3 == pytest.approx(acc, rel=1e-12)
         sh = d["bucket_show"][0]
         T_true = np.eye(4)
         T_true[:3, :3], T_true[:3, 3] = sh["rotation"], sh["position"]
         ang, dmax = pose_error(e.pose, T_true, V)
-        assert ang <= TWIN_POSE_DEG and dmax <= TWIN_POSE_M, (ang, dmax)
+        assert ang <= BUCKET_POSE_ROTATION_DEG and dmax <= BUCKET_POSE_TRANSLATION_M, (ang, dmax)
         assert 0 < e.volume.sigma_m3 < BUCKET_VOLUME.tolerance(v_true)
 
 

@@ -143,7 +143,7 @@ def test_pipeline_classifies_each_segment(short_run):
     from pipeline.monitor import run_pipeline
     rec, truth = short_run["dir"] / "recording.mcap", short_run["dir"] / "truth.json"
     st = run_pipeline(rec, truth)
-    segs = metrics_dict(st)["map5d"]["segments"]
+    segs = metrics_dict(st)["map5d"]["terrain_segments"]
     assert [s["name"] for s in segs] == ["segment_0"]
     s = segs[0]
     assert s["material_truth"] == "sand"
@@ -154,5 +154,5 @@ def test_pipeline_classifies_each_segment(short_run):
                                   {"name": "behind", "x": [-3.0, -2.5], "y": [0.0, 0.5]}])
     st = run_pipeline(rec, None, cfg)
     m = metrics_dict(st)["map5d"]
-    assert "material_truth" not in m["segments"][0] and m["segments"][0]["cnn_class"] == "sand"
-    assert m["segments"][1]["cnn_class"] is None and m["segments"][1]["note"]
+    assert "material_truth" not in m["terrain_segments"][0] and m["terrain_segments"][0]["cnn_class"] == "sand"
+    assert m["terrain_segments"][1]["cnn_class"] is None and m["terrain_segments"][1]["note"]

@@ -1,0 +1,263 @@
+"""The 5D map stages (issue 10; paper §5, §6.4): x, y, z, LiDAR intensity and the force index on one grid,
+segmented and classified, exported as LAS and PLY.
+
+Estimation stage `map5d`:
+- `/lidar/points` scans (x, y, z, intensity in the `lidar` frame of `/tf_static`) go to world through the
+  extrinsic (the registration table supports the extrinsic alone for the fixed LiDAR: README);
+- the scans within `map5d_window_s` after the reference capture make the reference map (the ground before
+  the digs), those after the last capture the final map (perception.map5d: elevation, count, variance,
+  intensity corrected for range and incidence);
+- per dig, the force index (perception.force_index: eq. 14 at the lowest tip point of penetrate/drag/curl,
+  from the LVDT strokes and the bucket cylinder's pressures) goes to the cells the bucket's edge swept in
+  those phases;
+- the final map's intensity layer is clustered into segments; each gets its intensity, force index and dig
+  depth (the reference surface minus the lowest dug cell), the soil CNN's class where a classified terrain
+  segment holds its centre, and a material from intensity alone and from the fused layers.
+Output stage `map5d_files`: map5d.las (LAS 1.4, extra dimensions force_index and soil_class) and map5d.ply.
+Scoring stage `map5d_truth`: each segment's true material, the majority of truth_terrain.npz's final top
+material over its cells.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from perception import force_index as fi
+from perception import map5d as m5
+from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME, LIDAR_POINTS,
+                                 TF_STATIC, WORLD)
+from perception.export5d import grid_to_points, write_las, write_ply
+from perception.kinematics import Linkage
+from perception.volume import polygon_mask
+from pipeline.bucket import _machine
+from pipeline.clouds import CloudError, pointcloud2_fields
+from pipeline.reading import static_extrinsic
+from pipeline.recording import RecordingError, iter_messages, load_proprio
+from pipeline.state import DigForce, Map5D, RunState, Segment5D
+
+MATERIALS = Path(__file__).resolve().parents[1] / "models" / "materials.yaml"
+NO_LIDAR = f"no LiDAR in the recording (no {LIDAR_POINTS} scans): no 5D map"
+
+
+def _ref_range(state: RunState) -> float:
+    """The LiDAR's intensity reference range (m): configured, else the recording's sensor record, else 3 m."""
+    if state.cfg.lidar_ref_range_m is not None:
+        return float(state.cfg.lidar_ref_range_m)
+    sc = state.metadata.record.get("scenario_config") if state.metadata else None
+    try:
+        return float(sc["sensors"]["lidar"]["intensity_ref_range_m"])
+    except (TypeError, KeyError, ValueError):
+        return 3.0
+
+
+def _scans(state: RunState):
+    """(extrinsic, [(t, xyz lidar frame, intensity)]) of the recording's LiDAR; no scans: (None, [])."""
+    path = state.recording
+    extr, scans = None, []
+    for m in iter_messages(path, {TF_STATIC, LIDAR_POINTS}):
+        if m.topic == TF_STATIC:
+            for tf in m.msg.transforms:
+                if tf.child_frame_id == LIDAR_FRAME:
+                    extr = static_extrinsic(tf, path)
+            continue
+        if m.msg.header.frame_id != LIDAR_FRAME:
+            raise RecordingError(f"{path}: {LIDAR_POINTS}: frame '{m.msg.header.frame_id}', expected {LIDAR_FRAME}")
+        try:
+            f = pointcloud2_fields(m.msg, ("intensity",))
+        except CloudError as exc:
+            raise RecordingError(f"{path}: {LIDAR_POINTS} at {m.t:.3f} s: {exc}") from None
+        ok = np.isfinite(f["intensity"])
+        scans.append((m.t, f["xyz"][ok], f["intensity"][ok]))
+    if scans and extr is None:
+        raise RecordingError(f"{path}: {TF_STATIC} has no transform {WORLD} -> {LIDAR_FRAME}")
+    return extr, scans
+
+
+def _build(grid_box, cell: float, scans, extr, t0: float, window: float, ref_range: float):
+    """A Grid5D of the scans within [t0, t0 + window] s, and how many there were."""
+    (x0, x1), (y0, y1) = grid_box
+    g = m5.make_grid((x0, x1), (y0, y1), cell)
+    R, t = extr
+    n = 0
+    for ts, p, inten in scans:
+        if t0 <= ts <= t0 + window and len(p):
+            m5.accumulate_scan(g, p @ R.T + t, inten, t, ref_range)
+            n += 1
+    return g, n
+
+
+def _events(state: RunState) -> list[tuple[float, int, str]]:
+    return [(m.t, int(m.msg.index), str(m.msg.phase)) for m in iter_messages(state.recording, {DIG_EVENTS})]
+
+
+def swept_cells(g, tip_xy: np.ndarray, half_width: float) -> np.ndarray:
+    """(ny, nx) bool: map cells whose centre lies within half_width (m) of the tip's path (K,2) m."""
+    X, Y = g.grid.centres()
+    c = np.column_stack([X.ravel(), Y.ravel()])
+    out = np.zeros(len(c), bool)
+    if len(tip_xy) == 1:
+        return (np.hypot(*(c - tip_xy[0]).T) <= half_width).reshape(X.shape)
+    for a, b in zip(tip_xy[:-1], tip_xy[1:]):
+        ab = b - a
+        u = np.clip(((c - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        out |= np.hypot(*(c - a - u[:, None] * ab).T) <= half_width
+    return out.reshape(X.shape)
+
+
+def _forces(state: RunState, g) -> dict[int, DigForce]:
+    """Per dig: the force index and the cells its bucket swept, into the map's force_index layer."""
+    try:
+        pro = load_proprio(state.recording)
+    except RecordingError as exc:
+        return {c.index: DigForce(c.index, None, None, None, None, note=str(exc)) for c in state.captures.digs}
+    machine = _machine(state)
+    lk = Linkage.from_machine(machine)
+    k = CYLINDERS.index(FORCE_INDEX_CYLINDER)
+    a_head, a_rod = float(machine.cylinder_array("head_area")[k]), float(machine.cylinder_array("rod_area")[k])
+    events = _events(state)
+    half = 0.5 * float(machine.bucket_width)
+    out = {}
+    key_h, key_r = (f"{FORCE_INDEX_CYLINDER}/{side}" for side in CHAMBERS)
+    if key_h not in pro.pressure or key_r not in pro.pressure:
+        return {c.index: DigForce(c.index, None, None, None, None, note="no bucket-cylinder pressures in the "
+                                  "recording: no force index") for c in state.captures.digs}
+    for c in state.captures.digs:
+        try:
+            d = fi.dig_force_index(lk, pro.t, pro.strokes, pro.swing, pro.pressure_t[key_h], pro.pressure[key_h],
+                                   np.interp(pro.pressure_t[key_h], pro.pressure_t[key_r], pro.pressure[key_r]),
+                                   a_head, a_rod, events, c.index)
+        except ValueError as exc:
+            out[c.index] = DigForce(c.index, None, None, None, None, note=str(exc))
+            continue
+        mask = fi.phase_mask(pro.t, events, c.index)
+        tip = fi.tip_positions(lk, pro.strokes[mask], pro.swing[mask])
+        cells = swept_cells(g, tip[:, :2], half)
+        if cells.any():
+            m5.assign_force_index(g, cells, d["force_index_n"])
+        out[c.index] = DigForce(c.index, d["force_index_n"], d["contact_point"], d["contact_time_s"],
+                                d["force_drag_median_n"], int(cells.sum()))
+    return out
+
+
+def _cnn_of(state: RunState, xy) -> tuple[str | None, float | None]:
+    """The soil CNN's class of the classified terrain segment holding point xy (m), if any (later ones win)."""
+    sc = state.soil_classes
+    if sc is None:
+        return None, None
+    hit = (None, None)
+    for s in sc.segments:
+        if s.cnn_class is not None and polygon_mask(np.array([xy[0]]), np.array([xy[1]]), s.polygon)[0]:
+            hit = (s.cnn_class, s.cnn_confidence)
+    return hit
+
+
+def _table(state: RunState) -> dict:
+    table = m5.load_material_table(state.cfg.materials or MATERIALS)
+    # the shipped soil CNN's classes are the material names: a material is its own CNN class
+    return {k: {"cnn_class": k, **v} for k, v in table.items()}
+
+
+def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
+    labels = m5.segment_intensity(g)
+    feats = m5.segment_features(g, labels)
+    K = len(feats["cells"])
+    # depth: the reference surface over the segment minus its lowest dug cell (Table 3's digging depth)
+    dug = np.isfinite(g.layers["force_index"])
+    depth = np.full(K, np.nan)
+    for k in range(K):
+        m = labels == k
+        r = ref.layers["elevation"][m]
+        if np.isfinite(r).any() and (m & dug).any():
+            e = g.layers["elevation"][m & dug]
+            if np.isfinite(e).any():
+                depth[k] = float(np.nanmedian(r) - np.nanmin(e))
+    feats["depth_m"] = depth
+    cnn = [_cnn_of(state, feats["centroid_xy"][k]) for k in range(K)]
+    feats["cnn_name"] = np.array([c[0] or "" for c in cnn], dtype=object)
+    feats["cnn_confidence"] = np.array([np.nan if c[1] is None else c[1] for c in cnn])
+    table = _table(state)
+    by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
+    by_f, post = m5.classify_segments(feats, table, m5.FUSED)
+    names = list(table)
+
+    def num(v):
+        return None if v is None or not math.isfinite(float(v)) else float(v)
+    segs = [Segment5D(k, int(feats["cells"][k]), [round(float(v), 4) for v in feats["centroid_xy"][k]],
+                      num(feats["intensity_mean"][k]), num(feats["intensity_std"][k]),
+                      num(feats["force_index_n"][k]), num(feats["depth_m"][k]), cnn[k][0], num(cnn[k][1]),
+                      by_i[k], by_f[k], {n: round(float(p), 4) for n, p in zip(names, post[k])})
+            for k in range(K)]
+    return labels, segs
+
+
+def map5d(state: RunState) -> Map5D:
+    """Estimation stage: the 5D map of the recording's LiDAR scans and dig forces, segmented and classified."""
+    extr, scans = _scans(state)
+    if not scans:
+        return Map5D(None, None, note=NO_LIDAR)
+    cfg = state.cfg
+    poly = np.asarray(state.region.polygon, float)
+    mgn = cfg.map5d_margin_m
+    box = ((poly[:, 0].min() - mgn, poly[:, 0].max() + mgn), (poly[:, 1].min() - mgn, poly[:, 1].max() + mgn))
+    ref_range = _ref_range(state)
+    caps = state.captures
+    ref, n_ref = _build(box, cfg.map5d_cell, scans, extr, caps.reference.t, cfg.map5d_window_s, ref_range)
+    last = caps.digs[-1].t if caps.digs else caps.reference.t
+    g, n = _build(box, cfg.map5d_cell, scans, extr, last, cfg.map5d_window_s, ref_range)
+    if n == 0:
+        return Map5D(None, None, scans=len(scans), note=f"no {LIDAR_POINTS} scan within {cfg.map5d_window_s} s "
+                                                          f"after the last capture: no 5D map")
+    forces = _forces(state, g)
+    X, Y = g.grid.centres()
+    roi = polygon_mask(X, Y, state.region.polygon)
+    cov = float((g.layers["count"][roi] > 0).mean()) if roi.any() else None
+    labels, segs = _segments(state, g, ref)
+    return Map5D(g, labels, segs, forces, n, n_ref, cov)
+
+
+def write_map5d(state: RunState) -> list[Path] | None:
+    """Output stage: map5d.las and map5d.ply in the run folder (one point per observed cell)."""
+    mp = state.map5d
+    if mp is None or mp.grid is None:
+        return None
+    pts = grid_to_points(mp.grid)
+    mp.las = write_las(state.out / "map5d.las", pts["xyz"], pts["intensity"], pts["force_index"], pts["soil_class"])
+    mp.ply = write_ply(state.out / "map5d.ply", pts["xyz"], pts["intensity"], pts["force_index"], pts["soil_class"])
+    return [mp.las, mp.ply]
+
+
+def map5d_truth(state: RunState) -> dict | None:
+    """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
+    cells (truth_terrain.npz beside the truth file), "force_index_n" / "contact_point": dig -> the simulator's
+    true net force (N) at the true contact point (m), where truth.json has them}."""
+    import json
+    mp = state.map5d
+    if mp is None or mp.grid is None:
+        return None
+    out: dict = {"segments": {}, "force_index_n": {}, "contact_point": {}}
+    try:
+        digs = json.loads(state.truth_path.read_text()).get("digs", [])
+    except (OSError, ValueError, AttributeError):
+        digs = []
+    for d in digs if isinstance(digs, list) else []:
+        if isinstance(d, dict) and isinstance(d.get("index"), int):
+            if isinstance(d.get("force_index_truth_n"), (int, float)):
+                out["force_index_n"][d["index"]] = float(d["force_index_truth_n"])
+            if isinstance(d.get("contact_point"), list) and len(d["contact_point"]) == 3:
+                out["contact_point"][d["index"]] = [float(v) for v in d["contact_point"]]
+    npz = state.truth_path.with_name("truth_terrain.npz")
+    if npz.is_file():
+        z = np.load(npz)
+        mat = np.asarray(z["material"])[-1]
+        names = [str(s) for s in z["material_names"]]
+        x0, y0, cell = float(z["x0"]), float(z["y0"]), float(z["cell"])
+        X, Y = mp.grid.grid.centres()
+        top = mat[np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1),
+                  np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)]
+        for s in mp.segments:
+            v = top[mp.labels == s.label]
+            if len(v):
+                out["segments"][s.label] = names[int(np.bincount(v.astype(int)).argmax())]
+    return out

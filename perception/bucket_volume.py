@@ -67,7 +67,8 @@ MIN_NORMAL_SPREAD = 1e-6    # below: the matched faces are one plane or two (num
 HEAP_MAX_M = 0.25           # points farther above the opening than this are not soil in the bucket
 CROP_MARGIN_M = 0.02        # beyond the guess's uncertainty: noise, and the mesh's own round-off
 DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in voxels of DENSE_VOXEL_M first
-DENSE_VOXEL_M = 0.002
+DENSE_VOXEL_M = 0.003
+VIEW_GROUP_M = 0.05         # viewpoints this close are one view (the frames of one hold)
 VOXEL_M = 0.003             # registration works on the scan averaged in voxels of this size
 NORMAL_RADIUS_M = 0.012     # neighbourhood for the scan's normals: several voxels, less than a facet
 NORMAL_NEIGHBOURS = 16
@@ -124,9 +125,10 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
     pb = pb[box]
     if vp is not None:
         vp = (vp[box] - T0[:3, 3]) @ T0[:3, :3]
-    elif len(pb) > DENSE_POINTS:
-        # a dense scan: its means in voxels far below the cell and the noise say as much, in less time
-        pb = _cell_means(pb, DENSE_VOXEL_M)
+    if len(pb) > DENSE_POINTS:
+        # a dense scan: its means in voxels far below the cell and the noise say as much, in less time; with
+        # viewpoints, per view (to VIEW_GROUP_M), so that the two sides of a plate seen from two holds never mix
+        pb, vp = _dense_means(pb, vp, DENSE_VOXEL_M)
     if len(pb) < MIN_BUCKET_POINTS:
         return _refused(T0, "no_bucket", f"registration rejected: no bucket in view ({len(pb)} of {len(pts)} "
                                          f"points lie within {grow:.3f} m of where the bucket should be)")
@@ -391,6 +393,21 @@ def _cell_means(p: np.ndarray, size: float) -> np.ndarray:
     inv, m = _cells(p, size)
     cnt = np.bincount(inv, minlength=m)
     return np.stack([np.bincount(inv, p[:, a], m) for a in range(3)], 1) / cnt[:, None]
+
+
+def _dense_means(p: np.ndarray, vp: np.ndarray | None, size: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Means of the points (and their viewpoints) in each cube of `size` m, per viewpoint group."""
+    if vp is None:
+        return _cell_means(p, size), None
+    _, g = np.unique(np.floor(vp / VIEW_GROUP_M).astype(np.int64), axis=0, return_inverse=True)
+    k = np.floor((p - p.min(axis=0)) / size).astype(np.int64)
+    n = k.max(axis=0) + 1
+    _, inv = np.unique(((g.ravel() * n[0] + k[:, 0]) * n[1] + k[:, 1]) * n[2] + k[:, 2], return_inverse=True)
+    inv = inv.ravel()
+    m = int(inv.max()) + 1
+    cnt = np.bincount(inv, minlength=m)[:, None]
+    mean = lambda a: np.stack([np.bincount(inv, a[:, j], m) for j in range(3)], 1) / cnt  # noqa: E731
+    return mean(p), mean(vp)
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:

@@ -28,6 +28,8 @@ def write_plots(state: RunState) -> list[Path]:
     paths += bucket_plots(state, plt, plots)
     if state.soil_classes is not None and state.soil_classes.model_info.get("heldout"):
         paths.append(_soil_confusion(state, plt, plots / "soil_confusion.png"))
+    if state.map5d is not None and state.map5d.grid is not None:
+        paths.append(_map5d(state, plt, plots / "map5d.png"))
     return paths
 
 
@@ -208,6 +210,40 @@ def _soil_confusion(state: RunState, plt, path: Path) -> Path:
                  + ("\n(red: this run's segments)" if truth else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _map5d(state: RunState, plt, path: Path) -> Path:
+    """Like the paper's Fig. 28: the 5D map's corrected intensity, elevation and force index, and its segments
+    with the fused material (and, with truth, the true one)."""
+    mp = state.map5d
+    g, L = mp.grid.grid, mp.grid.layers
+    ext = [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+    fig, ax = plt.subplots(1, 4, figsize=(17, 4.6))
+    panels = [("corrected intensity (counts)", L["intensity_mean"], "viridis"),
+              ("elevation (m)", L["elevation"], "terrain"), ("force index (N)", L["force_index"], "magma")]
+    for a, (title, v, cmap) in zip(ax, panels):
+        im = a.imshow(v, origin="lower", extent=ext, cmap=cmap, interpolation="nearest")
+        fig.colorbar(im, ax=a, shrink=0.8)
+        a.set_title(title, fontsize=9)
+    lab = np.where(mp.labels >= 0, mp.labels, np.nan).astype(float)
+    ax[3].imshow(lab, origin="lower", extent=ext, cmap="tab10", interpolation="nearest", vmin=0, vmax=9)
+    truth = (state.map5d_truth or {}).get("segments", {}) if state.map5d_truth else {}
+    for s in mp.segments:
+        t = truth.get(s.label)
+        txt = s.material_estimate.replace("natural_ground_", "NG").replace("sand_soil_mixture", "mixture")
+        if t is not None and t != s.material_estimate:
+            txt += f"\n(true {t.replace('natural_ground_', 'NG').replace('sand_soil_mixture', 'mixture')})"
+        ax[3].text(*s.centroid_xy, txt, ha="center", va="center", fontsize=7,
+                   bbox={"fc": "white", "alpha": 0.7, "lw": 0})
+    ax[3].set_title("segments: material from the fused layers", fontsize=9)
+    for a in ax:
+        a.set_xlabel("x (m)")
+        a.set_aspect("equal")
+    ax[0].set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 

@@ -9,6 +9,7 @@ from pipeline import calibration as cal
 from pipeline.state import CalibrationFit, DigEstimate, RunState
 
 SOIL_PLOT = "soil_confusion.png"
+MAP5D_PLOT = "map5d.png"
 BUCKET_PLOTS = ("bucket_vs_ground.png", "calibration_fit.png", "bucket_registration.png")  # plots.py writes them
 
 
@@ -92,6 +93,45 @@ def soil_rows(state: RunState) -> list[str]:
             lines.append(f"| {s.name} | {cls} | {_fmt(s.cnn_confidence, 3)} | {crops} | {t or '—'} | {ok} |")
         lines.append("")
     return lines
+
+
+def map5d_rows(state: RunState) -> list[str]:
+    """The 5D map: a Table 3 analogue per map segment beside its true material, the force index per dig."""
+    mp = state.map5d
+    if mp is None:
+        return []
+    lines = ["## 5D map (paper §5, §6.4, Table 3)", ""]
+    if mp.grid is None:
+        return lines + [f"**Note:** {mp.note}", ""]
+    g = mp.grid.grid
+    lines += [f"LiDAR scans in `world` by the extrinsic: {mp.reference_scans} before the digs, {mp.scans} after "
+              f"the last; cells of {g.cell} m; {_fmt(100 * mp.coverage, 1) if mp.coverage is not None else '—'} % "
+              "of the dig region's cells observed. Intensity corrected for range and incidence; force index: the "
+              "bucket cylinder's net force (eq. 14) at each dig's contact point, on the cells its edge swept. "
+              "Files: `map5d.las` (LAS 1.4, extra dimensions force_index, soil_class), `map5d.ply`.", ""]
+    truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
+    lines += ["| segment | cells | intensity | force index (N) | dig depth (m) | CNN class | material (intensity) "
+              "| material (fused) | true material |", "|---|---|---|---|---|---|---|---|---|"]
+    hits = [0, 0]
+    for s in mp.segments:
+        t = None if truth is None else truth.get(s.label)
+        hits[0] += t == s.material_intensity
+        hits[1] += t == s.material_estimate
+        lines.append(f"| map_segment_{s.label} | {s.cells} | {_fmt(s.intensity_mean, 1)} | "
+                     f"{_fmt(s.force_index_n, 0)} | {_fmt(s.depth_m, 3)} | {s.cnn_class or '—'} | "
+                     f"{s.material_intensity} | {s.material_estimate} | {t or '—'} |")
+    if truth is not None and mp.segments:
+        n = len(mp.segments)
+        lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
+                  "the fused layers (intensity, force index, depth, CNN)."]
+    ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
+    lines += ["", "| dig | force index (N) | drag median (N) | contact point (m) | map cells | true force (N) |",
+              "|---|---|---|---|---|---|"]
+    for i, f in sorted(mp.forces.items()):
+        cp = "—" if f.contact_point is None else ", ".join(f"{v:.3f}" for v in f.contact_point)
+        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(f.force_drag_median_n, 0)} | {cp} | {f.cells} | "
+                     f"{_fmt(ft.get(i), 0)} |" + (f" {f.note}" if f.note else ""))
+    return lines + [""]
 
 
 def _within(text: str) -> str:
@@ -198,7 +238,7 @@ def write_report(state: RunState) -> Path:
              f"Target (DESIGN.md): accumulated ground volume within {head} of truth{', ' + tail if tail else ''}.",
              "", *dig_rows(state), "", *[f"**Note:** {n}" for n in notices(state)], ""]
     for p in state.plots or []:
-        if p.name == SOIL_PLOT or p.name in BUCKET_PLOTS:
+        if p.name in (SOIL_PLOT, MAP5D_PLOT) or p.name in BUCKET_PLOTS:
             continue
         lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines += bucket_rows(state)
@@ -208,6 +248,10 @@ def write_report(state: RunState) -> Path:
     lines += soil_rows(state)
     for p in state.plots or []:
         if p.name == SOIL_PLOT:
+            lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
+    lines += map5d_rows(state)
+    for p in state.plots or []:
+        if p.name == MAP5D_PLOT:
             lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines.append("Timing: " + ", ".join(f"{k} {v:.1f} s" for k, v in state.timing_s.items()))
     state.out.mkdir(parents=True, exist_ok=True)

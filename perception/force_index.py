@@ -2,8 +2,10 @@
 
 F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
 point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
-kinematics); the force index is F at that moment. A robust alternative is the median of F over the drag,
-which one pressure spike or an ambiguous lowest point (a flat drag) cannot move much.
+kinematics); the force index is F at that moment (by default the mean over +-0.1 s, which averages the pressure
+noise and the blade's tick-to-tick chatter). A robust alternative is the median of F over the drag, which one
+pressure spike or an ambiguous lowest point (a flat drag, a stopped bucket between drag and curl) cannot move
+much; experiments/FORCE_CALIBRATION.md says why the 5D map should prefer it in the twin.
 Pure functions on arrays: no simulator, no recording reader.
 """
 from __future__ import annotations

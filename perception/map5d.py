@@ -27,8 +27,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from perception.heightmap import Grid
 
@@ -51,6 +49,18 @@ CNN_P_CLIP = (0.02, 0.98)  # a CNN confidence never makes a material impossible 
 # noise stay well below 0.4 (22 deg).
 LAYER_EDGE_SLOPE = 0.4
 EDGE_SIGMAS = 3.0  # ... and only where the step is this many sigmas of its own noise (cell variance / count)
+# Region merging: two adjacent regions join while their mean log intensities differ by under MERGE_Z standard
+# errors (Welch); a region's variance starts from the map's cell scatter, held as MERGE_PRIOR_DOF cells.
+MERGE_Z = 3.0
+MERGE_PRIOR_DOF = 4.0
+# ... and the test's floor: the relative accuracy of a region's mean (normals, range gain, calibration), 4 %.
+# A region's i.i.d. standard error falls below it as the region grows, while the map's errors are spatially
+# correlated (a slow drift across the ground); with z = 3 regions differing by under ~12 % merge (Table 3's
+# different reflectivities differ by 25 % or more).
+MERGE_TAU = 0.04
+# A segment needs a core (2x2 opening of its non-edge cells) of this area, m^2: a third of a 0.55 x 0.6 m patch,
+# what is left of one when its mixed boundary and its layer edges are trimmed.
+MIN_SEGMENT_AREA_M2 = 0.1
 INTENSITY_ONLY = ("intensity",)
 FUSED = ("intensity", "force", "depth", "cnn")
 
@@ -331,65 +341,220 @@ def _nan_median3(v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(v), np.nanmedian(stack, axis=0), np.nan)
 
 
-def intensity_levels(values: np.ndarray, min_cells: int, separation: float, bin_width: float = 0.5) -> np.ndarray:
-    """Modes of the cell-intensity histogram, counts: peaks at least `separation` apart holding >= min_cells."""
-    from scipy.signal import find_peaks
+def layer_edges(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> tuple[np.ndarray, np.ndarray]:
+    """Breaks between 4-neighbours, (ny, nx-1) along x and (ny-1, nx) along y, at a layer's edge: a step
+    |dz| / cell above `max_slope` between two undug cells (a dig's own pit, where the force index is set, does
+    not break) by more than EDGE_SIGMAS of the step's noise (cells of one or few returns never break), where
+    the slope across two cells (the central difference at either cell) is as steep and as sure. A single step
+    on rough ground, its neighbours level again, is the cells' relief and no edge."""
+    bx = np.zeros((g.shape[0], g.shape[1] - 1), bool)
+    by = np.zeros((g.shape[0] - 1, g.shape[1]), bool)
+    if max_slope is None:
+        return bx, by
+    z = g.layers["elevation"]
+    undug = ~np.isfinite(g.layers["force_index"])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s2 = g.layers["variance"] / g.layers["count"]  # squared standard error of each cell's mean z
+    step = max_slope * g.grid.cell
 
-    v = values[np.isfinite(values)]
-    if v.size == 0:
-        return np.zeros(0)
-    lo, hi = math.floor(v.min()) - 2 * separation, math.ceil(v.max()) + 2 * separation
-    edges = np.arange(lo, hi + bin_width, bin_width)
-    h, _ = np.histogram(v, edges)
-    # smooth by a quarter of the separation: a patch's spread of cell means becomes one peak
-    hs = ndimage.gaussian_filter1d(h.astype(float), max(separation / 4 / bin_width, 1.0))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    peaks, _ = find_peaks(hs, distance=max(int(separation / bin_width), 1))
-    held = [int((np.abs(v - centres[k]) < separation / 2).sum()) for k in peaks]
-    keep = [k for k, n in zip(peaks, held) if n >= min_cells]
-    if not keep:  # no level holds min_cells: the map is one region at its busiest level
-        keep = [peaks[int(np.argmax(held))]] if len(peaks) else [int(np.argmax(hs))]
-    return centres[np.asarray(keep, dtype=int)]
+    def sure(dz, sa, sb, span):
+        with np.errstate(invalid="ignore"):
+            return (np.abs(dz) > span * step) & (np.abs(dz) > EDGE_SIGMAS * np.sqrt(sa + sb))  # NaN: no
+
+    def steep(axis: int) -> np.ndarray:
+        """Cells whose central difference along `axis` is a sure slope above max_slope."""
+        zp = np.pad(z, [(1, 1) if a == axis else (0, 0) for a in range(2)], constant_values=np.nan)
+        sp = np.pad(s2, [(1, 1) if a == axis else (0, 0) for a in range(2)], constant_values=np.nan)
+        hi = [slice(None)] * 2
+        lo = [slice(None)] * 2
+        hi[axis], lo[axis] = slice(2, None), slice(0, -2)
+        return sure(zp[tuple(hi)] - zp[tuple(lo)], sp[tuple(hi)], sp[tuple(lo)], 2.0)
+
+    cx, cy = steep(1), steep(0)
+    bx |= sure(z[:, 1:] - z[:, :-1], s2[:, 1:], s2[:, :-1], 1.0) & undug[:, :-1] & undug[:, 1:] \
+        & (cx[:, :-1] | cx[:, 1:])
+    by |= sure(z[1:, :] - z[:-1, :], s2[1:, :], s2[:-1, :], 1.0) & undug[:-1, :] & undug[1:, :] \
+        & (cy[:-1, :] | cy[1:, :])
+    return bx, by
 
 
-def _components(levels: np.ndarray, breaks_x: np.ndarray, breaks_y: np.ndarray) -> np.ndarray:
-    """Connected components of equal level codes (-1: no cell), 4-connected, never across a break."""
-    ny, nx = levels.shape
+def edge_cells(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> np.ndarray:
+    """(ny, nx) bool: cells whose intensity the normals bias. The normals are slopes smoothed over 3x3 cells
+    (elevation_normals), so (a) on either side of a layer-edge break (layer_edges) a ramp facing the sensor
+    reads high, one facing away low, and the flat cells beside it inherit part of its tilt; (b) on a slope
+    steeper than max_slope (a pit's wall), an error of the normal moves cos(theta) the most. A wide area of
+    breaks, cells all round (3x3) on breaks too, is a dug surface the map holds no force index for, not a rim:
+    its inner cells stay unless steep."""
+    e = np.zeros(g.shape, bool)
+    if max_slope is None:
+        return e
+    bx, by = layer_edges(g, max_slope)
+    e[:, :-1] |= bx
+    e[:, 1:] |= bx
+    e[:-1, :] |= by
+    e[1:, :] |= by
+    # an unknown cell (a hole in a pit's returns) counts as on a break here: it does not end a wide area
+    e &= ~ndimage.binary_erosion(e | ~np.isfinite(g.layers["elevation"]), np.ones((3, 3), bool), border_value=0)
+    n = elevation_normals(g.layers["elevation"], g.grid.cell)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tilt = np.hypot(n[..., 0], n[..., 1]) / n[..., 2]  # |grad z| of the smoothed surface
+    return e | ((tilt > max_slope) & np.isfinite(g.layers["elevation"]))
+
+
+def _region_core(m: np.ndarray) -> np.ndarray:
+    """A region's core: its opening by a 2x2 square (the union of the 2x2 blocks inside it). A one-cell strip
+    (a patch's mixed boundary row, a layer's ramp) has none; a compact patch keeps nearly all its cells."""
+    return ndimage.binary_opening(m, np.ones((2, 2), bool), border_value=0)
+
+
+def _log_scale(u: np.ndarray, ex: np.ndarray, ey: np.ndarray) -> float:
+    """Robust sigma of one cell's log intensity about its region's: 1.4826 MAD of the 4-neighbour differences
+    over sqrt 2. Most neighbour pairs lie inside one material, so the median sees the within-material scatter
+    (the boundary pairs are outliers to it)."""
+    d = np.concatenate([np.abs(u[:, 1:] - u[:, :-1])[ex], np.abs(u[1:, :] - u[:-1, :])[ey]])
+    return float(1.4826 * np.median(d) / math.sqrt(2)) if d.size else 0.0
+
+
+def _merge_regions(u: np.ndarray, ex: np.ndarray, ey: np.ndarray, sigma0: float, z: float,
+                   init: np.ndarray | None = None, prior_dof: float = MERGE_PRIOR_DOF,
+                   tau: float = MERGE_TAU) -> np.ndarray:
+    """Greedy region merging on the 4-neighbour graph (ex, ey: usable edges) from the regions `init` (-1:
+    none; default every cell its own): repeatedly join the adjacent pair whose means of u differ least in
+    Welch's t, until the smallest t exceeds z; tau^2 adds to the squared standard error of the difference. A
+    region's variance is its cells' sample variance shrunk toward sigma0^2 by prior_dof pseudo-cells (a single
+    cell has no variance of its own). Returns (ny, nx) region ids (-1 where init is -1 or, by default, u NaN)."""
+    import heapq
+
+    ny, nx = u.shape
     idx = np.arange(ny * nx).reshape(ny, nx)
-    ex = (levels[:, :-1] == levels[:, 1:]) & (levels[:, :-1] >= 0) & ~breaks_x
-    ey = (levels[:-1, :] == levels[1:, :]) & (levels[:-1, :] >= 0) & ~breaks_y
-    a = np.concatenate([idx[:, :-1][ex], idx[:-1, :][ey]])
-    b = np.concatenate([idx[:, 1:][ex], idx[1:, :][ey]])
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(ny * nx, ny * nx))
-    _, lab = connected_components(graph, directed=False)
-    lab = lab.reshape(ny, nx)
-    lab = np.where(levels >= 0, lab, -1)
-    # dense labels 0..K-1 in raster order of first appearance: deterministic
+    start = np.where(np.isfinite(u), idx, -1) if init is None else np.asarray(init)
+    lab0 = start.ravel()
+    a = np.concatenate([lab0.reshape(ny, nx)[:, :-1][ex], lab0.reshape(ny, nx)[:-1, :][ey]])
+    b = np.concatenate([lab0.reshape(ny, nx)[:, 1:][ex], lab0.reshape(ny, nx)[1:, :][ey]])
+    keep = (a >= 0) & (b >= 0) & (a != b)
+    pairs = {(int(min(p, q)), int(max(p, q))) for p, q in zip(a[keep], b[keep])}
+    uf = u.ravel()
+    has = (lab0 >= 0) & np.isfinite(uf)
+    size = ny * nx if init is None else max(int(lab0.max()) + 1, 1)
+    n = np.bincount(lab0[has], minlength=size).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, np.bincount(lab0[has], uf[has], minlength=size) / n, 0.0)
+    m2 = np.bincount(lab0[has], (uf[has] - mean[lab0[has]]) ** 2, minlength=size)
+    parent = np.arange(size)
+    nbrs: dict[int, set[int]] = {int(k): set() for k in np.unique(lab0[lab0 >= 0])}
+    for p, q in pairs:
+        nbrs[p].add(q)
+        nbrs[q].add(p)
+    s0 = prior_dof * sigma0 * sigma0
+
+    def cost(p: int, q: int) -> float:
+        if n[p] == 0 or n[q] == 0:
+            return math.inf  # a region without a value is never judged
+        vp = (s0 + m2[p]) / (prior_dof + n[p] - 1)
+        vq = (s0 + m2[q]) / (prior_dof + n[q] - 1)
+        se = math.sqrt(vp / n[p] + vq / n[q] + tau * tau)
+        return abs(mean[p] - mean[q]) / se
+
+    version = np.zeros(size, np.int64)
+    heap = [(cost(p, q), p, q, 0, 0) for p, q in sorted(pairs)]
+    heapq.heapify(heap)
+    while heap:
+        t, p, q, vp, vq = heapq.heappop(heap)
+        if t > z:
+            break
+        if parent[p] != p or parent[q] != q or version[p] != vp or version[q] != vq:
+            continue  # stale: one side has merged since
+        # Chan's merge of the two regions' moments; q joins p
+        nn = n[p] + n[q]
+        delta = mean[q] - mean[p]
+        mean[p] += delta * n[q] / nn
+        m2[p] += m2[q] + delta * delta * n[p] * n[q] / nn
+        n[p] = nn
+        parent[q] = p
+        version[p] += 1
+        nbrs[p] |= nbrs.pop(q)
+        nbrs[p].discard(p)
+        nbrs[p].discard(q)
+        for r in list(nbrs[p]):
+            nbrs[r].discard(q)
+            nbrs[r].add(p)
+            heapq.heappush(heap, (cost(p, r), p, r, int(version[p]), int(version[r])))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    roots = np.array([root(k) for k in range(size)])
+    return np.where(start >= 0, roots[np.maximum(start, 0)], -1)
+
+
+def _dense(lab: np.ndarray) -> np.ndarray:
+    """Labels renumbered 0..K-1 in raster order of first appearance (deterministic); -1 stays."""
     u, first = np.unique(lab[lab >= 0], return_index=True)
-    order = u[np.argsort(first)]
-    remap = np.full(ny * nx, -1)
-    remap[order] = np.arange(len(order))
+    remap = np.full(int(lab.max()) + 1 if lab.size and lab.max() >= 0 else 1, -1)
+    remap[u[np.argsort(first)]] = np.arange(len(u))
     return np.where(lab >= 0, remap[np.maximum(lab, 0)], -1)
 
 
-def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.ndarray:
-    """Merge every region whose core (itself eroded by one cell) is under min_cells into the touching region of
-    nearest mean intensity, smallest first, until none is left. The core test also folds thin strips (a
-    patch's mixed boundary row, the ramp of a dumped layer's edge) long enough to pass a plain cell count."""
-    lab = labels.copy()
+def _region_means(lab: np.ndarray, u: np.ndarray, use: np.ndarray) -> dict[int, float]:
+    """Mean of u over each region's `use` cells (all its cells where it has none usable)."""
+    out = {}
+    for k in np.unique(lab[lab >= 0]):
+        m = lab == k
+        mu = m & use & np.isfinite(u)
+        out[int(k)] = float(np.mean(u[mu])) if mu.any() else float(np.nanmean(np.where(m, u, np.nan))) \
+            if np.isfinite(u[m]).any() else math.nan
+    return out
+
+
+def _attach(lab: np.ndarray, u: np.ndarray, free: np.ndarray, means: dict[int, float],
+            bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+    """Give each `free` cell, nearest first, the touching region whose mean is nearest its own value (a
+    cell without a value: the region it touches most), never across a split_by break (bx, by)."""
+    lab = lab.copy()
+    ny, nx = lab.shape
+    while True:
+        todo = free & (lab < 0)
+        cand = []  # (row, col, neighbour label) of every free cell beside a labelled one
+        for dj, di, br in ((0, 1, bx), (0, -1, bx), (1, 0, by), (-1, 0, by)):
+            nb = np.full(lab.shape, -1)
+            ok = np.zeros(lab.shape, bool)
+            if di == 1:
+                nb[:, :-1], ok[:, :-1] = lab[:, 1:], ~br
+            elif di == -1:
+                nb[:, 1:], ok[:, 1:] = lab[:, :-1], ~br
+            elif dj == 1:
+                nb[:-1, :], ok[:-1, :] = lab[1:, :], ~br
+            else:
+                nb[1:, :], ok[1:, :] = lab[:-1, :], ~br
+            jj, ii = np.nonzero(todo & ok & (nb >= 0))
+            cand += list(zip(jj.tolist(), ii.tolist(), nb[jj, ii].tolist()))
+        if not cand:
+            return lab
+        by_cell: dict[tuple[int, int], list[int]] = {}
+        for j, i, k in cand:
+            by_cell.setdefault((j, i), []).append(k)
+        for (j, i), ks in by_cell.items():  # one ring at a time: a cell's choice never sees this ring's others
+            if np.isfinite(u[j, i]) and any(np.isfinite(means[k]) for k in ks):
+                lab[j, i] = min(ks, key=lambda k: (abs(means[k] - u[j, i]) if np.isfinite(means[k])
+                                                   else math.inf, k))
+            else:
+                lab[j, i] = max(set(ks), key=lambda k: (ks.count(k), -k))
+
+
+def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells: float) -> np.ndarray:
+    """Fold every region whose core (_region_core of its interior cells) holds fewer than min_cells cells into
+    the touching region of nearest mean, smallest first, until none is left; isolated ones are dropped (-1)."""
+    lab = lab.copy()
     four = ndimage.generate_binary_structure(2, 1)
     while True:
         ids = np.unique(lab[lab >= 0])
-        if ids.size == 0:
-            return lab
-        objs = ndimage.find_objects(lab + 1)
-        cores = {}
-        for k in ids:
-            sl = objs[k]
-            sl = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
-            m = lab[sl] == k
-            cores[k] = int(ndimage.binary_erosion(m, four, border_value=1).sum())
+        cores = {int(k): int(_region_core((lab == k) & interior).sum()) for k in ids}
         small = sorted((c, k) for k, c in cores.items() if c < min_cells)
+        if not small:
+            break
+        means = _region_means(lab, u, interior)
         merged = False
         for _, k in small:
             m = lab == k
@@ -397,81 +562,120 @@ def _merge_small(labels: np.ndarray, values: np.ndarray, min_cells: int) -> np.n
             nbrs = np.unique(lab[ring])
             if nbrs.size == 0:
                 continue
-            mk = np.nanmean(values[m]) if np.isfinite(values[m]).any() else np.nan
-            means = np.array([np.nanmean(values[lab == q]) for q in nbrs])
-            best = nbrs[np.nanargmin(np.abs(means - mk))] if np.isfinite(mk) and np.isfinite(means).any() \
-                else nbrs[np.argmax([np.sum(lab[ring] == q) for q in nbrs])]
+            mk = means[k]
+            if np.isfinite(mk) and any(np.isfinite(means[int(q)]) for q in nbrs):
+                best = min(nbrs.tolist(), key=lambda q: (abs(means[q] - mk) if np.isfinite(means[q]) else math.inf))
+            else:
+                best = int(nbrs[np.argmax([np.sum(lab[ring] == q) for q in nbrs])])
             lab[m] = best
             merged = True
+            break  # one at a time: the next smallest sees the merged means
         if not merged:
             break
-    # isolated tiny regions (no neighbour) stay unsegmented; relabel densely
     for k in np.unique(lab[lab >= 0]):
         m = lab == k
-        if int(ndimage.binary_erosion(m, four, border_value=1).sum()) < min_cells and m.sum() < min_cells:
+        if _region_core(m & interior).sum() < min_cells and not (ndimage.binary_dilation(m, four) & ~m
+                                                                  & (lab >= 0)).any():
             lab[m] = -1
-    u, first = np.unique(lab[lab >= 0], return_index=True)
-    out = np.full_like(lab, -1)
-    for new, old in enumerate(u[np.argsort(first)]):
-        out[lab == old] = new
-    return out
+    return _dense(lab)
 
 
-def segment_intensity(g: Grid5D, min_cells: int = 20, separation: float = 4.0,
-                      max_slope: float | None = LAYER_EDGE_SLOPE,
-                      split_by: np.ndarray | None = None) -> np.ndarray:
-    """(ny, nx) int segment label from the map alone: connected regions of one intensity level (-1: no
-    intensity, or an isolated region under min_cells).
+def _segment_cells(logv: np.ndarray, interior: np.ndarray, ex: np.ndarray, ey: np.ndarray, z: float,
+                   need: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Regions of the interior cells (merge, fold the small, merge again) and the smoothed log values behind
+    them, with the cell scatter sigma0 (log) they were tested against."""
+    u = _nan_median3(np.where(interior, logv, np.nan))
+    # the scatter of the raw cells: the smoothed ones are equal to their neighbours too often to show it;
+    # floored so that a noiseless synthetic map still merges its equal cells
+    sigma0 = max(_log_scale(np.where(interior, logv, np.nan), ex, ey), 1e-3)
+    lab = _merge_regions(u, ex, ey, sigma0, z)
+    lab = _merge_small(lab, u, interior, need)
+    # the folds join regions that touched only through small ones: test those pairs too
+    return _dense(_merge_regions(u, ex, ey, sigma0, z, init=lab)), u, sigma0
 
-    1. smooth intensity_mean with a 3x3 median (keeps the edges of patches);
-    2. levels: modes of the cells' histogram at least `separation` counts apart (4: the issue's targets
-       separate reflectivities >= 5 apart), each cell to its nearest level;
-    3. connected components of equal level, never across an edge whose slope |dz| / cell exceeds
-       `max_slope` between two undug cells (the edge of a dumped layer; a dig's own pit, where the force index
-       is set, does not split) by more than EDGE_SIGMAS of the step's noise (cells of one or few returns never
-       split), nor between cells of different non-negative `split_by` codes (e.g. the CNN's soil_class);
-       max_slope=None and split_by=None turn either off;
-    4. regions whose one-cell-eroded core has fewer than `min_cells` cells merge into the touching region of
-       nearest intensity.
+
+def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: float = MERGE_Z,
+                      max_slope: float | None = LAYER_EDGE_SLOPE, split_by: np.ndarray | None = None,
+                      min_cells: int | None = None, trim_slope: float | None = LAYER_EDGE_SLOPE) -> np.ndarray:
+    """(ny, nx) int segment label from the map alone: regions of one intensity (-1: no intensity, or an
+    isolated region without a core of min_area_m2).
+
+    1. edge cells (edge_cells at trim_slope; None: none): their intensity is biased by the normals, so they
+       neither seed nor measure regions;
+    2. robust cell values: log intensity_mean, each interior cell the median of the interior cells of its 3x3
+       (a cell of a few returns does not stand alone); log, as the cells' scatter grows with the reflectivity
+       (the normals' errors scale it);
+    3. region merging of the interior cells: adjacent regions join while Welch's t of their means stays under
+       z, each region's variance shrunk toward the map's own cell scatter (_log_scale) and floored by
+       MERGE_TAU; never across a layer edge, nor between cells of different non-negative `split_by` codes
+       (e.g. the CNN's soil_class);
+    4. regions whose core (the 2x2 opening of their interior cells: a one-cell strip has none) is under
+       min_area_m2 (min_cells cells, if given) fold into the touching region of nearest mean;
+    5. each edge cell joins the touching segment nearest its value (a patch that is all edge cells, e.g.
+       one dug all over where the map holds no force index, is not found: it has no interior); then segments
+       that meet, not across a break (layer_edges at max_slope; None: none) nor a split_by code, merge by
+       the same test as in 3.
     """
-    v = _nan_median3(g.layers["intensity_mean"])
-    known = np.isfinite(v)
+    raw = g.layers["intensity_mean"]
+    known = np.isfinite(raw) & (raw > 0)
     if not known.any():
         raise ValueError("intensity_mean: no cell has an intensity; accumulate a scan first")
-    lv = intensity_levels(v, min_cells, separation)
-    levels = np.full(g.shape, -1)
-    levels[known] = np.argmin(np.abs(v[known][:, None] - lv[None, :]), axis=1)
-    bx = np.zeros((g.shape[0], g.shape[1] - 1), bool)
-    by = np.zeros((g.shape[0] - 1, g.shape[1]), bool)
-    if max_slope is not None:
-        z = g.layers["elevation"]
-        undug = ~np.isfinite(g.layers["force_index"])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            s2 = g.layers["variance"] / g.layers["count"]  # squared standard error of each cell's mean z
-        step = max_slope * g.grid.cell
-
-        def breaks(za, zb, sa, sb, ua, ub):
-            with np.errstate(invalid="ignore"):
-                dz = np.abs(zb - za)
-                return (dz > step) & (dz > EDGE_SIGMAS * np.sqrt(sa + sb)) & ua & ub  # NaN: no evidence
-
-        bx |= breaks(z[:, :-1], z[:, 1:], s2[:, :-1], s2[:, 1:], undug[:, :-1], undug[:, 1:])
-        by |= breaks(z[:-1, :], z[1:, :], s2[:-1, :], s2[1:, :], undug[:-1, :], undug[1:, :])
+    cell = g.grid.cell
+    need = float(min_cells) if min_cells is not None else _positive(min_area_m2, "min_area_m2") / (cell * cell)
+    bx, by = layer_edges(g, max_slope)
+    sx = np.zeros_like(bx)
+    sy = np.zeros_like(by)
     if split_by is not None:
         s = np.asarray(split_by)
         if s.shape != g.shape:
             raise ValueError(f"split_by: shape {s.shape} does not match the grid {g.shape}")
-        bx |= (s[:, 1:] != s[:, :-1]) & (s[:, 1:] >= 0) & (s[:, :-1] >= 0)
-        by |= (s[1:, :] != s[:-1, :]) & (s[1:, :] >= 0) & (s[:-1, :] >= 0)
-    return _merge_small(_components(levels, bx, by), v, min_cells)
+        sx = (s[:, 1:] != s[:, :-1]) & (s[:, 1:] >= 0) & (s[:, :-1] >= 0)
+        sy = (s[1:, :] != s[:-1, :]) & (s[1:, :] >= 0) & (s[:-1, :] >= 0)
+    edge = edge_cells(g, trim_slope)
+    interior = known & ~edge
+    if not interior.any():  # all edge: measure what there is
+        interior = known
+    with np.errstate(invalid="ignore", divide="ignore"):
+        logv = np.where(known, np.log(np.where(known, raw, 1.0)), np.nan)
+    ex = interior[:, :-1] & interior[:, 1:] & ~bx & ~sx
+    ey = interior[:-1, :] & interior[1:, :] & ~by & ~sy
+    lab, u, sigma0 = _segment_cells(logv, interior, ex, ey, z, need)
+    means = _region_means(lab, u, interior)
+    measured = interior & (lab >= 0)  # what each segment's mean stands on; attached cells do not move it
+    lab = _attach(lab, logv, known & (lab < 0), means, sx, sy)
+    # edge cells no longer cut: regions they alone kept apart (a dig's walls around its floor, a step with no
+    # sure break) meet now; test those pairs too, on the interior cells' values, never across a break
+    # ... where most of their shared boundary is no break: a layer's ramp is breaks nearly all along, and a
+    # few gentle pairs at its foot do not join what it separates
+    ax, ay = _open_boundaries(lab, bx | sx, by | sy)
+    return _dense(_merge_regions(np.where(measured, u, np.nan), ax, ay, sigma0, z, init=lab))
+
+
+def _open_boundaries(lab: np.ndarray, bx: np.ndarray, by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """4-neighbour pairs (along x, along y) of two labelled cells, not a break, between regions whose shared
+    boundary has more such pairs than breaks."""
+    pa = np.concatenate([lab[:, :-1].ravel(), lab[:-1, :].ravel()])
+    pb = np.concatenate([lab[:, 1:].ravel(), lab[1:, :].ravel()])
+    brk = np.concatenate([bx.ravel(), by.ravel()])
+    ok = (pa >= 0) & (pb >= 0) & (pa != pb)
+    key = np.minimum(pa, pb) * (int(lab.max()) + 1) + np.maximum(pa, pb)
+    votes: dict[int, int] = {}
+    for k, b in zip(key[ok].tolist(), brk[ok].tolist()):
+        votes[k] = votes.get(k, 0) + (-1 if b else 1)
+    openk = np.array([k for k, v in votes.items() if v > 0], dtype=np.int64)
+    good = ok & ~brk & np.isin(key, openk)
+    nx1 = lab[:, :-1].size
+    return good[:nx1].reshape(lab[:, :-1].shape), good[nx1:].reshape(lab[:-1, :].shape)
 
 
 def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = None,
-                     class_names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+                     class_names: tuple[str, ...] | None = None,
+                     trim_slope: float | None = LAYER_EDGE_SLOPE) -> dict[str, np.ndarray]:
     """Per segment k (label k): columns of (K,) arrays, units in the names.
 
     cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points
-    of the segment's interior (itself eroded by one cell, if that holds any), inverse-variance weighted,
+    of the segment's interior (itself eroded by one cell, less its edge cells (edge_cells at trim_slope), where
+    that holds any), inverse-variance weighted,
     counts; force_index_n: median over the segment's dug cells, NaN if none; depth_m: reference_z minus the
     lowest elevation of its dug cells (the dig's bottom: Table 3's digging depth; a cell's mean of tens of
     returns is steady to about a cm), or the median of all its cells when none was dug, NaN without a
@@ -490,6 +694,7 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     out["cells"] = np.zeros(K, int)
     out["centroid_xy"] = np.full((K, 2), np.nan)
     out["cnn_class"] = np.full(K, UNKNOWN_CLASS)
+    edge = edge_cells(g, trim_slope)
     for k in range(K):
         m = lab == k
         out["cells"][k] = int(m.sum())
@@ -497,7 +702,8 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
         # intensity from the interior (the segment eroded by one cell) where it has one: a boundary cell's
         # returns straddle two materials
         core = ndimage.binary_erosion(m, ndimage.generate_binary_structure(2, 1), border_value=1)
-        mi = core if (core & (A["w"] > 0)).any() else m
+        # ... and not on an edge cell, whose normal biases it (edge_cells), where that leaves any
+        mi = next((c for c in (core & ~edge, m & ~edge, core) if (c & (A["w"] > 0)).any()), m)
         W, AI, II = A["w"][mi].sum(), A["ai"][mi].sum(), A["ii"][mi].sum()
         if W > 0:
             mean = AI / W

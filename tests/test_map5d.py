@@ -7,6 +7,7 @@ import math
 import laspy
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from perception import map5d as M
 from perception.export5d import LAS_INTENSITY_SCALE, grid_to_points, read_ply, write_las, write_ply
@@ -482,3 +483,144 @@ def test_other_layouts(order):
     for k, t in enumerate(maj):
         assert abs(feats["intensity_mean"][k] - patches[t][1]) <= 3.0
     assert M.classify_segments(feats, TABLE)[0] == [patches[t][0] for t in maj]
+
+
+# ------------------------------------------------------------------------------------------- small patches
+
+# The paper-like scenario at the twin's scale, as a map (its layers written directly): 0.55 x 0.6 m patches (36
+# cells at 0.1 m) on natural ground 1, the dumped three a 0.2 m layer with a near-vertical edge (a 0.08 m ramp
+# of the ground's material beside it). Each cell holds
+# the mean reflectivity of its area (a boundary cell is mixed) and the mean z; the cells within one cell of a
+# layer edge read biased as the twin's do (its normals are slopes smoothed over 3x3 cells): x 1.4 on the side
+# facing the sensor, x 0.5 on the far one. Patch edges lie 30 mm off the cell edges.
+SMALL_LAYER_M, SMALL_RAMP_M = 0.2, 0.08
+SMALL = [  # name, reflectivity, box (x0, x1, y0, y1), raised
+    ("sand", 70, (1.98, 2.53, 0.23, 0.83), True),
+    ("sand_soil_mixture", 27, (1.98, 2.53, 0.93, 1.53), True),
+    ("soil", 14, (1.98, 2.53, 1.63, 2.23), True),
+    ("natural_ground_1", 35, (2.93, 3.48, 0.93, 1.53), False),
+    ("natural_ground_2", 27, (1.13, 1.68, 0.93, 1.53), False),
+    ("natural_ground_3", 21, (1.13, 1.68, 1.63, 2.23), False),
+]
+
+
+def small_patch_of(x, y):
+    """Index into SMALL of each (x, y); -1 on the surrounding natural ground 1."""
+    out = np.full(np.shape(x), -1)
+    for k, (*_, (x0, x1, y0, y1), _) in enumerate(SMALL):
+        out[(x >= x0) & (x < x1) & (y >= y0) & (y < y1)] = k
+    return out
+
+
+def small_surface(x, y):
+    """True z, m: a gentle tilt, and each raised patch SMALL_LAYER_M up, its edge falling over SMALL_RAMP_M
+    outside its box."""
+    z = 0.01 * x + 0.005 * y
+    top = np.zeros(np.shape(x))
+    for *_, (x0, x1, y0, y1), raised in SMALL:
+        if raised:
+            d = np.hypot(np.maximum(np.maximum(x0 - x, x - x1), 0), np.maximum(np.maximum(y0 - y, y - y1), 0))
+            top = np.maximum(top, np.clip(1.0 - d / SMALL_RAMP_M, 0.0, 1.0))
+    return z + SMALL_LAYER_M * top
+
+
+def build_small(seed=4, cell=CELL, sub=5):
+    """The small-patch map at `cell` m: per cell the mean reflectivity and z of sub x sub points of its area,
+    the layer-edge cells biased, 1 count of noise (seeded), 30 returns of 1 cm z spread per cell."""
+    rng = np.random.default_rng(seed)
+    g = M.make_grid((0.5, 3.9), (-0.2, 2.7), cell)
+    X, Y = g.grid.centres()
+    off = (np.arange(sub) + 0.5) / sub - 0.5
+    px = (X[..., None, None] + cell * off[None, None, :, None] + 0 * off[None, None, None, :])
+    py = (Y[..., None, None] + 0 * off[None, None, :, None] + cell * off[None, None, None, :])
+    k = small_patch_of(px, py)
+    rho = np.where(k >= 0, np.array([s[1] for s in SMALL], float)[np.maximum(k, 0)], 35.0).mean(axis=(-2, -1))
+    z = small_surface(px, py).mean(axis=(-2, -1))
+    # within one cell of a step: biased by the side the slope faces (the sensor looks along +x)
+    zmax, zmin = ndimage.maximum_filter(z, 3), ndimage.minimum_filter(z, 3)
+    near = zmax - zmin > SMALL_LAYER_M / 2
+    cx = np.zeros_like(z)
+    for *_, (x0, x1, _, _), raised in SMALL:
+        if raised:
+            cx = np.where((X > x0 - 2 * cell) & (X < x1 + 2 * cell), (x0 + x1) / 2, cx)
+    rho = np.where(near, rho * np.where(X < cx, 1.4, 0.5), rho)
+    inten = rho + rng.standard_normal(z.shape)
+    g.layers["elevation"] = z
+    g.layers["count"][:] = 30.0
+    g.layers["variance"][:] = 1e-4
+    g.layers["intensity_mean"] = inten
+    g.layers["intensity_std"][:] = 1.0
+    g.acc["w"] = np.full(z.shape, 30.0)
+    g.acc["ai"] = inten * 30.0
+    g.acc["ii"] = (inten ** 2 + 1.0) * 30.0
+    return g
+
+
+def check_six(g, labels, truth, names, tol=3.0):
+    """Each material of `names` has exactly one segment (natural ground 1 is also the surroundings), each
+    segment's intensity within tol of its majority material's reflectivity; returns the cell agreement."""
+    refl = {n: r for n, r, *_ in SMALL}
+    feats = M.segment_features(g, labels)
+    maj = [int(np.bincount(truth[labels == k], minlength=len(names)).argmax()) for k in range(labels.max() + 1)]
+    assert sorted(names[m] for m in maj) == sorted(names), [names[m] for m in maj]
+    for k, m in enumerate(maj):
+        assert abs(feats["intensity_mean"][k] - refl[names[m]]) <= tol, (names[m], feats["intensity_mean"][k])
+    ok = labels >= 0
+    return float((np.array(maj)[labels[ok]] == truth[ok]).mean())
+
+
+def small_truth(g):
+    X, Y = g.grid.centres()
+    k = small_patch_of(X, Y)
+    names = [s[0] for s in SMALL]
+    return np.where(k >= 0, k, names.index("natural_ground_1")), names
+
+
+def test_small_raised_patches_with_biased_edges():
+    """Six 0.55 x 0.6 m patches at 0.1 m cells, the dumped ones raised with edge cells that read biased (as on
+    the twin's scenario5d): one segment per material, each within +-3. The level-histogram segmentation this
+    replaced found 1 segment here at its defaults, 4-5 at min_cells 10-12 (levels over all cells, a minimum
+    one-cell-eroded core)."""
+    g = build_small()
+    truth, names = small_truth(g)
+    labels = M.segment_intensity(g)
+    assert labels.max() + 1 == 6
+    assert check_six(g, labels, truth, names) >= 0.9
+
+
+def test_min_area_is_an_area():
+    """The size limit is in m^2: the scene at 0.05 m cells gives the same six segments; a limit above a patch's
+    core merges patches away."""
+    g = build_small(cell=0.05)
+    truth, names = small_truth(g)
+    labels = M.segment_intensity(g)
+    assert labels.max() + 1 == 6 and check_six(g, labels, truth, names) >= 0.9
+    assert M.segment_intensity(build_small(), min_area_m2=0.5).max() + 1 < 6
+
+
+def test_twin_scenario5d_reference_map():
+    """The twin's own reference map of scenario5d (11 LiDAR scans, 0.1 m cells; fixture of its layers and the
+    true top material per cell): the six materials found, each segment within +-3."""
+    from pathlib import Path
+    from perception.heightmap import Grid
+
+    f = np.load(Path(__file__).parent / "fixtures" / "map5d_scenario5d.npz")
+    x0, y0, cell, nx, ny = f["grid"]
+    g = M.Grid5D(Grid(float(x0), float(y0), float(cell), int(nx), int(ny)))
+    for name in M.LAYERS:
+        g.layers[name] = f[name].astype(float) if name in f else np.full(g.shape, float(M.UNKNOWN_CLASS))
+    for name in ("w", "ai", "ii"):
+        g.acc[name] = f[name].astype(float)
+    names = [str(s) for s in f["material_names"]]
+    truth = f["truth"].astype(int)
+    labels = M.segment_intensity(g)
+    feats = M.segment_features(g, labels)
+    refl = {"sand": 70, "sand_soil_mixture": 27, "soil": 14, "natural_ground_1": 35, "natural_ground_2": 27,
+            "natural_ground_3": 21}
+    maj = [names[int(np.bincount(truth[labels == k]).argmax())] for k in range(labels.max() + 1)]
+    assert sorted(set(maj)) == sorted(refl) and len(maj) == 6, maj
+    for k, m in enumerate(maj):
+        assert abs(feats["intensity_mean"][k] - refl[m]) <= 3.0, (m, feats["intensity_mean"][k])
+    ok = labels >= 0
+    agree = float((np.array([names.index(m) for m in maj])[labels[ok]] == truth[ok]).mean())
+    assert agree >= 0.9, agree

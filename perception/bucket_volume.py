@@ -64,6 +64,7 @@ BARE_FLOOR_COS = 0.7        # without viewpoints, floor steeper than 45 deg from
 BARE_VIEW_COS = 0.5         # with viewpoints, floor seen at more than 60 deg from its normal is no evidence
 FILL_SLOPE = 0.25           # a filled cell's surface is uncertain by this times its distance to a seen cell
 MIN_NORMAL_SPREAD = 1e-6    # below: the matched faces are one plane or two (numerically 0), which fix no pose
+PRIOR_TRUST_M = 0.002       # ... unless the guess is this good there (the contract's bucket-pose target)
 HEAP_MAX_M = 0.25           # points farther above the opening than this are not soil in the bucket
 CROP_MARGIN_M = 0.02        # beyond the guess's uncertainty: noise, and the mesh's own round-off
 DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in voxels of DENSE_VOXEL_M first
@@ -103,11 +104,13 @@ class BucketVolume:
 
 def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray | None = None, cell: float = 0.005,
                            noise_m: float = 0.003, max_offset_m: float = 0.05,
-                           viewpoints: np.ndarray | None = None) -> BucketVolume:
+                           viewpoints: np.ndarray | None = None, prior_m: float | None = None) -> BucketVolume:
     """Loose soil volume (m^3) in a scanned bucket: (N,3) points (m) in the scan frame, `init` the 4x4 guess of
     bucket -> scan (None: the scan is in the bucket frame), `noise_m` the depth noise (m), `max_offset_m` how
     far (m) any point of the bucket may be from where `init` puts it (rotation included), `viewpoints` the
-    sensor's position (m, scan frame) for each point (N,3) or for all (3,), None if unknown."""
+    sensor's position (m, scan frame) for each point (N,3) or for all (3,), None if unknown; `prior_m` how
+    well (m) `init` is known where the scan cannot tell (a camera on the arm sees only the rims' plane of a
+    full bucket): within PRIOR_TRUST_M such a fit keeps init along those directions, else it is rejected."""
     a = np.asarray(scan, dtype=float)
     pts, finite = _validate(a)
     vp = _viewpoints(viewpoints, a.shape[0], finite)
@@ -153,9 +156,13 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
     # a bucket in view puts thousands of points on the mesh; a few hundred on one plane or two are background
     if n_in < MIN_BUCKET_POINTS or (spread < MIN_NORMAL_SPREAD and n_in < 10 * MIN_BUCKET_POINTS):
         return _refused(T, "no_bucket", f"registration rejected: no bucket in view ({fit})", fitness, rmse)
+    prior_note = None
     if spread < MIN_NORMAL_SPREAD:
-        return _refused(T, "rejected", f"registration rejected: what matches the bucket does not fix its pose "
-                                       f"(one plane or two); {fit}", fitness, rmse)
+        if prior_m is None or not prior_m <= PRIOR_TRUST_M:
+            return _refused(T, "rejected", f"registration rejected: what matches the bucket does not fix its pose "
+                                           f"(one plane or two); {fit}", fitness, rmse)
+        prior_note = (f"the scan fixes only one plane or two of the bucket; the pose along the rest is the "
+                      f"kinematic guess (known to {prior_m * 1000:.1f} mm)")
     if rmse > MAX_RMSE_M or fitness < MIN_FITNESS:
         return _refused(T, "rejected", f"registration rejected: {fit}", fitness, rmse)
     # the gates and the soil's segmentation assume noise_m: a noisier scan would pass them with a wrong number
@@ -173,7 +180,7 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
         return BucketVolume(None, None, cov, fitness, rmse, T, True,
                             f"the bucket is partly out of view ({strips:.0%} of its length or width seen, "
                             f"{s.coverage:.0%} of the opening): no volume", "partial")
-    return BucketVolume(s.volume_m3, s.sigma_m3, cov, fitness, rmse, T, True, "ok")
+    return BucketVolume(s.volume_m3, s.sigma_m3, cov, fitness, rmse, T, True, prior_note or "ok")
 
 
 def _footprint_seen(bucket, p: np.ndarray) -> float:

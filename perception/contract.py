@@ -40,6 +40,7 @@ WORLD = "world"
 STEREO_FRAME = "stereo_left_optical"
 BUCKET_CAM_FRAME = "bucket_cam_left_optical"
 LIDAR_FRAME = "lidar"
+LIDAR_INTENSITY_REF = "lidar_intensity_ref_range_m"  # metadata: range (m) up to which intensity = rho cos(theta)
 
 
 def cylinder_frame(cylinder: str) -> str:

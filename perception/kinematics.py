@@ -158,16 +158,25 @@ class Linkage:
     def bucket_pose(self, angles: np.ndarray, swing: np.ndarray) -> np.ndarray:
         """(N,3) joint angles and (N,) swing angles in rad -> (N,4,4) bucket body frame (origin at pin D, the
         CAD mesh's frame) -> `world`: the hinge turns the bucket chord by the summed angle about -y."""
+        return self.link_pose("bucket", angles, swing)
+
+    def link_pose(self, link: str, angles: np.ndarray, swing: np.ndarray) -> np.ndarray:
+        """(N,4,4) body frame -> `world` of link "boom" (origin at pin F), "arm" (pin C) or "bucket" (pin D), from
+        (N,3) joint angles and (N,) swing angles in rad: Rz(swing) Ry(-summed angle), as the MJCF's bodies."""
         q = _as_n3(angles, "angles")
         sw = np.broadcast_to(np.asarray(swing, dtype=float), (len(q),))
-        a3 = q.sum(axis=1)
-        c, s, cz, sz = np.cos(a3), np.sin(a3), np.cos(sw), np.sin(sw)
+        k = {"boom": 1, "arm": 2, "bucket": 3}.get(link)
+        if k is None:
+            raise ValueError(f"link_pose: unknown link '{link}' (boom, arm or bucket)")
+        a = q[:, :k].sum(axis=1)
+        origin = (np.zeros((len(q), 2)), self._rot(q[:, 0], self.boom_c), self.wrist(q))[k - 1]
+        c, s, cz, sz = np.cos(a), np.sin(a), np.cos(sw), np.sin(sw)
         T = np.zeros((len(q), 4, 4))
-        # Rz(swing) @ Ry(-a3)
+        # Rz(swing) @ Ry(-a)
         T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = cz * c, -sz, -cz * s
         T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = sz * c, cz, -sz * s
         T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = s, 0.0, c
-        T[:, :3, 3] = self.plane_to_world(self.wrist(q), sw)
+        T[:, :3, 3] = self.plane_to_world(origin, sw)
         T[:, 3, 3] = 1.0
         return T
 

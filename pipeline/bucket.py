@@ -3,9 +3,12 @@ kinematics gives, and the loose volume in the bucket from its registration to th
 
 Each /bucket_cam/points frame goes to world through the camera's /tf_static extrinsic, then into the bucket's
 body frame through the pose that the recorded LVDT strokes and swing give at that frame (perception.kinematics,
-the same chain a field rig's robot_state_publisher uses), the joint states interpolated at the frame's time
-(the bucket still settles during a burst: averaging over a window put frames up to 7 mm apart). The frames of all holds of one show then form one scan of
-the bucket from several sides; the registration to the mesh corrects what the kinematics got wrong.
+the same chain a field rig's robot_state_publisher uses), the joint states on a line
+fitted over each hold (LVDT noise, amplified by the boom and arm, scattered single-sample poses by 2-6 mm).
+A camera mounted on a link (the arm: its /tf_static parent is the link) sees from where that link's pose
+puts it, from the same joint states, as robot_state_publisher's /tf chain would. The frames of all holds of
+one show then form one scan of the bucket from several sides; the registration to the mesh corrects what the
+kinematics got wrong.
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ import numpy as np
 
 from perception.bucket import Bucket
 from perception.bucket_volume import estimate_bucket_volume
-from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS, SHOW,
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS, LINKS, SHOW,
                                  TF_STATIC, WORLD)
 from perception.kinematics import Linkage
 from perception.machine import Machine
@@ -28,10 +31,11 @@ DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket 
 HOLD_MARGIN_S = 0.05    # joint states this far before the first and after the last frame of a hold are averaged
 SLOW_STROKE_M = 3e-3    # a hold whose strokes move more than this across its frames is not fitted by a line
 SLOW_SWING_RAD = 3e-3
+MOUNT_LINKS = LINKS[1:]  # links whose pose the kinematics gives (house: the swing alone, not a mount here)
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
 
 
-def _machine(state: RunState) -> Machine:
+def machine_of(state: RunState) -> Machine:
     """The machine the recording names (its metadata's machine record), else the project's."""
     raw = state.metadata.record.get("machine") if state.metadata else None
     if isinstance(raw, dict):
@@ -43,7 +47,7 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     """Estimation stage: per dig with a show, its bucket-camera frames merged in the kinematic bucket frame
     (m); None when the recording has no bucket camera."""
     path = state.recording
-    extr = None
+    extr, parent = None, WORLD
     shows: list[tuple[float, int]] = []       # (t, dig index) of each show marker
     ends: list[float] = []                    # any other marker ends a show
     frames: list[tuple[float, np.ndarray]] = []
@@ -54,7 +58,8 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
         elif m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == BUCKET_CAM_FRAME:
-                    extr = static_extrinsic(tf, path)
+                    extr = static_extrinsic(tf, path, (WORLD, *MOUNT_LINKS))
+                    parent = tf.header.frame_id
         elif m.topic == DIG_EVENTS:
             if m.msg.phase == SHOW:
                 shows.append((m.t, int(m.msg.index)))
@@ -71,7 +76,7 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
                              f"which dig they show")
     R, t = extr
     pro = load_proprio(path)
-    lk = Linkage.from_machine(_machine(state))
+    lk = Linkage.from_machine(machine_of(state))
     ends_a = np.sort(np.asarray(ends + [math.inf]))
     groups: dict[int, list] = {}
     for k, (ts, idx) in enumerate(shows):
@@ -81,17 +86,21 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
                 groups.setdefault(idx, []).append((tf_, p, k))
     out: dict[int, BucketScan] = {}
     # the bucket's box in its frame: which points are the bucket's (for the noise estimate), not the ground's
-    lo, hi = (np.asarray(b) for b in Bucket.load(_machine(state), mesh_path=state.cfg.bucket_mesh).mesh.bounds)
+    lo, hi = (np.asarray(b) for b in Bucket.load(machine_of(state), mesh_path=state.cfg.bucket_mesh).mesh.bounds)
     for idx, fr in groups.items():
         pts, views, depth, pose0 = [], [], [], None
         for k in sorted({k for *_, k in fr}):
             times = np.array([tf_ for tf_, _, kk in fr if kk == k])
-            poses = _hold_poses(pro, lk, times, path)
-            for (tf_, p, _), T in zip([f for f in fr if f[2] == k], poses):
+            qs = _hold_joints(pro, times, path)
+            poses = _poses(lk, LINKS[-1], qs, times, path)  # the bucket link
+            # a camera on a link sees from where the link's pose (the /tf chain, from the same joints) puts it
+            cams = _poses(lk, parent, qs, times, path) if parent != WORLD else None
+            for j, ((tf_, p, _), T) in enumerate(zip([f for f in fr if f[2] == k], poses)):
+                Rc, tc = (R, t) if cams is None else (cams[j][:3, :3] @ R, cams[j][:3, :3] @ t + cams[j][:3, 3])
                 pose0 = T if pose0 is None else pose0
-                pw = p @ R.T + t
+                pw = p @ Rc.T + tc
                 pts.append((pw - T[:3, 3]) @ T[:3, :3])
-                views.append(np.broadcast_to((t - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
+                views.append(np.broadcast_to((tc - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
                 depth.append(p[:, 2])
         noise, P = None, np.concatenate(pts)
         if fx is not None and fx > 0:
@@ -100,16 +109,17 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
                 z = float(np.median(np.concatenate(depth)[near]))
                 noise = z * z * state.cfg.bucket_disparity_sigma_px / (fx * state.cfg.bucket_baseline_m)
         out[idx] = BucketScan(idx, fr[0][0], P, pose0, len(fr), len({k for *_, k in fr}),
-                              np.concatenate(views), noise)
+                              np.concatenate(views), noise,
+                              None if parent == WORLD else state.cfg.bucket_link_prior_m)
     return out
 
 
-def _hold_poses(pro, lk: Linkage, times: np.ndarray, path) -> list[np.ndarray]:
-    """Bucket -> world (4x4) at each frame time of one hold (s): from the strokes and swing averaged over the
-    hold (a straight line through them) while the bucket holds about still, else interpolated at each frame.
+def _hold_joints(pro, times: np.ndarray, path) -> np.ndarray:
+    """(F, 4) strokes and swing (m, rad) at each frame time of one hold (s): a straight line through the joint
+    states around the hold while the bucket holds about still, else interpolated at each frame.
 
     Why: LVDT noise of 0.1 mm on the boom and arm reaches the bucket amplified by their levers, so poses
-    from single samples scattered the frames of one hold by 2-6 mm; averaging HOLD_WINDOW_S's samples
+    from single samples scattered the frames of one hold by 2-6 mm; averaging HOLD_MARGIN_S's samples
     brings that down by their square root. A bucket moving faster is followed sample by sample instead.
     """
     for tf_ in times:
@@ -121,30 +131,31 @@ def _hold_poses(pro, lk: Linkage, times: np.ndarray, path) -> list[np.ndarray]:
     t0, t1 = times.min() - HOLD_MARGIN_S, times.max() + HOLD_MARGIN_S
     w = (pro.t >= t0) & (pro.t <= t1)
     q = np.column_stack([pro.strokes[w], pro.swing[w]])
-    slow = False
     if w.sum() >= 4:
         tm = float(pro.t[w].mean())
         tt = pro.t[w] - tm
         slope = (tt @ (q - q.mean(0))) / max(float(tt @ tt), 1e-12)
         moved = np.abs(slope) * (t1 - t0)
-        slow = bool(np.all(moved[:-1] < SLOW_STROKE_M) and moved[-1] < SLOW_SWING_RAD)
-    if slow:  # a line through the window's samples: their noise averaged, a slow drift followed
-        qs = q.mean(0) + (times - tm)[:, None] * slope
-    else:
-        qs = np.column_stack([np.interp(times, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])]
-                             + [np.interp(times, pro.t, pro.swing)])
-    T = np.stack([lk.bucket_pose(lk.joint_angles(qq[None, :-1]), float(qq[-1]))[0] for qq in qs])
+        if np.all(moved[:-1] < SLOW_STROKE_M) and moved[-1] < SLOW_SWING_RAD:
+            return q.mean(0) + (times - tm)[:, None] * slope
+    return np.column_stack([np.interp(times, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])]
+                           + [np.interp(times, pro.t, pro.swing)])
+
+
+def _poses(lk: Linkage, link: str, qs: np.ndarray, times: np.ndarray, path) -> np.ndarray:
+    """(F, 4, 4) link -> world of strokes and swing qs (F, 4); strokes outside the linkage are an error."""
+    T = lk.link_pose(link, lk.joint_angles(qs[:, :-1]), qs[:, -1])
     bad = ~np.isfinite(T).all(axis=(1, 2))
     if bad.any():
         raise RecordingError(f"{path}: the strokes at {times[bad][0]:.3f} s are outside the linkage: "
                              "no bucket pose")
-    return list(T)
+    return T
 
 
 def bucket_volumes(state: RunState) -> BucketVolumes:
     """Estimation stage: the loose volume in the bucket per dig with a show (m³), accumulated over the digs."""
     mesh = state.cfg.bucket_mesh
-    bucket = Bucket.load(_machine(state), mesh_path=mesh)
+    bucket = Bucket.load(machine_of(state), mesh_path=mesh)
     name = str(mesh) if mesh is not None else "models/meshes/bucket.stl"
     scans = state.bucket_scans
     if scans is None:
@@ -160,7 +171,8 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
             continue
         try:
             noise = state.cfg.bucket_noise_m or sc.noise_m or DEFAULT_NOISE_M
-            v = estimate_bucket_volume(sc.points, bucket, np.eye(4), noise_m=noise, viewpoints=sc.viewpoints)
+            v = estimate_bucket_volume(sc.points, bucket, np.eye(4), noise_m=noise, viewpoints=sc.viewpoints,
+                                       prior_m=sc.prior_m)
         except ValueError as exc:
             acc = None
             digs[i] = BucketEstimate(i, None, None, sc.frames, note=str(exc))

@@ -26,30 +26,28 @@ import numpy as np
 
 from perception import force_index as fi
 from perception import map5d as m5
-from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME, LIDAR_POINTS,
-                                 TF_STATIC, WORLD)
+from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
+                                 LIDAR_INTENSITY_REF, LIDAR_POINTS, TF_STATIC, WORLD)
 from perception.export5d import grid_to_points, write_las, write_ply
 from perception.kinematics import Linkage
 from perception.volume import polygon_mask
-from pipeline.bucket import _machine
+from pipeline.bucket import machine_of
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import static_extrinsic
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
 
 MATERIALS = Path(__file__).resolve().parents[1] / "models" / "materials.yaml"
+DEFAULT_REF_RANGE_M = 3.0  # a VLP-16's intensity holds up to about 3 m before it falls off as 1/r^2
 NO_LIDAR = f"no LiDAR in the recording (no {LIDAR_POINTS} scans): no 5D map"
 
 
 def _ref_range(state: RunState) -> float:
-    """The LiDAR's intensity reference range (m): configured, else the recording's sensor record, else 3 m."""
+    """The LiDAR's intensity reference range (m): configured, else the recording's metadata, else 3 m."""
     if state.cfg.lidar_ref_range_m is not None:
         return float(state.cfg.lidar_ref_range_m)
-    sc = state.metadata.record.get("scenario_config") if state.metadata else None
-    try:
-        return float(sc["sensors"]["lidar"]["intensity_ref_range_m"])
-    except (TypeError, KeyError, ValueError):
-        return 3.0
+    v = state.metadata.record.get(LIDAR_INTENSITY_REF) if state.metadata else None
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) and v > 0 else DEFAULT_REF_RANGE_M
 
 
 def _scans(state: RunState):
@@ -112,7 +110,7 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
         pro = load_proprio(state.recording)
     except RecordingError as exc:
         return {c.index: DigForce(c.index, None, None, None, None, note=str(exc)) for c in state.captures.digs}
-    machine = _machine(state)
+    machine = machine_of(state)
     lk = Linkage.from_machine(machine)
     k = CYLINDERS.index(FORCE_INDEX_CYLINDER)
     a_head, a_rod = float(machine.cylinder_array("head_area")[k]), float(machine.cylinder_array("rod_area")[k])
@@ -134,10 +132,13 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
         mask = fi.phase_mask(pro.t, events, c.index)
         tip = fi.tip_positions(lk, pro.strokes[mask], pro.swing[mask])
         cells = swept_cells(g, tip[:, :2], half)
-        if cells.any():
-            m5.assign_force_index(g, cells, d["force_index_n"])
-        out[c.index] = DigForce(c.index, d["force_index_n"], d["contact_point"], d["contact_time_s"],
-                                d["force_drag_median_n"], int(cells.sum()))
+        # the map's force index is the drag's median: in the twin the lowest tip point falls where the bucket
+        # comes to rest between drag and curl, where the force is a small transient (README, issue 10 note)
+        f = d["force_drag_median_n"]
+        if cells.any() and f is not None and math.isfinite(f):
+            m5.assign_force_index(g, cells, f)
+        out[c.index] = DigForce(c.index, f, d["force_index_n"], d["contact_point"], d["contact_time_s"],
+                                int(cells.sum()))
     return out
 
 
@@ -160,20 +161,25 @@ def _table(state: RunState) -> dict:
 
 
 def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
-    labels = m5.segment_intensity(g)
-    feats = m5.segment_features(g, labels)
+    """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
+    are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`."""
+    ref.layers["force_index"] = g.layers["force_index"]  # the dug cells: a pit's own wall never splits
+    labels = m5.segment_intensity(ref)
+    feats = m5.segment_features(ref, labels)
     K = len(feats["cells"])
-    # depth: the reference surface over the segment minus its lowest dug cell (Table 3's digging depth)
+    # the force index: the median over the segment's dug cells; depth: the reference surface over the
+    # segment minus its lowest dug cell (Table 3's digging depth)
     dug = np.isfinite(g.layers["force_index"])
-    depth = np.full(K, np.nan)
+    depth, force = np.full(K, np.nan), np.full(K, np.nan)
     for k in range(K):
         m = labels == k
         r = ref.layers["elevation"][m]
-        if np.isfinite(r).any() and (m & dug).any():
+        if (m & dug).any():
+            force[k] = float(np.median(g.layers["force_index"][m & dug]))
             e = g.layers["elevation"][m & dug]
-            if np.isfinite(e).any():
+            if np.isfinite(r).any() and np.isfinite(e).any():
                 depth[k] = float(np.nanmedian(r) - np.nanmin(e))
-    feats["depth_m"] = depth
+    feats["depth_m"], feats["force_index_n"] = depth, force
     cnn = [_cnn_of(state, feats["centroid_xy"][k]) for k in range(K)]
     feats["cnn_name"] = np.array([c[0] or "" for c in cnn], dtype=object)
     feats["cnn_confidence"] = np.array([np.nan if c[1] is None else c[1] for c in cnn])
@@ -213,7 +219,7 @@ def map5d(state: RunState) -> Map5D:
     X, Y = g.grid.centres()
     roi = polygon_mask(X, Y, state.region.polygon)
     cov = float((g.layers["count"][roi] > 0).mean()) if roi.any() else None
-    labels, segs = _segments(state, g, ref)
+    labels, segs = _segments(state, g, ref if n_ref else g)
     return Map5D(g, labels, segs, forces, n, n_ref, cov)
 
 
@@ -230,21 +236,23 @@ def write_map5d(state: RunState) -> list[Path] | None:
 
 def map5d_truth(state: RunState) -> dict | None:
     """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
-    cells (truth_terrain.npz beside the truth file), "force_index_n" / "contact_point": dig -> the simulator's
-    true net force (N) at the true contact point (m), where truth.json has them}."""
+    cells (truth_terrain.npz beside the truth file); dig -> the simulator's true net force (N): its median over
+    the drag ("force_index_n") and at the true contact point ("force_index_contact_n"), and that point (m)}."""
     import json
     mp = state.map5d
     if mp is None or mp.grid is None:
         return None
-    out: dict = {"segments": {}, "force_index_n": {}, "contact_point": {}}
+    out: dict = {"segments": {}, "force_index_n": {}, "force_index_contact_n": {}, "contact_point": {}}
     try:
         digs = json.loads(state.truth_path.read_text()).get("digs", [])
     except (OSError, ValueError, AttributeError):
         digs = []
     for d in digs if isinstance(digs, list) else []:
         if isinstance(d, dict) and isinstance(d.get("index"), int):
+            if isinstance(d.get("force_drag_median_truth_n"), (int, float)):
+                out["force_index_n"][d["index"]] = float(d["force_drag_median_truth_n"])
             if isinstance(d.get("force_index_truth_n"), (int, float)):
-                out["force_index_n"][d["index"]] = float(d["force_index_truth_n"])
+                out["force_index_contact_n"][d["index"]] = float(d["force_index_truth_n"])
             if isinstance(d.get("contact_point"), list) and len(d["contact_point"]) == 3:
                 out["contact_point"][d["index"]] = [float(v) for v in d["contact_point"]]
     npz = state.truth_path.with_name("truth_terrain.npz")

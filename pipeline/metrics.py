@@ -65,23 +65,25 @@ def bucket_metrics(state: RunState, index: int) -> dict:
 
 
 def force_metrics(state: RunState, index: int) -> dict:
-    """One dig's force index (N) at its contact point (world, m), the drag's median (N), the map cells it was
-    assigned to; with truth, the true force at the true contact point and the errors."""
+    """One dig's force index (N: the drag's median net force), the paper's value at the contact point (N, world
+    m), the map cells it went to; with truth, the simulator's true values and the errors (%)."""
     mp = state.map5d
     f = mp.forces.get(index) if mp is not None else None
     if f is None:
         return {"force_index_n": None, "contact_point": None,
                 "force_note": (mp.note if mp is not None and mp.note else "no 5D map")}
-    row = {"force_index_n": f.force_index_n, "contact_point": f.contact_point, "contact_time_s": f.contact_time_s,
-           "force_drag_median_n": f.force_drag_median_n, "force_cells": f.cells}
+    row = {"force_index_n": f.force_index_n, "force_index_contact_n": f.force_index_contact_n,
+           "contact_point": f.contact_point, "contact_time_s": f.contact_time_s, "force_cells": f.cells}
     if f.note:
         row["force_note"] = f.note
     t = state.map5d_truth
-    if t is not None and f.force_index_n is not None:
-        ft, cp = t["force_index_n"].get(index), t["contact_point"].get(index)
-        row["force_index_truth_n"] = ft
-        row["force_index_error_pct"] = None if not ft else 100.0 * (f.force_index_n - ft) / abs(ft)
-        row["contact_point_error_m"] = None if cp is None else \
+    if t is not None:
+        for key in ("force_index_n", "force_index_contact_n"):
+            est, tru = row[key], t[key].get(index)
+            row[key.replace("_n", "_truth_n")] = tru
+            row[key.replace("_n", "_error_pct")] = None if est is None or not tru else 100.0 * (est - tru) / abs(tru)
+        cp = t["contact_point"].get(index)
+        row["contact_point_error_m"] = None if cp is None or f.contact_point is None else \
             float(math.dist(f.contact_point, cp))
     return row
 

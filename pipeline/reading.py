@@ -90,11 +90,13 @@ def quat_matrix(q: Any) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
-def static_extrinsic(tf: Any, path) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of a camera's /tf_static transform (world <- camera, m), or a one-line RecordingError."""
+def static_extrinsic(tf: Any, path, parents: tuple[str, ...] = (WORLD,)) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of a sensor's /tf_static transform (parent <- sensor, m; the parent one of `parents`), or a
+    one-line RecordingError."""
     child = tf.child_frame_id
-    if tf.header.frame_id != WORLD:
-        raise RecordingError(f"{path}: {TF_STATIC}: {child} is not given in {WORLD}")
+    if tf.header.frame_id not in parents:
+        raise RecordingError(f"{path}: {TF_STATIC}: {child} is given in '{tf.header.frame_id}', expected "
+                             f"{' or '.join(parents)}")
     tr, q = tf.transform.translation, tf.transform.rotation
     v = np.array([tr.x, tr.y, tr.z, q.w, q.x, q.y, q.z])
     if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:

@@ -107,7 +107,7 @@ def map5d_rows(state: RunState) -> list[str]:
     lines += [f"LiDAR scans in `world` by the extrinsic: {mp.reference_scans} before the digs, {mp.scans} after "
               f"the last; cells of {g.cell} m; {_fmt(100 * mp.coverage, 1) if mp.coverage is not None else '—'} % "
               "of the dig region's cells observed. Intensity corrected for range and incidence; force index: the "
-              "bucket cylinder's net force (eq. 14) at each dig's contact point, on the cells its edge swept. "
+              "bucket cylinder's net force (eq. 14) over each dig's drag, on the cells its edge swept. "
               "Files: `map5d.las` (LAS 1.4, extra dimensions force_index, soil_class), `map5d.ply`.", ""]
     truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
     lines += ["| segment | cells | intensity | force index (N) | dig depth (m) | CNN class | material (intensity) "
@@ -125,12 +125,15 @@ def map5d_rows(state: RunState) -> list[str]:
         lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
                   "the fused layers (intensity, force index, depth, CNN)."]
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
-    lines += ["", "| dig | force index (N) | drag median (N) | contact point (m) | map cells | true force (N) |",
-              "|---|---|---|---|---|---|"]
+    fc = (state.map5d_truth or {}).get("force_index_contact_n", {}) if state.map5d_truth else {}
+    lines += ["", "Force index: the median net force over the drag (the map's layer); beside it the paper's value at "
+              "the contact point (the lowest tip point), which in the twin falls where the bucket comes to rest.", "",
+              "| dig | force index (N) | true (N) | at the contact point (N) | true (N) | contact point (m) | map cells |",
+              "|---|---|---|---|---|---|---|"]
     for i, f in sorted(mp.forces.items()):
         cp = "—" if f.contact_point is None else ", ".join(f"{v:.3f}" for v in f.contact_point)
-        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(f.force_drag_median_n, 0)} | {cp} | {f.cells} | "
-                     f"{_fmt(ft.get(i), 0)} |" + (f" {f.note}" if f.note else ""))
+        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | {_fmt(f.force_index_contact_n, 0)} | "
+                     f"{_fmt(fc.get(i), 0)} | {cp} | {f.cells} |" + (f" {f.note}" if f.note else ""))
     return lines + [""]
 
 

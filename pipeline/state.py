@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.bucket_volume import BucketVolume
+from perception.bucket_volume import PRIOR_TRUST_M, BucketVolume
 from perception.heightmap import Grid, HeightGrid
 from perception.map5d import Grid5D
 from perception.registration import Registration
@@ -41,6 +41,10 @@ class MonitorConfig:
     bucket_disparity_sigma_px: float = 0.1  # the bucket camera's disparity noise, px (a ZED's)
     bucket_baseline_m: float = 0.12          # the bucket camera's stereo baseline, m (a ZED's)
     bucket_mesh: Path | None = None   # the bucket's CAD mesh; default: the project's models/meshes/bucket.stl
+    # a bucket camera on a link (the arm): how well the kinematics puts the bucket relative to it, m (only the
+    # bucket's own linkage lies between them); where a full bucket shows only its rims' plane, the rest of the
+    # pose is taken from the kinematics when this is within perception.bucket_volume.PRIOR_TRUST_M
+    bucket_link_prior_m: float = PRIOR_TRUST_M
     # a calibration fitted on another run (its metrics.json, or a JSON with slope and offset_m3): ground
     # volume is then predicted from this run's bucket volumes alone and scored (paper §6.2.3)
     calibration: Path | None = None
@@ -129,6 +133,7 @@ class BucketScan:
     holds: int                      # show markers (bucket poses) the frames came from
     viewpoints: np.ndarray | None = None   # (N, 3) the camera's position for each point, same frame, m
     noise_m: float | None = None    # depth noise (1 sigma) at the bucket from the stereo model, m
+    prior_m: float | None = None    # how well the kinematics puts the bucket relative to the camera, m (None: unknown)
 
 
 @dataclass(frozen=True)
@@ -241,12 +246,13 @@ class SoilClasses:
 
 @dataclass
 class DigForce:
-    """One dig's force index (N) at its contact point (world, m), and the drag's median (N)."""
+    """One dig's force index (N): the median net bucket-cylinder force over the drag (the map's layer), and the
+    paper's value at the contact point (world, m; the lowest tip point of the contact phases)."""
     index: int
     force_index_n: float | None
+    force_index_contact_n: float | None
     contact_point: list | None
     contact_time_s: float | None
-    force_drag_median_n: float | None
     cells: int = 0                  # map cells the bucket's edge swept in the contact phases
     note: str | None = None
 

@@ -40,7 +40,7 @@ class Excavator:
         self.tendon = {c: m.tendon(f"{c}_cyl").id for c in CYLINDERS}
         self.act = {n: m.actuator(f"{n}_cyl" if n != "swing" else n).id for n in ("swing", *CYLINDERS)}
         self.site = {n: m.site(n).id for n in ("arm_N", "bucket_Q", "bucket_T", "bucket_D")}
-        self.body = {n: m.body(n).id for n in ("arm", "bucket", "house")}
+        self.body = {n: m.body(n).id for n in ("boom", "arm", "bucket", "house")}
         self.hfield_id = m.hfield("terrain").id
         self.terrain_geom = m.geom("terrain").id
         side = m.site("side_link_M").pos

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.contract import WORLD
+from perception.contract import LIDAR_INTENSITY_REF, WORLD
 from perception.kinematics import Linkage
 from sim import dig as plan
 from sim.cycle import Loop, home_pose, run_digs
@@ -74,6 +74,7 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
     outputs = None
     if out_dir is not None:
         meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": region, "machine": world.machine.raw,
+                LIDAR_INTENSITY_REF: sc.sensors.lidar.intensity_ref_range_m,
                 "scenario_config": to_dict(sc), "units": "SI", "frame": WORLD}
         outputs = RunOutputs(out_dir, meta)
         outputs.write([static_tf(sensors)])  # the LiDAR's mount comes with the sensor, as the cameras' do

@@ -20,6 +20,7 @@ from sim.soil import MATERIAL_KEYS
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh stay within a few GB
 MAX_FILE_BYTES = 1_000_000  # a scenario is a few kB of YAML; anything far larger is not one
 MIN_CAMERA_AXIS_M = 0.05   # the camera's look_at must lie at least this far from its position
+BUCKET_CAM_MOUNTS = ("post", "arm")
 MAX_LIDAR_RAYS = 2_000_000  # rays of one LiDAR scan (a VLP-16: 28 800): a few hundred MB of ray arrays at most
 
 # a scenario name is also the default output folder runs/<name>: a plain file name, never a path
@@ -130,6 +131,14 @@ class BucketCamera(Camera):
         "turned towards the machine)", "points": 2})
     show_reach: float = _f(1.0, "m", "tip x in the boom plane (from the boom foot) during the show", 0.2, 3.0)
     show_height: float = _f(0.35, "m", "world z of the bucket tip during the show", -1.0, 3.0)
+    mount: str = _f("post", "-", "'post': fixed in world at position / look_at; 'arm': on the arm at arm_position "
+                    "/ arm_look_at, its mount on /tf_static under the arm link (the world pose then comes "
+                    "through the link chain of /tf)")
+    arm_position: list = _f([0.0, 0.0, 0.30], "m", "camera position in the arm link's frame (mount 'arm'; origin "
+                            "at the boom-arm pin, x towards the bucket pin): on a bracket above the arm's root",
+                            length=3)
+    arm_look_at: list = _f([0.82, 0.0, -0.24], "m", "arm-frame point on the optical axis (mount 'arm'): the "
+                           "cavity of a bucket held at the default show", length=3)
 
 
 @dataclass
@@ -457,18 +466,34 @@ def _check_camera_sees_digs(cam: Camera, key: str, digs: list, ground_z: float, 
                                 f"beyond {key}.max_range ({cam.max_range} m)")
 
 
+def bucket_cam_pose(cam: BucketCamera, lk, q, swing: float):
+    """(R world <- optical, position m) of the bucket camera with the machine at joint angles q (1, 3), swing
+    rad: the post's fixed pose, or the arm link's pose composed with the mount."""
+    import numpy as np
+    from sim.frames import optical_frame
+    if cam.mount != "arm":
+        return optical_frame(cam.position, cam.look_at, cam.roll_deg), np.asarray(cam.position, float)
+    Ta = lk.link_pose("arm", q, swing)[0]
+    Rm = optical_frame(cam.arm_position, cam.arm_look_at, cam.roll_deg)
+    return Ta[:3, :3] @ Rm, Ta[:3, :3] @ np.asarray(cam.arm_position, float) + Ta[:3, 3]
+
+
 def _check_camera_sees_show(cam: BucketCamera, src: str) -> None:
     """Each show hold must be reachable and the whole bucket (its profile's corners) in the bucket camera's
     image and depth range: a camera that misses the bucket would simulate every show for nothing."""
     import numpy as np
     from perception.kinematics import Linkage
     from perception.machine import Machine
-    from sim.frames import optical_frame
     m = Machine.load()
     lk = Linkage.from_machine(m)
     prof, hw = np.asarray(m.bucket_profile, float), m.bucket_width / 2.0
     corners = np.vstack([np.column_stack([prof[:, 0], np.full(len(prof), y), prof[:, 1]]) for y in (-hw, hw)])
-    Rc = optical_frame(cam.position, cam.look_at, cam.roll_deg)
+    if cam.mount not in BUCKET_CAM_MOUNTS:
+        raise ScenarioError(f"{src}: sensors.bucket_cam.mount: expected one of {', '.join(BUCKET_CAM_MOUNTS)}, "
+                            f"got {cam.mount!r}")
+    if cam.mount == "arm" and math.dist(cam.arm_position, cam.arm_look_at) < MIN_CAMERA_AXIS_M:
+        raise ScenarioError(f"{src}: sensors.bucket_cam.arm_look_at: {math.dist(cam.arm_position, cam.arm_look_at):.3g} "
+                            f"m from arm_position; the optical axis needs at least {MIN_CAMERA_AXIS_M} m")
     key = "sensors.bucket_cam.show_holds"
     for i, (sw, tilt) in enumerate(cam.show_holds):
         q = lk.angles_from_tip(np.array([[cam.show_reach, cam.show_height]]), -math.pi + math.radians(tilt))
@@ -476,14 +501,16 @@ def _check_camera_sees_show(cam: BucketCamera, src: str) -> None:
             raise ScenarioError(f"{src}: {key}[{i}]: the bucket cannot reach this hold (tip {cam.show_reach} m out, "
                                 f"{cam.show_height} m high, tilt {tilt} deg) within its joint and stroke limits")
         T = lk.bucket_pose(q, math.radians(sw))[0]
-        v = (corners @ T[:3, :3].T + T[:3, 3] - np.asarray(cam.position)) @ Rc
+        Rc, pc = bucket_cam_pose(cam, lk, q, math.radians(sw))
+        v = (corners @ T[:3, :3].T + T[:3, 3] - pc) @ Rc
         with np.errstate(divide="ignore", invalid="ignore"):
             u = cam.fx * v[:, 0] / v[:, 2] + (cam.width - 1) / 2.0
             w = cam.fx * v[:, 1] / v[:, 2] + (cam.height - 1) / 2.0
         inside = (v[:, 2] > 0) & (u >= 0) & (u < cam.width) & (w >= 0) & (w < cam.height)
         if not inside.all():
+            aim = "arm_look_at" if cam.mount == "arm" else "look_at"
             raise ScenarioError(f"{src}: sensors.bucket_cam: the bucket at {key}[{i}] is (partly) outside the "
-                                f"camera's view; aim sensors.bucket_cam.look_at at it")
+                                f"camera's view; aim sensors.bucket_cam.{aim} at it")
         if v[:, 2].max() >= cam.max_range:
             raise ScenarioError(f"{src}: sensors.bucket_cam: the bucket at {key}[{i}] lies {v[:, 2].max():.2f} m "
                                 f"deep in the view, beyond sensors.bucket_cam.max_range ({cam.max_range} m)")

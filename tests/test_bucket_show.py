@@ -1,6 +1,7 @@
 """The bucket camera and the show phase (issue 8, items 1, 2 and 4): the bucket and its load in the ray-cast
 scene, the show holds in the dig cycle, the truth of each show, the bucket pose from the recorded strokes,
 and the pipeline's bucket volume against the simulator's loose volume."""
+import json
 import math
 
 import mujoco
@@ -40,12 +41,19 @@ def pose_error(T, T_true, vertices):
     return ang, float(np.linalg.norm(vertices @ D[:3, :3].T + D[:3, 3] - vertices, axis=1).max())
 
 
-def test_kinematic_bucket_pose_is_the_mujoco_body_frame(world):
+def test_kinematic_link_poses_are_the_mujoco_body_frames(world):
     w = world
     for wp in show_waypoints(w.lk, w.sc.sensors.bucket_cam) + [plan.Waypoint(-0.4, 1.6, -0.2, plan.DRAG_PHI)]:
         R, p = pose_at(w, wp)
         T = w.lk.bucket_pose(w.ex.joint_angles()[None], w.ex.swing())[0]
         assert np.abs(T[:3, :3] - R).max() < 1e-9 and np.abs(T[:3, 3] - p).max() < 1e-9
+        for link in ("boom", "arm"):  # the arm-mounted camera rides on the arm's frame
+            b = w.ex.body[link]
+            T = w.lk.link_pose(link, w.ex.joint_angles()[None], w.ex.swing())[0]
+            assert np.abs(T[:3, :3] - w.ex.data.xmat[b].reshape(3, 3)).max() < 1e-9
+            assert np.abs(T[:3, 3] - w.ex.data.xpos[b]).max() < 1e-9
+    with pytest.raises(ValueError, match="unknown link"):
+        w.lk.link_pose("stick", np.zeros((1, 3)), 0.0)
 
 
 def test_show_holds_tilt_the_opening_as_asked_and_swing_moves_the_bucket_rigidly(world):
@@ -224,3 +232,39 @@ def test_monitor_cli_applies_a_calibration_and_refuses_a_bad_one(short_run, tmp_
     assert main(["monitor", str(d / "recording.mcap"), "--out", str(tmp_path / "m2"), "--calibration", str(cal)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cal.json" in err and "slope" in err and not (tmp_path / "m2").exists()
+
+
+ARM = {"name": "arm_cam", "seed": 3, "terrain": {"material": "natural_ground_2"},
+       "digs": [{"x": 2.0, "y": -0.3, "depth": 0.08, "drag_length": 0.4}], "dump": {"x": 0.3, "y": 1.9},
+       "sensors": {"lidar": {"enabled": False}, "bucket_cam": {"mount": "arm", "show_holds": [[25, 10]]}}}
+
+
+def test_an_arm_mounted_bucket_camera_rides_on_the_arm_and_measures_the_load(tmp_path):
+    """mount 'arm': the camera's mount on /tf_static under the arm link, its world pose through the link chain;
+    a full bucket seen from the arm shows only its rims' plane, the rest of the pose comes from the kinematics."""
+    import yaml
+    from pipeline.monitor import run_pipeline
+    from sim import simulate
+    (tmp_path / "arm.yaml").write_text(yaml.safe_dump(ARM))
+    simulate(load_scenario(tmp_path / "arm.yaml"), tmp_path / "run", progress=False)
+    rec = tmp_path / "run" / "recording.mcap"
+    parents = {tf.child_frame_id: tf.header.frame_id for m in iter_messages(rec, {TF_STATIC})
+               for tf in m.msg.transforms}
+    assert parents[BUCKET_CAM_FRAME] == "arm"
+    truth = json.loads((tmp_path / "run" / "truth.json").read_text())
+    st = run_pipeline(rec, tmp_path / "run" / "truth.json")
+    V = np.asarray(Bucket.load().mesh.vertices)
+    for d in truth["digs"]:
+        e = st.bucket_volumes.digs[d["index"]]
+        assert e.volume is not None and e.volume.accepted, e.note
+        assert BUCKET_VOLUME.within(e.volume_m3, d["bucket_volume_truth_m3"]), (e.volume_m3, d)
+        sh = d["bucket_show"][0]
+        T_true = np.eye(4)
+        T_true[:3, :3], T_true[:3, 3] = sh["rotation"], sh["position"]
+        ang, dmax = pose_error(e.pose, T_true, V)
+        assert ang <= BUCKET_POSE_ROTATION_DEG and dmax <= BUCKET_POSE_TRANSLATION_M, (ang, dmax)
+    # without a trusted prior, the same rims-only fit is refused, never a number from an unfixed pose
+    from pipeline.state import MonitorConfig
+    st = run_pipeline(rec, None, MonitorConfig(bucket_link_prior_m=0.05))
+    e = st.bucket_volumes.digs[0]
+    assert e.volume_m3 is None and "one plane or two" in e.note

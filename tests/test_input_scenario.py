@@ -134,6 +134,9 @@ def test_degenerate_camera_mounts_are_refused_at_validation(tmp_path, capsys, st
     ({"show_holds": [[40.0]]}, "sensors.bucket_cam.show_holds[0]", "2 numbers"),
     ({"enabled": "yes"}, "sensors.bucket_cam.enabled", "true or false"),
     ({"position": [1.19, 0.91, 0.25]}, "sensors.bucket_cam.look_at", "optical axis"),
+    ({"mount": "roof"}, "sensors.bucket_cam.mount", "post, arm"),
+    ({"mount": "arm", "arm_look_at": [0.0, 0.0, 0.3]}, "sensors.bucket_cam.arm_look_at", "optical axis"),
+    ({"mount": "arm", "arm_look_at": [0.8, 0.9, 0.5]}, "sensors.bucket_cam", "aim sensors.bucket_cam.arm_look_at"),
 ])
 def test_bucket_camera_that_cannot_see_the_show_is_refused(tmp_path, capsys, bucket_cam, key, words):
     err = refused(tmp_path, capsys, short(sensors={"bucket_cam": bucket_cam}), key)

@@ -105,7 +105,8 @@ def swept_cells(g, tip_xy: np.ndarray, half_width: float) -> np.ndarray:
 
 
 def _forces(state: RunState, g) -> dict[int, DigForce]:
-    """Per dig: the force index and the cells its bucket swept, into the map's force_index layer."""
+    """Per dig: the force index and the cells its bucket swept, into the map's force_index layer (g None: no
+    map, the forces alone)."""
     try:
         pro = load_proprio(state.recording)
     except RecordingError as exc:
@@ -131,7 +132,7 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
             continue
         mask = fi.phase_mask(pro.t, events, c.index)
         tip = fi.tip_positions(lk, pro.strokes[mask], pro.swing[mask])
-        cells = swept_cells(g, tip[:, :2], half)
+        cells = swept_cells(g, tip[:, :2], half) if g is not None else np.zeros((0, 0), bool)
         # the map's force index is the drag's median: in the twin the lowest tip point falls where the bucket
         # comes to rest between drag and curl, where the force is a small transient (README, issue 10 note)
         f = d["force_drag_median_n"]
@@ -201,8 +202,8 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
 def map5d(state: RunState) -> Map5D:
     """Estimation stage: the 5D map of the recording's LiDAR scans and dig forces, segmented and classified."""
     extr, scans = _scans(state)
-    if not scans:
-        return Map5D(None, None, note=NO_LIDAR)
+    if not scans:  # the force index needs no LiDAR: it goes to the metrics, on no map
+        return Map5D(None, None, forces=_forces(state, None), note=NO_LIDAR)
     cfg = state.cfg
     poly = np.asarray(state.region.polygon, float)
     mgn = cfg.map5d_margin_m
@@ -213,8 +214,8 @@ def map5d(state: RunState) -> Map5D:
     last = caps.digs[-1].t if caps.digs else caps.reference.t
     g, n = _build(box, cfg.map5d_cell, scans, extr, last, cfg.map5d_window_s, ref_range)
     if n == 0:
-        return Map5D(None, None, scans=len(scans), note=f"no {LIDAR_POINTS} scan within {cfg.map5d_window_s} s "
-                                                          f"after the last capture: no 5D map")
+        return Map5D(None, None, forces=_forces(state, None), scans=len(scans),
+                     note=f"no {LIDAR_POINTS} scan within {cfg.map5d_window_s} s after the last capture: no 5D map")
     forces = _forces(state, g)
     X, Y = g.grid.centres()
     roi = polygon_mask(X, Y, state.region.polygon)
@@ -240,7 +241,7 @@ def map5d_truth(state: RunState) -> dict | None:
     the drag ("force_index_n") and at the true contact point ("force_index_contact_n"), and that point (m)}."""
     import json
     mp = state.map5d
-    if mp is None or mp.grid is None:
+    if mp is None:
         return None
     out: dict = {"segments": {}, "force_index_n": {}, "force_index_contact_n": {}, "contact_point": {}}
     try:
@@ -256,7 +257,7 @@ def map5d_truth(state: RunState) -> dict | None:
             if isinstance(d.get("contact_point"), list) and len(d["contact_point"]) == 3:
                 out["contact_point"][d["index"]] = [float(v) for v in d["contact_point"]]
     npz = state.truth_path.with_name("truth_terrain.npz")
-    if npz.is_file():
+    if mp.grid is not None and npz.is_file():
         z = np.load(npz)
         mat = np.asarray(z["material"])[-1]
         names = [str(s) for s in z["material_names"]]

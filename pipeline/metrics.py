@@ -70,8 +70,7 @@ def force_metrics(state: RunState, index: int) -> dict:
     mp = state.map5d
     f = mp.forces.get(index) if mp is not None else None
     if f is None:
-        return {"force_index_n": None, "contact_point": None,
-                "force_note": (mp.note if mp is not None and mp.note else "no 5D map")}
+        return {"force_index_n": None, "contact_point": None, "force_note": "no force index for this dig"}
     row = {"force_index_n": f.force_index_n, "force_index_contact_n": f.force_index_contact_n,
            "contact_point": f.contact_point, "contact_time_s": f.contact_time_s, "force_cells": f.cells}
     if f.note:

@@ -22,7 +22,7 @@ from pipeline.recording import RecordingStatus
 class MonitorConfig:
     """Defaults run with no configuration; lengths in m."""
     cell: float = 0.02
-    registration: str = "icp_point_to_plane"
+    registration: str = "gicp"        # the registration table's choice for stereo ground clouds (README)
     min_fitness: float = 0.6        # inlier fraction below which a registration is rejected
     max_rmse: float = 0.03          # m
     max_distance: float = 0.04      # m, ICP correspondence distance

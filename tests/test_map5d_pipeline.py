@@ -1,0 +1,104 @@
+"""The 5D map end to end (issue 10): scenario5d (the paper's Fig. 10 layout, one dig per segment) simulated, then
+monitored: segments and their materials against the simulator's truth, the force index against the true net
+force, map5d.las read back by an independent reader; a recording without the LiDAR runs without the map."""
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from perception.contract import LIDAR_POINTS
+from perception.map5d import load_material_table
+from pipeline.map5d import MATERIALS
+
+PAPER_FORCE_N = (1900.0, 2300.0)  # Table 3's force indices span 1.9-2.3 kN
+FORCE_REL = 0.03                  # issue 10: the force index within 3 % of the simulated true net force
+INTENSITY_COUNTS = 3.0            # issue 10: a segment's mean intensity within +-3 of the material's reflectivity
+
+
+@pytest.fixture(scope="module")
+def run5d(tmp_path_factory):
+    from pipeline.metrics import metrics_dict
+    from pipeline.monitor import run_pipeline
+    from sim import load_scenario, simulate
+    from models import SCENARIOS_DIR
+    d = tmp_path_factory.mktemp("s5d")
+    simulate(load_scenario(SCENARIOS_DIR / "scenario5d.yaml"), d / "run", progress=False)
+    st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json", out=d / "mon")
+    return d, st, metrics_dict(st), json.loads((d / "run" / "truth.json").read_text())
+
+
+def test_each_segment_gets_its_material_from_the_fused_layers(run5d):
+    _, st, m, _ = run5d
+    mp = m["map5d"]
+    segs = mp["segments"]
+    table = load_material_table(MATERIALS)
+    # the six materials of the layout each found (natural ground 1 is also the ground around them: one segment)
+    assert sorted(s["material_truth"] for s in segs) == sorted(table)
+    assert all(s["correct"] for s in segs), [(s["material_estimate"], s["material_truth"]) for s in segs]
+    assert mp["accuracy"]["fused"] == 1.0
+    for s in segs:
+        assert abs(s["intensity_mean"] - table[s["material_truth"]]["reflectivity"]) <= INTENSITY_COUNTS, s
+    # intensity alone separates every material whose reflectivity differs by 5 or more from the others'
+    for s in segs:
+        rho = table[s["material_truth"]]["reflectivity"]
+        if all(abs(rho - v["reflectivity"]) >= 5 for k, v in table.items() if k != s["material_truth"]):
+            assert s["correct_intensity_only"], s
+    assert mp["coverage"] >= 0.8  # of the dig region's map cells, from one capture's scans
+
+
+def test_force_index_per_dig_against_the_true_net_force(run5d):
+    _, _, m, truth = run5d
+    for d, t in zip(m["digs"], truth["digs"]):
+        assert d["force_index_n"] == pytest.approx(t["force_drag_median_truth_n"], rel=FORCE_REL), d
+        assert PAPER_FORCE_N[0] <= d["force_index_n"] <= PAPER_FORCE_N[1], (t["material"], d["force_index_n"])
+        assert d["force_cells"] > 0 and len(d["contact_point"]) == 3
+        assert d["force_index_contact_n"] is not None  # the paper's value at the lowest tip point, reported
+    # the dug cells carry their dig's index, and the segment its dig's
+    for s in m["map5d"]["segments"]:
+        assert s["force_index_n"] is not None and PAPER_FORCE_N[0] <= s["force_index_n"] <= PAPER_FORCE_N[1]
+
+
+def test_map5d_las_and_ply_read_back_by_independent_readers(run5d):
+    import laspy
+    import open3d as o3d
+    d, st, m, _ = run5d
+    assert m["map5d"]["path"] == "map5d.las"
+    las = laspy.read(d / "mon" / "map5d.las")
+    assert las.header.version.major == 1 and las.header.version.minor == 4
+    names = set(las.point_format.extra_dimension_names)
+    assert {"force_index", "soil_class"} <= names
+    g = st.map5d.grid
+    observed = int((g.layers["count"] > 0).sum())
+    assert len(las.points) == observed
+    fi = np.asarray(las["force_index"])
+    dug = np.isfinite(g.layers["force_index"]).sum()
+    assert np.isfinite(fi).sum() == dug and np.nanmin(fi) >= PAPER_FORCE_N[0]
+    assert np.asarray(las.intensity).max() > 0
+    ply = o3d.io.read_point_cloud(str(d / "mon" / "map5d.ply"))
+    assert len(ply.points) == observed
+    assert np.allclose(np.sort(np.asarray(ply.points)[:, 0]), np.sort(np.asarray(las.x)), atol=1e-3)
+    report = (d / "mon" / "report.md").read_text()
+    assert "## 5D map" in report and "plots/map5d.png" in report
+
+
+def test_a_recording_without_the_lidar_skips_the_map_with_a_note(tmp_path):
+    from pipeline.metrics import metrics_dict
+    from pipeline.monitor import run_pipeline
+    from sim import load_scenario, simulate
+    sc = {"name": "nolidar", "seed": 2, "terrain": {"material": "soil"},
+          "digs": [{"x": 2.0, "y": 0.0, "depth": 0.08, "drag_length": 0.3}], "dump": {"x": 0.3, "y": 1.9},
+          "sensors": {"lidar": {"enabled": False}, "bucket_cam": {"enabled": False}}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(sc))
+    simulate(load_scenario(tmp_path / "s.yaml"), tmp_path / "run", progress=False)
+    st = run_pipeline(tmp_path / "run" / "recording.mcap", tmp_path / "run" / "truth.json", out=tmp_path / "mon")
+    m = metrics_dict(st)
+    assert m["map5d"]["note"] and LIDAR_POINTS in m["map5d"]["note"] and m["map5d"]["segments"] == []
+    assert not (tmp_path / "mon" / "map5d.las").exists()
+    assert m["digs"][0]["ground_volume_m3"] is not None  # the rest ran
+    # the force index needs no LiDAR: it is in the metrics, on no map
+    d = m["digs"][0]
+    assert d["force_cells"] == 0
+    assert d["force_index_n"] == pytest.approx(d["force_index_truth_n"], rel=FORCE_REL)
+    assert math.isfinite(m["digs"][0]["ground_volume_m3"])

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 METHODS = ("icp_point_to_plane", "icp_point_to_point", "gicp", "ndt", "cpd")
-THREADS = min(os.cpu_count() or 1, 4)  # small_gicp's worker threads
+THREADS = 1  # small_gicp's worker threads: its parallel sums differ run to run in the last digits, and a rerun must give
+# the same numbers (the same recording, the same metrics)
 CPD_MAX_POINTS = 1500   # CPD costs N x M per iteration: ~1 s at 1.5k points a cloud, ~40 s at 5k (DEPENDENCIES.md)
 NDT_MIN_POINTS = 5      # points a voxel needs for a Gaussian
 NDT_OUTLIER = 0.55      # NDT's outlier ratio (Magnusson 2009; PCL's default)

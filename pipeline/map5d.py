@@ -201,7 +201,10 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
 
 def map5d(state: RunState) -> Map5D:
     """Estimation stage: the 5D map of the recording's LiDAR scans and dig forces, segmented and classified."""
-    extr, scans = _scans(state)
+    try:
+        extr, scans = _scans(state)
+    except RecordingError as exc:  # an unreadable LiDAR costs the map, not the run
+        return Map5D(None, None, forces=_forces(state, None), note=f"{exc}: no 5D map")
     if not scans:  # the force index needs no LiDAR: it goes to the metrics, on no map
         return Map5D(None, None, forces=_forces(state, None), note=NO_LIDAR)
     cfg = state.cfg

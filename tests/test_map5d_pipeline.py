@@ -102,3 +102,29 @@ def test_a_recording_without_the_lidar_skips_the_map_with_a_note(tmp_path):
     assert d["force_cells"] == 0
     assert d["force_index_n"] == pytest.approx(d["force_index_truth_n"], rel=FORCE_REL)
     assert math.isfinite(m["digs"][0]["ground_volume_m3"])
+
+
+def test_an_unreadable_lidar_is_a_one_line_note_naming_the_file_and_topic(tmp_path):
+    """A LiDAR scan in the wrong frame, or without an intensity field: _scans names the file, the topic, the
+    time; the stage turns that into the map's note (the rest of the run goes on)."""
+    from pipeline.map5d import _scans
+    from pipeline.recording import RecordingError
+    from pipeline.state import RunState
+    from sim.recording import RecordingWriter
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(50, 3)).astype(np.float32)
+    for frame, bad in (("camera", "frame 'camera'"), ("world", "frame 'world'")):
+        path = tmp_path / f"{frame}.mcap"
+        w = RecordingWriter(path, {"scenario": "x"})
+        w.lidar_cloud(0.1, LIDAR_POINTS, frame, xyz, np.full(50, 10.0, np.float32), np.zeros(50, np.uint16),
+                      np.zeros(50, np.float32))
+        w.close()
+        with pytest.raises(RecordingError, match=f"{path.name}.*{LIDAR_POINTS}.*{bad}"):
+            _scans(RunState(path))
+    # no intensity field: a plain xyz cloud on the LiDAR topic
+    path = tmp_path / "xyz.mcap"
+    w = RecordingWriter(path, {"scenario": "x"})
+    w.pointcloud(0.1, LIDAR_POINTS, "lidar", xyz, None)
+    w.close()
+    with pytest.raises(RecordingError, match=f"{path.name}: {LIDAR_POINTS} at [0-9.]+ s: .*'intensity'"):
+        _scans(RunState(path))

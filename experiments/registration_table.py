@@ -71,11 +71,17 @@ def rotation(axis: np.ndarray, deg: float) -> np.ndarray:
     return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
 
 
-def perturbation(rng: np.random.Generator, c: np.ndarray, sway: bool = False) -> np.ndarray:
+def perturbation(rng: np.random.Generator, c: np.ndarray, sway: bool = False,
+                 fixed: tuple[float, float] | None = None) -> np.ndarray:
     """4x4 D: 1-5 deg about a random axis through c (m), then a 2-10 cm shift in a random direction; with sway,
-    the stereo post's own sway instead (sensors.stereo jitter: 0.05 deg and 3 mm per axis, 1 sigma)."""
+    the stereo post's own sway instead (sensors.stereo jitter: 0.05 deg and 3 mm per axis, 1 sigma); with
+    fixed (deg, m), exactly that rotation and shift, in random directions."""
     axis = rng.normal(size=3)
-    if sway:
+    if fixed is not None:
+        R = rotation(axis / np.linalg.norm(axis), fixed[0])
+        d = rng.normal(size=3)
+        shift = d / np.linalg.norm(d) * fixed[1]
+    elif sway:
         w = rng.normal(0.0, SWAY_DEG, 3)
         R = rotation(w / np.linalg.norm(w), float(np.linalg.norm(w)))
         shift = rng.normal(0.0, SWAY_M, 3)
@@ -154,11 +160,12 @@ def _pose4(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def trial(bench: Bench, sensor: str, noise: float, methods: list[str], sway: bool = False) -> dict[str, dict]:
+def trial(bench: Bench, sensor: str, noise: float, methods: list[str], sway: bool = False,
+          fixed: tuple[float, float] | None = None) -> dict[str, dict]:
     """One perturbation of one sensor at one noise level, registered by every method."""
     capture = bench.stereo if sensor == "stereo" else bench.lidar
     R0, t0 = bench.stereo_pose() if sensor == "stereo" else bench.lidar_pose()
-    D = perturbation(bench.rng, bench.centre, sway)
+    D = perturbation(bench.rng, bench.centre, sway, fixed)
     # a LiDAR scan goes into the map the stereo camera made (as the 5D map registers its scans into world)
     target = bench.stereo(bench.stereo_pose(), noise if sensor == "stereo" else 1.0)
     source = capture((D[:3, :3] @ R0, apply(D, t0[None])[0]), noise)
@@ -203,9 +210,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sway", action="store_true", help="perturb by the stereo post's own sway (0.05 deg, 3 mm "
                     "per axis) and register with the pipeline's 4 cm correspondence distance instead")
+    ap.add_argument("--fixed", default=None, metavar="DEG,M", help="perturb by exactly DEG degrees and M metres "
+                    "in random directions (issue 10's check: 2,0.05)")
     ap.add_argument("--ground", choices=("heaps", "flat", "both"), default="both",
                     help="the default ground with a dump and a spoil heap, as it starts (flat), or both")
     a = ap.parse_args(argv)
+    fixed = None
+    if a.fixed is not None:
+        try:
+            fixed = tuple(float(v) for v in a.fixed.split(","))
+            assert len(fixed) == 2 and all(math.isfinite(v) and v >= 0 for v in fixed)
+        except (ValueError, AssertionError):
+            print(f"registration_table: --fixed: expected DEG,M (two finite numbers >= 0), got {a.fixed!r}",
+                  file=sys.stderr)
+            return 2
     methods = [m for m in a.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -225,11 +243,12 @@ def main(argv: list[str] | None = None) -> int:
             for noise in (1.0, 2.0):
                 for k in range(a.trials):
                     ms = [m for m in methods if m != "cpd" or k < a.cpd_trials]
-                    res = trial(bench, sensor, noise, ms, a.sway)
+                    res = trial(bench, sensor, noise, ms, a.sway, fixed)
                     for m, r in res.items():
                         rows.setdefault((ground, sensor, noise, m), []).append(r)
                         sizes[(ground, sensor)] = r["points"]
-    what = "the post's sway (0.05 deg, 3 mm per axis)" if a.sway else "1-5 deg, 2-10 cm"
+    what = (f"{fixed[0]:g} deg, {fixed[1] * 100:g} cm" if fixed else
+            "the post's sway (0.05 deg, 3 mm per axis)" if a.sway else "1-5 deg, 2-10 cm")
     print(f"Registration against the true pose: {a.trials} perturbations ({what}) per ground, sensor and "
           f"noise level, seed {a.seed}; the default scenario's ground with heaps / flat; source/target points "
           f"(before down-sampling): " + ", ".join(f"{g} {s} {n[0]}/{n[1]}" for (g, s), n in sizes.items()))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models import MATERIALS_YAML
 from perception import force_index as fi
 from perception import map5d as m5
 from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
@@ -37,7 +38,7 @@ from pipeline.reading import static_extrinsic
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
 
-MATERIALS = Path(__file__).resolve().parents[1] / "models" / "materials.yaml"
+MATERIALS = MATERIALS_YAML  # the material table: reflectivity, Table 3's force index
 DEFAULT_REF_RANGE_M = 3.0  # a VLP-16's intensity holds up to about 3 m before it falls off as 1/r^2
 NO_LIDAR = f"no LiDAR in the recording (no {LIDAR_POINTS} scans): no 5D map"
 

@@ -106,8 +106,17 @@ def _run(args) -> int:
     print(f"scenario {sc.name} (seed {sc.seed}): simulated {res.sim_time_s:.1f} s in {res.wall_time_s:.1f} s, "
           f"monitored in {st.timing_s['pipeline']:.1f} s")
     print(volume_table(st))
-    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}, {args.target / 'plots'}")
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}, {args.target / 'plots'}"
+          + _map5d_written(st, args.target))
     return 0
+
+
+def _map5d_written(st, target: Path) -> str:
+    """', map5d.las, map5d.ply' where the run wrote its 5D map; else why not (the map's note)."""
+    mp = st.map5d
+    if mp is not None and mp.las is not None:
+        return f", {target / mp.las.name}, {target / mp.ply.name}"
+    return f" ({mp.note})" if mp is not None and mp.note else ""
 
 
 def _monitor(args) -> int:
@@ -129,7 +138,7 @@ def _monitor(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(volume_table(st))
-    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}")
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}" + _map5d_written(st, args.target))
     return 0
 
 

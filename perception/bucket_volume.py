@@ -67,8 +67,9 @@ MIN_NORMAL_SPREAD = 1e-6    # below: the matched faces are one plane or two (num
 PRIOR_TRUST_M = 0.002       # ... unless the guess is this good there (the contract's bucket-pose target)
 HEAP_MAX_M = 0.25           # points farther above the opening than this are not soil in the bucket
 CROP_MARGIN_M = 0.02        # beyond the guess's uncertainty: noise, and the mesh's own round-off
-DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in voxels of DENSE_VOXEL_M first
-DENSE_VOXEL_M = 0.003
+DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in voxels of DENSE_VOXEL_M (per view)
+                           # for the volume and the fit's statistics, after the registration
+DENSE_VOXEL_M = 0.005       # at the cell: the soil surface is a mean per cell anyway
 VIEW_GROUP_M = 0.05         # viewpoints this close are one view (the frames of one hold)
 VOXEL_M = 0.003             # registration works on the scan averaged in voxels of this size
 NORMAL_RADIUS_M = 0.012     # neighbourhood for the scan's normals: several voxels, less than a facet
@@ -76,13 +77,15 @@ NORMAL_NEIGHBOURS = 16
 PLANARITY = 0.25            # a normal only where the neighbours' least spread is well below the next
 NORMAL_GATE_DEG = (30.0, 20.0)  # scan and mesh normals must agree: while coarse, and in the last stages
 COARSE_POINTS = 3000        # voxels used while the pose is coarse (a seeded random subset),
-FINE_POINTS = 12000         # as it gets close,
-LAST_POINTS = 40000         # and in the last stage
+FINE_POINTS = 6000          # as it gets close (it only brings the pose within the last stage's distance),
+LAST_POINTS = 25000         # and in the last stage (40 000 took 1.6 times as long, no better on the scans measured)
 STAGE_ITERATIONS = 8
 LAST_ITERATIONS = 12
 RIM_SLACK = 1.5             # noise widths past a rim that do not pull it
 EDGE_SLACK = 1.5            # and past an edge between two faces
 STEP_M = 1e-5              # converged: no point of the mesh moves more than this in a step
+STAGE_STEP = 0.01          # an earlier stage is done at steps below this fraction of its distance: the next
+                           # stage starts within its own distance all the same, and only the last one is the fit
 
 
 @dataclass(frozen=True)
@@ -120,38 +123,41 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
     for name, v in (("cell", cell), ("noise_m", noise_m), ("max_offset_m", max_offset_m)):
         if not (math.isfinite(float(v)) and float(v) > 0):
             raise ValueError(f"bucket volume: {name} must be a finite number > 0 (got {v})")
-    pb = (pts - T0[:3, 3]) @ T0[:3, :3]  # into the guessed bucket frame
+    pb = _xf(pts - T0[:3, 3], T0[:3, :3].T)  # into the guessed bucket frame
     model = _model(bucket)
     lo, hi = model.bounds
     grow = max_offset_m + max(CROP_MARGIN_M, 3.0 * noise_m)
     box = _in_box(pb, lo, hi, grow, model.z_open - HEAP_MAX_M)
     pb = pb[box]
     if vp is not None:
-        vp = (vp[box] - T0[:3, 3]) @ T0[:3, :3]
-    if len(pb) > DENSE_POINTS:
-        # a dense scan: its means in voxels far below the cell and the noise say as much, in less time; with
-        # viewpoints, per view (to VIEW_GROUP_M), so that the two sides of a plate seen from two holds never mix
-        pb, vp = _dense_means(pb, vp, DENSE_VOXEL_M)
+        vp = _xf(vp[box] - T0[:3, 3], T0[:3, :3].T)
     if len(pb) < MIN_BUCKET_POINTS:
         return _refused(T0, "no_bucket", f"registration rejected: no bucket in view ({len(pb)} of {len(pts)} "
                                          f"points lie within {grow:.3f} m of where the bucket should be)")
     grid = _cavity_grid(bucket, cell)
-    T_icp, spread = _register(pb, model, grid, noise_m, max_offset_m)
+    T_icp, spread = _register(pb, model, grid, noise_m, max_offset_m)  # voxel means of its own, from all points
     T = T0 @ np.linalg.inv(T_icp)
-    p = pb @ T_icp[:3, :3].T + T_icp[:3, 3]  # in the registered bucket frame
+    wt = None  # how many scan points each point of p stands for (None: one each)
+    if len(pb) > DENSE_POINTS:
+        # a dense scan: its means in voxels below the cell and the noise say as much, in less time; with
+        # viewpoints, per view (to VIEW_GROUP_M), so that the two sides of a plate seen from two holds never mix
+        pb, vp, wt = _dense_means(pb, vp, DENSE_VOXEL_M)
+    p = _xf(pb, T_icp[:3, :3], T_icp[:3, 3])  # in the registered bucket frame
     d_in = max(3.0 * noise_m, 0.006)
     # the pose is known now: what lies beyond the bucket's own box (by the noise) is background, not a miss
     box = _in_box(p, lo, hi, d_in, model.z_open - HEAP_MAX_M)
     p = p[box]
+    wt = np.ones(len(p)) if wt is None else wt[box]
     if vp is not None:
-        vp = vp[box] @ T_icp[:3, :3].T + T_icp[:3, 3]
+        vp = _xf(vp[box], T_icp[:3, :3], T_icp[:3, 3])
     d, face_n = _closest(model, p)
     on_mesh = d < d_in
     inside = grid.in_load_region(p)
-    n_in = int(on_mesh.sum())
-    rmse = float(np.sqrt(np.mean(d[on_mesh] ** 2))) if n_in else float("inf")
+    # counts in scan points, not voxel means: the thresholds on them then do not depend on DENSE_VOXEL_M
+    n_in = int(round(float(wt[on_mesh].sum())))
+    rmse = float(np.sqrt(np.mean(d[on_mesh] ** 2))) if on_mesh.any() else float("inf")
     should_be_bucket = ~inside | on_mesh
-    fitness = n_in / max(int(should_be_bucket.sum()), 1)
+    fitness = n_in / max(float(wt[should_be_bucket].sum()), 1.0)
     fit = f"{n_in} points on the bucket, fitness {fitness:.2f}, rmse {rmse * 1000:.1f} mm"
     # a bucket in view puts thousands of points on the mesh; a few hundred on one plane or two are background
     if n_in < MIN_BUCKET_POINTS or (spread < MIN_NORMAL_SPREAD and n_in < 10 * MIN_BUCKET_POINTS):
@@ -167,7 +173,7 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
         return _refused(T, "rejected", f"registration rejected: {fit}", fitness, rmse)
     # the gates and the soil's segmentation assume noise_m: a noisier scan would pass them with a wrong number
     near = ~inside & (d < 4.0 * noise_m)
-    sigma_seen = float(np.median(d[near]) / 0.6745) if near.sum() >= MIN_BUCKET_POINTS else 0.0
+    sigma_seen = float(np.median(d[near]) / 0.6745) if wt[near].sum() >= MIN_BUCKET_POINTS else 0.0
     if sigma_seen > MAX_NOISE_RATIO * noise_m:
         return _refused(T, "rejected", f"registration rejected: the scan's noise on the bucket is about "
                                        f"{sigma_seen * 1000:.1f} mm, above the {noise_m * 1000:.1f} mm assumed "
@@ -370,17 +376,21 @@ def _downsample(pb: np.ndarray, voxel: float, cap: int) -> tuple[np.ndarray, np.
 def _neighbours(v: np.ndarray, allv: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, k, 3) neighbours in allv of each point of v within `radius` m, and which of them are real."""
     from scipy.spatial import cKDTree
-    dist, idx = cKDTree(allv).query(v, k=k, distance_upper_bound=radius, workers=-1)  # threads, no OpenMP
+    # one thread: on a shared machine (CI beside it) a second worker waits for a core and costs more than it saves
+    # an unbalanced tree builds in half the time and finds the same exact neighbours
+    tree = cKDTree(allv, balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(v, k=k, distance_upper_bound=radius)
     return allv[np.minimum(idx, len(allv) - 1)], np.isfinite(dist)
 
 
 def _normals(nb: np.ndarray, have: np.ndarray) -> np.ndarray:
     """Unit normals (unoriented) of each point's neighbours (N, k, 3; `have` marks the real ones); nan where
     they make no plane: a strip (a patch cut by a rim) or a blob, whose correspondences are left out."""
-    cnt = have.sum(axis=1)
-    mean = (nb * have[..., None]).sum(axis=1) / np.maximum(cnt, 1)[:, None]
-    d = (nb - mean[:, None, :]) * have[..., None]
-    lam, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d))
+    hv = have.astype(float)
+    cnt = hv.sum(axis=1)
+    mean = np.einsum("nki,nk->ni", nb, hv) / np.maximum(cnt, 1)[:, None]  # a sum over the middle axis is slow
+    d = (nb - mean[:, None, :]) * hv[..., None]
+    lam, vec = np.linalg.eigh(d.transpose(0, 2, 1) @ d)  # batched matmul: several times faster than einsum
     nrm = vec[:, :, 0]  # the least-spread direction of the neighbours
     nrm[(cnt < 6) | (lam[:, 0] > PLANARITY * lam[:, 1])] = np.nan
     return nrm
@@ -402,11 +412,20 @@ def _cell_means(p: np.ndarray, size: float) -> np.ndarray:
     return np.stack([np.bincount(inv, p[:, a], m) for a in range(3)], 1) / cnt[:, None]
 
 
-def _dense_means(p: np.ndarray, vp: np.ndarray | None, size: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """Means of the points (and their viewpoints) in each cube of `size` m, per viewpoint group."""
+def _dense_means(p: np.ndarray, vp: np.ndarray | None,
+                 size: float) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Means of the points (and their viewpoints) in each cube of `size` m, per viewpoint group, and how many
+    points each mean is of."""
     if vp is None:
-        return _cell_means(p, size), None
-    _, g = np.unique(np.floor(vp / VIEW_GROUP_M).astype(np.int64), axis=0, return_inverse=True)
+        inv, m = _cells(p, size)
+        cnt = np.bincount(inv, minlength=m).astype(float)
+        return np.stack([np.bincount(inv, p[:, a], m) for a in range(3)], 1) / cnt[:, None], None, cnt
+    # the view groups numbered in the lexicographic order of their cells, as np.unique(axis=0) would, but on one
+    # int64 key per point: unique over rows sorts a structured view, several times slower
+    gc = np.floor(vp / VIEW_GROUP_M).astype(np.int64)
+    gc -= gc.min(axis=0)
+    gn = gc.max(axis=0) + 1
+    _, g = np.unique((gc[:, 0] * gn[1] + gc[:, 1]) * gn[2] + gc[:, 2], return_inverse=True)
     k = np.floor((p - p.min(axis=0)) / size).astype(np.int64)
     n = k.max(axis=0) + 1
     _, inv = np.unique(((g.ravel() * n[0] + k[:, 0]) * n[1] + k[:, 1]) * n[2] + k[:, 2], return_inverse=True)
@@ -414,7 +433,19 @@ def _dense_means(p: np.ndarray, vp: np.ndarray | None, size: float) -> tuple[np.
     m = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=m)[:, None]
     mean = lambda a: np.stack([np.bincount(inv, a[:, j], m) for j in range(3)], 1) / cnt  # noqa: E731
-    return mean(p), mean(vp)
+    return mean(p), mean(vp), cnt[:, 0].astype(float)
+
+
+def _xf(p: np.ndarray, R: np.ndarray, t: np.ndarray | None = None, rows: int = 8192) -> np.ndarray:
+    """p @ R.T + t for (N, 3) points (m), in blocks of `rows`: the same numbers, but OpenBLAS threads a long
+    (N, 3) x (3, 3) product, and on a shared machine its threads' waits cost more than the product itself."""
+    out = np.empty((len(p), 3))
+    Rt = np.ascontiguousarray(np.asarray(R, float).T)
+    for i in range(0, len(p), rows):
+        np.matmul(p[i:i + rows], Rt, out=out[i:i + rows])
+    if t is not None:
+        out += t
+    return out
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
@@ -432,8 +463,8 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
     spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most)."""
     import open3d as o3d
     # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,
-    # all of them at the end, where the directions that only a plate's outline or a narrow facet fixes need
-    # every point there is
+    # many at the end, where the directions that only a plate's outline or a narrow facet fixes need many points
+    # there (25 000 of the twin's ~58 000 voxels per dig fit the pose as well as 40 000 did, in 0.6 the time)
     src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS)
     T = np.eye(4)
     floor = max(2.5 * noise_m, 0.005)
@@ -446,7 +477,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
         src, nrm = src_all[:cap], nrm_all[:cap]
         cos_gate = math.cos(math.radians(NORMAL_GATE_DEG[0] if coarse else NORMAL_GATE_DEG[1]))
         for _ in range(LAST_ITERATIONS if last else STAGE_ITERATIONS):
-            p = src @ T[:3, :3].T + T[:3, 3]
+            p = _xf(src, T[:3, :3], T[:3, 3])
             r = model.scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
             q = r["points"].numpy().astype(float)
             fid = r["primitive_ids"].numpy().astype(np.int64)
@@ -454,7 +485,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
             dv = p - q
             res = np.einsum("ij,ij->i", dv, n)
             tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
-            agree = np.abs(np.einsum("ij,ij->i", nrm @ T[:3, :3].T, n)) > cos_gate
+            agree = np.abs(np.einsum("ij,ij->i", _xf(nrm, T[:3, :3]), n)) > cos_gate
             # past a face's edge the residual is the distance to the edge, along the line to it: the outline
             # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies
             # soil, so the normals must agree; past an edge between two faces lies only the outside of a
@@ -494,7 +525,8 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
             dT[:3, :3] = _rodrigues(x[:3])
             dT[:3, 3] = c + x[3:] - dT[:3, :3] @ c  # the rotation is about the points' centroid
             T = dT @ T
-            if np.linalg.norm(x[:3]) * model.size < STEP_M and np.linalg.norm(x[3:]) < STEP_M:
+            tol = STEP_M if last else max(STEP_M, STAGE_STEP * dist)
+            if np.linalg.norm(x[:3]) * model.size < tol and np.linalg.norm(x[3:]) < tol:
                 break
     mm = m[ok]  # the directions the residuals pull along: the faces' normals, and towards the edges
     spread = float(np.linalg.eigvalsh(mm.T @ mm / len(mm))[0])
@@ -633,15 +665,28 @@ def _linear_fill(ij: np.ndarray, val: np.ndarray, shape: tuple[int, int]) -> lis
     area2 = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     # Pick's theorem: a triangle on cell centres covers a cell other than its corners only if its area > 1/2;
     # rasterising just those is what scipy's find_simplex would do, without its slow search outside the hull
-    for s in np.flatnonzero(area2 > 1):
-        a, b, c = P[s].astype(float)
-        lo, hi = P[s].min(axis=0), P[s].max(axis=0)
-        I, J = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
-        M = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
-        l12 = np.linalg.solve(M, np.stack([I.ravel() - a[0], J.ravel() - a[1]]))
-        lam = np.vstack([1.0 - l12.sum(axis=0), l12])
-        k = np.all(lam >= -1e-9, axis=0)
-        out[I.ravel()[k], J.ravel()[k]] = (val[tri.simplices[s]].T @ lam[:, k]).T
+    # all those triangles at once (their cells in the loop's order, the later triangle's value where two share
+    # an edge): a Python loop over them took a tenth of the estimate
+    S = np.flatnonzero(area2 > 1)
+    if len(S):
+        Ps = P[S]
+        lo, hi = Ps.min(axis=1), Ps.max(axis=1)
+        ny = hi[:, 1] - lo[:, 1] + 1
+        cnt = (hi[:, 0] - lo[:, 0] + 1) * ny
+        t = np.repeat(np.arange(len(S)), cnt)
+        q = np.arange(len(t)) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # the cell's place in its triangle's box
+        I, J = lo[t, 0] + q // ny[t], lo[t, 1] + q % ny[t]
+        a = Ps[:, 0].astype(float)
+        M00, M01 = (Ps[:, 1, 0] - Ps[:, 0, 0]).astype(float), (Ps[:, 2, 0] - Ps[:, 0, 0]).astype(float)
+        M10, M11 = (Ps[:, 1, 1] - Ps[:, 0, 1]).astype(float), (Ps[:, 2, 1] - Ps[:, 0, 1]).astype(float)
+        det = M00 * M11 - M01 * M10
+        dx, dy = I - a[t, 0], J - a[t, 1]
+        l1 = (M11[t] * dx - M01[t] * dy) / det[t]
+        l2 = (M00[t] * dy - M10[t] * dx) / det[t]
+        lam = np.stack([1.0 - l1 - l2, l1, l2], axis=1)
+        k = np.all(lam >= -1e-9, axis=1)
+        vv = val[tri.simplices[S]]  # (S, 3 corners, m)
+        out[I[k], J[k]] = np.einsum("nc,ncm->nm", lam[k], vv[t[k]])
     return [out[..., k] for k in range(val.shape[1])]
 
 

@@ -438,3 +438,28 @@ def test_a_partial_load_seen_past_the_back_wall_is_not_read_as_bare(bucket, seed
     r = estimate_bucket_volume(np.vstack(parts), bucket, np.eye(4), noise_m=0.003, viewpoints=vp)
     assert r.status == "ok", r.note
     assert BUCKET_VOLUME.within(r.volume_m3, v), (r.volume_m3, v)
+
+
+def test_dense_means_group_views_and_count_points():
+    """Per-view voxel means (the fast one-key grouping) are those of np.unique over the views' cells, and each
+    mean says how many points it is of: the fit's counts then do not depend on the voxel size."""
+    from perception.bucket_volume import VIEW_GROUP_M, _dense_means
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-0.2, 0.2, (5000, 3))
+    vp = np.repeat(rng.uniform(-2.0, 2.0, (4, 3)), 1250, axis=0)
+    m, mv, cnt = _dense_means(p, vp, 0.02)
+    assert cnt.sum() == len(p) and len(m) == len(mv) == len(cnt)
+    _, g = np.unique(np.floor(vp / VIEW_GROUP_M).astype(np.int64), axis=0, return_inverse=True)
+    k = np.floor((p - p.min(axis=0)) / 0.02).astype(np.int64)
+    keys, inv = np.unique(np.column_stack([g.ravel(), k]), axis=0, return_inverse=True)
+    ref = np.stack([np.bincount(inv.ravel(), p[:, a]) for a in range(3)], 1) / np.bincount(inv.ravel())[:, None]
+    assert len(keys) == len(m)
+    np.testing.assert_allclose(m, ref, atol=1e-12)
+    np.testing.assert_allclose(mv, vp[np.unique(inv.ravel(), return_index=True)[1]], atol=1e-12)
+
+
+def test_blocked_transform_is_the_plain_product():
+    from perception.bucket_volume import _xf
+    rng = np.random.default_rng(4)
+    p, R, t = rng.normal(size=(20_000, 3)), rot([1, 2, 3], 17.0), rng.normal(size=3)
+    np.testing.assert_allclose(_xf(p, R, t), p @ R.T + t, rtol=0, atol=1e-14)

@@ -11,7 +11,11 @@ registration_icp, point-to-plane, the same shrinking correspondence distances, o
 voxels against 40 000 points sampled on the mesh. Wall and CPU seconds are both printed: on a shared machine
 the wall time also counts the waits for a core.
 
-    python experiments/bench/bench_bucket.py [REPEATS]
+With a recording (a twin run's recording.mcap), also the pipeline's two bucket stages on it, per dig: reading
+and merging the bucket-camera frames (bucket_scans) and the estimates (bucket_volumes). The twin's bucket
+camera gives ~128k points per dig (two holds of three frames), more than the synthetic scan above.
+
+    python experiments/bench/bench_bucket.py [REPEATS] [RECORDING]
 """
 from __future__ import annotations
 
@@ -67,8 +71,32 @@ def reference_icp(bucket, pts: np.ndarray, noise_m: float = 0.003, max_offset_m:
     return np.linalg.inv(T)
 
 
+def pipeline_stages(recording: Path, repeats: int) -> None:
+    """Per-dig wall and CPU seconds of the bucket stages on a recording (best of `repeats`, after a warm-up)."""
+    from pipeline.bucket import bucket_scans, bucket_volumes
+    from pipeline.state import MonitorConfig, RunState
+    st = RunState(recording, None, MonitorConfig(), None)
+    st.bucket_scans = bucket_scans(st)  # imports, the mesh's scene and cavity grid: once per process
+    if not st.bucket_scans:
+        print(f"{recording}: no bucket-camera frames")
+        return
+    bucket_volumes(st)
+    n = len(st.bucket_scans)
+    w_s, c_s, scans = timed(lambda: bucket_scans(st), repeats)
+    st.bucket_scans = scans
+    w_v, c_v, vols = timed(lambda: bucket_volumes(st), repeats)
+    pts = [len(s.points) for s in scans.values()]
+    ok = sum(d.volume_m3 is not None for d in vols.digs.values())
+    print(f"pipeline bucket stages on {recording} ({n} digs, {min(pts)}-{max(pts)} points each, {ok} volumes):")
+    print(f"  bucket_scans {w_s / n:.3f} s wall, {c_s / n:.3f} s CPU per dig; bucket_volumes {w_v / n:.3f} s wall, "
+          f"{c_v / n:.3f} s CPU per dig; both {(w_s + w_v) / n:.3f} s wall, {(c_s + c_v) / n:.3f} s CPU   "
+          f"(target <= 0.5 s)")
+
+
 def main() -> int:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 3
+    if len(sys.argv) > 2:
+        pipeline_stages(Path(sys.argv[2]), repeats)
     bucket = Bucket.load()
     rng = np.random.default_rng(0)
 

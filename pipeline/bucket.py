@@ -18,12 +18,12 @@ import numpy as np
 
 from perception.bucket import Bucket
 from perception.bucket_volume import estimate_bucket_volume
-from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS, JOINT_NAMES,
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS,
                                  JOINT_STATES, LINKS, SHOW, TF_STATIC, WORLD)
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from pipeline.reading import camera_cloud, static_extrinsic
-from pipeline.recording import Proprio, RecordingError, iter_messages
+from pipeline.recording import JointStateRows, RecordingError, iter_messages
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 
 MAX_GAP_S = 0.05       # a frame farther than this from its nearest joint state has no bucket pose
@@ -52,20 +52,12 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     ends: list[float] = []                    # any other marker ends a show
     frames: list[tuple[float, np.ndarray]] = []
     fx = None
-    js_t: list[float] = []
-    js_rows: list[np.ndarray] = []
-    order = None
+    js = JointStateRows(path)
     # the joint states in the same pass (as load_proprio reads them): a second pass over the file took most of
     # this stage's time, its pressures unused here
     for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, BUCKET_CAM_POINTS, BUCKET_CAM_INFO, JOINT_STATES}):
         if m.topic == JOINT_STATES:
-            if order is None:
-                missing = [n for n in JOINT_NAMES if n not in m.msg.name]
-                if missing:
-                    raise RecordingError(f"{path}: {JOINT_STATES}: missing joints {', '.join(missing)}")
-                order = [list(m.msg.name).index(n) for n in JOINT_NAMES]
-            js_t.append(m.t)
-            js_rows.append(np.asarray(m.msg.position)[order])
+            js.add(m)
         elif m.topic == BUCKET_CAM_INFO:
             fx = float(m.msg.k[0]) if fx is None else fx
         elif m.topic == TF_STATIC:
@@ -88,10 +80,7 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
         raise RecordingError(f"{path}: {DIG_EVENTS}: {BUCKET_CAM_POINTS} frames but no '{SHOW}' marker says "
                              f"which dig they show")
     R, t = extr
-    if not js_rows:
-        raise RecordingError(f"{path}: topic {JOINT_STATES} is missing or empty")
-    js = np.asarray(js_rows)
-    pro = Proprio(np.asarray(js_t), js[:, 0], js[:, 1:])
+    pro = js.proprio()
     lk = Linkage.from_machine(machine_of(state))
     ends_a = np.sort(np.asarray(ends + [math.inf]))
     groups: dict[int, list] = {}

@@ -379,34 +379,50 @@ class Proprio:
                      for side in CHAMBERS)
 
 
+class JointStateRows:
+    """Joint-state messages collected one by one, each as a row in contract order (JOINT_NAMES): swing rad,
+    then the strokes m."""
+
+    def __init__(self, path: str | Path):
+        self.path, self.order, self.t, self.rows = path, None, [], []
+
+    def add(self, m: Stamped) -> None:
+        if self.order is None:
+            missing = [n for n in JOINT_NAMES if n not in m.msg.name]
+            if missing:
+                raise RecordingError(f"{self.path}: {JOINT_STATES}: missing joints {', '.join(missing)}")
+            self.order = [list(m.msg.name).index(n) for n in JOINT_NAMES]
+        self.t.append(m.t)
+        self.rows.append(np.asarray(m.msg.position)[self.order])
+
+    def proprio(self, **pressures_and_events) -> Proprio:
+        """The rows as a Proprio (times s, swing rad, strokes m); none is a one-line RecordingError."""
+        if not self.rows:
+            raise RecordingError(f"{self.path}: topic {JOINT_STATES} is missing or empty")
+        a = np.asarray(self.rows)
+        return Proprio(np.asarray(self.t), a[:, 0], a[:, 1:], **pressures_and_events)
+
+
 def load_proprio(path: str | Path) -> Proprio:
     """Joint states, the six cylinder pressures and dig events of a recording."""
     pres_topics = {topic: f"{c}/{s}" for topic, (c, s) in PRESSURE_TOPICS.items()}
-    t, rows = [], []
+    js = JointStateRows(path)
     pt: dict[str, list] = {k: [] for k in pres_topics.values()}
     pv: dict[str, list] = {k: [] for k in pres_topics.values()}
     events = []
-    order = None
     for m in iter_messages(path, {JOINT_STATES, DIG_EVENTS, *pres_topics}):
         if m.topic == JOINT_STATES:
-            if order is None:
-                missing = [n for n in JOINT_NAMES if n not in m.msg.name]
-                if missing:
-                    raise RecordingError(f"{path}: {JOINT_STATES}: missing joints {', '.join(missing)}")
-                order = [list(m.msg.name).index(n) for n in JOINT_NAMES]
-            t.append(m.t)
-            rows.append(np.asarray(m.msg.position)[order])
+            js.add(m)
         elif m.topic == DIG_EVENTS:
             events.append((m.t, int(m.msg.index), str(m.msg.phase)))
         else:
             k = pres_topics[m.topic]
             pt[k].append(m.t)
             pv[k].append(m.msg.fluid_pressure)
-    if not rows:
+    if not js.rows:
         raise RecordingError(f"{path}: topic {JOINT_STATES} is missing or empty")
     for topic, k in pres_topics.items():
         if not pv[k]:
             raise RecordingError(f"{path}: topic {topic} is missing or empty")
-    a = np.asarray(rows)
-    return Proprio(np.asarray(t), a[:, 0], a[:, 1:], {k: np.asarray(v) for k, v in pt.items()},
-                   {k: np.asarray(v) for k, v in pv.items()}, events)
+    return js.proprio(pressure_t={k: np.asarray(v) for k, v in pt.items()},
+                      pressure={k: np.asarray(v) for k, v in pv.items()}, events=events)

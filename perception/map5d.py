@@ -41,7 +41,9 @@ MIN_GAIN = 0.2
 
 # Classification: the stated sigma of each feature's Gaussian likelihood (classify_segments).
 SIGMA_INTENSITY = 3.0     # counts: the per-segment target (a segment mean within +-3 of the reflectivity)
-SIGMA_FORCE_N = 100.0     # N: Table 3's force indices of different grounds lie 50-350 N apart
+SIGMA_FORCE_N = 300.0     # N: Table 3's force indices lie 50-350 N apart, but they are the paper's digs': one
+# material's index moves by several hundred N with the dig's reach and depth (the twin: sand 1180 N dug at 1.6 m,
+# 2040 N at 2.3 m), so the force only decides between materials that intensity and the CNN cannot tell apart
 SIGMA_DEPTH_M = 0.10      # m: Table 3's dig depths are 'surface' (dumped) or 0.55-0.65 m (natural ground)
 CNN_P_CLIP = (0.02, 0.98)  # a CNN confidence never makes a material impossible or certain
 # Segmentation: an edge steeper than this between two undug cells splits regions. A dumped layer's edge stands

@@ -156,6 +156,17 @@ def _cnn_of(state: RunState, xy) -> tuple[str | None, float | None]:
     return hit
 
 
+def _cnn_layer(state: RunState, g, X: np.ndarray, Y: np.ndarray) -> None:
+    """The soil_class layer: the CNN's class code (an index into its classes) over each classified terrain
+    segment (later segments win, as in the scenario), -1 elsewhere."""
+    sc = state.soil_classes
+    if sc is None:
+        return
+    for s in sc.segments:
+        if s.cnn_class is not None and s.cnn_class in sc.classes:
+            g.layers["soil_class"][polygon_mask(X, Y, s.polygon)] = sc.classes.index(s.cnn_class)
+
+
 def _table(state: RunState) -> dict:
     table = m5.load_material_table(state.cfg.materials or MATERIALS)
     # the shipped soil CNN's classes are the material names: a material is its own CNN class
@@ -222,6 +233,7 @@ def map5d(state: RunState) -> Map5D:
                      note=f"no {LIDAR_POINTS} scan within {cfg.map5d_window_s} s after the last capture: no 5D map")
     forces = _forces(state, g)
     X, Y = g.grid.centres()
+    _cnn_layer(state, g, X, Y)
     roi = polygon_mask(X, Y, state.region.polygon)
     cov = float((g.layers["count"][roi] > 0).mean()) if roi.any() else None
     labels, segs = _segments(state, g, ref if n_ref else g)

@@ -76,6 +76,9 @@ def test_map5d_las_and_ply_read_back_by_independent_readers(run5d):
     dug = np.isfinite(g.layers["force_index"]).sum()
     assert np.isfinite(fi).sum() == dug and np.nanmin(fi) >= PAPER_FORCE_N[0]
     assert np.asarray(las.intensity).max() > 0
+    # the soil CNN's class over its classified segments (a field code: an index into its classes)
+    cls = np.asarray(las["soil_class"])
+    assert (cls >= 0).any() and set(np.unique(cls[cls >= 0])) <= set(range(len(st.soil_classes.classes)))
     ply = o3d.io.read_point_cloud(str(d / "mon" / "map5d.ply"))
     assert len(ply.points) == observed
     assert np.allclose(np.sort(np.asarray(ply.points)[:, 0]), np.sort(np.asarray(las.x)), atol=1e-3)

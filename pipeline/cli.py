@@ -387,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--allow-large", action="store_true",
                    help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
     p.set_defaults(func=_sim)
-    p = sub.add_parser("run", help="simulate a scenario and monitor it: metrics.json, report.md, plots/")
+    p = sub.add_parser("run", help="simulate a scenario and monitor it: metrics.json, report.md, plots/, map5d.las")
     p.add_argument("scenario", nargs="?", default=None, help="scenario YAML (default: the bundled default.yaml)")
     p.add_argument("--out", default=None, help="output folder (default: runs/<scenario name>)")
     p.add_argument("--seed", type=_seed, default=None, help="override the scenario's seed (0 to 2**32-1)")

@@ -27,7 +27,7 @@ import numpy as np
 from models import MATERIALS_YAML
 from perception import force_index as fi
 from perception import map5d as m5
-from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
+from perception.contract import (CHAMBERS, CYLINDERS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
                                  LIDAR_INTENSITY_REF, LIDAR_POINTS, TF_STATIC, WORLD)
 from perception.export5d import grid_to_points, write_las, write_ply
 from perception.kinematics import Linkage
@@ -87,10 +87,6 @@ def _build(grid_box, cell: float, scans, extr, t0: float, window: float, ref_ran
     return g, n
 
 
-def _events(state: RunState) -> list[tuple[float, int, str]]:
-    return [(m.t, int(m.msg.index), str(m.msg.phase)) for m in iter_messages(state.recording, {DIG_EVENTS})]
-
-
 def swept_cells(g, tip_xy: np.ndarray, half_width: float) -> np.ndarray:
     """(ny, nx) bool: map cells whose centre lies within half_width (m) of the tip's path (K,2) m."""
     X, Y = g.grid.centres()
@@ -116,7 +112,7 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
     lk = Linkage.from_machine(machine)
     k = CYLINDERS.index(FORCE_INDEX_CYLINDER)
     a_head, a_rod = float(machine.cylinder_array("head_area")[k]), float(machine.cylinder_array("rod_area")[k])
-    events = _events(state)
+    events = pro.events
     half = 0.5 * float(machine.bucket_width)
     out = {}
     key_h, key_r = (f"{FORCE_INDEX_CYLINDER}/{side}" for side in CHAMBERS)
@@ -180,19 +176,17 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
     labels = m5.segment_intensity(ref)
     feats = m5.segment_features(ref, labels)
     K = len(feats["cells"])
-    # the force index: the median over the segment's dug cells; depth: the reference surface over the
-    # segment minus its lowest dug cell (Table 3's digging depth)
+    # (the force index, the median over the dug cells, comes with the features: ref holds g's force layer)
+    # depth: the reference surface over the segment minus its lowest dug cell in the final map (Table 3's
+    # digging depth)
     dug = np.isfinite(g.layers["force_index"])
-    depth, force = np.full(K, np.nan), np.full(K, np.nan)
+    depth = np.full(K, np.nan)
     for k in range(K):
         m = labels == k
-        r = ref.layers["elevation"][m]
-        if (m & dug).any():
-            force[k] = float(np.median(g.layers["force_index"][m & dug]))
-            e = g.layers["elevation"][m & dug]
-            if np.isfinite(r).any() and np.isfinite(e).any():
-                depth[k] = float(np.nanmedian(r) - np.nanmin(e))
-    feats["depth_m"], feats["force_index_n"] = depth, force
+        r, e = ref.layers["elevation"][m], g.layers["elevation"][m & dug]
+        if np.isfinite(r).any() and np.isfinite(e).any():
+            depth[k] = float(np.nanmedian(r) - np.nanmin(e))
+    feats["depth_m"] = depth
     cnn = [_cnn_of(state, feats["centroid_xy"][k]) for k in range(K)]
     feats["cnn_name"] = np.array([c[0] or "" for c in cnn], dtype=object)
     feats["cnn_confidence"] = np.array([np.nan if c[1] is None else c[1] for c in cnn])

@@ -180,6 +180,21 @@ class Linkage:
         T[:, 3, 3] = 1.0
         return T
 
+    def passive_angles(self, angles: np.ndarray) -> np.ndarray:
+        """(N,3) joint angles, rad -> (N,2) hinge angles of the bucket's four-bar, rad: the side link's against
+        the arm and the bucket link's against the side link (the MJCF's side_link and bucket_link joints)."""
+        q = _as_n3(angles, "angles")
+        lk = self.l0[2] + self.strokes(q)[:, 2]
+        # the side link's direction N->M in the arm frame, as joint_angles closes the loop: from N->D by mnd
+        psi = self.zeta - np.pi + self.lam - _law_cos(self.LN, self.NM, lk)
+        n = self.arm_d + self.ND * np.array([np.cos(self.zeta), np.sin(self.zeta)])
+        m = n + self.NM * np.stack([np.cos(psi), np.sin(psi)], axis=1)
+        aq = self.alpha_k + _ang(self.bucket_t)
+        qb = self.arm_d + self.DQ * np.stack([np.cos(q[:, 2] + aq), np.sin(q[:, 2] + aq)], axis=1)
+        phi = np.arctan2(qb[:, 1] - m[:, 1], qb[:, 0] - m[:, 0]) - psi
+        wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+        return np.stack([wrap(psi), wrap(phi)], axis=1)
+
     def tip_world(self, angles: np.ndarray, swing: np.ndarray) -> np.ndarray:
         """(N,3) joint angles and (N,) swing angles in rad -> (N,3) tip positions in `world`, m."""
         return self.plane_to_world(self.tip(angles), swing)

@@ -85,8 +85,8 @@ class Loop:
         w = self.world
         if marker:
             self.emit([DigEventMsg(w.t, index, kind)])
-        for cam in cameras:
-            self.emit(cam.trigger(kind, index, w.t))
+        for cam in cameras:  # the burst's view is rendered at once: its truth note counts the machine's pixels
+            self.emit(cam.trigger(kind, index, w.t, w))
         self.poll(cameras)  # the first frame now; the other sensors already read at this tick
         # keep the last command: the measured strokes sag below it under the load (the servo's steady-state
         # error), and commanding them dropped the shown bucket 17 mm during its burst

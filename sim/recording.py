@@ -549,12 +549,14 @@ class DigEventMsg:
 
 @dataclass
 class CameraPoseNote:
-    """Truth only, never recorded: a camera's true pose at a capture."""
+    """Truth only, never recorded: a camera's true pose at a capture, and how many of its pixels' rays met the
+    machine or the bucket (None: not rendered at the trigger)."""
     kind: str
     index: int
     t: float
     rotation: list
     position: list
+    machine_pixels: int | None = None
 
 
 @dataclass

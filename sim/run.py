@@ -10,6 +10,7 @@ import numpy as np
 
 from perception.contract import LIDAR_INTENSITY_REF, WORLD
 from perception.kinematics import Linkage
+from perception.machine_model import MachineModel
 from sim import dig as plan
 from sim.cycle import Loop, home_pose, run_digs
 from sim.outputs import RunOutputs
@@ -22,6 +23,8 @@ from sim.sensors.proprio import ProprioSensor
 from sim.sensors.stereo import StereoSensor
 from sim.truth import DigTruth, TruthRecorder
 from sim.world import CTRL_DT, World, seed_streams
+
+BUCKET_GEOM = "bucket"  # the MJCF geom of the bucket: the scene holds the bucket with its load itself
 
 
 @dataclass
@@ -60,9 +63,12 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
     region = sc.dig_region or default_dig_region(world.lk, sc.digs)
     truth = TruthRecorder(world, region, sc.sensors.lvdt_rate_hz)
     sensors = [ProprioSensor(sc.sensors, world.machine, np.random.default_rng(streams["proprio"]))]
+    seen = sc.sensors.machine_in_view
+    # the machine's own triangles from its MJCF; the bucket comes with its load from the scene's bucket
+    machine = MachineModel(world.model, exclude=(BUCKET_GEOM,)) if seen else None
     scene = Scene(world.soil, world.materials, np.random.default_rng(streams["texture"]), world.bucket,
-                  world.ex.bucket_rgb())
-    stereo = StereoSensor(sc.sensors.stereo, scene, np.random.default_rng(streams["stereo"]), CTRL_DT)
+                  world.ex.bucket_rgb(), machine)
+    stereo = StereoSensor(sc.sensors.stereo, scene, np.random.default_rng(streams["stereo"]), CTRL_DT, seen)
     sensors.append(stereo)
     bucket_cam = None
     if cameras and sc.sensors.bucket_cam.enabled:
@@ -70,7 +76,7 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
                                      CTRL_DT)
         sensors.append(bucket_cam)
     if cameras and sc.sensors.lidar.enabled:  # an exteroceptive sensor like the cameras: off for physics benches
-        sensors.append(LidarSensor(sc.sensors.lidar, scene, np.random.default_rng(streams["lidar"]), CTRL_DT))
+        sensors.append(LidarSensor(sc.sensors.lidar, scene, np.random.default_rng(streams["lidar"]), CTRL_DT, seen))
     outputs = None
     if out_dir is not None:
         meta = {"scenario": sc.name, "seed": sc.seed, "dig_region": region, "machine": world.machine.raw,

@@ -21,6 +21,7 @@ MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh st
 MAX_FILE_BYTES = 1_000_000  # a scenario is a few kB of YAML; anything far larger is not one
 MIN_CAMERA_AXIS_M = 0.05   # the camera's look_at must lie at least this far from its position
 BUCKET_CAM_MOUNTS = ("post", "arm")
+STEREO_MODES = ("burst", "continuous")
 MAX_LIDAR_RAYS = 2_000_000  # rays of one LiDAR scan (a VLP-16: 28 800): a few hundred MB of ray arrays at most
 
 # a scenario name is also the default output folder runs/<name>: a plain file name, never a path
@@ -110,6 +111,17 @@ class Camera:
 
 
 @dataclass
+class GroundCamera(Camera):
+    """The ground stereo camera: the camera model plus when it publishes (sensors.stereo)."""
+    mode: str = _f("burst", "-", "'burst': frames only in the bursts (before the digs and after each, burst_frames "
+                   "at rate_hz; a 5-dig run ~0.08 GB of frames); 'continuous': also continuous_rate_hz frames "
+                   "through the whole cycle, the machine moving (field-like; default scenario ~0.7 GB at 1 Hz, "
+                   "~10 GB at 15 Hz: see extwin's size estimate). The bursts and their markers stay as in 'burst'")
+    continuous_rate_hz: float = _f(1.0, "Hz", "frame rate between the bursts in mode 'continuous' (a ZED "
+                                   "publishes up to 15 Hz; 4.4 MB a 640 x 360 frame)", 0.1, 100.0)
+
+
+@dataclass
 class BucketCamera(Camera):
     """The bucket camera: the stereo camera's model on a post beside the swing path (DESIGN.md), shown the
     loaded bucket after each dig at its `show_holds`. The default holds differ only by the swing, so the two
@@ -172,7 +184,11 @@ class Sensors:
     pressure_noise_pa: float = _f(2e4, "Pa", "pressure transducer noise (1 sigma)", 0.0, 1e6)
     pressure_max_pa: float = _f(2.5e7, "Pa", "pressure transducer full scale", 1e6, 1e8)
     tf_rate_hz: float = _f(50.0, "Hz", "rate of /tf (from the measured strokes)", 1.0, 1000.0)
-    stereo: Camera = field(default_factory=Camera, metadata={"unit": "-", "doc": "stereo camera mount"})
+    machine_in_view: bool = _f(True, "-", "the ray-cast sensors (stereo, bucket camera, LiDAR) see the whole "
+                               "machine at its true pose (false: the ground camera and the LiDAR see the "
+                               "terrain only, the bucket camera the terrain and the bucket with its load)")
+    stereo: GroundCamera = field(default_factory=GroundCamera, metadata={"unit": "-", "doc": "stereo camera mount "
+                                 "and capture timing"})
     bucket_cam: BucketCamera = field(default_factory=BucketCamera,
                                      metadata={"unit": "-", "doc": "bucket camera mount and show poses"})
     lidar: Lidar = field(default_factory=Lidar, metadata={"unit": "-", "doc": "LiDAR mount, beams and noise"})
@@ -384,6 +400,9 @@ def _check(sc: Scenario, src: str) -> None:
     if sc.dig_region:
         _check_region(sc.dig_region, t, src)
     _check_camera(sc.sensors.stereo, "sensors.stereo", src)
+    if sc.sensors.stereo.mode not in STEREO_MODES:
+        raise ScenarioError(f"{src}: sensors.stereo.mode: expected one of {', '.join(STEREO_MODES)}, got "
+                            f"{_show(sc.sensors.stereo.mode)}")
     _check_camera_sees_digs(sc.sensors.stereo, "sensors.stereo", sc.digs, sc.terrain.ground_z, src)
     if not sc.digs:
         raise ScenarioError(f"{src}: digs: at least one dig is needed")
@@ -535,7 +554,8 @@ LIDAR_SCAN_BYTES = 189 + RECORD_BYTES  # PointCloud2 header with its six fields 
 class RecordingEstimate:
     """What a run of a scenario will write to recording.mcap, estimated before it starts (GB = 1e9 bytes)."""
     duration_s: float     # simulated time
-    frames: int           # stereo frames: burst_frames x (one capture before the digs + one after each), and
+    frames: int           # stereo frames: burst_frames x (one capture before the digs + one after each), in
+                          # continuous mode plus continuous_rate_hz x the time outside the bursts, and
                           # bucket-camera frames: burst_frames x show holds x digs
     camera_bytes: int
     proprio_bytes: int
@@ -559,14 +579,21 @@ def estimate_recording_size(sc: Scenario) -> RecordingEstimate:
     captures = len(sc.digs) + 1
     frames = captures * cam.burst_frames
     duration = len(sc.digs) * DIG_S + RETURN_S + captures * cam.burst_frames * period
-    camera = frames * (cam.width * cam.height * PIXEL_BYTES + FRAME_BYTES)
+    bursts_s = captures * cam.burst_frames * period
     bc = sc.sensors.bucket_cam
+    b_frames = 0
     if bc.enabled:
         holds = len(sc.digs) * len(bc.show_holds)
         b_period = max(round(1.0 / (bc.rate_hz * tick)), 1) * tick
-        frames += holds * bc.burst_frames
+        b_frames = holds * bc.burst_frames
         duration += holds * (SHOW_MOVE_S + bc.burst_frames * b_period)
-        camera += holds * bc.burst_frames * (bc.width * bc.height * PIXEL_BYTES + FRAME_BYTES)
+    if cam.mode == "continuous":  # between the bursts, over the whole cycle (the show holds included)
+        c_period = max(round(1.0 / (cam.continuous_rate_hz * tick)), 1) * tick
+        frames += int(max(duration - bursts_s, 0.0) / c_period)
+    camera = frames * (cam.width * cam.height * PIXEL_BYTES + FRAME_BYTES)
+    if bc.enabled:
+        frames += b_frames
+        camera += b_frames * (bc.width * bc.height * PIXEL_BYTES + FRAME_BYTES)
     rate = min(se.lvdt_rate_hz, CONTROL_HZ)
     proprio = duration * (rate * PROPRIO_BYTES + min(se.tf_rate_hz, rate) * TF_BYTES)
     scans, lidar = 0, 0

@@ -157,8 +157,10 @@ class TruthRecorder:
                     tr.show.append({"t": m.t, "rotation": m.rotation, "position": m.position,
                                     "loose_volume_m3": m.loose_volume_m3})
             elif isinstance(m, CameraPoseNote):
-                self.camera_poses.append({"kind": m.kind, "index": m.index, "t": m.t, "rotation": m.rotation,
-                                          "position": m.position})
+                pose = {"kind": m.kind, "index": m.index, "t": m.t, "rotation": m.rotation, "position": m.position}
+                if m.machine_pixels is not None:  # rays of the burst's view whose nearest hit is the machine or bucket
+                    pose["machine_pixels"] = m.machine_pixels
+                self.camera_poses.append(pose)
             elif isinstance(m, PressureMsg) and m.cylinder == "bucket":
                 self._pressure[m.chamber] = m.pa
                 if m.chamber == "rod" and self.current is not None and self.phase in CONTACT_PHASES:

@@ -1,6 +1,7 @@
 """The bucket camera (DESIGN.md): the stereo camera's model on a post beside the swing path, or on the arm,
-ray-cast on the same scene, which then holds the bucket's CAD mesh at its true pose and the free surface of
-its load.
+ray-cast on the same scene, which holds the bucket's CAD mesh at its true pose and the free surface of its
+load (and, with the machine in view, the rest of the machine: the arm and the bucket's linkage can hide part
+of the bucket).
 
 It is triggered at each hold of a dig's show phase (sim.cycle) and publishes /bucket_cam/points, its left
 image and camera_info, in its own optical frame: on /tf_static under `world` (the post), or under the arm
@@ -21,9 +22,12 @@ ARM_LINK = LINKS[2]  # the /tf child (and MJCF body) an arm-mounted camera rides
 
 
 class BucketCamSensor(StereoSensor):
-    """A burst of bucket-camera frames after each trigger, the bucket in the scene."""
+    """A burst of bucket-camera frames after each trigger, the bucket (always) and the machine (where the scene
+    holds it) in view."""
     frame, points_topic, image_topic, info_topic = BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, BUCKET_CAM_IMAGE, BUCKET_CAM_INFO
-    sees_bucket = True
+
+    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float):
+        super().__init__(cfg, scene, rng, tick, sees_bodies=True)
 
     @property
     def on_arm(self) -> bool:
@@ -36,9 +40,10 @@ class BucketCamSensor(StereoSensor):
         R = optical_frame(c.arm_position, c.arm_look_at, c.roll_deg)
         return [(ARM_LINK, self.frame, np.asarray(c.arm_position, float), quat_from_matrix(R))]
 
-    def trigger(self, kind: str, index: int, t: float) -> list:
+    def trigger(self, kind: str, index: int, t: float, world=None) -> list:
+        """Start a burst at a show hold (see StereoSensor.trigger)."""
         self.index = index
-        return super().trigger(kind, index, t)
+        return super().trigger(kind, index, t, world)
 
     def arm_pose(self, world) -> tuple[np.ndarray, np.ndarray]:
         """(R world <- optical, position m) of the arm-mounted camera from the arm body's true pose."""
@@ -49,11 +54,8 @@ class BucketCamSensor(StereoSensor):
         return Ra @ Rm, Ra @ np.asarray(c.arm_position, float) + pa
 
     def scene_key(self, world) -> tuple:
-        R, p = world.ex.bucket_frame()
-        load = world.tool.load
-        mat = int(np.argmax(load)) if load.sum() > 0 else 0
-        self.scene.place_bucket(R, p, world.tool.loose_volume(), mat)
-        key = super().scene_key(world) + (self.scene.bucket_version,)
+        """The ground's and the bodies' versions and, on the arm, the camera's pose."""
+        key = super().scene_key(world)
         if self.on_arm:  # the camera rides on the arm: render anew where the arm moved (0.1 mm, as the bucket)
             self.pose = self.arm_pose(world)
             key += (tuple(np.round(self.pose[1], 4)), tuple(np.round(self.pose[0].ravel(), 4)))

@@ -10,8 +10,8 @@ k / n of the revolution period, plus 2.304 us per laser id within a firing (the 
 One scan per revolution, emitted at the control tick it falls on (the period is rounded to whole ticks). The
 world is sampled at that tick for the whole revolution: the mount is static and the ground changes by at most
 one bucket stroke's carving within a revolution, so there is no motion to de-skew; the `time` field is there
-for tools that expect it. Rays are cast against the terrain only (the bucket and the machine are not in the
-ground sensors' scene until the pipeline filters them: issue 9).
+for tools that expect it. Rays are cast against the terrain and, with the machine in view
+(sensors.machine_in_view), the machine and the bucket with its load at their true pose at the scan's tick.
 
 Range. A return is the true range r to the first terrain hit plus Gaussian noise (`range_sigma_m`), kept when
 r <= `max_range_m`; no hit, no point (an unorganised cloud without NaNs). Points are x, y, z in the `lidar`
@@ -23,7 +23,8 @@ surfaces, the paper's Table 3 values):
     I = clip(round(rho * cos(theta) * g(r) + n), 0, 255),   n ~ N(0, intensity_sigma),
     g(r) = min(1, (r_ref / r)^2),                           r_ref = intensity_ref_range_m
 
-rho is the reflectivity of the hit cell's top material (models/materials.yaml), theta the angle between the beam
+rho is the reflectivity of the hit cell's top material (models/materials.yaml), or on the machine the part's
+(PAINT_REFLECTIVITY, STEEL_REFLECTIVITY, RUBBER_REFLECTIVITY), theta the angle between the beam
 and the hit triangle's normal (cos theta = |d . n|: a Lambertian surface's radiance falls with the cosine of the
 incidence). g is the LiDAR equation for an extended target (the beam's footprint lies wholly on the ground:
 received power ~ rho cos(theta) / r^2, not the 1/r^4 of a point target), normalised to 1 at the reference range.
@@ -55,6 +56,18 @@ if TYPE_CHECKING:
 
 LASER_SPACING_S = 2.304e-6   # VLP-16: time between two lasers of one firing, s
 MAX_INTENSITY = 255          # the field's full scale, counts
+# diffuse reflectivity of the machine's surfaces on the VLP-16's 0-100 scale (a white Lambertian target ~100):
+PAINT_REFLECTIVITY = 50.0    # yellow or grey machine enamel, weathered: ~0.5 of white at 905 nm
+STEEL_REFLECTIVITY = 30.0    # worn bucket steel and the cylinders' barrels and chromed rods: mostly specular, ~0.3
+RUBBER_REFLECTIVITY = 10.0   # the black rubber tracks of the undercarriage: ~0.1
+STEEL_PARTS = ("bucket", "boom_cyl", "arm_cyl", "bucket_cyl")   # MJCF geom / tendon names
+RUBBER_PARTS = ("undercarriage",)
+
+
+def part_reflectivity(parts: list[str]) -> np.ndarray:
+    """Reflectivity 0-100 of each machine part by its MJCF name: steel, rubber, or else paint."""
+    return np.array([STEEL_REFLECTIVITY if n in STEEL_PARTS else RUBBER_REFLECTIVITY if n in RUBBER_PARTS
+                     else PAINT_REFLECTIVITY for n in parts], float)
 
 
 def firing_order(channels: int) -> np.ndarray:
@@ -131,15 +144,38 @@ class Lidar:
         0-100 per material label)."""
         hit = raycaster.cast_rays(self._rays_t)
         s = hit["t_hit"].numpy()
+        return self._trace(s, hit["primitive_normals"].numpy(), soil, reflectivity)
+
+    def trace_scene(self, scene, with_bodies: bool, reflectivity: np.ndarray) -> Trace:
+        """Cast one revolution against a sim.scene.Scene: the terrain (reflectivity 0-100 per material label of
+        the hit cell's top layer) and, with_bodies, the machine (part_reflectivity), the bucket (steel) and its
+        load (its material's) as last placed."""
+        from sim.scene import BUCKET, LOAD, MACHINE
+        h = scene.hit(self.rays, with_bodies)
+        body = np.full(len(h.t), np.nan)
+        body[h.label == BUCKET] = STEEL_REFLECTIVITY
+        if (h.label == LOAD).any():
+            body[h.label == LOAD] = np.asarray(reflectivity, float)[scene.bucket_load_material]
+        if (h.label == MACHINE).any():
+            body[h.label == MACHINE] = part_reflectivity(scene.machine_parts)[h.part[h.label == MACHINE]]
+        return self._trace(h.t, h.normals, scene.soil, reflectivity, body)
+
+    def _trace(self, s: np.ndarray, normals: np.ndarray, soil, reflectivity: np.ndarray,
+               body: np.ndarray | None = None) -> Trace:
+        """The trace of per-ray hit distances s (m, inf where none) and normals; body: per ray the reflectivity
+        of a body hit (NaN where the ray hit the terrain)."""
         idx = np.flatnonzero(np.isfinite(s) & (s <= self.cfg.max_range_m))
         r = s[idx].astype(float)
-        n = hit["primitive_normals"].numpy()[idx]
+        n = normals[idx]
         d = self.rays[idx, 3:]
         cos_inc = np.abs(np.einsum("ij,ij->i", d, n))
         pts = self.rays[idx, :3] + d * s[idx, None]
         j, i, _ = soil.cell_index(pts[:, :2])
         j, i = np.clip(j, 0, soil.shape[0] - 1), np.clip(i, 0, soil.shape[1] - 1)
         rho = np.asarray(reflectivity, float)[soil.top_material()[j, i]]
+        if body is not None:
+            b = body[idx]
+            rho = np.where(np.isnan(b), rho, b)
         return Trace(idx, r, cos_inc, rho, self.expected_intensity(rho, cos_inc, r))
 
     def measure(self, tr: Trace, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -154,19 +190,20 @@ class Lidar:
 
 
 class LidarSensor:
-    """The LiDAR as a sensor: one full revolution every period on the shared scene, following the soil."""
+    """The LiDAR as a sensor: one full revolution every period on the shared scene, following the soil and,
+    with sees_bodies (the scenario's sensors.machine_in_view), the machine and the bucket."""
     frame, topic = LIDAR_FRAME, LIDAR_POINTS
-    sees_bucket = False  # as the ground camera: the machine is not filtered by the pipeline yet
 
-    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float):
+    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float, sees_bodies: bool = False):
         # scans fall on control ticks: the period is a whole number of them
         period = max(int(round(1.0 / (cfg.rate_hz * tick))), 1) * tick
         self.lidar = Lidar(cfg, period)
         self.scene = scene
         self.rng = rng
+        self.sees_bodies = sees_bodies
         self.clock = Schedule(1.0 / period)
         self.reflectivity = np.array([m.reflectivity for m in scene.materials], float)
-        self._trace = None  # (terrain version, Trace): a still ground gives the same trace, only new noise
+        self._trace = None  # (scene key, Trace): a still ground and machine give the same trace, only new noise
         self.trace_count = 0  # how many scans had to be ray-cast anew (the rest reused a trace)
 
     def static_transforms(self) -> list:
@@ -178,16 +215,22 @@ class LidarSensor:
         """Whether a scan is due at sim time t, s (one per period, on the control ticks)."""
         return self.clock.due(t)
 
-    def current_trace(self) -> Trace:
-        """The trace of the scene as it is now (ray-cast again only when the soil changed)."""
+    def current_trace(self, world=None) -> Trace:
+        """The trace of the scene as it is now, with the world's machine where it sees the bodies (ray-cast
+        again only when the soil or the machine changed)."""
         rc = self.scene.raycaster()  # rebuilds the terrain if the soil changed since the last build
-        key = self.scene.terrain_version
+        key = (self.scene.terrain_version,)
+        bodies = self.sees_bodies and world is not None
+        if bodies:
+            key += self.scene.place_bodies(world)
         if self._trace is None or self._trace[0] != key:
-            self._trace = (key, self.lidar.trace(rc, self.scene.soil, self.reflectivity))
+            tr = (self.lidar.trace_scene(self.scene, True, self.reflectivity) if bodies
+                  else self.lidar.trace(rc, self.scene.soil, self.reflectivity))
+            self._trace = (key, tr)
             self.trace_count += 1
         return self._trace[1]
 
     def read(self, world, t: float) -> list:
         """One revolution of the scene as it is at t s: a LidarCloudMsg stamped t (the scan's start)."""
-        xyz, inten, ring, tm = self.lidar.measure(self.current_trace(), self.rng)
+        xyz, inten, ring, tm = self.lidar.measure(self.current_trace(world), self.rng)
         return [LidarCloudMsg(t, self.topic, self.frame, xyz, inten, ring, tm)]

@@ -3,10 +3,14 @@
 Depth comes from casting one ray per left-image pixel against the terrain mesh (Open3D RaycastingScene);
 stereo matching is modelled by its error, not performed: the depth of a pixel gets the disparity noise
 sigma_z = z^2 sigma_d / (f b), and pixels whose image texture is too poor to match drop out. The image is
-the scene's appearance (sim/scene.py). Frames come in bursts: `trigger()` starts one, `due()` says when
-each frame of it is. The camera holds one pose for a whole burst and the ground holds still, so the ray
-cast, the image and the texture dropout map are rendered once per burst (`render`, a View) and each frame
-only draws its dropouts and its depth noise (`measure`), in the same order from the same generator.
+the scene's appearance (sim/scene.py): the terrain and, with the machine in view, the machine and the
+bucket with its load at their true pose at each frame. Frames come in bursts: `trigger()` starts one,
+`due()` says when each frame of it is. The camera holds one pose for a whole burst and the ground and the
+machine hold still, so the ray cast, the image and the texture dropout map are rendered once per burst
+(`render`, a View) and each frame only draws its dropouts and its depth noise (`measure`), in the same
+order from the same generator. In continuous mode the camera also publishes frames at `continuous_rate_hz`
+between the bursts, wherever the machine is (rendered anew whenever the soil or the machine changed), from
+the pose of its last burst; a burst's window holds only the burst's frames, as in burst mode.
 """
 from __future__ import annotations
 
@@ -44,6 +48,7 @@ class View:
     valid: np.ndarray   # (N,) bool: a hit within the camera's range
     p_drop: np.ndarray  # (N,) probability that matching fails there (poor texture)
     img: np.ndarray     # (H,W,3) uint8 left image
+    on_body: np.ndarray | None = None  # (N,) bool: the ray's nearest hit is the machine, the bucket or its load
 
 
 class StereoCamera:
@@ -98,9 +103,13 @@ class StereoCamera:
         return self.view(s, rgb)
 
     def render_scene(self, scene, pose, with_bucket: bool = False) -> View:
-        """What the camera at pose sees of a sim.scene.Scene (with the bucket in it or not)."""
-        s, rgb = scene.cast(self.rays(pose), with_bucket)
-        return self.view(s, rgb)
+        """What the camera at pose sees of a sim.scene.Scene (with its bodies, the bucket, its load and the
+        machine if the scene holds it, or the terrain only)."""
+        from sim.scene import BODIES
+        s, rgb, label = scene.cast_labels(self.rays(pose), with_bucket)
+        v = self.view(s, rgb)
+        v.on_body = np.isin(label, BODIES)
+        return v
 
     def view(self, s: np.ndarray, rgb: np.ndarray) -> View:
         """A View from per-pixel depths s (m, inf where nothing is hit) and RGB 0..1 of the hits."""
@@ -134,20 +143,30 @@ class StereoCamera:
 
 
 class StereoSensor:
-    """The stereo camera as a sensor: a burst of `burst_frames` frames at `rate_hz` after each trigger."""
-    frame, points_topic, image_topic, info_topic = STEREO_FRAME, STEREO_POINTS, STEREO_IMAGE, STEREO_INFO
-    sees_bucket = False  # the ground camera's pipeline has no self-filter yet (issue 9)
+    """The stereo camera as a sensor: a burst of `burst_frames` frames at `rate_hz` after each trigger and,
+    in continuous mode (cfg.mode), frames at `continuous_rate_hz` between the bursts.
 
-    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float):
+    sees_bodies: the camera sees the machine and the bucket with its load (the scenario's
+    sensors.machine_in_view); False: the terrain only.
+    """
+    frame, points_topic, image_topic, info_topic = STEREO_FRAME, STEREO_POINTS, STEREO_IMAGE, STEREO_INFO
+
+    def __init__(self, cfg, scene, rng: np.random.Generator, tick: float, sees_bodies: bool = False):
         self.cam = StereoCamera(cfg)
         self.scene = scene
         self.rng = rng
+        self.sees_bodies = sees_bodies
         # frames fall on control ticks: the period is a whole number of them
         self.period = max(int(round(1.0 / (cfg.rate_hz * tick))), 1) * tick
+        self.tick = tick
+        self.continuous = getattr(cfg, "mode", "burst") == "continuous"
+        rate = getattr(cfg, "continuous_rate_hz", cfg.rate_hz)
+        self.continuous_period = max(int(round(1.0 / (rate * tick))), 1) * tick
+        self.next_continuous = 0.0
         self.left = 0
         self.next = 0.0
         self.pose = None
-        self._view = None   # (scene, View) of the current burst's pose: its frames differ only by noise
+        self._view = None   # (scene key, View) of the current pose: frames of one key differ only by noise
 
     @property
     def burst_s(self) -> float:
@@ -158,32 +177,56 @@ class StereoSensor:
         c = self.cam.cfg
         return [(WORLD, self.frame, np.asarray(c.position), quat_from_matrix(self.cam.R))]
 
-    def trigger(self, kind: str, index: int, t: float) -> list:
-        """Start a burst at t s (the post has swayed since the last one); returns the truth note of its pose."""
+    def trigger(self, kind: str, index: int, t: float, world=None) -> list:
+        """Start a burst at t s (the post has swayed since the last one); returns the truth note of its pose.
+        With the world, the burst's view is rendered now and the note says how many of its pixels see the
+        machine or the bucket (`machine_pixels`: rays whose nearest hit within max_range is a body)."""
         self.pose = self.cam.true_pose(self.rng)
         self._view = None
         self.left = self.cam.cfg.burst_frames
         self.next = t
-        return [CameraPoseNote(kind, index, t, self.pose[0].tolist(), self.pose[1].tolist())]
+        # no continuous frame inside the burst's window (up to the next marker): it holds the burst alone
+        self.next_continuous = t + self.burst_s + self.continuous_period
+        pixels = None
+        if world is not None:
+            view = self.current_view(world)
+            pixels = int((view.on_body & view.valid).sum()) if view.on_body is not None else 0
+        return [CameraPoseNote(kind, index, t, self.pose[0].tolist(), self.pose[1].tolist(), pixels)]
 
     def due(self, t: float) -> bool:
-        if self.left > 0 and t + 1e-9 >= self.next:
-            self.left -= 1
-            self.next += self.period
+        """Whether a frame is due at sim time t s: the burst's next one or, in continuous mode, the next
+        continuous one (none before the first burst, which sets the camera's pose)."""
+        if self.left > 0:
+            if t + 1e-9 >= self.next:
+                self.left -= 1
+                self.next += self.period
+                return True
+            return False
+        if self.continuous and self.pose is not None and t + 1e-9 >= self.next_continuous:
+            while self.next_continuous <= t + 1e-9:  # whole periods, no drift
+                self.next_continuous += self.continuous_period
             return True
         return False
 
-    def read(self, world, t: float) -> list:
-        cam = self.cam
+    def current_view(self, world) -> View:
+        """The view of the current pose and scene, rendered anew only when the ground or the bodies changed."""
         key = self.scene_key(world)
-        if self._view is None or self._view[0] != key:  # a new pose, or the ground (or bucket) changed
-            self._view = (key, cam.render_scene(self.scene, self.pose, self.sees_bucket))
-        pts, rgb, img = cam.measure(self._view[1], self.rng)
+        if self._view is None or self._view[0] != key:  # a new pose, or the ground (or a body) changed
+            self._view = (key, self.cam.render_scene(self.scene, self.pose, self.sees_bodies))
+        return self._view[1]
+
+    def read(self, world, t: float) -> list:
+        """One frame at t s: camera_info, the left image and the point cloud in the optical frame."""
+        cam = self.cam
+        pts, rgb, img = cam.measure(self.current_view(world), self.rng)
         return [CameraInfoMsg(t, self.info_topic, self.frame, cam.K.matrix(), cam.K.width, cam.K.height),
                 ImageMsg(t, self.image_topic, self.frame, img),
                 CloudMsg(t, self.points_topic, self.frame, pts, rgb)]
 
     def scene_key(self, world) -> tuple:
-        """What the view depends on besides the camera's pose: the scene's ground (and bucket) versions."""
+        """What the view depends on besides the camera's pose: the scene's ground (and bodies') versions."""
         self.scene.raycaster()
-        return (self.scene.terrain_version,)
+        key = (self.scene.terrain_version,)
+        if self.sees_bodies and world is not None:
+            key += self.scene.place_bodies(world)
+        return key

@@ -180,10 +180,12 @@ class MachineModel:
         return self.mesh_at(self.pose(lk, angles, swing))
 
 
-def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m: float) -> np.ndarray:
+def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m: float,
+               along_m: np.ndarray | float | None = None) -> np.ndarray:
     """(N,) bool: which of (N,3) world points (m) a camera at origin (3,) m saw on the machine, or within
-    margin_m of it. A point is the machine's when its ray meets the machine before reaching the point (less the
-    margin: the depth noise lies along the ray), or when it lies within margin_m of the machine's surface."""
+    margin_m of it. A point is the machine's when its ray meets the machine before reaching the point plus
+    along_m (per point, default margin_m: the depth noise lies along the ray, so a machine point measured
+    short still counts), or when it lies within margin_m of the machine's surface."""
     p = np.asarray(points, float)
     out = np.zeros(len(p), bool)
     if not len(p) or not len(mesh.faces):
@@ -199,7 +201,8 @@ def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m
         rays[:, 3:] = d / np.where(r > 0, r, 1.0)[:, None]
     rays[~ok] = 0.0
     t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    out |= ok & (t <= r + margin_m)
+    along = margin_m if along_m is None else np.asarray(along_m, float)
+    out |= ok & (t <= r + along)
     near = ok & ~out & np.all((p >= lo) & (p <= hi), axis=1)
     if near.any():
         dist = sc.compute_distance(o3d.core.Tensor(p[near].astype(np.float32))).numpy()

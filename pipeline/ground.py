@@ -20,9 +20,12 @@ def height_grid(points: np.ndarray, region: DigRegion, cfg: MonitorConfig) -> He
 
 
 def ground_volumes(state: RunState) -> GroundVolumes:
-    """The reference grid and, per dig with an accepted registration and enough coverage, its grid and volume."""
+    """The reference grid and, per dig with an accepted registration and enough coverage, its grid and volume:
+    from the occlusion stage's fused maps (seen + rebuilt from the bucket's path) where that stage ran."""
     cfg, region, caps = state.cfg, state.region, state.captures
     raw = rasterize_heights(caps.reference.points, region.grid)
+    if state.occlusion is not None:
+        return _fused_volumes(state, raw)
     seen = float((raw.known & region.roi).sum() / region.roi.sum())
     if seen == 0.0:
         source = "--region" if cfg.region is not None else "the metadata's dig region"
@@ -43,3 +46,23 @@ def ground_volumes(state: RunState) -> GroundVolumes:
             continue
         digs[cap.index] = GroundVolume(g, v)
     return GroundVolumes(ref, digs, notes)
+
+
+def _fused_volumes(state: RunState, raw_ref: HeightGrid) -> GroundVolumes:
+    """Volumes between the occlusion stage's reference and fused maps; coverage gate on what the map knows."""
+    cfg, region, occ = state.cfg, state.region, state.occlusion
+    roi = region.roi
+    if not (raw_ref.known & roi).any():
+        source = "--region" if cfg.region is not None else "the metadata's dig region"
+        raise RecordingError(f"{state.recording}: {source}: no reference point falls inside it (outside what "
+                             f"the camera saw, or outside the terrain)")
+    digs, notes = {}, {}
+    for i, od in occ.digs.items():
+        v = cut_fill_volume(occ.reference, od.fused, roi, cfg.lod_k)
+        known = float((roi & occ.reference.known & od.fused.known).sum() / roi.sum())
+        if known < cfg.min_coverage:
+            notes[i] = (f"the map knows {known:.3f} of the dig region (seen or rebuilt), below {cfg.min_coverage}: "
+                        f"no volume")
+            continue
+        digs[i] = GroundVolume(od.fused, v)
+    return GroundVolumes(occ.reference, digs, notes)

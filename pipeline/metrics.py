@@ -6,8 +6,12 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
+
 from perception.contract import DIG_KEYS, METRICS_KEYS, PAPER_CALIBRATION_OFFSET_M3
+from perception.occlusion import CARRIED, FILLED, SEEN, UNKNOWN
 from pipeline import calibration as cal
+from pipeline import occlusion as occ_stage
 from pipeline.scoring import TRUTH_FIELDS
 from pipeline.state import CalibrationFit, DigEstimate, RunState
 
@@ -30,6 +34,9 @@ def dig_metrics(state: RunState, est: DigEstimate) -> dict:
         row.update(asdict(truth))
     if score is not None:
         row.update(asdict(score))
+    od = state.occlusion.digs.get(i) if state.occlusion else None
+    if od is not None:
+        row["coverage_split"] = od.split(state.region.roi)  # of the fused map the volume came from
     row.update(bucket_metrics(state, i))
     row.update(force_metrics(state, i))
     for k in DIG_KEYS:
@@ -181,6 +188,35 @@ def terrain_segment_metrics(state: RunState) -> list[dict]:
     return segs
 
 
+def occlusion_metrics(state: RunState) -> dict | None:
+    """metrics.json `occlusion` (DESIGN.md keys), at the last fused map: occluded, filled (rebuilt from the
+    bucket's path) and unresolved cells, and with truth the rebuilt volume's deviation (m³); per dig the same,
+    the reference's unseen and completed cells and the self-filter's removed points."""
+    occ = state.occlusion
+    if occ is None:
+        return None
+    roi = state.region.roi
+    per = {}
+    for i, od in sorted(occ.digs.items()):
+        per[i] = {**occ_stage.counts(od, roi), "coverage_split": od.split(roi), "rebuilt_sigma_m": od.sigma_m}
+        if od.note:
+            per[i]["note"] = od.note
+        if state.occlusion_truth and i in state.occlusion_truth:
+            per[i].update(state.occlusion_truth[i])
+    out = {"occluded_cells": None, "filled_cells": None, "unresolved_cells": None, "volume_deviation_m3": None}
+    if per:
+        last = per[max(per)]
+        out.update({k: last.get(k) for k in ("occluded_cells", "filled_cells", "carried_cells", "unresolved_cells",
+                                             "volume_deviation_m3", "occluded_dug_cells_empty")})
+    out.update(reference={"unseen_cells": int((roi & ~np.isin(occ.reference_labels, (SEEN, FILLED))).sum()),
+                          "completed_cells": int((roi & (occ.reference_labels == CARRIED)).sum()),
+                          "unknown_cells": int((roi & (occ.reference_labels == UNKNOWN)).sum())},
+               self_filter={"removed_points": occ.removed_points,
+                            "note": state.captures.self_filter_note if state.captures else None},
+               max_hole_cells=state.cfg.max_hole_cells, digs=per, note=occ.note)
+    return out
+
+
 def metrics_dict(state: RunState) -> dict:
     """The metrics of a run (DESIGN.md keys; JSON-ready)."""
     g = state.region.grid
@@ -188,7 +224,8 @@ def metrics_dict(state: RunState) -> dict:
          "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "nx": g.nx, "ny": g.ny},
          "recording": recording_metrics(state),
          "digs": [dig_metrics(state, e) for e in state.estimates()],
-         "map5d": map5d_metrics(state), "calibration": calibration_metrics(state)}
+         "map5d": map5d_metrics(state), "calibration": calibration_metrics(state),
+         "occlusion": occlusion_metrics(state)}
     for k in METRICS_KEYS:
         m.setdefault(k, None)
     m["timing_s"] = dict(state.timing_s)

@@ -11,8 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pipeline import (bucket, calibration, ground, map5d, metrics, plots, reading, registration, report, scoring,
-                      soil_classes)
+from pipeline import (bucket, calibration, ground, map5d, metrics, occlusion, plots, reading, registration, report,
+                      scoring, soil_classes)
+from pipeline import viewer
 from pipeline.recording import RecordingError
 from pipeline.state import MonitorConfig, RunState
 
@@ -33,6 +34,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("region", reading.dig_region),
     Stage("captures", reading.captures),
     Stage("registration", registration.registrations),
+    Stage("occlusion", occlusion.occlusion),
     Stage("ground", ground.ground_volumes),
     Stage("soil_classes", soil_classes.soil_classes),
     Stage("bucket_scans", bucket.bucket_scans),
@@ -44,8 +46,10 @@ STAGES: tuple[Stage, ...] = (
     Stage("scores", scoring.scores, SCORE),
     Stage("soil_truth", soil_classes.soil_truth, SCORE),
     Stage("map5d_truth", map5d.map5d_truth, SCORE),
+    Stage("occlusion_truth", occlusion.occlusion_truth, SCORE),
     Stage("map5d_files", map5d.write_map5d, OUTPUT),
     Stage("plots", plots.write_plots, OUTPUT),
+    Stage("view", viewer.write_view, OUTPUT),
     Stage("report", report.write_report, OUTPUT),
     Stage("metrics_file", metrics.write_metrics, OUTPUT),
 )

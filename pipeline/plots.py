@@ -30,7 +30,74 @@ def write_plots(state: RunState) -> list[Path]:
         paths.append(_soil_confusion(state, plt, plots / "soil_confusion.png"))
     if state.map5d is not None and state.map5d.grid is not None:
         paths.append(_map5d(state, plt, plots / "map5d.png"))
+    if state.occlusion is not None and state.occlusion.digs:
+        paths.append(_occlusion(state, plt, plots / OCCLUSION_PLOT))
     return paths
+
+
+OCCLUSION_PLOT = "occlusion.png"
+
+
+def _occlusion(state: RunState, plt, path: Path) -> Path:
+    """Like the paper's Figs 21-24: which cells the camera saw and which the bucket's path rebuilt, the tip
+    trajectory in 3D, the fused map, and (with truth) its deviation from the true surface."""
+    from matplotlib.colors import ListedColormap
+    from perception.occlusion import LABELS
+    occ = state.occlusion
+    last = max(occ.digs)
+    od = occ.digs[last]
+    g = od.fused.grid
+    ext = [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+    roi = state.region.roi
+    fig = plt.figure(figsize=(18, 4.8))
+    a0 = fig.add_subplot(1, 4, 1)
+    cmap = ListedColormap(["#4c72b0", "#8fb0de", "#dd8452", "#55a868", "#bbbbbb"])
+    a0.imshow(np.where(roi, od.labels, np.nan), origin="lower", extent=ext, cmap=cmap, vmin=-0.5, vmax=4.5,
+              interpolation="nearest")
+    for k, name in LABELS.items():
+        a0.plot([], [], "s", color=cmap(k), label=name)
+    a0.legend(fontsize=7, loc="upper right")
+    a0.set_title(f"after dig {last}: seen / rebuilt / unknown", fontsize=9)
+    a1 = fig.add_subplot(1, 4, 2, projection="3d")
+    X, Y = g.centres()
+    z = np.where(roi, od.fused.mean, np.nan)
+    a1.plot_surface(X, Y, z, cmap="terrain", linewidth=0, alpha=0.6, rstride=2, cstride=2)
+    for i, d in sorted(occ.digs.items()):
+        if d.tip_path is not None:
+            a1.plot(*d.tip_path.T, lw=1.2, label=f"dig {i}")
+    a1.set_title("bucket-tip trajectory over the fused map", fontsize=9)
+    a1.legend(fontsize=6)
+    a2 = fig.add_subplot(1, 4, 3)
+    im = a2.imshow(z, origin="lower", extent=ext, cmap="terrain", interpolation="nearest")
+    fig.colorbar(im, ax=a2, shrink=0.8, label="m")
+    a2.set_title("fused map (seen + rebuilt)", fontsize=9)
+    a3 = fig.add_subplot(1, 4, 4)
+    dev = _deviation(state, last)
+    if dev is not None:
+        im = a3.imshow(np.where(roi, dev, np.nan), origin="lower", extent=ext, cmap="RdBu_r", vmin=-0.05, vmax=0.05,
+                       interpolation="nearest")
+        fig.colorbar(im, ax=a3, shrink=0.8, label="fused - true (m)")
+        a3.set_title("deviation from the true surface", fontsize=9)
+    else:
+        a3.set_title("no truth: no deviation map", fontsize=9)
+    for a in (a0, a2, a3):
+        a.set_xlabel("x (m)")
+        a.set_aspect("equal")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _deviation(state: RunState, index: int):
+    """(ny, nx) fused - true height after dig `index`, m, or None without truth."""
+    if state.truth_path is None:
+        return None
+    from pipeline.occlusion import true_heights
+    H = true_heights(state)
+    if H is None or index + 1 >= len(H):
+        return None
+    return state.occlusion.digs[index].fused.mean - H[index + 1]
 
 
 def bucket_plots(state: RunState, plt, folder: Path) -> list[Path]:

@@ -13,11 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from perception.contract import CAPTURE, DIG_EVENTS, REFERENCE, STEREO_FRAME, STEREO_POINTS, TF_STATIC, WORLD
+from perception.contract import (CAPTURE, DIG_EVENTS, JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO,
+                                 STEREO_POINTS, TF_STATIC, WORLD)
 from perception.heightmap import Grid
+from perception.occlusion import CameraModel
 from perception.volume import polygon_area, polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_xyz
-from pipeline.recording import RecordingError, RecordingStatus, check_recording, iter_messages, read_metadata
+from pipeline.recording import (JointStateRows, RecordingError, RecordingStatus, check_recording, iter_messages,
+                                read_metadata)
 from pipeline.state import Capture, Captures, DigRegion, Metadata, RunState
 
 MAX_RANGE_M = 1000.0  # no camera measures this far: a point beyond it is corrupt data, not ground
@@ -75,11 +78,13 @@ def dig_region(state: RunState) -> DigRegion:
 
 
 def captures(state: RunState) -> Captures:
-    """The reference and per-dig stereo captures of the recording, in world (m); at least one dig."""
+    """The reference and per-dig stereo captures of the recording, in world (m), the machine's own points
+    removed (pipeline.occlusion.self_filter); at least one dig."""
+    from pipeline.occlusion import self_filter
     caps = read_captures(state.recording, state.recording_status)
     if not caps.digs:
         raise RecordingError(f"{state.recording}: no dig capture after the reference{_why(state.recording_status)}")
-    return caps
+    return self_filter(state, caps) if state.cfg.self_filter else caps
 
 
 def quat_matrix(q: Any) -> np.ndarray:
@@ -128,14 +133,27 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
     """
     extr = None
     events: list[tuple[float, str | None, int]] = []   # phase None: a marker that only ends a burst
+    all_events: list[tuple[float, int, str]] = []
     clouds: list[tuple[float, np.ndarray]] = []
-    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, STEREO_POINTS}):
+    info = None
+    js, js_error = JointStateRows(path), None
+    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, STEREO_POINTS, STEREO_INFO, JOINT_STATES}):
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == STEREO_FRAME:
                     extr = static_extrinsic(tf, path)
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
+            all_events.append((m.t, int(m.msg.index), str(m.msg.phase)))
+        elif m.topic == JOINT_STATES:
+            if js_error is None:
+                try:
+                    js.add(m)
+                except RecordingError as exc:  # the captures stand without them; the self-filter says why not
+                    js_error = str(exc)
+        elif m.topic == STEREO_INFO:
+            if info is None:
+                info = m.msg
         else:
             clouds.append((m.t, camera_cloud(m, path, STEREO_POINTS, STEREO_FRAME)))
     if not clouds:
@@ -148,15 +166,17 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
     truncated = status is not None and status.truncated
     if not any(e[1] == REFERENCE for e in events):
         for k, (tc, p) in enumerate(clouds):
-            caps.append(Capture(REFERENCE if k == 0 else CAPTURE, k - 1 if k else 0, tc, p @ R.T + t, 1))
+            caps.append(Capture(REFERENCE if k == 0 else CAPTURE, k - 1 if k else 0, tc, p @ R.T + t, 1,
+                                np.array([tc]), np.array([len(p)])))
     else:
         for k, (te, kind, idx) in enumerate(events):
             if kind is None:
                 continue
             t_next = events[k + 1][0] if k + 1 < len(events) else math.inf
-            pts = [p for tc, p in clouds if te <= tc < t_next]
-            if pts:
-                caps.append(Capture(kind, idx, te, np.concatenate(pts) @ R.T + t, len(pts)))
+            burst = [(tc, p) for tc, p in clouds if te <= tc < t_next]
+            if burst:
+                caps.append(Capture(kind, idx, te, np.concatenate([p for _, p in burst]) @ R.T + t, len(burst),
+                                    np.array([tc for tc, _ in burst]), np.array([len(p) for _, p in burst])))
             elif kind == CAPTURE:
                 if t_next == math.inf and truncated:
                     cut_off.append(idx)   # the file ends during this burst
@@ -173,7 +193,20 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
         if c.index in seen:
             raise RecordingError(f"{path}: {DIG_EVENTS}: two captures for dig {c.index}")
         seen.add(c.index)
-    return Captures(ref, digs, cut_off)
+    joints = js.proprio(events=all_events) if js.rows and js_error is None else None
+    why_not = js_error or (None if joints is not None else f"{path}: topic {JOINT_STATES} is missing or empty")
+    return Captures(ref, digs, cut_off, camera_model(R, t, info), joints, why_not)
+
+
+def camera_model(R: np.ndarray, t: np.ndarray, info: Any) -> CameraModel:
+    """The stereo camera in world from its extrinsic (R world <- optical, t m) and a camera_info message (None:
+    no intrinsics, so no image-bounds test)."""
+    K, w, h = None, None, None
+    if info is not None:
+        k = np.asarray(getattr(info, "k", getattr(info, "K", ())), float)
+        if k.size == 9 and np.isfinite(k).all() and k[0] > 0 and k[4] > 0:
+            K, w, h = k.reshape(3, 3), int(info.width), int(info.height)
+    return CameraModel(np.asarray(t, float), np.asarray(R, float), K, w, h)
 
 
 def _why(status: RecordingStatus | None) -> str:

@@ -6,6 +6,7 @@ from pathlib import Path
 from perception.contract import (BUCKET_VOLUME, CALIBRATED_GROUND_VOLUME, GROUND_VOLUME,
                                   PAPER_CALIBRATION_OFFSET_M3)
 from pipeline import calibration as cal
+from pipeline.plots import OCCLUSION_PLOT
 from pipeline.state import CalibrationFit, DigEstimate, RunState
 
 SOIL_PLOT = "soil_confusion.png"
@@ -229,6 +230,35 @@ def bucket_rows(state: RunState) -> list[str]:
     return lines
 
 
+def occlusion_rows(state: RunState) -> list[str]:
+    """The occlusion section: per dig the fused map's cells (seen, rebuilt from the bucket's path, unknown) and,
+    with truth, the rebuilt volume against the true surface."""
+    from pipeline.occlusion import counts
+    occ = state.occlusion
+    if occ is None or not occ.digs:
+        return []
+    roi = state.region.roi
+    lines = ["## Occlusion: the ground rebuilt from the bucket's trajectory (paper §4, §6.3)", "",
+             "Points on the machine (posed from the joint states) are removed first. Unseen cells are told apart "
+             "from the rays: out of view, in a shadow (terrain or machine), or a stereo dropout; only dropouts of "
+             f"at most {state.cfg.max_hole_cells} cells are interpolated. Cells the bucket passed are rebuilt "
+             "from its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
+             "| dig | seen | carried | rebuilt | unknown | occluded cells | rebuilt cells | unresolved | "
+             "rebuilt − true (m³) | occluded dug cells left empty |", "|---|---|---|---|---|---|---|---|---|---|"]
+    truth = state.occlusion_truth or {}
+    for i, od in sorted(occ.digs.items()):
+        sp, c, t = od.split(roi), counts(od, roi), truth.get(i, {})
+        dev = t.get("volume_deviation_m3")
+        lines.append(f"| {i} | {sp['seen']:.3f} | {sp['carried']:.3f} | {sp['rebuilt']:.3f} | {sp['unknown']:.3f} | "
+                     f"{c['occluded_cells']} | {c['filled_cells']} | {c['unresolved_cells']} | "
+                     f"{'—' if dev is None else f'{-dev:+.4f}'} | {t.get('occluded_dug_cells_empty', '—')} |")
+    removed = ", ".join(f"{k} {v}" for k, v in occ.removed_points.items())
+    lines += ["", f"Self-filter: points removed as the machine's: {removed}." if removed else "", ""]
+    if occ.note:
+        lines += [f"**Note:** {occ.note}", ""]
+    return lines
+
+
 def write_report(state: RunState) -> Path:
     """Output stage: out/report.md, showing the figures the plots stage wrote."""
     md = state.metadata
@@ -241,9 +271,13 @@ def write_report(state: RunState) -> Path:
              f"Target (DESIGN.md): accumulated ground volume within {head} of truth{', ' + tail if tail else ''}.",
              "", *dig_rows(state), "", *[f"**Note:** {n}" for n in notices(state)], ""]
     for p in state.plots or []:
-        if p.name in (SOIL_PLOT, MAP5D_PLOT) or p.name in BUCKET_PLOTS:
+        if p.name in (SOIL_PLOT, MAP5D_PLOT, OCCLUSION_PLOT) or p.name in BUCKET_PLOTS:
             continue
         lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
+    lines += occlusion_rows(state)
+    for p in state.plots or []:
+        if p.name == OCCLUSION_PLOT:
+            lines += [f"![{p.name}]({p.relative_to(state.out).as_posix()})", ""]
     lines += bucket_rows(state)
     for p in state.plots or []:
         if p.name in BUCKET_PLOTS:

@@ -13,9 +13,10 @@ import numpy as np
 from perception.bucket_volume import PRIOR_TRUST_M, BucketVolume
 from perception.heightmap import Grid, HeightGrid
 from perception.map5d import Grid5D
+from perception.occlusion import CARRIED, FILLED, REBUILT, SEEN, UNKNOWN, CameraModel
 from perception.registration import Registration
 from perception.volume import LOD_K, VolumeResult
-from pipeline.recording import RecordingStatus
+from pipeline.recording import Proprio, RecordingStatus
 
 
 @dataclass
@@ -55,6 +56,19 @@ class MonitorConfig:
     map5d_window_s: float = 1.0      # s: ten scans at 10 Hz
     lidar_ref_range_m: float | None = None  # the LiDAR's intensity reference range; default: the recording's
     materials: Path | None = None    # material table (reflectivity, ...); default: models/materials.yaml
+    view: bool = True                # write view.rrd (pipeline.viewer) with the outputs
+    view_max_points: int = 50_000    # per cloud frame in view.rrd: larger frames keep every k-th point
+    # occlusion (pipeline.occlusion): the self-filter's machine description and margins, the largest unseen
+    # patch with a clear line of sight still interpolated (a stereo dropout), the LVDT noise of the rebuild
+    machine_model: Path | None = None  # MJCF or URDF; default: the project's models/excavator.xml
+    self_filter: bool = True
+    self_filter_margin_m: float = 0.05   # m around the machine's surface (a field rig's self filter grows it so)
+    self_filter_sigmas: float = 3.0      # plus this many depth-noise sigmas along each ray
+    stereo_disparity_sigma_px: float = 0.1  # the ground camera's disparity noise, px (a ZED's)
+    stereo_baseline_m: float = 0.12          # the ground camera's stereo baseline, m
+    max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm
+    lvdt_noise_m: float = 1e-4           # m, 1 sigma (the LVDTs' datasheet)
+    rebuild_from_trajectory: bool = True
 
 
 @dataclass(frozen=True)
@@ -83,6 +97,9 @@ class Capture:
     t: float                        # s since the recording's first message
     points: np.ndarray              # (N, 3)
     frames: int = 0
+    frame_t: np.ndarray | None = None   # (F,) s: each frame's stamp
+    frame_n: np.ndarray | None = None   # (F,) points of each frame, in order
+    removed: int = 0                    # points the self-filter took as the machine's
 
 
 @dataclass
@@ -91,6 +108,9 @@ class Captures:
     reference: Capture
     digs: list[Capture]
     cut_off: list[int] = field(default_factory=list)  # digs whose capture the file's truncation cut off
+    camera: CameraModel | None = None   # the stereo camera as /tf_static and camera_info give it (world)
+    joints: Proprio | None = None       # the joint states (and dig events), None where the log has none
+    self_filter_note: str | None = None  # why no self-filter ran, if none did
 
 
 @dataclass(frozen=True)
@@ -290,6 +310,37 @@ class Map5D:
 
 
 @dataclass
+class OcclusionDig:
+    """One dig's fused map: what the capture saw, what the bucket's path rebuilt, what stays unknown."""
+    index: int
+    fused: HeightGrid
+    labels: np.ndarray              # (ny, nx) int8 perception.occlusion SEEN ... UNKNOWN (UNKNOWN outside the ROI)
+    why: np.ndarray                 # (ny, nx) int8 why each unseen cell was unseen (DROPOUT, SHADOW, OUT_OF_VIEW)
+    envelope: np.ndarray | None     # (ny, nx) lowest height the bucket reached in this dig, m (NaN: not passed)
+    tip_path: np.ndarray | None     # (K, 3) the cutting edge's centre over the dig's contact phases, world m
+    sigma_m: float | None = None    # 1 sigma of a rebuilt cell's height from the LVDT noise, m
+    note: str | None = None
+
+    def split(self, roi: np.ndarray) -> dict[str, float]:
+        """Fractions of the ROI's cells: seen (measured or a filled dropout), carried, rebuilt, unknown."""
+        n = max(int(roi.sum()), 1)
+        lab = self.labels[roi]
+        return {"seen": float(np.isin(lab, (SEEN, FILLED)).sum() / n), "carried": float((lab == CARRIED).sum() / n),
+                "rebuilt": float((lab == REBUILT).sum() / n), "unknown": float((lab == UNKNOWN).sum() / n)}
+
+
+@dataclass
+class Occlusion:
+    """The reference map (dropouts filled, shadows unknown) and each dig's fused map."""
+    reference: HeightGrid
+    reference_labels: np.ndarray
+    reference_why: np.ndarray
+    digs: dict[int, OcclusionDig]
+    removed_points: dict[str, int] = field(default_factory=dict)   # self-filter: "reference", "dig <i>"
+    note: str | None = None
+
+
+@dataclass
 class RunState:
     """Inputs, then one field per stage, filled in STAGES order."""
     recording: Path
@@ -302,6 +353,7 @@ class RunState:
     region: DigRegion | None = None
     captures: Captures | None = None
     registration: dict[int, RegistrationCheck] | None = None
+    occlusion: Occlusion | None = None                  # pipeline.occlusion: fused maps (seen + rebuilt)
     ground: GroundVolumes | None = None
     bucket_scans: dict[int, BucketScan] | None = None   # pipeline.bucket: the merged bucket-camera scans
     bucket_volumes: BucketVolumes | None = None         # pipeline.bucket: the loose volume in the bucket
@@ -313,9 +365,11 @@ class RunState:
     scores: dict[int, DigScore] | None = None
     soil_truth: dict[str, str] | None = None      # segment name -> true material (truth.json segments)
     map5d_truth: dict[int, str] | None = None     # 5D-map segment label -> true material (truth_terrain.npz)
+    occlusion_truth: dict | None = None           # pipeline.occlusion: the fused maps against the true terrain
     # outputs, only with an output folder
     plots: list[Path] | None = None
     map5d_files: list[Path] | None = None         # map5d.las, map5d.ply
+    view: Path | None = None                      # pipeline.viewer: view.rrd (rerun)
     report: Path | None = None
     metrics_file: Path | None = None
     timing_s: dict[str, float] = field(default_factory=dict)

@@ -1,0 +1,212 @@
+"""Ground the camera did not see (paper §4): why each unseen cell is unseen, and the surface the bucket left.
+
+A cell of a capture's height grid with no point is one of three things, told apart from the rays:
+- out of view: its ground lies outside the camera's image or range;
+- a shadow: the straight line from the camera to its ground meets something first (a pile, a trench wall,
+  the machine);
+- a dropout: the line of sight is clear, but stereo matching found nothing (poor texture).
+Only small dropouts are interpolated; shadows and cells out of view stay unknown until something else tells
+where the ground is. That something is the bucket: where it dug, its cutting edge and its lower outer
+surface (the CAD mesh), posed along the recorded trajectory (LVDT strokes and swing through the kinematics),
+sweep a surface, and the lowest of it per cell is where the bucket left the ground.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.ndimage import label, uniform_filter1d
+
+from perception.heightmap import Grid, HeightGrid, fill_holes
+from perception.kinematics import Linkage
+
+# labels of a fused map's cells
+SEEN, FILLED, REBUILT, CARRIED, UNKNOWN = 0, 1, 2, 3, 4
+LABELS = {SEEN: "seen", FILLED: "filled", REBUILT: "rebuilt", CARRIED: "carried", UNKNOWN: "unknown"}
+# why an unseen cell is unseen
+DROPOUT, SHADOW, OUT_OF_VIEW = 1, 2, 3
+SMOOTH_SAMPLES = 5       # joint-state samples averaged (centred) before the kinematics: 50 ms at 100 Hz
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A pinhole camera in `world`: origin (3,) m, rotation world <- optical (3,3), intrinsics (3,3) px, image
+    size px and the range beyond which it reports nothing, m."""
+    origin: np.ndarray
+    R: np.ndarray
+    K: np.ndarray | None
+    width: int | None
+    height: int | None
+    max_range: float = np.inf
+
+    def in_view(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which (N,3) world points (m) fall inside the image and the range (all, without intrinsics)."""
+        d = np.asarray(points, float) - self.origin
+        ok = np.linalg.norm(d, axis=1) <= self.max_range
+        if self.K is None or self.width is None or self.height is None:
+            return ok
+        c = d @ self.R  # optical frame
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.K[0, 0] * c[:, 0] / c[:, 2] + self.K[0, 2]
+            v = self.K[1, 1] * c[:, 1] / c[:, 2] + self.K[1, 2]
+        return ok & (c[:, 2] > 0) & (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
+
+
+def surface_triangles(grid: Grid, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles (V,3) m, (F,3) through the cell centres of a height grid, only where all four corners of a
+    quad are known (NaN elsewhere): the surface the camera measured."""
+    X, Y = grid.centres()
+    v = np.stack([X.ravel(), Y.ravel(), np.nan_to_num(height.ravel())], 1)
+    k = np.isfinite(height)
+    q = k[:-1, :-1] & k[:-1, 1:] & k[1:, :-1] & k[1:, 1:]
+    idx = np.arange(height.size).reshape(height.shape)
+    a, b, c, d = (idx[:-1, :-1][q], idx[:-1, 1:][q], idx[1:, 1:][q], idx[1:, :-1][q])
+    return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: np.ndarray,
+                    blockers: list[tuple[np.ndarray, np.ndarray]] = (), tol_m: float | None = None) -> np.ndarray:
+    """(ny, nx) int8 over the ROI's unseen cells: DROPOUT, SHADOW or OUT_OF_VIEW (0 elsewhere).
+
+    guess: (ny, nx) m, where the ground is believed to be (the previous map, lowered where the bucket dug);
+    cells without a guess count as shadows when any neighbour's line of sight is blocked, else dropouts.
+    blockers: extra (V,3), (F,3) triangles in world (the machine at the capture's pose). A line of sight is
+    blocked when it meets the measured surface or a blocker more than tol_m (default two cells) before the
+    guessed ground.
+    """
+    g = seen.grid
+    unseen = roi & ~seen.known
+    out = np.zeros(unseen.shape, np.int8)
+    if not unseen.any():
+        return out
+    X, Y = g.centres()
+    z = np.where(np.isfinite(guess), guess, np.nan)
+    if not np.isfinite(z[unseen]).all():  # no belief: the lowest measured neighbour's height
+        from scipy.ndimage import grey_erosion
+        low = grey_erosion(np.where(seen.known, seen.mean, np.inf), size=(5, 5))
+        z = np.where(np.isfinite(z), z, np.where(np.isfinite(low), low, np.nanmedian(seen.mean)))
+    target = np.stack([X[unseen], Y[unseen], z[unseen]], 1)
+    view = cam.in_view(target)
+    sc = o3d.t.geometry.RaycastingScene()
+    v, f = surface_triangles(g, seen.mean)
+    if len(f):
+        sc.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    for bv, bf in blockers:
+        if len(bf):
+            sc.add_triangles(o3d.core.Tensor(np.asarray(bv, np.float32)), o3d.core.Tensor(np.asarray(bf, np.uint32)))
+    d = target - cam.origin
+    r = np.linalg.norm(d, axis=1)
+    rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
+    t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    tol = 2.0 * g.cell if tol_m is None else tol_m
+    blocked = t < r - tol
+    cls = np.where(~view, OUT_OF_VIEW, np.where(blocked, SHADOW, DROPOUT)).astype(np.int8)
+    out[unseen] = cls
+    return out
+
+
+def fill_dropouts(seen: HeightGrid, why: np.ndarray, max_hole_cells: int) -> HeightGrid:
+    """The grid with its dropouts interpolated where they form holes of at most max_hole_cells cells
+    (4-connected); shadows and cells out of view stay unknown."""
+    drop = why == DROPOUT
+    lab, n = label(drop)
+    if n == 0:
+        return fill_holes(seen, np.zeros_like(drop), edge_low=False)
+    sizes = np.bincount(lab.ravel())
+    small = drop & (sizes[lab] <= max_hole_cells)
+    return fill_holes(seen, small, edge_low=False)
+
+
+def smooth_joints(strokes: np.ndarray, swing: np.ndarray, samples: int = SMOOTH_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+    """Centred moving averages of (N,3) strokes m and (N,) swing rad over `samples` samples: the LVDT noise
+    would otherwise pull the lowest envelope below the true path."""
+    if samples <= 1 or len(swing) < 2:
+        return np.asarray(strokes, float), np.asarray(swing, float)
+    return (uniform_filter1d(np.asarray(strokes, float), samples, axis=0, mode="nearest"),
+            uniform_filter1d(np.asarray(swing, float), samples, mode="nearest"))
+
+
+def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
+                   edge: np.ndarray, sub_samples: int = 3) -> np.ndarray:
+    """(ny, nx) lowest height (m) that the bucket's surface reached over each cell, NaN where it never passed:
+    the bucket mesh (V,3), (F,3) in its frame, at each of (K,4,4) poses (bucket -> world), and the swept
+    surface of its cutting edge (2,3) (bucket frame) between consecutive poses, cast from below at
+    sub_samples^2 points of each cell's footprint."""
+    P = np.asarray(poses, float)
+    if P.ndim != 3 or P.shape[1:] != (4, 4) or not len(P):
+        raise ValueError(f"swept_envelope: poses must be (K, 4, 4), got {P.shape}")
+    V = np.asarray(vertices, float)
+    posed = np.einsum("kij,vj->kvi", P[:, :3, :3], V) + P[:, None, :3, 3]
+    F = np.asarray(faces, np.int64)
+    tri_v = [posed.reshape(-1, 3)]
+    tri_f = [(F[None] + (np.arange(len(P)) * len(V))[:, None, None]).reshape(-1, 3)]
+    if len(P) > 1:
+        e = np.einsum("kij,vj->kvi", P[:, :3, :3], np.asarray(edge, float)) + P[:, None, :3, 3]  # (K,2,3)
+        base = len(tri_v[0])
+        tri_v.append(e.reshape(-1, 3))
+        k = np.arange(len(P) - 1) * 2 + base
+        # quad (edge k left, right) -> (edge k+1 left, right) as two triangles
+        tri_f.append(np.concatenate([np.stack([k, k + 1, k + 3], 1), np.stack([k, k + 3, k + 2], 1)]))
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.core.Tensor(np.concatenate(tri_v).astype(np.float32)),
+                     o3d.core.Tensor(np.concatenate(tri_f).astype(np.uint32)))
+    X, Y = grid.centres()
+    z0 = float(np.concatenate(tri_v)[:, 2].min()) - 1.0
+    # sub_samples x sub_samples rays over each cell's footprint: a cut cell is as low as the lowest point the
+    # bucket reached anywhere over it (a tilted plate is lower at one edge of the cell than at its centre)
+    off = (np.arange(sub_samples) + 0.5) / sub_samples - 0.5
+    ox, oy = (a.ravel() * grid.cell for a in np.meshgrid(off, off))
+    rays = np.zeros((X.size * len(ox), 6), np.float32)
+    rays[:, 0] = (X.ravel()[:, None] + ox[None]).ravel()
+    rays[:, 1] = (Y.ravel()[:, None] + oy[None]).ravel()
+    rays[:, 2], rays[:, 5] = z0, 1.0
+    t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(X.size, len(ox))
+    with np.errstate(invalid="ignore"):
+        low = np.where(np.isfinite(t), t, np.nan)
+        hit = np.isfinite(low).any(axis=1)
+        z = np.full(X.size, np.nan)
+        z[hit] = z0 + np.nanmin(low[hit], axis=1)
+    return z.reshape(X.shape)
+
+
+def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, samples: int = SMOOTH_SAMPLES,
+                     step_m: float = 1e-5) -> float:
+    """1-sigma (m) of the bucket tip's height from the LVDT noise through the kinematics' Jacobian, averaged
+    over `samples` smoothed samples, at the median of (N,3) strokes."""
+    s = np.median(np.asarray(strokes, float), axis=0)
+    base = lk.tip(lk.joint_angles(s[None]))[0, 1]
+    J = np.array([(lk.tip(lk.joint_angles((s + step_m * np.eye(3)[i])[None]))[0, 1] - base) / step_m
+                  for i in range(3)])
+    return float(np.sqrt(np.sum((J * sigma_stroke_m) ** 2) / max(samples, 1)))
+
+
+def fuse(seen: HeightGrid, prev: np.ndarray, envelope: np.ndarray | None, roi: np.ndarray,
+         envelope_var: float = 0.0, prev_var: np.ndarray | None = None) -> tuple[HeightGrid, np.ndarray]:
+    """The map after a dig, and its (ny, nx) labels: measured cells as the capture saw them (SEEN, or FILLED
+    where a dropout was interpolated); unseen cells where the bucket passed at the lower of the previous map
+    and the swept envelope (REBUILT); other unseen cells that the previous map knew keep it (CARRIED: nothing
+    dug there); the rest UNKNOWN. Heights m, variances m² (of the cell's mean: count 1)."""
+    known = seen.known
+    filled = np.zeros_like(known) if seen.filled is None else seen.filled
+    env = np.full(known.shape, np.nan) if envelope is None else envelope
+    passed = ~known & np.isfinite(env)
+    with np.errstate(invalid="ignore"):
+        rebuilt_z = np.where(np.isfinite(prev), np.fmin(prev, env), env)
+    carried = ~known & ~passed & np.isfinite(prev)
+    mean = seen.mean.copy()
+    mean[passed] = rebuilt_z[passed]
+    mean[carried] = prev[carried]
+    var = seen.var.copy()
+    count = seen.count.copy()
+    pv = np.zeros(known.shape) if prev_var is None else np.nan_to_num(prev_var)
+    var[passed] = envelope_var
+    var[carried] = pv[carried]
+    count[passed | carried] = 1
+    labels = np.full(known.shape, UNKNOWN, np.int8)
+    labels[known & ~filled] = SEEN
+    labels[filled] = FILLED
+    labels[passed] = REBUILT
+    labels[carried] = CARRIED
+    out = HeightGrid(seen.grid, mean, count, var, seen.min, seen.max, filled | passed | carried)
+    return out, np.where(roi, labels, UNKNOWN).astype(np.int8)

@@ -1,0 +1,280 @@
+"""Occlusion (issue 9; paper §4, §6.3): the machine's own points out, the unseen ground told apart, and the
+ground the bucket dug where no camera saw it rebuilt from the recorded trajectory.
+
+- `self_filter` (called by the captures stage, before anything uses the clouds): each frame's points on the
+  machine, posed from the joint states at the frame's stamp (perception.machine_model, the MJCF's shapes), or
+  within a margin of it, are dropped.
+- Estimation stage `occlusion`: per capture (registered), the ROI's unseen cells classified from the rays
+  (perception.occlusion.classify_unseen: out of view, shadow of the terrain or the machine, or a dropout),
+  small dropouts interpolated, and the map fused with the bucket's swept envelope of the dig's contact phases
+  (perception.occlusion.fuse). The ground stage takes its volumes from these fused maps.
+- Scoring stage `occlusion_truth`: the fused maps against truth_terrain.npz (the true heights after each dig).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from perception.bucket import Bucket
+from perception.force_index import CONTACT_PHASES, phase_mask
+from perception.heightmap import HeightGrid, rasterize_heights
+from perception.kinematics import Linkage
+from perception.machine_model import MachineModel, PosedMesh, on_machine
+from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, CARRIED, SEEN, FILLED, SHADOW, UNKNOWN, CameraModel,
+                                  classify_unseen, fill_dropouts, fuse, smooth_joints, swept_envelope,
+                                  tip_height_sigma)
+from perception.volume import mean_variance
+from pipeline.bucket import machine_of
+from pipeline.recording import Proprio, RecordingError
+from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
+
+ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one posed mesh: the burst's frames
+
+
+class MachinePoser:
+    """The machine's triangles at a recorded instant: joint states interpolated at t, through the kinematics."""
+
+    def __init__(self, state: RunState, joints: Proprio):
+        try:
+            self.model = MachineModel.load(state.cfg.machine_model)
+        except ValueError as exc:
+            raise RecordingError(str(exc)) from None
+        self.lk = Linkage.from_machine(machine_of(state))
+        self.joints = joints
+        self._cache: dict[tuple, PosedMesh] = {}
+
+    def joint_angles_at(self, t: float) -> tuple[np.ndarray, float]:
+        """(3,) joint angles rad and the swing rad at t s (interpolated; held at the ends)."""
+        j = self.joints
+        s = np.array([np.interp(t, j.t, j.strokes[:, k]) for k in range(3)])
+        return self.lk.joint_angles(s[None])[0], float(np.interp(t, j.t, j.swing))
+
+    def mesh_at(self, t: float) -> PosedMesh:
+        """The posed machine at t s."""
+        q, sw = self.joint_angles_at(t)
+        key = tuple(np.round(np.append(q, sw) / ROUND_RAD).astype(int))
+        if key not in self._cache:
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = self.model.mesh(self.lk, q, sw)
+        return self._cache[key]
+
+
+def _depth_sigma(state: RunState, cam: CameraModel, r: np.ndarray) -> np.ndarray:
+    """1-sigma depth noise (m) of the ground camera at ranges r m: z^2 sigma_d / (f b); 0 without intrinsics."""
+    if cam.K is None:
+        return np.zeros_like(r)
+    cfg = state.cfg
+    return r * r * cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * cfg.stereo_baseline_m)
+
+
+def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePoser) -> Capture:
+    cfg = state.cfg
+    n = cap.frame_n if cap.frame_n is not None else np.array([len(cap.points)])
+    ts = cap.frame_t if cap.frame_t is not None else np.array([cap.t])
+    keep = np.ones(len(cap.points), bool)
+    start = 0
+    for t, k in zip(ts, n):
+        p = cap.points[start:start + k]
+        r = np.linalg.norm(p - cam.origin, axis=1)
+        along = cfg.self_filter_margin_m + cfg.self_filter_sigmas * _depth_sigma(state, cam, r)
+        keep[start:start + k] = ~on_machine(p, cam.origin, poser.mesh_at(float(t)), cfg.self_filter_margin_m, along)
+        start += k
+    return Capture(cap.kind, cap.index, cap.t, cap.points[keep], cap.frames, cap.frame_t, cap.frame_n,
+                   int((~keep).sum()))
+
+
+def self_filter(state: RunState, caps: Captures) -> Captures:
+    """The captures without the points on the machine (posed from the joint states at each frame's stamp);
+    unchanged, with a note, where the recording has no joint states."""
+    if caps.joints is None:
+        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or 'no joint states'}"
+        return caps
+    poser = MachinePoser(state, caps.joints)
+    cam = caps.camera
+    # per-frame counts are of the unfiltered clouds: after filtering a capture is one block
+    ref = _filtered(state, caps.reference, cam, poser)
+    digs = [_filtered(state, c, cam, poser) for c in caps.digs]
+    for c in [ref, *digs]:
+        c.frame_n = None
+    return Captures(ref, digs, caps.cut_off, cam, caps.joints, None)
+
+
+def _moved(cam: CameraModel, T: np.ndarray) -> CameraModel:
+    """The camera as the registration moved its cloud: world <- T <- camera."""
+    return CameraModel(T[:3, :3] @ cam.origin + T[:3, 3], T[:3, :3] @ cam.R, cam.K, cam.width, cam.height,
+                       cam.max_range)
+
+
+class Sweep:
+    """Each dig's swept envelope of the bucket over the map's grid, from the recorded joint states."""
+
+    def __init__(self, state: RunState, joints: Proprio):
+        machine = machine_of(state)
+        self.lk = Linkage.from_machine(machine)
+        self.bucket = Bucket.load(machine, state.cfg.bucket_mesh)
+        self.joints = joints
+        self.grid = state.region.grid
+        self.sigma_stroke = state.cfg.lvdt_noise_m
+
+    def of(self, index: int) -> tuple[np.ndarray | None, np.ndarray | None, float | None]:
+        """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m) of dig `index`'s contact phases."""
+        j = self.joints
+        mask = phase_mask(j.t, j.events, index, CONTACT_PHASES)
+        if mask.sum() < 2:
+            return None, None, None
+        s, sw = smooth_joints(j.strokes, j.swing)
+        s, sw = s[mask], sw[mask]
+        q = self.lk.joint_angles(s)
+        poses = self.lk.bucket_pose(q, sw)
+        mesh = self.bucket.mesh
+        env = swept_envelope(self.grid, np.asarray(mesh.vertices), np.asarray(mesh.faces), poses,
+                             self.bucket.cutting_edge)
+        return env, self.lk.tip_world(q, sw), tip_height_sigma(self.lk, s, self.sigma_stroke)
+
+
+def _labels_of(g: HeightGrid, roi: np.ndarray) -> np.ndarray:
+    lab = np.full(g.mean.shape, UNKNOWN, np.int8)
+    filled = np.zeros_like(g.known) if g.filled is None else g.filled
+    lab[g.known & ~filled] = SEEN
+    lab[filled] = FILLED
+    return np.where(roi, lab, UNKNOWN).astype(np.int8)
+
+
+def occlusion(state: RunState) -> Occlusion:
+    """Estimation stage: the reference map and each registered capture's map fused with the bucket's path."""
+    cfg, region, caps = state.cfg, state.region, state.captures
+    grid, roi = region.grid, region.roi
+    cam0 = caps.camera or CameraModel(np.zeros(3), np.eye(3), None, None, None)
+    notes = []
+    poser = sweep = None
+    if caps.joints is None:
+        notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): no machine in the visibility "
+                     f"test, and occluded cells stay unknown")
+    else:
+        poser = MachinePoser(state, caps.joints)
+        if cfg.rebuild_from_trajectory:
+            sweep = Sweep(state, caps.joints)
+
+    def blockers(t: float) -> list:
+        if poser is None:
+            return []
+        m = poser.mesh_at(t)
+        return [(m.vertices, m.faces)]
+
+    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, t: float):
+        raw = rasterize_heights(points, grid)
+        why = classify_unseen(raw, roi, cam, guess, blockers(t))
+        return (fill_dropouts(raw, why, cfg.max_hole_cells) if cfg.fill_holes else raw), why
+
+    none = np.full(roi.shape, np.nan)
+    ref, ref_why = seen_grid(caps.reference.points, cam0, none, caps.reference.t)
+    prev, prev_var = ref.mean.copy(), mean_variance(ref)
+    ref_labels = _labels_of(ref, roi)
+    pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
+    swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
+    digs: dict[int, OcclusionDig] = {}
+    for cap in sorted(caps.digs, key=lambda c: c.index):
+        env, tip, sigma = sweep.of(cap.index) if sweep is not None else (None, None, None)
+        if env is not None:
+            pending = env if pending is None else np.fmin(pending, env)
+            swept = np.fmin(swept, env)
+        check = state.registration[cap.index]
+        if not check.accepted:
+            continue
+        T = check.result.transform
+        pts = cap.points @ T[:3, :3].T + T[:3, 3]
+        guess = prev if pending is None else np.fmin(prev, pending)
+        seen, why = seen_grid(pts, _moved(cam0, T), guess, cap.t)
+        if sweep is not None:
+            _complete_reference(ref, ref_labels, seen, swept, roi)
+        fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
+        note = None
+        if sweep is None and (labels[roi] == UNKNOWN).any():
+            note = "no trajectory: the unseen cells stay unknown"
+        elif sweep is not None and env is None:
+            note = f"no joint states in dig {cap.index}'s contact phases: nothing rebuilt from it"
+        digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
+        prev, prev_var = fused.mean.copy(), mean_variance(fused)
+        pending = None
+    removed = {"reference": caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
+    return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
+
+
+UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
+
+
+def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, swept: np.ndarray,
+                        roi: np.ndarray) -> None:
+    """Reference cells the first capture could not see (the bucket at rest in front of the camera, a pile) take
+    their height from a later capture that saw them, where the bucket never reached down to that ground: it is
+    the ground as it was before the digs. Marked CARRIED in the reference labels."""
+    filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
+    with np.errstate(invalid="ignore"):
+        untouched = ~np.isfinite(swept) | (swept > seen.mean + UNTOUCHED_M)
+    c = roi & ~ref.known & seen.known & ~filled & untouched
+    if c.any():
+        ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
+        labels[c] = CARRIED
+
+
+def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:
+    """Cells of the ROI: occluded (unseen and not an interpolated dropout), of those rebuilt from the bucket's
+    path, carried from the previous map, and unresolved (still unknown)."""
+    occluded = roi & np.isin(od.labels, (REBUILT, CARRIED, UNKNOWN))
+    return {"occluded_cells": int(occluded.sum()), "filled_cells": int((occluded & (od.labels == REBUILT)).sum()),
+            "carried_cells": int((occluded & (od.labels == CARRIED)).sum()),
+            "unresolved_cells": int((occluded & (od.labels == UNKNOWN)).sum()),
+            "shadow_cells": int((roi & (od.why == SHADOW)).sum()),
+            "out_of_view_cells": int((roi & (od.why == OUT_OF_VIEW)).sum()),
+            "dropout_cells": int((roi & (od.why == DROPOUT)).sum())}
+
+
+def true_heights(state: RunState):
+    """(heights (D+1, ny, nx) on the region's grid, m) from truth_terrain.npz beside the truth file, or None."""
+    npz = state.truth_path.with_name("truth_terrain.npz")
+    if not npz.is_file():
+        return None
+    try:
+        with np.load(npz) as z:
+            x0, y0, cell, H = float(z["x0"]), float(z["y0"]), float(z["cell"]), np.asarray(z["height"], float)
+    except (OSError, KeyError, ValueError) as exc:
+        raise RecordingError(f"{npz}: unreadable ({exc.__class__.__name__}: {exc})") from None
+    X, Y = state.region.grid.centres()
+    fi, fj = (X - x0) / cell, (Y - y0) / cell
+    i0, j0 = np.clip(np.floor(fi).astype(int), 0, H.shape[2] - 2), np.clip(np.floor(fj).astype(int), 0, H.shape[1] - 2)
+    a, b = np.clip(fi - i0, 0, 1), np.clip(fj - j0, 0, 1)
+    return ((1 - a) * (1 - b) * H[:, j0, i0] + a * (1 - b) * H[:, j0, i0 + 1] + (1 - a) * b * H[:, j0 + 1, i0]
+            + a * b * H[:, j0 + 1, i0 + 1])
+
+
+DUG_M = 0.01  # m: a cell whose true ground fell by more than this since the reference was dug
+
+
+def occlusion_truth(state: RunState) -> dict | None:
+    """Scoring stage: per dig, the rebuilt cells' volume against the true surface (m³: sum of (true - rebuilt)
+    x cell area over the occluded cells rebuilt), the mean absolute height error there (m), and the occluded
+    dug cells left unknown."""
+    occ = state.occlusion
+    if occ is None or not occ.digs:
+        return None
+    H = true_heights(state)
+    if H is None:
+        return None
+    roi, A = state.region.roi, state.region.grid.cell ** 2
+    out = {}
+    for i, od in occ.digs.items():
+        if i + 1 >= len(H):
+            continue
+        true = H[i + 1]
+        occluded = roi & np.isin(od.labels, (REBUILT, CARRIED, UNKNOWN))
+        rebuilt = occluded & (od.labels == REBUILT)
+        known = occluded & (od.labels != UNKNOWN)
+        dug = roi & (H[0] - true > DUG_M)
+        d = true - od.fused.mean
+        out[i] = {"volume_deviation_m3": float(d[rebuilt].sum() * A),
+                  "volume_deviation_all_m3": float(d[known].sum() * A),
+                  "rebuilt_abs_error_m": float(np.abs(d[rebuilt]).mean()) if rebuilt.any() else None,
+                  "occluded_dug_cells": int((occluded & dug).sum()),
+                  "occluded_dug_cells_empty": int((occluded & dug & (od.labels == UNKNOWN)).sum()),
+                  "occluded_volume_truth_m3": float(((H[0] - true)[known]).sum() * A)}
+    return out

@@ -1,0 +1,215 @@
+"""Occlusion (issue 9): the machine model and self-filter, unseen cells told apart from the rays, the bucket's swept
+envelope, and hidden dug ground rebuilt from the recorded trajectory against the simulator's true terrain."""
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from perception.contract import GROUND_VOLUME, JOINT_STATES, OCCLUDED_VOLUME
+from perception.heightmap import Grid, rasterize_heights
+from perception.machine_model import MachineModel, on_machine
+from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, SHADOW, UNKNOWN, CameraModel, classify_unseen,
+                                  fill_dropouts, swept_envelope)
+from pipeline import occlusion as occ_stage
+from pipeline.monitor import STAGES, run_pipeline
+from sim.frames import optical_frame
+
+
+def box_mesh(lx, ly, lz):
+    """A closed box [0, lx] x [-ly/2, ly/2] x [0, lz] as (V, F)."""
+    import trimesh
+    b = trimesh.creation.box(extents=(lx, ly, lz))
+    return np.asarray(b.vertices) + [lx / 2, 0, lz / 2], np.asarray(b.faces)
+
+
+def test_the_swept_envelope_is_the_lowest_surface_the_bucket_passed():
+    g = Grid.covering(0.0, 2.0, -0.5, 0.5, 0.02)
+    v, f = box_mesh(0.2, 0.3, 0.1)
+    # dragged along x at z = -0.10, then lifted to -0.05 for its last part
+    xs = np.linspace(0.3, 1.2, 90)
+    zs = np.where(xs < 1.0, -0.10, -0.05)
+    poses = np.tile(np.eye(4), (len(xs), 1, 1))
+    poses[:, 0, 3], poses[:, 2, 3] = xs, zs
+    env = swept_envelope(g, v, f, poses, np.array([[0.2, -0.15, 0.0], [0.2, 0.15, 0.0]]))
+    X, Y = g.centres()
+    inside = (X > 0.31) & (X < 1.15) & (np.abs(Y) < 0.14)
+    assert np.allclose(env[inside & (X < 0.99)], -0.10, atol=1e-6)
+    assert np.allclose(env[inside & (X > 1.21)], -0.05, atol=1e-6)
+    assert np.isnan(env[(np.abs(Y) > 0.17) | (X > 1.42) | (X < 0.28)]).all()
+
+
+def flat_with_wall(g):
+    """Ground at z = 0 with a 0.4 m wall across x in [1.0, 1.1]; a trench 0.2 m deep behind it (x in [0.5, 0.95])."""
+    X, Y = g.centres()
+    z = np.zeros(X.shape)
+    z[(X >= 1.0) & (X <= 1.1)] = 0.4
+    z[(X >= 0.5) & (X < 0.95)] = -0.2
+    return X, Y, z
+
+
+def test_unseen_cells_are_told_apart_from_the_rays_and_only_small_dropouts_are_filled():
+    g = Grid.covering(0.0, 2.0, -0.6, 0.6, 0.02)
+    X, Y, z = flat_with_wall(g)
+    # a camera at x = 2.5 looking back down: it sees the wall's face, not the trench floor behind it
+    origin = np.array([2.5, 0.0, 1.2])
+    R = optical_frame(origin, np.array([1.0, 0.0, 0.0]), 0.0)
+    K = np.array([[300.0, 0, 319.5], [0, 300.0, 179.5], [0, 0, 1]])
+    cam = CameraModel(origin, R, K, 640, 360)
+    seen = np.ones(z.shape, bool)
+    trench = (X >= 0.5) & (X < 0.95)
+    seen[trench] = False                                          # hidden by the wall
+    hole = (np.abs(X - 1.6) < 0.03) & (np.abs(Y) < 0.03)          # a 9-cell dropout in the open
+    big = (np.abs(X - 1.5) < 0.2) & (np.abs(Y - 0.4) < 0.1)       # a 200-cell dropout in the open
+    seen[hole | big] = False
+    pts = np.stack([X[seen], Y[seen], z[seen]], 1)
+    hg = rasterize_heights(pts, g)
+    roi = np.ones(z.shape, bool)
+    why = classify_unseen(hg, roi, cam, np.where(trench, -0.2, 0.0))
+    assert (why[trench & (X < 0.9)] == SHADOW).all()
+    assert (why[hole] == DROPOUT).all() and (why[big] == DROPOUT).all()
+    # a camera that looks elsewhere: everything it did not see is out of its view
+    away = CameraModel(origin, optical_frame(origin, np.array([2.5, 3.0, 0.0]), 0.0), K, 640, 360)
+    assert (classify_unseen(hg, roi, away, np.zeros(z.shape))[~seen] == OUT_OF_VIEW).all()
+    filled = fill_dropouts(hg, why, max_hole_cells=25)
+    assert filled.known[hole].all() and np.allclose(filled.mean[hole], 0.0, atol=1e-9)
+    assert not filled.known[big].any() and not filled.known[trench].any()
+
+
+@pytest.fixture(scope="module")
+def world():
+    from sim.cycle import home_pose
+    from sim.scenario import load_scenario
+    from sim.world import Command, World
+    w = World(load_scenario())
+    w.reset(0, home_pose(w.lk))
+    for _ in range(150):  # let the physics close the four-bar under a moving command
+        w.step(Command(w.strokes() + np.array([0.0005, -0.0004, 0.0007]), w.ex.swing() + 0.002))
+    return w
+
+
+def test_the_machine_posed_from_joint_states_is_where_the_simulator_has_it(world):
+    w = world
+    sim_mesh = MachineModel(w.model).mesh_at(w.ex.data)
+    posed = MachineModel.load().mesh(w.lk, w.ex.joint_angles(), w.ex.swing())
+    assert posed.parts == sim_mesh.parts
+    assert {"undercarriage", "house", "boom_a", "arm", "bucket", "side_link", "bucket_link", "bucket_cyl"} <= set(posed.parts)
+    # the four-bar closed analytically agrees with the simulated closure (its equality's gap is < 0.3 mm)
+    assert np.abs(posed.vertices - sim_mesh.vertices).max() < 1e-3
+
+
+def test_the_self_filter_takes_the_machines_points_and_leaves_the_ground(world):
+    w = world
+    mesh = MachineModel.load().mesh(w.lk, w.ex.joint_angles(), w.ex.swing())
+    rng = np.random.default_rng(0)
+    origin = np.array([3.0, 0.0, 2.4])
+    # points on the machine's surface as a camera sees them: first hits of rays aimed at its vertices
+    sc = mesh.scene()
+    d = mesh.vertices[rng.choice(len(mesh.vertices), 300)] - origin
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    t = sc.cast_rays(__import__("open3d").core.Tensor(np.hstack([np.tile(origin, (300, 1)), d]).astype(np.float32)))["t_hit"].numpy()
+    ok = np.isfinite(t)
+    on = origin + d[ok] * (t[ok] + rng.normal(0, 0.02, ok.sum()))[:, None]   # with depth noise along the ray
+    ground = np.stack([rng.uniform(0.5, 2.5, 2000), rng.uniform(-1, 1, 2000), np.full(2000, -0.4)], 1)
+    # only the ground the camera can see: its line of sight clears the machine by more than the margins
+    g = ground - origin
+    r = np.linalg.norm(g, axis=1)
+    tg = sc.cast_rays(__import__("open3d").core.Tensor(np.hstack([np.tile(origin, (len(g), 1)), g / r[:, None]]).astype(np.float32)))["t_hit"].numpy()
+    dist = sc.compute_distance(__import__("open3d").core.Tensor(ground.astype(np.float32))).numpy()
+    ground = ground[(tg > r + 0.2) & (dist > 0.06)]
+    assert len(ground) > 1000
+    mask = on_machine(np.vstack([on, ground]), origin, mesh, 0.05, 0.08)
+    assert mask[:len(on)].all()
+    assert not mask[len(on):].any()
+
+
+def until(name):
+    return tuple(STAGES[:[s.adds for s in STAGES].index(name)])
+
+
+def hide_dug_cells(state, index, truth_h0, truth_h):
+    """Remove the capture's points over the cells the dig lowered (as a pile in front of the camera would)."""
+    g = state.region.grid
+    dug = (truth_h0 - truth_h) > 0.01
+    cap = next(c for c in state.captures.digs if c.index == index)
+    T = state.registration[index].result.transform
+    p = cap.points @ T[:3, :3].T + T[:3, 3]
+    i = np.floor((p[:, 0] - g.x0) / g.cell + 0.5).astype(int)
+    j = np.floor((p[:, 1] - g.y0) / g.cell + 0.5).astype(int)
+    inside = (i >= 0) & (i < g.nx) & (j >= 0) & (j < g.ny)
+    hide = np.zeros(len(p), bool)
+    hide[inside] = dug[j[inside], i[inside]]
+    cap.points = cap.points[~hide]
+    return dug
+
+
+def test_hidden_dug_ground_is_rebuilt_from_the_bucket_trajectory(short_run):
+    d = short_run["dir"]
+    st = run_pipeline(d / "recording.mcap", d / "truth.json", stages=until("occlusion"))
+    H = occ_stage.true_heights(st)
+    last = max(c.index for c in st.captures.digs)
+    dug = hide_dug_cells(st, last, H[0], H[last + 1])
+    roi = st.region.roi
+    assert (dug & roi).sum() > 100
+    rest = tuple(s for s in STAGES if s.kind != "output")[len(until("occlusion")):]
+    for stage in rest:
+        setattr(st, stage.adds, stage.fn(st))
+    od = st.occlusion.digs[last]
+    hidden = dug & roi
+    # the cells this dig lowered were rebuilt from its path; those earlier digs lowered keep the earlier map
+    this_dig = hidden & ((H[last] - H[last + 1]) > 0.01)
+    assert this_dig.sum() > 100
+    assert (od.labels[this_dig] == REBUILT).mean() > 0.9
+    assert (od.labels[hidden] != UNKNOWN).all()
+    t = st.occlusion_truth[last]
+    assert t["occluded_dug_cells_empty"] == 0
+    assert OCCLUDED_VOLUME.within(t["volume_deviation_m3"], 0.0), t
+    # and the dig's accumulated ground volume stays within the unoccluded target
+    est = st.ground.digs[last].volume.net_m3
+    truth = st.truth_of(last).ground_volume_truth_m3
+    assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (est, truth)
+
+
+def without_topic(src: Path, dst: Path, topic: str) -> Path:
+    """A copy of an MCAP recording without one topic (its metadata kept)."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start(profile="ros2", library="test")
+        schemas, channels = {}, {}
+        summary = r.get_summary()
+        for m in r.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        for sch, ch, msg in r.iter_messages():
+            if ch.topic == topic:
+                continue
+            if sch.id not in schemas:
+                schemas[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
+            if ch.id not in channels:
+                channels[ch.id] = w.register_channel(ch.topic, ch.message_encoding, schemas[sch.id], ch.metadata)
+            w.add_message(channels[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        w.finish()
+        assert summary is not None
+    return dst
+
+
+def test_without_joint_states_hidden_cells_stay_unknown_with_a_note(short_run, tmp_path):
+    d = short_run["dir"]
+    rec = without_topic(d / "recording.mcap", tmp_path / "no_joints.mcap", JOINT_STATES)
+    st = run_pipeline(rec, None, stages=until("occlusion"))
+    assert st.captures.joints is None
+    H = np.asarray(np.load(d / "truth_terrain.npz")["height"])
+    st.truth_path = d / "truth.json"
+    Ht = occ_stage.true_heights(st)
+    st.truth_path = None
+    last = max(c.index for c in st.captures.digs)
+    dug = hide_dug_cells(st, last, Ht[0], Ht[last + 1])
+    st.occlusion = occ_stage.occlusion(st)
+    assert "no joint states" in st.occlusion.note
+    assert "no self-filter" in st.captures.self_filter_note
+    od = st.occlusion.digs[last]
+    assert (od.labels[dug & st.region.roi] != REBUILT).all()
+    assert (od.labels[dug & st.region.roi] == UNKNOWN).mean() > 0.9
+    assert H.shape[0] == len(st.captures.digs) + 1

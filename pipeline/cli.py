@@ -80,7 +80,7 @@ def dig_table(digs: Sequence[Any]) -> str:
 
 
 def _run(args) -> int:
-    from pipeline.monitor import run_pipeline
+    from pipeline.monitor import MonitorConfig, run_pipeline
     from pipeline.outdir import OutputError, staged_output
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
@@ -96,7 +96,8 @@ def _run(args) -> int:
         with staged_output(args.target) as stage:
             res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
             try:
-                st = run_pipeline(stage / "recording.mcap", stage / "truth.json", out=stage, sim_s=res.wall_time_s)
+                st = run_pipeline(stage / "recording.mcap", stage / "truth.json", MonitorConfig(view=not args.no_view),
+                                  out=stage, sim_s=res.wall_time_s)
             except ValueError as exc:  # the pipeline's own refusals (a grid too large, a region unseen)
                 raise RecordingError(str(exc)) from None
     except (UnreachableDig, InstabilityError) as exc:
@@ -107,8 +108,13 @@ def _run(args) -> int:
           f"monitored in {st.timing_s['pipeline']:.1f} s")
     print(volume_table(st))
     print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}, {args.target / 'plots'}"
-          + _map5d_written(st, args.target))
+          + _map5d_written(st, args.target) + _view_written(st, args.target))
     return 0
+
+
+def _view_written(st, target: Path) -> str:
+    """', view.rrd' where the run wrote its rerun file (extwin view opens it)."""
+    return f", {target / st.view.name} (extwin view {target})" if getattr(st, "view", None) is not None else ""
 
 
 def _map5d_written(st, target: Path) -> str:
@@ -133,12 +139,80 @@ def _monitor(args) -> int:
             cal = Path(args.calibration)
         args.target = Path(args.out)
         with staged_output(args.target) as stage:
-            st = run_pipeline(args.recording, args.truth, MonitorConfig(region=region, calibration=cal), out=stage)
+            st = run_pipeline(args.recording, args.truth,
+                              MonitorConfig(region=region, calibration=cal, view=not args.no_view), out=stage)
     except (RecordingError, OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(volume_table(st))
-    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}" + _map5d_written(st, args.target))
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}" + _map5d_written(st, args.target)
+          + _view_written(st, args.target))
+    return 0
+
+
+def _rerun_binary() -> str | None:
+    """The rerun viewer's executable: beside this Python (the venv's), else on PATH."""
+    import shutil
+    here = Path(sys.executable).parent / "rerun"
+    return str(here) if here.is_file() else shutil.which("rerun")
+
+
+def _view_file(args) -> Path:
+    """The .rrd that `extwin view PATH` shows: a run folder's view.rrd, an .rrd, or one written from a recording."""
+    from pipeline.recording import check_recording
+    from pipeline.viewer import VIEW_FILE
+    path = Path(args.path)
+    if path.is_dir():
+        rrd = path / VIEW_FILE
+        if not rrd.is_file():
+            rec = path / "recording.mcap"
+            also = f"; view its recording with: extwin view {rec}" if rec.is_file() else ""
+            raise ValueError(f"{path}: no {VIEW_FILE} in this folder (extwin run and monitor write it unless "
+                             f"--no-view){also}")
+    elif not path.exists():
+        raise ValueError(f"{path}: no such run folder or recording")
+    elif path.suffix == ".rrd":
+        rrd = path
+    else:
+        from pipeline.viewer import write_recording_view
+        check_recording(path)   # not MCAP, empty, or nothing readable: one line before anything is written
+        import tempfile
+        import zlib
+        # one file per recording path (not per call): viewing it again replaces it instead of piling up copies
+        rrd = Path(args.out) if args.out else Path(tempfile.gettempdir()) / \
+            f"extwin-view-{path.stem}-{zlib.crc32(str(path.resolve()).encode()):08x}.rrd"
+        rrd.parent.mkdir(parents=True, exist_ok=True)
+        s = write_recording_view(path, rrd, truth_terrain=path.with_name("truth_terrain.npz"))
+        print(f"wrote {rrd} from {path} in {s.wall_s:.1f} s (no monitoring: extwin monitor adds its layers)")
+        return rrd
+    with open(rrd, "rb") as fh:
+        if fh.read(4) not in (b"RRF2", b"RRF0", b"RRIS"):   # the rerun file magics
+            raise ValueError(f"{rrd}: not a rerun .rrd file")
+    return rrd
+
+
+def _view(args) -> int:
+    """extwin view RUN_DIR | RECORDING.mcap | FILE.rrd: the rerun viewer where a display exists; otherwise one
+    line saying how to serve the file to a browser (exit 0)."""
+    import os
+    import subprocess
+    from pipeline.recording import RecordingError
+    try:
+        rrd = _view_file(args)
+    except (RecordingError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    exe = _rerun_binary()
+    if exe is None:
+        print(f"error: {rrd}: the rerun viewer is not installed (pip install rerun-sdk)", file=sys.stderr)
+        return 2
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        # detached, so the viewer stays open after this command returns
+        subprocess.Popen([exe, str(rrd)], start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        print(f"opened {rrd} in the rerun viewer")
+    else:
+        print(f"no display: serve it to a browser with `{exe} --serve-web --bind 127.0.0.1 {rrd}` "
+              f"and open http://127.0.0.1:9090")
     return 0
 
 
@@ -387,13 +461,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--allow-large", action="store_true",
                    help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
     p.set_defaults(func=_sim)
-    p = sub.add_parser("run", help="simulate a scenario and monitor it: metrics.json, report.md, plots/, map5d.las")
+    p = sub.add_parser("run", help="simulate a scenario and monitor it: metrics.json, report.md, plots/, map5d.las, "
+                                   "view.rrd")
     p.add_argument("scenario", nargs="?", default=None, help="scenario YAML (default: the bundled default.yaml)")
     p.add_argument("--out", default=None, help="output folder (default: runs/<scenario name>)")
     p.add_argument("--seed", type=_seed, default=None, help="override the scenario's seed (0 to 2**32-1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--allow-large", action="store_true",
                    help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
+    p.add_argument("--no-view", action="store_true", help="do not write view.rrd (the rerun viewer's file)")
     p.set_defaults(func=_run)
     p = sub.add_parser("monitor", help="monitor a recording (twin or field log)")
     p.add_argument("recording", help="recording.mcap")
@@ -404,7 +480,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", default=None,
                    help="a ground-vs-bucket calibration fitted on another run (its metrics.json, or a JSON with "
                         "slope and offset_m3): predicts this run's ground volume from its bucket volumes alone")
+    p.add_argument("--no-view", action="store_true", help="do not write view.rrd (the rerun viewer's file)")
     p.set_defaults(func=_monitor)
+    p = sub.add_parser("view", help="open a run's view.rrd (or a raw recording) in the rerun viewer",
+                       description="RUN_DIR: its view.rrd; RECORDING.mcap: the recording alone (no monitoring), "
+                                   "written to an .rrd first; FILE.rrd: that file. Spawns the viewer where a display "
+                                   "exists, otherwise prints how to serve the file to a browser.")
+    p.add_argument("path", metavar="RUN_DIR|RECORDING", help="a run folder, a recording (.mcap) or an .rrd file")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="with a recording: the .rrd to write (default: one in the system's temporary folder)")
+    p.set_defaults(func=_view)
     p = sub.add_parser("volume", help="cut/fill volume between two point clouds (PLY, PCD, XYZ, LAS)")
     p.add_argument("ref", help="reference (earlier) cloud")
     p.add_argument("cur", help="current (later) cloud")

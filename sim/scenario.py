@@ -113,12 +113,14 @@ class Camera:
 @dataclass
 class GroundCamera(Camera):
     """The ground stereo camera: the camera model plus when it publishes (sensors.stereo)."""
-    mode: str = _f("burst", "-", "'burst': frames only in the bursts (before the digs and after each, burst_frames "
-                   "at rate_hz; a 5-dig run ~0.08 GB of frames); 'continuous': also continuous_rate_hz frames "
-                   "through the whole cycle, the machine moving (field-like; default scenario ~0.7 GB at 1 Hz, "
-                   "~10 GB at 15 Hz: see extwin's size estimate). The bursts and their markers stay as in 'burst'")
-    continuous_rate_hz: float = _f(1.0, "Hz", "frame rate between the bursts in mode 'continuous' (a ZED "
-                                   "publishes up to 15 Hz; 4.4 MB a 640 x 360 frame)", 0.1, 100.0)
+    mode: str = _f("burst", "-", "'burst': frames only in the bursts (before the digs and after each: burst_frames "
+                   "at rate_hz; the default scenario's 18 frames ~0.08 GB); 'continuous': also frames at "
+                   "continuous_rate_hz through the whole cycle, the machine moving (field-like logs; the default "
+                   "scenario's recording is estimated at ~1.3 GB at 1 Hz, ~12.6 GB at 15 Hz, an upper bound: "
+                   "measured ~55-85 % of it). The bursts, their markers and the machine's holds stay as in 'burst'")
+    continuous_rate_hz: float = _f(1.0, "Hz", "frame rate between the bursts in mode 'continuous' (a ZED publishes "
+                                   "up to 15 Hz; ~4.4 MB a 640 x 360 frame, so 1 Hz keeps the default scenario within "
+                                   "limits.max_recording_gb)", 0.1, 100.0)
 
 
 @dataclass
@@ -630,7 +632,8 @@ def check_recording_size(sc: Scenario, src: str) -> RecordingEstimate:
         raise ScenarioError(
             f"{src}: limits.max_recording_gb: the recording would be about {est.gb:.3g} GB ({est.frames} frames "
             f"of {cam.width} x {cam.height} px, {est.duration_s:.0f} s), above the limit of {limit:g} GB; use "
-            f"fewer pixels, burst_frames or digs, raise limits.max_recording_gb, or pass --allow-large")
+            f"fewer pixels, burst_frames{', a lower sensors.stereo.continuous_rate_hz' if cam.mode == 'continuous' else ''} "
+            f"or digs, raise limits.max_recording_gb, or pass --allow-large")
     return est
 
 

@@ -41,7 +41,7 @@ from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_IMAGE, BUCKET_CAM_
                                  STEREO_POINTS, TF, TF_STATIC, WORLD)
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import quat_matrix
-from pipeline.recording import JointStateRows, RecordingError, iter_messages
+from pipeline.recording import JointStateRows, iter_messages
 from pipeline.state import RunState
 
 VIEW_FILE = "view.rrd"
@@ -353,7 +353,9 @@ class _Writer:
             colors = _colormap(f["intensity"][idx], 0.0, 100.0, "turbo")   # VLP-16 reflectivity scale
         else:
             colors = None
-        self.log(f"{WORLD}/clouds/{name}", self.rr.Points3D(p, colors=colors, radii=0.004 if name != "lidar" else 0.01),
+        # (one columnar send of every LiDAR scan was measured 8x slower than a log each: rerun converts the
+        # colours of a column in Python)
+        self.log(f"{WORLD}/clouds/{name}", self.rr.Points3D(p, colors=colors, radii=0.01 if name == "lidar" else 0.004),
                  t=t)
         st.frames_logged += 1
         st.points_read += n

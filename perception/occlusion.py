@@ -185,15 +185,16 @@ def fuse(seen: HeightGrid, prev: np.ndarray, envelope: np.ndarray | None, roi: n
          envelope_var: float = 0.0, prev_var: np.ndarray | None = None) -> tuple[HeightGrid, np.ndarray]:
     """The map after a dig, and its (ny, nx) labels: measured cells as the capture saw them (SEEN, or FILLED
     where a dropout was interpolated); unseen cells where the bucket passed at the lower of the previous map
-    and the swept envelope (REBUILT); other unseen cells that the previous map knew keep it (CARRIED: nothing
-    dug there); the rest UNKNOWN. Heights m, variances m² (of the cell's mean: count 1)."""
+    and the swept envelope (REBUILT); other unseen cells that the previous map knew keep it (CARRIED: the
+    trajectory says nothing was dug there); the rest UNKNOWN. Without an envelope (no trajectory: the bucket
+    may have dug anywhere) no cell is carried. Heights m, variances m² (of the cell's mean: count 1)."""
     known = seen.known
     filled = np.zeros_like(known) if seen.filled is None else seen.filled
     env = np.full(known.shape, np.nan) if envelope is None else envelope
     passed = ~known & np.isfinite(env)
     with np.errstate(invalid="ignore"):
         rebuilt_z = np.where(np.isfinite(prev), np.fmin(prev, env), env)
-    carried = ~known & ~passed & np.isfinite(prev)
+    carried = ~known & ~passed & np.isfinite(prev) & (envelope is not None)
     mean = seen.mean.copy()
     mean[passed] = rebuilt_z[passed]
     mean[carried] = prev[carried]

@@ -61,8 +61,8 @@ def _fused_volumes(state: RunState, raw_ref: HeightGrid) -> GroundVolumes:
         v = cut_fill_volume(occ.reference, od.fused, roi, cfg.lod_k)
         known = float((roi & occ.reference.known & od.fused.known).sum() / roi.sum())
         if known < cfg.min_coverage:
-            notes[i] = (f"the map knows {known:.3f} of the dig region (seen or rebuilt), below {cfg.min_coverage}: "
-                        f"no volume")
+            notes[i] = (f"coverage {known:.3f} of the dig region (seen, carried or rebuilt) is below "
+                        f"{cfg.min_coverage}: no volume")
             continue
         digs[i] = GroundVolume(od.fused, v)
     return GroundVolumes(occ.reference, digs, notes)

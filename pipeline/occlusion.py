@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.bucket import Bucket
+from perception.contract import REFERENCE
 from perception.force_index import CONTACT_PHASES, phase_mask
 from perception.heightmap import HeightGrid, rasterize_heights
 from perception.kinematics import Linkage
@@ -196,7 +197,7 @@ def occlusion(state: RunState) -> Occlusion:
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
         pending = None
-    removed = {"reference": caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
+    removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
 
 

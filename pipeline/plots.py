@@ -66,7 +66,8 @@ def _occlusion(state: RunState, plt, path: Path) -> Path:
         if d.tip_path is not None:
             a1.plot(*d.tip_path.T, lw=1.2, label=f"dig {i}")
     a1.set_title("bucket-tip trajectory over the fused map", fontsize=9)
-    a1.legend(fontsize=6)
+    if any(d.tip_path is not None for d in occ.digs.values()):
+        a1.legend(fontsize=6)
     a2 = fig.add_subplot(1, 4, 3)
     im = a2.imshow(z, origin="lower", extent=ext, cmap="terrain", interpolation="nearest")
     fig.colorbar(im, ax=a2, shrink=0.8, label="m")

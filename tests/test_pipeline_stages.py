@@ -14,7 +14,7 @@ from pipeline.metrics import metrics_dict
 from pipeline.monitor import OUTPUT, SCORE, STAGES, MonitorConfig, RunState, monitor, run_pipeline
 from pipeline.recording import RecordingError, RecordingStatus
 from pipeline.scoring import TRUTH_FIELDS
-from pipeline.state import (BucketVolumes, Calibration, Map5D, Captures, SoilClasses, DigRegion, DigScore, GroundVolumes, Metadata, RegistrationCheck, Truth,
+from pipeline.state import (BucketVolumes, Calibration, Map5D, Occlusion, Captures, SoilClasses, DigRegion, DigScore, GroundVolumes, Metadata, RegistrationCheck, Truth,
                             TruthDig)
 from test_pipeline_fieldlog import PIT_M3, REGION, write_field_log
 
@@ -58,7 +58,8 @@ def test_stages_run_in_order_and_each_adds_its_typed_part(log, tmp_path):
                 "ground": GroundVolumes, "truth": Truth, "scores": dict, "plots": list, "report": Path,
                 "metrics_file": Path, "soil_classes": SoilClasses, "soil_truth": dict,
                 "bucket_scans": (dict, type(None)), "bucket_volumes": BucketVolumes, "calibration": Calibration,
-                "map5d": Map5D, "map5d_truth": (dict, type(None)), "map5d_files": (list, type(None))}
+                "map5d": Map5D, "map5d_truth": (dict, type(None)), "map5d_files": (list, type(None)),
+                "occlusion": Occlusion, "occlusion_truth": (dict, type(None)), "view": (Path, type(None))}
     seen = []
 
     def traced(stage):

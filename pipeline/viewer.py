@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 
 from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CAPTURE,
-                                 CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, JOINT_STATES, LIDAR_FRAME,
-                                 LIDAR_POINTS, PRESSURE_TOPICS, REFERENCE, STEREO_FRAME, STEREO_IMAGE, STEREO_INFO,
-                                 STEREO_POINTS, TF, TF_STATIC, WORLD)
+                                 CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, JOINT_NAMES, JOINT_STATES,
+                                 LIDAR_FRAME, LIDAR_POINTS, PRESSURE_TOPICS, REFERENCE, STEREO_FRAME, STEREO_IMAGE,
+                                 STEREO_INFO, STEREO_POINTS, TF, TF_STATIC, WORLD)
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import quat_matrix
 from pipeline.recording import JointStateRows, iter_messages
@@ -54,7 +54,7 @@ TIP_PERIOD_S = 0.05                # the bucket tip's moving point every this
 IMAGE_PLANE_M = 0.4                # camera frusta drawn this deep in 3D
 JPEG_QUALITY = 85                  # camera images compressed (a raw 640x360 frame is 0.7 MB)
 CLOUDS = {STEREO_POINTS: ("stereo", STEREO_FRAME), BUCKET_CAM_POINTS: ("bucket_cam", BUCKET_CAM_FRAME),
-          LIDAR_POINTS: ("lidar", LIDAR_FRAME)}
+          LIDAR_POINTS: (LIDAR_FRAME, LIDAR_FRAME)}
 IMAGES = {STEREO_IMAGE: STEREO_FRAME, BUCKET_CAM_IMAGE: BUCKET_CAM_FRAME}
 INFOS = {STEREO_INFO: STEREO_FRAME, BUCKET_CAM_INFO: BUCKET_CAM_FRAME}
 
@@ -262,7 +262,7 @@ class _Writer:
             elif tp == TF_STATIC:
                 self._tf_static(m)
             elif tp == LIDAR_POINTS and m.t < self.last_lidar + self.lidar_period_s - 1e-6:
-                self.clouds["lidar"].frames_read += 1   # decimated in time: the viewer needs its shape, not 10 Hz
+                self.clouds[LIDAR_FRAME].frames_read += 1   # decimated in time: the viewer needs its shape, not 10 Hz
             else:
                 self._sensor(tp, m.t, m.msg)
 
@@ -355,7 +355,7 @@ class _Writer:
             colors = None
         # (one columnar send of every LiDAR scan was measured 8x slower than a log each: rerun converts the
         # colours of a column in Python)
-        self.log(f"{WORLD}/clouds/{name}", self.rr.Points3D(p, colors=colors, radii=0.01 if name == "lidar" else 0.004),
+        self.log(f"{WORLD}/clouds/{name}", self.rr.Points3D(p, colors=colors, radii=0.01 if name == LIDAR_FRAME else 0.004),
                  t=t)
         st.frames_logged += 1
         st.points_read += n
@@ -705,11 +705,11 @@ def _blueprint(rrb, entities: set[str], images: list[str]):
     plots = [rrb.TimeSeriesView(origin=o, name=n) for o, n in
              (("series/strokes", "strokes"), ("series/pressure", "pressures"), ("series/force", "bucket net force"),
               ("dig/ground_volume", "ground volume"), ("dig/bucket_volume", "bucket volume"),
-              ("dig/force_index", "force index"), ("series/swing", "swing"))
+              ("dig/force_index", "force index"), ("series/swing", JOINT_NAMES[0]))
              if any(e == o or e.startswith(o + "/") for e in entities)]
     right = [rrb.Tabs(*two_d)] if two_d else []
     right.append(rrb.TextDocumentView(origin="info", name="info"))
-    top = rrb.Horizontal(rrb.Spatial3DView(origin=WORLD, name="world"), rrb.Vertical(*right, row_shares=[3, 1][:len(right)]),
+    top = rrb.Horizontal(rrb.Spatial3DView(origin=WORLD, name=WORLD), rrb.Vertical(*right, row_shares=[3, 1][:len(right)]),
                          column_shares=[3, 2])
     body = rrb.Vertical(top, rrb.Tabs(*plots), row_shares=[3, 2]) if plots else top
     return rrb.Blueprint(body, rrb.TimePanel(state="expanded"), collapse_panels=False)

@@ -16,14 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.ndimage import label, uniform_filter1d
+from scipy.ndimage import label, uniform_filter, uniform_filter1d
 
 from perception.heightmap import Grid, HeightGrid, fill_holes
 from perception.kinematics import Linkage
 
 # labels of a fused map's cells
-SEEN, FILLED, REBUILT, CARRIED, UNKNOWN = 0, 1, 2, 3, 4
-LABELS = {SEEN: "seen", FILLED: "filled", REBUILT: "rebuilt", CARRIED: "carried", UNKNOWN: "unknown"}
+SEEN, FILLED, REBUILT, CARRIED, UNKNOWN, PLANE = 0, 1, 2, 3, 4, 5
+LABELS = {SEEN: "seen", FILLED: "filled", REBUILT: "rebuilt", CARRIED: "carried", UNKNOWN: "unknown",
+          PLANE: "ground plane"}
 # why an unseen cell is unseen
 DROPOUT, SHADOW, OUT_OF_VIEW = 1, 2, 3
 SMOOTH_SAMPLES = 5       # joint-state samples averaged (centred) before the kinematics: 50 ms at 100 Hz
@@ -106,10 +107,65 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
     return out
 
 
-def fill_dropouts(seen: HeightGrid, why: np.ndarray, max_hole_cells: int) -> HeightGrid:
+def coarse_surface(points: np.ndarray, cell: float, centre: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles (V,3), (F,3) m through the mean heights of (N,3) world points on a `cell` m grid, within
+    reach_m of centre (x, y): the terrain around the work (piles, walls) that can block a line of sight."""
+    p = np.asarray(points, float)
+    p = p[np.isfinite(p).all(axis=1) & (np.abs(p[:, :2] - np.asarray(centre)[:2]) <= reach_m).all(axis=1)]
+    if len(p) < 3:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    g = Grid.covering(p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max(), cell)
+    from perception.heightmap import rasterize_heights
+    return surface_triangles(g, rasterize_heights(p, g).mean)
+
+
+PLANE_RING_M = 0.3        # m of known ground around an unseen patch that its plane is fitted to
+PLANE_REJECT_MAD = 2.5    # cells farther than this many MADs from the plane are not ground (a pile, a wall)
+
+
+def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M) -> np.ndarray:
+    """(ny, nx) bool: the cells of `mask` given a height, each connected patch from a robust plane through the
+    `known` cells within ring_m of it (fitted, then refitted without the cells beyond PLANE_REJECT_MAD: the
+    visible face of the pile that hid it is not the ground under it). Writes mean, var (the fit's residual
+    variance), count 1 and filled into hg."""
+    from scipy.ndimage import binary_dilation
+    lab, n = label(mask)
+    X, Y = hg.grid.centres()
+    ring_cells = max(int(round(ring_m / hg.grid.cell)), 1)
+    done = np.zeros(mask.shape, bool)
+    if hg.filled is None:
+        hg.filled = np.zeros(mask.shape, bool)
+    for k in range(1, n + 1):
+        patch = lab == k
+        ring = binary_dilation(patch, iterations=ring_cells) & known & ~patch
+        if ring.sum() < 10:
+            continue
+        A = np.stack([np.ones(ring.sum()), X[ring], Y[ring]], 1)
+        z = hg.mean[ring]
+        use = np.ones(len(z), bool)
+        for _ in range(3):
+            c, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
+            r = z - A @ c
+            mad = float(np.median(np.abs(r[use] - np.median(r[use])))) + 1e-6
+            use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
+            if use.sum() < 3:
+                break
+        if use.sum() < 3:
+            continue
+        hg.mean[patch] = c[0] + c[1] * X[patch] + c[2] * Y[patch]
+        hg.var[patch] = float(np.var(r[use]))
+        hg.count[patch] = 1
+        hg.filled[patch] = True
+        done |= patch
+    return done
+
+
+def fill_dropouts(seen: HeightGrid, why: np.ndarray, max_hole_cells: int,
+                  keep: np.ndarray | None = None) -> HeightGrid:
     """The grid with its dropouts interpolated where they form holes of at most max_hole_cells cells
-    (4-connected); shadows and cells out of view stay unknown."""
-    drop = why == DROPOUT
+    (4-connected); shadows, cells out of view and the `keep` cells (those the bucket just cut: its path tells
+    their height better than the rims around them) stay unknown."""
+    drop = (why == DROPOUT) if keep is None else (why == DROPOUT) & ~keep
     lab, n = label(drop)
     if n == 0:
         return fill_holes(seen, np.zeros_like(drop), edge_low=False)
@@ -179,6 +235,32 @@ def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, sa
     J = np.array([(lk.tip(lk.joint_angles((s + step_m * np.eye(3)[i])[None]))[0, 1] - base) / step_m
                   for i in range(3)])
     return float(np.sqrt(np.sum((J * sigma_stroke_m) ** 2) / max(samples, 1)))
+
+
+FALLBACK_MAX_M = 0.1   # m: a thicker layer over the bucket's lowest pass is a wall in the cell, not fallen soil
+
+
+def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
+                 radius_cells: int, min_cut_m: float = 0.01) -> np.ndarray:
+    """Raise the rebuilt cells that the bucket cut by the layer of soil that fell back behind it (overflow
+    spilled from a full bucket, a wall's slump), as the camera measures it over the bucket's lowest pass on the
+    seen cells it cut within radius_cells; returns the (ny, nx) layer added, m (0 where none)."""
+    with np.errstate(invalid="ignore"):
+        base = np.fmin(prev, envelope)
+        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - min_cut_m)
+    seen_cut = cut & (labels == SEEN)
+    out = np.zeros(labels.shape)
+    target = cut & (labels == REBUILT)
+    if not seen_cut.any() or not target.any():
+        return out
+    res = np.where(seen_cut, np.clip(fused.mean - base, 0.0, FALLBACK_MAX_M), 0.0)
+    size = 2 * radius_cells + 1
+    num, den = uniform_filter(res, size, mode="constant"), uniform_filter(seen_cut.astype(float), size, mode="constant")
+    near = target & (den * size * size >= 3)  # at least three seen cut cells around
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[near] = num[near] / den[near]
+    fused.mean[near] = np.fmin(base[near] + out[near], prev[near])
+    return out
 
 
 def fuse(seen: HeightGrid, prev: np.ndarray, envelope: np.ndarray | None, roi: np.ndarray,

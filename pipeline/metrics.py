@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.contract import DIG_KEYS, METRICS_KEYS, PAPER_CALIBRATION_OFFSET_M3
-from perception.occlusion import CARRIED, FILLED, SEEN, UNKNOWN
+from perception.occlusion import CARRIED, FILLED, PLANE, SEEN, UNKNOWN
 from pipeline import calibration as cal
 from pipeline import occlusion as occ_stage
 from pipeline.scoring import TRUTH_FIELDS
@@ -210,6 +210,7 @@ def occlusion_metrics(state: RunState) -> dict | None:
                                              "volume_deviation_m3", "occluded_dug_cells_empty")})
     out.update(reference={"unseen_cells": int((roi & ~np.isin(occ.reference_labels, (SEEN, FILLED))).sum()),
                           "completed_cells": int((roi & (occ.reference_labels == CARRIED)).sum()),
+                          "plane_cells": int((roi & (occ.reference_labels == PLANE)).sum()),
                           "unknown_cells": int((roi & (occ.reference_labels == UNKNOWN)).sum())},
                self_filter={"removed_points": occ.removed_points,
                             "note": state.captures.self_filter_note if state.captures else None},

@@ -20,9 +20,9 @@ from perception.force_index import CONTACT_PHASES, phase_mask
 from perception.heightmap import HeightGrid, rasterize_heights
 from perception.kinematics import Linkage
 from perception.machine_model import MachineModel, PosedMesh, on_machine
-from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, CARRIED, SEEN, FILLED, SHADOW, UNKNOWN, CameraModel,
-                                  classify_unseen, fill_dropouts, fuse, smooth_joints, swept_envelope,
-                                  tip_height_sigma)
+from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
+                                  CameraModel, add_fallback, classify_unseen, coarse_surface, fill_dropouts, fuse, plane_fill,
+                                  smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
 from pipeline.bucket import machine_of
 from pipeline.recording import Proprio, RecordingError
@@ -156,16 +156,20 @@ def occlusion(state: RunState) -> Occlusion:
         if cfg.rebuild_from_trajectory:
             sweep = Sweep(state, caps.joints)
 
-    def blockers(t: float) -> list:
-        if poser is None:
-            return []
-        m = poser.mesh_at(t)
-        return [(m.vertices, m.faces)]
+    centre = np.mean(np.asarray(region.polygon, float), axis=0)
 
-    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, t: float):
+    def blockers(points: np.ndarray, t: float) -> list:
+        # the terrain the capture saw around the work (the pile in front of the region lies outside its grid)
+        out = [coarse_surface(points, BLOCKER_CELL_M, centre, BLOCKER_REACH_M)]
+        if poser is not None:
+            m = poser.mesh_at(t)
+            out.append((m.vertices, m.faces))
+        return out
+
+    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, t: float, cut=None):
         raw = rasterize_heights(points, grid)
-        why = classify_unseen(raw, roi, cam, guess, blockers(t))
-        return (fill_dropouts(raw, why, cfg.max_hole_cells) if cfg.fill_holes else raw), why
+        why = classify_unseen(raw, roi, cam, guess, blockers(points, t), BLOCKER_TOL_M)
+        return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), why
 
     none = np.full(roi.shape, np.nan)
     ref, ref_why = seen_grid(caps.reference.points, cam0, none, caps.reference.t)
@@ -173,6 +177,7 @@ def occlusion(state: RunState) -> Occlusion:
     ref_labels = _labels_of(ref, roi)
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
+    swept_by: dict[int, np.ndarray] = {}
     digs: dict[int, OcclusionDig] = {}
     for cap in sorted(caps.digs, key=lambda c: c.index):
         env, tip, sigma = sweep.of(cap.index) if sweep is not None else (None, None, None)
@@ -185,20 +190,52 @@ def occlusion(state: RunState) -> Occlusion:
         T = check.result.transform
         pts = cap.points @ T[:3, :3].T + T[:3, 3]
         guess = prev if pending is None else np.fmin(prev, pending)
-        seen, why = seen_grid(pts, _moved(cam0, T), guess, cap.t)
+        with np.errstate(invalid="ignore"):
+            cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
+        seen, why = seen_grid(pts, _moved(cam0, T), guess, cap.t, cut)
         if sweep is not None:
             _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
+        if pending is not None and cfg.fallback_radius_m > 0:
+            add_fallback(fused, labels, prev, pending, max(int(round(cfg.fallback_radius_m / grid.cell)), 1))
         note = None
         if sweep is None and (labels[roi] == UNKNOWN).any():
             note = "no trajectory: the unseen cells stay unknown"
         elif sweep is not None and env is None:
             note = f"no joint states in dig {cap.index}'s contact phases: nothing rebuilt from it"
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
+        swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
         pending = None
+    if cfg.reference_plane and sweep is not None:
+        _plane_reference(ref, ref_labels, roi, digs, swept_by)
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
+
+
+BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse
+BLOCKER_REACH_M = 10.0  # m around the dig region
+BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed ground is that ground (noise)
+
+
+def _plane_reference(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, digs: dict[int, OcclusionDig],
+                     swept_by: dict[int, np.ndarray]) -> None:
+    """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
+    through the ground around them (PLANE); then each map's unknown cells that no bucket had passed by its dig
+    take that reference (CARRIED: still the undisturbed ground)."""
+    known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
+    patch = roi & (ref_labels == UNKNOWN)
+    done = plane_fill(ref, patch, known)
+    ref_labels[done] = PLANE
+    for i, od in digs.items():
+        sw = swept_by.get(i)
+        c = roi & (od.labels == UNKNOWN) & ref.known & (np.ones(roi.shape, bool) if sw is None else ~np.isfinite(sw))
+        if c.any():
+            f = od.fused
+            f.mean[c], f.var[c], f.count[c] = ref.mean[c], ref.var[c], 1
+            if f.filled is not None:
+                f.filled[c] = True
+            od.labels[c] = CARRIED
 
 
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it

@@ -69,6 +69,11 @@ class MonitorConfig:
     max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm
     lvdt_noise_m: float = 1e-4           # m, 1 sigma (the LVDTs' datasheet)
     rebuild_from_trajectory: bool = True
+    # the soil fallen back over the bucket's lowest pass, measured on the seen cells it cut within this of a
+    # rebuilt cell (0: none added)
+    fallback_radius_m: float = 0.1
+    # reference cells no view showed before the bucket reached them: the robust plane of the ground around them
+    reference_plane: bool = True
 
 
 @dataclass(frozen=True)

@@ -213,3 +213,40 @@ def test_without_joint_states_hidden_cells_stay_unknown_with_a_note(short_run, t
     assert (od.labels[dug & st.region.roi] != REBUILT).all()
     assert (od.labels[dug & st.region.roi] == UNKNOWN).mean() > 0.9
     assert H.shape[0] == len(st.captures.digs) + 1
+
+
+def test_a_patch_no_view_showed_takes_the_plane_of_the_ground_around_it_not_the_pile_beside_it():
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import plane_fill
+    g = Grid.covering(0.0, 1.0, 0.0, 1.0, 0.02)
+    X, Y = g.centres()
+    rng = np.random.default_rng(3)
+    true = -0.4 + 0.05 * X - 0.02 * Y + rng.normal(0, 0.002, X.shape)
+    z = true.copy()
+    pile = np.hypot(X - 0.25, Y - 0.5) < 0.15
+    z[pile] += 0.3 - 2.0 * np.hypot(X - 0.25, Y - 0.5)[pile]      # the pile's visible face
+    hidden = (X > 0.42) & (X < 0.7) & (np.abs(Y - 0.5) < 0.2)     # its shadow
+    mean = np.where(hidden, np.nan, z)
+    hg = HeightGrid(g, mean, np.where(hidden, 0, 5), np.where(hidden, np.nan, 1e-6))
+    done = plane_fill(hg, hidden, ~hidden)
+    assert done[hidden].all()
+    assert np.abs(hg.mean[hidden] - true[hidden]).max() < 0.01
+    assert hg.filled[hidden].all() and not hg.filled[~hidden].any()
+
+
+def test_soil_fallen_behind_the_bucket_is_added_to_the_rebuilt_floor_as_the_seen_floor_shows_it():
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN, add_fallback
+    g = Grid.covering(0.0, 1.0, 0.0, 0.4, 0.02)
+    X, _ = g.centres()
+    prev = np.zeros(X.shape)
+    env = np.full(X.shape, -0.12)               # the bucket's lowest pass
+    floor = env + 0.015                          # 15 mm fell back
+    labels = np.where(X < 0.5, SEEN, REBUILT).astype(np.int8)
+    mean = np.where(labels == SEEN, floor, env)
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = add_fallback(fused, labels, prev, env, radius_cells=5)
+    near = (labels == REBUILT) & (X < 0.58)
+    assert np.allclose(fused.mean[near], floor[near], atol=1e-9) and np.allclose(layer[near], 0.015)
+    far = (labels == REBUILT) & (X > 0.65)       # no seen cut cell within the radius: left on the envelope
+    assert np.allclose(fused.mean[far], env[far])

@@ -241,25 +241,31 @@ FALLBACK_MAX_M = 0.1   # m: a thicker layer over the bucket's lowest pass is a w
 
 
 def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
-                 radius_cells: int, min_cut_m: float = 0.01) -> np.ndarray:
+                 radius_cells: int, min_cut_m: float = 0.03) -> np.ndarray:
     """Raise the rebuilt cells that the bucket cut by the layer of soil that fell back behind it (overflow
-    spilled from a full bucket, a wall's slump), as the camera measures it over the bucket's lowest pass on the
-    seen cells it cut within radius_cells; returns the (ny, nx) layer added, m (0 where none)."""
+    spilled from a full bucket, a wall's slump), as the camera measures it over the bucket's lowest pass: per
+    connected patch of rebuilt cells, the median over the seen cells within radius_cells that the bucket cut
+    by at least min_cut_m (shallower ones are the trench's rim, whose cells hold the wall). Returns the
+    (ny, nx) layer added, m (0 where none)."""
+    from scipy.ndimage import binary_dilation
     with np.errstate(invalid="ignore"):
         base = np.fmin(prev, envelope)
-        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - min_cut_m)
-    seen_cut = cut & (labels == SEEN)
+        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - 0.01)
+        deep = cut & (envelope < prev - min_cut_m) & (labels == SEEN)
     out = np.zeros(labels.shape)
     target = cut & (labels == REBUILT)
-    if not seen_cut.any() or not target.any():
+    if not deep.any() or not target.any():
         return out
-    res = np.where(seen_cut, np.clip(fused.mean - base, 0.0, FALLBACK_MAX_M), 0.0)
-    size = 2 * radius_cells + 1
-    num, den = uniform_filter(res, size, mode="constant"), uniform_filter(seen_cut.astype(float), size, mode="constant")
-    near = target & (den * size * size >= 3)  # at least three seen cut cells around
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out[near] = num[near] / den[near]
-    fused.mean[near] = np.fmin(base[near] + out[near], prev[near])
+    res = np.clip(fused.mean - base, 0.0, FALLBACK_MAX_M)
+    lab, n = label(target)
+    for k in range(1, n + 1):
+        patch = lab == k
+        near = binary_dilation(patch, iterations=radius_cells) & deep
+        if near.sum() < 3:
+            continue
+        out[patch] = float(np.median(res[near]))
+    m = out > 0
+    fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out
 
 

@@ -51,8 +51,8 @@ def _occlusion(state: RunState, plt, path: Path) -> Path:
     roi = state.region.roi
     fig = plt.figure(figsize=(18, 4.8))
     a0 = fig.add_subplot(1, 4, 1)
-    cmap = ListedColormap(["#4c72b0", "#8fb0de", "#dd8452", "#55a868", "#bbbbbb"])
-    a0.imshow(np.where(roi, od.labels, np.nan), origin="lower", extent=ext, cmap=cmap, vmin=-0.5, vmax=4.5,
+    cmap = ListedColormap(["#4c72b0", "#8fb0de", "#dd8452", "#55a868", "#bbbbbb", "#c44e52"])
+    a0.imshow(np.where(roi, od.labels, np.nan), origin="lower", extent=ext, cmap=cmap, vmin=-0.5, vmax=5.5,
               interpolation="nearest")
     for k, name in LABELS.items():
         a0.plot([], [], "s", color=cmap(k), label=name)

@@ -243,10 +243,15 @@ def test_soil_fallen_behind_the_bucket_is_added_to_the_rebuilt_floor_as_the_seen
     env = np.full(X.shape, -0.12)               # the bucket's lowest pass
     floor = env + 0.015                          # 15 mm fell back
     labels = np.where(X < 0.5, SEEN, REBUILT).astype(np.int8)
-    mean = np.where(labels == SEEN, floor, env)
+    far = X > 0.8                                # a second hidden patch, beyond seen cells the bucket never cut
+    labels[(X > 0.7) & ~far] = SEEN
+    env[(X > 0.7) & ~far] = np.nan
+    mean = np.where(labels == SEEN, np.where(np.isfinite(env), floor, 0.0), env)
+    mean[far] = -0.12
+    env[far] = -0.12
     fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
     layer = add_fallback(fused, labels, prev, env, radius_cells=5)
-    near = (labels == REBUILT) & (X < 0.58)
+    near = (labels == REBUILT) & (X < 0.7)
     assert np.allclose(fused.mean[near], floor[near], atol=1e-9) and np.allclose(layer[near], 0.015)
-    far = (labels == REBUILT) & (X > 0.65)       # no seen cut cell within the radius: left on the envelope
-    assert np.allclose(fused.mean[far], env[far])
+    # no seen cut cell within the radius of the far patch: it stays on the envelope
+    assert np.allclose(fused.mean[far], -0.12) and not layer[far].any()

@@ -105,7 +105,9 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
     """Per dig: the force index and the cells its bucket swept, into the map's force_index layer (g None: no
     map, the forces alone)."""
     try:
-        pro = load_proprio(state.recording)
+        pro = state.captures.joints if state.captures and state.captures.joints is not None else None
+        if pro is None or len(pro.pressure) < 2 * len(CYLINDERS):  # read with the captures, in the same pass
+            pro = load_proprio(state.recording)
     except RecordingError as exc:
         return {c.index: DigForce(c.index, None, None, None, None, note=str(exc)) for c in state.captures.digs}
     machine = machine_of(state)

@@ -97,7 +97,7 @@ def self_filter(state: RunState, caps: Captures) -> Captures:
     digs = [_filtered(state, c, cam, poser) for c in caps.digs]
     for c in [ref, *digs]:
         c.frame_n = None
-    return Captures(ref, digs, caps.cut_off, cam, caps.joints, None)
+    return Captures(ref, digs, caps.cut_off, cam, caps.joints, caps.self_filter_note)
 
 
 def _moved(cam: CameraModel, T: np.ndarray) -> CameraModel:

@@ -19,7 +19,7 @@ from perception.heightmap import Grid
 from perception.occlusion import CameraModel
 from perception.volume import polygon_area, polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_xyz
-from pipeline.recording import (JointStateRows, RecordingError, RecordingStatus, check_recording, iter_messages,
+from pipeline.recording import (ProprioRows, RecordingError, RecordingStatus, check_recording, iter_messages,
                                 read_metadata)
 from pipeline.state import Capture, Captures, DigRegion, Metadata, RunState
 
@@ -133,22 +133,23 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
     """
     extr = None
     events: list[tuple[float, str | None, int]] = []   # phase None: a marker that only ends a burst
-    all_events: list[tuple[float, int, str]] = []
     clouds: list[tuple[float, np.ndarray]] = []
     info = None
-    js, js_error = JointStateRows(path), None
-    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, STEREO_POINTS, STEREO_INFO, JOINT_STATES}):
+    pro, js_error = ProprioRows(path), None
+    skipped: list = []
+    for m in iter_messages(path, {TF_STATIC, STEREO_POINTS, STEREO_INFO, *pro.topics},
+                           frozenset(pro.topics - {DIG_EVENTS}), skipped):
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == STEREO_FRAME:
                     extr = static_extrinsic(tf, path)
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
-            all_events.append((m.t, int(m.msg.index), str(m.msg.phase)))
-        elif m.topic == JOINT_STATES:
-            if js_error is None:
+            pro.add(m)
+        elif m.topic in pro.topics:
+            if js_error is None or m.topic != JOINT_STATES:
                 try:
-                    js.add(m)
+                    pro.add(m)
                 except RecordingError as exc:  # the captures stand without them; the self-filter says why not
                     js_error = str(exc)
         elif m.topic == STEREO_INFO:
@@ -193,8 +194,12 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
         if c.index in seen:
             raise RecordingError(f"{path}: {DIG_EVENTS}: two captures for dig {c.index}")
         seen.add(c.index)
-    joints = js.proprio(events=all_events) if js.rows and js_error is None else None
+    joints = pro.proprio(require_pressures=False) if pro.js.rows and js_error is None else None
     why_not = js_error or (None if joints is not None else f"{path}: topic {JOINT_STATES} is missing or empty")
+    if skipped:
+        note = (f"{path}: {len(skipped)} undecodable proprioceptive message(s) left out (first {skipped[0][0]} at "
+                f"{skipped[0][1]:.3f} s)")
+        why_not = f"{why_not}; {note}" if why_not else note
     return Captures(ref, digs, cut_off, camera_model(R, t, info), joints, why_not)
 
 

@@ -284,12 +284,14 @@ class Stamped:
     msg: object
 
 
-def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[Stamped]:
+def iter_messages(path: str | Path, topics: set[str] | None = None, tolerate: frozenset[str] = frozenset(),
+                  skipped: list | None = None) -> Iterator[Stamped]:
     """Decoded messages in file order; t in s from the first message's log time.
 
     A truncated file ends at its last complete message; after a corrupt stretch reading goes on at the next
     valid record (check_recording says what was found). A message that cannot be decoded, or a channel in
-    another encoding, is a RecordingError.
+    another encoding, is a RecordingError, except on the `tolerate` topics, where it is left out and its
+    (topic, t s) appended to `skipped` (a stream sampled at 100 Hz loses one sample, not the run).
     """
     ts = get_typestore(Stores.ROS2_HUMBLE)
     schemas: dict[int, Schema] = {}
@@ -320,6 +322,10 @@ def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[
             try:
                 msg = ts.deserialize_cdr(buf[a:b], schemas[ch.schema_id].name)
             except Exception as exc:
+                if ch.topic in tolerate:
+                    if skipped is not None:
+                        skipped.append((ch.topic, t))
+                    continue
                 raise RecordingError(f"{path}: {ch.topic}: the message at {t:.3f} s cannot be decoded "
                                      f"({exc.__class__.__name__}): the recording is corrupt") from None
             yield Stamped(ch.topic, t, msg)
@@ -403,26 +409,48 @@ class JointStateRows:
         return Proprio(np.asarray(self.t), a[:, 0], a[:, 1:], **pressures_and_events)
 
 
+class ProprioRows:
+    """Joint states, the six cylinder pressures and the dig events, collected message by message (so a reader
+    that walks the file for other topics takes them in the same pass)."""
+
+    def __init__(self, path: str | Path):
+        self.path = path
+        self.pres_topics = {topic: f"{c}/{s}" for topic, (c, s) in PRESSURE_TOPICS.items()}
+        self.js = JointStateRows(path)
+        self.pt: dict[str, list] = {k: [] for k in self.pres_topics.values()}
+        self.pv: dict[str, list] = {k: [] for k in self.pres_topics.values()}
+        self.events: list[tuple[float, int, str]] = []
+
+    @property
+    def topics(self) -> set[str]:
+        return {JOINT_STATES, DIG_EVENTS, *self.pres_topics}
+
+    def add(self, m: Stamped) -> None:
+        if m.topic == JOINT_STATES:
+            self.js.add(m)
+        elif m.topic == DIG_EVENTS:
+            self.events.append((m.t, int(m.msg.index), str(m.msg.phase)))
+        elif m.topic in self.pres_topics:
+            k = self.pres_topics[m.topic]
+            self.pt[k].append(m.t)
+            self.pv[k].append(m.msg.fluid_pressure)
+
+    def proprio(self, require_pressures: bool = True) -> Proprio:
+        """The streams as a Proprio; no joint states (or, if required, a pressure topic) is a RecordingError."""
+        if not self.js.rows:
+            raise RecordingError(f"{self.path}: topic {JOINT_STATES} is missing or empty")
+        if require_pressures:
+            for topic, k in self.pres_topics.items():
+                if not self.pv[k]:
+                    raise RecordingError(f"{self.path}: topic {topic} is missing or empty")
+        have = [k for k in self.pres_topics.values() if self.pv[k]]
+        return self.js.proprio(pressure_t={k: np.asarray(self.pt[k]) for k in have},
+                               pressure={k: np.asarray(self.pv[k]) for k in have}, events=self.events)
+
+
 def load_proprio(path: str | Path) -> Proprio:
     """Joint states, the six cylinder pressures and dig events of a recording."""
-    pres_topics = {topic: f"{c}/{s}" for topic, (c, s) in PRESSURE_TOPICS.items()}
-    js = JointStateRows(path)
-    pt: dict[str, list] = {k: [] for k in pres_topics.values()}
-    pv: dict[str, list] = {k: [] for k in pres_topics.values()}
-    events = []
-    for m in iter_messages(path, {JOINT_STATES, DIG_EVENTS, *pres_topics}):
-        if m.topic == JOINT_STATES:
-            js.add(m)
-        elif m.topic == DIG_EVENTS:
-            events.append((m.t, int(m.msg.index), str(m.msg.phase)))
-        else:
-            k = pres_topics[m.topic]
-            pt[k].append(m.t)
-            pv[k].append(m.msg.fluid_pressure)
-    if not js.rows:
-        raise RecordingError(f"{path}: topic {JOINT_STATES} is missing or empty")
-    for topic, k in pres_topics.items():
-        if not pv[k]:
-            raise RecordingError(f"{path}: topic {topic} is missing or empty")
-    return js.proprio(pressure_t={k: np.asarray(v) for k, v in pt.items()},
-                      pressure={k: np.asarray(v) for k, v in pv.items()}, events=events)
+    rows = ProprioRows(path)
+    for m in iter_messages(path, rows.topics):
+        rows.add(m)
+    return rows.proprio()

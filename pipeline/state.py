@@ -115,7 +115,7 @@ class Captures:
     cut_off: list[int] = field(default_factory=list)  # digs whose capture the file's truncation cut off
     camera: CameraModel | None = None   # the stereo camera as /tf_static and camera_info give it (world)
     joints: Proprio | None = None       # the joint states (and dig events), None where the log has none
-    self_filter_note: str | None = None  # why no self-filter ran, if none did
+    self_filter_note: str | None = None  # why no self-filter ran, or what it went without (skipped messages)
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,11 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     R, t = extr
     pro = js.proprio()
     lk = Linkage.from_machine(machine_of(state))
+    # the arm, its cylinder and the links stand between an arm-mounted (or post) camera and the bucket: their
+    # points would enter the registration as bucket
+    from pipeline.occlusion import MachinePoser, keep_off_machine
+    poser = MachinePoser(state, pro, exclude=(LINKS[-1],)) if state.cfg.self_filter else None
+    sd = state.cfg.bucket_disparity_sigma_px / ((fx or np.inf) * state.cfg.bucket_baseline_m)
     ends_a = np.sort(np.asarray(ends + [math.inf]))
     groups: dict[int, list] = {}
     for k, (ts, idx) in enumerate(shows):
@@ -104,6 +109,9 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
                 Rc, tc = (R, t) if cams is None else (cams[j][:3, :3] @ R, cams[j][:3, :3] @ t + cams[j][:3, 3])
                 pose0 = T if pose0 is None else pose0
                 pw = p @ Rc.T + tc
+                keep = keep_off_machine(poser, pw, tc, tf_, state.cfg.bucket_self_filter_margin_m,
+                                        p[:, 2] ** 2 * sd)
+                pw, p = pw[keep], p[keep]
                 pts.append((pw - T[:3, 3]) @ T[:3, :3])
                 views.append(np.broadcast_to((tc - T[:3, 3]) @ T[:3, :3], (len(p), 3)))
                 depth.append(p[:, 2])

@@ -35,6 +35,7 @@ from perception.volume import polygon_mask
 from pipeline.bucket import machine_of
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import static_extrinsic
+from pipeline.occlusion import MachinePoser, keep_off_machine
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
 
@@ -74,15 +75,18 @@ def _scans(state: RunState):
     return extr, scans
 
 
-def _build(grid_box, cell: float, scans, extr, t0: float, window: float, ref_range: float):
-    """A Grid5D of the scans within [t0, t0 + window] s, and how many there were."""
+def _build(grid_box, cell: float, scans, extr, t0: float, window: float, ref_range: float, keep=None):
+    """A Grid5D of the scans within [t0, t0 + window] s, and how many there were; keep(world points, origin,
+    t) -> bool mask drops the machine's returns first."""
     (x0, x1), (y0, y1) = grid_box
     g = m5.make_grid((x0, x1), (y0, y1), cell)
     R, t = extr
     n = 0
     for ts, p, inten in scans:
         if t0 <= ts <= t0 + window and len(p):
-            m5.accumulate_scan(g, p @ R.T + t, inten, t, ref_range)
+            pw = p @ R.T + t
+            k = np.ones(len(pw), bool) if keep is None else keep(pw, t, ts)
+            m5.accumulate_scan(g, pw[k], inten[k], t, ref_range)
             n += 1
     return g, n
 
@@ -171,6 +175,40 @@ def _table(state: RunState) -> dict:
     return {k: {"cnn_class": k, **v} for k, v in table.items()}
 
 
+def _fill_unseen(state: RunState, ref, build) -> int:
+    """Reference cells no scan hit (the machine at rest stood in the beam, a pile) take the layers of the first
+    capture window whose scans hit them before any bucket dug there: the machine has moved away by then, and
+    what that ground is made of has not changed. build(t) -> (Grid5D, scans) of the window at t. Returns the
+    cells filled."""
+    caps, joints = state.captures, state.captures.joints
+    hole = ref.layers["count"] == 0
+    if not hole.any() or joints is None:
+        return 0
+    machine = machine_of(state)
+    lk, half = Linkage.from_machine(machine), 0.5 * float(machine.bucket_width) + ref.grid.cell
+    dug = np.zeros(hole.shape, bool)
+    filled = 0
+    for c in sorted(caps.digs, key=lambda c: c.index):
+        mask = fi.phase_mask(joints.t, joints.events, c.index)
+        if mask.any():
+            tip = fi.tip_positions(lk, joints.strokes[mask], joints.swing[mask])
+            dug |= swept_cells(ref, tip[:, :2], half)
+        gk, n = build(c.t)
+        take = hole & ~dug & (gk.layers["count"] > 0)
+        if n and take.any():
+            for name, v in gk.layers.items():
+                if name in ref.layers and name != "force_index":
+                    ref.layers[name][take] = v[take]
+            for name, v in gk.acc.items():
+                if name in ref.acc:
+                    ref.acc[name][take] = v[take]
+            hole &= ~take
+            filled += int(take.sum())
+        if not (hole & ~dug).any():
+            break
+    return filled
+
+
 def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
     """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
     are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`."""
@@ -221,9 +259,14 @@ def map5d(state: RunState) -> Map5D:
     box = ((poly[:, 0].min() - mgn, poly[:, 0].max() + mgn), (poly[:, 1].min() - mgn, poly[:, 1].max() + mgn))
     ref_range = _ref_range(state)
     caps = state.captures
-    ref, n_ref = _build(box, cfg.map5d_cell, scans, extr, caps.reference.t, cfg.map5d_window_s, ref_range)
+    keep = None
+    if cfg.self_filter and caps.joints is not None:  # the machine's returns are not ground (nor a material)
+        poser = MachinePoser(state, caps.joints)
+        keep = lambda pw, origin, ts: keep_off_machine(poser, pw, origin, ts, cfg.self_filter_margin_m,  # noqa: E731
+                                                       cfg.lidar_range_sigma_m, cfg.self_filter_sigmas)
+    ref, n_ref = _build(box, cfg.map5d_cell, scans, extr, caps.reference.t, cfg.map5d_window_s, ref_range, keep)
     last = caps.digs[-1].t if caps.digs else caps.reference.t
-    g, n = _build(box, cfg.map5d_cell, scans, extr, last, cfg.map5d_window_s, ref_range)
+    g, n = _build(box, cfg.map5d_cell, scans, extr, last, cfg.map5d_window_s, ref_range, keep)
     if n == 0:
         return Map5D(None, None, forces=_forces(state, None), scans=len(scans),
                      note=f"no {LIDAR_POINTS} scan within {cfg.map5d_window_s} s after the last capture: no 5D map")
@@ -232,6 +275,9 @@ def map5d(state: RunState) -> Map5D:
     _cnn_layer(state, g, X, Y)
     roi = polygon_mask(X, Y, state.region.polygon)
     cov = float((g.layers["count"][roi] > 0).mean()) if roi.any() else None
+    if n_ref:
+        _fill_unseen(state, ref, lambda t0: _build(box, cfg.map5d_cell, scans, extr, t0, cfg.map5d_window_s,
+                                                   ref_range, keep))
     labels, segs = _segments(state, g, ref if n_ref else g)
     return Map5D(g, labels, segs, forces, n, n_ref, cov)
 

@@ -34,9 +34,9 @@ ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one pose
 class MachinePoser:
     """The machine's triangles at a recorded instant: joint states interpolated at t, through the kinematics."""
 
-    def __init__(self, state: RunState, joints: Proprio):
+    def __init__(self, state: RunState, joints: Proprio, exclude: tuple[str, ...] = ()):
         try:
-            self.model = MachineModel.load(state.cfg.machine_model)
+            self.model = MachineModel.load(state.cfg.machine_model, exclude)
         except ValueError as exc:
             raise RecordingError(str(exc)) from None
         self.lk = Linkage.from_machine(machine_of(state))
@@ -58,6 +58,15 @@ class MachinePoser:
                 self._cache.clear()
             self._cache[key] = self.model.mesh(self.lk, q, sw)
         return self._cache[key]
+
+
+def keep_off_machine(poser: MachinePoser | None, points: np.ndarray, origin: np.ndarray, t: float,
+                     margin_m: float, sigma_m: np.ndarray | float = 0.0, sigmas: float = 3.0) -> np.ndarray:
+    """(N,) bool: which of a frame's (N,3) world points (m), seen from origin at t s, are not the machine's
+    (posed from the joint states; sigma_m the depth noise along each ray, m). All, without a poser."""
+    if poser is None or not len(points):
+        return np.ones(len(points), bool)
+    return ~on_machine(points, origin, poser.mesh_at(t), margin_m, margin_m + sigmas * np.asarray(sigma_m))
 
 
 def _depth_sigma(state: RunState, cam: CameraModel, r: np.ndarray) -> np.ndarray:

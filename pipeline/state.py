@@ -64,6 +64,8 @@ class MonitorConfig:
     self_filter: bool = True
     self_filter_margin_m: float = 0.05   # m around the machine's surface (a field rig's self filter grows it so)
     self_filter_sigmas: float = 3.0      # plus this many depth-noise sigmas along each ray
+    lidar_range_sigma_m: float = 0.03    # the LiDAR's range noise, 1 sigma (a VLP-16's)
+    bucket_self_filter_margin_m: float = 0.02  # m: the bucket camera's, close to the links on the bucket's back
     stereo_disparity_sigma_px: float = 0.1  # the ground camera's disparity noise, px (a ZED's)
     stereo_baseline_m: float = 0.12          # the ground camera's stereo baseline, m
     max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm

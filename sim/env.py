@@ -118,8 +118,9 @@ class ExcavationTwinEnv(gym.Env):
       block means over the dig region's bounding box grown by `heightmap_margin_m` (rows along world y,
       columns along x). From the soil itself (`heightmap="truth"`, every step) or from the stereo camera
       (`"camera"`: one frame rendered by `sim/scene.py` with the scenario's noise, in world through its
-      nominal mount, the machine's own pixels dropped (a perfect self-filter), rasterised by `perception.heightmap.rasterize_heights` on the soil's cells; every
-      `heightmap_period_s`; blocks it does not see keep their last value, at first the mean ground).
+      nominal mount, the machine's own pixels dropped (a perfect self-filter), rasterised by
+      `perception.heightmap.rasterize_heights` on the soil's cells; every `heightmap_period_s`; blocks it
+      does not see keep their last value, at first the mean ground).
 
     ## Rewards
     `r = volume_weight * dV - energy_weight * E - collision_penalty * c - joint_limit_penalty * n`, per step:
@@ -143,8 +144,11 @@ class ExcavationTwinEnv(gym.Env):
     `options={"terrain_seed": k}`). Sensor noise comes from a generator seeded by the environment's.
 
     ## Episode End
-    Terminated when the physics diverges (`InstabilityError`; the step's `info["instability"]` says why and the
-    step costs `collision_penalty * 100`). Truncated by `gymnasium.make`'s TimeLimit at 6000 steps (60 s
+    Terminated when the world cannot go on: the physics diverged (`InstabilityError`) or the soil left the
+    height field's range (`ValueError`: the bucket tool drops a full bucket's overflow in a ring around its
+    footprint and leaves it there, so a bucket driven fast through bank stacks it metres high within a
+    second); the step's `info["instability"]` says why and the step costs `collision_penalty * 100`.
+    `reset()` starts again. Truncated by `gymnasium.make`'s TimeLimit at 6000 steps (60 s
     simulated) unless `max_episode_steps` says otherwise.
 
     ## Arguments
@@ -180,7 +184,8 @@ class ExcavationTwinEnv(gym.Env):
             raise ValueError(f"{ENV_ID}: heightmap_shape: expected (rows, columns), each 1 to 512, got "
                              f"{heightmap_shape!r}")
         for name, v, lo_open in (("heightmap_margin_m", heightmap_margin_m, False),
-                                 ("heightmap_period_s", heightmap_period_s, True), ("dump_radius_m", dump_radius_m, True),
+                                 ("heightmap_period_s", heightmap_period_s, True),
+                                 ("dump_radius_m", dump_radius_m, True),
                                  ("volume_weight", volume_weight, False), ("energy_weight", energy_weight, False),
                                  ("collision_penalty", collision_penalty, False),
                                  ("joint_limit_penalty", joint_limit_penalty, False)):
@@ -327,7 +332,7 @@ class ExcavationTwinEnv(gym.Env):
         wv, wcol, wlim = self.weights[1:]
         try:
             rep = w.step(Command(self.cmd.copy(), self.cmd_swing))
-        except InstabilityError as exc:
+        except (InstabilityError, ValueError) as exc:  # diverged, or the soil left the height field's range
             self._ready = False
             info = self._info(0.0, True, pushed)
             info["instability"] = str(exc)

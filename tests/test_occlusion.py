@@ -255,3 +255,57 @@ def test_soil_fallen_behind_the_bucket_is_added_to_the_rebuilt_floor_as_the_seen
     assert np.allclose(fused.mean[near], floor[near], atol=1e-9) and np.allclose(layer[near], 0.015)
     # no seen cut cell within the radius of the far patch: it stays on the envelope
     assert np.allclose(fused.mean[far], -0.12) and not layer[far].any()
+
+
+@pytest.fixture(scope="module")
+def occlusion_run(tmp_path_factory):
+    """The occlusion scenario (a pile between a low side camera and a four-dig pit), simulated and monitored."""
+    from models import SCENARIOS_DIR
+    from pipeline.metrics import metrics_dict
+    from sim import load_scenario, simulate
+    d = tmp_path_factory.mktemp("occ")
+    simulate(load_scenario(SCENARIOS_DIR / "occlusion.yaml"), d / "run", progress=False)
+    st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
+    return st, metrics_dict(st)
+
+
+def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run):
+    st, m = occlusion_run
+    occ = m["occlusion"]
+    assert occ["occluded_cells"] > 500          # the pile and the pit's near wall hide a good part of the pit
+    for i, d in occ["digs"].items():
+        assert d["occluded_dug_cells"] > 300
+        assert d["occluded_dug_cells_empty"] == 0, (i, d)   # issue 9: no occluded dug cell left empty
+        assert d["unresolved_cells"] == 0
+        assert OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)
+        split = d["coverage_split"]
+        assert abs(sum(split.values()) - 1.0) < 1e-9 and split["rebuilt"] + split["carried"] > 0.05
+    assert occ["reference"]["unknown_cells"] == 0 and occ["reference"]["plane_cells"] > 100
+    assert all(v > 10_000 for v in occ["self_filter"]["removed_points"].values())  # the machine was in view
+
+
+def test_behind_a_pile_the_accumulated_volume_is_near_the_unoccluded_target(occlusion_run):
+    st, m = occlusion_run
+    for d in m["digs"]:
+        tol = GROUND_VOLUME.tolerance(d["ground_volume_truth_m3"])
+        # the target itself is missed by up to 0.0007 m³ at one dig: this low camera's *seen* cells read ~2 %
+        # shallow (a grazing view), and it misses by as much with no pile and the machine out of view (README)
+        assert abs(d["error_m3"]) <= tol + 0.001, d
+    assert sum(d["within_target"] for d in m["digs"]) >= 3
+
+
+def test_a_continuous_recording_is_monitored_like_bursts(tmp_path):
+    from conftest import SHORT, write_scenario
+    from pipeline.cli import main
+    sc = dict(SHORT, name="continuous", digs=SHORT["digs"][:1])
+    sc["sensors"] = {"stereo": {"mode": "continuous", "continuous_rate_hz": 1.0}, "lidar": {"enabled": False},
+                     "bucket_cam": {"enabled": False}}
+    path = write_scenario(tmp_path / "continuous.yaml", sc)
+    assert main(["sim", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    st = run_pipeline(tmp_path / "run" / "recording.mcap", tmp_path / "run" / "truth.json")
+    cap = st.captures.digs[0]
+    truth = st.truth_of(0).ground_volume_truth_m3
+    est = st.ground.digs[0].volume.net_m3
+    assert GROUND_VOLUME.within(est, truth), (est, truth)
+    # the capture's window holds its burst only, not the frames the camera took while the machine dug
+    assert cap.frames == 3

@@ -104,6 +104,11 @@ class Machine:
                    cutting_edge_half_width=float(edge.get("lateral_half_width", ll["bucket_width"] / 2)),
                    masses_kg={k: float(v) for k, v in d.get("masses_kg", {}).items()}, raw=d)
 
+    def same_as(self, other: "Machine") -> bool:
+        """Whether two machines hold the same parameters (their files as read)."""
+        import json
+        return json.dumps(self.raw, sort_keys=True, default=str) == json.dumps(other.raw, sort_keys=True, default=str)
+
     def pin(self, body: str, name: str) -> np.ndarray:
         """Pin (x, y) in its body frame, m."""
         return self.pins[body][name]

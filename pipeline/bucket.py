@@ -84,8 +84,8 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     lk = Linkage.from_machine(machine_of(state))
     # the arm, its cylinder and the links stand between an arm-mounted (or post) camera and the bucket: their
     # points would enter the registration as bucket
-    from pipeline.occlusion import MachinePoser, keep_off_machine
-    poser = MachinePoser(state, pro, exclude=(LINKS[-1],)) if state.cfg.self_filter else None
+    from pipeline.occlusion import keep_off_machine, poser_or_note
+    poser = poser_or_note(state, pro, exclude=(LINKS[-1],))[0] if state.cfg.self_filter else None
     sd = state.cfg.bucket_disparity_sigma_px / ((fx or np.inf) * state.cfg.bucket_baseline_m)
     ends_a = np.sort(np.asarray(ends + [math.inf]))
     groups: dict[int, list] = {}

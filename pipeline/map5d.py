@@ -35,7 +35,7 @@ from perception.volume import polygon_mask
 from pipeline.bucket import machine_of
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import static_extrinsic
-from pipeline.occlusion import MachinePoser, keep_off_machine
+from pipeline.occlusion import keep_off_machine, poser_or_note
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
 
@@ -260,8 +260,8 @@ def map5d(state: RunState) -> Map5D:
     ref_range = _ref_range(state)
     caps = state.captures
     keep = None
-    if cfg.self_filter and caps.joints is not None:  # the machine's returns are not ground (nor a material)
-        poser = MachinePoser(state, caps.joints)
+    poser = poser_or_note(state, caps.joints)[0] if cfg.self_filter else None
+    if poser is not None:  # the machine's returns are not ground (nor a material)
         keep = lambda pw, origin, ts: keep_off_machine(poser, pw, origin, ts, cfg.self_filter_margin_m,  # noqa: E731
                                                        cfg.lidar_range_sigma_m, cfg.self_filter_sigmas)
     ref, n_ref = _build(box, cfg.map5d_cell, scans, extr, caps.reference.t, cfg.map5d_window_s, ref_range, keep)

@@ -19,6 +19,7 @@ from perception.contract import REFERENCE
 from perception.force_index import CONTACT_PHASES, phase_mask
 from perception.heightmap import HeightGrid, rasterize_heights
 from perception.kinematics import Linkage
+from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
                                   CameraModel, add_fallback, classify_unseen, coarse_surface, fill_dropouts, fuse, plane_fill,
@@ -31,15 +32,34 @@ from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
 ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one posed mesh: the burst's frames
 
 
+class NoMachineModel(RecordingError):
+    """No machine description fits the recording: the machine cannot be posed (a note, not a failure)."""
+
+
+def poser_or_note(state: RunState, joints: Proprio | None, exclude: tuple[str, ...] = ()):
+    """(MachinePoser, None), or (None, why not): no joint states, or no machine description for this machine."""
+    if joints is None:
+        return None, "no joint states"
+    try:
+        return MachinePoser(state, joints, exclude), None
+    except NoMachineModel as exc:
+        return None, str(exc)
+
+
 class MachinePoser:
     """The machine's triangles at a recorded instant: joint states interpolated at t, through the kinematics."""
 
     def __init__(self, state: RunState, joints: Proprio, exclude: tuple[str, ...] = ()):
+        machine = machine_of(state)
+        if state.cfg.machine_model is None and not machine.same_as(Machine.load()):
+            # the twin's shapes on another machine would cut the wrong points
+            raise NoMachineModel(f"{state.recording}: the recording's machine is not the twin's and no machine "
+                                 f"description was given (MonitorConfig.machine_model, an MJCF or URDF)")
         try:
             self.model = MachineModel.load(state.cfg.machine_model, exclude)
         except ValueError as exc:
             raise RecordingError(str(exc)) from None
-        self.lk = Linkage.from_machine(machine_of(state))
+        self.lk = Linkage.from_machine(machine)
         self.joints = joints
         self._cache: dict[tuple, PosedMesh] = {}
 
@@ -96,10 +116,10 @@ def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePos
 def self_filter(state: RunState, caps: Captures) -> Captures:
     """The captures without the points on the machine (posed from the joint states at each frame's stamp);
     unchanged, with a note, where the recording has no joint states."""
-    if caps.joints is None:
-        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or 'no joint states'}"
+    poser, why = poser_or_note(state, caps.joints)
+    if poser is None:
+        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or why}"
         return caps
-    poser = MachinePoser(state, caps.joints)
     cam = caps.camera
     # per-frame counts are of the unfiltered clouds: after filtering a capture is one block
     ref = _filtered(state, caps.reference, cam, poser)
@@ -161,7 +181,9 @@ def occlusion(state: RunState) -> Occlusion:
         notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): no machine in the visibility "
                      f"test, and occluded cells stay unknown")
     else:
-        poser = MachinePoser(state, caps.joints)
+        poser, why = poser_or_note(state, caps.joints)
+        if poser is None:
+            notes.append(f"{why}: the machine is not in the visibility test")
         if cfg.rebuild_from_trajectory:
             sweep = Sweep(state, caps.joints)
 

@@ -432,7 +432,7 @@ class _Writer:
         try:
             from perception.machine_model import MachineModel
             from perception.machine import Machine
-            if not _same_machine(machine, Machine.load()):
+            if not machine.same_as(Machine.load()):
                 self.notes.append("the recording's machine is not the twin's: no machine mesh (its links are drawn)")
                 return
             model = MachineModel.load()
@@ -681,12 +681,6 @@ def _layers(obj: Any, prefix: str, t: float, t_of: dict[int, float], depth: int 
         tk = t_of.get(k, t) if isinstance(k, int) else t
         seg = f"dig_{k}" if isinstance(k, int) else str(k)
         yield from _layers(v, f"{prefix}/{seg}", tk, t_of, depth + 1)
-
-
-def _same_machine(a, b) -> bool:
-    """Whether two perception.machine.Machine hold the same parameters (their files as read)."""
-    import json
-    return json.dumps(a.raw, sort_keys=True, default=str) == json.dumps(b.raw, sort_keys=True, default=str)
 
 
 def _every(t: np.ndarray, period: float) -> np.ndarray:

@@ -309,3 +309,24 @@ def test_a_continuous_recording_is_monitored_like_bursts(tmp_path):
     assert GROUND_VOLUME.within(est, truth), (est, truth)
     # the capture's window holds its burst only, not the frames the camera took while the machine dug
     assert cap.frames == 3
+
+
+def test_another_machine_is_not_filtered_with_the_twins_shapes(tmp_path):
+    import copy
+    from perception.machine import Machine
+    from pipeline.occlusion import poser_or_note
+    from pipeline.recording import Proprio
+    from pipeline.state import Metadata, MonitorConfig, RunState
+    raw = copy.deepcopy(Machine.load().raw)
+    raw["cylinders"]["boom"]["l0"] = float(raw["cylinders"]["boom"]["l0"]) + 0.05
+    joints = Proprio(np.array([0.0, 0.01]), np.zeros(2), np.zeros((2, 3)))
+    st = RunState(tmp_path / "field.mcap", metadata=Metadata("field", None, None, {"machine": raw}))
+    poser, why = poser_or_note(st, joints)
+    assert poser is None and "not the twin's" in why and "machine_model" in why
+    twin = RunState(tmp_path / "twin.mcap", metadata=Metadata("twin", 0, None, {"machine": Machine.load().raw}))
+    assert poser_or_note(twin, joints)[0] is not None
+    # a description given for the other machine is used (here the twin's file, as a stand-in)
+    from models import EXCAVATOR_XML
+    given = RunState(tmp_path / "field.mcap", cfg=MonitorConfig(machine_model=EXCAVATOR_XML),
+                     metadata=Metadata("field", None, None, {"machine": raw}))
+    assert poser_or_note(given, joints)[0] is not None

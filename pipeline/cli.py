@@ -80,26 +80,21 @@ def dig_table(digs: Sequence[Any]) -> str:
 
 
 def _run(args) -> int:
-    from pipeline.monitor import MonitorConfig, run_pipeline
     from pipeline.outdir import OutputError, staged_output
     from pipeline.recording import RecordingError
     from pipeline.report import volume_table
+    from pipeline.sweep import simulate_and_monitor
     from sim import InstabilityError, ScenarioError, UnreachableDig
     try:
         sc = _scenario(args)
         args.target = Path(args.out) if args.out else _default_out(sc)
     except (ScenarioError, ValueError) as exc:
         return _scenario_error(exc, args)
-    from sim import simulate  # the physics loads only for a valid scenario
     try:
-        # the recording, the truth and the monitoring outputs land together or not at all
+        # the recording, the truth and the monitoring outputs land together or not at all; a sweep's runs go
+        # through the same function, so they match single runs
         with staged_output(args.target) as stage:
-            res = simulate(sc, stage, progress=not args.quiet, allow_large=True)
-            try:
-                st = run_pipeline(stage / "recording.mcap", stage / "truth.json", MonitorConfig(view=not args.no_view),
-                                  out=stage, sim_s=res.wall_time_s)
-            except ValueError as exc:  # the pipeline's own refusals (a grid too large, a region unseen)
-                raise RecordingError(str(exc)) from None
+            res, st = simulate_and_monitor(sc, stage, progress=not args.quiet, view=not args.no_view)
     except (UnreachableDig, InstabilityError) as exc:
         return _scenario_error(exc, args)
     except (RecordingError, OutputError) as exc:
@@ -148,6 +143,42 @@ def _monitor(args) -> int:
     print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}" + _map5d_written(st, args.target)
           + _view_written(st, args.target))
     return 0
+
+
+def _sweep(args) -> int:
+    """extwin sweep SWEEP.yaml: every run of a sweep (simulate + monitor) into OUT/<run>, then results.csv,
+    summary.csv, summary.png; exit 0 when every run succeeded, 1 when some failed, 2 for bad input."""
+    from pipeline.sweep import SweepError, load_sweep, run_sweep, summary_table
+    try:
+        sw = load_sweep(args.sweep)
+        if args.ray is not None and args.workers is not None:
+            raise SweepError("--workers: goes with local processes; a Ray cluster schedules its own (drop --ray)")
+        out = Path(args.out) if args.out else Path("runs") / "sweeps" / sw.name
+        if args.ray is not None:
+            from pipeline.sweep import ray_module
+            ray_module()  # a missing Ray fails now, before anything runs
+        res = run_sweep(sw, out, workers=args.workers, ray_address=args.ray, progress=not args.quiet)
+    except SweepError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"sweep {sw.name}: {len(sw.runs)} runs: {len(res.ran)} succeeded now, {len(res.skipped)} already complete "
+          f"(skipped), {len(res.failed)} failed")
+    print(summary_table(sw, res.summary))
+    for name, err in res.failed.items():
+        print(f"failed: {name}: {err}")
+    print(f"wrote {out / 'results.csv'}, {out / 'summary.csv'}, {out / 'summary.png'}, {out / 'failures.json'}")
+    return 1 if res.failed else 0
+
+
+def _workers(text: str) -> int:
+    """--workers: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {text}")
+    return v
 
 
 def _rerun_binary() -> str | None:
@@ -471,6 +502,21 @@ def main(argv: list[str] | None = None) -> int:
                    help="run even if the recording is estimated above the scenario's limits.max_recording_gb")
     p.add_argument("--no-view", action="store_true", help="do not write view.rrd (the rerun viewer's file)")
     p.set_defaults(func=_run)
+    p = sub.add_parser("sweep", help="run a sweep of scenarios (simulate + monitor each): results.csv, summary.csv, "
+                                     "summary.png",
+                       description="A sweep file: base (a bundled scenario or a YAML), set (fixed overrides), grid "
+                                   "(every combination) or list (explicit runs) of dotted keys, seeds. Each run goes "
+                                   "into OUT/<run name>; a run with a complete metrics.json is skipped. Exit 0: every "
+                                   "run succeeded; 1: some failed (listed); 2: bad input.")
+    p.add_argument("sweep", help="sweep YAML")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="local processes (default: the machine's cores)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run on the Ray cluster at ADDRESS ('auto': the local one, started if none runs); needs "
+                        "pip install '.[ray]'")
+    p.add_argument("--out", default=None, help="output folder (default: runs/sweeps/<sweep name>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_sweep)
     p = sub.add_parser("monitor", help="monitor a recording (twin or field log)")
     p.add_argument("recording", help="recording.mcap")
     p.add_argument("--truth", default=None, help="truth.json to score against")

@@ -1,0 +1,185 @@
+"""extwin sweep (pipeline/sweep.py): parsing and validation, the grid's runs and names, a tiny real sweep that
+resumes, a failing run among good ones, the rows against a single `extwin run`, and the Ray path."""
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.cli import main
+from pipeline.sweep import SweepError, load_sweep, run_name
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+
+# one dig, no LiDAR, no bucket camera, one frame a burst: a run simulates ~32 s in a few seconds
+TINY = {"digs": [{"x": 2.05, "y": 0.0, "depth": 0.10, "drag_length": 0.40}],
+        "sensors.lidar.enabled": False, "sensors.bucket_cam.enabled": False, "sensors.stereo.burst_frames": 1}
+
+
+def write(tmp_path: Path, data: dict, name: str = "sw.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    return p
+
+
+def one_line_error(path: Path, capsys, *extra) -> str:
+    assert main(["sweep", str(path), "--quiet", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ")
+    return err
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"base": "default", "grid": {"sensors.stereo.no_such_key": [1, 2]}}, "grid.sensors.stereo.no_such_key"),
+    ({"base": "default", "set": {"terrain.colour": 3}}, "set.terrain.colour"),
+    ({"base": "default", "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 9.0]}},
+     "sensors.stereo.disparity_sigma_px: 9.0 is out of range"),
+    ({"base": "default", "grid": {"digs[7].depth": [0.1]}}, "digs[7].depth: index 7 is out of range"),
+    ({"base": "default", "grid": {"sensors.stereo.fx": 350}}, "grid.sensors.stereo.fx: expected a non-empty list"),
+    ({"base": "default", "seeds": "many"}, "seeds"),
+    ({"base": "default", "seeds": [1, 1]}, "seeds: a seed is listed twice"),
+    ({"base": "no_such_scenario"}, "base"),
+    ({"base": "default", "sweeep": 1}, "sweeep: unknown key"),
+    ({"grid": {"seed": [1]}}, "base: missing"),
+    ({"base": "default", "grid": {"seed": [1, 2]}}, "grid.seed"),
+    ({"base": "default", "grid": {"sensors.stereo.fx": [300]}, "list": [{"sensors.stereo.fx": 300}]}, "grid"),
+])
+def test_bad_sweeps_are_one_line_errors_naming_the_file_and_field(tmp_path, capsys, data, field):
+    p = write(tmp_path, data)
+    err = one_line_error(p, capsys)
+    assert str(p) in err and field in err, err
+
+
+def test_an_override_the_schema_rejects_names_its_run(tmp_path):
+    p = write(tmp_path, {"base": "default", "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 9.0]},
+                         "seeds": [4]})
+    with pytest.raises(SweepError, match=r"run disparity_sigma_px=9.0__seed=4: sensors.stereo.disparity_sigma_px"):
+        load_sweep(p)
+
+
+def test_grid_expands_to_every_combination_with_stable_names(tmp_path):
+    p = write(tmp_path, {"base": "default", "set": TINY,
+                         "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 0.4], "digs[0].depth": [0.08, 0.12]},
+                         "seeds": 2})
+    sw = load_sweep(p)
+    assert len(sw.runs) == 8 and sw.keys == ["sensors.stereo.disparity_sigma_px", "digs[0].depth"]
+    names = [r.name for r in sw.runs]
+    assert names[0] == "disparity_sigma_px=0.1__depth=0.08__seed=0"
+    assert len(set(names)) == 8 and names == [r.name for r in load_sweep(p).runs]   # stable between parses
+    r = next(r for r in sw.runs if r.overrides == {"sensors.stereo.disparity_sigma_px": 0.4, "digs[0].depth": 0.12}
+             and r.seed == 1)
+    sc = yaml.safe_load(r.scenario_yaml)
+    assert sc["seed"] == 1 and sc["digs"][0]["depth"] == 0.12 and sc["sensors"]["stereo"]["disparity_sigma_px"] == 0.4
+    assert sc["sensors"]["lidar"]["enabled"] is False and len(sc["digs"]) == 1
+    # a value that is not a plain word gets a short hash, the same each time
+    assert run_name({"digs": [{"x": 1}]}, 0) == run_name({"digs": [{"x": 1}]}, 0) != run_name({"digs": [{"x": 2}]}, 0)
+
+
+def test_the_bundled_example_sweep_parses():
+    sw = load_sweep(Path(__file__).resolve().parents[1] / "experiments" / "sweeps" / "stereo_noise.yaml")
+    assert len(sw.runs) == 6 and {r.seed for r in sw.runs} == {0, 1}
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """Two good runs and one that fails in the simulation (a drag that ends out of reach: the schema allows it,
+    the world's planner refuses it before the first tick), workers=1."""
+    d = tmp_path_factory.mktemp("sweep")
+    p = write(d, {"name": "tiny", "base": "default", "set": TINY,
+                  "list": [{"sensors.stereo.disparity_sigma_px": 0.1}, {"sensors.stereo.disparity_sigma_px": 0.2},
+                           {"digs[0].drag_length": 1.5}],
+                  "seeds": [3]})
+    out = d / "out"
+    code = main(["sweep", str(p), "--workers", "1", "--out", str(out), "--quiet"])
+    return {"path": p, "out": out, "code": code}
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_a_tiny_sweep_writes_every_result_and_lists_the_failure(tiny_sweep, capsys):
+    out = tiny_sweep["out"]
+    assert tiny_sweep["code"] == 1   # one run failed
+    good = ["disparity_sigma_px=0.1__seed=3", "disparity_sigma_px=0.2__seed=3"]
+    bad = "drag_length=1.5__seed=3"
+    for g in good:
+        m = json.loads((out / g / "metrics.json").read_text())
+        assert m["seed"] == 3 and len(m["digs"]) == 1 and m["digs"][0]["ground_volume_m3"] > 0.005
+    assert not (out / bad).exists()
+    failures = json.loads((out / "failures.json").read_text())
+    assert list(failures) == [bad] and "UnreachableDig" in failures[bad] and "\n" not in failures[bad]
+    rows = read_csv(out / "results.csv")
+    assert [r["run"] for r in rows] == good + [bad]
+    assert rows[2]["status"] == "failed" and rows[2]["error"] == failures[bad]
+    assert all(float(r["ground_volume_truth_m3"]) > 0 and r["within_target"] == "True" for r in rows[:2])
+    assert rows[0]["sensors.stereo.disparity_sigma_px"] == "0.1" and rows[2]["digs[0].drag_length"] == "1.5"
+    summary = read_csv(out / "summary.csv")
+    assert len(summary) == 3 and (out / "summary.png").stat().st_size > 1000
+
+
+def test_a_rerun_skips_the_finished_runs(tiny_sweep, capsys):
+    out = tiny_sweep["out"]
+    good = ["disparity_sigma_px=0.1__seed=3", "disparity_sigma_px=0.2__seed=3"]
+    stamps = {g: (out / g / "metrics.json").stat().st_mtime_ns for g in good}
+    capsys.readouterr()
+    assert main(["sweep", str(tiny_sweep["path"]), "--workers", "1", "--out", str(out), "--quiet"]) == 1
+    text = capsys.readouterr().out
+    assert "3 runs: 0 succeeded now, 2 already complete (skipped), 1 failed" in text and "failed: drag_length=1.5__seed=3" in text
+    assert {g: (out / g / "metrics.json").stat().st_mtime_ns for g in good} == stamps
+    rows = read_csv(out / "results.csv")
+    assert [r["status"] for r in rows] == ["skipped", "skipped", "failed"]
+
+
+def test_the_rows_match_a_single_extwin_run(tiny_sweep, tmp_path):
+    out = tiny_sweep["out"]
+    g = "disparity_sigma_px=0.2__seed=3"
+    single = tmp_path / "single"
+    assert main(["run", str(out / g / "scenario.yaml"), "--out", str(single), "--quiet", "--no-view"]) == 0
+    a = json.loads((out / g / "metrics.json").read_text())["digs"]
+    b = json.loads((single / "metrics.json").read_text())["digs"]
+    assert [d["ground_volume_m3"] for d in a] == [d["ground_volume_m3"] for d in b]
+    row = read_csv(out / "results.csv")[1]
+    assert float(row["ground_volume_m3"]) == b[0]["ground_volume_m3"]
+    assert float(row["error_m3"]) == b[0]["error_m3"]
+
+
+def test_the_process_pool_reports_each_failure(tmp_path, capsys):
+    # two runs that fail before their first tick, on two processes: no two simulations run at once
+    p = write(tmp_path, {"base": "default", "set": TINY, "grid": {"digs[0].drag_length": [1.2, 1.5]}})
+    out = tmp_path / "out"
+    assert main(["sweep", str(p), "--workers", "2", "--out", str(out), "--quiet"]) == 1
+    failures = json.loads((out / "failures.json").read_text())
+    assert sorted(failures) == ["drag_length=1.2__seed=0", "drag_length=1.5__seed=0"]
+    assert all("UnreachableDig" in e for e in failures.values())
+
+
+@pytest.mark.skipif(HAS_RAY, reason="Ray is installed: the missing-Ray message cannot be shown")
+def test_ray_missing_is_one_line_naming_the_extra(tmp_path, capsys):
+    p = write(tmp_path, {"base": "default", "set": TINY})
+    err = one_line_error(p, capsys, "--ray", "auto", "--out", str(tmp_path / "out"))
+    assert "pip install '.[ray]'" in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]'): the Ray sweep is not run")
+def test_a_sweep_on_a_local_ray_matches_the_local_one(tiny_sweep, tmp_path):
+    p = write(tmp_path, {"name": "tiny", "base": "default", "set": TINY,
+                         "list": [{"sensors.stereo.disparity_sigma_px": 0.1}], "seeds": [3]})
+    out = tmp_path / "out"
+    assert main(["sweep", str(p), "--ray", "auto", "--out", str(out), "--quiet"]) == 0
+    g = "disparity_sigma_px=0.1__seed=3"
+    a = json.loads((out / g / "metrics.json").read_text())["digs"]
+    b = json.loads((tiny_sweep["out"] / g / "metrics.json").read_text())["digs"]
+    assert [d["ground_volume_m3"] for d in a] == [d["ground_volume_m3"] for d in b]
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]')")
+def test_a_ray_address_that_does_not_answer_is_one_line(tmp_path, capsys):
+    import time
+    p = write(tmp_path, {"base": "default", "set": TINY})
+    t0 = time.monotonic()
+    err = one_line_error(p, capsys, "--ray", "127.0.0.1:1", "--out", str(tmp_path / "out"))
+    assert time.monotonic() - t0 < 40 and "--ray 127.0.0.1:1: cannot connect" in err

@@ -80,6 +80,8 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
         raise RecordingError(f"{path}: {DIG_EVENTS}: {BUCKET_CAM_POINTS} frames but no '{SHOW}' marker says "
                              f"which dig they show")
     R, t = extr
+    if not js.rows:  # no pose for the bucket without the joint states: bucket_volumes says so
+        return {}
     pro = js.proprio()
     lk = Linkage.from_machine(machine_of(state))
     # the arm, its cylinder and the links stand between an arm-mounted (or post) camera and the bucket: their
@@ -173,6 +175,9 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
     scans = state.bucket_scans
     if scans is None:
         return BucketVolumes({}, name, NO_BUCKET_CAM)
+    if not scans and state.captures is not None and state.captures.joints is None:
+        return BucketVolumes({}, name, f"no joint states in the recording: the bucket cannot be posed for its "
+                                       f"scans, no bucket volume")
     digs: dict[int, BucketEstimate] = {}
     acc: float | None = 0.0
     indices = [c.index for c in state.captures.digs] if state.captures else sorted(scans)

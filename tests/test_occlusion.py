@@ -213,6 +213,12 @@ def test_without_joint_states_hidden_cells_stay_unknown_with_a_note(short_run, t
     assert (od.labels[dug & st.region.roi] != REBUILT).all()
     assert (od.labels[dug & st.region.roi] == UNKNOWN).mean() > 0.9
     assert H.shape[0] == len(st.captures.digs) + 1
+    # the whole run goes on without them: the bucket and the force index say why they have no number
+    from pipeline.metrics import metrics_dict
+    m = metrics_dict(run_pipeline(rec, None, out=tmp_path / "out"))
+    assert "no joint states" in m["occlusion"]["note"] and (tmp_path / "out" / "report.md").is_file()
+    assert all(d["bucket_volume_m3"] is None and "joint states" in d["bucket_note"] for d in m["digs"])
+    assert all(d["force_index_n"] is None and JOINT_STATES in d["force_note"] for d in m["digs"])
 
 
 def test_a_patch_no_view_showed_takes_the_plane_of_the_ground_around_it_not_the_pile_beside_it():

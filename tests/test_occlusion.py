@@ -272,11 +272,23 @@ def occlusion_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("occ")
     simulate(load_scenario(SCENARIOS_DIR / "occlusion.yaml"), d / "run", progress=False)
     st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
-    return st, metrics_dict(st)
+    return st, metrics_dict(st), d
+
+
+def test_extwin_monitor_without_truth_fuses_the_same_maps(occlusion_run, capsys):
+    import json
+    from pipeline.cli import main
+    st, m, d = occlusion_run
+    assert main(["monitor", str(d / "run" / "recording.mcap"), "--out", str(d / "mon"), "--no-view"]) == 0
+    field = json.loads((d / "mon" / "metrics.json").read_text())["occlusion"]
+    assert field["volume_deviation_m3"] is None and "occluded_dug_cells_empty" not in field["digs"]["0"]
+    for k in ("occluded_cells", "filled_cells", "unresolved_cells"):
+        assert field[k] == m["occlusion"][k]
+    assert "## Occlusion" in (d / "mon" / "report.md").read_text()
 
 
 def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run):
-    st, m = occlusion_run
+    st, m, _ = occlusion_run
     occ = m["occlusion"]
     assert occ["occluded_cells"] > 500          # the pile and the pit's near wall hide a good part of the pit
     for i, d in occ["digs"].items():
@@ -291,7 +303,7 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
 
 
 def test_behind_a_pile_the_accumulated_volume_is_near_the_unoccluded_target(occlusion_run):
-    st, m = occlusion_run
+    st, m, _ = occlusion_run
     for d in m["digs"]:
         tol = GROUND_VOLUME.tolerance(d["ground_volume_truth_m3"])
         # the target itself is missed by up to 0.0007 m³ at one dig: this low camera's *seen* cells read ~2 %

@@ -38,6 +38,19 @@ def write_plots(state: RunState) -> list[Path]:
 OCCLUSION_PLOT = "occlusion.png"
 
 
+def extent(g) -> list[float]:
+    """imshow's [left, right, bottom, top] of a grid's cells, m."""
+    return [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+
+
+def saved(plt, fig, path: Path, dpi: int = 100) -> Path:
+    """Lay out, write and close a figure; its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def _occlusion(state: RunState, plt, path: Path) -> Path:
     """Like the paper's Figs 21-24: which cells the camera saw and which the bucket's path rebuilt, the tip
     trajectory in 3D, the fused map, and (with truth) its deviation from the true surface."""
@@ -47,7 +60,7 @@ def _occlusion(state: RunState, plt, path: Path) -> Path:
     last = max(occ.digs)
     od = occ.digs[last]
     g = od.fused.grid
-    ext = [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+    ext = extent(g)
     roi = state.region.roi
     fig = plt.figure(figsize=(18, 4.8))
     a0 = fig.add_subplot(1, 4, 1)
@@ -84,10 +97,7 @@ def _occlusion(state: RunState, plt, path: Path) -> Path:
     for a in (a0, a2, a3):
         a.set_xlabel("x (m)")
         a.set_aspect("equal")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return saved(plt, fig, path)
 
 
 def _deviation(state: RunState, index: int):
@@ -287,7 +297,7 @@ def _map5d(state: RunState, plt, path: Path) -> Path:
     with the fused material (and, with truth, the true one)."""
     mp = state.map5d
     g, L = mp.grid.grid, mp.grid.layers
-    ext = [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+    ext = extent(g)
     fig, ax = plt.subplots(1, 4, figsize=(17, 4.6))
     panels = [("corrected intensity (counts)", L["intensity_mean"], "viridis"),
               ("elevation (m)", L["elevation"], "terrain"), ("force index (N)", L["force_index"], "magma")]
@@ -337,7 +347,7 @@ def _height_difference(state: RunState, plt, path: Path) -> Path:
     ref = state.ground.reference
     last = state.ground.digs[max(state.ground.digs)]
     g = ref.grid
-    ext = [g.x0 - g.cell / 2, g.x0 + (g.nx - 0.5) * g.cell, g.y0 - g.cell / 2, g.y0 + (g.ny - 0.5) * g.cell]
+    ext = extent(g)
     fig, ax = plt.subplots(figsize=(5, 6))
     im = ax.imshow(ref.mean - last.grid.mean, origin="lower", extent=ext, cmap="RdBu_r", vmin=-0.2, vmax=0.2)
     polygon = list(state.region.polygon)
@@ -347,10 +357,7 @@ def _height_difference(state: RunState, plt, path: Path) -> Path:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("Height difference after the last dig")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return saved(plt, fig, path, 110)
 
 
 def _clouds(state: RunState, plt, path: Path) -> Path:

@@ -504,8 +504,8 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_run)
     p = sub.add_parser("sweep", help="run a sweep of scenarios (simulate + monitor each): results.csv, summary.csv, "
                                      "summary.png",
-                       description="A sweep file: base (a bundled scenario or a YAML), set (fixed overrides), grid "
-                                   "(every combination) or list (explicit runs) of dotted keys, seeds. Each run goes "
+                       description="A sweep file: base (a bundled scenario or a YAML), fixed (overrides of every run), "
+                                   "grid (every combination) or runs (a list) of dotted keys, seeds. Each run goes "
                                    "into OUT/<run name>; a run with a complete metrics.json is skipped. Exit 0: every "
                                    "run succeeded; 1: some failed (listed); 2: bad input.")
     p.add_argument("sweep", help="sweep YAML")

@@ -1,15 +1,15 @@
 """Scenario sweeps: `extwin sweep SWEEP.yaml [--workers N] [--ray ADDRESS] [--out DIR]`.
 
-A sweep file names a base scenario, overrides with dotted keys (fixed ones under `set`, a `grid` whose every
-combination is a run, or a `list` of runs) and the seeds; every run is `extwin run` (simulate + monitor)
+A sweep file names a base scenario, overrides with dotted keys (`fixed` ones for every run, a `grid` whose
+every combination is a run, or a list of `runs`) and the seeds; every run is `extwin run` (simulate + monitor)
 into OUT/<run name>/, on local processes or on Ray. A run whose folder holds a complete metrics.json is
 skipped, so a sweep resumes where it stopped. OUT gets results.csv (a row per run and dig), summary.csv (the
 error per override, its spread over the seeds), summary.png and failures.json.
 
     name: stereo_noise                 # optional (default: the file's stem)
     base: default                      # a bundled scenario's name, or a YAML path (relative to this file)
-    set: {digs: [{x: 2.05, y: 0.0}], sensors.lidar.enabled: false}
-    grid: {sensors.stereo.disparity_sigma_px: [0.1, 0.2, 0.4]}
+    fixed: {digs: [{x: 2.05, y: 0.0}], sensors.lidar.enabled: false}
+    grid: {sensors.stereo.disparity_sigma_px: [0.1, 0.2, 0.4]}   # or runs: [{"digs[0].depth": 0.08}, ...]
     seeds: [0, 1]                      # or a count: 3 means seeds 0, 1, 2
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ import yaml
 
 from sim import ScenarioError, check_recording_size, load_scenario, schema_rows
 
-SWEEP_KEYS = ("name", "base", "set", "grid", "list", "seeds")
+SWEEP_KEYS = ("name", "base", "fixed", "grid", "runs", "seeds")
 MAX_RUNS = 10_000        # a grid that expands past this is a typo, not a sweep
 MAX_NAME = 120           # characters of a run folder's name; longer ones end in a hash of the full name
 RAY_CONNECT_S = 30.0     # s a Ray address gets to answer
@@ -171,7 +171,7 @@ def load_sweep(path: str | Path) -> Sweep:
         mark = getattr(exc, "problem_mark", None)
         raise SweepError(f"{src}: not valid YAML{f' at line {mark.line + 1}' if mark else ''}") from None
     if not isinstance(raw, dict):
-        raise SweepError(f"{src}: expected a mapping with base, grid or list, and seeds")
+        raise SweepError(f"{src}: expected a mapping with base, grid or runs, and seeds")
     for k in raw:
         if k not in SWEEP_KEYS:
             raise SweepError(f"{src}: {k}: unknown key (expected one of: {', '.join(SWEEP_KEYS)})")
@@ -182,12 +182,12 @@ def load_sweep(path: str | Path) -> Sweep:
         raise SweepError(f"{src}: name: {name!r} is not a plain name (letters, digits, '.', '_', '-')")
     base_path = _base_path(raw["base"], src)
     base_text = base_path.read_text()
-    fixed = raw.get("set") or {}
+    fixed = raw.get("fixed") or {}
     if not isinstance(fixed, dict):
-        raise SweepError(f"{src}: set: expected a mapping of dotted keys to values")
+        raise SweepError(f"{src}: fixed: expected a mapping of dotted keys to values")
     for k in fixed:
-        check_key(k, src, "set")
-    if "grid" in raw and "list" in raw:
+        check_key(k, src, "fixed")
+    if "grid" in raw and "runs" in raw:
         raise SweepError(f"{src}: grid: give a grid or a list of runs, not both")
     combos: list[dict[str, Any]]
     keys: list[str] = []
@@ -204,13 +204,13 @@ def load_sweep(path: str | Path) -> Sweep:
         if n > MAX_RUNS:
             raise SweepError(f"{src}: grid: {n:,} combinations exceed {MAX_RUNS:,}")
         combos = [dict(zip(keys, vals)) for vals in itertools.product(*grid.values())]
-    elif "list" in raw:
-        lst = raw["list"]
+    elif "runs" in raw:
+        lst = raw["runs"]
         if not isinstance(lst, list) or not lst or not all(isinstance(r, dict) for r in lst):
-            raise SweepError(f"{src}: list: expected a list of mappings of dotted keys to values")
+            raise SweepError(f"{src}: runs: expected a list of mappings of dotted keys to values")
         for i, r in enumerate(lst):
             for k in r:
-                check_key(k, src, f"list[{i}]")
+                check_key(k, src, f"runs[{i}]")
                 if k not in keys:
                     keys.append(k)
         combos = [dict(r) for r in lst]
@@ -226,9 +226,9 @@ def load_sweep(path: str | Path) -> Sweep:
             for seed in seeds or [None]:
                 sc_raw = json.loads(json.dumps(base_raw))  # a deep copy of plain YAML data
                 for k, v in fixed.items():
-                    apply_override(sc_raw, k, v, src, "set")
+                    apply_override(sc_raw, k, v, src, "fixed")
                 for k, v in combo.items():
-                    apply_override(sc_raw, k, v, src, "grid" if "grid" in raw else "list")
+                    apply_override(sc_raw, k, v, src, "grid" if "grid" in raw else "runs")
                 if seed is None:
                     seed = int(sc_raw.get("seed", 0)) if isinstance(sc_raw.get("seed", 0), int) else 0
                 sc_raw["seed"] = seed

@@ -33,7 +33,7 @@ def one_line_error(path: Path, capsys, *extra) -> str:
 
 @pytest.mark.parametrize("data, field", [
     ({"base": "default", "grid": {"sensors.stereo.no_such_key": [1, 2]}}, "grid.sensors.stereo.no_such_key"),
-    ({"base": "default", "set": {"terrain.colour": 3}}, "set.terrain.colour"),
+    ({"base": "default", "fixed": {"terrain.colour": 3}}, "fixed.terrain.colour"),
     ({"base": "default", "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 9.0]}},
      "sensors.stereo.disparity_sigma_px: 9.0 is out of range"),
     ({"base": "default", "grid": {"digs[7].depth": [0.1]}}, "digs[7].depth: index 7 is out of range"),
@@ -44,7 +44,7 @@ def one_line_error(path: Path, capsys, *extra) -> str:
     ({"base": "default", "sweeep": 1}, "sweeep: unknown key"),
     ({"grid": {"seed": [1]}}, "base: missing"),
     ({"base": "default", "grid": {"seed": [1, 2]}}, "grid.seed"),
-    ({"base": "default", "grid": {"sensors.stereo.fx": [300]}, "list": [{"sensors.stereo.fx": 300}]}, "grid"),
+    ({"base": "default", "grid": {"sensors.stereo.fx": [300]}, "runs": [{"sensors.stereo.fx": 300}]}, "grid"),
 ])
 def test_bad_sweeps_are_one_line_errors_naming_the_file_and_field(tmp_path, capsys, data, field):
     p = write(tmp_path, data)
@@ -60,7 +60,7 @@ def test_an_override_the_schema_rejects_names_its_run(tmp_path):
 
 
 def test_grid_expands_to_every_combination_with_stable_names(tmp_path):
-    p = write(tmp_path, {"base": "default", "set": TINY,
+    p = write(tmp_path, {"base": "default", "fixed": TINY,
                          "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 0.4], "digs[0].depth": [0.08, 0.12]},
                          "seeds": 2})
     sw = load_sweep(p)
@@ -87,8 +87,8 @@ def tiny_sweep(tmp_path_factory):
     """Two good runs and one that fails in the simulation (a drag that ends out of reach: the schema allows it,
     the world's planner refuses it before the first tick), workers=1."""
     d = tmp_path_factory.mktemp("sweep")
-    p = write(d, {"name": "tiny", "base": "default", "set": TINY,
-                  "list": [{"sensors.stereo.disparity_sigma_px": 0.1}, {"sensors.stereo.disparity_sigma_px": 0.2},
+    p = write(d, {"name": "tiny", "base": "default", "fixed": TINY,
+                  "runs": [{"sensors.stereo.disparity_sigma_px": 0.1}, {"sensors.stereo.disparity_sigma_px": 0.2},
                            {"digs[0].drag_length": 1.5}],
                   "seeds": [3]})
     out = d / "out"
@@ -149,7 +149,7 @@ def test_the_rows_match_a_single_extwin_run(tiny_sweep, tmp_path):
 
 def test_the_process_pool_reports_each_failure(tmp_path, capsys):
     # two runs that fail before their first tick, on two processes: no two simulations run at once
-    p = write(tmp_path, {"base": "default", "set": TINY, "grid": {"digs[0].drag_length": [1.2, 1.5]}})
+    p = write(tmp_path, {"base": "default", "fixed": TINY, "grid": {"digs[0].drag_length": [1.2, 1.5]}})
     out = tmp_path / "out"
     assert main(["sweep", str(p), "--workers", "2", "--out", str(out), "--quiet"]) == 1
     failures = json.loads((out / "failures.json").read_text())
@@ -159,15 +159,15 @@ def test_the_process_pool_reports_each_failure(tmp_path, capsys):
 
 @pytest.mark.skipif(HAS_RAY, reason="Ray is installed: the missing-Ray message cannot be shown")
 def test_ray_missing_is_one_line_naming_the_extra(tmp_path, capsys):
-    p = write(tmp_path, {"base": "default", "set": TINY})
+    p = write(tmp_path, {"base": "default", "fixed": TINY})
     err = one_line_error(p, capsys, "--ray", "auto", "--out", str(tmp_path / "out"))
     assert "pip install '.[ray]'" in err and not (tmp_path / "out").exists()
 
 
 @pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]'): the Ray sweep is not run")
 def test_a_sweep_on_a_local_ray_matches_the_local_one(tiny_sweep, tmp_path):
-    p = write(tmp_path, {"name": "tiny", "base": "default", "set": TINY,
-                         "list": [{"sensors.stereo.disparity_sigma_px": 0.1}], "seeds": [3]})
+    p = write(tmp_path, {"name": "tiny", "base": "default", "fixed": TINY,
+                         "runs": [{"sensors.stereo.disparity_sigma_px": 0.1}], "seeds": [3]})
     out = tmp_path / "out"
     assert main(["sweep", str(p), "--ray", "auto", "--out", str(out), "--quiet"]) == 0
     g = "disparity_sigma_px=0.1__seed=3"
@@ -179,7 +179,7 @@ def test_a_sweep_on_a_local_ray_matches_the_local_one(tiny_sweep, tmp_path):
 @pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]')")
 def test_a_ray_address_that_does_not_answer_is_one_line(tmp_path, capsys):
     import time
-    p = write(tmp_path, {"base": "default", "set": TINY})
+    p = write(tmp_path, {"base": "default", "fixed": TINY})
     t0 = time.monotonic()
     err = one_line_error(p, capsys, "--ray", "127.0.0.1:1", "--out", str(tmp_path / "out"))
     assert time.monotonic() - t0 < 40 and "--ray 127.0.0.1:1: cannot connect" in err

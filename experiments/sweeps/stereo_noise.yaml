@@ -2,7 +2,7 @@
 # LiDAR and bucket camera off to keep each run short):  extwin sweep experiments/sweeps/stereo_noise.yaml
 name: stereo_noise
 base: default
-set:
+fixed:
   digs: [{x: 2.05, y: 0.0, depth: 0.10, drag_length: 0.40}]
   sensors.lidar.enabled: false
   sensors.bucket_cam.enabled: false

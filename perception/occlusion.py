@@ -89,13 +89,7 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
         z = np.where(np.isfinite(z), z, np.where(np.isfinite(low), low, np.nanmedian(seen.mean)))
     target = np.stack([X[unseen], Y[unseen], z[unseen]], 1)
     view = cam.in_view(target)
-    sc = o3d.t.geometry.RaycastingScene()
-    v, f = surface_triangles(g, seen.mean)
-    if len(f):
-        sc.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
-    for bv, bf in blockers:
-        if len(bf):
-            sc.add_triangles(o3d.core.Tensor(np.asarray(bv, np.float32)), o3d.core.Tensor(np.asarray(bf, np.uint32)))
+    sc = _blocker_scene(seen, blockers)
     d = target - cam.origin
     r = np.linalg.norm(d, axis=1)
     rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
@@ -123,11 +117,13 @@ PLANE_RING_M = 0.3        # m of known ground around an unseen patch that its pl
 PLANE_REJECT_MAD = 2.5    # cells farther than this many MADs from the plane are not ground (a pile, a wall)
 
 
-def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M) -> np.ndarray:
+def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M,
+               far_from: np.ndarray | None = None) -> np.ndarray:
     """(ny, nx) bool: the cells of `mask` given a height, each connected patch from a robust plane through the
     `known` cells within ring_m of it (fitted, then refitted without the cells beyond PLANE_REJECT_MAD: the
-    visible face of the pile that hid it is not the ground under it). Writes mean, var (the fit's residual
-    variance), count 1 and filled into hg."""
+    visible face of the pile that hid it is not the ground under it). With far_from (x, y of the camera, m) only
+    the ring beyond the patch is used where it has enough cells: the near side is what hid the patch, the far
+    side is the ground going on. Writes mean, var (the fit's residual variance), count 1 and filled into hg."""
     from scipy.ndimage import binary_dilation
     lab, n = label(mask)
     X, Y = hg.grid.centres()
@@ -140,6 +136,11 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
         ring = binary_dilation(patch, iterations=ring_cells) & known & ~patch
         if ring.sum() < 10:
             continue
+        if far_from is not None:
+            dist = np.hypot(X - far_from[0], Y - far_from[1])
+            far = ring & (dist > np.median(dist[patch]))
+            if far.sum() >= 10:
+                ring = far
         A = np.stack([np.ones(ring.sum()), X[ring], Y[ring]], 1)
         z = hg.mean[ring]
         use = np.ones(len(z), bool)
@@ -158,6 +159,44 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
         hg.filled[patch] = True
         done |= patch
     return done
+
+
+def _blocker_scene(seen: HeightGrid, blockers) -> o3d.t.geometry.RaycastingScene:
+    sc = o3d.t.geometry.RaycastingScene()
+    v, f = surface_triangles(seen.grid, seen.mean)
+    for bv, bf in [(v, f), *blockers]:
+        if len(bf):
+            sc.add_triangles(o3d.core.Tensor(np.asarray(bv, np.float32)), o3d.core.Tensor(np.asarray(bf, np.uint32)))
+    return sc
+
+
+def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top: np.ndarray,
+                   blockers: list[tuple[np.ndarray, np.ndarray]] = (), depth_m: float = 1.0,
+                   tol_m: float | None = None, iters: int = 12) -> np.ndarray:
+    """(K,) the highest ground (m) each of the `cells` (ny, nx bool, K of them) can have and still be hidden from
+    the camera: the sight line over what hid it, found by bisection between z_top (K,) and depth_m below it
+    (z_top where even that is hidden). A shadow's ground lies below it."""
+    g = seen.grid
+    X, Y = g.centres()
+    sc = _blocker_scene(seen, blockers)
+    tol = 2.0 * g.cell if tol_m is None else tol_m
+    xy = np.stack([X[cells], Y[cells]], 1)
+    hi = np.asarray(z_top, float).copy()
+    lo = hi - depth_m
+
+    def hidden(z):
+        target = np.column_stack([xy, z])
+        d = target - cam.origin
+        r = np.linalg.norm(d, axis=1)
+        rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
+        return sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < r - tol
+
+    top_hidden = hidden(hi)
+    for _ in range(iters):  # invariant: lo hidden, hi visible (where the top is visible)
+        mid = 0.5 * (lo + hi)
+        h = hidden(mid)
+        lo, hi = np.where(h, mid, lo), np.where(h, hi, mid)
+    return np.where(top_hidden, z_top, lo)
 
 
 def fill_dropouts(seen: HeightGrid, why: np.ndarray, max_hole_cells: int,
@@ -240,13 +279,23 @@ def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, sa
 FALLBACK_MAX_M = 0.1   # m: a thicker layer over the bucket's lowest pass is a wall in the cell, not fallen soil
 
 
+def overflow_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, capacity_m3: float, swell: float,
+                min_cut_m: float = 0.01) -> tuple[float, float]:
+    """(loose m³ a full bucket spilled, m² of ground it cut): the bank volume the bucket's path swept out of the
+    previous map ((ny, nx) m, both), loosened by `swell`, beyond its heaped capacity (0 when it fits)."""
+    with np.errstate(invalid="ignore"):
+        cut = np.isfinite(prev) & np.isfinite(envelope) & (envelope < prev - min_cut_m)
+    bank = float((prev - envelope)[cut].sum() * cell_area)
+    return max(bank * (1.0 + swell) - capacity_m3, 0.0), float(cut.sum() * cell_area)
+
+
 def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
-                 radius_cells: int, min_cut_m: float = 0.03) -> np.ndarray:
+                 radius_cells: int, min_cut_m: float = 0.03, max_m: float = FALLBACK_MAX_M) -> np.ndarray:
     """Raise the rebuilt cells that the bucket cut by the layer of soil that fell back behind it (overflow
     spilled from a full bucket, a wall's slump), as the camera measures it over the bucket's lowest pass: per
     connected patch of rebuilt cells, the median over the seen cells within radius_cells that the bucket cut
-    by at least min_cut_m (shallower ones are the trench's rim, whose cells hold the wall). Returns the
-    (ny, nx) layer added, m (0 where none)."""
+    by at least min_cut_m (shallower ones are the trench's rim, whose cells hold the wall), at most max_m.
+    Returns the (ny, nx) layer added, m (0 where none)."""
     from scipy.ndimage import binary_dilation
     with np.errstate(invalid="ignore"):
         base = np.fmin(prev, envelope)
@@ -263,7 +312,7 @@ def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelo
         near = binary_dilation(patch, iterations=radius_cells) & deep
         if near.sum() < 3:
             continue
-        out[patch] = float(np.median(res[near]))
+        out[patch] = min(float(np.median(res[near])), max_m)
     m = out > 0
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

@@ -22,7 +22,8 @@ from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
-                                  CameraModel, add_fallback, classify_unseen, coarse_surface, fill_dropouts, fuse, plane_fill,
+                                  FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface, overflow_m3,
+                                  shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
 from pipeline.bucket import machine_of
@@ -206,6 +207,17 @@ def occlusion(state: RunState) -> Occlusion:
     ref, ref_why = seen_grid(caps.reference.points, cam0, none, caps.reference.t)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
+    raw_ref = rasterize_heights(caps.reference.points, grid)
+
+    def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
+        return shadow_ceiling(raw_ref, cells, cam0, z_top, blockers(caps.reference.points, caps.reference.t),
+                              tol_m=BLOCKER_TOL_M)
+    # the ground before the digs where the reference did not see it, for the bucket's swept volume alone
+    ground0 = ref.mean.copy()
+    if cfg.reference_plane and sweep is not None:
+        g0 = HeightGrid(grid, ref.mean.copy(), ref.count.copy(), ref.var.copy())
+        _plane_cells(g0, ref_labels.copy(), roi, ceiling, cam0.origin[:2])
+        ground0 = g0.mean
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
@@ -228,7 +240,13 @@ def occlusion(state: RunState) -> Occlusion:
             _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         if pending is not None and cfg.fallback_radius_m > 0:
-            add_fallback(fused, labels, prev, pending, max(int(round(cfg.fallback_radius_m / grid.cell)), 1))
+            # only a bucket that overflowed leaves soil behind it; its layer is at most the spill spread over
+            # the ground it cut (the seen floor alone reads the walls in its cells as fallen soil too)
+            before = np.where(np.isfinite(prev), prev, ground0)
+            spill, area = overflow_m3(before, pending, grid.cell ** 2, sweep.bucket.heaped_m3, cfg.swell)
+            if spill > 0 and area > 0:
+                add_fallback(fused, labels, prev, pending, max(int(round(cfg.fallback_radius_m / grid.cell)), 1),
+                             max_m=min(spill / area, FALLBACK_MAX_M))
         note = None
         if sweep is None and (labels[roi] == UNKNOWN).any():
             note = "no trajectory: the unseen cells stay unknown"
@@ -239,7 +257,7 @@ def occlusion(state: RunState) -> Occlusion:
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
         pending = None
     if cfg.reference_plane and sweep is not None:
-        _plane_reference(ref, ref_labels, roi, digs, swept_by)
+        _plane_reference(ref, ref_labels, roi, digs, swept_by, ceiling, cam0.origin[:2])
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
 
@@ -250,14 +268,13 @@ BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed g
 
 
 def _plane_reference(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, digs: dict[int, OcclusionDig],
-                     swept_by: dict[int, np.ndarray]) -> None:
+                     swept_by: dict[int, np.ndarray], ceiling=None, camera_xy: np.ndarray | None = None) -> None:
     """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
-    through the ground around them (PLANE); then each map's unknown cells that no bucket had passed by its dig
-    take that reference (CARRIED: still the undisturbed ground)."""
-    known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
-    patch = roi & (ref_labels == UNKNOWN)
-    done = plane_fill(ref, patch, known)
-    ref_labels[done] = PLANE
+    through the ground around them, but never above the sight line over what hid them (ceiling(cells, z) ->
+    the highest hidden ground: behind a step the plane of both levels would stand too high) (PLANE); then each
+    map's unknown cells that no bucket had passed by its dig take that reference (CARRIED: still the
+    undisturbed ground)."""
+    _plane_cells(ref, ref_labels, roi, ceiling, camera_xy)
     for i, od in digs.items():
         sw = swept_by.get(i)
         c = roi & (od.labels == UNKNOWN) & ref.known & (np.ones(roi.shape, bool) if sw is None else ~np.isfinite(sw))
@@ -267,6 +284,17 @@ def _plane_reference(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, d
             if f.filled is not None:
                 f.filled[c] = True
             od.labels[c] = CARRIED
+
+
+def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, camera_xy) -> None:
+    """The ROI's unknown reference cells from the robust plane of the ground beyond them, under the sight line
+    over what hid them (PLANE)."""
+    known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
+    patch = roi & (ref_labels == UNKNOWN)
+    done = plane_fill(ref, patch, known, far_from=camera_xy)
+    if ceiling is not None and done.any():
+        ref.mean[done] = np.fmin(ref.mean[done], ceiling(done, ref.mean[done]))
+    ref_labels[done] = PLANE
 
 
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it

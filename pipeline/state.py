@@ -74,6 +74,7 @@ class MonitorConfig:
     # the soil fallen back over the bucket's lowest pass, measured on the seen cells it cut within this of a
     # rebuilt cell (0: none added)
     fallback_radius_m: float = 0.1
+    swell: float = 0.3   # loose / bank - 1 of the ground dug (the material table's 0.12-0.35): when a bucket overflowed
     # reference cells no view showed before the bucket reached them: the robust plane of the ground around them
     reference_plane: bool = True
 

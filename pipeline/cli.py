@@ -132,10 +132,16 @@ def _monitor(args) -> int:
             from pipeline.calibration import load_calibration
             load_calibration(args.calibration)  # a bad file fails now, before the slow stages
             cal = Path(args.calibration)
+        model = None
+        if args.machine_model:
+            from perception.machine_model import MachineModel
+            MachineModel.load(args.machine_model)  # a bad file fails now, in one line
+            model = Path(args.machine_model)
         args.target = Path(args.out)
         with staged_output(args.target) as stage:
             st = run_pipeline(args.recording, args.truth,
-                              MonitorConfig(region=region, calibration=cal, view=not args.no_view), out=stage)
+                              MonitorConfig(region=region, calibration=cal, view=not args.no_view,
+                                            machine_model=model), out=stage)
     except (RecordingError, OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -526,6 +532,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", default=None,
                    help="a ground-vs-bucket calibration fitted on another run (its metrics.json, or a JSON with "
                         "slope and offset_m3): predicts this run's ground volume from its bucket volumes alone")
+    p.add_argument("--machine-model", default=None,
+                   help="the machine's MJCF or URDF for the self-filter (default: the twin's, used only when the "
+                        "recording's machine is the twin's)")
     p.add_argument("--no-view", action="store_true", help="do not write view.rrd (the rerun viewer's file)")
     p.set_defaults(func=_monitor)
     p = sub.add_parser("view", help="open a run's view.rrd (or a raw recording) in the rerun viewer",

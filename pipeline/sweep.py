@@ -325,31 +325,33 @@ def ray_module():
 
 
 def connect_ray(address: str, timeout_s: float = RAY_CONNECT_S):
-    """ray, initialised on `address` ('auto': the local cluster, started if none runs), or a SweepError."""
-    import threading
+    """ray, initialised on `address` ('auto': the local cluster, started if none runs), or a SweepError.
+
+    ray.init runs on the calling (main) thread: initialised from another thread, the driver lost its GCS
+    connection a minute later. A named address is probed over TCP first, so one that does not answer is a
+    one-line error within timeout_s instead of Ray's own retries."""
+    import socket
     ray = ray_module()
-    box: dict = {}
-
-    def init():
+    if address != "auto":
+        hostport = address.split("://", 1)[-1]
+        host, _, port = hostport.rpartition(":")
         try:
-            if address == "auto":
-                try:
-                    ray.init(address="auto", log_to_driver=False)
-                except ConnectionError:  # no local cluster is running: start one in this process
-                    ray.init(log_to_driver=False)
-            else:
-                ray.init(address=address, log_to_driver=False)
-            box["ok"] = True
-        except Exception as exc:  # noqa: BLE001  any refusal of the address becomes one line
-            box["error"] = " ".join(str(exc).split())[:300] or type(exc).__name__
-
-    th = threading.Thread(target=init, daemon=True)
-    th.start()
-    th.join(timeout_s)
-    if "ok" in box:
-        return ray
-    why = box.get("error", f"no answer within {timeout_s:.0f} s")
-    raise SweepError(f"--ray {address}: cannot connect ({why})")
+            with socket.create_connection((host or "127.0.0.1", int(port)), timeout=min(timeout_s, 10.0)):
+                pass
+        except (OSError, ValueError) as exc:
+            raise SweepError(f"--ray {address}: cannot connect ({type(exc).__name__}: {exc})") from None
+    try:
+        if address == "auto":
+            try:
+                ray.init(address="auto", log_to_driver=False)
+            except ConnectionError:  # no local cluster is running: start one in this process
+                ray.init(log_to_driver=False, include_dashboard=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    except Exception as exc:  # noqa: BLE001  any refusal of the address becomes one line
+        why = " ".join(str(exc).split())[:300] or type(exc).__name__
+        raise SweepError(f"--ray {address}: cannot connect ({why})") from None
+    return ray
 
 
 def run_ray(jobs: list[dict], address: str, done: Callable[[dict], None]) -> None:

@@ -302,14 +302,10 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
     assert all(v > 10_000 for v in occ["self_filter"]["removed_points"].values())  # the machine was in view
 
 
-def test_behind_a_pile_the_accumulated_volume_is_near_the_unoccluded_target(occlusion_run):
+def test_behind_a_pile_the_accumulated_volume_meets_the_unoccluded_target(occlusion_run):
     st, m, _ = occlusion_run
     for d in m["digs"]:
-        tol = GROUND_VOLUME.tolerance(d["ground_volume_truth_m3"])
-        # the target itself is missed by up to 0.0007 m³ at one dig: this low camera's *seen* cells read ~2 %
-        # shallow (a grazing view), and it misses by as much with no pile and the machine out of view (README)
-        assert abs(d["error_m3"]) <= tol + 0.001, d
-    assert sum(d["within_target"] for d in m["digs"]) >= 3
+        assert d["within_target"] and GROUND_VOLUME.within(d["ground_volume_m3"], d["ground_volume_truth_m3"]), d
 
 
 def test_a_continuous_recording_is_monitored_like_bursts(tmp_path):

@@ -176,8 +176,8 @@ def _sweep(args) -> int:
     return 1 if res.failed else 0
 
 
-def _workers(text: str) -> int:
-    """--workers: an integer >= 1."""
+def _positive_int(text: str) -> int:
+    """--workers, --epochs: an integer >= 1."""
     try:
         v = int(text)
     except ValueError:
@@ -460,17 +460,6 @@ def _classify_train(args) -> int:
     return 0
 
 
-def _epochs(text: str) -> int:
-    """--epochs: an integer >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1, got {text}")
-    return v
-
-
 class _Parser(argparse.ArgumentParser):
     """Usage errors on one line (argparse prints the usage first): 'error: ... (see extwin CMD --help)'."""
 
@@ -515,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
                                    "into OUT/<run name>; a run with a complete metrics.json is skipped. Exit 0: every "
                                    "run succeeded; 1: some failed (listed); 2: bad input.")
     p.add_argument("sweep", help="sweep YAML")
-    p.add_argument("--workers", type=_workers, default=None,
+    p.add_argument("--workers", type=_positive_int, default=None,
                    help="local processes (default: the machine's cores)")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run on the Ray cluster at ADDRESS ('auto': the local one, started if none runs); needs "
@@ -581,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train", default=None, metavar="DIR", help="train on DIR/<class>/<images> "
                                                                 "(or DIR/train and DIR/val trees)")
     p.add_argument("--out", default=None, metavar="WEIGHTS", help="with --train: the weights file to write")
-    p.add_argument("--epochs", type=_epochs, default=14, help="with --train: passes over the images (default 14)")
+    p.add_argument("--epochs", type=_positive_int, default=14, help="with --train: passes over the images (default 14)")
     p.add_argument("--seed", type=_seed, default=None, help="with --train: seed of the training (default 0)")
     p.set_defaults(func=_classify)
     p = sub.add_parser("schema", help="print the scenario schema as a Markdown table")

@@ -137,11 +137,16 @@ def _monitor(args) -> int:
             from perception.machine_model import MachineModel
             MachineModel.load(args.machine_model)  # a bad file fails now, in one line
             model = Path(args.machine_model)
+        topics = None
+        if args.topics:
+            from pipeline.logs import TopicMap
+            TopicMap.load(args.topics)  # a bad map fails now, in one line
+            topics = Path(args.topics)
         args.target = Path(args.out)
         with staged_output(args.target) as stage:
             st = run_pipeline(args.recording, args.truth,
                               MonitorConfig(region=region, calibration=cal, view=not args.no_view,
-                                            machine_model=model), out=stage)
+                                            machine_model=model, topics=topics), out=stage)
     except (RecordingError, OutputError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -513,9 +518,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_sweep)
     p = sub.add_parser("monitor", help="monitor a recording (twin or field log)")
-    p.add_argument("recording", help="recording.mcap")
+    p.add_argument("recording", help="recording.mcap, a ROS 2 bag (folder or .db3; sqlite3 or MCAP storage) or a "
+                                     "ROS 1 .bag")
     p.add_argument("--truth", default=None, help="truth.json to score against")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--topics", default=None,
+                   help="topic and frame map YAML: which of the log's topics are the contract's streams, frame "
+                        "renames, joint angles or strokes (default: the contract's names)")
     p.add_argument("--region", default=None, help="dig region 'x,y;x,y;x,y;...' in world m "
                                                    "(default: the recording's metadata)")
     p.add_argument("--calibration", default=None,

@@ -14,6 +14,7 @@ from typing import Any, Callable, Sequence
 from pipeline import (bucket, calibration, ground, map5d, metrics, occlusion, plots, reading, registration, report,
                       scoring, soil_classes)
 from pipeline import viewer
+from pipeline.logs import use_map
 from pipeline.recording import RecordingError
 from pipeline.state import MonitorConfig, RunState
 
@@ -73,6 +74,14 @@ def run_pipeline(recording: str | Path, truth: str | Path | None = None, cfg: Mo
         raise RecordingError(f"{truth}: no such truth file")
     if sim_s is not None:
         state.timing_s["sim"] = sim_s
+    # the readers (recording.iter_messages, ...) find this recording's topic map in pipeline.logs' registry
+    with use_map(state.recording, state.cfg.topics):
+        _run_stages(state, stages)
+    return state
+
+
+def _run_stages(state: RunState, stages: Sequence[Stage]) -> None:
+    """The stages in order, each result stored in its RunState field; pipeline time in s."""
     busy = 0.0
     for stage in stages:
         if not hasattr(state, stage.adds):
@@ -84,7 +93,6 @@ def run_pipeline(recording: str | Path, truth: str | Path | None = None, cfg: Mo
         if stage.kind != OUTPUT:  # writing the report is not monitoring latency
             busy += time.perf_counter() - t0
             state.timing_s["pipeline"] = busy
-    return state
 
 
 def monitor(recording: str | Path, truth: str | Path | None = None, cfg: MonitorConfig | None = None) -> dict:

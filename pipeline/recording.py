@@ -248,8 +248,24 @@ class _Open:
 def check_recording(path: str | Path) -> RecordingStatus:
     """Walk a recording's records without decoding messages: what is readable, truncated or corrupt.
 
-    Raises RecordingError for a file that is not MCAP or has no readable message before its damage.
+    Raises RecordingError for a file that is not MCAP or has no readable message before its damage. A ROS 2 or
+    ROS 1 bag, or a recording read through a topic map, is checked by its pipeline.logs adapter.
     """
+    from pipeline import logs  # lazy: pipeline.logs reads MCAP files through this module
+    log = logs.adapter(path)
+    if log is not None:
+        return log.status()
+    return mcap_check(path)
+
+
+def mcap_topics(path: str | Path) -> set[str]:
+    """The topics of an MCAP file's readable channel records (pipeline.logs checks a topic map against them)."""
+    with _Open(path) as f:
+        return {r[0].topic for r in f.records() if isinstance(r[0], Channel)}
+
+
+def mcap_check(path: str | Path) -> RecordingStatus:
+    """check_recording of an MCAP file (no adapter)."""
     with _Open(path) as f:
         for _ in f.records():
             pass
@@ -291,8 +307,20 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, tolerate: fr
     A truncated file ends at its last complete message; after a corrupt stretch reading goes on at the next
     valid record (check_recording says what was found). A message that cannot be decoded, or a channel in
     another encoding, is a RecordingError, except on the `tolerate` topics, where it is left out and its
-    (topic, t s) appended to `skipped` (a stream sampled at 100 Hz loses one sample, not the run).
+    (topic, t s) appended to `skipped` (a stream sampled at 100 Hz loses one sample, not the run). A bag, or a
+    recording read through a topic map, is read by its pipeline.logs adapter (contract topic and frame names).
     """
+    from pipeline import logs
+    log = logs.adapter(path)
+    if log is not None:
+        yield from log.messages(topics, tolerate, skipped)
+        return
+    yield from mcap_messages(path, topics, tolerate, skipped)
+
+
+def mcap_messages(path: str | Path, topics: set[str] | None = None, tolerate: frozenset[str] = frozenset(),
+                  skipped: list | None = None) -> Iterator[Stamped]:
+    """iter_messages of an MCAP file under its own topic names (no topic map); t in s."""
     ts = get_typestore(Stores.ROS2_HUMBLE)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
@@ -355,6 +383,15 @@ def _prepare(ts, ch: Channel, schemas: dict[int, Schema], path, st: RecordingSta
 
 def read_metadata(path: str | Path) -> dict:
     """The contract's metadata record (scenario, seed, dig region, machine), JSON-decoded; {} if absent."""
+    from pipeline import logs
+    log = logs.adapter(path)
+    if log is not None:
+        return log.metadata()
+    return mcap_metadata(path)
+
+
+def mcap_metadata(path: str | Path) -> dict:
+    """read_metadata of an MCAP file (no adapter)."""
     with _Open(path) as f:
         for rec in f.records():
             r = rec[0]

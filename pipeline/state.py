@@ -61,6 +61,7 @@ class MonitorConfig:
     # occlusion (pipeline.occlusion): the self-filter's machine description and margins, the largest unseen
     # patch with a clear line of sight still interpolated (a stereo dropout), the LVDT noise of the rebuild
     machine_model: Path | None = None  # MJCF or URDF; default: the project's models/excavator.xml
+    topics: Path | None = None  # a field log's topic and frame map (pipeline.logs.TopicMap); default: contract names
     self_filter: bool = True
     self_filter_margin_m: float = 0.05   # m around the machine's surface (a field rig's self filter grows it so)
     self_filter_sigmas: float = 3.0      # plus this many depth-noise sigmas along each ray

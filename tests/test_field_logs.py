@@ -1,0 +1,201 @@
+"""Field logs from real rigs (pipeline.logs): the twin's recording rewritten to a rig's topic and frame names in a
+ROS 2 sqlite3 bag gives the same metrics through a topic map; absent topics; joint angles instead of strokes."""
+import json
+
+import numpy as np
+import pytest
+import yaml
+from rosbags.rosbag2 import Writer
+from rosbags.rosbag2.writer import StoragePlugin
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENT_DEF, DIG_EVENT_TYPE, DIG_EVENTS, JOINT_NAMES,
+                                 JOINT_STATES, LIDAR_POINTS, STEREO_FRAME, STEREO_POINTS, pressure_topic)
+from perception.kinematics import Linkage
+from perception.machine import Machine
+from pipeline.cli import main
+from pipeline.logs import TopicMap, use_map
+from pipeline.metrics import metrics_dict
+from pipeline.monitor import run_pipeline
+from pipeline.recording import (RecordingError, check_recording, iter_messages, load_proprio, read_metadata)
+from pipeline.state import MonitorConfig
+
+ZED_FRAME = "zed_left_camera_frame_optical"
+RIG = {STEREO_POINTS: "/zed/zed_node/point_cloud/cloud_registered", JOINT_STATES: "/rig/joint_states",
+       LIDAR_POINTS: "/velodyne_points", DIG_EVENTS: "/rig/dig",
+       **{pressure_topic(c, s): f"/rig/hydraulics/{c}_{s}" for c in CYLINDERS for s in CHAMBERS}}
+ANGLE_NAMES = {"swing": "slew_joint", "boom": "boom_joint", "arm": "stick_joint", "bucket": "bucket_joint"}
+
+
+def _rename_frames(msg, old, new):
+    h = getattr(msg, "header", None)
+    if h is not None and h.frame_id == old:
+        h.frame_id = new
+    for tf in getattr(msg, "transforms", ()) or ():
+        if tf.child_frame_id == old:
+            tf.child_frame_id = new
+
+
+def rewrite(src, dst, topics, frame=None, joints=None):
+    """The MCAP src as a sqlite3 ROS 2 bag at dst, topics renamed, a frame renamed, joint states rewritten."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg(DIG_EVENT_DEF, DIG_EVENT_TYPE))
+    first = check_recording(src).first_ns
+    conns = {}
+    with Writer(dst, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        w.set_custom_data("extwin", json.dumps(read_metadata(src)))
+        for m in iter_messages(src):
+            msg = m.msg
+            if frame:
+                _rename_frames(msg, *frame)
+            if joints and m.topic == JOINT_STATES:
+                msg = joints(msg)
+            topic = topics.get(m.topic, m.topic)
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msg.__msgtype__, typestore=ts)
+            w.write(conns[topic], first + int(round(m.t * 1e9)), bytes(ts.serialize_cdr(msg, msg.__msgtype__)))
+    return dst
+
+
+def write_map(path, topics, frames=None, joints=None):
+    keys = {STEREO_POINTS: "stereo_points", JOINT_STATES: "joint_states", LIDAR_POINTS: "lidar_points",
+            DIG_EVENTS: "dig_events"}
+    doc = {"topics": {keys[k]: v for k, v in topics.items() if k in keys}}
+    doc["topics"]["pressures"] = {f"{c}/{s}": topics[pressure_topic(c, s)] for c in CYLINDERS for s in CHAMBERS}
+    if frames:
+        doc["frames"] = frames
+    if joints:
+        doc["joints"] = joints
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.fixture(scope="module")
+def rig_bag(short_run, tmp_path_factory):
+    d = tmp_path_factory.mktemp("rig")
+    bag = rewrite(short_run["dir"] / "recording.mcap", d / "rig_bag", RIG, (STEREO_FRAME, ZED_FRAME))
+    return bag, write_map(d / "map.yaml", RIG, {ZED_FRAME: STEREO_FRAME}), d
+
+
+def test_sqlite_bag_through_a_map_gives_the_same_metrics(short_run, rig_bag):
+    bag, tmap, _ = rig_bag
+    assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.db3"))
+    ref = metrics_dict(run_pipeline(short_run["dir"] / "recording.mcap", cfg=MonitorConfig(view=False)))
+    got = metrics_dict(run_pipeline(bag, cfg=MonitorConfig(view=False, topics=tmap)))
+    assert len(ref["digs"]) == 2 and len(got["digs"]) == 2
+    for a, b in zip(ref["digs"], got["digs"]):
+        assert a["ground_volume_m3"] is not None
+        assert b["ground_volume_m3"] == pytest.approx(a["ground_volume_m3"], rel=1e-9, abs=1e-12)
+        assert b["bucket_volume_m3"] == a["bucket_volume_m3"]
+    assert got["occlusion"] == ref["occlusion"]
+    assert got["scenario"] == ref["scenario"]
+    # every metric but the timings and the container's own bookkeeping is the same
+    strip = lambda m: {k: v for k, v in m.items() if k not in ("timing_s", "recording")}  # noqa: E731
+    assert json.dumps(strip(got), sort_keys=True, default=str) == json.dumps(strip(ref), sort_keys=True, default=str)
+
+
+def test_frames_and_topics_renamed_to_the_contract(rig_bag):
+    bag, tmap, _ = rig_bag
+    with use_map(bag, tmap):
+        seen = {m.topic: m.msg for m in iter_messages(bag, {STEREO_POINTS, "/tf_static"})}
+    assert set(seen) == {STEREO_POINTS, "/tf_static"}
+    assert seen[STEREO_POINTS].header.frame_id == STEREO_FRAME
+    assert STEREO_FRAME in {tf.child_frame_id for tf in seen["/tf_static"].transforms}
+    assert ZED_FRAME not in {tf.child_frame_id for tf in seen["/tf_static"].transforms}
+
+
+def test_map_naming_an_absent_topic_is_one_line_exit_2(rig_bag, capsys):
+    bag, _, d = rig_bag
+    bad = write_map(d / "bad.yaml", {**RIG, LIDAR_POINTS: "/ouster/points"})
+    assert main(["monitor", str(bag), "--topics", str(bad), "--out", str(d / "out_bad"), "--no-view"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err
+    assert "topics.lidar_points = /ouster/points" in err and "/velodyne_points" in err and RIG[STEREO_POINTS] in err
+    assert not (d / "out_bad" / "metrics.json").exists()
+
+
+def test_bag_without_a_map_lists_the_log_topics(rig_bag):
+    bag, _, _ = rig_bag
+    with pytest.raises(RecordingError) as e:
+        check_recording(bag)
+    text = str(e.value)
+    assert "\n" not in text and STEREO_POINTS in text and JOINT_STATES in text and RIG[JOINT_STATES] in text
+
+
+def test_bad_map_field_is_one_line(tmp_path):
+    bad = tmp_path / "no_lidar.yaml"
+    bad.write_text(yaml.safe_dump({"topics": {"stereo_points": "/a", "joint_states": "/b", "pressures": {}}}))
+    with pytest.raises(RecordingError, match=r"no_lidar.yaml: topics.lidar_points: missing"):
+        TopicMap.load(bad)
+
+
+def test_joint_angles_map_reproduces_the_strokes(short_run, rig_bag):
+    src = short_run["dir"] / "recording.mcap"
+    _, _, d = rig_bag
+    raw = read_metadata(src).get("machine")
+    link = Linkage.from_machine(Machine.from_dict(raw) if isinstance(raw, dict) else Machine.load())
+
+    def to_angles(msg):
+        q = np.asarray(msg.position, float)[[list(msg.name).index(n) for n in JOINT_NAMES]]
+        ang = link.joint_angles(q[None, 1:])[0]
+        # the log's own order and names, not the contract's
+        msg.name = [ANGLE_NAMES["bucket"], ANGLE_NAMES["swing"], ANGLE_NAMES["arm"], ANGLE_NAMES["boom"]]
+        msg.position = np.array([ang[2], q[0], ang[1], ang[0]])
+        return msg
+
+    bag = rewrite(src, d / "angles_bag", RIG, joints=to_angles)
+    tmap = write_map(d / "angles.yaml", RIG, joints={"kind": "angles", **ANGLE_NAMES})
+    ref = load_proprio(src)
+    with use_map(bag, tmap):
+        got = load_proprio(bag)
+        msgs = [m for m in iter_messages(bag, {JOINT_STATES})]
+    assert list(msgs[0].msg.name) == list(JOINT_NAMES)
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-12)
+    np.testing.assert_allclose(got.swing, ref.swing, atol=1e-12)
+    np.testing.assert_allclose(got.strokes, ref.strokes, atol=1e-9)
+    assert np.ptp(ref.strokes, axis=0).min() > 1e-3  # the strokes move: the comparison is not of constants
+
+
+def test_ros1_bag_reads_as_ros2_types(tmp_path):
+    from rosbags.rosbag1 import Writer as Writer1
+    ts1 = get_typestore(Stores.ROS1_NOETIC)
+    T = ts1.types
+    path = tmp_path / "rig.bag"
+    with Writer1(path) as w:
+        c = w.add_connection("/rig/joint_states", "sensor_msgs/msg/JointState", typestore=ts1)
+        for k in range(3):
+            msg = T["sensor_msgs/msg/JointState"](
+                header=T["std_msgs/msg/Header"](seq=k, stamp=T["builtin_interfaces/msg/Time"](sec=100 + k, nanosec=0),
+                                               frame_id="rig_base"),
+                name=["bucket_stroke", "swing", "arm_stroke", "boom_stroke"],
+                position=np.array([0.1 * k, 0.2, 0.3, 0.4]), velocity=np.zeros(0), effort=np.zeros(0))
+            w.write(c, (100 + k) * 10**9, bytes(ts1.serialize_ros1(msg, "sensor_msgs/msg/JointState")))
+    tmap = tmp_path / "map.yaml"
+    tmap.write_text(yaml.safe_dump({"topics": {
+        "stereo_points": "/rig/joint_states_unused", "joint_states": "/rig/joint_states", "lidar_points": "/l",
+        "pressures": {f"{c}/{s}": f"/p/{c}/{s}" for c in CYLINDERS for s in CHAMBERS}},
+        "frames": {"rig_base": "base"}}))
+    with pytest.raises(RecordingError, match="the log has: /rig/joint_states$"):
+        check_recording(path)  # no map: the contract's topics are not there
+    with use_map(path, tmap), pytest.raises(RecordingError, match="topics.stereo_points = /rig/joint_states_unused"):
+        check_recording(path)
+    strokes_map = TopicMap(str(tmap), {JOINT_STATES: "/rig/joint_states"}, {JOINT_STATES: "joint_states"},
+                           {"rig_base": "base"})
+    with use_map(path, strokes_map):
+        st = check_recording(path)
+        msgs = list(iter_messages(path, {JOINT_STATES}))
+    assert st.messages == 3 and st.readable_until_s == pytest.approx(2.0)
+    assert [m.t for m in msgs] == pytest.approx([0.0, 1.0, 2.0])
+    assert msgs[2].msg.__msgtype__ == "sensor_msgs/msg/JointState" and not hasattr(msgs[2].msg.header, "seq")
+    assert msgs[2].msg.header.frame_id == "base"
+    # contract joint names already: left in the log's order (JointStateRows orders them by name)
+    assert list(msgs[2].msg.name) == ["bucket_stroke", "swing", "arm_stroke", "boom_stroke"]
+    np.testing.assert_allclose(msgs[2].msg.position, [0.2, 0.2, 0.3, 0.4])
+
+
+def test_example_map_loads():
+    from pathlib import Path
+    m = TopicMap.load(Path(__file__).parents[1] / "experiments" / "topic_maps" / "zed_rig.yaml")
+    assert m.joint_kind == "angles" and m.frames[ZED_FRAME] == STEREO_FRAME
+    assert m.log_topic(STEREO_POINTS) == "/zed/zed_node/point_cloud/cloud_registered"
+    assert sum(t.startswith("/hydraulics/") for t in m.topics) == 6

@@ -86,7 +86,8 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
     if not np.isfinite(z[unseen]).all():  # no belief: the lowest measured neighbour's height
         from scipy.ndimage import grey_erosion
         low = grey_erosion(np.where(seen.known, seen.mean, np.inf), size=(5, 5))
-        z = np.where(np.isfinite(z), z, np.where(np.isfinite(low), low, np.nanmedian(seen.mean)))
+        fallback = float(np.nanmedian(seen.mean)) if seen.known.any() else 0.0
+        z = np.where(np.isfinite(z), z, np.where(np.isfinite(low), low, fallback))
     target = np.stack([X[unseen], Y[unseen], z[unseen]], 1)
     view = cam.in_view(target)
     sc = _blocker_scene(seen, blockers)

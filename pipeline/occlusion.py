@@ -73,6 +73,9 @@ class MachinePoser:
     def mesh_at(self, t: float) -> PosedMesh:
         """The posed machine at t s."""
         q, sw = self.joint_angles_at(t)
+        if not (np.isfinite(q).all() and np.isfinite(sw)):  # strokes outside the linkage: no pose to filter with
+            return PosedMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, int), self.model.parts,
+                             self.model.part_rgb)
         key = tuple(np.round(np.append(q, sw) / ROUND_RAD).astype(int))
         if key not in self._cache:
             if len(self._cache) > 64:

@@ -183,3 +183,44 @@ def test_a_ray_address_that_does_not_answer_is_one_line(tmp_path, capsys):
     t0 = time.monotonic()
     err = one_line_error(p, capsys, "--ray", "127.0.0.1:1", "--out", str(tmp_path / "out"))
     assert time.monotonic() - t0 < 40 and "--ray 127.0.0.1:1: cannot connect" in err
+
+
+@pytest.fixture(scope="module")
+def grid_2x2(tmp_path_factory):
+    """Issue 12's check: a 2 x 2 sweep (two disparity noises x two seeds) on two local processes."""
+    d = tmp_path_factory.mktemp("grid")
+    p = write(d, {"name": "grid", "base": "default", "fixed": TINY,
+                  "grid": {"sensors.stereo.disparity_sigma_px": [0.1, 0.2]}, "seeds": [3, 4]})
+    out = d / "out"
+    code = main(["sweep", str(p), "--workers", "2", "--out", str(out), "--quiet"])
+    return {"path": p, "out": out, "code": code}
+
+
+GRID_RUNS = [f"disparity_sigma_px={s}__seed={k}" for s in (0.1, 0.2) for k in (3, 4)]
+
+
+def test_a_2x2_sweep_gives_the_rows_of_four_single_runs(grid_2x2, tmp_path):
+    out = grid_2x2["out"]
+    assert grid_2x2["code"] == 0
+    rows = {r["run"]: r for r in read_csv(out / "results.csv")}
+    assert sorted(rows) == sorted(GRID_RUNS)
+    for g in GRID_RUNS:
+        single = tmp_path / g
+        assert main(["run", str(out / g / "scenario.yaml"), "--out", str(single), "--quiet", "--no-view"]) == 0
+        b = json.loads((single / "metrics.json").read_text())["digs"][0]
+        assert float(rows[g]["ground_volume_m3"]) == b["ground_volume_m3"] and float(rows[g]["error_m3"]) == b["error_m3"]
+    # the two seeds draw different noise: their estimates differ (at 0.2 px with one-frame bursts, seed 4 reads
+    # 10 % high: its registration's fitness is 0.69; the sweep reports it, it does not hide it)
+    assert rows[GRID_RUNS[0]]["ground_volume_m3"] != rows[GRID_RUNS[1]]["ground_volume_m3"]
+    assert all(r["within_target"] in ("True", "False") for r in rows.values())
+    summary = read_csv(out / "summary.csv")
+    assert len(summary) == 2  # one row per override, its spread over the two seeds
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]'): the 2 x 2 Ray sweep is not run")
+def test_the_2x2_sweep_on_a_local_ray_gives_the_same_rows(grid_2x2, tmp_path):
+    out = tmp_path / "ray"
+    assert main(["sweep", str(grid_2x2["path"]), "--ray", "auto", "--out", str(out), "--quiet"]) == 0
+    a = {r["run"]: r["ground_volume_m3"] for r in read_csv(out / "results.csv")}
+    b = {r["run"]: r["ground_volume_m3"] for r in read_csv(grid_2x2["out"] / "results.csv")}
+    assert a == b and len(a) == 4

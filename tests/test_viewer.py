@@ -82,9 +82,9 @@ def test_series_and_dig_scalars_match_the_recording_and_metrics(monitored, short
     assert len(_rows(ch["/series/pressure/bucket_rod"], "Scalars:scalars")) == len(pro.pressure["bucket/rod"])
     m = json.loads((monitored / "metrics.json").read_text())
     est = [v[0] for v in _rows(ch["/dig/ground_volume/estimate"], "Scalars:scalars")]
-    assert est == pytest.approx([d["ground_volume_m3"] for d in m["digs"]], abs=1e-12)
+    assert sorted(est) == pytest.approx(sorted(d["ground_volume_m3"] for d in m["digs"]), abs=1e-12)  # any order
     truth = [v[0] for v in _rows(ch["/dig/ground_volume/truth"], "Scalars:scalars")]
-    assert truth == pytest.approx([d["ground_volume_truth_m3"] for d in short_run["truth"]["digs"]])
+    assert sorted(truth) == pytest.approx(sorted(d["ground_volume_truth_m3"] for d in short_run["truth"]["digs"]))
     # the tip's moving point and the machine's links move over time
     assert len(_rows(ch["/world/machine/tip"], "Points3D:positions")) > 100
     assert len(_rows(ch["/world/house/boom"], "Transform3D:translation")) > 100
@@ -99,7 +99,8 @@ def test_clouds_are_capped_and_the_factor_is_in_the_file(raw_view, short_run):
     assert max(sizes) > 7000                           # the cap bites
     ch = _chunks(path)
     got = [len(p) for p in _rows(ch["/world/clouds/stereo"], "Points3D:positions")]
-    assert got == [len(range(0, n, math.ceil(n / 7000))) for n in sizes]   # every k-th point of each frame
+    # every k-th point of each frame (the reader returns the chunks in no set order: compared as multisets)
+    assert sorted(got) == sorted(len(range(0, n, math.ceil(n / 7000))) for n in sizes)
     assert max(got) <= 7000
     props = ch["/__properties/viewer"][0]
     assert props.column("max_points_per_frame").to_pylist() == [[7000]]

@@ -24,7 +24,7 @@ import numpy as np
 
 import sim.env  # noqa: F401  (registers ExcavationTwin-v0)
 from sim import dig as plan
-from sim.cycle import DIG_PHASES, SETTLE_S, SOIL_PHASES, home_waypoint, surface_max
+from sim.cycle import DIG_PHASES, SETTLE_S, home_waypoint, phase_trajectory, surface_max
 from sim.env import bank_volume, scenario_from
 from sim.world import CTRL_DT
 
@@ -52,19 +52,7 @@ class ScriptedDigPolicy:
 
     def phase(self, obs: dict, name: str, target: plan.Waypoint, label: str):
         """The strokes and swing of one phase, then its settling hold: (strokes (n, 3), swing (n,))."""
-        w = self.env.world
-        a = self.current_waypoint(obs)
-        if name in SOIL_PHASES:
-            path, tool = [target], plan.TOOL_SPEED
-        else:
-            path, tool = plan.clear_path(self.lk, a, target, w.soil.height_at, w.bucket.profile, w.bucket.width), None
-        sws, qs = [], []
-        for b in path:
-            sw, q = plan.interpolate(self.lk, a, b, CTRL_DT, tool, w.v_limit, w.servo.swing_speed, label)
-            sws.append(sw)
-            qs.append(q)
-            a = b
-        sw, q = np.concatenate(sws), np.concatenate(qs)
+        sw, q = phase_trajectory(self.env.world, name, self.current_waypoint(obs), target, label)
         hold = int(SETTLE_S / CTRL_DT)
         strokes = self.lk.strokes(q)
         return (np.vstack([strokes, np.repeat(strokes[-1:], hold, 0)]),

@@ -201,20 +201,19 @@ def occlusion(state: RunState) -> Occlusion:
             out.append((m.vertices, m.faces))
         return out
 
-    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, t: float, cut=None):
+    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None):
+        """(the capture's grid, dropouts filled; its raw grid; why each unseen cell is unseen)."""
         raw = rasterize_heights(points, grid)
-        why = classify_unseen(raw, roi, cam, guess, blockers(points, t), BLOCKER_TOL_M)
-        return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), why
+        why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
+        return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
-    none = np.full(roi.shape, np.nan)
-    ref, ref_why = seen_grid(caps.reference.points, cam0, none, caps.reference.t)
+    ref_block = blockers(caps.reference.points, caps.reference.t)  # built once: the ceilings reuse it
+    ref, raw_ref, ref_why = seen_grid(caps.reference.points, cam0, np.full(roi.shape, np.nan), ref_block)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
-    raw_ref = rasterize_heights(caps.reference.points, grid)
 
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
-        return shadow_ceiling(raw_ref, cells, cam0, z_top, blockers(caps.reference.points, caps.reference.t),
-                              tol_m=BLOCKER_TOL_M)
+        return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     # the ground before the digs where the reference did not see it, for the bucket's swept volume alone
     ground0 = ref.mean.copy()
     if cfg.reference_plane and sweep is not None:
@@ -238,7 +237,7 @@ def occlusion(state: RunState) -> Occlusion:
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
-        seen, why = seen_grid(pts, _moved(cam0, T), guess, cap.t, cut)
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut)
         if sweep is not None:
             _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)

@@ -112,19 +112,25 @@ class Loop:
 
     def move(self, name: str, index: int, target: plan.Waypoint, label: str, settle: float = SETTLE_S) -> None:
         """One phase from where the bucket is to target; outside the soil phases, clear of the ground."""
-        w = self.world
-        a = self.current_waypoint()
-        if name in SOIL_PHASES:
-            path, tool = [target], plan.TOOL_SPEED
-        else:
-            path, tool = plan.clear_path(w.lk, a, target, w.soil.height_at, w.bucket.profile, w.bucket.width), None
-        sws, qs = [], []
-        for b in path:
-            sw, q = plan.interpolate(w.lk, a, b, CTRL_DT, tool, w.v_limit, w.servo.swing_speed, label)
-            sws.append(sw)
-            qs.append(q)
-            a = b
-        self.phase(name, index, np.concatenate(sws), np.concatenate(qs), settle)
+        sw, q = phase_trajectory(self.world, name, self.current_waypoint(), target, label)
+        self.phase(name, index, sw, q, settle)
+
+
+def phase_trajectory(w: World, name: str, start: plan.Waypoint, target: plan.Waypoint,
+                     label: str) -> tuple[np.ndarray, np.ndarray]:
+    """(swing (n,) rad, joint angles (n, 3) rad) at the control tick of one dig-cycle phase from start to target:
+    straight at the tool speed in the soil phases, else over the path that clears the ground and piles."""
+    if name in SOIL_PHASES:
+        path, tool = [target], plan.TOOL_SPEED
+    else:
+        path, tool = plan.clear_path(w.lk, start, target, w.soil.height_at, w.bucket.profile, w.bucket.width), None
+    sws, qs, a = [], [], start
+    for b in path:
+        sw, q = plan.interpolate(w.lk, a, b, CTRL_DT, tool, w.v_limit, w.servo.swing_speed, label)
+        sws.append(sw)
+        qs.append(q)
+        a = b
+    return np.concatenate(sws), np.concatenate(qs)
 
 
 def show_waypoints(lk, cfg) -> list[plan.Waypoint]:

@@ -601,6 +601,9 @@ def _interruptible(args) -> int:
         raise Interrupted("SIGTERM", 143)
 
     previous = signal.signal(signal.SIGTERM, on_term)
+    # a parent may hand down a mask that blocks them (e.g. forked while multiprocessing spawned its resource
+    # tracker): blocked, they would stay pending and the run would end as if never signalled
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
         return args.func(args)
     except (KeyboardInterrupt, Interrupted) as exc:

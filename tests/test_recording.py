@@ -82,22 +82,30 @@ def test_killed_simulation_leaves_a_readable_recording(tmp_path):
     assert not out.exists()  # nothing half-done where the results go
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_an_interrupted_simulation_finishes_its_recording_and_says_so(tmp_path, sig, code):
+def _block_term():
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+
+
+# "blocked": started with SIGTERM blocked, as a child forked while multiprocessing spawns its resource tracker
+@pytest.mark.parametrize("sig, code, pre", [(signal.SIGTERM, 143, None), (signal.SIGINT, 130, None),
+                                            (signal.SIGTERM, 143, _block_term)], ids=["SIGTERM", "SIGINT", "blocked"])
+def test_an_interrupted_simulation_finishes_its_recording_and_says_so(tmp_path, sig, code, pre):
     from mcap.reader import make_reader
     sc = write_scenario(tmp_path / "s.yaml", SHORT)
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("earlier results")
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "sim", str(sc), "--out", str(out), "--quiet"],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=pre)
     partial = tmp_path / f".out.staging-{proc.pid}" / "recording.mcap.partial"
-    deadline = time.time() + 90
-    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 12_000_000):
+    t0 = time.time()
+    while time.time() < t0 + 90 and proc.poll() is None and not (partial.exists() and partial.stat().st_size > 12_000_000):
         time.sleep(0.2)
+    size = partial.stat().st_size if partial.exists() else None
+    assert proc.poll() is None, f"the run ended before the signal ({time.time() - t0:.1f} s, partial {size} B)"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == code
+    assert proc.returncode == code, f"signalled after {time.time() - t0:.1f} s at {size} B; stderr: {err[-500:]}"
     lines = [l for l in err.splitlines() if l.strip()]
     assert len(lines) == 1 and "interrupted" in lines[0] and "Traceback" not in err
     kept = tmp_path / "out.interrupted" / "recording.mcap.partial"

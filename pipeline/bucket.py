@@ -25,6 +25,7 @@ from perception.machine import Machine
 from pipeline.reading import camera_cloud, static_extrinsic
 from pipeline.recording import JointStateRows, RecordingError, iter_messages
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
+from pipeline.viewer import ViewLog, capture_times, downsample
 
 MAX_GAP_S = 0.05       # a frame farther than this from its nearest joint state has no bucket pose
 DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket camera_info, m
@@ -202,3 +203,36 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
         digs[i] = BucketEstimate(i, v, acc, sc.frames, sc.pose @ v.transform,
                                  None if v.volume_m3 is not None else v.note)
     return BucketVolumes(digs, name)
+
+
+def view_bucket_scans(state: RunState, v: ViewLog) -> None:
+    """View hook: each dig's merged bucket-camera scan in world, at its first frame's pose."""
+    for i, s in sorted(state.bucket_scans.items()):
+        p, _ = downsample(s.points, v.max_points)
+        v.log(f"{WORLD}/estimate/bucket_scan", v.rr.Points3D(p @ s.pose[:3, :3].T + s.pose[:3, 3],
+                                                             colors=[40, 200, 240], radii=0.003), t=s.t)
+
+
+def view_bucket_volumes(state: RunState, v: ViewLog) -> None:
+    """View hook: the CAD bucket at each registered pose, and each dig's bucket volume."""
+    rr, bv, scans = v.rr, state.bucket_volumes, state.bucket_scans or {}
+    if state.captures is not None:
+        _, t_of, _ = capture_times(state)
+        v.dig_points("dig/bucket_volume/estimate",
+                     [(scans[i].t if i in scans else t_of.get(i), e.volume_m3) for i, e in bv.digs.items()],
+                     "bucket_volume estimate (m3, that dig's load)")
+    posed = [(scans[i].t, np.asarray(e.pose, float)) for i, e in sorted(bv.digs.items())
+             if e.pose is not None and i in scans]
+    if not posed:
+        return
+    try:
+        from perception.bucket import load_mesh
+        mesh = load_mesh(bv.mesh)
+    except (ValueError, OSError) as exc:
+        v.notes.append(f"bucket mesh not drawn ({exc})")
+        return
+    v.log(f"{WORLD}/estimate/bucket/mesh", rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices),
+                                                     triangle_indices=np.asarray(mesh.faces),
+                                                     albedo_factor=[120, 200, 255, 160]), static=True)
+    for t, T in posed:
+        v.log(f"{WORLD}/estimate/bucket", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), t=t)

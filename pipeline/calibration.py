@@ -34,6 +34,7 @@ import numpy as np
 
 from perception.contract import BUCKET_VOLUME, CALIBRATED_GROUND_VOLUME
 from pipeline.state import Calibration, CalibrationFit, DigScore, RunState
+from pipeline.viewer import ViewLog, capture_times
 
 THIS_RUN = "this run"        # CalibrationFit.source of a fit made on the run itself
 TRUTH = "truth"              # CalibrationFit.source of the fit of the twin's true volumes
@@ -256,3 +257,12 @@ def table2_rows(state: RunState) -> list[dict]:
                      "difference_m3": None if g is None or b is None else g - b,
                      "difference_truth_m3": None if gt is None or bt is None else gt - bt})
     return rows
+
+
+def view_calibration(state: RunState, v: ViewLog) -> None:
+    """View hook: the ground volume predicted from the bucket volumes alone, per dig."""
+    if state.captures is None:
+        return
+    _, t_of, _ = capture_times(state)
+    v.dig_points("dig/calibration/predicted", [(t_of.get(i), p) for i, p in state.calibration.predicted_m3.items()],
+                 "calibration predicted (m3, ground from bucket volumes)")

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from perception.contract import WORLD
 from perception.heightmap import HeightGrid, fill_holes, rasterize_heights
 from perception.volume import cut_fill_volume
 from pipeline.recording import RecordingError
 from pipeline.state import DigRegion, GroundVolume, GroundVolumes, MonitorConfig, RunState
+from pipeline.viewer import ViewLog, capture_times, colormap, grid_mesh, map_image, value_range
 
 
 def height_grid(points: np.ndarray, region: DigRegion, cfg: MonitorConfig) -> HeightGrid:
@@ -66,3 +68,30 @@ def _fused_volumes(state: RunState, raw_ref: HeightGrid) -> GroundVolumes:
             continue
         digs[i] = GroundVolume(od.fused, v)
     return GroundVolumes(occ.reference, digs, notes)
+
+
+def ground_rows(state: RunState) -> list[tuple[float, int, np.ndarray]]:
+    """(capture time s, truth state k: 0 the reference, i + 1 after dig i, height grid m) of each estimated map."""
+    gv = state.ground
+    t_ref, t_of, _ = capture_times(state)
+    return [(t_ref, 0, gv.reference.mean)] + [(t_of[i], i + 1, gv.digs[i].grid.mean) for i in sorted(gv.digs)
+                                              if i in t_of]
+
+
+def view_ground(state: RunState, v: ViewLog) -> None:
+    """View hook: each estimated map as a mesh in world (coloured by height) and as height and change maps."""
+    gv, rr = state.ground, v.rr
+    rows = ground_rows(state)
+    g, ref = gv.reference.grid, gv.reference.mean
+    hmin, hmax = value_range(ref)
+    dlim = value_range(np.concatenate([(z - ref).ravel() for _, _, z in rows[1:]]), symmetric=True) \
+        if len(rows) > 1 else (-0.1, 0.1)
+    for t, k, z in rows:
+        verts, tri, keep = grid_mesh(z, g.x0, g.y0, g.cell)
+        v.log(f"{WORLD}/estimate/ground", rr.Mesh3D(vertex_positions=verts, triangle_indices=tri,
+                                                    vertex_colors=colormap(z.ravel()[keep], hmin, hmax)), t=t)
+        v.log("maps/ground/height", rr.Image(map_image(z, hmin, hmax, "terrain")), t=t)
+        if k > 0:
+            v.log("maps/ground/change", rr.Image(map_image(z - ref, *dlim, "RdBu_r")), t=t)
+    v.dig_points("dig/ground_volume/estimate", [(t_k, gv.digs[k - 1].volume.net_m3) for t_k, k, _ in rows[1:]],
+                 "ground_volume estimate (m3, accumulated)")

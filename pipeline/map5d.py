@@ -38,6 +38,7 @@ from pipeline.reading import static_extrinsic
 from pipeline.occlusion import keep_off_machine, poser_or_note
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
+from pipeline.viewer import ViewLog, capture_times, colormap, map_image, value_range
 
 MATERIALS = MATERIALS_YAML  # the material table: reflectivity, Table 3's force index
 DEFAULT_REF_RANGE_M = 3.0  # a VLP-16's intensity holds up to about 3 m before it falls off as 1/r^2
@@ -328,3 +329,45 @@ def map5d_truth(state: RunState) -> dict | None:
             if len(v):
                 out["segments"][s.label] = names[int(np.bincount(v.astype(int)).argmax())]
     return out
+
+
+def view_map5d(state: RunState, v: ViewLog) -> None:
+    """View hook: the 5D map's layers and segments as maps, its cells in world (by intensity), the force index."""
+    rr, mp = v.rr, state.map5d
+    if state.captures is None:
+        return
+    _, t_of, t = capture_times(state)
+    v.dig_points("dig/force_index/estimate", [(t_of.get(i), f.force_index_n) for i, f in mp.forces.items()],
+                 "force_index estimate (N, drag median)")
+    if mp.grid is None:
+        return
+    g = mp.grid
+    for name, layer in g.layers.items():
+        a = np.asarray(layer, float)
+        if name == "soil_class":
+            a = np.where(a >= 0, a, np.nan)
+        v.log(f"maps/map5d/{name}", rr.Image(map_image(a, *value_range(a))), t=t)
+    if mp.labels is not None:
+        lab = np.flipud(np.asarray(mp.labels, np.int64) + 1).astype(np.uint16)   # 0: no segment
+        v.log("maps/map5d/segments", rr.AnnotationContext(
+            [(0, "none", (0, 0, 0, 0))] + [(s.label + 1, f"{s.label}: {s.material_estimate}") for s in mp.segments]),
+            static=True)
+        v.log("maps/map5d/segments", rr.SegmentationImage(lab), t=t)
+    z = g.layers.get("elevation")
+    if z is not None:
+        X, Y = g.grid.centres()
+        ok = np.isfinite(z)
+        inten = g.layers.get("intensity_mean")
+        col = colormap(inten[ok], 0.0, 100.0, "turbo") if inten is not None else None
+        v.log(f"{WORLD}/map5d/cells", rr.Points3D(np.column_stack([X[ok], Y[ok], z[ok] + 0.01]), colors=col,
+                                                  radii=0.25 * g.grid.cell), t=t)
+
+
+def view_map5d_truth(state: RunState, v: ViewLog) -> None:
+    """View hook: each dig's true force index beside the estimate."""
+    if state.captures is None:
+        return
+    _, t_of, _ = capture_times(state)
+    true = state.map5d_truth.get("force_index_n", {})
+    v.dig_points("dig/force_index/truth", [(t_of.get(i), f) for i, f in true.items()],
+                 "force_index truth (N, drag median)")

@@ -3,6 +3,8 @@
 A stage is a plain function of the state that returns one part, stored in the state field it names.
 Estimation stages always run; scoring stages only with a truth file; output stages only with an output
 folder. A new capability is a new module with its stage function, one RunState field and one line below.
+A stage may carry a view hook, `view(state, log)` in its own module: with an output folder (and cfg.view) it
+logs that stage's layers into view.rrd right after the stage ran (pipeline.viewer.ViewLog).
 """
 from __future__ import annotations
 
@@ -23,10 +25,12 @@ ESTIMATE, SCORE, OUTPUT = "estimate", "score", "output"
 
 @dataclass(frozen=True)
 class Stage:
-    """fn(state) returns the part stored in state.<adds>; kind says when it runs (and if it is timed)."""
+    """fn(state) returns the part stored in state.<adds>; kind says when it runs (and if it is timed); view,
+    if any, logs the part into the run's view.rrd."""
     adds: str
     fn: Callable[[RunState], Any]
     kind: str = ESTIMATE
+    view: Callable[[RunState, viewer.ViewLog], None] | None = None
 
 
 STAGES: tuple[Stage, ...] = (
@@ -35,18 +39,18 @@ STAGES: tuple[Stage, ...] = (
     Stage("region", reading.dig_region),
     Stage("captures", reading.captures),
     Stage("registration", registration.registrations),
-    Stage("occlusion", occlusion.occlusion),
-    Stage("ground", ground.ground_volumes),
+    Stage("occlusion", occlusion.occlusion, view=occlusion.view_occlusion),
+    Stage("ground", ground.ground_volumes, view=ground.view_ground),
     Stage("soil_classes", soil_classes.soil_classes),
-    Stage("bucket_scans", bucket.bucket_scans),
-    Stage("bucket_volumes", bucket.bucket_volumes),
-    Stage("calibration", calibration.calibration),
-    Stage("map5d", map5d.map5d),
+    Stage("bucket_scans", bucket.bucket_scans, view=bucket.view_bucket_scans),
+    Stage("bucket_volumes", bucket.bucket_volumes, view=bucket.view_bucket_volumes),
+    Stage("calibration", calibration.calibration, view=calibration.view_calibration),
+    Stage("map5d", map5d.map5d, view=map5d.view_map5d),
     # new estimation stages (occlusion fill, ...) go here
     Stage("truth", scoring.read_truth, SCORE),
-    Stage("scores", scoring.scores, SCORE),
+    Stage("scores", scoring.scores, SCORE, view=scoring.view_scores),
     Stage("soil_truth", soil_classes.soil_truth, SCORE),
-    Stage("map5d_truth", map5d.map5d_truth, SCORE),
+    Stage("map5d_truth", map5d.map5d_truth, SCORE, view=map5d.view_map5d_truth),
     Stage("occlusion_truth", occlusion.occlusion_truth, SCORE),
     Stage("map5d_files", map5d.write_map5d, OUTPUT),
     Stage("plots", plots.write_plots, OUTPUT),
@@ -83,16 +87,26 @@ def run_pipeline(recording: str | Path, truth: str | Path | None = None, cfg: Mo
 def _run_stages(state: RunState, stages: Sequence[Stage]) -> None:
     """The stages in order, each result stored in its RunState field; pipeline time in s."""
     busy = 0.0
-    for stage in stages:
-        if not hasattr(state, stage.adds):
-            raise AttributeError(f"stage {stage.fn.__name__}: RunState has no field '{stage.adds}'")
-        if not _runs(stage, state):
-            continue
-        t0 = time.perf_counter()
-        setattr(state, stage.adds, stage.fn(state))
-        if stage.kind != OUTPUT:  # writing the report is not monitoring latency
-            busy += time.perf_counter() - t0
-            state.timing_s["pipeline"] = busy
+    viewing = state.out is not None and getattr(state.cfg, "view", True)
+    try:
+        for stage in stages:
+            if not hasattr(state, stage.adds):
+                raise AttributeError(f"stage {stage.fn.__name__}: RunState has no field '{stage.adds}'")
+            if not _runs(stage, state):
+                continue
+            t0 = time.perf_counter()
+            setattr(state, stage.adds, stage.fn(state))
+            if stage.kind != OUTPUT:  # writing the report is not monitoring latency
+                busy += time.perf_counter() - t0
+                state.timing_s["pipeline"] = busy
+            if viewing and stage.view is not None and getattr(state, stage.adds) is not None:
+                t0 = time.perf_counter()
+                stage.view(state, viewer.view_of(state))
+                state.timing_s["view"] = state.timing_s.get("view", 0.0) + time.perf_counter() - t0
+    finally:
+        if state.viewlog is not None:   # a stage failed before the view stage closed it
+            state.viewlog.close()
+            state.viewlog = None
 
 
 def monitor(recording: str | Path, truth: str | Path | None = None, cfg: MonitorConfig | None = None) -> dict:

@@ -29,6 +29,7 @@ from perception.volume import mean_variance
 from pipeline.bucket import machine_of
 from pipeline.recording import Proprio, RecordingError
 from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
+from pipeline.viewer import ViewLog, log_part_layers
 
 ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one posed mesh: the burst's frames
 
@@ -377,3 +378,9 @@ def occlusion_truth(state: RunState) -> dict | None:
                   "occluded_dug_cells_empty": int((occluded & dug & (od.labels == UNKNOWN)).sum()),
                   "occluded_volume_truth_m3": float(((H[0] - true)[known]).sum() * A)}
     return out
+
+
+def view_occlusion(state: RunState, v: ViewLog) -> None:
+    """View hook: the occlusion part's layers (labels, why unseen, fused and rebuilt maps, tip paths), read
+    generically, so a layer added to the part shows up without an edit here."""
+    log_part_layers(v, state, state.occlusion, "occlusion")

@@ -11,9 +11,10 @@ from dataclasses import fields
 
 import numpy as np
 
-from perception.contract import GROUND_VOLUME
+from perception.contract import GROUND_VOLUME, WORLD
 from pipeline.recording import RecordingError
 from pipeline.state import DigScore, RunState, Truth, TruthDig
+from pipeline.viewer import ViewLog, capture_times, colormap, grid_mesh, map_image, value_range
 
 TRUTH_FIELDS = tuple(f.name for f in fields(TruthDig))  # per-dig truth.json fields, copied into metrics
 
@@ -91,3 +92,29 @@ def scores(state: RunState) -> dict[int, DigScore]:
             est, tru = gv.volume.net_m3, truth.ground_volume_truth_m3
             out[index] = DigScore(est - tru, GROUND_VOLUME.within(est, tru))
     return out
+
+
+def view_scores(state: RunState, v: ViewLog) -> None:
+    """View hook: the estimated ground recoloured by its error against the true terrain (and the error maps),
+    and each dig's true ground and bucket volumes beside the estimates."""
+    from pipeline.ground import ground_rows
+    rr = v.rr
+    _, t_of, _ = capture_times(state)
+    if state.ground is not None:
+        g = state.ground.reference.grid
+        errs = [(t, z, z - tz) for t, k, z in ground_rows(state) if (tz := v.truth_on(k, g)) is not None]
+        if errs:
+            elim = value_range(np.concatenate([e.ravel() for _, _, e in errs]), symmetric=True)
+            for t, z, e in errs:   # same time as the ground stage's mesh: only its colours are replaced
+                _, _, keep = grid_mesh(z, g.x0, g.y0, g.cell)
+                v.log(f"{WORLD}/estimate/ground", rr.Mesh3D.from_fields(
+                    vertex_colors=colormap(e.ravel()[keep], *elim, "RdBu_r")), t=t)
+                v.log("maps/ground/error", rr.Image(map_image(e, *elim, "RdBu_r")), t=t)
+            v.notes.append(f"world/estimate/ground and maps/ground/error: estimate - truth, blue "
+                           f"-{elim[1] * 1000:.0f} mm to red +{elim[1] * 1000:.0f} mm")
+    scans = state.bucket_scans or {}
+    v.dig_points("dig/ground_volume/truth", [(t, state.truth_of(i) and state.truth_of(i).ground_volume_truth_m3)
+                                             for i, t in t_of.items()], "ground_volume truth (m3, accumulated)")
+    v.dig_points("dig/bucket_volume/truth", [(scans[i].t if i in scans else t,
+                                              state.truth_of(i) and state.truth_of(i).bucket_volume_truth_m3)
+                                             for i, t in t_of.items()], "bucket_volume truth (m3, that dig's load)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -382,6 +383,7 @@ class RunState:
     report: Path | None = None
     metrics_file: Path | None = None
     timing_s: dict[str, float] = field(default_factory=dict)
+    viewlog: Any = None   # pipeline.viewer.ViewLog: the view.rrd the stages' view hooks log into, while open
 
     def estimates(self) -> list[DigEstimate]:
         """Per-dig estimates in capture order."""

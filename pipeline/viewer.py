@@ -1,6 +1,8 @@
 """The rerun viewer file of a run (`view.rrd`): the recording and the pipeline's results on one timeline.
 
-Output stage `view` (`write_view`), and `write_recording_view` for a raw recording without monitoring
+Each stage with a view hook (`monitor.Stage.view`, in the stage's own module) logs its layers through the
+run's `ViewLog` right after it ran; the output stage `view` (`write_view`) then adds the recording's streams
+and the blueprint and closes the file. `write_recording_view` writes a raw recording without monitoring
 (`extwin view RECORDING.mcap`). The timeline `sim_time` is the pipeline's time: seconds since the
 recording's first message (`recording.Stamped.t`), so the captures, the dig markers and every stage's result
 line up with the sensor streams. What is logged (entity paths):
@@ -99,7 +101,7 @@ def _lut(name: str) -> np.ndarray:
     return (colormaps[name](np.linspace(0.0, 1.0, 256)) * 255).astype(np.uint8)
 
 
-def _colormap(values: np.ndarray, vmin: float, vmax: float, name: str = "viridis") -> np.ndarray:
+def colormap(values: np.ndarray, vmin: float, vmax: float, name: str = "viridis") -> np.ndarray:
     """(..., 4) uint8 RGBA of values over [vmin, vmax] through a matplotlib colormap; NaN transparent."""
     lut = _lut(name)
     v = np.asarray(values, float)
@@ -111,7 +113,7 @@ def _colormap(values: np.ndarray, vmin: float, vmax: float, name: str = "viridis
     return out
 
 
-def _range(values: np.ndarray, symmetric: bool = False) -> tuple[float, float]:
+def value_range(values: np.ndarray, symmetric: bool = False) -> tuple[float, float]:
     """2nd-98th percentile of the finite values (symmetric about 0 if asked); (0, 1) without any."""
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
@@ -140,9 +142,9 @@ def grid_mesh(z: np.ndarray, x0: float, y0: float, cell: float) -> tuple[np.ndar
     return verts, tris[(tris >= 0).all(axis=1)], keep
 
 
-def _map_image(values: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis") -> np.ndarray:
+def map_image(values: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis") -> np.ndarray:
     """A grid layer (ny, nx), row j at y0 + j cell, as an RGBA image with +y up (row 0 the largest y)."""
-    return _colormap(np.flipud(np.asarray(values, float)), vmin, vmax, cmap)
+    return colormap(np.flipud(np.asarray(values, float)), vmin, vmax, cmap)
 
 
 def _material_colours(names: list[str]) -> np.ndarray:
@@ -194,12 +196,98 @@ def _tf_rt(tf: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     return quat_matrix(q), v[:3], v[3:]
 
 
-class _Writer:
-    """One pass over the recording, logging as it goes; the pipeline's layers after it."""
+class ViewLog:
+    """An open view.rrd: what the recording pass and each stage's view hook log through (times s, sim_time).
 
-    def __init__(self, rec, recording: Path, max_points: int, lidar_period_s: float, proprio=None):
+    A stage's hook is `fn(state, log)` (monitor.Stage.view): it logs that stage's own layers right after the
+    stage ran, so a new layer is a new hook beside its stage, not an edit here.
+    """
+
+    def __init__(self, rec, path: Path, truth_terrain: Path | None = None, max_points: int = MAX_POINTS):
         self.rr = _rr()
-        self.rec, self.path = rec, recording
+        self.rec, self.path, self.max_points = rec, path, max_points
+        self.entities: set[str] = set()
+        self.notes: list[str] = []
+        self.images: list[str] = []
+        self.truth_terrain_path = truth_terrain
+        self._truth: dict | None | bool = False   # not read yet
+
+    def log(self, path: str, *parts, t: float | None = None, static: bool = False) -> None:
+        """Log archetypes at path, at sim time t (s) or static."""
+        if t is not None:
+            self.rec.set_time(TIMELINE, duration=t)
+        self.rec.log(path, *parts, static=static)
+        self.entities.add(path)
+
+    def columns(self, path: str, t: np.ndarray, cols) -> None:
+        """Columns of one archetype at the times t (s)."""
+        self.rec.send_columns(path, indexes=[self.rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+                              columns=cols)
+        self.entities.add(path)
+
+    def series(self, path: str, t: np.ndarray, v: np.ndarray, name: str) -> None:
+        """A scalar series (name: legend with its unit)."""
+        self.log(path, self.rr.SeriesLines(names=name), static=True)
+        self.columns(path, t, self.rr.Scalars.columns(scalars=np.asarray(v, float)))
+
+    def dig_points(self, path: str, rows: list[tuple[float | None, float | None]], label: str) -> None:
+        """Per-dig scalars as points at (time s, value); path ends in /truth or /estimate; non-finite rows left out."""
+        rows = [(float(t), float(v)) for t, v in rows if t is not None and v is not None and math.isfinite(float(v))]
+        if not rows:
+            return
+        truth = path.endswith("/truth")
+        self.log(path, self.rr.SeriesPoints(names=label, colors=[230, 80, 40] if truth else [40, 120, 230],
+                                            marker_sizes=6, markers="cross" if truth else "circle"), static=True)
+        t, v = (np.array(x) for x in zip(*rows))
+        self.columns(path, t, self.rr.Scalars.columns(scalars=v))
+
+    def truth_heights(self) -> dict | None:
+        """truth_terrain.npz (height (K, ny, nx) m per state, material, x0, y0, cell, names); None without."""
+        if self._truth is False:
+            self._truth = None
+            npz = self.truth_terrain_path
+            if npz is not None and Path(npz).is_file():
+                try:
+                    z = dict(np.load(npz))
+                    self._truth = {"height": np.asarray(z["height"], float), "material": np.asarray(z["material"]),
+                                   "x0": float(z["x0"]), "y0": float(z["y0"]), "cell": float(z["cell"]),
+                                   "names": [str(n) for n in z["material_names"]]}
+                except (OSError, KeyError, ValueError) as exc:
+                    self.notes.append(f"{npz}: not drawn ({exc.__class__.__name__})")
+        return self._truth
+
+    def truth_on(self, k: int, g) -> np.ndarray | None:
+        """The true height state k resampled (bilinear) at a perception Grid's cell centres, m; None without."""
+        truth = self.truth_heights()
+        if truth is None or k >= len(truth["height"]):
+            return None
+        from scipy.ndimage import map_coordinates
+        X, Y = g.centres()
+        c = truth["cell"]
+        return map_coordinates(truth["height"][k], [(Y - truth["y0"]) / c, (X - truth["x0"]) / c], order=1,
+                               mode="nearest")
+
+    def close(self) -> None:
+        """Flush and close the file with its footer."""
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def capture_times(state: RunState) -> tuple[float, dict[int, float], float]:
+    """(reference capture time, {dig: its capture time}, the last capture's time), s on sim_time."""
+    caps = state.captures
+    t_of = {c.index: c.t for c in caps.digs}
+    return caps.reference.t, t_of, (caps.digs[-1].t if caps.digs else caps.reference.t)
+
+
+class _Writer:
+    """One pass over the recording, logging as it goes, into an open ViewLog."""
+
+    def __init__(self, v: ViewLog, recording: Path, max_points: int, lidar_period_s: float, proprio=None):
+        self.rr, self.rec, self.path = v.rr, v.rec, recording
+        self.log, self.columns, self.series = v.log, v.columns, v.series
+        self.entities, self.notes, self.images = v.entities, v.notes, v.images
+        self.view = v
         self.max_points, self.lidar_period_s = max_points, lidar_period_s
         self.frames = _Frames()
         self.clouds = {name: CloudStats() for name, _ in CLOUDS.values()}
@@ -212,27 +300,7 @@ class _Writer:
         self.pres: dict[str, tuple[list, list]] = {f"{c}/{s}": ([], []) for c, s in PRESSURE_TOPICS.values()}
         self.events: list[tuple[float, int, str]] = []
         self.infos: set[str] = set()
-        self.images: list[str] = []
         self.last_lidar = -math.inf
-        self.entities: set[str] = set()
-        self.notes: list[str] = []
-
-    # -- logging helpers ---------------------------------------------------------------------------------
-    def log(self, path: str, *parts, t: float | None = None, static: bool = False) -> None:
-        if t is not None:
-            self.rec.set_time(TIMELINE, duration=t)
-        self.rec.log(path, *parts, static=static)
-        self.entities.add(path)
-
-    def columns(self, path: str, t: np.ndarray, cols) -> None:
-        self.rec.send_columns(path, indexes=[self.rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
-                              columns=cols)
-        self.entities.add(path)
-
-    def series(self, path: str, t: np.ndarray, v: np.ndarray, name: str) -> None:
-        """A scalar series (name: legend with its unit)."""
-        self.log(path, self.rr.SeriesLines(names=name), static=True)
-        self.columns(path, t, self.rr.Scalars.columns(scalars=np.asarray(v, float)))
 
     # -- the pass ----------------------------------------------------------------------------------------
     def read(self) -> None:
@@ -350,7 +418,7 @@ class _Writer:
             c = f["rgb"][idx].astype(np.float32).view(np.uint32)   # the packed 0x00RRGGBB of ROS
             colors = np.stack([(c >> 16) & 255, (c >> 8) & 255, c & 255], 1).astype(np.uint8)
         elif "intensity" in f:
-            colors = _colormap(f["intensity"][idx], 0.0, 100.0, "turbo")   # VLP-16 reflectivity scale
+            colors = colormap(f["intensity"][idx], 0.0, 100.0, "turbo")   # VLP-16 reflectivity scale
         else:
             colors = None
         # (one columnar send of every LiDAR scan was measured 8x slower than a log each: rerun converts the
@@ -455,203 +523,56 @@ class _Writer:
         return ref, {i: t for t, i, ph in self.events if ph == CAPTURE}
 
     # -- the truth terrain and the pipeline's layers ---------------------------------------------------
-    def truth_terrain(self, npz: Path) -> dict | None:
+    def truth_terrain(self) -> None:
         """truth_terrain.npz as meshes (by material) and height maps at the reference and each capture."""
-        rr = self.rr
-        try:
-            z = dict(np.load(npz))
-            H, M = np.asarray(z["height"], float), np.asarray(z["material"])
-            x0, y0, cell = float(z["x0"]), float(z["y0"]), float(z["cell"])
-            names = [str(s) for s in z["material_names"]]
-        except (OSError, KeyError, ValueError) as exc:
-            self.notes.append(f"{npz}: not drawn ({exc.__class__.__name__})")
-            return None
+        rr, truth = self.rr, self.view.truth_heights()
+        if truth is None:
+            return
+        H, M = truth["height"], truth["material"]
         ref, caps = self.event_times()
         times = [0.0 if ref is None else ref] + [caps.get(k - 1) for k in range(1, len(H))]
-        cols = _material_colours(names)
-        vmin, vmax = _range(H[0])
+        cols = _material_colours(truth["names"])
+        vmin, vmax = value_range(H[0])
         for k, t in enumerate(times):
             if t is None:
                 continue   # a dig the recording has no capture of
-            v, tri, keep = grid_mesh(H[k], x0, y0, cell)
+            v, tri, keep = grid_mesh(H[k], truth["x0"], truth["y0"], truth["cell"])
             mat = np.clip(M[k].ravel()[keep], 0, len(cols) - 1)
             self.log(f"{WORLD}/truth/terrain", rr.Mesh3D(vertex_positions=v, triangle_indices=tri,
                                                          vertex_colors=cols[mat]), t=t)
-            self.log("maps/truth/height", rr.Image(_map_image(H[k], vmin, vmax, "terrain")), t=t)
-        return {"height": H, "x0": x0, "y0": y0, "cell": cell, "times": times}
-
-    def pipeline_layers(self, state: RunState, truth: dict | None) -> None:
-        """The stages' results: estimated ground, bucket scans and poses, per-dig scalars, 5D map, occlusion."""
-        self._ground(state, truth)
-        self._bucket(state)
-        self._dig_scalars(state)
-        self._map5d(state)
-        self._occlusion(state)
-
-    def _truth_on(self, truth: dict | None, k: int, g) -> np.ndarray | None:
-        """The true height state k resampled (bilinear) at a perception Grid's cell centres, m; None without."""
-        if truth is None or k >= len(truth["height"]):
-            return None
-        from scipy.ndimage import map_coordinates
-        X, Y = g.centres()
-        c = truth["cell"]
-        return map_coordinates(truth["height"][k], [(Y - truth["y0"]) / c, (X - truth["x0"]) / c], order=1,
-                               mode="nearest")
-
-    def _ground(self, state: RunState, truth: dict | None) -> None:
-        rr = self.rr
-        gv, caps = state.ground, state.captures
-        if gv is None or caps is None:
-            return
-        ref = gv.reference
-        rows = [(caps.reference.t, 0, ref.mean)] + [(c.t, c.index + 1, gv.digs[c.index].grid.mean)
-                                                    for c in caps.digs if c.index in gv.digs]
-        g = ref.grid
-        hmin, hmax = _range(ref.mean)
-        errs = []
-        for t, k, zc in rows:
-            tz = self._truth_on(truth, k, g)
-            errs.append(None if tz is None else zc - tz)
-        elim = _range(np.concatenate([e.ravel() for e in errs if e is not None]), symmetric=True) \
-            if any(e is not None for e in errs) else None
-        dlim = _range(np.concatenate([(r[2] - ref.mean).ravel() for r in rows[1:]]), symmetric=True) \
-            if len(rows) > 1 else (-0.1, 0.1)
-        for (t, k, zc), err in zip(rows, errs):
-            v, tri, keep = grid_mesh(zc, g.x0, g.y0, g.cell)
-            col = _colormap(err.ravel()[keep], *elim, "RdBu_r") if err is not None else \
-                _colormap(zc.ravel()[keep], hmin, hmax, "viridis")
-            self.log(f"{WORLD}/estimate/ground", rr.Mesh3D(vertex_positions=v, triangle_indices=tri,
-                                                           vertex_colors=col), t=t)
-            self.log("maps/ground/height", rr.Image(_map_image(zc, hmin, hmax, "terrain")), t=t)
-            if k > 0:
-                self.log("maps/ground/change", rr.Image(_map_image(zc - ref.mean, *dlim, "RdBu_r")), t=t)
-            if err is not None:
-                self.log("maps/ground/error", rr.Image(_map_image(err, *elim, "RdBu_r")), t=t)
-        if elim is not None:
-            self.notes.append(f"world/estimate/ground and maps/ground/error: estimate - truth, blue -{elim[1] * 1000:.0f}"
-                              f" mm to red +{elim[1] * 1000:.0f} mm")
-
-    def _bucket(self, state: RunState) -> None:
-        rr = self.rr
-        for i, s in sorted((state.bucket_scans or {}).items()):
-            p, _ = downsample(s.points, self.max_points)
-            self.log(f"{WORLD}/estimate/bucket_scan", rr.Points3D(p @ s.pose[:3, :3].T + s.pose[:3, 3],
-                                                                  colors=[40, 200, 240], radii=0.003), t=s.t)
-        bv = state.bucket_volumes
-        if bv is None or not any(e.pose is not None for e in bv.digs.values()):
-            return
-        try:
-            from perception.bucket import load_mesh
-            mesh = load_mesh(bv.mesh)
-        except (ValueError, OSError) as exc:
-            self.notes.append(f"bucket mesh not drawn ({exc})")
-            return
-        self.log(f"{WORLD}/estimate/bucket/mesh", rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices),
-                                                            triangle_indices=np.asarray(mesh.faces),
-                                                            albedo_factor=[120, 200, 255, 160]), static=True)
-        scans = state.bucket_scans or {}
-        for i, e in sorted(bv.digs.items()):
-            if e.pose is not None and i in scans:
-                T = np.asarray(e.pose, float)
-                self.log(f"{WORLD}/estimate/bucket", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
-                         t=scans[i].t)
-
-    def _dig_scalars(self, state: RunState) -> None:
-        rr = self.rr
-        caps = state.captures
-        if caps is None:
-            return
-        t_of = {c.index: c.t for c in caps.digs}
-        scans = state.bucket_scans or {}
-        series: dict[str, list[tuple[float, float]]] = {}
-
-        def add(path, t, v):
-            if t is not None and v is not None and math.isfinite(float(v)):
-                series.setdefault(path, []).append((t, float(v)))
-
-        for i, t in t_of.items():
-            g = state.ground.digs.get(i) if state.ground else None
-            add("dig/ground_volume/estimate", t, g.volume.net_m3 if g else None)
-            tr = state.truth_of(i)
-            add("dig/ground_volume/truth", t, tr.ground_volume_truth_m3 if tr else None)
-            be = state.bucket_volumes.digs.get(i) if state.bucket_volumes else None
-            tb = scans[i].t if i in scans else t
-            add("dig/bucket_volume/estimate", tb, be.volume_m3 if be else None)
-            add("dig/bucket_volume/truth", tb, tr.bucket_volume_truth_m3 if tr else None)
-            if state.calibration is not None:
-                add("dig/calibration/predicted", t, state.calibration.predicted_m3.get(i))
-            f = state.map5d.forces.get(i) if state.map5d else None
-            add("dig/force_index/estimate", t, f.force_index_n if f else None)
-            mt = state.map5d_truth or {}
-            add("dig/force_index/truth", t, mt.get("force_index_n", {}).get(i))
-        units = {"ground_volume": "m3, accumulated", "bucket_volume": "m3, that dig's load",
-                 "calibration": "m3, ground from bucket volumes", "force_index": "N, drag median"}
-        for path, rows in series.items():
-            _, what, kind = path.split("/")
-            colour = [230, 80, 40] if kind == "truth" else [40, 120, 230]
-            self.log(path, rr.SeriesPoints(names=f"{what} {kind} ({units[what]})", colors=colour, marker_sizes=6,
-                                           markers="cross" if kind == "truth" else "circle"), static=True)
-            t, v = (np.array(x) for x in zip(*rows))
-            self.columns(path, t, rr.Scalars.columns(scalars=v))
-
-    def _map5d(self, state: RunState) -> None:
-        rr = self.rr
-        mp = state.map5d
-        if mp is None or mp.grid is None or state.captures is None:
-            return
-        t = state.captures.digs[-1].t if state.captures.digs else state.captures.reference.t
-        g = mp.grid
-        for name, layer in g.layers.items():
-            a = np.asarray(layer, float)
-            if name == "soil_class":
-                a = np.where(a >= 0, a, np.nan)
-            self.log(f"maps/map5d/{name}", rr.Image(_map_image(a, *_range(a))), t=t)
-        if mp.labels is not None:
-            lab = np.flipud(np.asarray(mp.labels, np.int64) + 1).astype(np.uint16)   # 0: no segment
-            self.log("maps/map5d/segments", rr.AnnotationContext(
-                [(0, "none", (0, 0, 0, 0))] + [(s.label + 1, f"{s.label}: {s.material_estimate}") for s in mp.segments]),
-                static=True)
-            self.log("maps/map5d/segments", rr.SegmentationImage(lab), t=t)
-        z = g.layers.get("elevation")
-        if z is not None:
-            X, Y = g.grid.centres()
-            ok = np.isfinite(z)
-            inten = g.layers.get("intensity_mean")
-            col = _colormap(inten[ok], 0.0, 100.0, "turbo") if inten is not None else None
-            self.log(f"{WORLD}/map5d/cells", rr.Points3D(np.column_stack([X[ok], Y[ok], z[ok] + 0.01]), colors=col,
-                                                         radii=0.25 * g.grid.cell), t=t)
-
-    def _occlusion(self, state: RunState) -> None:
-        """Any occlusion part the state holds, read generically: its grid layers (arrays of the region grid's
-        shape, height grids) as maps, integer layers of a few values as class images, (K, 3) paths in world."""
-        occ = getattr(state, "occlusion", None)
-        if occ is None or state.captures is None or state.region is None:
-            return
-        rr = self.rr
-        shape = (state.region.grid.ny, state.region.grid.nx)
-        t = state.captures.digs[-1].t if state.captures.digs else state.captures.reference.t
-        t_of = {c.index: c.t for c in state.captures.digs}
-        t_of_ref = state.captures.reference.t
-        for name, a, tk in _layers(occ, "occlusion", t, t_of):
-            tk = t_of_ref if "/reference" in name and "/dig_" not in name else tk
-            if a.ndim == 2 and a.shape[1] == 3 and a.shape != shape and np.issubdtype(a.dtype, np.floating):
-                self.log(f"{WORLD}/{name}", rr.LineStrips3D([a], radii=0.006, colors=[250, 200, 0]), t=tk)
-            elif a.shape != shape:
-                continue
-            elif a.dtype == bool:
-                self.log(f"maps/{name}", _mask_image(rr, a), t=tk)
-            elif np.issubdtype(a.dtype, np.integer) and len(np.unique(a)) <= 16:
-                lo = int(a.min())
-                self.log(f"maps/{name}", rr.AnnotationContext(
-                    [(int(v) - lo + 1, str(int(v))) for v in np.unique(a)]), static=True)
-                self.log(f"maps/{name}", rr.SegmentationImage(np.flipud(a.astype(np.int64) - lo + 1).astype(np.uint16)),
-                         t=tk)
-            else:
-                v = a.astype(float)
-                self.log(f"maps/{name}", rr.Image(_map_image(v, *_range(v))), t=tk)
+            self.log("maps/truth/height", rr.Image(map_image(H[k], vmin, vmax, "terrain")), t=t)
 
 
-def _mask_image(rr, mask: np.ndarray):
+def log_part_layers(v: ViewLog, state: RunState, part: Any, prefix: str) -> None:
+    """Any stage part read generically: its grid layers (arrays of the region grid's shape, height grids) as
+    maps, boolean ones as masks, integer layers of a few values as class images, (K, 3) paths in world.
+
+    A key or field that is a dig index takes that dig's capture time; a 'reference' entry the reference's."""
+    if part is None or state.captures is None or state.region is None:
+        return
+    rr = v.rr
+    shape = (state.region.grid.ny, state.region.grid.nx)
+    t_ref, t_of, t = capture_times(state)
+    for name, a, tk in _layers(part, prefix, t, t_of):
+        tk = t_ref if "/reference" in name and "/dig_" not in name else tk
+        if a.ndim == 2 and a.shape[1] == 3 and a.shape != shape and np.issubdtype(a.dtype, np.floating):
+            v.log(f"{WORLD}/{name}", rr.LineStrips3D([a], radii=0.006, colors=[250, 200, 0]), t=tk)
+        elif a.shape != shape:
+            continue
+        elif a.dtype == bool:
+            v.log(f"maps/{name}", mask_image(rr, a), t=tk)
+        elif np.issubdtype(a.dtype, np.integer) and len(np.unique(a)) <= 16:
+            lo = int(a.min())
+            v.log(f"maps/{name}", rr.AnnotationContext([(int(u) - lo + 1, str(int(u))) for u in np.unique(a)]),
+                  static=True)
+            v.log(f"maps/{name}", rr.SegmentationImage(np.flipud(a.astype(np.int64) - lo + 1).astype(np.uint16)),
+                  t=tk)
+        else:
+            f = a.astype(float)
+            v.log(f"maps/{name}", rr.Image(map_image(f, *value_range(f))), t=tk)
+
+
+def mask_image(rr, mask: np.ndarray):
     """A boolean grid layer (row j at y0 + j cell) as a half-transparent orange mask image, +y up."""
     img = np.zeros((*mask.shape, 4), np.uint8)
     img[np.flipud(mask)] = (255, 140, 0, 170)
@@ -709,40 +630,71 @@ def _blueprint(rrb, entities: set[str], images: list[str]):
     return rrb.Blueprint(body, rrb.TimePanel(state="expanded"), collapse_panels=False)
 
 
+def open_view(out: str | Path, recording: Path, state: RunState, truth_terrain: str | Path | None = None,
+              max_points: int = MAX_POINTS) -> ViewLog:
+    """A new rerun file at out for a recording (state: its metadata, read here if not yet), ready to log."""
+    from pipeline.reading import metadata
+    rr = _rr()
+    if state.metadata is None:
+        state.metadata = metadata(state)
+    meta = state.metadata
+    rid = uuid.uuid5(uuid.NAMESPACE_URL, f"extwin:{meta.scenario}:{meta.seed}:{Path(recording).stat().st_size}")
+    rec = rr.RecordingStream(APP_ID, recording_id=rid)
+    rec.set_log_time_enabled(False)   # sim_time is the only clock: the file does not depend on when it was written
+    rec.set_log_tick_enabled(False)
+    rec.save(Path(out))
+    v = ViewLog(rec, Path(out), None if truth_terrain is None else Path(truth_terrain), max_points)
+    v.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    return v
+
+
+def view_of(state: RunState) -> ViewLog:
+    """The run's open view.rrd (opened on first use, in the output folder), for the stages' view hooks."""
+    if state.viewlog is None:
+        npz = state.truth_path.with_name("truth_terrain.npz") if state.truth_path is not None else None
+        state.out.mkdir(parents=True, exist_ok=True)   # as the other output stages do
+        state.viewlog = open_view(state.out / VIEW_FILE, state.recording, state, npz,
+                                  getattr(state.cfg, "view_max_points", MAX_POINTS))
+    return state.viewlog
+
+
+def log_stage_layers(state: RunState, v: ViewLog) -> None:
+    """Every stage's view hook over a finished state (a state whose stages ran without the view open)."""
+    from pipeline.monitor import STAGES
+    for stage in STAGES:
+        if stage.view is not None and getattr(state, stage.adds, None) is not None:
+            stage.view(state, v)
+
+
 def write_recording_view(recording: str | Path, out: str | Path, state: RunState | None = None,
                          truth_terrain: str | Path | None = None, max_points: int = MAX_POINTS,
                          lidar_period_s: float = LIDAR_PERIOD_S) -> ViewSummary:
     """Write a rerun file of a recording (and of a monitoring run's state, when given) to out; times in s."""
-    rr = _rr()
+    t0 = time.perf_counter()
+    recording = Path(recording)
+    st = state if state is not None else RunState(recording)
+    v = open_view(out, recording, st, truth_terrain, max_points)
+    if state is not None:
+        log_stage_layers(state, v)
+    return _finish(v, recording, st, state is not None, max_points, lidar_period_s, t0)
+
+
+def _finish(v: ViewLog, recording: Path, st: RunState, monitored: bool, max_points: int, lidar_period_s: float,
+            t0: float) -> ViewSummary:
+    """The recording's streams, the truth terrain, the info text and the blueprint; the file closed."""
     import rerun.blueprint as rrb
     from pipeline.bucket import machine_of
-    from pipeline.reading import metadata
-    t0 = time.perf_counter()
-    recording, out = Path(recording), Path(out)
-    st = state if state is not None else RunState(recording)
-    if st.metadata is None:
-        st.metadata = metadata(st)
-    meta = st.metadata
-    rid = uuid.uuid5(uuid.NAMESPACE_URL, f"extwin:{meta.scenario}:{meta.seed}:{recording.stat().st_size}")
-    rec = rr.RecordingStream(APP_ID, recording_id=rid)
-    rec.set_log_time_enabled(False)   # sim_time is the only clock: the file does not depend on when it was written
-    rec.set_log_tick_enabled(False)
-    rec.save(out)
+    rr, meta = v.rr, st.metadata
     joints = getattr(st.captures, "joints", None) if st.captures is not None else None
-    w = _Writer(rec, recording, max_points, lidar_period_s, joints)
-    w.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    w = _Writer(v, recording, max_points, lidar_period_s, joints)
     w.read()
     w.finish_streams(machine_of(st))
-    truth = None
-    if truth_terrain is not None and Path(truth_terrain).is_file():
-        truth = w.truth_terrain(Path(truth_terrain))
-    if state is not None:
-        w.pipeline_layers(state, truth)
+    w.truth_terrain()
     factors = {k: c.max_factor for k, c in w.clouds.items() if c.frames_read}
-    rec.send_property("viewer", rr.AnyValues(max_points_per_frame=max_points, lidar_period_s=lidar_period_s,
-                                             **{f"{k}_downsample_factor": v for k, v in factors.items()}))
+    v.rec.send_property("viewer", rr.AnyValues(max_points_per_frame=max_points, lidar_period_s=lidar_period_s,
+                                               **{f"{k}_downsample_factor": f for k, f in factors.items()}))
     text = [f"# {meta.scenario} (seed {meta.seed})", "",
-            f"Recording `{recording.name}`" + ("" if state is None else ", monitored") +
+            f"Recording `{recording.name}`" + (", monitored" if monitored else "") +
             f"; timeline `{TIMELINE}`: s since its first message.", "",
             f"Clouds downsampled for the viewer: at most {max_points} points a frame (every k-th point); "
             f"one LiDAR scan every {lidar_period_s} s.", "",
@@ -752,20 +704,24 @@ def write_recording_view(recording: str | Path, out: str | Path, state: RunState
              for k, c in w.clouds.items()]
     if st.recording_status is not None and st.recording_status.notice():
         text += ["", st.recording_status.notice()]
-    text += [""] + [f"- {n}" for n in w.notes]
-    w.log("info/viewer", rr.TextDocument("\n".join(text), media_type=rr.MediaType.MARKDOWN), static=True)
-    rec.send_blueprint(_blueprint(rrb, w.entities, w.images))
-    rec.flush()
-    rec.disconnect()   # closes the file with its footer before the run's folder is moved into place
-    return ViewSummary(out, sorted(w.entities), w.clouds, max_points, lidar_period_s, time.perf_counter() - t0, w.notes)
+    text += [""] + [f"- {n}" for n in v.notes]
+    v.log("info/viewer", rr.TextDocument("\n".join(text), media_type=rr.MediaType.MARKDOWN), static=True)
+    v.rec.send_blueprint(_blueprint(rrb, v.entities, v.images))
+    v.close()   # closes the file with its footer before the run's folder is moved into place
+    return ViewSummary(v.path, sorted(v.entities), w.clouds,
+                       max_points, lidar_period_s, time.perf_counter() - t0, v.notes)
 
 
 def write_view(state: RunState) -> Path | None:
-    """Output stage: <out>/view.rrd of the recording and this run's layers; None when cfg.view is off."""
+    """Output stage: <out>/view.rrd of the recording and the layers the stages logged; None when cfg.view is off."""
     if not getattr(state.cfg, "view", True):
         return None
-    npz = state.truth_path.with_name("truth_terrain.npz") if state.truth_path is not None else None
-    s = write_recording_view(state.recording, state.out / VIEW_FILE, state, npz,
-                             max_points=getattr(state.cfg, "view_max_points", MAX_POINTS))
-    state.timing_s["view"] = s.wall_s
-    return s.path
+    t0 = time.perf_counter()
+    fresh = state.viewlog is None
+    v = view_of(state)
+    if fresh:   # the stages ran without the view (a hand-made stage list): their layers now
+        log_stage_layers(state, v)
+    _finish(v, state.recording, state, True, getattr(state.cfg, "view_max_points", MAX_POINTS), LIDAR_PERIOD_S, t0)
+    state.viewlog = None
+    state.timing_s["view"] = state.timing_s.get("view", 0.0) + time.perf_counter() - t0
+    return state.out / VIEW_FILE

@@ -192,3 +192,54 @@ def test_grid_mesh_drops_unknown_cells():
     z[1, 1] = 4.0
     assert len(grid_mesh(z, 0, 0, 1)[1]) == 8
     assert downsample(np.arange(10), 3)[1] == 4 and len(downsample(np.arange(10), 3)[0]) == 3
+
+
+def test_each_stage_logs_its_own_layers_right_after_it_ran(short_run, tmp_path):
+    """The view hooks run with their stage (the later stages' parts still empty), and a hook added to a stage
+    that had none puts its layer in the file: a new layer is a small plugin beside its stage."""
+    import dataclasses
+    from rerun.chunk import RrdReader
+    from pipeline.monitor import STAGES, run_pipeline
+    adds = [s.adds for s in STAGES]
+    seen = {}
+
+    def traced(stage):
+        def view(state, v):
+            seen[stage.adds] = [a for a in adds[adds.index(stage.adds) + 1:] if getattr(state, a) is not None]
+            stage.view(state, v)
+        return dataclasses.replace(stage, view=view) if stage.view is not None else stage
+
+    def roi_layer(state, v):
+        v.log("maps/custom/roi", v.rr.Image(np.flipud(state.region.roi).astype(np.uint8) * 255), static=True)
+
+    stages = [dataclasses.replace(s, view=roi_layer) if s.adds == "region" else traced(s) for s in STAGES]
+    d = short_run["dir"]
+    st = run_pipeline(d / "recording.mcap", d / "truth.json", out=tmp_path / "o", stages=stages)
+    assert {"ground", "occlusion", "bucket_volumes", "map5d", "scores"} <= set(seen)
+    assert all(later == [] for later in seen.values()), seen      # nothing after its stage existed yet
+    assert st.viewlog is None and st.timing_s["view"] > 0
+    paths = set(RrdReader(tmp_path / "o" / "view.rrd").stream().collect().schema().entity_paths())
+    assert "/maps/custom/roi" in paths and "/maps/ground/error" in paths and "/dig/bucket_volume/estimate" in paths
+
+
+def test_a_failed_stage_closes_the_view_and_no_hook_runs_without_an_output_folder(short_run, tmp_path):
+    import dataclasses
+    from pipeline.monitor import STAGES, run_pipeline
+
+    def boom(state):
+        raise RuntimeError("stage failed")
+
+    calls = []
+    stages = [dataclasses.replace(s, fn=boom) if s.adds == "calibration" else
+              dataclasses.replace(s, view=lambda st, v, f=s.view: (calls.append(1), f(st, v))) if s.view else s
+              for s in STAGES]
+    rec = short_run["dir"] / "recording.mcap"
+    with pytest.raises(RuntimeError, match="stage failed"):
+        run_pipeline(rec, out=tmp_path / "o", stages=stages)
+    assert calls   # the hooks before the failure ran, into a file that was then closed
+    r = subprocess.run([str(RERUN), "rrd", "verify", str(tmp_path / "o" / "view.rrd")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    calls.clear()
+    st = run_pipeline(rec, stages=[s for s in stages if s.adds != "calibration"])
+    assert calls == [] and st.viewlog is None and not (tmp_path / "view.rrd").exists()

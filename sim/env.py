@@ -36,6 +36,8 @@ LOAD_MAX_FACTOR = 3.0    # the load estimate's range: this many heaped buckets o
 DERIV_STEP = 1e-4        # rad, central difference of the bucket cylinder's length over its joint angle
 BUCKET_GEOM = "bucket"   # the MJCF's bucket geom: the camera's scene holds the bucket with its load itself
 MACHINE_BOXES = ("house", "undercarriage")  # MJCF box geoms the bucket must not enter
+SLUMP_EVERY = 10         # steps: the bucket's spilled overflow slumps towards its angle of repose this often
+SLUMP_MARGIN = 4         # cells round the spilled cells it may slump over (as the dig cycle lets it at each capture)
 
 
 def wrap_angle(a: float) -> float:
@@ -145,9 +147,10 @@ class ExcavationTwinEnv(gym.Env):
 
     ## Episode End
     Terminated when the world cannot go on: the physics diverged (`InstabilityError`) or the soil left the
-    height field's range (`ValueError`: the bucket tool drops a full bucket's overflow in a ring around its
-    footprint and leaves it there, so a bucket driven fast through bank stacks it metres high within a
-    second); the step's `info["instability"]` says why and the step costs `collision_penalty * 100`.
+    height field's range (`ValueError`); the step's `info["instability"]` says why and the step costs
+    `collision_penalty * 100`. (A full bucket drops its overflow in a ring round its footprint; every
+    `SLUMP_EVERY` steps that spill slumps to its angle of repose around the tip, so a bucket driven fast
+    through bank no longer stacks it until it leaves the height field.)
     `reset()` starts again. Truncated by `gymnasium.make`'s TimeLimit at 6000 steps (60 s
     simulated) unless `max_episode_steps` says otherwise.
 
@@ -340,6 +343,17 @@ class ExcavationTwinEnv(gym.Env):
         if rep.cut is not None:
             self.bank_cut += rep.cut.bank_volume
         self._steps += 1
+        if self._steps % SLUMP_EVERY == 0 and (win := w.tool.take_spill_window(SLUMP_MARGIN)) is not None:
+            # a full bucket drops its overflow round its footprint at every tick; left there, a bucket driven
+            # through bank stacks it until the soil leaves the height field. It slumps here, coarsely, as a
+            # pour's heap does (sim.tool.release): only the height field's range is at stake, not the last mm
+            try:
+                w.soil.relax(*win, tol=5e-3, max_iter=50)
+            except ValueError as exc:
+                self._ready = False
+                info = self._info(0.0, True, pushed)
+                info["instability"] = str(exc)
+                return self._observation(), -100.0 * wcol, True, False, info
         s = w.strokes()
         energy = float(np.abs(w.ex.cylinder_forces() * (s - self._prev_strokes)).sum())  # |F v| dt, J
         self._prev_strokes = s

@@ -194,16 +194,19 @@ class Soil:
             return CutResult(0.0, np.zeros(nmat), (jj, ii), cut, (foot_j, foot_i))
         a = self.cell_area
         mass = (np.bincount(lm, m_loose * a, nmat) + np.bincount(bm, d_bank * self.rho_bank[bm] * a, nmat))
-        self._sync_cells(jj, ii)
+        self.sync_cells(jj, ii)
         return CutResult(float(d_bank.sum() * a), mass, (jj, ii), cut, (foot_j, foot_i))
 
-    def _sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
+    def sync_cells(self, jj: np.ndarray, ii: np.ndarray) -> None:
+        """Copy the heights of the cells' bounding box into the hfield."""
         if len(jj):
             self.sync(slice(jj.min(), jj.max() + 1), slice(ii.min(), ii.max() + 1))
 
     # --- deposition and relaxation ----------------------------------------------------------------
-    def deposit(self, jj: np.ndarray, ii: np.ndarray, weights: np.ndarray, mass: float, material: int) -> None:
-        """Spread `mass` kg of loose `material` over cells (jj, ii) in proportion to weights."""
+    def deposit(self, jj: np.ndarray, ii: np.ndarray, weights: np.ndarray, mass: float, material: int,
+                sync: bool = True) -> None:
+        """Spread `mass` kg of loose `material` over cells (jj, ii) in proportion to weights (sync=False: the
+        hfield is not updated, for a caller that relaxes the cells before they are shown to the physics)."""
         if mass <= 0.0 or len(jj) == 0:
             return
         w = np.asarray(weights, float)
@@ -214,7 +217,8 @@ class Soil:
         np.add.at(self.loose_mass, (jj, ii), add)
         self.top = max(self.top, float((self.bank_top[jj, ii] + self.loose_mass[jj, ii]
                                         / self.rho_loose[self.loose_mat[jj, ii]]).max()))
-        self._sync_cells(jj, ii)
+        if sync:
+            self.sync_cells(jj, ii)
 
     def ring(self, jj: np.ndarray, ii: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
         """Cells within `width` cells of a cell set but not in it (where a full bucket pushes soil)."""

@@ -17,6 +17,9 @@ from sim.soil import G, Soil, fee_resistance
 DUMP_TIME = 0.6          # s to empty the bucket once it faces down
 TIPPED = -0.3            # the opening's world z component below which contents pour out
 SPILL_RING = 2           # cells around the bucket's footprint that take its overflow
+SPILL_MAX_RISE_M = 0.15  # m: a tick's overflow that would raise its ring more than this spreads wider (the
+                         # dig cycle's heaped loads of scenario2 raise it by at most 0.063 m a tick)
+SPILL_RING_MAX = 64      # cells: the widest such ring
 FEE_SPEED = 0.02         # m/s over which the resistance ramps up from standstill
 
 
@@ -52,6 +55,8 @@ class BucketTool:
         self.load = np.zeros(len(materials))
         self.pour_rate = 0.0  # kg/s while tipped over
         self.releases = 0
+        self.widened_spills = 0   # times a tick's overflow ring was widened (SPILL_MAX_RISE_M)
+        self.spill_window: tuple[int, int, int, int] | None = None   # rows j0:j1, columns i0:i1
         self.mark_ground()
 
     # --- state ------------------------------------------------------------------------------------
@@ -140,9 +145,38 @@ class BucketTool:
         if vol > self.capacity:
             spill = self.load * ((vol - self.capacity) / vol)
             self.load -= spill
-            rj, ri = s.ring(*cut.footprint, SPILL_RING)
-            s.deposit(rj, ri, np.ones(len(rj)), float(spill.sum()), int(np.argmax(spill)))
+            kg, mat = float(spill.sum()), int(np.argmax(spill))
+            rj, ri = self._spill_cells(cut.footprint, kg / float(s.rho_loose[mat]))
+            s.deposit(rj, ri, np.ones(len(rj)), kg, mat)
+            if len(rj):   # the box of the cells spilled on since the last take_spill_window()
+                box = (int(rj.min()), int(rj.max()) + 1, int(ri.min()), int(ri.max()) + 1)
+                w = self.spill_window
+                self.spill_window = box if w is None else (min(w[0], box[0]), max(w[1], box[1]),
+                                                           min(w[2], box[2]), max(w[3], box[3]))
         return CutReport(cut.bank_volume, cut.mass, spill)
+
+    def _spill_cells(self, footprint: tuple[np.ndarray, np.ndarray], volume: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ring round the footprint that takes a tick's overflow of `volume` m^3 (loose): SPILL_RING cells
+        wide, widened (doubling) until it rises at most SPILL_MAX_RISE_M.
+
+        Why: a bucket driven under the surface pushes a whole column aside in one tick; in the narrow ring it
+        would stand metres high and leave the height field. Loose soil would slump at once; the wider ring is
+        that slump's cheap stand-in (a relaxation there cost 5x the physics step)."""
+        s, width = self.soil, SPILL_RING
+        rj, ri = s.ring(*footprint, width)
+        while len(rj) and volume / (len(rj) * s.cell_area) > SPILL_MAX_RISE_M and width < SPILL_RING_MAX:
+            width *= 2
+            rj, ri = s.ring(*footprint, width)
+            self.widened_spills += 1
+        return rj, ri
+
+    def take_spill_window(self, margin: int) -> tuple[slice, slice] | None:
+        """The cells spilled on since the last call, as (rows, columns) grown by margin cells; None if none."""
+        w, self.spill_window = self.spill_window, None
+        if w is None:
+            return None
+        ny, nx = self.soil.shape
+        return slice(max(w[0] - margin, 0), min(w[1] + margin, ny)), slice(max(w[2] - margin, 0), min(w[3] + margin, nx))
 
     # --- dumping ----------------------------------------------------------------------------------
     def pour(self, R: np.ndarray, p: np.ndarray, dt: float) -> float:

@@ -166,3 +166,18 @@ def test_bad_arguments_are_one_line_value_errors(kw, field):
         ExcavationTwinEnv(**kw)
     msg = str(exc.value)
     assert "\n" not in msg and field in msg and msg.startswith(ENV_ID)
+
+
+def test_a_random_policy_no_longer_stacks_the_soil_out_of_the_height_field():
+    """Seed 0's random actions drove a full bucket through bank and the overflow ring left the height field at
+    step 488 (terminated). Spilled overflow now spreads and slumps: the episode goes on, the soil stays low."""
+    e = ExcavationTwinEnv()
+    e.reset(seed=0)
+    rng = np.random.default_rng(0)
+    top0 = float(e.world.soil.height().max())
+    for k in range(1500):
+        _, _, term, _, info = e.step(rng.uniform(-1, 1, 4))
+        assert not term, (k, info.get("instability"))
+    assert e.world.tool.widened_spills > 0                     # the case arose
+    assert float(e.world.soil.height().max()) < top0 + 0.8     # no spike metres high
+    e.close()

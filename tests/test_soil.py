@@ -144,3 +144,27 @@ def test_fee_of_a_smooth_vertical_blade_is_rankine_passive_pressure():
 def test_material_overrides_apply():
     mats = load_materials(overrides={"sand": {"density": 1500.0}})
     assert [m for m in mats if m.name == "sand"][0].density == 1500.0
+
+
+def test_a_ticks_overflow_ring_is_widened_until_it_rises_at_most_the_bound():
+    """A bucket driven under the surface pushes a whole column aside in one tick: in the 2-cell ring it would
+    stand metres high (the soil then left the height field and a random gym policy's episode ended)."""
+    from perception.bucket import Bucket
+    from sim.tool import SPILL_MAX_RISE_M, SPILL_RING, BucketTool
+    s = flat_soil()
+    tool = BucketTool(Bucket.load(), s, MATS)
+    jj, ii = np.mgrid[30:50, 30:45]
+    foot = (jj.ravel(), ii.ravel())
+    narrow = s.ring(*foot, SPILL_RING)
+    small = 0.5 * SPILL_MAX_RISE_M * len(narrow[0]) * s.cell_area        # m^3 that the narrow ring takes
+    assert [len(a) for a in tool._spill_cells(foot, small)] == [len(a) for a in narrow]
+    big = 0.4 * 20 * 15 * s.cell_area                                     # a 0.4 m column of the footprint
+    assert big / (len(narrow[0]) * s.cell_area) > 0.5                     # the narrow ring: over half a metre
+    rj, ri = tool._spill_cells(foot, big)
+    assert big / (len(rj) * s.cell_area) <= SPILL_MAX_RISE_M
+    on_foot = np.zeros(s.shape, bool)
+    on_foot[foot] = True
+    assert not on_foot[rj, ri].any()                                      # never under the bucket itself
+    m0 = s.total_mass()
+    s.deposit(rj, ri, np.ones(len(rj)), 1500.0, NAMES.index("soil"))
+    assert s.total_mass() - m0 == pytest.approx(1500.0, rel=1e-12)

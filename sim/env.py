@@ -148,9 +148,10 @@ class ExcavationTwinEnv(gym.Env):
     ## Episode End
     Terminated when the world cannot go on: the physics diverged (`InstabilityError`) or the soil left the
     height field's range (`ValueError`); the step's `info["instability"]` says why and the step costs
-    `collision_penalty * 100`. (A full bucket drops its overflow in a ring round its footprint; every
-    `SLUMP_EVERY` steps that spill slumps to its angle of repose around the tip, so a bucket driven fast
-    through bank no longer stacks it until it leaves the height field.)
+    `collision_penalty * 100`. (A full bucket drops its overflow in a ring round its footprint, widened so
+    that one tick raises it at most `sim.tool.SPILL_MAX_RISE_M`; every `SLUMP_EVERY` steps the cells spilled
+    on slump towards their angle of repose, so a bucket driven through bank no longer stacks it until it
+    leaves the height field.)
     `reset()` starts again. Truncated by `gymnasium.make`'s TimeLimit at 6000 steps (60 s
     simulated) unless `max_episode_steps` says otherwise.
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.ndimage import label, uniform_filter, uniform_filter1d
+from scipy.ndimage import label, uniform_filter1d
 
 from perception.heightmap import Grid, HeightGrid, fill_holes
 from perception.kinematics import Linkage

@@ -17,7 +17,6 @@ A method that fails (a library error, a diverged or non-finite result) returns a
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np

@@ -21,8 +21,8 @@ from perception.bucket_volume import estimate_bucket_volume
 from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS,
                                  JOINT_STATES, LINKS, SHOW, TF_STATIC, WORLD)
 from perception.kinematics import Linkage
-from perception.machine import Machine
-from pipeline.reading import camera_cloud, static_extrinsic
+from pipeline.reading import camera_cloud, machine_of, static_extrinsic
+from pipeline.occlusion import keep_off_machine, poser_or_note
 from pipeline.recording import JointStateRows, RecordingError, iter_messages
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 from pipeline.viewer import ViewLog, capture_times, downsample
@@ -34,14 +34,6 @@ SLOW_STROKE_M = 3e-3    # a hold whose strokes move more than this across its fr
 SLOW_SWING_RAD = 3e-3
 MOUNT_LINKS = LINKS[1:]  # links whose pose the kinematics gives (house: the swing alone, not a mount here)
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
-
-
-def machine_of(state: RunState) -> Machine:
-    """The machine the recording names (its metadata's machine record), else the project's."""
-    raw = state.metadata.record.get("machine") if state.metadata else None
-    if isinstance(raw, dict):
-        return Machine.from_dict(raw, f"{state.recording}: metadata machine")
-    return Machine.load()
 
 
 def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
@@ -87,7 +79,6 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     lk = Linkage.from_machine(machine_of(state))
     # the arm, its cylinder and the links stand between an arm-mounted (or post) camera and the bucket: their
     # points would enter the registration as bucket
-    from pipeline.occlusion import keep_off_machine, poser_or_note
     poser = poser_or_note(state, pro, exclude=(LINKS[-1],))[0] if state.cfg.self_filter else None
     sd = state.cfg.bucket_disparity_sigma_px / ((fx or np.inf) * state.cfg.bucket_baseline_m)
     ends_a = np.sort(np.asarray(ends + [math.inf]))
@@ -177,8 +168,8 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
     if scans is None:
         return BucketVolumes({}, name, NO_BUCKET_CAM)
     if not scans and state.captures is not None and state.captures.joints is None:
-        return BucketVolumes({}, name, f"no joint states in the recording: the bucket cannot be posed for its "
-                                       f"scans, no bucket volume")
+        return BucketVolumes({}, name, "no joint states in the recording: the bucket cannot be posed for its "
+                                       "scans, no bucket volume")
     digs: dict[int, BucketEstimate] = {}
     acc: float | None = 0.0
     indices = [c.index for c in state.captures.digs] if state.captures else sorted(scans)

@@ -32,9 +32,8 @@ from perception.contract import (CHAMBERS, CYLINDERS, FORCE_INDEX_CYLINDER, LIDA
 from perception.export5d import grid_to_points, write_las, write_ply
 from perception.kinematics import Linkage
 from perception.volume import polygon_mask
-from pipeline.bucket import machine_of
 from pipeline.clouds import CloudError, pointcloud2_fields
-from pipeline.reading import static_extrinsic
+from pipeline.reading import machine_of, static_extrinsic
 from pipeline.occlusion import keep_off_machine, poser_or_note
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.state import DigForce, Map5D, RunState, Segment5D

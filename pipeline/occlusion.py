@@ -26,7 +26,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, 
                                   shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
-from pipeline.bucket import machine_of
+from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
 from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
 from pipeline.viewer import ViewLog, log_part_layers

@@ -16,6 +16,7 @@ import numpy as np
 from perception.contract import (CAPTURE, DIG_EVENTS, JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO,
                                  STEREO_POINTS, TF_STATIC, WORLD)
 from perception.heightmap import Grid
+from perception.machine import Machine
 from perception.occlusion import CameraModel
 from perception.volume import polygon_area, polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_xyz
@@ -228,3 +229,11 @@ def _check_announced(path, events, caps: list[Capture], cut_off: list[int], stat
             raise RecordingError(f"{path}: {DIG_EVENTS}: dig {idx} was followed by dig {later}'s markers but "
                                  f"its capture is missing{_why(status)}")
         later = max(later, idx)
+
+
+def machine_of(state: RunState) -> Machine:
+    """The machine the recording names (its metadata's machine record), else the project's."""
+    raw = state.metadata.record.get("machine") if state.metadata else None
+    if isinstance(raw, dict):
+        return Machine.from_dict(raw, f"{state.recording}: metadata machine")
+    return Machine.load()

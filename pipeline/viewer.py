@@ -42,7 +42,7 @@ from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_IMAGE, BUCKET_CAM_
                                  LIDAR_FRAME, LIDAR_POINTS, PRESSURE_TOPICS, REFERENCE, STEREO_FRAME, STEREO_IMAGE,
                                  STEREO_INFO, STEREO_POINTS, TF, TF_STATIC, WORLD)
 from pipeline.clouds import CloudError, pointcloud2_fields
-from pipeline.reading import quat_matrix
+from pipeline.reading import machine_of, quat_matrix
 from pipeline.recording import JointStateRows, iter_messages
 from pipeline.state import RunState
 
@@ -683,7 +683,6 @@ def _finish(v: ViewLog, recording: Path, st: RunState, monitored: bool, max_poin
             t0: float) -> ViewSummary:
     """The recording's streams, the truth terrain, the info text and the blueprint; the file closed."""
     import rerun.blueprint as rrb
-    from pipeline.bucket import machine_of
     rr, meta = v.rr, st.metadata
     joints = getattr(st.captures, "joints", None) if st.captures is not None else None
     w = _Writer(v, recording, max_points, lidar_period_s, joints)

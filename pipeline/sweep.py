@@ -34,7 +34,7 @@ from sim import ScenarioError, check_recording_size, load_scenario, schema_rows
 SWEEP_KEYS = ("name", "base", "fixed", "grid", "runs", "seeds")
 MAX_RUNS = 10_000        # a grid that expands past this is a typo, not a sweep
 MAX_NAME = 120           # characters of a run folder's name; longer ones end in a hash of the full name
-RAY_CONNECT_S = 30.0     # s a Ray address gets to answer
+RAY_CONNECT_S = 20.0     # s a named Ray address gets to answer (issue 12: its error within 30 s)
 SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 INDEX = re.compile(r"\[(\d+)\]")
 
@@ -324,14 +324,39 @@ def ray_module():
     return ray
 
 
-def connect_ray(address: str, timeout_s: float = RAY_CONNECT_S):
-    """ray, initialised on `address` ('auto': the local cluster, started if none runs), or a SweepError.
+_RAY_PROBE = """
+import sys
+import ray
+ray.init(address=sys.argv[1], log_to_driver=False)
+ray.shutdown()
+print("ok")
+"""
 
-    ray.init runs on the calling (main) thread: initialised from another thread, the driver lost its GCS
-    connection a minute later. A named address is probed over TCP first, so one that does not answer is a
-    one-line error within timeout_s instead of Ray's own retries."""
+
+def _last_line(text: str | bytes | None, limit: int = 300) -> str:
+    """The last non-empty line of a child's output (a traceback's exception line, or Ray's last retry warning
+    without its '[time level pid] file:line:' prefix), squeezed to one line."""
+    if isinstance(text, bytes):
+        text = text.decode(errors="replace")
+    lines = [" ".join(ln.split()) for ln in (text or "").splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    last = re.sub(r"^\[[^\]]*\]\s*\S+:\d+:\s*", "", lines[-1])
+    return last if len(last) <= limit else last[:limit - 3] + "..."
+
+
+def probe_ray(address: str, timeout_s: float = RAY_CONNECT_S) -> bool:
+    """Whether a Ray cluster answers at `address` within timeout_s: True, else a one-line SweepError. For
+    'auto', False where Ray finds no cluster to connect to (so that one is started).
+
+    A named address gets a TCP connection first (a closed port or an unreachable host fails at once, or within
+    10 s). Then ray.init runs in a child process that is killed at the deadline: ray.init itself retries a
+    GCS that does not answer (a wrong service, a hung or stale head node; for 'auto' the one named by
+    RAY_ADDRESS or by the last `ray start`) for many minutes, writing each retry to the process's stderr."""
     import socket
-    ray = ray_module()
+    import subprocess
+    import sys
+    t_end = time.monotonic() + timeout_s
     if address != "auto":
         hostport = address.split("://", 1)[-1]
         host, _, port = hostport.rpartition(":")
@@ -340,23 +365,47 @@ def connect_ray(address: str, timeout_s: float = RAY_CONNECT_S):
                 pass
         except (OSError, ValueError) as exc:
             raise SweepError(f"--ray {address}: cannot connect ({type(exc).__name__}: {exc})") from None
+    left = max(t_end - time.monotonic(), 1.0)
     try:
-        if address == "auto":
-            try:
-                ray.init(address="auto", log_to_driver=False)
-            except ConnectionError:  # no local cluster is running: start one in this process
-                ray.init(log_to_driver=False, include_dashboard=False)
-        else:
+        r = subprocess.run([sys.executable, "-c", _RAY_PROBE, address], capture_output=True, text=True,
+                           timeout=left, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired as exc:
+        said = _last_line(exc.stderr, 200)
+        which = " (the cluster that RAY_ADDRESS or the last `ray start` names; `ray stop` forgets a stale one)" \
+            if address == "auto" else ""
+        raise SweepError(f"--ray {address}: cannot connect (no Ray cluster answered within {timeout_s:.0f} s"
+                         f"{which}{'; Ray: ' + said if said else ''})") from None
+    if r.returncode == 0 and "ok" in r.stdout.split():
+        return True
+    why = _last_line(r.stderr) or f"exit status {r.returncode}"
+    if address == "auto" and why.startswith(ConnectionError.__name__):
+        return False
+    raise SweepError(f"--ray {address}: cannot connect ({why})")
+
+
+def connect_ray(address: str, timeout_s: float = RAY_CONNECT_S):
+    """ray, initialised on `address` ('auto': the local cluster, started if none runs), or a SweepError.
+
+    ray.init runs on the calling (main) thread: initialised from another thread, the driver lost its GCS
+    connection a minute later. The address is probed first (probe_ray), so one that does not answer is a
+    one-line error within timeout_s instead of Ray's own retries."""
+    ray = ray_module()
+    answers = probe_ray(address, timeout_s)
+    try:
+        if answers:
             ray.init(address=address, log_to_driver=False)
+        else:  # 'auto' and no cluster runs: start one in this process
+            ray.init(log_to_driver=False, include_dashboard=False)
     except Exception as exc:  # noqa: BLE001  any refusal of the address becomes one line
         why = " ".join(str(exc).split())[:300] or type(exc).__name__
         raise SweepError(f"--ray {address}: cannot connect ({why})") from None
     return ray
 
 
-def run_ray(jobs: list[dict], address: str, done: Callable[[dict], None]) -> None:
-    """Jobs as Ray tasks (one CPU each) on the cluster at `address`; `done(result)` as each ends."""
-    ray = connect_ray(address)
+def run_ray(jobs: list[dict], address: str, done: Callable[[dict], None], ray=None) -> None:
+    """Jobs as Ray tasks (one CPU each) on the cluster at `address` (`ray`: already connected to it);
+    `done(result)` as each ends."""
+    ray = ray or connect_ray(address)
     remote = ray.remote(num_cpus=1)(execute)
     pending = {remote.remote(j): j for j in jobs}
     try:
@@ -507,10 +556,12 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str
               progress: bool = True) -> SweepResult:
     """Every run of the sweep not yet complete in out, then results.csv, summary.csv/png, failures.json."""
     from tqdm import tqdm
-    out.mkdir(parents=True, exist_ok=True)
     todo, skipped = [], []
     for r in sw.runs:
         (skipped if is_complete(out / r.name) else todo).append(r)
+    # a Ray address that does not answer is bad input: said before anything is written
+    ray = connect_ray(ray_address) if todo and ray_address is not None else None
+    out.mkdir(parents=True, exist_ok=True)
     status: dict[str, dict] = {r.name: {"state": "skipped"} for r in skipped}
     failed: dict[str, str] = {}
     jobs = [{"name": r.name, "scenario_yaml": r.scenario_yaml, "out": str(out / r.name)} for r in todo]
@@ -526,7 +577,7 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str
     try:
         if jobs:
             if ray_address is not None:
-                run_ray(jobs, ray_address, done)
+                run_ray(jobs, ray_address, done, ray)
             else:
                 run_local(jobs, workers or os.cpu_count() or 1, done)
     finally:

@@ -1,5 +1,6 @@
 """Field logs from real rigs (pipeline.logs): the twin's recording rewritten to a rig's topic and frame names in a
-ROS 2 sqlite3 bag gives the same metrics through a topic map; absent topics; joint angles instead of strokes."""
+ROS 2 bag (sqlite3 or MCAP storage) gives the same metrics through a topic map, through run_pipeline and through
+`extwin monitor`; absent topics; joint angles instead of strokes."""
 import json
 
 import numpy as np
@@ -36,13 +37,14 @@ def _rename_frames(msg, old, new):
             tf.child_frame_id = new
 
 
-def rewrite(src, dst, topics, frame=None, joints=None):
-    """The MCAP src as a sqlite3 ROS 2 bag at dst, topics renamed, a frame renamed, joint states rewritten."""
+def rewrite(src, dst, topics, frame=None, joints=None, storage=StoragePlugin.SQLITE3):
+    """The MCAP src as a ROS 2 bag at dst (sqlite3 or MCAP storage), topics renamed, a frame renamed, joint states
+    rewritten."""
     ts = get_typestore(Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(DIG_EVENT_DEF, DIG_EVENT_TYPE))
     first = check_recording(src).first_ns
     conns = {}
-    with Writer(dst, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+    with Writer(dst, version=9, storage_plugin=storage) as w:
         w.set_custom_data("extwin", json.dumps(read_metadata(src)))
         for m in iter_messages(src):
             msg = m.msg
@@ -77,21 +79,70 @@ def rig_bag(short_run, tmp_path_factory):
     return bag, write_map(d / "map.yaml", RIG, {ZED_FRAME: STEREO_FRAME}), d
 
 
-def test_sqlite_bag_through_a_map_gives_the_same_metrics(short_run, rig_bag):
-    bag, tmap, _ = rig_bag
-    assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.db3"))
-    ref = metrics_dict(run_pipeline(short_run["dir"] / "recording.mcap", cfg=MonitorConfig(view=False)))
-    got = metrics_dict(run_pipeline(bag, cfg=MonitorConfig(view=False, topics=tmap)))
+@pytest.fixture(scope="module")
+def rig_mcap_bag(short_run, rig_bag):
+    """The same rewrite into a ROS 2 bag directory with MCAP storage (what `ros2 bag record` writes since Iron)."""
+    _, tmap, d = rig_bag
+    bag = rewrite(short_run["dir"] / "recording.mcap", d / "rig_mcap_bag", RIG, (STEREO_FRAME, ZED_FRAME),
+                  storage=StoragePlugin.MCAP)
+    return bag, tmap, d
+
+
+@pytest.fixture(scope="module")
+def ref_metrics(short_run):
+    """The metrics of monitoring the twin's own recording, which every rewrite is compared with."""
+    return metrics_dict(run_pipeline(short_run["dir"] / "recording.mcap", cfg=MonitorConfig(view=False)))
+
+
+def strip(m):
+    """Every metric but the timings and the container's own bookkeeping."""
+    return json.dumps({k: v for k, v in m.items() if k not in ("timing_s", "recording")}, sort_keys=True,
+                      default=str)
+
+
+def assert_same_metrics(got, ref):
     assert len(ref["digs"]) == 2 and len(got["digs"]) == 2
     for a, b in zip(ref["digs"], got["digs"]):
-        assert a["ground_volume_m3"] is not None
+        assert a["ground_volume_m3"] is not None and a["bucket_volume_m3"] is not None
         assert b["ground_volume_m3"] == pytest.approx(a["ground_volume_m3"], rel=1e-9, abs=1e-12)
         assert b["bucket_volume_m3"] == a["bucket_volume_m3"]
     assert got["occlusion"] == ref["occlusion"]
     assert got["scenario"] == ref["scenario"]
-    # every metric but the timings and the container's own bookkeeping is the same
-    strip = lambda m: {k: v for k, v in m.items() if k not in ("timing_s", "recording")}  # noqa: E731
-    assert json.dumps(strip(got), sort_keys=True, default=str) == json.dumps(strip(ref), sort_keys=True, default=str)
+    assert strip(got) == strip(ref)
+
+
+def test_sqlite_bag_through_a_map_gives_the_same_metrics(rig_bag, ref_metrics):
+    bag, tmap, _ = rig_bag
+    assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.db3"))
+    got = metrics_dict(run_pipeline(bag, cfg=MonitorConfig(view=False, topics=tmap)))
+    assert_same_metrics(got, ref_metrics)
+
+
+def test_mcap_storage_bag_through_a_map_gives_the_same_metrics(rig_mcap_bag, ref_metrics):
+    bag, tmap, _ = rig_mcap_bag
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap" and list(bag.glob("*.mcap")) and not list(bag.glob("*.db3"))
+    assert RIG[STEREO_POINTS] in {t["topic_metadata"]["name"] for t in meta["topics_with_message_count"]}
+    got = metrics_dict(run_pipeline(bag, cfg=MonitorConfig(view=False, topics=tmap)))
+    assert_same_metrics(got, ref_metrics)
+    # the twin's metadata record travels in metadata.yaml's custom_data, as in the sqlite3 bag
+    assert read_metadata(bag) == read_metadata(bag.parent / "rig_bag")
+    assert read_metadata(bag).get("dig_region")
+
+
+def test_extwin_monitor_of_a_bag_through_a_map(rig_mcap_bag, ref_metrics, tmp_path, capsys):
+    """End to end through the CLI entry point: exit 0, metrics.json with the original recording's digs."""
+    bag, tmap, _ = rig_mcap_bag
+    out = tmp_path / "out"
+    assert main(["monitor", str(bag), "--topics", str(tmap), "--out", str(out), "--no-view"]) == 0
+    io = capsys.readouterr()
+    assert str(out / "metrics.json") in io.out and io.err.strip() == ""
+    got = json.loads((out / "metrics.json").read_text())
+    assert [d["index"] for d in got["digs"]] == [d["index"] for d in ref_metrics["digs"]] and len(got["digs"]) == 2
+    for a, b in zip(ref_metrics["digs"], got["digs"]):
+        assert b["ground_volume_m3"] == pytest.approx(a["ground_volume_m3"], rel=1e-9, abs=1e-12)
+        assert b["bucket_volume_m3"] == pytest.approx(a["bucket_volume_m3"], rel=1e-9, abs=1e-12)
+    assert (out / "report.md").is_file() and not (out / "view.rrd").exists()
 
 
 def test_frames_and_topics_renamed_to_the_contract(rig_bag):
@@ -104,14 +155,26 @@ def test_frames_and_topics_renamed_to_the_contract(rig_bag):
     assert ZED_FRAME not in {tf.child_frame_id for tf in seen["/tf_static"].transforms}
 
 
-def test_map_naming_an_absent_topic_is_one_line_exit_2(rig_bag, capsys):
-    bag, _, d = rig_bag
-    bad = write_map(d / "bad.yaml", {**RIG, LIDAR_POINTS: "/ouster/points"})
-    assert main(["monitor", str(bag), "--topics", str(bad), "--out", str(d / "out_bad"), "--no-view"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err
-    assert "topics.lidar_points = /ouster/points" in err and "/velodyne_points" in err and RIG[STEREO_POINTS] in err
-    assert not (d / "out_bad" / "metrics.json").exists()
+@pytest.mark.parametrize("container", ["sqlite3 bag", "mcap bag", "mcap file"])
+def test_map_naming_an_absent_topic_is_one_line_exit_2(container, short_run, request, tmp_path, capsys):
+    """Through the CLI: exit 2, one line naming the map, the absent topic and the topics the log does have."""
+    if container == "mcap file":  # the twin's own recording, read through a map of its contract names
+        log, topics = short_run["dir"] / "recording.mcap", {k: k for k in RIG}
+    else:
+        log, _, _ = request.getfixturevalue("rig_bag" if container == "sqlite3 bag" else "rig_mcap_bag")
+        topics = RIG
+    bad = write_map(tmp_path / "bad.yaml", {**topics, LIDAR_POINTS: "/ouster/points"})
+    out = tmp_path / "out_bad"
+    assert main(["monitor", str(log), "--topics", str(bad), "--out", str(out), "--no-view"]) == 2
+    io = capsys.readouterr()
+    lines = io.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), io.err
+    err = lines[0]
+    assert "Traceback" not in io.err + io.out
+    assert str(bad) in err and "topics.lidar_points = /ouster/points" in err and str(log) in err
+    # the topics the log does have, its LiDAR among them
+    assert "the log has: " in err and topics[LIDAR_POINTS] in err and topics[STEREO_POINTS] in err
+    assert not out.exists()
 
 
 def test_bag_without_a_map_lists_the_log_topics(rig_bag):

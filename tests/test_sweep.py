@@ -3,6 +3,11 @@ resumes, a failing run among good ones, the rows against a single `extwin run`, 
 import csv
 import importlib.util
 import json
+import socket
+import sys
+import threading
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -25,10 +30,18 @@ def write(tmp_path: Path, data: dict, name: str = "sw.yaml") -> Path:
 
 
 def one_line_error(path: Path, capsys, *extra) -> str:
-    assert main(["sweep", str(path), "--quiet", *extra]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and err.startswith("error: ")
-    return err
+    """`extwin sweep` on bad input: exit 2, one non-empty line on stderr (no traceback), nothing written."""
+    out = path.parent / "out_of_a_bad_sweep"
+    argv = ["sweep", str(path), "--quiet", *extra] + ([] if "--out" in extra else ["--out", str(out)])
+    assert main(argv) == 2
+    if "--out" in extra:
+        out = Path(extra[extra.index("--out") + 1])
+    io = capsys.readouterr()
+    lines = io.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and lines[0].strip() != "error:", io.err
+    assert "Traceback" not in io.err + io.out
+    assert not out.exists()
+    return lines[0]
 
 
 @pytest.mark.parametrize("data, field", [
@@ -157,11 +170,12 @@ def test_the_process_pool_reports_each_failure(tmp_path, capsys):
     assert all("UnreachableDig" in e for e in failures.values())
 
 
-@pytest.mark.skipif(HAS_RAY, reason="Ray is installed: the missing-Ray message cannot be shown")
-def test_ray_missing_is_one_line_naming_the_extra(tmp_path, capsys):
+def test_ray_missing_is_one_line_naming_the_extra(tmp_path, capsys, monkeypatch):
+    # run everywhere: where Ray is installed, it is hidden from the import (a None entry makes `import ray` fail)
+    monkeypatch.setitem(sys.modules, "ray", None)
     p = write(tmp_path, {"base": "default", "fixed": TINY})
     err = one_line_error(p, capsys, "--ray", "auto", "--out", str(tmp_path / "out"))
-    assert "pip install '.[ray]'" in err and not (tmp_path / "out").exists()
+    assert "pip install '.[ray]'" in err and "--ray" in err
 
 
 @pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]'): the Ray sweep is not run")
@@ -176,13 +190,74 @@ def test_a_sweep_on_a_local_ray_matches_the_local_one(tiny_sweep, tmp_path):
     assert [d["ground_volume_m3"] for d in a] == [d["ground_volume_m3"] for d in b]
 
 
-@pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install '.[ray]')")
-def test_a_ray_address_that_does_not_answer_is_one_line(tmp_path, capsys):
-    import time
+def closed_port() -> int:
+    """A local TCP port that nothing listens on (bound, then closed)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_ray_address_that_refuses_is_one_line_within_30_s(tmp_path, capfd):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the --ray address check is not run")
     p = write(tmp_path, {"base": "default", "fixed": TINY})
+    addr = f"127.0.0.1:{closed_port()}"
     t0 = time.monotonic()
-    err = one_line_error(p, capsys, "--ray", "127.0.0.1:1", "--out", str(tmp_path / "out"))
-    assert time.monotonic() - t0 < 40 and "--ray 127.0.0.1:1: cannot connect" in err
+    err = one_line_error(p, capfd, "--ray", addr, "--out", str(tmp_path / "out"))
+    assert time.monotonic() - t0 < 30
+    assert f"--ray {addr}: cannot connect" in err and "refused" in err
+
+
+@contextmanager
+def silent_server():
+    """A TCP port that takes every connection and never writes a byte (a wrong service, a hung head node);
+    yields (port, the connections it took). On all interfaces: Ray rewrites 127.0.0.1 to the node's own
+    address before it connects."""
+    with socket.create_server(("0.0.0.0", 0), backlog=64) as srv:
+        srv.settimeout(0.2)
+        accepted, stop = [], threading.Event()
+
+        def hold():
+            while not stop.is_set():
+                try:
+                    accepted.append(srv.accept()[0])
+                except OSError:
+                    pass
+        th = threading.Thread(target=hold, daemon=True)
+        th.start()
+        try:
+            yield srv.getsockname()[1], accepted
+        finally:
+            stop.set()
+            th.join(5)
+            for c in accepted:
+                c.close()
+
+
+def test_a_ray_address_that_accepts_but_never_answers_is_one_line_within_30_s(tmp_path, capfd):
+    """ray.init alone retries such an address for many minutes, writing each retry to stderr."""
+    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the --ray address check is not run")
+    p = write(tmp_path, {"base": "default", "fixed": TINY})
+    with silent_server() as (port, accepted):
+        addr = f"127.0.0.1:{port}"
+        t0 = time.monotonic()
+        err = one_line_error(p, capfd, "--ray", addr, "--out", str(tmp_path / "out"))
+        wall = time.monotonic() - t0
+    assert accepted  # it was reached: the error is the silence, not a refusal
+    assert wall < 30 and f"--ray {addr}: cannot connect" in err and "answered within" in err, (wall, err)
+
+
+def test_ray_auto_naming_a_cluster_that_never_answers_is_one_line_within_30_s(tmp_path, capfd, monkeypatch):
+    """`--ray auto` connects to RAY_ADDRESS (or the last `ray start`'s cluster, which a killed head node leaves
+    behind); one that does not answer is the same one line, not a hang."""
+    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the --ray address check is not run")
+    p = write(tmp_path, {"base": "default", "fixed": TINY})
+    with silent_server() as (port, accepted):
+        monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+        t0 = time.monotonic()
+        err = one_line_error(p, capfd, "--ray", "auto", "--out", str(tmp_path / "out"))
+        wall = time.monotonic() - t0
+    assert accepted
+    assert wall < 30 and "--ray auto: cannot connect" in err and "RAY_ADDRESS" in err, (wall, err)
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from perception.contract import CYLINDERS
+from perception.files import read_yaml
 
 
 @dataclass(frozen=True)
@@ -60,10 +60,7 @@ class Machine:
             from models import MACHINE_YAML
             path = MACHINE_YAML
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as exc:
-            raise ValueError(f"{path}: cannot read machine parameters ({exc})") from None
+        data = read_yaml(path, ValueError, "machine table")
         for key in ("pins", "cylinders", "boom_foot_in_house", "link_lengths", "joint_limits_deg"):
             if not isinstance(data, dict) or key not in data:
                 raise ValueError(f"{path}: missing key '{key}'")

@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-import yaml
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from perception.contract import (BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CHAMBERS, CYLINDERS,
@@ -40,6 +39,7 @@ from perception.contract import (BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_P
                                  LIDAR_POINTS, METADATA, STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC,
                                  pressure_topic)
 from pipeline import recording as rec
+from perception.files import read_yaml
 from pipeline.recording import RecordingError, RecordingStatus, Stamped
 
 # map key -> contract topic
@@ -75,12 +75,7 @@ class TopicMap:
     def load(cls, path: str | Path) -> "TopicMap":
         """A topic map from YAML (module docstring); a bad file or field is a one-line RecordingError."""
         p = Path(path)
-        try:
-            raw = yaml.safe_load(p.read_text())
-        except OSError as exc:
-            raise RecordingError(f"{path}: cannot read the topic map ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise RecordingError(f"{path}: not YAML ({str(exc).splitlines()[0]})") from None
+        raw = read_yaml(p, RecordingError, "topic map")
         if not isinstance(raw, dict):
             raise RecordingError(f"{path}: expected a mapping with topics, frames, joints")
         extra = set(raw) - {"topics", "frames", "joints"}

@@ -29,6 +29,7 @@ from typing import Any, Callable
 
 import yaml
 
+from perception.files import read_yaml
 from sim import ScenarioError, check_recording_size, load_scenario, schema_rows
 
 SWEEP_KEYS = ("name", "base", "fixed", "grid", "runs", "seeds")
@@ -163,13 +164,7 @@ def _base_path(base: Any, src: Path) -> Path:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file: every run's scenario is built and checked before anything runs."""
     src = Path(path)
-    try:
-        raw = yaml.safe_load(src.read_text())
-    except OSError as exc:
-        raise SweepError(f"{src}: cannot read ({exc.strerror or type(exc).__name__})") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise SweepError(f"{src}: not valid YAML{f' at line {mark.line + 1}' if mark else ''}") from None
+    raw = read_yaml(src, SweepError, "sweep")
     if not isinstance(raw, dict):
         raise SweepError(f"{src}: expected a mapping with base, grid or runs, and seeds")
     for k in raw:

@@ -12,13 +12,11 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
+from perception.files import read_yaml
 from sim.soil import MATERIAL_KEYS
 
 
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the soil, hfield and camera mesh stay within a few GB
-MAX_FILE_BYTES = 1_000_000  # a scenario is a few kB of YAML; anything far larger is not one
 MIN_CAMERA_AXIS_M = 0.05   # the camera's look_at must lie at least this far from its position
 BUCKET_CAM_MOUNTS = ("post", "arm")
 STEREO_MODES = ("burst", "continuous")
@@ -347,23 +345,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         from models import SCENARIOS_DIR
         path = SCENARIOS_DIR / "default.yaml"
     path = Path(path)
-    try:
-        if not path.exists():
-            raise ScenarioError(f"{path}: no such scenario file")
-        if not path.is_file():  # a folder, or a FIFO that would block the read
-            raise ScenarioError(f"{path}: not a regular file")
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise ScenarioError(f"{path}: {path.stat().st_size:,} bytes is too large for a scenario "
-                                f"(at most {MAX_FILE_BYTES:,})")
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark else ""
-        raise ScenarioError(f"{path}: not valid YAML{at}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read ({exc.__class__.__name__})") from None
-    except RecursionError:
-        raise ScenarioError(f"{path}: nested too deeply to be a scenario") from None
+    raw = read_yaml(path, ScenarioError, "scenario")
     sc = _build(Scenario, raw, "", str(path))
     _check(sc, str(path))
     return sc

@@ -351,3 +351,30 @@ def test_a_camera_that_cannot_see_the_digs_is_refused_before_the_run(tmp_path, s
     with pytest.raises(ScenarioError, match=says) as e:
         load_scenario(path)
     assert str(path) in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("what", ["scenario", "sweep", "topic map", "machine table"])
+def test_every_yaml_file_is_read_with_the_same_one_line_errors(tmp_path, what):
+    """The four readers share perception.files.read_yaml: each bad file names itself and what is wrong."""
+    from pipeline.logs import TopicMap
+    from pipeline.sweep import load_sweep
+    from perception.machine import Machine
+    from sim import ScenarioError, load_scenario
+    from pipeline.recording import RecordingError
+    from pipeline.sweep import SweepError
+    load, err = {"scenario": (load_scenario, ScenarioError), "sweep": (load_sweep, SweepError),
+                 "topic map": (TopicMap.load, RecordingError), "machine table": (Machine.load, ValueError)}[what]
+    bad = tmp_path / "bad.yaml"
+    cases = [(tmp_path / "absent.yaml", f"absent.yaml: no such {what} file"), (tmp_path, "not a regular file")]
+    for path, says in cases + [("broken", "bad.yaml: not valid YAML at line 2"), ("bytes", "bad.yaml: cannot read the"),
+                               ("big", "is too large for a")]:
+        if path == "broken":
+            bad.write_text("a: 1\n  b: [\n")
+        elif path == "bytes":
+            bad.write_bytes(b"a: \xff\xfe\n")
+        elif path == "big":
+            bad.write_text("# " + "x" * 1_000_001 + "\n")
+        with pytest.raises(err) as exc:
+            load(bad if isinstance(path, str) else path)
+        msg = str(exc.value)
+        assert says in msg and "\n" not in msg, msg

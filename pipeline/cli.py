@@ -168,7 +168,8 @@ def _sweep(args) -> int:
         if args.ray is not None:
             from pipeline.sweep import ray_module
             ray_module()  # a missing Ray fails now, before anything runs
-        res = run_sweep(sw, out, workers=args.workers, ray_address=args.ray, progress=not args.quiet)
+        res = run_sweep(sw, out, workers=args.workers, ray_address=args.ray, progress=not args.quiet,
+                        view=args.view)
     except SweepError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -177,7 +178,8 @@ def _sweep(args) -> int:
     print(summary_table(sw, res.summary))
     for name, err in res.failed.items():
         print(f"failed: {name}: {err}")
-    print(f"wrote {out / 'results.csv'}, {out / 'summary.csv'}, {out / 'summary.png'}, {out / 'failures.json'}")
+    png = f"{out / 'summary.png'}, " if res.plotted else ""
+    print(f"wrote {out / 'results.csv'}, {out / 'summary.csv'}, {png}{out / 'failures.json'}")
     return 1 if res.failed else 0
 
 
@@ -516,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
                         "pip install '.[ray]'")
     p.add_argument("--out", default=None, help="output folder (default: runs/sweeps/<sweep name>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--view", action="store_true",
+                   help="write each run's view.rrd too (off: a view per run costs ~12 %% of its time and 40-80 MB)")
     p.set_defaults(func=_sweep)
     p = sub.add_parser("monitor", help="monitor a recording (twin or field log)")
     p.add_argument("recording", help="recording.mcap, a ROS 2 bag (folder or .db3; sqlite3 or MCAP storage) or a "

@@ -36,6 +36,7 @@ from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import machine_of, static_extrinsic
 from pipeline.occlusion import keep_off_machine, poser_or_note
 from pipeline.recording import RecordingError, iter_messages, load_proprio
+from pipeline.scoring import read_truth_terrain
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
 from pipeline.viewer import ViewLog, capture_times, colormap, map_image, value_range
 
@@ -316,10 +317,9 @@ def map5d_truth(state: RunState) -> dict | None:
                 out["contact_point"][d["index"]] = [float(v) for v in d["contact_point"]]
     npz = state.truth_path.with_name("truth_terrain.npz")
     if mp.grid is not None and npz.is_file():
-        z = np.load(npz)
-        mat = np.asarray(z["material"])[-1]
-        names = [str(s) for s in z["material_names"]]
-        x0, y0, cell = float(z["x0"]), float(z["y0"]), float(z["cell"])
+        tt = read_truth_terrain(npz)
+        mat, names = tt["material"][-1], tt["names"]
+        x0, y0, cell = tt["x0"], tt["y0"], tt["cell"]
         X, Y = mp.grid.grid.centres()
         top = mat[np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1),
                   np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)]

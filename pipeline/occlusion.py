@@ -28,6 +28,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, 
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
+from pipeline.scoring import read_truth_terrain
 from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
 from pipeline.viewer import ViewLog, log_part_layers
 
@@ -334,11 +335,8 @@ def true_heights(state: RunState):
     npz = state.truth_path.with_name("truth_terrain.npz")
     if not npz.is_file():
         return None
-    try:
-        with np.load(npz) as z:
-            x0, y0, cell, H = float(z["x0"]), float(z["y0"]), float(z["cell"]), np.asarray(z["height"], float)
-    except (OSError, KeyError, ValueError) as exc:
-        raise RecordingError(f"{npz}: unreadable ({exc.__class__.__name__}: {exc})") from None
+    tt = read_truth_terrain(npz)
+    x0, y0, cell, H = tt["x0"], tt["y0"], tt["cell"], tt["height"]
     X, Y = state.region.grid.centres()
     fi, fj = (X - x0) / cell, (Y - y0) / cell
     i0, j0 = np.clip(np.floor(fi).astype(int), 0, H.shape[2] - 2), np.clip(np.floor(fj).astype(int), 0, H.shape[1] - 2)

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 
@@ -46,6 +48,19 @@ def parse_truth(path, data) -> Truth:
             raise RecordingError(f"{path}: digs[{k}].index: dig {d['index']} appears twice")
         out[d["index"]] = TruthDig(**{key: d[key] for key in TRUTH_FIELDS})
     return Truth(out)
+
+
+def read_truth_terrain(npz: Path) -> dict:
+    """truth_terrain.npz: height (K, ny, nx) m per state (the reference, then after each dig), material (K, ny,
+    nx) indices into names, x0, y0, cell (m); a RecordingError naming the file otherwise."""
+    try:
+        with np.load(npz) as z:
+            return {"height": np.asarray(z["height"], float), "material": np.asarray(z["material"]),
+                    "x0": float(z["x0"]), "y0": float(z["y0"]), "cell": float(z["cell"]),
+                    "names": [str(n) for n in z["material_names"]]}
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        why = f"no field {exc}" if isinstance(exc, KeyError) else f"{exc.__class__.__name__}: {exc}"
+        raise RecordingError(f"{npz}: unreadable truth terrain ({why})") from None
 
 
 def read_truth(state: RunState) -> Truth:

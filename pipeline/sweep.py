@@ -264,13 +264,15 @@ def simulate_and_monitor(sc, stage: Path, progress: bool = False, view: bool = T
     return res, st
 
 
-def is_complete(run_dir: Path) -> bool:
-    """Whether a run folder holds a finished run: a metrics.json that parses, with its digs."""
+def is_complete(run_dir: Path, scenario_yaml: str | None = None) -> bool:
+    """Whether a run folder holds a finished run: a metrics.json that parses, with its digs, and (given the
+    run's scenario) the same scenario.yaml: a run of an edited base or `fixed` is not the run asked for."""
     try:
         m = json.loads((run_dir / "metrics.json").read_text())
+        same = scenario_yaml is None or (run_dir / "scenario.yaml").read_text() == scenario_yaml
     except (OSError, ValueError):
         return False
-    return isinstance(m, dict) and isinstance(m.get("digs"), list) and "timing_s" in m
+    return same and isinstance(m, dict) and isinstance(m.get("digs"), list) and "timing_s" in m
 
 
 def execute(job: dict) -> dict:
@@ -425,8 +427,8 @@ def result_rows(sw: Sweep, out: Path, status: dict[str, dict]) -> list[dict]:
         base = {"run": r.name, "seed": r.seed, **{k: _cell(r.overrides.get(k)) for k in sw.keys}}
         st = status.get(r.name, {})
         path = out / r.name / "metrics.json"
-        if not is_complete(out / r.name):
-            rows.append({**base, "status": "failed", "error": st.get("error") or "no metrics.json"})
+        if not is_complete(out / r.name, r.scenario_yaml):   # a failed rerun of an edited run keeps its old folder
+            rows.append({**base, "status": "failed", "error": st.get("error") or "no metrics.json of this scenario"})
             continue
         m = json.loads(path.read_text())
         t = m.get("timing_s", {})
@@ -545,21 +547,27 @@ class SweepResult:
     failed: dict[str, str]
     summary: list[dict]
     out: Path
+    plotted: bool = False           # summary.png written (there was something to plot)
 
 
 def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str | None = None,
-              progress: bool = True) -> SweepResult:
-    """Every run of the sweep not yet complete in out, then results.csv, summary.csv/png, failures.json."""
+              progress: bool = True, view: bool = False) -> SweepResult:
+    """Every run of the sweep not yet complete in out, then results.csv, summary.csv/png, failures.json; with
+    view, each run's view.rrd too."""
     from tqdm import tqdm
     todo, skipped = [], []
     for r in sw.runs:
-        (skipped if is_complete(out / r.name) else todo).append(r)
+        (skipped if is_complete(out / r.name, r.scenario_yaml) else todo).append(r)
     # a Ray address that does not answer is bad input: said before anything is written
     ray = connect_ray(ray_address) if todo and ray_address is not None else None
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:   # a file there, no permission, a read-only file system
+        raise SweepError(f"{out}: --out: cannot make the sweep's folder ({exc.strerror or type(exc).__name__})") \
+            from None
     status: dict[str, dict] = {r.name: {"state": "skipped"} for r in skipped}
     failed: dict[str, str] = {}
-    jobs = [{"name": r.name, "scenario_yaml": r.scenario_yaml, "out": str(out / r.name)} for r in todo]
+    jobs = [{"name": r.name, "scenario_yaml": r.scenario_yaml, "out": str(out / r.name), "view": view} for r in todo]
     bar = tqdm(total=len(sw.runs), initial=len(skipped), unit="run", disable=not progress, desc=sw.name)
 
     def done(res: dict) -> None:
@@ -581,7 +589,7 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str
     write_csv(out / "results.csv", rows)
     summary = summarize(sw, rows)
     write_csv(out / "summary.csv", summary)
-    plot_summary(sw, summary, out / "summary.png")
+    plotted = plot_summary(sw, summary, out / "summary.png")
     (out / "failures.json").write_text(json.dumps(failed, indent=1))
     return SweepResult([r.name for r in todo if r.name not in failed], [r.name for r in skipped], failed, summary,
-                       out)
+                       out, plotted)

@@ -247,13 +247,12 @@ class ViewLog:
             self._truth = None
             npz = self.truth_terrain_path
             if npz is not None and Path(npz).is_file():
+                from pipeline.recording import RecordingError
+                from pipeline.scoring import read_truth_terrain   # (scoring's view hook imports this module)
                 try:
-                    z = dict(np.load(npz))
-                    self._truth = {"height": np.asarray(z["height"], float), "material": np.asarray(z["material"]),
-                                   "x0": float(z["x0"]), "y0": float(z["y0"]), "cell": float(z["cell"]),
-                                   "names": [str(n) for n in z["material_names"]]}
-                except (OSError, KeyError, ValueError) as exc:
-                    self.notes.append(f"{npz}: not drawn ({exc.__class__.__name__})")
+                    self._truth = read_truth_terrain(Path(npz))
+                except RecordingError as exc:
+                    self.notes.append(f"not drawn: {exc}")
         return self._truth
 
     def truth_on(self, k: int, g) -> np.ndarray | None:

@@ -181,3 +181,22 @@ def test_a_random_policy_no_longer_stacks_the_soil_out_of_the_height_field():
     assert e.world.tool.widened_spills > 0                     # the case arose
     assert float(e.world.soil.height().max()) < top0 + 0.8     # no spike metres high
     e.close()
+
+
+def test_the_scripted_dig_policy_moves_the_built_in_cycles_volume_within_10_percent(capsys):
+    """experiments/scripted_dig_policy.py on one dig of the default scenario: its exit code is the 10 % check."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "experiments" / "scripted_dig_policy.py"
+    spec = importlib.util.spec_from_file_location("scripted_dig_policy", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    code = mod.main(["default", "--digs", "1"])
+    text = capsys.readouterr().out
+    line = next(l for l in text.splitlines() if l.startswith("moved volume"))
+    pct = float(line.split("cycle ")[1].split("%")[0])
+    assert code == 0 and abs(pct) <= 10.0, text
+    import re
+    moved = [float(re.findall(r"-?\d+\.\d+", l)[0]) for l in text.splitlines()
+             if l.startswith(("scripted policy", "built-in"))]
+    assert len(moved) == 2 and min(moved) > 0.005, text    # both really moved soil (1 dig: ~0.02 m^3)

@@ -147,6 +147,43 @@ def test_a_rerun_skips_the_finished_runs(tiny_sweep, capsys):
     assert [r["status"] for r in rows] == ["skipped", "skipped", "failed"]
 
 
+def test_a_rerun_of_an_edited_sweep_does_not_take_the_old_runs_for_its_own(tiny_sweep, tmp_path, capsys):
+    """Same run names, another `fixed`: the finished folders hold another scenario, so they are run again (here
+    the edit makes every run fail before its first tick) and the old results are neither listed nor touched."""
+    import shutil
+    out = tmp_path / "out"
+    shutil.copytree(tiny_sweep["out"], out)
+    data = yaml.safe_load(tiny_sweep["path"].read_text())
+    data["fixed"] = {**data["fixed"], "digs[0].drag_length": 1.5}
+    p = write(tmp_path, data)
+    good = ["disparity_sigma_px=0.1__seed=3", "disparity_sigma_px=0.2__seed=3"]
+    before = {g: (out / g / "metrics.json").read_bytes() for g in good}
+    capsys.readouterr()
+    assert main(["sweep", str(p), "--workers", "1", "--out", str(out), "--quiet"]) == 1
+    assert "3 runs: 0 succeeded now, 0 already complete (skipped), 3 failed" in capsys.readouterr().out
+    rows = read_csv(out / "results.csv")
+    assert [r["status"] for r in rows] == ["failed"] * 3 and all("UnreachableDig" in r["error"] for r in rows)
+    assert {g: (out / g / "metrics.json").read_bytes() for g in good} == before   # never corrupted
+
+
+def test_view_is_written_per_run_only_when_asked(tiny_sweep, tmp_path):
+    assert not list(tiny_sweep["out"].glob("*/view.rrd"))          # the default: no view per run
+    p = write(tmp_path, {"name": "one", "base": "default", "fixed": TINY, "seeds": [3]})
+    assert main(["sweep", str(p), "--workers", "1", "--out", str(tmp_path / "o"), "--quiet", "--view"]) == 0
+    views = list((tmp_path / "o").glob("*/view.rrd"))
+    assert len(views) == 1 and views[0].stat().st_size > 100_000
+
+
+def test_out_on_a_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "taken"
+    f.write_text("keep me")
+    p = write(tmp_path, {"base": "default", "fixed": TINY, "seeds": [3]})
+    assert main(["sweep", str(p), "--out", str(f), "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "--out" in err[0] and str(f) in err[0] and "Traceback" not in err[0], err
+    assert f.read_text() == "keep me"
+
+
 def test_the_rows_match_a_single_extwin_run(tiny_sweep, tmp_path):
     out = tiny_sweep["out"]
     g = "disparity_sigma_px=0.2__seed=3"

@@ -70,6 +70,8 @@ def test_view_holds_the_entities_timeline_and_blueprint(monitored):
     expected |= {f"/series/pressure/{c}_{s}" for c in ("boom", "arm", "bucket") for s in ("head", "rod")}
     assert expected <= paths, sorted(expected - paths)
     assert any(p.startswith("/maps/map5d/") for p in paths)   # the 5D map's layers, from its own stage
+    assert {"/maps/occlusion/reference_labels", "/maps/occlusion/digs/dig_0/labels"} <= paths, \
+        sorted(p for p in paths if "occlusion" in p)             # and the occlusion stage's
 
 
 def test_series_and_dig_scalars_match_the_recording_and_metrics(monitored, short_run):
@@ -243,3 +245,22 @@ def test_a_failed_stage_closes_the_view_and_no_hook_runs_without_an_output_folde
     calls.clear()
     st = run_pipeline(rec, stages=[s for s in stages if s.adds != "calibration"])
     assert calls == [] and st.viewlog is None and not (tmp_path / "view.rrd").exists()
+
+
+def test_a_truncated_truth_terrain_is_a_note_in_the_view_and_one_line_for_scoring(short_run, tmp_path, capsys):
+    import shutil
+    from pipeline.cli import main
+    from pipeline.recording import RecordingError
+    from pipeline.scoring import read_truth_terrain
+    d = tmp_path / "run"
+    d.mkdir()
+    shutil.copy(short_run["dir"] / "recording.mcap", d / "recording.mcap")
+    good = (short_run["dir"] / "truth_terrain.npz").read_bytes()
+    (d / "truth_terrain.npz").write_bytes(good[: len(good) // 3])
+    with pytest.raises(RecordingError, match=r"truth_terrain.npz: unreadable truth terrain") as exc:
+        read_truth_terrain(d / "truth_terrain.npz")
+    assert "\n" not in str(exc.value)
+    out = tmp_path / "v.rrd"
+    assert main(["view", str(d / "recording.mcap"), "--out", str(out)]) == 0   # the recording is still shown
+    text = _rows(_chunks(out)["/info/viewer"], "TextDocument:text")[0][0]
+    assert "not drawn" in text and "unreadable truth terrain" in text

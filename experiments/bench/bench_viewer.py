@@ -47,8 +47,9 @@ def main() -> int:
             w, c, s = timed(lambda: write_recording_view(rec, d / f"view_{k}.rrd", st, npz))
             rows.append((k, w, c, s))
         size = (d / "view_warm.rrd").stat().st_size
+        rec_mb = rec.stat().st_size / 1e6   # (a recording simulated here goes with the temporary folder)
     digs = len(st.captures.digs) if st.captures else 0
-    print(f"{rec} ({rec.stat().st_size / 1e6:.0f} MB, {digs} digs{', scored' if truth else ''}):")
+    print(f"{rec} ({rec_mb:.0f} MB, {digs} digs{', scored' if truth else ''}):")
     print(f"  monitoring without the view: {w_mon:.2f} s wall, {c_mon:.2f} s CPU "
           f"(estimation stages {st.timing_s.get('pipeline', float('nan')):.2f} s)")
     for k, w, c, s in rows:

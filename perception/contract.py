@@ -34,6 +34,13 @@ def pressure_topic(cylinder: str, chamber: str) -> str:
 
 
 PRESSURE_TOPICS = {pressure_topic(c, s): (c, s) for c in CYLINDERS for s in CHAMBERS}
+# each stream's ROS 2 message type (a field log's topic map is checked against its log's types)
+_CLOUD, _IMAGE, _INFO, _TFM = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo",
+                               "tf2_msgs/msg/TFMessage")
+TOPIC_TYPES = {STEREO_POINTS: _CLOUD, BUCKET_CAM_POINTS: _CLOUD, LIDAR_POINTS: _CLOUD,
+               JOINT_STATES: "sensor_msgs/msg/JointState", STEREO_IMAGE: _IMAGE, BUCKET_CAM_IMAGE: _IMAGE,
+               STEREO_INFO: _INFO, BUCKET_CAM_INFO: _INFO, TF: _TFM, TF_STATIC: _TFM,
+               **{t: "sensor_msgs/msg/FluidPressure" for t in PRESSURE_TOPICS}}
 
 # --- frames ------------------------------------------------------------------------------------------
 WORLD = "world"

@@ -218,16 +218,31 @@ def _view_file(args) -> Path:
     elif path.suffix == ".rrd":
         rrd = path
     else:
-        from pipeline.viewer import write_recording_view
-        check_recording(path)   # not MCAP, empty, or nothing readable: one line before anything is written
+        import os
         import tempfile
         import zlib
+        from pipeline.viewer import write_recording_view
+        status = check_recording(path)   # not MCAP, empty, or nothing readable: one line before anything is written
         # one file per recording path (not per call): viewing it again replaces it instead of piling up copies
         rrd = Path(args.out) if args.out else Path(tempfile.gettempdir()) / \
             f"extwin-view-{path.stem}-{zlib.crc32(str(path.resolve()).encode()):08x}.rrd"
-        rrd.parent.mkdir(parents=True, exist_ok=True)
-        s = write_recording_view(path, rrd, truth_terrain=path.with_name("truth_terrain.npz"))
-        print(f"wrote {rrd} from {path} in {s.wall_s:.1f} s (no monitoring: extwin monitor adds its layers)")
+        if rrd.exists() and (rrd.is_dir() or rrd.resolve() == path.resolve()):
+            raise ValueError(f"{rrd}: --out: " + ("a folder; name the .rrd file to write" if rrd.is_dir() else
+                                                  "is the recording itself; name another file"))
+        try:
+            rrd.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"{rrd}: --out: cannot make its folder ({exc.strerror or type(exc).__name__})") from None
+        part = rrd.with_name(f".{rrd.name}.partial-{os.getpid()}")   # an earlier view stays until this one is whole
+        try:
+            s = write_recording_view(path, part, truth_terrain=path.with_name("truth_terrain.npz"))
+            os.replace(part, rrd)
+        except RuntimeError as exc:   # rerun's file sink: the folder is not writable
+            raise ValueError(f"{rrd}: --out: cannot write it ({exc})") from None
+        finally:
+            part.unlink(missing_ok=True)
+        note = f"; {status.notice()}" if status.notice() else ""
+        print(f"wrote {rrd} from {path} in {s.wall_s:.1f} s (no monitoring: extwin monitor adds its layers){note}")
         return rrd
     with open(rrd, "rb") as fh:
         if fh.read(4) not in (b"RRF2", b"RRF0", b"RRIS"):   # the rerun file magics

@@ -10,7 +10,7 @@ A topic map (YAML, `TopicMap.load`) names the log's topics for the contract's st
 and says whether the joint states are strokes (m) or joint angles (rad, perception.kinematics' convention,
 converted to strokes with `Linkage.strokes`)::
 
-    topics:            # required: stereo_points, joint_states, pressures (all six), lidar_points
+    topics:            # required: stereo_points, joint_states; pressures (all six) and lidar_points where the rig has them
       stereo_points: /zed/zed_node/point_cloud/cloud_registered
       joint_states: /rig/joint_states
       pressures: {boom/head: /rig/boom/p_head, boom/rod: ..., arm/head: ..., arm/rod: ..., bucket/head: ...,
@@ -36,7 +36,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from perception.contract import (BUCKET_CAM_IMAGE, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CHAMBERS, CYLINDERS,
                                  DIG_EVENT_DEF, DIG_EVENT_TYPE, DIG_EVENTS, JOINT_NAMES, JOINT_STATES,
-                                 LIDAR_POINTS, METADATA, STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC,
+                                 LIDAR_POINTS, METADATA, STEREO_IMAGE, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC, TOPIC_TYPES,
                                  pressure_topic)
 from pipeline import recording as rec
 from perception.files import read_yaml
@@ -47,7 +47,7 @@ TOPIC_KEYS = {"stereo_points": STEREO_POINTS, "joint_states": JOINT_STATES, "lid
               "stereo_image": STEREO_IMAGE, "stereo_info": STEREO_INFO, "bucket_cam_points": BUCKET_CAM_POINTS,
               "bucket_cam_image": BUCKET_CAM_IMAGE, "bucket_cam_info": BUCKET_CAM_INFO, "tf_static": TF_STATIC,
               "tf": TF, "dig_events": DIG_EVENTS}
-REQUIRED = ("stereo_points", "joint_states", "pressures", "lidar_points")
+REQUIRED = ("stereo_points", "joint_states")   # a rig without pressures or LiDAR is monitored without them
 PRESSURE_KEYS = {f"{c}/{s}": pressure_topic(c, s) for c in CYLINDERS for s in CHAMBERS}
 ANGLE_JOINTS = (JOINT_NAMES[0], *CYLINDERS)   # the map's joint keys (swing, boom, arm, bucket), JOINT_NAMES order
 STROKES, ANGLES = "strokes", "angles"
@@ -136,13 +136,24 @@ class TopicMap:
                 out[t] = t
         return out
 
-    def check(self, log_topics: set[str], where: str) -> None:
-        """Every topic the map names is in the log, else one line naming them and listing the log's topics."""
+    def check(self, log_topics: set[str], where: str, types: dict[str, str] | None = None) -> None:
+        """Every topic the map names is in the log (else one line naming them and listing the log's topics),
+        and carries its stream's message type where the log says its types (contract.TOPIC_TYPES)."""
         absent = [(self.keys[c], t) for c, t in self.topics.items() if t not in log_topics]
         if absent:
             names = ", ".join(f"topics.{k} = {t}" for k, t in absent)
             raise RecordingError(f"{self.source}: {names} not in {where}; the log has: "
                                  f"{', '.join(sorted(log_topics)) or 'no topics'}")
+        for c, t in self.topics.items():
+            want, got = TOPIC_TYPES.get(c), (types or {}).get(t)
+            if want and got and _plain_type(got) != _plain_type(want):
+                raise RecordingError(f"{self.source}: topics.{self.keys[c]} = {t}: in {where} it carries {got}, "
+                                     f"not {want}")
+
+
+def _plain_type(name: str) -> str:
+    """A message type without its ROS 2 'msg' part (sensor_msgs/msg/Image and ROS 1's sensor_msgs/Image alike)."""
+    return name.replace("/msg/", "/")
 
 
 IDENTITY = TopicMap("(no topic map)", {}, {})
@@ -239,6 +250,9 @@ class _Rosbag2:
     def topics(self) -> set[str]:
         return {c.topic for c in self.reader.connections}
 
+    def topic_types(self) -> dict[str, str]:
+        return {c.topic: c.msgtype for c in self.reader.connections}
+
     def span_ns(self) -> tuple[int, int, int]:
         r = self.reader
         return r.message_count, r.start_time, r.end_time - 1
@@ -313,6 +327,9 @@ class _Mcap:
     def metadata(self) -> dict:
         return rec.mcap_metadata(self.path)
 
+    def topic_types(self) -> dict[str, str]:
+        return rec.mcap_topic_types(self.path)
+
     def close(self) -> None:
         pass
 
@@ -327,7 +344,7 @@ class FieldLog:
     def _check_topics(self) -> set[str]:
         """The log's topics; a map naming absent ones, or (without a map) a log lacking NEEDED, is one line."""
         have = self.src.topics()
-        self.map.check(have, str(self.path))
+        self.map.check(have, str(self.path), self.src.topic_types() if self.map is not IDENTITY else None)
         if self.map is IDENTITY:
             missing = [t for t in NEEDED if t not in have]
             if missing:

@@ -264,6 +264,18 @@ def mcap_topics(path: str | Path) -> set[str]:
         return {r[0].topic for r in f.records() if isinstance(r[0], Channel)}
 
 
+def mcap_topic_types(path: str | Path) -> dict[str, str]:
+    """Topic -> its schema's name (the message type) for an MCAP file's readable channel records."""
+    schemas, out = {}, {}
+    with _Open(path) as f:
+        for r in f.records():
+            if isinstance(r[0], Schema):
+                schemas[r[0].id] = r[0].name
+            elif isinstance(r[0], Channel):
+                out[r[0].topic] = schemas.get(r[0].schema_id, "")
+    return out
+
+
 def mcap_check(path: str | Path) -> RecordingStatus:
     """check_recording of an MCAP file (no adapter)."""
     with _Open(path) as f:

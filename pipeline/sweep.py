@@ -32,6 +32,7 @@ import yaml
 from perception.files import read_yaml
 from sim import ScenarioError, check_recording_size, load_scenario, schema_rows
 
+SWEEP_MARKER = ".extwin-sweep"   # in a sweep's --out folder: a rerun may write there, another command's folder not
 SWEEP_KEYS = ("name", "base", "fixed", "grid", "runs", "seeds")
 MAX_RUNS = 10_000        # a grid that expands past this is a typo, not a sweep
 MAX_NAME = 120           # characters of a run folder's name; longer ones end in a hash of the full name
@@ -176,7 +177,10 @@ def load_sweep(path: str | Path) -> Sweep:
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", name):
         raise SweepError(f"{src}: name: {name!r} is not a plain name (letters, digits, '.', '_', '-')")
     base_path = _base_path(raw["base"], src)
-    base_text = base_path.read_text()
+    try:
+        base_raw = read_yaml(base_path, ScenarioError, "scenario") or {}
+    except ScenarioError as exc:
+        raise SweepError(f"{src}: base: {exc}") from None
     fixed = raw.get("fixed") or {}
     if not isinstance(fixed, dict):
         raise SweepError(f"{src}: fixed: expected a mapping of dotted keys to values")
@@ -213,7 +217,6 @@ def load_sweep(path: str | Path) -> Sweep:
         combos = [{}]
     seeds = _seeds(raw.get("seeds"), src)
     sw = Sweep(src, name, str(raw["base"]), keys)
-    base_raw = yaml.safe_load(base_text) or {}
     if not isinstance(base_raw, dict):
         raise SweepError(f"{src}: base: {base_path} is not a scenario mapping")
     with tempfile.TemporaryDirectory(prefix="extwin-sweep-") as tmp:
@@ -560,8 +563,12 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str
         (skipped if is_complete(out / r.name, r.scenario_yaml) else todo).append(r)
     # a Ray address that does not answer is bad input: said before anything is written
     ray = connect_ray(ray_address) if todo and ray_address is not None else None
+    if out.is_dir() and not (out / SWEEP_MARKER).is_file() and any(out.iterdir()):
+        raise SweepError(f"{out}: --out: a folder holding other files, not a sweep's (no {SWEEP_MARKER}): its "
+                         f"results.csv, summary.csv and failures.json would be overwritten; name a new or empty folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
+        (out / SWEEP_MARKER).write_text(f"{sw.name}\n")
     except OSError as exc:   # a file there, no permission, a read-only file system
         raise SweepError(f"{out}: --out: cannot make the sweep's folder ({exc.strerror or type(exc).__name__})") \
             from None

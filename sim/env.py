@@ -204,6 +204,9 @@ class ExcavationTwinEnv(gym.Env):
         self.dump_radius = float(dump_radius_m)
         self.hm_shape = (int(shape[0]), int(shape[1]))
         self.hm_period = max(int(round(heightmap_period_s / CTRL_DT)), 1)
+        for name, flag in (("randomize_terrain", randomize_terrain), ("sensor_noise", sensor_noise)):
+            if not isinstance(flag, (bool, np.bool_)):   # bool("no") is True: a string would be taken as yes
+                raise ValueError(f"{ENV_ID}: {name}: expected True or False, got {flag!r}")
         self.randomize_terrain = bool(randomize_terrain)
         self.sensor_noise = bool(sensor_noise)
         self.weights = (float(volume_weight), float(energy_weight), float(collision_penalty),
@@ -284,6 +287,10 @@ class ExcavationTwinEnv(gym.Env):
     # --- gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """New episode: ground from the terrain seed, machine at home; returns (observation, info)."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ValueError(f"{ENV_ID}: reset: seed: expected None or an integer >= 0, got {seed!r}")
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"{ENV_ID}: reset: options: expected a dict (e.g. {{'terrain_seed': 3}}), got {options!r}")
         super().reset(seed=seed)
         from sim.cycle import home_pose
         options = options or {}
@@ -321,9 +328,14 @@ class ExcavationTwinEnv(gym.Env):
         """One 10 ms control tick; returns (observation, reward, terminated, truncated, info)."""
         if not self._ready:
             raise RuntimeError(f"{ENV_ID}: call reset() before step()")
-        a = np.clip(np.asarray(action, np.float64).reshape(4), -1.0, 1.0)
-        if not np.isfinite(a).all():
-            raise ValueError(f"{ENV_ID}: action: expected 4 finite numbers, got {action!r}")
+        try:
+            raw = np.asarray(action, np.float64)
+        except (TypeError, ValueError):
+            raw = None
+        if raw is None or raw.shape not in ((4,), (1, 4)) or not np.isfinite(raw).all():
+            raise ValueError(f"{ENV_ID}: action: expected 4 finite numbers in [-1, 1] (boom, arm, bucket, swing), "
+                             f"got {action!r}")
+        a = np.clip(raw.reshape(4), -1.0, 1.0)
         v = np.where(a[:3] >= 0.0, a[:3] * self.v_out, a[:3] * self.v_in)
         want = self.cmd + v * CTRL_DT
         pushed = int(((want < 0.0) & (a[:3] < 0)).sum() + ((want > self.smax) & (a[:3] > 0)).sum())

@@ -200,3 +200,25 @@ def test_the_scripted_dig_policy_moves_the_built_in_cycles_volume_within_10_perc
     moved = [float(re.findall(r"-?\d+\.\d+", l)[0]) for l in text.splitlines()
              if l.startswith(("scripted policy", "built-in"))]
     assert len(moved) == 2 and min(moved) > 0.005, text    # both really moved soil (1 dig: ~0.02 m^3)
+
+
+@pytest.mark.parametrize("action", [[np.inf, 0, 0, 0], [0, 0, 0], 0.5, None, "abcd", {"a": 1}, [1j, 0, 0, 0],
+                                    [[0, 0], [0, 0]]])
+def test_a_bad_action_is_one_valueerror_naming_it(env, action):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"ExcavationTwin-v0: action: expected 4 finite numbers") as exc:
+        env.step(action)
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("kw, field", [({"seed": -1}, "seed"), ({"seed": "a"}, "seed"), ({"seed": 1.5}, "seed"),
+                                       ({"options": 5}, "options"), ({"options": "abc"}, "options")])
+def test_bad_reset_arguments_are_one_valueerror_naming_them(env, kw, field):
+    with pytest.raises(ValueError, match=rf"ExcavationTwin-v0: reset: {field}: expected"):
+        env.reset(**kw)
+
+
+@pytest.mark.parametrize("kw", [{"randomize_terrain": "no"}, {"sensor_noise": "false"}])
+def test_a_string_for_a_flag_is_refused_not_read_as_true(kw):
+    with pytest.raises(ValueError, match=f"{next(iter(kw))}: expected True or False"):
+        ExcavationTwinEnv(**kw)

@@ -186,9 +186,9 @@ def test_bag_without_a_map_lists_the_log_topics(rig_bag):
 
 
 def test_bad_map_field_is_one_line(tmp_path):
-    bad = tmp_path / "no_lidar.yaml"
+    bad = tmp_path / "bad_pressures.yaml"
     bad.write_text(yaml.safe_dump({"topics": {"stereo_points": "/a", "joint_states": "/b", "pressures": {}}}))
-    with pytest.raises(RecordingError, match=r"no_lidar.yaml: topics.lidar_points: missing"):
+    with pytest.raises(RecordingError, match=r"bad_pressures.yaml: topics.pressures: expected the six keys"):
         TopicMap.load(bad)
 
 
@@ -262,3 +262,35 @@ def test_example_map_loads():
     assert m.joint_kind == "angles" and m.frames[ZED_FRAME] == STEREO_FRAME
     assert m.log_topic(STEREO_POINTS) == "/zed/zed_node/point_cloud/cloud_registered"
     assert sum(t.startswith("/hydraulics/") for t in m.topics) == 6
+
+
+@pytest.mark.parametrize("container", ["sqlite3 bag", "mcap file"])
+def test_map_naming_a_topic_of_another_type_is_one_line_exit_2(container, short_run, request, tmp_path, capsys):
+    """The LiDAR mapped onto the camera_info topic, the pressures onto the dig events: was an AttributeError
+    traceback deep in a stage; now one line naming the map field, the topic, its type and the one expected."""
+    if container == "mcap file":
+        log, topics = short_run["dir"] / "recording.mcap", {k: k for k in RIG}
+    else:
+        log, _, _ = request.getfixturevalue("rig_bag")
+        topics = RIG
+    from perception.contract import STEREO_INFO
+    info = STEREO_INFO   # (the rig's renaming leaves it under its contract name)
+    bad = write_map(tmp_path / "bad.yaml", {**topics, LIDAR_POINTS: info})
+    out = tmp_path / "out_bad"
+    assert main(["monitor", str(log), "--topics", str(bad), "--out", str(out), "--no-view"]) == 2
+    io = capsys.readouterr()
+    lines = io.err.splitlines()
+    assert len(lines) == 1 and "Traceback" not in io.err + io.out, io.err
+    assert f"topics.lidar_points = {info}" in lines[0] and "CameraInfo" in lines[0] and "PointCloud2" in lines[0]
+    assert not out.exists()
+
+
+def test_a_map_without_lidar_and_pressures_is_accepted(tmp_path):
+    from pipeline.logs import TopicMap
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump({"topics": {"stereo_points": "/zed/points", "joint_states": "/rig/joints"}}))
+    m = TopicMap.load(p)
+    assert m.topics == {STEREO_POINTS: "/zed/points", JOINT_STATES: "/rig/joints"}
+    p.write_text(yaml.safe_dump({"topics": {"stereo_points": "/zed/points"}}))
+    with pytest.raises(RecordingError, match="topics.joint_states: missing"):
+        TopicMap.load(p)

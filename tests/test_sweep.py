@@ -166,6 +166,17 @@ def test_a_rerun_of_an_edited_sweep_does_not_take_the_old_runs_for_its_own(tiny_
     assert {g: (out / g / "metrics.json").read_bytes() for g in good} == before   # never corrupted
 
 
+def test_out_on_a_folder_of_other_files_is_refused_and_left_as_it_was(tmp_path, capsys):
+    d = tmp_path / "results_of_something_else"
+    d.mkdir()
+    (d / "results.csv").write_text("mine")
+    p = write(tmp_path, {"base": "default", "fixed": TINY, "seeds": [3]})
+    assert main(["sweep", str(p), "--out", str(d), "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "not a sweep's" in err[0] and str(d) in err[0], err
+    assert sorted(x.name for x in d.iterdir()) == ["results.csv"] and (d / "results.csv").read_text() == "mine"
+
+
 def test_view_is_written_per_run_only_when_asked(tiny_sweep, tmp_path):
     assert not list(tiny_sweep["out"].glob("*/view.rrd"))          # the default: no view per run
     p = write(tmp_path, {"name": "one", "base": "default", "fixed": TINY, "seeds": [3]})

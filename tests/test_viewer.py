@@ -264,3 +264,20 @@ def test_a_truncated_truth_terrain_is_a_note_in_the_view_and_one_line_for_scorin
     assert main(["view", str(d / "recording.mcap"), "--out", str(out)]) == 0   # the recording is still shown
     text = _rows(_chunks(out)["/info/viewer"], "TextDocument:text")[0][0]
     assert "not drawn" in text and "unreadable truth terrain" in text
+
+
+def test_view_out_onto_the_recording_or_a_folder_is_refused_and_destroys_nothing(short_run, tmp_path, capsys):
+    """--out naming the recording itself replaced it with the .rrd before failing: 11 MB of log lost."""
+    import shutil
+    from pipeline.cli import main
+    rec = tmp_path / "good.mcap"
+    shutil.copy(short_run["dir"] / "recording.mcap", rec)
+    before = rec.read_bytes()
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    for out, says in ((rec, "is the recording itself"), (folder, "a folder")):
+        assert main(["view", str(rec), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and says in err[0] and "Traceback" not in err[0], err
+    assert rec.read_bytes() == before and list(folder.iterdir()) == []
+    assert not list(tmp_path.glob(".*partial*"))

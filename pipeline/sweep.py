@@ -597,6 +597,8 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, ray_address: str
     summary = summarize(sw, rows)
     write_csv(out / "summary.csv", summary)
     plotted = plot_summary(sw, summary, out / "summary.png")
+    if not plotted:   # nothing to plot now (every run failed): an earlier plot would no longer match summary.csv
+        (out / "summary.png").unlink(missing_ok=True)
     (out / "failures.json").write_text(json.dumps(failed, indent=1))
     return SweepResult([r.name for r in todo if r.name not in failed], [r.name for r in skipped], failed, summary,
                        out, plotted)

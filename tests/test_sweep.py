@@ -163,6 +163,7 @@ def test_a_rerun_of_an_edited_sweep_does_not_take_the_old_runs_for_its_own(tiny_
     assert "3 runs: 0 succeeded now, 0 already complete (skipped), 3 failed" in capsys.readouterr().out
     rows = read_csv(out / "results.csv")
     assert [r["status"] for r in rows] == ["failed"] * 3 and all("UnreachableDig" in r["error"] for r in rows)
+    assert not (out / "summary.png").exists()          # the old plot went with the results it showed
     assert {g: (out / g / "metrics.json").read_bytes() for g in good} == before   # never corrupted
 
 

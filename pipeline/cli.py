@@ -247,6 +247,13 @@ def _view_file(args) -> Path:
     with open(rrd, "rb") as fh:
         if fh.read(4) not in (b"RRF2", b"RRF0", b"RRIS"):   # the rerun file magics
             raise ValueError(f"{rrd}: not a rerun .rrd file")
+    from rerun.chunk import RrdReader
+    try:   # reads the file's index (ms on a 78 MB view), so a body that is not rerun's is said here, not in the viewer
+        found = RrdReader(rrd).recordings()
+    except Exception as exc:  # noqa: BLE001  rerun's reader raises RuntimeError with its own message
+        raise ValueError(f"{rrd}: not a readable rerun file ({' '.join(str(exc).split())[:200]})") from None
+    if not found:
+        raise ValueError(f"{rrd}: holds no recording")
     return rrd
 
 

@@ -170,13 +170,15 @@ def test_view_cli_shows_a_raw_recording(short_run, tmp_path, monkeypatch, capsys
     assert not any(p.startswith(("/dig/", "/world/estimate", "/maps/map5d")) for p in paths)
 
 
-@pytest.mark.parametrize("what", ["missing", "folder_without_view", "not_mcap", "not_rrd"])
+@pytest.mark.parametrize("what", ["missing", "folder_without_view", "not_mcap", "not_rrd", "rrd_magic_then_garbage"])
 def test_view_cli_bad_path_is_one_line(what, tmp_path, capsys):
     from pipeline.cli import main
-    p = {"missing": tmp_path / "nope", "folder_without_view": tmp_path,
-         "not_mcap": tmp_path / "x.mcap", "not_rrd": tmp_path / "x.rrd"}[what]
+    p = {"missing": tmp_path / "nope", "folder_without_view": tmp_path, "not_mcap": tmp_path / "x.mcap",
+         "not_rrd": tmp_path / "x.rrd", "rrd_magic_then_garbage": tmp_path / "g.rrd"}[what]
     if what in ("not_mcap", "not_rrd"):
         p.write_text("not a recording")
+    if what == "rrd_magic_then_garbage":   # only the magic was checked: the viewer was handed garbage
+        p.write_bytes(b"RRF2" + np.random.default_rng(0).bytes(3000))
     assert main(["view", str(p)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(p) in err[0]

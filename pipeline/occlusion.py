@@ -28,7 +28,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, 
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
-from pipeline.scoring import read_truth_terrain
+from pipeline.scoring import read_truth_terrain, truth_on_grid
 from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
 from pipeline.viewer import ViewLog, log_part_layers
 
@@ -335,14 +335,7 @@ def true_heights(state: RunState):
     npz = state.truth_path.with_name("truth_terrain.npz")
     if not npz.is_file():
         return None
-    tt = read_truth_terrain(npz)
-    x0, y0, cell, H = tt["x0"], tt["y0"], tt["cell"], tt["height"]
-    X, Y = state.region.grid.centres()
-    fi, fj = (X - x0) / cell, (Y - y0) / cell
-    i0, j0 = np.clip(np.floor(fi).astype(int), 0, H.shape[2] - 2), np.clip(np.floor(fj).astype(int), 0, H.shape[1] - 2)
-    a, b = np.clip(fi - i0, 0, 1), np.clip(fj - j0, 0, 1)
-    return ((1 - a) * (1 - b) * H[:, j0, i0] + a * (1 - b) * H[:, j0, i0 + 1] + (1 - a) * b * H[:, j0 + 1, i0]
-            + a * b * H[:, j0 + 1, i0 + 1])
+    return truth_on_grid(read_truth_terrain(npz), state.region.grid)
 
 
 DUG_M = 0.01  # m: a cell whose true ground fell by more than this since the reference was dug

@@ -16,7 +16,7 @@ import numpy as np
 from perception.contract import GROUND_VOLUME, WORLD
 from pipeline.recording import RecordingError
 from pipeline.state import DigScore, RunState, Truth, TruthDig
-from pipeline.viewer import ViewLog, capture_times, colormap, grid_mesh, map_image, value_range
+from pipeline.viewer import ViewLog, capture_times, colormap, map_image, value_range
 
 TRUTH_FIELDS = tuple(f.name for f in fields(TruthDig))  # per-dig truth.json fields, copied into metrics
 
@@ -61,6 +61,18 @@ def read_truth_terrain(npz: Path) -> dict:
     except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         why = f"no field {exc}" if isinstance(exc, KeyError) else f"{exc.__class__.__name__}: {exc}"
         raise RecordingError(f"{npz}: unreadable truth terrain ({why})") from None
+
+
+def truth_on_grid(tt: dict, grid) -> np.ndarray:
+    """The true heights of every state (read_truth_terrain) bilinearly at a perception Grid's cell centres,
+    (K, ny, nx) m; clamped to the terrain's edge cells outside it."""
+    x0, y0, cell, H = tt["x0"], tt["y0"], tt["cell"], tt["height"]
+    X, Y = grid.centres()
+    fi, fj = (X - x0) / cell, (Y - y0) / cell
+    i0, j0 = np.clip(np.floor(fi).astype(int), 0, H.shape[2] - 2), np.clip(np.floor(fj).astype(int), 0, H.shape[1] - 2)
+    a, b = np.clip(fi - i0, 0, 1), np.clip(fj - j0, 0, 1)
+    return ((1 - a) * (1 - b) * H[:, j0, i0] + a * (1 - b) * H[:, j0, i0 + 1] + (1 - a) * b * H[:, j0 + 1, i0]
+            + a * b * H[:, j0 + 1, i0 + 1])
 
 
 def read_truth(state: RunState) -> Truth:
@@ -121,7 +133,7 @@ def view_scores(state: RunState, v: ViewLog) -> None:
         if errs:
             elim = value_range(np.concatenate([e.ravel() for _, _, e in errs]), symmetric=True)
             for t, z, e in errs:   # same time as the ground stage's mesh: only its colours are replaced
-                _, _, keep = grid_mesh(z, g.x0, g.y0, g.cell)
+                keep = np.flatnonzero(np.isfinite(z).ravel())   # the mesh's vertices (grid_mesh's order)
                 v.log(f"{WORLD}/estimate/ground", rr.Mesh3D.from_fields(
                     vertex_colors=colormap(e.ravel()[keep], *elim, "RdBu_r")), t=t)
                 v.log("maps/ground/error", rr.Image(map_image(e, *elim, "RdBu_r")), t=t)

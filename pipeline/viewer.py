@@ -211,6 +211,7 @@ class ViewLog:
         self.images: list[str] = []
         self.truth_terrain_path = truth_terrain
         self._truth: dict | None | bool = False   # not read yet
+        self._truth_grid: tuple = (None, None)     # (grid key, the true heights of every state on it)
 
     def log(self, path: str, *parts, t: float | None = None, static: bool = False) -> None:
         """Log archetypes at path, at sim time t (s) or static."""
@@ -260,11 +261,11 @@ class ViewLog:
         truth = self.truth_heights()
         if truth is None or k >= len(truth["height"]):
             return None
-        from scipy.ndimage import map_coordinates
-        X, Y = g.centres()
-        c = truth["cell"]
-        return map_coordinates(truth["height"][k], [(Y - truth["y0"]) / c, (X - truth["x0"]) / c], order=1,
-                               mode="nearest")
+        key = (g.x0, g.y0, g.cell, g.nx, g.ny)
+        if self._truth_grid[0] != key:   # every state at once, for each grid the hooks ask about
+            from pipeline.scoring import truth_on_grid
+            self._truth_grid = (key, truth_on_grid(truth, g))
+        return self._truth_grid[1][k]
 
     def close(self) -> None:
         """Flush and close the file with its footer."""

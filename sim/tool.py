@@ -175,8 +175,7 @@ class BucketTool:
         w, self.spill_window = self.spill_window, None
         if w is None:
             return None
-        ny, nx = self.soil.shape
-        return slice(max(w[0] - margin, 0), min(w[1] + margin, ny)), slice(max(w[2] - margin, 0), min(w[3] + margin, nx))
+        return self.soil.window(np.array([w[0], w[1] - 1]), np.array([w[2], w[3] - 1]), margin)
 
     # --- dumping ----------------------------------------------------------------------------------
     def pour(self, R: np.ndarray, p: np.ndarray, dt: float) -> float:

@@ -5,12 +5,11 @@ Per point: x, y, z (m, world), intensity (corrected reflectivity, counts 0-100 o
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from perception.files import atomic_write
 from perception.map5d import Grid5D
 
 LAS_VERSION = "1.4"
@@ -55,22 +54,6 @@ def _columns(xyz, intensity, force_index, soil_class):
     return out
 
 
-def _atomic(path: str | Path, write) -> Path:
-    """Run write(tmp_path) on a temporary file beside `path`, then os.replace it into place: a failure never
-    leaves a half-written or corrupted output, and the temporary is removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_las(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_index: np.ndarray,
               soil_class: np.ndarray) -> Path:
     """LAS 1.4, point format 6: xyz at mm, intensity counts x 256 in the standard field (0 where unknown),
@@ -95,7 +78,7 @@ def write_las(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_in
     las.number_of_returns = np.ones(len(p), np.uint8)
     las.force_index = force.astype(np.float32)
     las.soil_class = np.clip(cls.astype(np.int64), -128, 127).astype(SOIL_CLASS_DTYPE)
-    return _atomic(path, lambda tmp: las.write(str(tmp)))
+    return atomic_write(path, lambda tmp: las.write(str(tmp)))
 
 
 def write_ply(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_index: np.ndarray,
@@ -114,7 +97,7 @@ def write_ply(path: str | Path, xyz: np.ndarray, intensity: np.ndarray, force_in
         with open(tmp, "wb") as f:
             f.write(head)
             f.write(rec.tobytes())
-    return _atomic(path, write)
+    return atomic_write(path, write)
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:

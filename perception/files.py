@@ -1,9 +1,12 @@
-"""Reading the project's YAML files (scenarios, sweeps, topic maps, machine tables) with one-line errors.
+"""The project's files: YAML inputs (scenarios, sweeps, topic maps, machine tables) read with one-line errors,
+and outputs written atomically.
 
 Each caller passes its own error class, so a bad file ends its command the way the rest of its input does.
 """
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -36,3 +39,19 @@ def read_yaml(path: str | Path, error: type[Exception], what: str, max_bytes: in
         raise error(f"{p}: cannot read the {what} ({why})") from None
     except RecursionError:
         raise error(f"{p}: nested too deeply to be a {what}") from None
+
+
+def atomic_write(path: str | Path, write) -> Path:
+    """Run write(tmp_path) on a temporary file beside `path` (same suffix), then os.replace it into place: a
+    failure never leaves a half-written or corrupted output, and the temporary is removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

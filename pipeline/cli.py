@@ -218,9 +218,9 @@ def _view_file(args) -> Path:
     elif path.suffix == ".rrd":
         rrd = path
     else:
-        import os
         import tempfile
         import zlib
+        from perception.files import atomic_write
         from pipeline.viewer import write_recording_view
         status = check_recording(path)   # not MCAP, empty, or nothing readable: one line before anything is written
         # one file per recording path (not per call): viewing it again replaces it instead of piling up copies
@@ -233,14 +233,13 @@ def _view_file(args) -> Path:
             rrd.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ValueError(f"{rrd}: --out: cannot make its folder ({exc.strerror or type(exc).__name__})") from None
-        part = rrd.with_name(f".{rrd.name}.partial-{os.getpid()}")   # an earlier view stays until this one is whole
-        try:
-            s = write_recording_view(path, part, truth_terrain=path.with_name("truth_terrain.npz"))
-            os.replace(part, rrd)
+        views = []
+        try:   # an earlier view stays until this one is whole
+            atomic_write(rrd, lambda p: views.append(write_recording_view(path, p, truth_terrain=path.with_name(
+                "truth_terrain.npz"))))
         except RuntimeError as exc:   # rerun's file sink: the folder is not writable
             raise ValueError(f"{rrd}: --out: cannot write it ({exc})") from None
-        finally:
-            part.unlink(missing_ok=True)
+        s = views[0]
         note = f"; {status.notice()}" if status.notice() else ""
         print(f"wrote {rrd} from {path} in {s.wall_s:.1f} s (no monitoring: extwin monitor adds its layers){note}")
         return rrd

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.contract import DIG_KEYS, METRICS_KEYS, PAPER_CALIBRATION_OFFSET_M3
+from perception.files import atomic_write
 from perception.occlusion import CARRIED, FILLED, PLANE, SEEN, UNKNOWN
 from pipeline import calibration as cal
 from pipeline import occlusion as occ_stage
@@ -236,8 +237,5 @@ def metrics_dict(state: RunState) -> dict:
 def write_metrics(state: RunState) -> Path:
     """Output stage: out/metrics.json, written atomically (a reader never sees half a file)."""
     state.out.mkdir(parents=True, exist_ok=True)
-    path = state.out / "metrics.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(metrics_dict(state), indent=1))
-    tmp.replace(path)
-    return path
+    text = json.dumps(metrics_dict(state), indent=1)
+    return atomic_write(state.out / "metrics.json", lambda p: p.write_text(text))

@@ -12,17 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.files import atomic_write
 from sim.recording import TRUTH_NOTES, RecordingWriter
 
 RECORDING = "recording.mcap"
 FLUSH_S = 0.1  # wall s: how long written messages may wait in memory before they go to disk
-
-
-def atomic_write(path: Path, write) -> None:
-    """write(tmp_path) then rename over path: readers see the old file or the new one, never half."""
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 @contextmanager

@@ -38,6 +38,7 @@ BUCKET_GEOM = "bucket"   # the MJCF's bucket geom: the camera's scene holds the 
 MACHINE_BOXES = ("house", "undercarriage")  # MJCF box geoms the bucket must not enter
 SLUMP_EVERY = 10         # steps: the bucket's spilled overflow slumps towards its angle of repose this often
 SLUMP_MARGIN = 4         # cells round the spilled cells it may slump over (as the dig cycle lets it at each capture)
+SLUMP_ITERATIONS = 20    # Jacobi sweeps per slump: a heap flattens over several slumps, which is all the range needs
 
 
 def wrap_angle(a: float) -> float:
@@ -361,7 +362,7 @@ class ExcavationTwinEnv(gym.Env):
             # through bank stacks it until the soil leaves the height field. It slumps here, coarsely, as a
             # pour's heap does (sim.tool.release): only the height field's range is at stake, not the last mm
             try:
-                w.soil.relax(*win, tol=5e-3, max_iter=50)
+                w.soil.relax(*win, tol=5e-3, max_iter=SLUMP_ITERATIONS)
             except ValueError as exc:
                 self._ready = False
                 info = self._info(0.0, True, pushed)

@@ -15,13 +15,33 @@ from perception.contract import CYLINDERS
 HINGES = CYLINDERS  # the MJCF names each hinge joint after the cylinder that drives it
 
 
-def build_model(nx: int, ny: int, x0: float, y0: float, cell: float, z0: float, dz: float) -> mujoco.MjModel:
-    """Compile the excavator with an (ny, nx) height field whose samples sit at the soil cell centres."""
+# The links' ground contacts see the soil through a height field of about this sample spacing: MuJoCo's
+# hfield narrow phase runs per covered sample, and at the soil's 2 cm a buried arm capsule cost 86 % of a
+# step. The bucket never collides (sim.tool carves the soil on the full grid), so only the boom and the arm,
+# whose contacts are a penalty, not a measurement, see the coarser surface.
+COLLISION_CELL_M = 0.06
+
+
+def collision_stride(cell: float) -> int:
+    """Soil cells per height-field sample for a soil of `cell` m (1: the soil's own grid)."""
+    return max(1, round(COLLISION_CELL_M / cell))
+
+
+def coarse_count(n: int, stride: int) -> int:
+    """Height-field samples along an axis of n soil cells, one every `stride` cells, covering all of them."""
+    return -(-(n - 1) // stride) + 1
+
+
+def build_model(nx: int, ny: int, x0: float, y0: float, cell: float, z0: float, dz: float,
+                stride: int = 1) -> mujoco.MjModel:
+    """Compile the excavator with a height field sampled every `stride` soil cells from the first cell centre
+    at (x0, y0), covering an (ny, nx) soil of `cell` m (sim.soil.Soil.attach_hfield fills it)."""
     spec = mujoco.MjSpec.from_file(str(EXCAVATOR_XML))
-    rx, ry = (nx - 1) * cell / 2.0, (ny - 1) * cell / 2.0
+    nr, nc = coarse_count(ny, stride), coarse_count(nx, stride)
+    rx, ry = (nc - 1) * stride * cell / 2.0, (nr - 1) * stride * cell / 2.0
     hf = spec.add_hfield(name="terrain")
-    hf.nrow, hf.ncol, hf.size = ny, nx, [rx, ry, dz, 0.5]
-    hf.userdata = np.zeros(ny * nx, dtype=np.float32)
+    hf.nrow, hf.ncol, hf.size = nr, nc, [rx, ry, dz, 0.5]
+    hf.userdata = np.zeros(nr * nc, dtype=np.float32)
     spec.add_material(name="soil", rgba=[0.55, 0.47, 0.36, 1.0])
     g = spec.worldbody.add_geom(name="terrain", type=mujoco.mjtGeom.mjGEOM_HFIELD, pos=[x0 + rx, y0 + ry, z0])
     g.hfieldname, g.contype, g.conaffinity, g.material = "terrain", 1, 1, "soil"

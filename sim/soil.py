@@ -88,6 +88,7 @@ class Soil:
         if np.any(self.bank_top <= self.datum):
             raise ValueError("terrain: ground reaches below the soil datum")
         self._hf: np.ndarray | None = None
+        self._hf_stride = 1
         self.version = 0  # counts edits: a ray-cast scene rebuilds only when it changed
         self.top = float(self.height().max())  # upper bound of the surface: a cheap "above ground" test
 
@@ -158,17 +159,23 @@ class Soil:
         return float(self.cell_area * (bank.sum() + self.loose_mass.sum()))
 
     # --- MuJoCo mirror ----------------------------------------------------------------------------
-    def attach_hfield(self, model, hfield_id: int, z0: float) -> None:
+    def attach_hfield(self, model, hfield_id: int, z0: float, stride: int = 1) -> None:
         """Mirror the heights into model.hfield_data (in place: rays and contacts see edits at once).
 
-        z0 is the world z of hfield value 0 (the hfield geom's height).
+        z0 is the world z of hfield value 0 (the hfield geom's height). With stride > 1 the hfield has a
+        sample every `stride` cells (sim.excavator.build_model), each the highest soil cell within
+        stride - 1 cells of it, so that no soil cell stands above the coarse surface's samples.
         """
+        from sim.excavator import coarse_count
         ny, nx = self.shape
-        if model.hfield_nrow[hfield_id] != ny or model.hfield_ncol[hfield_id] != nx:
+        if model.hfield_nrow[hfield_id] != coarse_count(ny, stride) or \
+                model.hfield_ncol[hfield_id] != coarse_count(nx, stride):
             raise ValueError("hfield size does not match the soil grid")
         adr = model.hfield_adr[hfield_id]
-        self._hf = model.hfield_data[adr: adr + ny * nx].reshape(ny, nx)
+        nr, nc = model.hfield_nrow[hfield_id], model.hfield_ncol[hfield_id]
+        self._hf = model.hfield_data[adr: adr + nr * nc].reshape(nr, nc)
         self._hf_z0, self._hf_dz = float(z0), float(model.hfield_size[hfield_id][2])
+        self._hf_stride = int(stride)
         self.sync()
 
     def sync(self, rows: slice = slice(None), cols: slice = slice(None)) -> None:
@@ -180,7 +187,18 @@ class Soil:
         v = (h - self._hf_z0) / self._hf_dz
         if v.size and (v.min() < 0.0 or v.max() > 1.0):
             raise ValueError("terrain: surface left the height-field range")
-        self._hf[rows, cols] = v
+        s = self._hf_stride
+        if s == 1:
+            self._hf[rows, cols] = v
+            return
+        from sim.soil_kernels import coarse_surface  # compiled on first use (numba, cached on disk)
+        (r0, r1, _), (c0, c1, _) = rows.indices(self.shape[0]), cols.indices(self.shape[1])
+        if r0 < r1 and c0 < c1:
+            # the samples whose window (+-(s-1) cells) meets the edited cells
+            kr = (max(0, -(-(r0 - s + 1) // s)), min(self._hf.shape[0], (r1 + s - 2) // s + 1))
+            kc = (max(0, -(-(c0 - s + 1) // s)), min(self._hf.shape[1], (c1 + s - 2) // s + 1))
+            coarse_surface(self.bank_top, self.loose_mass, self.loose_mat, self.rho_loose, kr, kc, s,
+                           self._hf_z0, self._hf_dz, self._hf)
 
     # --- carving ----------------------------------------------------------------------------------
     def carve(self, points: np.ndarray) -> CutResult:

@@ -179,3 +179,21 @@ def carve_cells(pts, x0, y0, cell, bank_top, loose_mass, loose_mat, bank_mat, rh
         bank_top[j, i] -= db
         c += 1
     return fj, fi, cj[:c], ci[:c], cut[:c], d_bank[:c], m_loose[:c], lm[:c], bm[:c]
+
+
+@njit(cache=True)
+def coarse_surface(bank_top, loose_mass, loose_mat, rho_loose, rows, cols, s, z0, dz, out):  # pragma: no cover
+    """Into out[rows[0]:rows[1], cols[0]:cols[1]] (hfield units, (z - z0) / dz): per sample (kr, kc), the
+    highest surface among the soil cells within s - 1 cells of cell (kr * s, kc * s)."""
+    ny, nx = bank_top.shape
+    for kr in range(rows[0], rows[1]):
+        a0, a1 = max(kr * s - s + 1, 0), min(kr * s + s, ny)
+        for kc in range(cols[0], cols[1]):
+            b0, b1 = max(kc * s - s + 1, 0), min(kc * s + s, nx)
+            top = -np.inf
+            for j in range(a0, a1):
+                for i in range(b0, b1):
+                    h = bank_top[j, i] + loose_mass[j, i] / rho_loose[loose_mat[j, i]]
+                    if h > top:
+                        top = h
+            out[kr, kc] = (top - z0) / dz

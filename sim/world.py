@@ -17,7 +17,7 @@ from perception.contract import CYLINDERS
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from sim.errors import InstabilityError
-from sim.excavator import Excavator, build_model
+from sim.excavator import Excavator, build_model, collision_stride
 from sim.hydraulics import StrokeServo
 from sim.scenario import Scenario
 from sim.soil import Soil, load_materials
@@ -74,7 +74,8 @@ class World:
         t = sc.terrain
         ny, nx = grid_shape(t)
         self.hfield_z0 = t.ground_z - HFIELD_BELOW
-        self.model = build_model(nx, ny, t.x0, t.y0, t.cell, self.hfield_z0, HFIELD_RANGE)
+        self.hfield_stride = collision_stride(t.cell)
+        self.model = build_model(nx, ny, t.x0, t.y0, t.cell, self.hfield_z0, HFIELD_RANGE, self.hfield_stride)
         self.ex = Excavator(self.model)
         self.servo = StrokeServo(self.machine.cylinders, self.machine.hydraulics.swing_speed_max)
         self.v_limit = np.minimum(self.servo.v_out, self.servo.v_in)
@@ -91,7 +92,7 @@ class World:
         """The scenario's initial soil for this seed, mirrored into the hfield; the bucket empty."""
         rng = np.random.default_rng(seed_streams(seed)["terrain"])
         self.soil = build_soil(self.sc.terrain, self.sc.piles, self.materials, rng)
-        self.soil.attach_hfield(self.model, self.ex.hfield_id, self.hfield_z0)
+        self.soil.attach_hfield(self.model, self.ex.hfield_id, self.hfield_z0, self.hfield_stride)
         self.tool = BucketTool(self.bucket, self.soil, self.materials)
         self.t = 0.0
 

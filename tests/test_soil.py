@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.excavator import build_model
+from sim.excavator import build_model, coarse_count, collision_stride
 from sim.soil import Soil, fee_resistance, load_materials
 
 MATS = load_materials()
@@ -116,6 +116,48 @@ def test_hfield_mirror_and_ray_cast_see_the_dig():
     assert np.allclose(z0 + hf * dz, s.height(), atol=1e-6)  # float32 in the model
     assert ray_z(1.5, -0.1) == pytest.approx(-0.55, abs=1e-5)
     assert ray_z(1.1, 0.4) == pytest.approx(-0.4, abs=1e-5)
+
+
+@pytest.mark.parametrize("ny, nx, stride", [(61, 70, 3), (40, 41, 2), (25, 31, 4)])
+def test_coarse_collision_hfield_is_the_highest_soil_round_each_sample(ny, nx, stride):
+    """The links' contacts see a sample every `stride` cells: each sample is the highest soil cell within
+    stride - 1 cells of it (no cell stands above the surface the contacts see), the grid covers the soil
+    (its last sample may lie beyond it), and edits reach it at once."""
+    cell, x0, y0, z0, dz = 0.02, 1.0, -0.6, -2.4, 4.5
+    model = build_model(nx, ny, x0, y0, cell, z0, dz, stride)
+    hid = model.hfield("terrain").id
+    nr, nc = coarse_count(ny, stride), coarse_count(nx, stride)
+    assert (model.hfield_nrow[hid], model.hfield_ncol[hid]) == (nr, nc)
+    assert (nr - 1) * stride >= ny - 1 > (nr - 2) * stride and (nc - 1) * stride >= nx - 1 > (nc - 2) * stride
+    rng = np.random.default_rng(3)
+    h = -0.4 + 0.05 * rng.standard_normal((ny, nx))
+    s = Soil(x0, y0, cell, h, np.full((ny, nx), 3), MATS, datum=-2.4)
+    s.attach_hfield(model, hid, z0, stride)
+    s.carve(slab(1.2, 1.5, -0.4, -0.1, -0.55))
+    s.deposit(np.array([5, 5, 6]), np.array([7, 8, 7]), np.ones(3), 0.4, 3)  # a 0.2 m heap
+
+    def expected():
+        surf = s.height()
+        out = np.empty((nr, nc))
+        for r in range(nr):
+            for c in range(nc):
+                out[r, c] = surf[max(r * stride - stride + 1, 0): r * stride + stride,
+                                 max(c * stride - stride + 1, 0): c * stride + stride].max()
+        return out
+
+    adr = model.hfield_adr[hid]
+    hf = z0 + model.hfield_data[adr:adr + nr * nc].reshape(nr, nc) * dz
+    assert np.allclose(hf, expected(), atol=1e-5)
+    assert np.all(hf[: (ny - 1) // stride + 1, : (nx - 1) // stride + 1] >= s.height()[::stride, ::stride] - 1e-5)
+    # the geom spans the samples at the soil's cell spacing times the stride, from the first cell centre
+    g = model.geom("terrain").id
+    assert model.geom_pos[g][0] - model.hfield_size[hid][0] == pytest.approx(x0)
+    assert 2 * model.hfield_size[hid][0] == pytest.approx((nc - 1) * stride * cell)
+
+
+def test_collision_stride_keeps_samples_near_6_cm():
+    assert collision_stride(0.02) == 3 and collision_stride(0.05) == 1 and collision_stride(0.1) == 1
+    assert collision_stride(0.01) == 6
 
 
 def test_fee_bank_resists_more_than_loose_and_grows_with_depth():

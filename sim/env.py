@@ -134,7 +134,8 @@ class ExcavationTwinEnv(gym.Env):
       target and arrived in the dump counts; the episode's sum telescopes to its final `V`.
     - `E` (J): hydraulic work of the step, sum over the cylinders of |F v| dt (actuator force times stroke
       velocity, both from the physics).
-    - `c`: 1 where the world's MuJoCo contacts hold a machine link against the ground, the bucket's
+    - `c`: 1 where the world's MuJoCo contacts hold a machine link against the ground (its collision height
+      field, the soil's highest cell every ~6 cm: `sim.excavator.COLLISION_CELL_M`), the bucket's
       bounding-box corners lie inside the house or the undercarriage, or the house's underside is below the
       soil under it; else 0.
     - `n`: how many cylinder commands the step's action pushed past a stroke end (clipped there).

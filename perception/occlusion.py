@@ -319,6 +319,28 @@ def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelo
     return out
 
 
+def settle_blind_cells(start: np.ndarray, maps: list[np.ndarray], blind: list[np.ndarray],
+                       carried: list[np.ndarray], envelopes: list[np.ndarray | None]) -> int:
+    """Redo, in dig order, the cells each fused map took while its previous map did not know them (the
+    reference's cells that only a later view or the ground plane filled): where the bucket passed unseen
+    (blind) the lower of the now-known previous height and the bucket's envelope (alone, the envelope is only
+    an upper bound: a bucket lowered through the air over the cell leaves it there); where the map carried
+    the previous height (carried), that height. start: the completed reference; maps (each (ny, nx) m)
+    are changed in place. Returns the cells changed."""
+    prev, changed = start, 0
+    for m, b, c, env in zip(maps, blind, carried, envelopes):
+        b = b & np.isfinite(prev)
+        if env is not None and b.any():
+            new = np.fmin(prev[b], env[b])
+            changed += int((new != m[b]).sum())
+            m[b] = new
+        c = c & np.isfinite(prev) & (m != prev)
+        changed += int(c.sum())
+        m[c] = prev[c]
+        prev = m
+    return changed
+
+
 def fuse(seen: HeightGrid, prev: np.ndarray, envelope: np.ndarray | None, roi: np.ndarray,
          envelope_var: float = 0.0, prev_var: np.ndarray | None = None) -> tuple[HeightGrid, np.ndarray]:
     """The map after a dig, and its (ny, nx) labels: measured cells as the capture saw them (SEEN, or FILLED

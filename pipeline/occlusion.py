@@ -23,7 +23,7 @@ from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
                                   FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface, overflow_m3,
-                                  shadow_ceiling, fill_dropouts, fuse, plane_fill,
+                                  settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
@@ -225,6 +225,7 @@ def occlusion(state: RunState) -> Occlusion:
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
+    blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
     digs: dict[int, OcclusionDig] = {}
     for cap in sorted(caps.digs, key=lambda c: c.index):
         env, tip, sigma = sweep.of(cap.index) if sweep is not None else (None, None, None)
@@ -243,6 +244,8 @@ def occlusion(state: RunState) -> Occlusion:
         if sweep is not None:
             _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
+        blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
+                            None if pending is None else pending.copy())
         if pending is not None and cfg.fallback_radius_m > 0:
             # only a bucket that overflowed leaves soil behind it; its layer is at most the spill spread over
             # the ground it cut (the seen floor alone reads the walls in its cells as fallen soil too)
@@ -262,6 +265,9 @@ def occlusion(state: RunState) -> Occlusion:
         pending = None
     if cfg.reference_plane and sweep is not None:
         _plane_reference(ref, ref_labels, roi, digs, swept_by, ceiling, cam0.origin[:2])
+    if digs:
+        order = sorted(digs)
+        settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
 

@@ -12,7 +12,7 @@ from perception.contract import GROUND_VOLUME, JOINT_STATES, OCCLUDED_VOLUME
 from perception.heightmap import Grid, rasterize_heights
 from perception.machine_model import MachineModel, on_machine
 from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, SHADOW, UNKNOWN, CameraModel, classify_unseen,
-                                  fill_dropouts, swept_envelope)
+                                  fill_dropouts, settle_blind_cells, swept_envelope)
 from pipeline import occlusion as occ_stage
 from pipeline.monitor import STAGES, run_pipeline
 from sim.frames import optical_frame
@@ -76,6 +76,28 @@ def test_unseen_cells_are_told_apart_from_the_rays_and_only_small_dropouts_are_f
     filled = fill_dropouts(hg, why, max_hole_cells=25)
     assert filled.known[hole].all() and np.allclose(filled.mean[hole], 0.0, atol=1e-9)
     assert not filled.known[big].any() and not filled.known[trench].any()
+
+
+def test_a_cell_the_reference_learnt_late_is_not_left_at_the_buckets_height_in_the_air():
+    """scenario5d: cells behind a raised block that the reference only got from the ground plane after the
+    digs were 'rebuilt' at dig 1 from the envelope alone, -0.017 m, where a bucket lowered through the air
+    over them had passed: 0.37 m above the ground, carried into every later map. Once the reference is
+    complete they take min(reference, envelope), and the maps that carried them follow."""
+    nan = np.nan
+    ref = np.array([[-0.40, -0.40, -0.40, nan]])           # completed after the loop (plane, later views)
+    env1 = np.array([[-0.02, -0.55, nan, -0.02]])          # dig 1: over cell 0 in the air, cell 1 dug
+    m0 = np.array([[nan, nan, -0.40, nan]])                # dig 0's map as fused: cells 0, 1 unknown then
+    m1 = np.array([[-0.02, -0.55, -0.40, -0.02]])          # dig 1 fused with prev = m0: the envelope alone
+    m2 = m1.copy()                                         # dig 2 carried dig 1 everywhere
+    blind = [np.zeros((1, 4), bool), np.array([[True, True, False, True]]), np.zeros((1, 4), bool)]
+    carried = [np.array([[True, True, True, False]]), np.zeros((1, 4), bool), np.ones((1, 4), bool)]
+    maps = [m0, m1, m2]
+    # dig 0's unknown cells were carried from the reference after the loop (as _plane_reference does)
+    m0[0, :2] = ref[0, :2]
+    n = settle_blind_cells(ref, maps, blind, carried, [None, env1, None])
+    assert np.allclose(m1[0, :3], [-0.40, -0.55, -0.40])  # in the air: the reference; dug: the envelope
+    assert np.allclose(m2[0, :3], m1[0, :3]) and n == 2    # the carrying map follows
+    assert m1[0, 3] == -0.02 and m2[0, 3] == -0.02         # no reference there: the envelope still bounds it
 
 
 @pytest.fixture(scope="module")

@@ -324,6 +324,21 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
     assert all(v > 10_000 for v in occ["self_filter"]["removed_points"].values())  # the machine was in view
 
 
+def test_where_the_bucket_passed_unseen_the_ground_only_went_down(occlusion_run):
+    """A rebuilt cell is min(previous map, envelope): never above the previous map where that is known, also
+    where the previous map learnt the cell only after it was fused (the reference's late views and plane)."""
+    from perception.occlusion import REBUILT
+    st, _, _ = occlusion_run
+    occ = st.occlusion
+    prev = occ.reference.mean
+    for i in sorted(occ.digs):
+        od = occ.digs[i]
+        m = (od.labels == REBUILT) & np.isfinite(prev)
+        assert m.sum() > 20
+        assert np.all(od.fused.mean[m] <= prev[m] + 1e-9), (i, float((od.fused.mean[m] - prev[m]).max()))
+        prev = od.fused.mean
+
+
 def test_behind_a_pile_the_accumulated_volume_meets_the_unoccluded_target(occlusion_run):
     st, m, _ = occlusion_run
     for d in m["digs"]:

@@ -20,16 +20,40 @@ SETTLE_S = 0.3           # s the servos get to settle at the end of each phase
 SHOW_SETTLE_S = 0.6      # s a show hold settles before its burst: after 0.3 s the loaded bucket still moved 6 mm/s
 
 
-def home_waypoint() -> plan.Waypoint:
-    """Where the machine starts and ends: bucket curled in, close to the house."""
-    return plan.Waypoint(0.0, 1.15, 0.05, plan.CURL_PHI)
+HOME_CLEARANCE_M = 0.05  # the parked bucket's box stays this far above the ground under it
 
 
-def home_pose(lk) -> tuple[float, np.ndarray]:
+def home_waypoint(lift: float = 0.0) -> plan.Waypoint:
+    """Where the machine starts and ends: bucket curled in, close to the house; `lift` m higher (home_lift)."""
+    return plan.Waypoint(0.0, 1.15, 0.05 + lift, plan.CURL_PHI)
+
+
+def home_pose(lk, lift: float = 0.0) -> tuple[float, np.ndarray]:
     """(swing rad, joint angles rad) of the home waypoint."""
-    w = home_waypoint()
+    w = home_waypoint(lift)
     phi = plan.clip_bucket_angle(lk, w.r, w.z, w.phi)
     return w.swing, lk.angles_from_tip(np.array([[w.r, w.z]]), phi)[0]
+
+
+def home_lift(world) -> float:
+    """m to raise the home waypoint so that the parked bucket's bounding box clears the ground under it by
+    HOME_CLEARANCE_M (0 where it already does): parked in raised ground (a dumped layer beside the machine),
+    the bucket would dig there while the reference is captured, hidden under itself. Poses world.ex; call
+    before World.reset, on the ground of world.build_ground."""
+    s, lift = world.soil, 0.0
+    for _ in range(3):  # the bucket angle's clipping moves the box a little with the lift
+        world.ex.set_pose(*home_pose(world.lk, lift))
+        R, p = world.ex.bucket_frame()
+        box = world.tool.box @ R.T + p
+        j, i, ok = s.cell_index(box[:, :2])
+        if not ok.any():
+            break
+        rows, cols = s.window(j[ok], i[ok], 1)
+        need = float(s.height(rows, cols).max()) + HOME_CLEARANCE_M - float(box[:, 2].min())
+        if need <= 1e-4:
+            break
+        lift += need
+    return lift
 
 
 class Loop:
@@ -43,6 +67,7 @@ class Loop:
         self.cameras = list(cameras)
         self.bucket_cam = bucket_cam  # a BucketCamSensor, shown the bucket after each dig; None: no show phase
         self.command: Command | None = None  # the last command: what a hold keeps
+        self.home_lift_m = 0.0  # how much higher than the default the home waypoint is (home_lift)
 
     def emit(self, msgs: list) -> None:
         if msgs:
@@ -186,6 +211,6 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
             truth.end_dig()
             bar.update(1)
         truth.begin_phase("return")
-        loop.move("return", len(sc.digs), home_waypoint(), "return")
+        loop.move("return", len(sc.digs), home_waypoint(loop.home_lift_m), "return")
     finally:
         bar.close()

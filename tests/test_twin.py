@@ -61,3 +61,40 @@ def test_servo_reference_respects_the_pump_flow():
     ref, _ = servo.update(np.zeros(3), 0.0, 0.01)
     assert np.all(ref >= 0.0)
     assert np.allclose((v * 0.1 + 0.1 - ref) / 0.01, [c.max_flow / c.rod_area for c in cyl.values()])
+
+
+def test_the_home_pose_clears_a_raised_layer_that_the_parked_bucket_would_dig():
+    """A 0.2 m dumped layer beside the machine (a held-out 5D layout) stood above the parked bucket's
+    bottom: it dug ~0.005 m³ there while the reference was captured, hidden under itself, and the first
+    digs' ground volumes missed by up to 0.0037 m³. The home waypoint now rises over it; the default's does
+    not move."""
+    import copy
+    from sim.cycle import HOME_CLEARANCE_M, home_lift
+    from sim.scenario import Segment
+
+    def parked_cut(sc, lift):
+        w = World(sc)
+        w.reset(home=home_pose(w.lk, lift))
+        hold = Command(w.strokes(), w.ex.swing())  # the loop holds its last command, as a capture does
+        cut = 0.0
+        for _ in range(150):  # 1.5 s: the reference capture's hold
+            rep = w.step(hold)
+            cut += rep.cut.bank_volume if rep.cut is not None else 0.0
+        return cut
+
+    base = load_scenario()
+    w = World(base)
+    w.build_ground(base.seed)
+    assert home_lift(w) == 0.0
+    raised = copy.deepcopy(base)
+    raised.terrain.segments = [Segment(material="sand", x=[1.1, 1.7], y=[-0.3, 0.3], thickness=0.2)]
+    w = World(raised)
+    w.build_ground(raised.seed)
+    lift = home_lift(w)
+    assert 0.1 < lift < 0.4
+    assert parked_cut(raised, 0.0) > 1e-3          # parked as before: it digs the layer
+    assert parked_cut(raised, lift) == 0.0         # raised: it holds clear of it
+    w.reset(home=home_pose(w.lk, lift))
+    R, p = w.ex.bucket_frame()
+    box = w.tool.box @ R.T + p
+    assert box[:, 2].min() > w.soil.height().max() + 0.5 * HOME_CLEARANCE_M

@@ -38,8 +38,8 @@ def home_pose(lk, lift: float = 0.0) -> tuple[float, np.ndarray]:
 def home_lift(world) -> float:
     """m to raise the home waypoint so that the parked bucket's bounding box clears the ground under it by
     HOME_CLEARANCE_M (0 where it already does): parked in raised ground (a dumped layer beside the machine),
-    the bucket would dig there while the reference is captured, hidden under itself. Poses world.ex; call
-    before World.reset, on the ground of world.build_ground."""
+    the bucket would dig there while the reference is captured, hidden under itself. Poses world.ex (the
+    caller places the machine afterwards: reset_at_home)."""
     s, lift = world.soil, 0.0
     for _ in range(3):  # the bucket angle's clipping moves the box a little with the lift
         world.ex.set_pose(*home_pose(world.lk, lift))
@@ -56,10 +56,20 @@ def home_lift(world) -> float:
     return lift
 
 
+def reset_at_home(world, seed: int) -> float:
+    """New ground from the seed, the machine settled at its home pose raised over it where needed; returns
+    the lift, m (home_lift)."""
+    world.build_ground(seed)
+    lift = home_lift(world)
+    world.place(home_pose(world.lk, lift))
+    return lift
+
+
 class Loop:
     """World, sensors, recorder and truth, advanced together one control tick at a time."""
 
-    def __init__(self, world: World, sensors: list, truth, outputs=None, cameras: list = (), bucket_cam=None):
+    def __init__(self, world: World, sensors: list, truth, outputs=None, cameras: list = (), bucket_cam=None,
+                 home_lift_m: float = 0.0):
         self.world = world
         self.sensors = sensors
         self.truth = truth
@@ -67,7 +77,7 @@ class Loop:
         self.cameras = list(cameras)
         self.bucket_cam = bucket_cam  # a BucketCamSensor, shown the bucket after each dig; None: no show phase
         self.command: Command | None = None  # the last command: what a hold keeps
-        self.home_lift_m = 0.0  # how much higher than the default the home waypoint is (home_lift)
+        self.home_lift_m = home_lift_m  # how much higher than the default the home waypoint is (home_lift)
 
     def emit(self, msgs: list) -> None:
         if msgs:

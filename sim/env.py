@@ -142,10 +142,11 @@ class ExcavationTwinEnv(gym.Env):
     Defaults: 1000 per m^3 (1 per litre of bank), 1e-4 per J, 0.1 and 0.01 per step.
 
     ## Starting State
-    The machine at the dig cycle's home pose (`sim.cycle.home_pose`: bucket curled in, close to the house,
-    raised by `sim.cycle.home_lift` where the ground under it would hold the bucket), settled for 0.5 s; the bucket empty; the scenario's ground drawn from a terrain seed: the scenario's
-    own `seed` with `randomize_terrain=False`, else one drawn from the environment's generator (or
-    `options={"terrain_seed": k}`). Sensor noise comes from a generator seeded by the environment's.
+    The machine at the dig cycle's home pose (`sim.cycle.reset_at_home`: bucket curled in, close to the
+    house, raised where the ground under it would hold the bucket), settled for 0.5 s; the bucket empty; the
+    scenario's ground drawn from a terrain seed: the scenario's own `seed` with `randomize_terrain=False`,
+    else one drawn from the environment's generator (or `options={"terrain_seed": k}`). Sensor noise comes
+    from a generator seeded by the environment's.
 
     ## Episode End
     Terminated when the world cannot go on: the physics diverged (`InstabilityError`) or the soil left the
@@ -294,7 +295,7 @@ class ExcavationTwinEnv(gym.Env):
         if options is not None and not isinstance(options, dict):
             raise ValueError(f"{ENV_ID}: reset: options: expected a dict (e.g. {{'terrain_seed': 3}}), got {options!r}")
         super().reset(seed=seed)
-        from sim.cycle import home_lift, home_pose
+        from sim.cycle import reset_at_home
         options = options or {}
         if "terrain_seed" in options:
             ts = options["terrain_seed"]
@@ -307,8 +308,7 @@ class ExcavationTwinEnv(gym.Env):
             self._terrain_seed = self.sc.seed
         self._noise_rng = np.random.default_rng(self.np_random.integers(0, 2 ** 63))
         w = self.world
-        w.build_ground(self._terrain_seed)
-        w.reset(self._terrain_seed, home_pose(self.lk, home_lift(w)))
+        reset_at_home(w, self._terrain_seed)
         self._scene = None
         self.cmd = w.strokes().clip(0.0, self.smax)
         self.cmd_swing = w.ex.swing()

@@ -12,7 +12,7 @@ from perception.contract import LIDAR_INTENSITY_REF, WORLD
 from perception.kinematics import Linkage
 from perception.machine_model import MachineModel
 from sim import dig as plan
-from sim.cycle import Loop, home_lift, home_pose, run_digs
+from sim.cycle import Loop, reset_at_home, run_digs
 from sim.outputs import RunOutputs
 from sim.scenario import Scenario, check_recording_size, to_dict
 from sim.scene import Scene
@@ -57,9 +57,7 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
     """World reset from the scenario's seed, sensors, truth recorder and (with out_dir) the outputs, ready
     for `run_digs`. Fails with UnreachableDig before any file is opened."""
     world = World(sc, soil_acts=soil_acts)
-    world.build_ground(sc.seed)
-    lift = home_lift(world)
-    world.reset(sc.seed, home_pose(world.lk, lift))
+    lift = reset_at_home(world, sc.seed)
     plan.check_reachable(world.lk, sc.digs, sc.dump, world.soil.height_at)
     streams = seed_streams(sc.seed)
     region = sc.dig_region or default_dig_region(world.lk, sc.digs)
@@ -86,9 +84,8 @@ def prepare(sc: Scenario, out_dir: str | Path | None = None, cameras: bool = Tru
                 "scenario_config": to_dict(sc), "units": "SI", "frame": WORLD}
         outputs = RunOutputs(out_dir, meta)
         outputs.write([static_tf(sensors)])  # the LiDAR's mount comes with the sensor, as the cameras' do
-    loop = Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [], bucket_cam=bucket_cam)
-    loop.home_lift_m = lift
-    return loop
+    return Loop(world, sensors, truth, outputs, cameras=[stereo] if cameras else [], bucket_cam=bucket_cam,
+                home_lift_m=lift)
 
 
 def simulate(sc: Scenario, out_dir: str | Path | None = None, progress: bool = True,

@@ -99,6 +99,10 @@ class World:
     def reset(self, seed: int | None = None, home=None) -> None:
         """New ground from the seed (default: the scenario's), machine at `home` (swing, angles), settled."""
         self.build_ground(self.sc.seed if seed is None else seed)
+        self.place(home)
+
+    def place(self, home=None) -> None:
+        """Machine at `home` (swing, angles; default: mid-range) on the current ground, at rest, settled."""
         mujoco.mj_resetData(self.model, self.ex.data)
         swing, q = home if home is not None else (0.0, self.ex.mid_angles())
         self.ex.set_pose(swing, q)

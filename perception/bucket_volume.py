@@ -72,8 +72,14 @@ DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in vox
 DENSE_VOXEL_M = 0.005       # at the cell: the soil surface is a mean per cell anyway
 VIEW_GROUP_M = 0.05         # viewpoints this close are one view (the frames of one hold)
 VOXEL_M = 0.003             # registration works on the scan averaged in voxels of this size
-NORMAL_RADIUS_M = 0.012     # neighbourhood for the scan's normals: several voxels, less than a facet
-NORMAL_NEIGHBOURS = 16
+# neighbourhoods for the scan's normals (wide, narrow): several voxels, less than a facet. Over 16 voxels
+# (~8 mm) alone the depth noise of a voxel's mean was a large part of the spread: on the twin's walls the
+# normals were off by ~10 deg and 18 % made no plane, so the normal gate kept the voxels whose noise happened to
+# leave their normal right. That biased the bucket's pitch by up to 0.2 deg on partial loads and moved it with
+# the random subset of voxels (0.19-0.32 deg worst over three seeds; 0.16-0.19 with the wide one). The narrow
+# one serves only a scan where the wide ones match the rims' plane alone (see estimate_bucket_volume)
+NORMAL_RADIUS_M = (0.020, 0.012)
+NORMAL_NEIGHBOURS = (32, 16)
 PLANARITY = 0.25            # a normal only where the neighbours' least spread is well below the next
 NORMAL_GATE_DEG = (30.0, 20.0)  # scan and mesh normals must agree: while coarse, and in the last stages
 COARSE_POINTS = 3000        # voxels used while the pose is coarse (a seeded random subset),
@@ -136,6 +142,16 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
                                          f"points lie within {grow:.3f} m of where the bucket should be)")
     grid = _cavity_grid(bucket, cell)
     T_icp, spread = _register(pb, model, grid, noise_m, max_offset_m)  # voxel means of its own, from all points
+    if spread < MIN_NORMAL_SPREAD:
+        # only the rims' plane matched: a heaped load leaves the rims' narrow strips alone in view, whose
+        # outlines fix the rest of the pose only through the narrow neighbourhoods' normals. Not by default: on
+        # partial loads those normals let the voxels where a wall meets the soil pull the pitch (to 0.22 deg)
+        # (a fit that walks off farther than the guess's bound found something else: a plane through the box)
+        T2, s2 = _register(pb, model, grid, noise_m, max_offset_m, narrow_edges=True)
+        V = np.asarray(bucket.mesh.vertices, float)
+        if np.linalg.norm(_xf(V, T2[:3, :3], T2[:3, 3]) - _xf(V, T_icp[:3, :3], T_icp[:3, 3]), axis=1).max() \
+                <= max_offset_m:
+            T_icp, spread = T2, s2
     T = T0 @ np.linalg.inv(T_icp)
     wt = None  # how many scan points each point of p stands for (None: one each)
     if len(pb) > DENSE_POINTS:
@@ -365,12 +381,13 @@ def _closest(model: _Model, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _downsample(pb: np.ndarray, voxel: float, cap: int) -> tuple[np.ndarray, np.ndarray]:
     """At most `cap` means of the scan in voxels of `voxel` m (a seeded random order: any prefix is a fair
-    sample) and their normals (unit, unoriented; nan where the neighbourhood is no plane).
+    sample) and their normals over each neighbourhood (N, 2, 3; unit, unoriented; nan where it is no plane).
 
     Plain numpy and scipy, single-threaded: Open3D's OpenMP loops stall when other processes hold the cores."""
     allv = _cell_means(pb, voxel)
     v = allv[np.random.default_rng(0).permutation(len(allv))[:cap]]
-    return v, _normals(*_neighbours(v, allv, max(NORMAL_RADIUS_M, 3.0 * voxel), NORMAL_NEIGHBOURS))
+    return v, np.stack([_normals(*_neighbours(v, allv, max(r, 3.0 * voxel), k))
+                        for r, k in zip(NORMAL_RADIUS_M, NORMAL_NEIGHBOURS)], axis=1)
 
 
 def _neighbours(v: np.ndarray, allv: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -457,15 +474,18 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
 
 
-def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
-              max_offset_m: float) -> tuple[np.ndarray, float]:
+def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m: float,
+              narrow_edges: bool = False) -> tuple[np.ndarray, float]:
     """4x4 taking the scan (in the guessed bucket frame) onto the mesh, and how the directions of its residuals
-    spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most)."""
+    spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most).
+    narrow_edges: past an edge, and where the wide neighbourhood makes no plane, the narrow one's normal also
+    counts (see estimate_bucket_volume)."""
     import open3d as o3d
     # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,
     # many at the end, where the directions that only a plate's outline or a narrow facet fixes need many points
     # there (25 000 of the twin's ~58 000 voxels per dig fit the pose as well as 40 000 did, in 0.6 the time)
     src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS)
+    nrm_all = nrm_all.transpose(1, 0, 2)  # (neighbourhoods, voxels, 3)
     T = np.eye(4)
     floor = max(2.5 * noise_m, 0.005)
     dists = [max_offset_m, 0.6 * max_offset_m, 0.35 * max_offset_m, 0.2 * max_offset_m, floor * 1.6, floor]
@@ -474,7 +494,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
         last = k == len(stages) - 1
         coarse = dist > 2.0 * floor
         cap = LAST_POINTS if last else COARSE_POINTS if coarse else FINE_POINTS
-        src, nrm = src_all[:cap], nrm_all[:cap]
+        src, nrm = src_all[:cap], nrm_all[:, :cap]
         cos_gate = math.cos(math.radians(NORMAL_GATE_DEG[0] if coarse else NORMAL_GATE_DEG[1]))
         for _ in range(LAST_ITERATIONS if last else STAGE_ITERATIONS):
             p = _xf(src, T[:3, :3], T[:3, 3])
@@ -485,12 +505,17 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float,
             dv = p - q
             res = np.einsum("ij,ij->i", dv, n)
             tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
-            agree = np.abs(np.einsum("ij,ij->i", _xf(nrm, T[:3, :3]), n)) > cos_gate
+            # the wide neighbourhood's normal: where it makes no plane (NaN compares False) the voxel lies where
+            # faces or soil meet, whose voxel means are biased; with narrow_edges the narrow one's there too
+            a_wide, a_narrow = np.abs(np.einsum("kij,ij->ki", [_xf(a, T[:3, :3]) for a in nrm], n)) > cos_gate
             # past a face's edge the residual is the distance to the edge, along the line to it: the outline
             # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies
             # soil, so the normals must agree; past an edge between two faces lies only the outside of a
             # convex corner, where the scan's normal belongs to either face
             edge = tang > 1e-6
+            agree = a_wide
+            if narrow_edges:
+                agree = agree | (a_narrow & (edge | np.isnan(nrm[0][:, 0])))
             full = np.sqrt(res ** 2 + tang ** 2)
             m = np.where(edge[:, None], dv / np.maximum(full, 1e-12)[:, None], n)
             uv = r["primitive_uvs"].numpy().astype(float)

@@ -256,6 +256,17 @@ def background(rng, T_true, n=60_000):
     return p @ T_true[:3, :3].T + T_true[:3, 3]
 
 
+def test_dense_scan_with_the_arm_in_view_on_the_pose_target(bucket):
+    """A 200k-point scan (both holds at 1280x720, the ground, a wall and the arm's end 3 cm above the rims):
+    within the contract's pose. With the normals of 16-voxel neighbourhoods alone the normal gate kept the
+    voxels whose noise left their normals right, and this scan came out 2.09 mm off."""
+    rng = np.random.default_rng(0)
+    two_hold_scan(bucket, 0.02, rng)  # the draws of experiments/bench/bench_bucket.py, which measures this scan
+    hd, T_true = two_hold_scan(bucket, 0.02, rng, w=1280, h=720, f=700.0)
+    pts = np.vstack([hd, background(rng, T_true, n=max(int((200_000 - len(hd)) / 1.75), 0))])[:200_000]
+    assert_on_target(bucket, estimate_bucket_volume(pts, bucket), T_true, 0.02, min_coverage=0.45)
+
+
 @pytest.mark.parametrize("volume", [0.0, 0.012, "heaped"])
 def test_background_is_cropped(bucket, volume):
     v = volume_of(bucket, volume)

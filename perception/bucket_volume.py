@@ -379,15 +379,16 @@ def _closest(model: _Model, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d, model.normals[r["primitive_ids"].numpy().astype(np.int64)]
 
 
-def _downsample(pb: np.ndarray, voxel: float, cap: int) -> tuple[np.ndarray, np.ndarray]:
+def _downsample(pb: np.ndarray, voxel: float, cap: int, narrow: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """At most `cap` means of the scan in voxels of `voxel` m (a seeded random order: any prefix is a fair
-    sample) and their normals over each neighbourhood (N, 2, 3; unit, unoriented; nan where it is no plane).
+    sample) and their normals (K, N, 3; unit, unoriented; nan where it is no plane) over the wide neighbourhood,
+    and with `narrow` also the narrow one (K = 2).
 
     Plain numpy and scipy, single-threaded: Open3D's OpenMP loops stall when other processes hold the cores."""
     allv = _cell_means(pb, voxel)
     v = allv[np.random.default_rng(0).permutation(len(allv))[:cap]]
-    return v, np.stack([_normals(*_neighbours(v, allv, max(r, 3.0 * voxel), k))
-                        for r, k in zip(NORMAL_RADIUS_M, NORMAL_NEIGHBOURS)], axis=1)
+    sizes = list(zip(NORMAL_RADIUS_M, NORMAL_NEIGHBOURS))[:2 if narrow else 1]
+    return v, np.stack([_normals(*_neighbours(v, allv, max(r, 3.0 * voxel), k)) for r, k in sizes])
 
 
 def _neighbours(v: np.ndarray, allv: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -484,8 +485,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
     # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,
     # many at the end, where the directions that only a plate's outline or a narrow facet fixes need many points
     # there (25 000 of the twin's ~58 000 voxels per dig fit the pose as well as 40 000 did, in 0.6 the time)
-    src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS)
-    nrm_all = nrm_all.transpose(1, 0, 2)  # (neighbourhoods, voxels, 3)
+    src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS, narrow_edges)
     T = np.eye(4)
     floor = max(2.5 * noise_m, 0.005)
     dists = [max_offset_m, 0.6 * max_offset_m, 0.35 * max_offset_m, 0.2 * max_offset_m, floor * 1.6, floor]
@@ -507,15 +507,13 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
             tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
             # the wide neighbourhood's normal: where it makes no plane (NaN compares False) the voxel lies where
             # faces or soil meet, whose voxel means are biased; with narrow_edges the narrow one's there too
-            a_wide, a_narrow = np.abs(np.einsum("kij,ij->ki", [_xf(a, T[:3, :3]) for a in nrm], n)) > cos_gate
+            agree = np.abs(np.einsum("kij,ij->ki", [_xf(a, T[:3, :3]) for a in nrm], n)) > cos_gate
             # past a face's edge the residual is the distance to the edge, along the line to it: the outline
             # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies
             # soil, so the normals must agree; past an edge between two faces lies only the outside of a
             # convex corner, where the scan's normal belongs to either face
             edge = tang > 1e-6
-            agree = a_wide
-            if narrow_edges:
-                agree = agree | (a_narrow & (edge | np.isnan(nrm[0][:, 0])))
+            agree = agree[0] | (agree[1] & (edge | np.isnan(nrm[0][:, 0])) if narrow_edges else False)
             full = np.sqrt(res ** 2 + tang ** 2)
             m = np.where(edge[:, None], dv / np.maximum(full, 1e-12)[:, None], n)
             uv = r["primitive_uvs"].numpy().astype(float)

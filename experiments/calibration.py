@@ -4,7 +4,8 @@ score the prediction against the twin's truth (out of sample).
 
     python experiments/calibration.py [--fit scenario1 scenario2] [--apply scenario3] [--out runs/calibration]
 
-Each scenario is simulated and monitored into OUT/<name>/ (skipped when its metrics.json is already there).
+Each scenario is simulated and monitored into OUT/<name>/ (the simulation is skipped when OUT/<name>/ holds
+the truth of the same scenario file: its scenario.yaml).
 The fit pools every dig of the fitting scenarios with both estimates (each scenario accumulates from its own
 reference); it is written to OUT/calibration.json and applied to each --apply scenario through
 `extwin monitor --calibration` semantics (MonitorConfig.calibration). Prints the fits (estimated and true) and
@@ -32,8 +33,11 @@ SCENARIOS = ROOT / "experiments" / "scenarios"
 def run(name: str, out: Path, cal: Path | None = None):
     """Simulate (unless already recorded) and monitor one scenario; the run state."""
     d = out / name
-    if not (d / "truth.json").is_file():
+    src = (SCENARIOS / f"{name}.yaml").read_text()
+    stamp = d / "scenario.yaml"  # the scenario it was simulated from: an edited one is simulated again
+    if not ((d / "truth.json").is_file() and stamp.is_file() and stamp.read_text() == src):
         simulate(load_scenario(SCENARIOS / f"{name}.yaml"), d, progress=True)
+        stamp.write_text(src)
     return run_pipeline(d / "recording.mcap", d / "truth.json", MonitorConfig(calibration=cal), out=d / "monitor")
 
 

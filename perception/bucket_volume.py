@@ -72,12 +72,12 @@ DENSE_POINTS = 100_000      # a cropped scan with more points is averaged in vox
 DENSE_VOXEL_M = 0.005       # at the cell: the soil surface is a mean per cell anyway
 VIEW_GROUP_M = 0.05         # viewpoints this close are one view (the frames of one hold)
 VOXEL_M = 0.003             # registration works on the scan averaged in voxels of this size
-# neighbourhoods for the scan's normals (wide, narrow): several voxels, less than a facet. Over 16 voxels
-# (~8 mm) alone the depth noise of a voxel's mean was a large part of the spread: on the twin's walls the
-# normals were off by ~10 deg and 18 % made no plane, so the normal gate kept the voxels whose noise happened to
-# leave their normal right. That biased the bucket's pitch by up to 0.2 deg on partial loads and moved it with
-# the random subset of voxels (0.19-0.32 deg worst over three seeds; 0.16-0.19 with the wide one). The narrow
-# one serves only a scan where the wide ones match the rims' plane alone (see estimate_bucket_volume)
+# neighbourhoods for the scan's normals (wide, narrow): k voxels within a radius, several voxels and less
+# than a facet. On a surface of 3 mm voxels the wide one reaches ~9 mm (32 voxels; 20 mm where they are
+# sparse), the narrow one ~7 mm (16; 12 mm). With the narrow one alone, the voxel means' depth noise tilted
+# the normals by ~10 deg, and the normal gate kept the voxels whose noise happened to leave theirs right: a
+# selection that biased the pitch on partial loads. The narrow one serves only where the wide ones match the
+# rims' plane alone (see estimate_bucket_volume)
 NORMAL_RADIUS_M = (0.020, 0.012)
 NORMAL_NEIGHBOURS = (32, 16)
 PLANARITY = 0.25            # a normal only where the neighbours' least spread is well below the next
@@ -145,11 +145,12 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
     if spread < MIN_NORMAL_SPREAD:
         # only the rims' plane matched: a heaped load leaves the rims' narrow strips alone in view, whose
         # outlines fix the rest of the pose only through the narrow neighbourhoods' normals. Not by default: on
-        # partial loads those normals let the voxels where a wall meets the soil pull the pitch (to 0.22 deg)
-        # (a fit that walks off farther than the guess's bound found something else: a plane through the box)
+        # partial loads those normals let the voxels where a wall meets the soil pull the pitch (to 0.22 deg).
+        # Kept only if it fixes the pose within the guess's bound (else it found something else: a plane
+        # through the box)
         T2, s2 = _register(pb, model, grid, noise_m, max_offset_m, narrow_edges=True)
         V = np.asarray(bucket.mesh.vertices, float)
-        if np.linalg.norm(_xf(V, T2[:3, :3], T2[:3, 3]) - _xf(V, T_icp[:3, :3], T_icp[:3, 3]), axis=1).max() \
+        if s2 >= MIN_NORMAL_SPREAD and np.linalg.norm(_xf(V, T2[:3, :3], T2[:3, 3]) - V, axis=1).max() \
                 <= max_offset_m:
             T_icp, spread = T2, s2
     T = T0 @ np.linalg.inv(T_icp)
@@ -479,7 +480,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
               narrow_edges: bool = False) -> tuple[np.ndarray, float]:
     """4x4 taking the scan (in the guessed bucket frame) onto the mesh, and how the directions of its residuals
     spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most).
-    narrow_edges: past an edge, and where the wide neighbourhood makes no plane, the narrow one's normal also
+    narrow_edges: past an edge, or where the wide neighbourhood makes no plane, the narrow one's normal also
     counts (see estimate_bucket_volume)."""
     import open3d as o3d
     # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,

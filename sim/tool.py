@@ -18,7 +18,8 @@ DUMP_TIME = 0.6          # s to empty the bucket once it faces down
 TIPPED = -0.3            # the opening's world z component below which contents pour out
 SPILL_RING = 2           # cells around the bucket's footprint that take its overflow
 SPILL_MAX_RISE_M = 0.15  # m: a tick's overflow that would raise its ring more than this spreads wider (the
-                         # dig cycle's heaped loads of scenario2 raise it by at most 0.063 m a tick)
+                         # dig cycle's heaped loads raised it by at most 0.063 m a tick: scenario2, measured
+                         # on natural ground 3)
 SPILL_RING_MAX = 64      # cells: the widest such ring
 FEE_SPEED = 0.02         # m/s over which the resistance ramps up from standstill
 

@@ -256,6 +256,21 @@ def background(rng, T_true, n=60_000):
     return p @ T_true[:3, :3].T + T_true[:3, 3]
 
 
+def test_rims_alone_fixed_by_the_narrow_normals(bucket):
+    """A load heaped over the rims (0.029 m3) from the post: the wide neighbourhoods' normals match the rims'
+    plane alone (no pose), and the second fit, with the rims' strips through the narrow ones, is on target."""
+    import perception.bucket_volume as bv
+    v = volume_of(bucket, 0.029)
+    pts, T_true = two_hold_scan(bucket, v, np.random.default_rng(int(1e5 * v) + 7))
+    box = bv._in_box(pts, *bv._model(bucket).bounds, 0.07, bv._model(bucket).z_open - bv.HEAP_MAX_M)
+    grid = bv._cavity_grid(bucket, 0.005)
+    _, spread = bv._register(pts[box], bv._model(bucket), grid, 0.003, 0.05)
+    assert spread < bv.MIN_NORMAL_SPREAD
+    _, spread = bv._register(pts[box], bv._model(bucket), grid, 0.003, 0.05, narrow_edges=True)
+    assert spread >= bv.MIN_NORMAL_SPREAD
+    assert_on_target(bucket, estimate_bucket_volume(pts, bucket), T_true, v, min_coverage=0.45)
+
+
 def test_dense_scan_with_the_arm_in_view_on_the_pose_target(bucket):
     """A 200k-point scan (both holds at 1280x720, the ground, a wall and the arm's end 3 cm above the rims):
     within the contract's pose. With the normals of 16-voxel neighbourhoods alone the normal gate kept the

@@ -13,7 +13,7 @@ the wall time also counts the waits for a core.
 
 With a recording (a twin run's recording.mcap), also the pipeline's two bucket stages on it, per dig: reading
 and merging the bucket-camera frames (bucket_scans) and the estimates (bucket_volumes). The twin's bucket
-camera gives ~128k points per dig (two holds of three frames), more than the synthetic scan above.
+camera gives ~100k points per dig (two holds of three frames), more than the synthetic scan above.
 
     python experiments/bench/bench_bucket.py [REPEATS] [RECORDING]
 """

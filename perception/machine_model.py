@@ -203,8 +203,30 @@ def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m
     t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     along = margin_m if along_m is None else np.asarray(along_m, float)
     out |= ok & (t <= r + along)
-    near = ok & ~out & np.all((p >= lo) & (p <= hi), axis=1)
-    if near.any():
-        dist = sc.compute_distance(o3d.core.Tensor(p[near].astype(np.float32))).numpy()
-        out[np.flatnonzero(near)[dist <= margin_m]] = True
+    near = np.flatnonzero(ok & ~out & np.all((p >= lo) & (p <= hi), axis=1))
+    if len(near):
+        out[near[_within(sc, p[near], margin_m)]] = True
+    return out
+
+
+def _within(sc, p: np.ndarray, margin_m: float) -> np.ndarray:
+    """(N,) bool: which (N,3) points (m) lie within margin_m of the scene's surface, exactly, with most of the
+    distances taken once per cube of side margin_m: the distance moves by at most the distance moved, so a cube
+    whose mean is farther than margin_m plus its points' spread from the mean (or nearer than margin_m less
+    it) decides all its points; only the cubes that straddle the margin query their points one by one."""
+    f32 = lambda a: o3d.core.Tensor(np.ascontiguousarray(a, np.float32))  # noqa: E731
+    k = np.floor(p / margin_m).astype(np.int64)
+    k -= k.min(axis=0)
+    n = k.max(axis=0) + 1
+    _, inv, cnt = np.unique((k[:, 0] * n[1] + k[:, 1]) * n[2] + k[:, 2], return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    c = np.stack([np.bincount(inv, p[:, a]) for a in range(3)], 1) / cnt[:, None]
+    spread = np.zeros(len(c))
+    np.maximum.at(spread, inv, np.linalg.norm(p - c[inv], axis=1))
+    dc = sc.compute_distance(f32(c)).numpy().astype(float)
+    inside = (dc + spread <= margin_m)[inv]
+    open_ = (np.abs(dc - margin_m) < spread + 1e-6)[inv]  # float32 distances: a micron of slack
+    out = inside.copy()
+    if open_.any():
+        out[open_] = sc.compute_distance(f32(p[open_])).numpy() <= margin_m
     return out

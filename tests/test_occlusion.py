@@ -147,6 +147,27 @@ def test_the_self_filter_takes_the_machines_points_and_leaves_the_ground(world):
     assert not mask[len(on):].any()
 
 
+@pytest.mark.parametrize("margin", [0.02, 0.05])
+def test_near_machine_test_is_exact(margin):
+    """The self-filter's distance test, pruned per cube, marks exactly the points that the distance to every
+    one of them marks: points scattered in the machine's box and in shells about its surface at the margin."""
+    import open3d as o3d
+    from perception.kinematics import Linkage
+    from perception.machine import Machine
+    from perception.machine_model import _within
+    rng = np.random.default_rng(11)
+    mesh = MachineModel.load().mesh(Linkage.from_machine(Machine.load()), np.radians([20.0, -60.0, -30.0]), 0.3)
+    sc = mesh.scene()
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    box = rng.uniform(lo - 0.1, hi + 0.1, (60_000, 3))
+    v = mesh.vertices[rng.choice(len(mesh.vertices), 20_000)]
+    shell = v + rng.normal(size=v.shape) / np.sqrt(3) * margin * rng.uniform(0.8, 1.2, (len(v), 1))
+    p = np.vstack([box, shell])
+    exact = sc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy() <= margin
+    assert 1000 < exact.sum() < len(p) - 1000
+    np.testing.assert_array_equal(_within(sc, p, margin), exact)
+
+
 def until(name):
     return tuple(STAGES[:[s.adds for s in STAGES].index(name)])
 

@@ -143,12 +143,12 @@ def estimate_bucket_volume(scan: np.ndarray, bucket: "Bucket", init: np.ndarray 
     grid = _cavity_grid(bucket, cell)
     T_icp, spread = _register(pb, model, grid, noise_m, max_offset_m)  # voxel means of its own, from all points
     if spread < MIN_NORMAL_SPREAD:
-        # only the rims' plane matched: a heaped load leaves the rims' narrow strips alone in view, whose
-        # outlines fix the rest of the pose only through the narrow neighbourhoods' normals. Not by default: on
-        # partial loads those normals let the voxels where a wall meets the soil pull the pitch (to 0.22 deg).
-        # Kept only if it fixes the pose within the guess's bound (else it found something else: a plane
-        # through the box)
-        T2, s2 = _register(pb, model, grid, noise_m, max_offset_m, narrow_edges=True)
+        # only one plane or two matched: a heaped load leaves the rims' narrow strips and a wall or two in
+        # view, which the narrow neighbourhoods describe and the wide ones, spanning a rim and the heap beside
+        # it, do not. Not by default: on partial loads the narrow normals bias the pitch (to 0.29 deg). Kept
+        # only if it fixes the pose within the guess's bound (else it found something else: a plane through
+        # the box)
+        T2, s2 = _register(pb, model, grid, noise_m, max_offset_m, narrow=True)
         V = np.asarray(bucket.mesh.vertices, float)
         if s2 >= MIN_NORMAL_SPREAD and np.linalg.norm(_xf(V, T2[:3, :3], T2[:3, 3]) - V, axis=1).max() \
                 <= max_offset_m:
@@ -382,14 +382,14 @@ def _closest(model: _Model, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _downsample(pb: np.ndarray, voxel: float, cap: int, narrow: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """At most `cap` means of the scan in voxels of `voxel` m (a seeded random order: any prefix is a fair
-    sample) and their normals (K, N, 3; unit, unoriented; nan where it is no plane) over the wide neighbourhood,
-    and with `narrow` also the narrow one (K = 2).
+    sample) and their normals (unit, unoriented; nan where the neighbourhood is no plane) over the wide
+    neighbourhood, or with `narrow` the narrow one.
 
     Plain numpy and scipy, single-threaded: Open3D's OpenMP loops stall when other processes hold the cores."""
     allv = _cell_means(pb, voxel)
     v = allv[np.random.default_rng(0).permutation(len(allv))[:cap]]
-    sizes = list(zip(NORMAL_RADIUS_M, NORMAL_NEIGHBOURS))[:2 if narrow else 1]
-    return v, np.stack([_normals(*_neighbours(v, allv, max(r, 3.0 * voxel), k)) for r, k in sizes])
+    r, k = NORMAL_RADIUS_M[int(narrow)], NORMAL_NEIGHBOURS[int(narrow)]
+    return v, _normals(*_neighbours(v, allv, max(r, 3.0 * voxel), k))
 
 
 def _neighbours(v: np.ndarray, allv: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -477,16 +477,16 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 
 def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m: float,
-              narrow_edges: bool = False) -> tuple[np.ndarray, float]:
+              narrow: bool = False) -> tuple[np.ndarray, float]:
     """4x4 taking the scan (in the guessed bucket frame) onto the mesh, and how the directions of its residuals
     spread (the least eigenvalue of their mean outer product: 0 for one plane or two, 1/3 at most).
-    narrow_edges: past an edge, or where the wide neighbourhood makes no plane, the narrow one's normal also
-    counts (see estimate_bucket_volume)."""
+    narrow: the scan's normals over the narrow neighbourhood instead of the wide one (see
+    estimate_bucket_volume)."""
     import open3d as o3d
     # in a seeded random order, so that any prefix is a fair sample: a few thousand while the pose is coarse,
     # many at the end, where the directions that only a plate's outline or a narrow facet fixes need many points
     # there (25 000 of the twin's ~58 000 voxels per dig fit the pose as well as 40 000 did, in 0.6 the time)
-    src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS, narrow_edges)
+    src_all, nrm_all = _downsample(pb, VOXEL_M, LAST_POINTS, narrow)
     T = np.eye(4)
     floor = max(2.5 * noise_m, 0.005)
     dists = [max_offset_m, 0.6 * max_offset_m, 0.35 * max_offset_m, 0.2 * max_offset_m, floor * 1.6, floor]
@@ -495,7 +495,7 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
         last = k == len(stages) - 1
         coarse = dist > 2.0 * floor
         cap = LAST_POINTS if last else COARSE_POINTS if coarse else FINE_POINTS
-        src, nrm = src_all[:cap], nrm_all[:, :cap]
+        src, nrm = src_all[:cap], nrm_all[:cap]
         cos_gate = math.cos(math.radians(NORMAL_GATE_DEG[0] if coarse else NORMAL_GATE_DEG[1]))
         for _ in range(LAST_ITERATIONS if last else STAGE_ITERATIONS):
             p = _xf(src, T[:3, :3], T[:3, 3])
@@ -506,15 +506,14 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
             dv = p - q
             res = np.einsum("ij,ij->i", dv, n)
             tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
-            # the wide neighbourhood's normal: where it makes no plane (NaN compares False) the voxel lies where
-            # faces or soil meet, whose voxel means are biased; with narrow_edges the narrow one's there too
-            agree = np.abs(np.einsum("kij,ij->ki", [_xf(a, T[:3, :3]) for a in nrm], n)) > cos_gate
+            # NaN (no plane) compares False: where the wide neighbourhood makes none, faces or soil meet and
+            # the voxel means are biased
+            agree = np.abs(np.einsum("ij,ij->i", _xf(nrm, T[:3, :3]), n)) > cos_gate
             # past a face's edge the residual is the distance to the edge, along the line to it: the outline
             # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies
             # soil, so the normals must agree; past an edge between two faces lies only the outside of a
             # convex corner, where the scan's normal belongs to either face
             edge = tang > 1e-6
-            agree = agree[0] | (agree[1] & (edge | np.isnan(nrm[0][:, 0])) if narrow_edges else False)
             full = np.sqrt(res ** 2 + tang ** 2)
             m = np.where(edge[:, None], dv / np.maximum(full, 1e-12)[:, None], n)
             uv = r["primitive_uvs"].numpy().astype(float)

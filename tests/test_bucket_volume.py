@@ -257,8 +257,8 @@ def background(rng, T_true, n=60_000):
 
 
 def test_rims_alone_fixed_by_the_narrow_normals(bucket):
-    """A load heaped over the rims (0.029 m3) from the post: the wide neighbourhoods' normals match the rims'
-    plane alone (no pose), and the second fit, with the rims' strips through the narrow ones, is on target."""
+    """A load heaped over the rims (0.029 m3) from the post: the wide neighbourhoods' normals match one plane
+    or two (no pose), and the second fit, on the narrow ones that describe the rims' strips, is on target."""
     import perception.bucket_volume as bv
     v = volume_of(bucket, 0.029)
     pts, T_true = two_hold_scan(bucket, v, np.random.default_rng(int(1e5 * v) + 7))
@@ -266,7 +266,7 @@ def test_rims_alone_fixed_by_the_narrow_normals(bucket):
     grid = bv._cavity_grid(bucket, 0.005)
     _, spread = bv._register(pts[box], bv._model(bucket), grid, 0.003, 0.05)
     assert spread < bv.MIN_NORMAL_SPREAD
-    _, spread = bv._register(pts[box], bv._model(bucket), grid, 0.003, 0.05, narrow_edges=True)
+    _, spread = bv._register(pts[box], bv._model(bucket), grid, 0.003, 0.05, narrow=True)
     assert spread >= bv.MIN_NORMAL_SPREAD
     assert_on_target(bucket, estimate_bucket_volume(pts, bucket), T_true, v, min_coverage=0.45)
 

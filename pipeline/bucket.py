@@ -18,12 +18,11 @@ import numpy as np
 
 from perception.bucket import Bucket
 from perception.bucket_volume import estimate_bucket_volume
-from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, DIG_EVENTS,
-                                 JOINT_STATES, LINKS, SHOW, TF_STATIC, WORLD)
+from perception.contract import BUCKET_CAM_FRAME, BUCKET_CAM_POINTS, DIG_EVENTS, LINKS, SHOW, TF_STATIC, WORLD
 from perception.kinematics import Linkage
-from pipeline.reading import camera_cloud, machine_of, static_extrinsic
+from pipeline.reading import machine_of, static_extrinsic
 from pipeline.occlusion import keep_off_machine, poser_or_note
-from pipeline.recording import JointStateRows, RecordingError, iter_messages
+from pipeline.recording import RecordingError
 from pipeline.state import BucketEstimate, BucketScan, BucketVolumes, RunState
 from pipeline.viewer import ViewLog, capture_times, downsample
 
@@ -40,42 +39,21 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
     """Estimation stage: per dig with a show, its bucket-camera frames merged in the kinematic bucket frame
     (m); None when the recording has no bucket camera."""
     path = state.recording
-    extr, parent = None, WORLD
-    shows: list[tuple[float, int]] = []       # (t, dig index) of each show marker
-    ends: list[float] = []                    # any other marker ends a show
-    frames: list[tuple[float, np.ndarray]] = []
-    fx = None
-    js = JointStateRows(path)
-    # the joint states in the same pass (as load_proprio reads them): a second pass over the file took most of
-    # this stage's time, its pressures unused here
-    for m in iter_messages(path, {TF_STATIC, DIG_EVENTS, BUCKET_CAM_POINTS, BUCKET_CAM_INFO, JOINT_STATES}):
-        if m.topic == JOINT_STATES:
-            js.add(m)
-        elif m.topic == BUCKET_CAM_INFO:
-            fx = float(m.msg.k[0]) if fx is None else fx
-        elif m.topic == TF_STATIC:
-            for tf in m.msg.transforms:
-                if tf.child_frame_id == BUCKET_CAM_FRAME:
-                    extr = static_extrinsic(tf, path, (WORLD, *MOUNT_LINKS))
-                    parent = tf.header.frame_id
-        elif m.topic == DIG_EVENTS:
-            if m.msg.phase == SHOW:
-                shows.append((m.t, int(m.msg.index)))
-            else:
-                ends.append(m.t)
-        else:
-            frames.append((m.t, camera_cloud(m, path, BUCKET_CAM_POINTS, BUCKET_CAM_FRAME)))
-    if not frames:
+    b = state.captures.bucket if state.captures is not None else None
+    if b is None:
         return None
-    if extr is None:
+    if b.extrinsic is None:
         raise RecordingError(f"{path}: {TF_STATIC} has no transform {WORLD} -> {BUCKET_CAM_FRAME}")
+    R, t = static_extrinsic(b.extrinsic, path, (WORLD, *MOUNT_LINKS))
+    parent, frames, fx = b.extrinsic.header.frame_id, b.frames, b.fx
+    pro = state.captures.joints
+    if pro is None:  # no pose for the bucket without the joint states: bucket_volumes says so
+        return {}
+    shows = [(te, idx) for te, idx, phase in pro.events if phase == SHOW]  # (t, dig index) of each show marker
+    ends = [te for te, _, phase in pro.events if phase != SHOW]             # any other marker ends a show
     if not shows:
         raise RecordingError(f"{path}: {DIG_EVENTS}: {BUCKET_CAM_POINTS} frames but no '{SHOW}' marker says "
                              f"which dig they show")
-    R, t = extr
-    if not js.rows:  # no pose for the bucket without the joint states: bucket_volumes says so
-        return {}
-    pro = js.proprio()
     lk = Linkage.from_machine(machine_of(state))
     # the arm, its cylinder and the links stand between an arm-mounted (or post) camera and the bucket: their
     # points would enter the registration as bucket

@@ -132,7 +132,7 @@ def self_filter(state: RunState, caps: Captures) -> Captures:
     digs = [_filtered(state, c, cam, poser) for c in caps.digs]
     for c in [ref, *digs]:
         c.frame_n = None
-    return Captures(ref, digs, caps.cut_off, cam, caps.joints, caps.self_filter_note)
+    return Captures(ref, digs, caps.cut_off, cam, caps.joints, caps.self_filter_note, caps.bucket)
 
 
 def _moved(cam: CameraModel, T: np.ndarray) -> CameraModel:

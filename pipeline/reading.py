@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from perception.contract import (CAPTURE, DIG_EVENTS, JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO,
-                                 STEREO_POINTS, TF_STATIC, WORLD)
+from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CAPTURE, DIG_EVENTS,
+                                 JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO, STEREO_POINTS, TF_STATIC, WORLD)
 from perception.heightmap import Grid
 from perception.machine import Machine
 from perception.occlusion import CameraModel
@@ -22,7 +22,7 @@ from perception.volume import polygon_area, polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_xyz
 from pipeline.recording import (ProprioRows, RecordingError, RecordingStatus, check_recording, iter_messages,
                                 read_metadata)
-from pipeline.state import Capture, Captures, DigRegion, Metadata, RunState
+from pipeline.state import BucketFrames, Capture, Captures, DigRegion, Metadata, RunState
 
 MAX_RANGE_M = 1000.0  # no camera measures this far: a point beyond it is corrupt data, not ground
 GRID_PAD_CELLS = 4  # cells of margin around the dig region, so its rim cells have neighbours to fill from
@@ -138,12 +138,21 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
     info = None
     pro, js_error = ProprioRows(path), None
     skipped: list = []
-    for m in iter_messages(path, {TF_STATIC, STEREO_POINTS, STEREO_INFO, *pro.topics},
-                           frozenset(pro.topics - {DIG_EVENTS}), skipped):
+    # the bucket camera's frames in the same pass: a second pass over the file cost its stage more than its work
+    bucket = BucketFrames([], None, None)
+    for m in iter_messages(path, {TF_STATIC, STEREO_POINTS, STEREO_INFO, BUCKET_CAM_POINTS, BUCKET_CAM_INFO,
+                                  *pro.topics}, frozenset(pro.topics - {DIG_EVENTS}), skipped):
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == STEREO_FRAME:
                     extr = static_extrinsic(tf, path)
+                elif tf.child_frame_id == BUCKET_CAM_FRAME:
+                    bucket.extrinsic = tf
+        elif m.topic == BUCKET_CAM_POINTS:
+            bucket.frames.append((m.t, camera_cloud(m, path, BUCKET_CAM_POINTS, BUCKET_CAM_FRAME)))
+        elif m.topic == BUCKET_CAM_INFO:
+            if bucket.fx is None:
+                bucket.fx = float(m.msg.k[0])
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
             pro.add(m)
@@ -201,7 +210,8 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
         note = (f"{path}: {len(skipped)} undecodable proprioceptive message(s) left out (first {skipped[0][0]} at "
                 f"{skipped[0][1]:.3f} s)")
         why_not = f"{why_not}; {note}" if why_not else note
-    return Captures(ref, digs, cut_off, camera_model(R, t, info), joints, why_not)
+    return Captures(ref, digs, cut_off, camera_model(R, t, info), joints, why_not,
+                    bucket if bucket.frames else None)
 
 
 def camera_model(R: np.ndarray, t: np.ndarray, info: Any) -> CameraModel:

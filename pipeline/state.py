@@ -113,6 +113,14 @@ class Capture:
 
 
 @dataclass
+class BucketFrames:
+    """The bucket camera's frames as recorded, read in the captures' pass over the file."""
+    frames: list[tuple[float, np.ndarray]]  # (t s, (N, 3) points m in the camera's optical frame)
+    extrinsic: Any | None                   # its /tf_static transform (parent <- camera), None where absent
+    fx: float | None                        # focal length px from its camera_info, None where absent
+
+
+@dataclass
 class Captures:
     """The pre-excavation reference and the capture after each dig, in recording order."""
     reference: Capture
@@ -121,6 +129,7 @@ class Captures:
     camera: CameraModel | None = None   # the stereo camera as /tf_static and camera_info give it (world)
     joints: Proprio | None = None       # the joint states (and dig events), None where the log has none
     self_filter_note: str | None = None  # why no self-filter ran, or what it went without (skipped messages)
+    bucket: BucketFrames | None = None   # the bucket camera's frames (pipeline.bucket), None where the log has none
 
 
 @dataclass(frozen=True)

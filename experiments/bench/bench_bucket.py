@@ -11,8 +11,8 @@ registration_icp, point-to-plane, the same shrinking correspondence distances, o
 voxels against 40 000 points sampled on the mesh. Wall and CPU seconds are both printed: on a shared machine
 the wall time also counts the waits for a core.
 
-With a recording (a twin run's recording.mcap), also the pipeline's two bucket stages on it, per dig: reading
-and merging the bucket-camera frames (bucket_scans) and the estimates (bucket_volumes). The twin's bucket
+With a recording (a twin run's recording.mcap), also the pipeline's two bucket stages on it, per dig: merging the
+bucket-camera frames that the captures stage read (bucket_scans) and the estimates (bucket_volumes). The twin's bucket
 camera gives ~100k points per dig (two holds of three frames), more than the synthetic scan above.
 
     python experiments/bench/bench_bucket.py [REPEATS] [RECORDING]
@@ -74,8 +74,10 @@ def reference_icp(bucket, pts: np.ndarray, noise_m: float = 0.003, max_offset_m:
 def pipeline_stages(recording: Path, repeats: int) -> None:
     """Per-dig wall and CPU seconds of the bucket stages on a recording (best of `repeats`, after a warm-up)."""
     from pipeline.bucket import bucket_scans, bucket_volumes
+    from pipeline.reading import captures
     from pipeline.state import MonitorConfig, RunState
     st = RunState(recording, None, MonitorConfig(), None)
+    w_c, c_c, st.captures = timed(lambda: captures(st), 1)  # the one pass that reads the bucket frames too
     st.bucket_scans = bucket_scans(st)  # imports, the mesh's scene and cavity grid: once per process
     if not st.bucket_scans:
         print(f"{recording}: no bucket-camera frames")
@@ -87,7 +89,8 @@ def pipeline_stages(recording: Path, repeats: int) -> None:
     w_v, c_v, vols = timed(lambda: bucket_volumes(st), repeats)
     pts = [len(s.points) for s in scans.values()]
     ok = sum(d.volume_m3 is not None for d in vols.digs.values())
-    print(f"pipeline bucket stages on {recording} ({n} digs, {min(pts)}-{max(pts)} points each, {ok} volumes):")
+    print(f"pipeline bucket stages on {recording} ({n} digs, {min(pts)}-{max(pts)} points each, {ok} volumes; "
+          f"the captures stage, whose pass over the file reads the bucket camera's frames, {w_c:.2f} s wall):")
     print(f"  bucket_scans {w_s / n:.3f} s wall, {c_s / n:.3f} s CPU per dig; bucket_volumes {w_v / n:.3f} s wall, "
           f"{c_v / n:.3f} s CPU per dig; both {(w_s + w_v) / n:.3f} s wall, {(c_s + c_v) / n:.3f} s CPU   "
           f"(target <= 0.5 s)")

@@ -76,8 +76,8 @@ VOXEL_M = 0.003             # registration works on the scan averaged in voxels 
 # than a facet. On a surface of 3 mm voxels the wide one reaches ~9 mm (32 voxels; 20 mm where they are
 # sparse), the narrow one ~7 mm (16; 12 mm). With the narrow one alone, the voxel means' depth noise tilted
 # the normals by ~10 deg, and the normal gate kept the voxels whose noise happened to leave theirs right: a
-# selection that biased the pitch on partial loads. The narrow one serves only where the wide ones match the
-# rims' plane alone (see estimate_bucket_volume)
+# selection that biased the pitch on partial loads. The narrow one serves only where the wide ones match one
+# plane or two (see estimate_bucket_volume)
 NORMAL_RADIUS_M = (0.020, 0.012)
 NORMAL_NEIGHBOURS = (32, 16)
 PLANARITY = 0.25            # a normal only where the neighbours' least spread is well below the next
@@ -506,8 +506,8 @@ def _register(pb: np.ndarray, model: _Model, grid, noise_m: float, max_offset_m:
             dv = p - q
             res = np.einsum("ij,ij->i", dv, n)
             tang = np.sqrt(np.maximum(np.einsum("ij,ij->i", dv, dv) - res ** 2, 0.0))
-            # NaN (no plane) compares False: where the wide neighbourhood makes none, faces or soil meet and
-            # the voxel means are biased
+            # NaN (no plane) compares False: where the neighbourhood makes none, faces or soil meet and the
+            # voxel means are biased
             agree = np.abs(np.einsum("ij,ij->i", _xf(nrm, T[:3, :3]), n)) > cos_gate
             # past a face's edge the residual is the distance to the edge, along the line to it: the outline
             # of a plate seen alone then fixes the plate's in-plane position. Past a rim (a free edge) lies

@@ -36,8 +36,9 @@ NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} fram
 
 
 def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
-    """Estimation stage: per dig with a show, its bucket-camera frames merged in the kinematic bucket frame
-    (m); None when the recording has no bucket camera."""
+    """Estimation stage: per dig with a show, its bucket-camera frames (read by the captures stage) merged in
+    the kinematic bucket frame (m); None when the recording has no bucket camera, {} when it has no usable joint
+    states."""
     path = state.recording
     b = state.captures.bucket if state.captures is not None else None
     if b is None:
@@ -146,8 +147,9 @@ def bucket_volumes(state: RunState) -> BucketVolumes:
     if scans is None:
         return BucketVolumes({}, name, NO_BUCKET_CAM)
     if not scans and state.captures is not None and state.captures.joints is None:
-        return BucketVolumes({}, name, "no joint states in the recording: the bucket cannot be posed for its "
-                                       "scans, no bucket volume")
+        why = (state.captures.self_filter_note or "").removeprefix("no self-filter: ") or "none recorded"
+        return BucketVolumes({}, name, f"no usable joint states ({why}): the bucket cannot be posed for its scans, "
+                                       f"no bucket volume")
     digs: dict[int, BucketEstimate] = {}
     acc: float | None = 0.0
     indices = [c.index for c in state.captures.digs] if state.captures else sorted(scans)

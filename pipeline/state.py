@@ -122,7 +122,8 @@ class BucketFrames:
 
 @dataclass
 class Captures:
-    """The pre-excavation reference and the capture after each dig, in recording order."""
+    """The pre-excavation reference and the capture after each dig, in recording order, and what the other
+    stages take from the same pass over the file (joint states and dig events, the bucket camera's frames)."""
     reference: Capture
     digs: list[Capture]
     cut_off: list[int] = field(default_factory=list)  # digs whose capture the file's truncation cut off

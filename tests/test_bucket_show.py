@@ -268,3 +268,43 @@ def test_an_arm_mounted_bucket_camera_rides_on_the_arm_and_measures_the_load(tmp
     st = run_pipeline(rec, None, MonitorConfig(bucket_link_prior_m=0.05))
     e = st.bucket_volumes.digs[0]
     assert e.volume_m3 is None and "one plane or two" in e.note
+
+
+def _bucket_state(extrinsic=True, joints=True, show=True, note=None):
+    """A run state whose captures hold one bucket-camera frame: its /tf_static transform, the joint states
+    and a show marker each present or not."""
+    from types import SimpleNamespace as NS
+    from perception.contract import CAPTURE, REFERENCE, SHOW, WORLD
+    from pipeline.recording import Proprio
+    from pipeline.state import BucketFrames, Capture, Captures, MonitorConfig, RunState
+    tf = NS(child_frame_id=BUCKET_CAM_FRAME, header=NS(frame_id=WORLD),
+            transform=NS(translation=NS(x=3.0, y=0.5, z=1.2), rotation=NS(w=1.0, x=0.0, y=0.0, z=0.0)))
+    events = [(10.0, 0, SHOW if show else "lift"), (12.0, 0, "swing")]
+    pro = Proprio(np.array([9.0, 13.0]), np.zeros(2), np.full((2, 3), 0.5), events=events) if joints else None
+    pts = np.zeros((10, 3))
+    caps = Captures(Capture(REFERENCE, 0, 0.0, pts), [Capture(CAPTURE, 0, 20.0, pts)], joints=pro,
+                    self_filter_note=note,
+                    bucket=BucketFrames([(11.0, np.random.default_rng(0).normal(size=(300, 3)) + [0, 0, 1])],
+                                        tf if extrinsic else None, 700.0))
+    st = RunState("field.mcap", None, MonitorConfig(self_filter=False), None)
+    st.captures = caps
+    return st
+
+
+def test_bucket_frames_without_their_transform_or_a_show_are_one_line_errors():
+    from pipeline.bucket import bucket_scans
+    from pipeline.recording import RecordingError
+    with pytest.raises(RecordingError, match=f"no transform .* -> {BUCKET_CAM_FRAME}"):
+        bucket_scans(_bucket_state(extrinsic=False))
+    with pytest.raises(RecordingError, match="no 'show' marker"):
+        bucket_scans(_bucket_state(show=False))
+
+
+def test_bucket_frames_without_usable_joint_states_say_why():
+    """The captures stage refused the joint states: no scans, and the bucket stage's note gives its reason."""
+    from pipeline.bucket import bucket_scans, bucket_volumes
+    st = _bucket_state(joints=False, note="no self-filter: field.mcap: /joint_states: missing joints boom")
+    st.bucket_scans = bucket_scans(st)
+    assert st.bucket_scans == {}
+    note = bucket_volumes(st).note
+    assert "missing joints boom" in note and "no bucket volume" in note and "\n" not in note

@@ -18,6 +18,7 @@ import open3d as o3d
 import trimesh
 
 from perception.kinematics import Linkage
+from perception.registration import voxel_keys
 
 _G = mujoco.mjtGeom
 CAPSULE_SECTIONS = 12     # facets around a capsule or a cylinder: within 3.4 % of the radius
@@ -215,11 +216,7 @@ def _within(sc, p: np.ndarray, margin_m: float) -> np.ndarray:
     whose mean is farther than margin_m plus its points' spread from the mean (or nearer than margin_m less
     it) decides all its points; only the cubes that straddle the margin query their points one by one."""
     f32 = lambda a: o3d.core.Tensor(np.ascontiguousarray(a, np.float32))  # noqa: E731
-    k = np.floor(p / margin_m).astype(np.int64)
-    k -= k.min(axis=0)
-    n = k.max(axis=0) + 1
-    _, inv, cnt = np.unique((k[:, 0] * n[1] + k[:, 1]) * n[2] + k[:, 2], return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    inv, cnt = voxel_keys(p, margin_m)
     c = np.stack([np.bincount(inv, p[:, a]) for a in range(3)], 1) / cnt[:, None]
     spread = np.zeros(len(c))
     np.maximum.at(spread, inv, np.linalg.norm(p - c[inv], axis=1))

@@ -149,8 +149,8 @@ def _gicp(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
     return T
 
 
-# --- NDT ------------------------------------------------------------------------------------------------
-def _voxel_keys(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+# --- voxels (NDT, the self-filter) and NDT ---------------------------------------------------------------
+def voxel_keys(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     """Per point the index of its voxel (of size m) among the occupied ones, and the voxels' point counts."""
     ijk = np.floor(points / size).astype(np.int64)
     ijk -= ijk.min(axis=0)
@@ -160,9 +160,9 @@ def _voxel_keys(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray
     return inv.ravel(), n
 
 
-def _voxel_means(points: np.ndarray, size: float) -> np.ndarray:
+def voxel_means(points: np.ndarray, size: float) -> np.ndarray:
     """(M,3) means of the points in each occupied voxel of the given size (m): a deterministic down-sample."""
-    inv, n = _voxel_keys(points, size)
+    inv, n = voxel_keys(points, size)
     return np.stack([np.bincount(inv, points[:, k]) / n for k in range(3)], 1)
 
 
@@ -177,7 +177,7 @@ class NdtGrid:
     def build(cls, points: np.ndarray, cell: float) -> "NdtGrid":
         """Gaussians of the voxels (cell m) with at least NDT_MIN_POINTS points; each covariance's eigenvalues
         are kept above 1 % of its largest (Magnusson's regularisation: a flat patch would be singular)."""
-        inv, n = _voxel_keys(points, cell)
+        inv, n = voxel_keys(points, cell)
         ok = n >= NDT_MIN_POINTS
         keep = ok[inv]
         inv, p = inv[keep], points[keep]
@@ -234,7 +234,7 @@ def ndt_align(source: np.ndarray, target: np.ndarray, init: np.ndarray, cells: l
     """P2D-NDT of (N,3) source onto (M,3) target (m) from init (4x4), one stage per NDT cell size (m, coarse
     first); returns the 4x4 transform and the final score per scored point (lower is better, <= 0)."""
     from scipy.spatial import cKDTree
-    src = _voxel_means(source, voxel)
+    src = voxel_means(source, voxel)
     T = np.asarray(init, float).copy()
     score = 0.0
     for cell in cells:

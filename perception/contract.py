@@ -13,6 +13,7 @@ CHAMBERS = ("head", "rod")
 FORCE_INDEX_CYLINDER = "bucket"  # the 5D map's force index is this cylinder's net force (paper eq. 14)
 JOINT_NAMES = ("swing", "boom_stroke", "arm_stroke", "bucket_stroke")  # /excavator/joint_states order
 LINKS = ("house", "boom", "arm", "bucket")        # /tf children, parent first
+HINGE_AXIS = (0.0, -1.0, 0.0)  # /tf: boom, arm and bucket turn about this axis of their parent (CCW in the boom plane)
 
 # --- topics ------------------------------------------------------------------------------------------
 JOINT_STATES = "/excavator/joint_states"

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.bucket import Bucket
-from perception.contract import REFERENCE
+from perception.contract import REFERENCE, TF
 from perception.force_index import CONTACT_PHASES, phase_mask
 from perception.heightmap import HeightGrid, rasterize_heights
 from perception.kinematics import Linkage
@@ -37,6 +37,22 @@ ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one pose
 
 class NoMachineModel(RecordingError):
     """No machine description fits the recording: the machine cannot be posed (a note, not a failure)."""
+
+
+def pose_joints(state: RunState, caps: Captures) -> tuple[Proprio | None, str | None]:
+    """The joint states that pose the machine, and a note: the recorded ones; without them, those the link
+    chain on /tf gives (as a rig's robot_state_publisher published them); else (None, why not)."""
+    if caps.joints is not None:
+        return caps.joints, None
+    if caps.links is None:
+        return None, None
+    if caps.link_joints is None:
+        try:
+            caps.link_joints = (caps.links.joints(Linkage.from_machine(machine_of(state)).strokes),
+                                 f"the machine posed from the link chain on {TF} (no joint states)")
+        except RecordingError as exc:
+            caps.link_joints = (None, str(exc))
+    return caps.link_joints
 
 
 def poser_or_note(state: RunState, joints: Proprio | None, exclude: tuple[str, ...] = ()):
@@ -122,17 +138,21 @@ def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePos
 def self_filter(state: RunState, caps: Captures) -> Captures:
     """The captures without the points on the machine (posed from the joint states at each frame's stamp);
     unchanged, with a note, where the recording has no joint states."""
-    poser, why = poser_or_note(state, caps.joints)
+    joints, how = pose_joints(state, caps)
+    poser, why = poser_or_note(state, joints)
     if poser is None:
-        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or why}"
+        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or why}" + (f"; {how}" if how else "")
         return caps
+    if how:
+        caps.self_filter_note = f"{caps.self_filter_note}; {how}" if caps.self_filter_note else how
     cam = caps.camera
     # per-frame counts are of the unfiltered clouds: after filtering a capture is one block
     ref = _filtered(state, caps.reference, cam, poser)
     digs = [_filtered(state, c, cam, poser) for c in caps.digs]
     for c in [ref, *digs]:
         c.frame_n = None
-    return Captures(ref, digs, caps.cut_off, cam, caps.joints, caps.self_filter_note, caps.bucket)
+    return Captures(ref, digs, caps.cut_off, cam, caps.joints, caps.self_filter_note, caps.bucket, caps.links,
+                    caps.link_joints)
 
 
 def _moved(cam: CameraModel, T: np.ndarray) -> CameraModel:
@@ -184,8 +204,11 @@ def occlusion(state: RunState) -> Occlusion:
     notes = []
     poser = sweep = None
     if caps.joints is None:
-        notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): no machine in the visibility "
-                     f"test, and occluded cells stay unknown")
+        joints, how = pose_joints(state, caps)
+        poser = poser_or_note(state, joints)[0]
+        notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): "
+                     f"{'the machine in the visibility test from ' + TF if poser else 'no machine in the visibility test'}"
+                     f", and occluded cells stay unknown")
     else:
         poser, why = poser_or_note(state, caps.joints)
         if poser is None:

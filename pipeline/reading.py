@@ -14,13 +14,14 @@ from typing import Any
 import numpy as np
 
 from perception.contract import (BUCKET_CAM_FRAME, BUCKET_CAM_INFO, BUCKET_CAM_POINTS, CAPTURE, DIG_EVENTS,
-                                 JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO, STEREO_POINTS, TF_STATIC, WORLD)
+                                 JOINT_STATES, REFERENCE, STEREO_FRAME, STEREO_INFO, STEREO_POINTS, TF, TF_STATIC,
+                                 WORLD)
 from perception.heightmap import Grid
 from perception.machine import Machine
 from perception.occlusion import CameraModel
 from perception.volume import polygon_area, polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_xyz
-from pipeline.recording import (ProprioRows, RecordingError, RecordingStatus, check_recording, iter_messages,
+from pipeline.recording import (LinkTfRows, ProprioRows, RecordingError, RecordingStatus, check_recording, iter_messages,
                                 read_metadata)
 from pipeline.state import BucketFrames, Capture, Captures, DigRegion, Metadata, RunState
 
@@ -206,12 +207,23 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
         seen.add(c.index)
     joints = pro.proprio(require_pressures=False) if pro.js.rows and js_error is None else None
     why_not = js_error or (None if joints is not None else f"{path}: topic {JOINT_STATES} is missing or empty")
+    links = None
+    if joints is None:  # the link chain on /tf can still pose the machine for the self-filter: a second pass, rare
+        links = LinkTfRows(path)
+        try:
+            for m in iter_messages(path, {TF}, frozenset({TF}), skipped):
+                links.add(m)
+        except RecordingError as exc:
+            links = None
+            why_not = f"{why_not}; {exc}"
+        if links is not None and not any(links.t.values()):
+            links = None
     if skipped:
         note = (f"{path}: {len(skipped)} undecodable proprioceptive message(s) left out (first {skipped[0][0]} at "
                 f"{skipped[0][1]:.3f} s)")
         why_not = f"{why_not}; {note}" if why_not else note
     return Captures(ref, digs, cut_off, camera_model(R, t, info), joints, why_not,
-                    bucket if bucket.frames else None)
+                    bucket if bucket.frames else None, links)
 
 
 def camera_model(R: np.ndarray, t: np.ndarray, info: Any) -> CameraModel:

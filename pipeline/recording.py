@@ -27,7 +27,8 @@ from mcap.records import Channel, Chunk, Metadata, Schema, Statistics
 from mcap.stream_reader import get_chunk_data_stream
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from perception.contract import CHAMBERS, DIG_EVENTS, JOINT_NAMES, JOINT_STATES, METADATA, PRESSURE_TOPICS
+from perception.contract import (CHAMBERS, DIG_EVENTS, HINGE_AXIS, JOINT_NAMES, JOINT_STATES, LINKS, METADATA,
+                                 PRESSURE_TOPICS, TF, WORLD)
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")          # record opcode and content length
@@ -495,6 +496,70 @@ class ProprioRows:
         have = [k for k in self.pres_topics.values() if self.pv[k]]
         return self.js.proprio(pressure_t={k: np.asarray(self.pt[k]) for k in have},
                                pressure={k: np.asarray(self.pv[k]) for k in have}, events=self.events)
+
+
+HINGE_TOL = 1e-3  # a link's turn off the hinge axis (the rotation's sine) beyond which it is no hinge
+
+
+def link_angles(quats: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """(N,) angles rad of (N,4) unit quaternions (wxyz) that turn about `axis` (unit 3-vector); NaN where a
+    quaternion is not finite, not unit, or turns about another axis."""
+    q = np.asarray(quats, float)
+    ax = np.asarray(axis, float)
+    n = np.linalg.norm(q, axis=1)
+    along = q[:, 1:] @ ax
+    off = np.linalg.norm(q[:, 1:] - along[:, None] * ax, axis=1)
+    ok = np.isfinite(n) & (np.abs(n - 1.0) < 1e-3) & (off < HINGE_TOL)
+    return np.where(ok, 2.0 * np.arctan2(along, np.where(ok, q[:, 0], 1.0)), np.nan)
+
+
+class LinkTfRows:
+    """The machine's link chain on /tf (contract.LINKS, each under the one before, the house under `world`),
+    collected transform by transform: a rig's robot_state_publisher output, for posing the machine where the
+    joint states are missing."""
+
+    def __init__(self, path: str | Path):
+        self.path = path
+        self.parent = dict(zip(LINKS, (WORLD,) + LINKS[:-1]))
+        self.t: dict[str, list] = {k: [] for k in LINKS}
+        self.q: dict[str, list] = {k: [] for k in LINKS}
+
+    def add(self, m: Stamped) -> None:
+        for tf in m.msg.transforms:
+            child = tf.child_frame_id
+            if child not in self.parent:
+                continue
+            if tf.header.frame_id != self.parent[child]:
+                raise RecordingError(f"{self.path}: {TF}: {child} is given in '{tf.header.frame_id}', expected "
+                                     f"'{self.parent[child]}' (the link chain {WORLD} -> {' -> '.join(LINKS)})")
+            r = tf.transform.rotation
+            self.t[child].append(m.t)
+            self.q[child].append((r.w, r.x, r.y, r.z))
+
+    def joints(self, strokes_of) -> Proprio:
+        """The chain as joint states: swing rad (the house about z), and the strokes m that strokes_of ((N,3)
+        boom, arm, bucket angles rad -> (N,3) m) gives the hinge angles, at the house's stamps. A missing link,
+        or one that turns about another axis, is a one-line RecordingError."""
+        axes = {LINKS[0]: np.array([0.0, 0.0, 1.0]), **{k: np.asarray(HINGE_AXIS) for k in LINKS[1:]}}
+        series = {}
+        for k in LINKS:
+            if not self.t[k]:
+                raise RecordingError(f"{self.path}: {TF}: no transform of the link '{k}'")
+            a = link_angles(np.asarray(self.q[k]), axes[k])
+            if np.isnan(a).mean() > 0.5:
+                raise RecordingError(f"{self.path}: {TF}: the link '{k}' does not turn about its axis "
+                                     f"{axes[k].tolist()} of '{self.parent[k]}'")
+            t = np.asarray(self.t[k])
+            ok = np.isfinite(a)
+            o = np.argsort(t[ok], kind="stable")
+            series[k] = (t[ok][o], np.unwrap(a[ok][o]))
+        t, swing = series[LINKS[0]]
+        q = np.stack([np.interp(t, *series[k]) for k in LINKS[1:]], axis=1)
+        s = strokes_of(q)
+        keep = np.isfinite(s).all(axis=1)
+        if not keep.any():
+            raise RecordingError(f"{self.path}: {TF}: no link pose lies within the cylinders' strokes")
+        return Proprio(t[keep], swing[keep], s[keep])
 
 
 def load_proprio(path: str | Path) -> Proprio:

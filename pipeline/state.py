@@ -131,6 +131,8 @@ class Captures:
     joints: Proprio | None = None       # the joint states (and dig events), None where the log has none
     self_filter_note: str | None = None  # why no self-filter ran, or what it went without (skipped messages)
     bucket: BucketFrames | None = None   # the bucket camera's frames (pipeline.bucket), None where the log has none
+    links: Any | None = None             # the link chain on /tf (recording.LinkTfRows), read only without joint states
+    link_joints: tuple | None = None     # (Proprio or None, note): what the links give (occlusion.pose_joints)
 
 
 @dataclass(frozen=True)

@@ -5,14 +5,16 @@ import math
 
 import numpy as np
 
+from perception.contract import HINGE_AXIS
+
 
 def quat_z(a: float) -> np.ndarray:
     return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
 
 
 def quat_hinge(a: float) -> np.ndarray:
-    """Rotation by a about -y (the MJCF hinge axis: CCW positive in the boom plane), wxyz."""
-    return np.array([math.cos(a / 2), 0.0, -math.sin(a / 2), 0.0])
+    """Rotation by a about the contract's hinge axis (-y, the MJCF's: CCW positive in the boom plane), wxyz."""
+    return np.array([math.cos(a / 2), *(math.sin(a / 2) * np.asarray(HINGE_AXIS))])
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from perception.contract import GROUND_VOLUME, JOINT_STATES, OCCLUDED_VOLUME
+from perception.contract import GROUND_VOLUME, JOINT_STATES, LINKS, OCCLUDED_VOLUME, TF, WORLD
 from perception.heightmap import Grid, rasterize_heights
 from perception.machine_model import MachineModel, on_machine
 from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, SHADOW, UNKNOWN, CameraModel, classify_unseen,
@@ -215,8 +215,9 @@ def test_hidden_dug_ground_is_rebuilt_from_the_bucket_trajectory(short_run):
     assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (est, truth)
 
 
-def without_topic(src: Path, dst: Path, topic: str) -> Path:
-    """A copy of an MCAP recording without one topic (its metadata kept)."""
+def without_topic(src: Path, dst: Path, topic: str | set[str]) -> Path:
+    """A copy of an MCAP recording without one topic, or a set of them (its metadata kept)."""
+    drop = {topic} if isinstance(topic, str) else set(topic)
     with open(src, "rb") as f, open(dst, "wb") as g:
         r = make_reader(f)
         w = Writer(g)
@@ -226,7 +227,7 @@ def without_topic(src: Path, dst: Path, topic: str) -> Path:
         for m in r.iter_metadata():
             w.add_metadata(m.name, m.metadata)
         for sch, ch, msg in r.iter_messages():
-            if ch.topic == topic:
+            if ch.topic in drop:
                 continue
             if sch.id not in schemas:
                 schemas[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
@@ -240,7 +241,8 @@ def without_topic(src: Path, dst: Path, topic: str) -> Path:
 
 def test_without_joint_states_hidden_cells_stay_unknown_with_a_note(short_run, tmp_path):
     d = short_run["dir"]
-    rec = without_topic(d / "recording.mcap", tmp_path / "no_joints.mcap", JOINT_STATES)
+    # no proprioception at all: neither the joint states nor the link chain they publish on /tf
+    rec = without_topic(d / "recording.mcap", tmp_path / "no_joints.mcap", {JOINT_STATES, TF})
     st = run_pipeline(rec, None, stages=until("occlusion"))
     assert st.captures.joints is None
     H = np.asarray(np.load(d / "truth_terrain.npz")["height"])
@@ -402,3 +404,59 @@ def test_another_machine_is_not_filtered_with_the_twins_shapes(tmp_path):
     given = RunState(tmp_path / "field.mcap", cfg=MonitorConfig(machine_model=EXCAVATOR_XML),
                      metadata=Metadata("field", None, None, {"machine": raw}))
     assert poser_or_note(given, joints)[0] is not None
+
+
+def test_without_joint_states_the_link_chain_on_tf_poses_the_self_filter(occlusion_run, tmp_path):
+    """Issue 9: the self-filter's machine posed from /tf where the joint states are missing; the hidden cells
+    still stay unknown (the trajectory is the joint states')."""
+    st, m, d = occlusion_run
+    rec = without_topic(d / "run" / "recording.mcap", tmp_path / "tf_only.mcap", JOINT_STATES)
+    st2 = run_pipeline(rec, None, stages=until("occlusion"))
+    assert st2.captures.joints is None and "link chain on /tf" in st2.captures.self_filter_note
+    with_js = m["occlusion"]["self_filter"]["removed_points"]
+    without = {"reference" if c.kind == "reference" else f"dig {c.index}": c.removed
+               for c in [st2.captures.reference, *st2.captures.digs]}
+    assert set(without) == set(with_js)
+    for k, n in with_js.items():  # /tf at 50 Hz from the same LVDTs: the same machine, the same points
+        assert n > 10_000 and abs(without[k] - n) <= 0.02 * n, (k, without[k], n)
+    st2.occlusion = occ_stage.occlusion(st2)
+    assert "occluded cells stay unknown" in st2.occlusion.note and f"from {TF}" in st2.occlusion.note
+    assert not any((od.labels == REBUILT).any() for od in st2.occlusion.digs.values())
+
+
+def _tf_msg(t, transforms):
+    from types import SimpleNamespace as NS
+    return NS(topic=TF, t=t, msg=NS(transforms=[
+        NS(header=NS(frame_id=parent), child_frame_id=child,
+           transform=NS(rotation=NS(w=q[0], x=q[1], y=q[2], z=q[3]))) for parent, child, q in transforms]))
+
+
+def test_link_chain_on_tf_gives_back_the_joint_states():
+    from perception.kinematics import Linkage
+    from perception.machine import Machine
+    from pipeline.recording import LinkTfRows, RecordingError
+    from sim.frames import quat_hinge, quat_z
+    lk = Linkage.from_machine(Machine.load())
+    rng = np.random.default_rng(4)
+    s = rng.uniform(0.05, 0.25, (30, 3))
+    swing = np.linspace(-2.0, 3.5, 30)          # through +-pi: the swing is unwrapped
+    q = lk.joint_angles(s)
+    rows = LinkTfRows("x.mcap")
+    parents = (WORLD,) + LINKS[:-1]
+    for k in range(30):
+        turns = [quat_z(swing[k])] + [quat_hinge(a) * (-1 if k % 2 else 1) for a in q[k]]  # -q: the same turn
+        rows.add(_tf_msg(0.02 * k, list(zip(parents, LINKS, turns))))
+    j = rows.joints(lk.strokes)
+    np.testing.assert_allclose(j.strokes, s, atol=1e-9)
+    np.testing.assert_allclose(np.unwrap(j.swing), swing, atol=1e-9)
+    bad = LinkTfRows("x.mcap")
+    with pytest.raises(RecordingError, match="x.mcap: /tf: arm is given in 'world', expected 'boom'"):
+        bad.add(_tf_msg(0.0, [(WORLD, "arm", quat_hinge(0.1))]))
+    tilted = LinkTfRows("x.mcap")
+    for k in range(3):
+        tilted.add(_tf_msg(0.1 * k, [(p, c, quat_z(0.2) if c != LINKS[0] else quat_z(0.1))
+                                     for p, c in zip(parents, LINKS)]))
+    with pytest.raises(RecordingError, match="the link 'boom' does not turn about its axis"):
+        tilted.joints(lk.strokes)
+    with pytest.raises(RecordingError, match="no transform of the link 'house'"):
+        LinkTfRows("x.mcap").joints(lk.strokes)

@@ -173,7 +173,7 @@ def code_strings(path):
 def test_pipeline_repeats_no_contract_name_or_target():
     names = contract_strings()
     assert C.STEREO_POINTS in names and C.REFERENCE in names and C.JOINT_NAMES[0] in names
-    topics = {v for v in names if v.startswith("/")} | {"/hydraulics/"}
+    topics = {v for v in names if isinstance(v, str) and v.startswith("/")} | {"/hydraulics/"}
     bad = []
     for path in sorted((ROOT / "pipeline").glob("*.py")):
         for line, s in code_strings(path):

@@ -239,19 +239,34 @@ def occlusion(state: RunState) -> Occlusion:
 
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
         return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
-    # the ground before the digs where the reference did not see it, for the bucket's swept volume alone
+    dig_caps = sorted(caps.digs, key=lambda c: c.index)
+    swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None, None, None) for c in dig_caps}
+    # the ground before the digs where the reference did not see it, for the bucket's swept volume alone (the
+    # overflow that bounds the fallen-back layer): completed by the later views of ground no bucket had reached,
+    # then the plane, as the reference is at the end. The reference capture's plane alone stood 59 mm low over
+    # occlusion_opposite's first cut, whose overflow bound then fell to a quarter of the true layer.
     ground0 = ref.mean.copy()
     if cfg.reference_plane and sweep is not None:
         g0 = HeightGrid(grid, ref.mean.copy(), ref.count.copy(), ref.var.copy())
-        _plane_cells(g0, ref_labels.copy(), roi, ceiling, cam0.origin[:2])
+        lab0, swept0 = ref_labels.copy(), np.full(roi.shape, np.nan)
+        for cap in dig_caps:
+            env = swept_envs[cap.index][0]
+            if env is not None:
+                swept0 = np.fmin(swept0, env)
+            check = state.registration[cap.index]
+            if check.accepted:
+                T = check.result.transform
+                _complete_reference(g0, lab0, rasterize_heights(cap.points @ T[:3, :3].T + T[:3, 3], grid),
+                                    swept0, roi)
+        _plane_cells(g0, lab0, roi, ceiling, cam0.origin[:2])
         ground0 = g0.mean
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
     digs: dict[int, OcclusionDig] = {}
-    for cap in sorted(caps.digs, key=lambda c: c.index):
-        env, tip, sigma = sweep.of(cap.index) if sweep is not None else (None, None, None)
+    for cap in dig_caps:
+        env, tip, sigma = swept_envs[cap.index]
         if env is not None:
             pending = env if pending is None else np.fmin(pending, env)
             swept = np.fmin(swept, env)

@@ -460,3 +460,29 @@ def test_link_chain_on_tf_gives_back_the_joint_states():
         tilted.joints(lk.strokes)
     with pytest.raises(RecordingError, match="no transform of the link 'house'"):
         LinkTfRows("x.mcap").joints(lk.strokes)
+
+
+@pytest.fixture(scope="module")
+def opposite_run(tmp_path_factory):
+    """occlusion.yaml's digs seen by the camera on the other side (occlusion_opposite.yaml), simulated and
+    monitored."""
+    from models import SCENARIOS_DIR
+    from pipeline.metrics import metrics_dict
+    from sim import load_scenario, simulate
+    d = tmp_path_factory.mktemp("opp")
+    simulate(load_scenario(SCENARIOS_DIR / "occlusion_opposite.yaml"), d / "run", progress=False)
+    st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
+    return st, metrics_dict(st)
+
+
+def test_seen_from_the_other_side_every_dig_meets_the_ground_volume_target(opposite_run):
+    """The overflow that bounds the soil fallen back over the rebuilt cells counts the ground the reference did
+    not see from the completed reference (later views, then the plane): from the reference capture alone its
+    plane stood 59 mm low over dig 0's cut, the bound fell to 5 mm against a true 20 mm layer, and dig 0 missed
+    by +0.0031 m³."""
+    st, m = opposite_run
+    for d in m["digs"]:
+        est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
+        assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
+    for i, d in m["occlusion"]["digs"].items():
+        assert d["occluded_dug_cells_empty"] == 0 and OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)

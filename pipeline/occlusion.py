@@ -226,9 +226,10 @@ def occlusion(state: RunState) -> Occlusion:
             out.append((m.vertices, m.faces))
         return out
 
-    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None):
-        """(the capture's grid, dropouts filled; its raw grid; why each unseen cell is unseen)."""
-        raw = rasterize_heights(points, grid)
+    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None):
+        """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
+        unseen)."""
+        raw = rasterize_heights(points, grid) if raw is None else raw
         why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
@@ -241,6 +242,12 @@ def occlusion(state: RunState) -> Occlusion:
         return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None, None, None) for c in dig_caps}
+
+    def in_world(cap: Capture) -> np.ndarray:
+        T = state.registration[cap.index].result.transform
+        return cap.points @ T[:3, :3].T + T[:3, 3]
+    raw_of = {c.index: rasterize_heights(in_world(c), grid) for c in dig_caps
+              if state.registration[c.index].accepted}
     # the ground before the digs where the reference did not see it, for the bucket's swept volume alone (the
     # overflow that bounds the fallen-back layer): completed by the later views of ground no bucket had reached,
     # then the plane, as the reference is at the end. The reference capture's plane alone stood 59 mm low over
@@ -253,11 +260,8 @@ def occlusion(state: RunState) -> Occlusion:
             env = swept_envs[cap.index][0]
             if env is not None:
                 swept0 = np.fmin(swept0, env)
-            check = state.registration[cap.index]
-            if check.accepted:
-                T = check.result.transform
-                _complete_reference(g0, lab0, rasterize_heights(cap.points @ T[:3, :3].T + T[:3, 3], grid),
-                                    swept0, roi)
+            if cap.index in raw_of:
+                _complete_reference(g0, lab0, raw_of[cap.index], swept0, roi)
         _plane_cells(g0, lab0, roi, ceiling, cam0.origin[:2])
         ground0 = g0.mean
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
@@ -274,11 +278,11 @@ def occlusion(state: RunState) -> Occlusion:
         if not check.accepted:
             continue
         T = check.result.transform
-        pts = cap.points @ T[:3, :3].T + T[:3, 3]
+        pts = in_world(cap)
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut)
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index])
         if sweep is not None:
             _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)

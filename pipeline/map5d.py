@@ -34,7 +34,7 @@ from perception.kinematics import Linkage
 from perception.volume import polygon_mask
 from pipeline.clouds import CloudError, pointcloud2_fields
 from pipeline.reading import machine_of, static_extrinsic
-from pipeline.occlusion import keep_off_machine, pose_joints, poser_or_note
+from pipeline.occlusion import keep_off_machine, machine_poser
 from pipeline.recording import RecordingError, iter_messages, load_proprio
 from pipeline.scoring import read_truth_terrain
 from pipeline.state import DigForce, Map5D, RunState, Segment5D
@@ -261,7 +261,7 @@ def map5d(state: RunState) -> Map5D:
     ref_range = _ref_range(state)
     caps = state.captures
     keep = None
-    poser = poser_or_note(state, pose_joints(state, caps)[0])[0] if cfg.self_filter else None
+    poser = machine_poser(state, caps)[0] if cfg.self_filter else None
     if poser is not None:  # the machine's returns are not ground (nor a material)
         keep = lambda pw, origin, ts: keep_off_machine(poser, pw, origin, ts, cfg.self_filter_margin_m,  # noqa: E731
                                                        cfg.lidar_range_sigma_m, cfg.self_filter_sigmas)

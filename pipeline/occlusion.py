@@ -40,19 +40,31 @@ class NoMachineModel(RecordingError):
 
 
 def pose_joints(state: RunState, caps: Captures) -> tuple[Proprio | None, str | None]:
-    """The joint states that pose the machine, and a note: the recorded ones; without them, those the link
-    chain on /tf gives (as a rig's robot_state_publisher published them); else (None, why not)."""
+    """(the joint states that pose the machine, a note): the recorded ones (no note); without them, those the
+    link chain on /tf gives, as a rig's robot_state_publisher published them (the note says so); else (None,
+    why the chain gave none, or None where there is no chain)."""
     if caps.joints is not None:
         return caps.joints, None
     if caps.links is None:
         return None, None
     if caps.link_joints is None:
         try:
-            caps.link_joints = (caps.links.joints(Linkage.from_machine(machine_of(state)).strokes),
-                                 f"the machine posed from the link chain on {TF} (no joint states)")
+            joints, dropped = caps.links.joints(Linkage.from_machine(machine_of(state)))
+            caps.link_joints = (joints, f"the machine posed from the link chain on {TF} (no joint states)"
+                                + (f"; {dropped} of its stamps left out (see LinkTfRows.joints)" if dropped else ""))
         except RecordingError as exc:
             caps.link_joints = (None, str(exc))
     return caps.link_joints
+
+
+def machine_poser(state: RunState, caps: Captures, exclude: tuple[str, ...] = ()):
+    """(MachinePoser or None, note): the machine posed from the joint states, else from the link chain on /tf;
+    the note says how it was posed (None: from the joint states) or why it was not."""
+    joints, how = pose_joints(state, caps)
+    if joints is None:
+        return None, "; ".join(x for x in (caps.self_filter_note or "no joint states", how) if x)
+    poser, why = poser_or_note(state, joints, exclude)
+    return (poser, how) if poser is not None else (None, "; ".join(x for x in (why, how) if x))
 
 
 def poser_or_note(state: RunState, joints: Proprio | None, exclude: tuple[str, ...] = ()):
@@ -136,15 +148,15 @@ def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePos
 
 
 def self_filter(state: RunState, caps: Captures) -> Captures:
-    """The captures without the points on the machine (posed from the joint states at each frame's stamp);
-    unchanged, with a note, where the recording has no joint states."""
-    joints, how = pose_joints(state, caps)
-    poser, why = poser_or_note(state, joints)
+    """The captures without the points on the machine (posed at each frame's stamp from the joint states, else
+    from the link chain on /tf); unchanged, with a note, where neither poses it."""
+    poser, note = machine_poser(state, caps)
     if poser is None:
-        caps.self_filter_note = f"no self-filter: {caps.self_filter_note or why}" + (f"; {how}" if how else "")
+        caps.self_filter_note = "no self-filter: " + "; ".join(dict.fromkeys(x for x in (note, caps.self_filter_note)
+                                                                             if x))
         return caps
-    if how:
-        caps.self_filter_note = f"{caps.self_filter_note}; {how}" if caps.self_filter_note else how
+    if note:
+        caps.self_filter_note = f"{caps.self_filter_note}; {note}" if caps.self_filter_note else note
     cam = caps.camera
     # per-frame counts are of the unfiltered clouds: after filtering a capture is one block
     ref = _filtered(state, caps.reference, cam, poser)
@@ -203,14 +215,13 @@ def occlusion(state: RunState) -> Occlusion:
     cam0 = caps.camera or CameraModel(np.zeros(3), np.eye(3), None, None, None)
     notes = []
     poser = sweep = None
+    poser, why = machine_poser(state, caps)
     if caps.joints is None:
-        joints, how = pose_joints(state, caps)
-        poser = poser_or_note(state, joints)[0]
-        notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): "
-                     f"{'the machine in the visibility test from ' + TF if poser else 'no machine in the visibility test'}"
-                     f", and occluded cells stay unknown")
+        seen_as = f"the machine in the visibility test from the link chain on {TF}" if poser else \
+            "no machine in the visibility test"
+        notes.append(f"no joint states ({caps.self_filter_note or 'none recorded'}): {seen_as}, and occluded cells "
+                     f"stay unknown")
     else:
-        poser, why = poser_or_note(state, caps.joints)
         if poser is None:
             notes.append(f"{why}: the machine is not in the visibility test")
         if cfg.rebuild_from_trajectory:
@@ -248,22 +259,23 @@ def occlusion(state: RunState) -> Occlusion:
         return cap.points @ T[:3, :3].T + T[:3, 3]
     raw_of = {c.index: rasterize_heights(in_world(c), grid) for c in dig_caps
               if state.registration[c.index].accepted}
-    # the ground before the digs where the reference did not see it, for the bucket's swept volume alone (the
-    # overflow that bounds the fallen-back layer): completed by the later views of ground no bucket had reached,
-    # then the plane, as the reference is at the end. The reference capture's plane alone stood 59 mm low over
-    # occlusion_opposite's first cut, whose overflow bound then fell to a quarter of the true layer.
-    ground0 = ref.mean.copy()
-    if cfg.reference_plane and sweep is not None:
-        g0 = HeightGrid(grid, ref.mean.copy(), ref.count.copy(), ref.var.copy())
-        lab0, swept0 = ref_labels.copy(), np.full(roi.shape, np.nan)
+    # The reference as it stands at the end, built before the maps: the cells its capture did not see from the
+    # later views of ground no bucket had reached yet, then (reference_plane) the plane of the ground around them.
+    # The maps are fused on the reference capture alone (prev, above) and settled on this one at the end
+    # (settle_blind_cells); the overflow that bounds the fallen-back layer counts the swept ground on it at once:
+    # on the reference capture's plane alone, which stood 59 mm low under occlusion_opposite's first cut, the
+    # bound fell to a quarter of the true layer.
+    if sweep is not None:
+        swept0 = np.full(roi.shape, np.nan)
         for cap in dig_caps:
             env = swept_envs[cap.index][0]
             if env is not None:
                 swept0 = np.fmin(swept0, env)
             if cap.index in raw_of:
-                _complete_reference(g0, lab0, raw_of[cap.index], swept0, roi)
-        _plane_cells(g0, lab0, roi, ceiling, cam0.origin[:2])
-        ground0 = g0.mean
+                _complete_reference(ref, ref_labels, raw_of[cap.index], swept0, roi)
+        if cfg.reference_plane:
+            _plane_cells(ref, ref_labels, roi, ceiling, cam0.origin[:2])
+    ground0 = ref.mean.copy()
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
@@ -283,8 +295,6 @@ def occlusion(state: RunState) -> Occlusion:
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
         seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index])
-        if sweep is not None:
-            _complete_reference(ref, ref_labels, seen, swept, roi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -306,7 +316,7 @@ def occlusion(state: RunState) -> Occlusion:
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
         pending = None
     if cfg.reference_plane and sweep is not None:
-        _plane_reference(ref, ref_labels, roi, digs, swept_by, ceiling, cam0.origin[:2])
+        _carry_reference(ref, roi, digs, swept_by)
     if digs:
         order = sorted(digs)
         settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
@@ -319,14 +329,10 @@ BLOCKER_REACH_M = 10.0  # m around the dig region
 BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed ground is that ground (noise)
 
 
-def _plane_reference(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, digs: dict[int, OcclusionDig],
-                     swept_by: dict[int, np.ndarray], ceiling=None, camera_xy: np.ndarray | None = None) -> None:
-    """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
-    through the ground around them, but never above the sight line over what hid them (ceiling(cells, z) ->
-    the highest hidden ground: behind a step the plane of both levels would stand too high) (PLANE); then each
-    map's unknown cells that no bucket had passed by its dig take that reference (CARRIED: still the
-    undisturbed ground)."""
-    _plane_cells(ref, ref_labels, roi, ceiling, camera_xy)
+def _carry_reference(ref: HeightGrid, roi: np.ndarray, digs: dict[int, OcclusionDig],
+                     swept_by: dict[int, np.ndarray]) -> None:
+    """Each map's unknown cells that no bucket had passed by its dig take the completed reference (CARRIED:
+    still the undisturbed ground), where the reference has them (a view, or the plane)."""
     for i, od in digs.items():
         sw = swept_by.get(i)
         c = roi & (od.labels == UNKNOWN) & ref.known & (np.ones(roi.shape, bool) if sw is None else ~np.isfinite(sw))
@@ -339,8 +345,9 @@ def _plane_reference(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, d
 
 
 def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, camera_xy) -> None:
-    """The ROI's unknown reference cells from the robust plane of the ground beyond them, under the sight line
-    over what hid them (PLANE)."""
+    """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
+    through the ground around them, but never above the sight line over what hid them (ceiling(cells, z) ->
+    the highest hidden ground: behind a step the plane of both levels would stand too high) (PLANE)."""
     known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
     patch = roi & (ref_labels == UNKNOWN)
     done = plane_fill(ref, patch, known, far_from=camera_xy)

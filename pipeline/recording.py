@@ -498,25 +498,30 @@ class ProprioRows:
                                pressure={k: np.asarray(self.pv[k]) for k in have}, events=self.events)
 
 
-HINGE_TOL = 1e-3  # a link's turn off the hinge axis (the rotation's sine) beyond which it is no hinge
+HINGE_TOL = 1e-3        # a hinge link's turn off its axis (the quaternion's off-axis part) beyond which it is no hinge
+HOUSE_TILT_TOL = 0.05   # the house's (~5.7 deg of tilt: a machine standing on uneven ground still swings about z)
+MAX_GAP_S = 0.25        # s: a link pose farther than this from its link's samples is not interpolated
 
 
-def link_angles(quats: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """(N,) angles rad of (N,4) unit quaternions (wxyz) that turn about `axis` (unit 3-vector); NaN where a
-    quaternion is not finite, not unit, or turns about another axis."""
+def link_angles(quats: np.ndarray, axis: np.ndarray, tol: float = HINGE_TOL) -> np.ndarray:
+    """(N,) angles rad in [-pi, pi] of (N,4) quaternions (wxyz) that turn about `axis` (unit 3-vector); NaN where
+    a quaternion is not finite, not unit, or turns off the axis by more than tol (its off-axis part)."""
     q = np.asarray(quats, float)
+    q = np.where(q[:, :1] < 0, -q, q)  # q and -q are one turn: w >= 0 puts the angle in [-pi, pi]
     ax = np.asarray(axis, float)
     n = np.linalg.norm(q, axis=1)
     along = q[:, 1:] @ ax
     off = np.linalg.norm(q[:, 1:] - along[:, None] * ax, axis=1)
-    ok = np.isfinite(n) & (np.abs(n - 1.0) < 1e-3) & (off < HINGE_TOL)
-    return np.where(ok, 2.0 * np.arctan2(along, np.where(ok, q[:, 0], 1.0)), np.nan)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(n) & (np.abs(n - 1.0) < 1e-3) & (off < tol)
+    return np.where(ok, 2.0 * np.arctan2(np.where(ok, along, 0.0), np.where(ok, q[:, 0], 1.0)), np.nan)
 
 
 class LinkTfRows:
     """The machine's link chain on /tf (contract.LINKS, each under the one before, the house under `world`),
     collected transform by transform: a rig's robot_state_publisher output, for posing the machine where the
-    joint states are missing."""
+    joint states are missing. Only the rotations are read: the machine model stands where its description
+    puts its base."""
 
     def __init__(self, path: str | Path):
         self.path = path
@@ -536,30 +541,46 @@ class LinkTfRows:
             self.t[child].append(m.t)
             self.q[child].append((r.w, r.x, r.y, r.z))
 
-    def joints(self, strokes_of) -> Proprio:
-        """The chain as joint states: swing rad (the house about z), and the strokes m that strokes_of ((N,3)
-        boom, arm, bucket angles rad -> (N,3) m) gives the hinge angles, at the house's stamps. A missing link,
-        or one that turns about another axis, is a one-line RecordingError."""
-        axes = {LINKS[0]: np.array([0.0, 0.0, 1.0]), **{k: np.asarray(HINGE_AXIS) for k in LINKS[1:]}}
-        series = {}
-        for k in LINKS:
-            if not self.t[k]:
-                raise RecordingError(f"{self.path}: {TF}: no transform of the link '{k}'")
-            a = link_angles(np.asarray(self.q[k]), axes[k])
-            if np.isnan(a).mean() > 0.5:
-                raise RecordingError(f"{self.path}: {TF}: the link '{k}' does not turn about its axis "
-                                     f"{axes[k].tolist()} of '{self.parent[k]}'")
-            t = np.asarray(self.t[k])
-            ok = np.isfinite(a)
-            o = np.argsort(t[ok], kind="stable")
-            series[k] = (t[ok][o], np.unwrap(a[ok][o]))
+    def _series(self, k: str, axis: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps s, increasing and unique: the last of equal stamps; unwrapped angles rad) of one link."""
+        if not self.t[k]:
+            raise RecordingError(f"{self.path}: {TF}: no transform of the link '{k}'")
+        a = link_angles(np.asarray(self.q[k]), axis, tol)
+        if np.isnan(a).mean() > 0.5:
+            raise RecordingError(f"{self.path}: {TF}: the link '{k}' does not turn about its axis "
+                                 f"{axis.tolist()} of '{self.parent[k]}'")
+        t = np.asarray(self.t[k], float)
+        ok = np.isfinite(a) & np.isfinite(t)
+        t, a = t[ok], a[ok]
+        o = np.argsort(t, kind="stable")
+        t, a = t[o], a[o]
+        last = np.append(np.diff(t) > 0, True)
+        return t[last], np.unwrap(a[last])
+
+    def joints(self, lk) -> tuple[Proprio, int]:
+        """(the chain as joint states at the house's stamps: swing rad, the house about z, and the strokes m of
+        the hinge angles through lk, a Linkage; how many stamps were left out). Left out: stamps outside the span
+        every link covers, or farther than MAX_GAP_S from a link's samples, and poses outside the joints' or the
+        cylinders' ranges (lk.within_limits). A missing link, or one that turns about another axis, or no pose
+        left, is a one-line RecordingError."""
+        axes = {LINKS[0]: np.array([0.0, 0.0, 1.0]), **{k: np.asarray(HINGE_AXIS, float) for k in LINKS[1:]}}
+        series = {k: self._series(k, axes[k], HOUSE_TILT_TOL if k == LINKS[0] else HINGE_TOL) for k in LINKS}
         t, swing = series[LINKS[0]]
-        q = np.stack([np.interp(t, *series[k]) for k in LINKS[1:]], axis=1)
-        s = strokes_of(q)
-        keep = np.isfinite(s).all(axis=1)
+        keep = np.ones(len(t), bool)
+        q = []
+        for k in LINKS[1:]:
+            tk, ak = series[k]
+            j = np.clip(np.searchsorted(tk, t), 1, max(len(tk) - 1, 1))
+            lo, hi = tk[j - 1], tk[np.minimum(j, len(tk) - 1)]
+            inside = (t >= tk[0]) & (t <= tk[-1])
+            keep &= inside & ((hi - lo <= MAX_GAP_S) | (np.minimum(np.abs(t - lo), np.abs(t - hi)) < 1e-9))
+            q.append(np.interp(t, tk, ak))
+        q = np.stack(q, axis=1)
+        keep &= lk.within_limits(q)
         if not keep.any():
-            raise RecordingError(f"{self.path}: {TF}: no link pose lies within the cylinders' strokes")
-        return Proprio(t[keep], swing[keep], s[keep])
+            raise RecordingError(f"{self.path}: {TF}: no link pose lies within the machine's joint and cylinder "
+                                 f"ranges at a stamp every link covers")
+        return Proprio(t[keep], swing[keep], lk.strokes(q[keep])), int((~keep).sum())
 
 
 def load_proprio(path: str | Path) -> Proprio:

@@ -92,7 +92,7 @@ def test_a_cell_the_reference_learnt_late_is_not_left_at_the_buckets_height_in_t
     blind = [np.zeros((1, 4), bool), np.array([[True, True, False, True]]), np.zeros((1, 4), bool)]
     carried = [np.array([[True, True, True, False]]), np.zeros((1, 4), bool), np.ones((1, 4), bool)]
     maps = [m0, m1, m2]
-    # dig 0's unknown cells were carried from the reference after the loop (as _plane_reference does)
+    # dig 0's unknown cells were carried from the reference after the loop (as _carry_reference does)
     m0[0, :2] = ref[0, :2]
     n = settle_blind_cells(ref, maps, blind, carried, [None, env1, None])
     assert np.allclose(m1[0, :3], [-0.40, -0.55, -0.40])  # in the air: the reference; dug: the envelope
@@ -420,7 +420,7 @@ def test_without_joint_states_the_link_chain_on_tf_poses_the_self_filter(occlusi
     for k, n in with_js.items():  # /tf at 50 Hz from the same LVDTs: the same machine, the same points
         assert n > 10_000 and abs(without[k] - n) <= 0.02 * n, (k, without[k], n)
     st2.occlusion = occ_stage.occlusion(st2)
-    assert "occluded cells stay unknown" in st2.occlusion.note and f"from {TF}" in st2.occlusion.note
+    assert "occluded cells stay unknown" in st2.occlusion.note and f"link chain on {TF}" in st2.occlusion.note
     assert not any((od.labels == REBUILT).any() for od in st2.occlusion.digs.values())
 
 
@@ -438,17 +438,43 @@ def test_link_chain_on_tf_gives_back_the_joint_states():
     from sim.frames import quat_hinge, quat_z
     lk = Linkage.from_machine(Machine.load())
     rng = np.random.default_rng(4)
-    s = rng.uniform(0.05, 0.25, (30, 3))
-    swing = np.linspace(-2.0, 3.5, 30)          # through +-pi: the swing is unwrapped
+    n = 30
+    s = rng.uniform(0.3, 0.7, (n, 3)) * lk.stroke_max
+    swing = np.linspace(-2.0, 3.5, n)          # through +-pi: the swing comes back unwrapped
     q = lk.joint_angles(s)
-    rows = LinkTfRows("x.mcap")
+    assert lk.within_limits(q).all()
     parents = (WORLD,) + LINKS[:-1]
-    for k in range(30):
-        turns = [quat_z(swing[k])] + [quat_hinge(a) * (-1 if k % 2 else 1) for a in q[k]]  # -q: the same turn
-        rows.add(_tf_msg(0.02 * k, list(zip(parents, LINKS, turns))))
-    j = rows.joints(lk.strokes)
+
+    def chain(rows, k, turns, links=LINKS):
+        rows.add(_tf_msg(0.02 * k, [(p, c, r) for p, c, r in zip(parents, LINKS, turns) if c in links]))
+
+    rows = LinkTfRows("x.mcap")
+    for k in range(n):  # -q is the same turn: every link's first sample, and every other one, negated
+        sign = -1 if k % 2 == 0 else 1
+        chain(rows, k, [sign * quat_z(swing[k])] + [sign * quat_hinge(a) for a in q[k]])
+    j, dropped = rows.joints(lk)
+    assert dropped == 0
     np.testing.assert_allclose(j.strokes, s, atol=1e-9)
-    np.testing.assert_allclose(np.unwrap(j.swing), swing, atol=1e-9)
+    np.testing.assert_allclose(j.swing, swing, atol=1e-9)
+    np.testing.assert_allclose(j.t, 0.02 * np.arange(n), atol=1e-12)
+
+    # a boom that starts late, a repeated stamp, a non-finite quaternion and a pose past the arm's range
+    rows = LinkTfRows("x.mcap")
+    for k in range(n):
+        turns = [quat_z(swing[k])] + [quat_hinge(a) for a in q[k]]
+        if k == 10:
+            turns[2] = quat_hinge(q[k, 1] + 2.0)         # an arm 2 rad past its pose: outside its range
+        if k == 20:
+            turns[3] = np.array([np.nan, 0.0, 0.0, 1.0])  # the bucket's sample lost: interpolated across
+        chain(rows, k, turns, LINKS if k >= 3 else (LINKS[0], LINKS[2], LINKS[3]))
+        if k == 15:
+            chain(rows, k, [quat_z(swing[k] + 0.1)] + [quat_hinge(a) for a in q[k]])  # the same stamp again
+    j, dropped = rows.joints(lk)
+    assert not np.isin(np.round(j.t / 0.02).astype(int), [0, 1, 2, 10]).any() and dropped == 4
+    np.testing.assert_allclose(j.swing[np.isclose(j.t, 0.3)], swing[15] + 0.1, atol=1e-9)  # the last of a stamp
+    keep = ~np.isin(np.arange(n), [0, 1, 2, 10, 20])
+    np.testing.assert_allclose(j.strokes[~np.isclose(j.t, 0.4)], s[keep], atol=1e-9)
+
     bad = LinkTfRows("x.mcap")
     with pytest.raises(RecordingError, match="x.mcap: /tf: arm is given in 'world', expected 'boom'"):
         bad.add(_tf_msg(0.0, [(WORLD, "arm", quat_hinge(0.1))]))
@@ -457,9 +483,14 @@ def test_link_chain_on_tf_gives_back_the_joint_states():
         tilted.add(_tf_msg(0.1 * k, [(p, c, quat_z(0.2) if c != LINKS[0] else quat_z(0.1))
                                      for p, c in zip(parents, LINKS)]))
     with pytest.raises(RecordingError, match="the link 'boom' does not turn about its axis"):
-        tilted.joints(lk.strokes)
+        tilted.joints(lk)
     with pytest.raises(RecordingError, match="no transform of the link 'house'"):
-        LinkTfRows("x.mcap").joints(lk.strokes)
+        LinkTfRows("x.mcap").joints(lk)
+    far = LinkTfRows("x.mcap")
+    for k in range(3):
+        chain(far, k, [quat_z(0.0)] + [quat_hinge(a + 3.0) for a in q[k]])
+    with pytest.raises(RecordingError, match="no link pose lies within the machine's joint and cylinder ranges"):
+        far.joints(lk)
 
 
 @pytest.fixture(scope="module")

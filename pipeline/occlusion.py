@@ -214,7 +214,7 @@ def occlusion(state: RunState) -> Occlusion:
     grid, roi = region.grid, region.roi
     cam0 = caps.camera or CameraModel(np.zeros(3), np.eye(3), None, None, None)
     notes = []
-    poser = sweep = None
+    sweep = None
     poser, why = machine_poser(state, caps)
     if caps.joints is None:
         seen_as = f"the machine in the visibility test from the link chain on {TF}" if poser else \

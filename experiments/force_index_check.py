@@ -5,9 +5,9 @@
 Without --recording it simulates the scenario into --out (default /tmp/force_index_check) first. Per dig:
 material, depth, the force index at the contact point (LVDT tip, recorded pressures), the median over the drag,
 the true net force at the true contact point, the errors and whether the index lies in the paper's
-1.9-2.3 kN. Exits 1 if the robust index (median over the drag) of any dig misses its truth by more than 3 % or
-lies outside the paper's range; the contact-point index is printed beside it (see FORCE_CALIBRATION.md for
-why, in this twin, it is the transient force of a bucket that has stopped at the drag's end).
+1.9-2.3 kN. Exits 1 if the force index at the contact point (the paper's) of any dig misses its truth by more
+than 3 % or lies outside the paper's range; the robust alternative (the median over the drag) is printed beside
+it (FORCE_CALIBRATION.md).
 """
 from __future__ import annotations
 
@@ -100,13 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     f_cyl = m.hydraulics.relief_pressure * c.head_area
     print(f"bucket cylinder at relief ({m.hydraulics.relief_pressure / 1e6:.1f} MPa): {f_cyl / 1e3:.1f} kN; "
           f"breakout force at the tip {lo / 1e3:.1f}-{hi / 1e3:.1f} kN over the bucket's range")
-    n_cp = sum(abs(r["error"]) <= TOLERANCE and r["in_paper_range"] for r in rows)
-    print(f"contact-point index: {n_cp} of {len(rows)} digs within 3 % of truth and in 1.9-2.3 kN")
-    bad = [r for r in rows if not (abs(r["error_median"]) <= TOLERANCE and r["median_in_paper_range"])]
-    print("drag-median index: all digs within 3 % of truth and in 1.9-2.3 kN" if not bad else
-          f"drag-median index: {len(bad)} of {len(rows)} digs miss 3 % or the paper's range")
+    bad = [r for r in rows if not (abs(r["error"]) <= TOLERANCE and r["in_paper_range"])]
+    print("contact-point index: all digs within 3 % of truth and in 1.9-2.3 kN" if not bad else
+          f"contact-point index: {len(bad)} of {len(rows)} digs miss 3 % or the paper's range")
+    n_med = sum(abs(r["error_median"]) <= TOLERANCE for r in rows)
+    print(f"drag-median index (the robust alternative): {n_med} of {len(rows)} digs within 3 % of truth")
     return 1 if bad else 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

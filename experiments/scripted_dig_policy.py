@@ -24,7 +24,7 @@ import numpy as np
 
 import sim.env  # noqa: F401  (registers ExcavationTwin-v0)
 from sim import dig as plan
-from sim.cycle import DIG_PHASES, SETTLE_S, home_waypoint, phase_trajectory, surface_max
+from sim.cycle import DIG_PHASES, RUNS_ON, dig_phase_trajectories, home_waypoint, surface_max
 from sim.env import bank_volume, scenario_from
 from sim.world import CTRL_DT
 
@@ -50,13 +50,17 @@ class ScriptedDigPolicy:
         r, z = self.lk.tip(q[None])[0]
         return plan.Waypoint(float(obs["swing"][0]), float(r), float(z), float(q.sum()))
 
-    def phase(self, obs: dict, name: str, target: plan.Waypoint, label: str):
-        """The strokes and swing of one phase, then its settling hold: (strokes (n, 3), swing (n,))."""
-        sw, q = phase_trajectory(self.env.world, name, self.current_waypoint(obs), target, label)
-        hold = int(SETTLE_S / CTRL_DT)
-        strokes = self.lk.strokes(q)
-        return (np.vstack([strokes, np.repeat(strokes[-1:], hold, 0)]),
-                np.concatenate([sw, np.repeat(sw[-1:], hold)]))
+    def phase(self, obs: dict, name: str, wps: dict, label: str):
+        """The strokes and swing of one phase (with those it runs on into), then its settling hold:
+        (strokes (n, 3), swing (n,))."""
+        parts = dig_phase_trajectories(self.env.world, name, self.current_waypoint(obs), wps, label)
+        strokes, swing = [], []
+        for _, sw, q, settle in parts:
+            s = self.lk.strokes(q)
+            hold = int(settle / CTRL_DT)
+            strokes += [s, np.repeat(s[-1:], hold, 0)]
+            swing += [sw, np.repeat(sw[-1:], hold)]
+        return np.vstack(strokes), np.concatenate(swing)
 
     def run(self, obs: dict, digs: list) -> tuple[dict, dict, float, int]:
         """Drive every dig and the return home; returns (last obs, last info, summed reward, steps)."""
@@ -64,9 +68,9 @@ class ScriptedDigPolicy:
         sc, w = e.sc, e.world
         total, steps, info = 0.0, 0, {}
 
-        def follow(name: str, target: plan.Waypoint, label: str):
+        def follow(name: str, wps: dict, label: str):
             nonlocal obs, total, steps, info
-            strokes, swing = self.phase(obs, name, target, label)
+            strokes, swing = self.phase(obs, name, wps, label)
             for s, sw in zip(strokes, swing):
                 obs, r, term, trunc, info = e.step(self.action_to(obs, s, sw))
                 total += r
@@ -80,8 +84,9 @@ class ScriptedDigPolicy:
                                      max(0.35, dump_ground - surface_max(w, d.x, d.y) + 0.25))
             wps.update(plan.dump_waypoints(self.lk, sc.dump, dump_ground))
             for name in DIG_PHASES:
-                follow(name, wps[name], f"digs[{i}] {name}")
-        follow("return", home_waypoint(), "return")
+                if name not in RUNS_ON.values():  # those run on from the phase before
+                    follow(name, wps, f"digs[{i}] {name}")
+        follow("return", {"return": home_waypoint()}, "return")
         return obs, info, total, steps
 
 

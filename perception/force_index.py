@@ -2,10 +2,10 @@
 
 F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
 point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
-kinematics); the force index is F at that moment (by default the mean over +-0.1 s, which averages the pressure
-noise and the blade's tick-to-tick chatter). A robust alternative is the median of F over the drag, which one
-pressure spike or an ambiguous lowest point (a flat drag, a stopped bucket between drag and curl) cannot move
-much; experiments/FORCE_CALIBRATION.md says why the 5D map should prefer it in the twin.
+kinematics); the force index is F as the bucket arrives there (by default the mean over the 0.1 s before it,
+which averages the pressure noise; after it the curl begins and the blade's load changes within a tick). A
+robust alternative is the median of F over the drag, which one pressure spike or an ambiguous lowest point (a
+flat drag, a bucket stopped at its lowest) cannot move much; experiments/FORCE_CALIBRATION.md compares them.
 Pure functions on arrays: no simulator, no recording reader.
 """
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy as np
 from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
-CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean within this of the contact time (0: interpolated)
-TIP_SMOOTH_S = 0.05      # s: half-width of the moving average of the tip height before its lowest point is taken
+CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long before the contact time (0: interpolated)
+TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
 
 
 def _finite_1d(x, what: str) -> np.ndarray:
@@ -125,8 +125,10 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0,
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
-    force samples within window_s s of it (the impulse-average force, which neither one pressure sample's
-    noise nor the blade's tick-to-tick chatter against the soil can move much). smooth_s: see contact_point.
+    force samples over the window_s s up to it, the force with which the bucket arrives at its lowest point
+    (one pressure sample's noise cannot move it much, and it does not straddle the turn into the curl, where
+    the load changes within a tick, so a few ms' error of the contact time moves it little). smooth_s: see
+    contact_point.
     """
     cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
     if window_s <= 0.0:
@@ -134,7 +136,7 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0,
     tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
     if tf.shape != f.shape:
         raise ValueError(f"force_index: times {tf.shape} and forces {f.shape} differ in shape")
-    near = np.abs(tf - tc) <= window_s + 1e-9
+    near = (tf >= tc - window_s - 1e-9) & (tf <= tc + 1e-9)
     if not near.any():
         return force_at(tf, f, tc), cp, tc
     return float(np.mean(f[near])), cp, tc

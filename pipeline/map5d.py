@@ -137,12 +137,10 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
         mask = fi.phase_mask(pro.t, events, c.index)
         tip = fi.tip_positions(lk, pro.strokes[mask], pro.swing[mask])
         cells = swept_cells(g, tip[:, :2], half) if g is not None else np.zeros((0, 0), bool)
-        # the map's force index is the drag's median: in the twin the lowest tip point falls where the bucket
-        # comes to rest between drag and curl, where the force is a small transient (README, issue 10 note)
-        f = d["force_drag_median_n"]
+        f = d["force_index_n"]  # the paper's: at the contact point
         if cells.any() and f is not None and math.isfinite(f):
             m5.assign_force_index(g, cells, f)
-        out[c.index] = DigForce(c.index, f, d["force_index_n"], d["contact_point"], d["contact_time_s"],
+        out[c.index] = DigForce(c.index, f, d["force_drag_median_n"], d["contact_point"], d["contact_time_s"],
                                 int(cells.sum()))
     return out
 
@@ -297,12 +295,12 @@ def write_map5d(state: RunState) -> list[Path] | None:
 def map5d_truth(state: RunState) -> dict | None:
     """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
     cells (truth_terrain.npz beside the truth file); dig -> the simulator's true net force (N): its median over
-    the drag ("force_index_n") and at the true contact point ("force_index_contact_n"), and that point (m)}."""
+    the true contact point ("force_index_n") and over the drag ("force_index_drag_median_n"), and that point (m)}."""
     import json
     mp = state.map5d
     if mp is None:
         return None
-    out: dict = {"segments": {}, "force_index_n": {}, "force_index_contact_n": {}, "contact_point": {}}
+    out: dict = {"segments": {}, "force_index_n": {}, "force_index_drag_median_n": {}, "contact_point": {}}
     try:
         digs = json.loads(state.truth_path.read_text()).get("digs", [])
     except (OSError, ValueError, AttributeError):
@@ -310,9 +308,9 @@ def map5d_truth(state: RunState) -> dict | None:
     for d in digs if isinstance(digs, list) else []:
         if isinstance(d, dict) and isinstance(d.get("index"), int):
             if isinstance(d.get("force_drag_median_truth_n"), (int, float)):
-                out["force_index_n"][d["index"]] = float(d["force_drag_median_truth_n"])
+                out["force_index_drag_median_n"][d["index"]] = float(d["force_drag_median_truth_n"])
             if isinstance(d.get("force_index_truth_n"), (int, float)):
-                out["force_index_contact_n"][d["index"]] = float(d["force_index_truth_n"])
+                out["force_index_n"][d["index"]] = float(d["force_index_truth_n"])
             if isinstance(d.get("contact_point"), list) and len(d["contact_point"]) == 3:
                 out["contact_point"][d["index"]] = [float(v) for v in d["contact_point"]]
     npz = state.truth_path.with_name("truth_terrain.npz")
@@ -337,7 +335,7 @@ def view_map5d(state: RunState, v: ViewLog) -> None:
         return
     _, t_of, t = capture_times(state)
     v.dig_points("dig/force_index/estimate", [(t_of.get(i), f.force_index_n) for i, f in mp.forces.items()],
-                 "force_index estimate (N, drag median)")
+                 "force_index estimate (N, at the contact point)")
     if mp.grid is None:
         return
     g = mp.grid
@@ -369,4 +367,4 @@ def view_map5d_truth(state: RunState, v: ViewLog) -> None:
     _, t_of, _ = capture_times(state)
     true = state.map5d_truth.get("force_index_n", {})
     v.dig_points("dig/force_index/truth", [(t_of.get(i), f) for i, f in true.items()],
-                 "force_index truth (N, drag median)")
+                 "force_index truth (N, at the contact point)")

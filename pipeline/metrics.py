@@ -73,19 +73,19 @@ def bucket_metrics(state: RunState, index: int) -> dict:
 
 
 def force_metrics(state: RunState, index: int) -> dict:
-    """One dig's force index (N: the drag's median net force), the paper's value at the contact point (N, world
-    m), the map cells it went to; with truth, the simulator's true values and the errors (%)."""
+    """One dig's force index (N: the paper's net force at the contact point, world m), the drag's median (N),
+    the map cells it went to; with truth, the simulator's true values and the errors (%)."""
     mp = state.map5d
     f = mp.forces.get(index) if mp is not None else None
     if f is None:
         return {"force_index_n": None, "contact_point": None, "force_note": "no force index for this dig"}
-    row = {"force_index_n": f.force_index_n, "force_index_contact_n": f.force_index_contact_n,
+    row = {"force_index_n": f.force_index_n, "force_index_drag_median_n": f.force_index_drag_median_n,
            "contact_point": f.contact_point, "contact_time_s": f.contact_time_s, "force_cells": f.cells}
     if f.note:
         row["force_note"] = f.note
     t = state.map5d_truth
     if t is not None:
-        for key in ("force_index_n", "force_index_contact_n"):
+        for key in ("force_index_n", "force_index_drag_median_n"):
             est, tru = row[key], t[key].get(index)
             row[key.replace("_n", "_truth_n")] = tru
             row[key.replace("_n", "_error_pct")] = None if est is None or not tru else 100.0 * (est - tru) / abs(tru)

@@ -126,14 +126,15 @@ def map5d_rows(state: RunState) -> list[str]:
         lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
                   "the fused layers (intensity, force index, depth, CNN)."]
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
-    fc = (state.map5d_truth or {}).get("force_index_contact_n", {}) if state.map5d_truth else {}
-    lines += ["", "Force index: the median net force over the drag (the map's layer); beside it the paper's value at "
-              "the contact point (the lowest tip point), which in the twin falls where the bucket comes to rest.", "",
-              "| dig | force index (N) | true (N) | at the contact point (N) | true (N) | contact point (m) | map cells |",
+    fc = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
+    lines += ["", "Force index: the paper's net force at the contact point (the lowest tip point; the map's layer), "
+              "the mean over the 0.1 s as the bucket arrives there; beside it the robust alternative, the median "
+              "over the drag.", "",
+              "| dig | force index (N) | true (N) | drag median (N) | true (N) | contact point (m) | map cells |",
               "|---|---|---|---|---|---|---|"]
     for i, f in sorted(mp.forces.items()):
         cp = "—" if f.contact_point is None else ", ".join(f"{v:.3f}" for v in f.contact_point)
-        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | {_fmt(f.force_index_contact_n, 0)} | "
+        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | {_fmt(f.force_index_drag_median_n, 0)} | "
                      f"{_fmt(fc.get(i), 0)} | {cp} | {f.cells} |" + (f" {f.note}" if f.note else ""))
     return lines + [""]
 

@@ -288,11 +288,12 @@ class SoilClasses:
 
 @dataclass
 class DigForce:
-    """One dig's force index (N): the median net bucket-cylinder force over the drag (the map's layer), and the
-    paper's value at the contact point (world, m; the lowest tip point of the contact phases)."""
+    """One dig's force index (N): the paper's net bucket-cylinder force at the contact point (world, m; the
+    lowest tip point of the contact phases; the map's layer), and the robust alternative, its median over the
+    drag."""
     index: int
     force_index_n: float | None
-    force_index_contact_n: float | None
+    force_index_drag_median_n: float | None
     contact_point: list | None
     contact_time_s: float | None
     cells: int = 0                  # map cells the bucket's edge swept in the contact phases

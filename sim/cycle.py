@@ -16,6 +16,9 @@ from sim.world import CTRL_DT, Command, World
 SOIL_PHASES = ("penetrate", "drag", "curl", "lift")  # planned at the tool speed, straight through the soil
 
 DIG_PHASES = ("approach", "penetrate", "drag", "curl", "lift", "swing", "dump")
+# a phase that runs on into the next without stopping, as an operator drags into the curl: the bucket does not
+# come to rest at its lowest point (where the paper reads the force index) but passes it under load
+RUNS_ON = {"drag": "curl"}
 SETTLE_S = 0.3           # s the servos get to settle at the end of each phase
 SHOW_SETTLE_S = 0.6      # s a show hold settles before its burst: after 0.3 s the loaded bucket still moved 6 mm/s
 
@@ -168,6 +171,22 @@ def phase_trajectory(w: World, name: str, start: plan.Waypoint, target: plan.Way
     return np.concatenate(sws), np.concatenate(qs)
 
 
+def dig_phase_trajectories(w: World, name: str, start: plan.Waypoint, wps: dict[str, plan.Waypoint],
+                           label: str) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
+    """[(phase, swing rad, joint angles rad, settle s)] of one dig-cycle phase from start to wps[name], with the
+    phases it runs on into (RUNS_ON) on one time law: those do not stop (settle 0) where the next begins."""
+    names = [name]
+    while names[-1] in RUNS_ON:
+        names.append(RUNS_ON[names[-1]])
+    if len(names) == 1:
+        return [(name, *phase_trajectory(w, name, start, wps[name], label), SETTLE_S)]
+    sw, q, cuts = plan.interpolate_path(w.lk, start, [wps[n] for n in names], CTRL_DT, plan.TOOL_SPEED, w.v_limit,
+                                        w.servo.swing_speed, label)
+    edges = [0, *cuts, len(sw)]
+    return [(n, sw[a:b], q[a:b], SETTLE_S if n == names[-1] else 0.0)
+            for n, a, b in zip(names, edges, edges[1:])]
+
+
 def show_waypoints(lk, cfg) -> list[plan.Waypoint]:
     """The bucket camera's show holds: tip at (show_reach, show_height), the opening level (the bucket chord,
     which lies in the opening's plane, horizontal and pointing back at the machine: -pi) tilted by each
@@ -201,8 +220,12 @@ def run_digs(loop: Loop, progress: bool = True) -> None:
                                      max(0.35, dump_ground - surface_max(w, d.x, d.y) + 0.25))
             wps.update(plan.dump_waypoints(lk, sc.dump, dump_ground))
             for name in DIG_PHASES:
-                truth.begin_phase(name)
-                loop.move(name, i, wps[name], f"digs[{i}] {name}")
+                if name in RUNS_ON.values():
+                    continue  # run on into from the phase before
+                for nm, sw, q, settle in dig_phase_trajectories(w, name, loop.current_waypoint(), wps,
+                                                                f"digs[{i}] {name}"):
+                    truth.begin_phase(nm)
+                    loop.phase(nm, i, sw, q, settle)
                 bar.set_postfix_str(f"{name} t={w.t:.1f}s")
                 if name == "lift":
                     truth.after_lift()

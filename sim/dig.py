@@ -17,6 +17,9 @@ PHI_SCAN = np.radians(np.arange(-260.0, 61.0, 1.0))
 PHI_MARGIN = math.radians(3.0)
 TOOL_SPEED = 0.25       # m/s, tip speed while in soil
 STROKE_USE = 0.8        # fraction of the flow-limited cylinder speed the plan may use
+# the drag falls this much over its length, about the dig's depth: the tip is lowest where the drag runs on into
+# the curl, under load, as in the paper's trajectories (Fig. 26), not somewhere along a flat drag or at a stop
+DRAG_FALL_M = 0.04
 CURL_PHI, PEN_PHI, DRAG_PHI, DUMP_PHI = (math.radians(a) for a in (-205.0, -80.0, -115.0, -40.0))
 
 
@@ -62,9 +65,9 @@ def plane_coords(lk: Linkage, x: float, y: float) -> tuple[float, float]:
     return math.atan2(y, x), math.hypot(x, y) - float(lk.boom_foot[0])
 
 
-def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: float | None,
-                v_limit: np.ndarray, swing_speed: float, label: str) -> tuple[np.ndarray, np.ndarray]:
-    """Joint trajectory from a to b with a cosine time law, slow enough for the flow-limited cylinders."""
+def _segment(lk: Linkage, a: Waypoint, b: Waypoint, tool_speed: float | None, v_limit: np.ndarray,
+             swing_speed: float, label: str) -> tuple[np.ndarray, float]:
+    """(clipped bucket angles on 101 path samples rad, the duration s a cosine time law needs from a to b)."""
     u = np.linspace(0.0, 1.0, 101)
     r, z, ph = (np.interp(u, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("r", "z", "phi"))
     ph = clip_bucket_angle(lk, r, z, ph)
@@ -78,14 +81,45 @@ def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: fl
     need = [rate.max(), abs(b.swing - a.swing) / (STROKE_USE * swing_speed)]
     if tool_speed:
         need.append(math.hypot(b.r - a.r, b.z - a.z) / tool_speed)
-    T = max(0.4, 0.5 * math.pi * max(need))
+    return ph, max(0.4, 0.5 * math.pi * max(need))
+
+
+def interpolate_path(lk: Linkage, a: Waypoint, targets: list[Waypoint], dt: float, tool_speed: float | None,
+                     v_limit: np.ndarray, swing_speed: float,
+                     label: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(swing (n,) rad, joint angles (n, 3) rad, the tick at which each target after the first is passed) of
+    one cosine time law over the straight segments a -> targets[0] -> targets[1] ...
+
+    The path stops only at its ends. Each segment gets the share of the time its own cosine law would need,
+    so that no cylinder runs faster than it would there (the law's peak rate over a share of the time equals
+    the segment's own peak).
+    """
+    pts = [a, *targets]
+    segs = [_segment(lk, p, b, tool_speed, v_limit, swing_speed, label) for p, b in zip(pts, pts[1:])]
+    T = sum(d for _, d in segs)
+    edges = np.concatenate([[0.0], np.cumsum([d for _, d in segs]) / T])
     n = int(math.ceil(T / dt))
     tt = (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n)) / 2.0
-    # the feasible bucket angle varies smoothly along the path: clip on the coarse samples, interpolate
-    sw, r, z = (np.interp(tt, [0, 1], [getattr(a, k), getattr(b, k)]) for k in ("swing", "r", "z"))
-    q = lk.angles_from_tip(np.stack([r, z], 1), np.interp(tt, u, ph))
+    k = np.clip(np.searchsorted(edges, tt, side="right") - 1, 0, len(segs) - 1)
+    loc = np.clip((tt - edges[k]) / np.diff(edges)[k], 0.0, 1.0)
+    sw, r, z, ph = (np.empty(n) for _ in range(4))
+    u = np.linspace(0.0, 1.0, 101)
+    for j, (p, b) in enumerate(zip(pts, pts[1:])):
+        m = k == j
+        for arr, key in ((sw, "swing"), (r, "r"), (z, "z")):
+            arr[m] = np.interp(loc[m], [0, 1], [getattr(p, key), getattr(b, key)])
+        # the feasible bucket angle varies smoothly along the path: clipped on the coarse samples, interpolated
+        ph[m] = np.interp(loc[m], u, segs[j][0])
+    q = lk.angles_from_tip(np.stack([r, z], 1), ph)
     if np.any(np.isnan(q)):
         raise UnreachableDig(f"{label}: the path leaves the workspace")
+    return sw, q, [int(np.searchsorted(k, j)) for j in range(1, len(segs))]
+
+
+def interpolate(lk: Linkage, a: Waypoint, b: Waypoint, dt: float, tool_speed: float | None,
+                v_limit: np.ndarray, swing_speed: float, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """Joint trajectory from a to b with a cosine time law, slow enough for the flow-limited cylinders."""
+    sw, q, _ = interpolate_path(lk, a, [b], dt, tool_speed, v_limit, swing_speed, label)
     return sw, q
 
 
@@ -93,7 +127,8 @@ def dig_waypoints(lk: Linkage, dig, height_at, clearance: float) -> dict[str, Wa
     """Penetrate/drag/curl/lift waypoints of one dig; height_at((P,2) world xy) gives the ground heights, m.
 
     The dig's depth counts from the current ground under the drag path (the median height under each half),
-    so a dig repeated in the same place goes one depth deeper each time.
+    so a dig repeated in the same place goes one depth deeper each time; it is the drag's mean depth (the drag
+    falls DRAG_FALL_M over its length).
     """
     psi, r0 = plane_coords(lk, dig.x, dig.y)
     r1 = r0 - dig.drag_length
@@ -113,8 +148,8 @@ def dig_waypoints(lk: Linkage, dig, height_at, clearance: float) -> dict[str, Wa
     top = float(np.nanmax(h)) + clearance
     return {
         "approach": Waypoint(psi, r0 + 0.05, max(z0, z_front) + 0.20, PEN_PHI),
-        "penetrate": Waypoint(psi, r0, z0 - dig.depth, PEN_PHI),
-        "drag": Waypoint(psi, r1, z1 - dig.depth, DRAG_PHI),
+        "penetrate": Waypoint(psi, r0, z0 - dig.depth + DRAG_FALL_M / 2, PEN_PHI),
+        "drag": Waypoint(psi, r1, z1 - dig.depth - DRAG_FALL_M / 2, DRAG_PHI),
         "curl": Waypoint(psi, r1 - 0.08, z1 - dig.depth + 0.30, CURL_PHI),
         "lift": Waypoint(psi, r1 - 0.10, top, CURL_PHI),
     }

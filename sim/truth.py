@@ -18,7 +18,7 @@ from sim.terrain import cell_centres
 from sim.world import StepReport, World
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
-CONTACT_WINDOW_S = 0.10  # s either side of the contact time over which the force index is averaged
+CONTACT_WINDOW_S = 0.10  # s before the contact time over which the force index is averaged
 BUCKET = CYLINDERS.index("bucket")
 
 
@@ -54,11 +54,11 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def _window_mean(samples: list, t_c: float) -> float | None:
-    """Mean force (N) of (t, F) samples within CONTACT_WINDOW_S of t_c (s); None without any."""
+    """Mean force (N) of (t, F) samples over the CONTACT_WINDOW_S up to t_c (s); None without any."""
     if math.isnan(t_c) or not samples:
         return None
     a = np.asarray(samples)
-    near = np.abs(a[:, 0] - t_c) <= CONTACT_WINDOW_S + 1e-9
+    near = (a[:, 0] >= t_c - CONTACT_WINDOW_S - 1e-9) & (a[:, 0] <= t_c + 1e-9)
     return float(np.mean(a[near, 1])) if near.any() else None
 
 

@@ -51,10 +51,10 @@ def test_each_segment_gets_its_material_from_the_fused_layers(run5d):
 def test_force_index_per_dig_against_the_true_net_force(run5d):
     _, _, m, truth = run5d
     for d, t in zip(m["digs"], truth["digs"]):
-        assert d["force_index_n"] == pytest.approx(t["force_drag_median_truth_n"], rel=FORCE_REL), d
+        assert d["force_index_n"] == pytest.approx(t["force_index_truth_n"], rel=FORCE_REL), d
         assert PAPER_FORCE_N[0] <= d["force_index_n"] <= PAPER_FORCE_N[1], (t["material"], d["force_index_n"])
         assert d["force_cells"] > 0 and len(d["contact_point"]) == 3
-        assert d["force_index_contact_n"] is not None  # the paper's value at the lowest tip point, reported
+        assert d["force_index_drag_median_n"] is not None  # the robust alternative, reported beside it
     # the dug cells carry their dig's index, and the segment its dig's
     for s in m["map5d"]["segments"]:
         assert s["force_index_n"] is not None and PAPER_FORCE_N[0] <= s["force_index_n"] <= PAPER_FORCE_N[1]

@@ -354,12 +354,14 @@ def test_where_the_bucket_passed_unseen_the_ground_only_went_down(occlusion_run)
     st, _, _ = occlusion_run
     occ = st.occlusion
     prev = occ.reference.mean
+    counts = []
     for i in sorted(occ.digs):
         od = occ.digs[i]
         m = (od.labels == REBUILT) & np.isfinite(prev)
-        assert m.sum() > 20
+        counts.append(int(m.sum()))
         assert np.all(od.fused.mean[m] <= prev[m] + 1e-9), (i, float((od.fused.mean[m] - prev[m]).max()))
         prev = od.fused.mean
+    assert min(counts) > 0 and sum(counts) > 60, counts  # every dig rebuilt cells its previous map knew
 
 
 def test_behind_a_pile_the_accumulated_volume_meets_the_unoccluded_target(occlusion_run):

@@ -16,12 +16,12 @@ terrain:
     - {material: natural_ground_2,  x: [1.10, 1.70], y: [-0.30, 0.30]}
     - {material: natural_ground_3,  x: [1.10, 1.70], y: [0.35, 0.95]}
 digs:
-  - {x: 2.30, y: -0.65, depth: 0.10, drag_length: 0.30}
-  - {x: 2.30, y: 0.00,  depth: 0.10, drag_length: 0.30}
-  - {x: 2.30, y: 0.65,  depth: 0.10, drag_length: 0.30}
-  - {x: 1.60, y: -0.65, depth: 0.075, drag_length: 0.30}
-  - {x: 1.60, y: 0.00,  depth: 0.09, drag_length: 0.30}
-  - {x: 1.60, y: 0.65,  depth: 0.085, drag_length: 0.30}
+  - {x: 2.30, y: -0.65, depth: 0.07, drag_length: 0.30}
+  - {x: 2.30, y: 0.00,  depth: 0.07, drag_length: 0.30}
+  - {x: 2.30, y: 0.65,  depth: 0.07, drag_length: 0.30}
+  - {x: 1.60, y: -0.65, depth: 0.065, drag_length: 0.30}
+  - {x: 1.60, y: 0.00,  depth: 0.078, drag_length: 0.30}
+  - {x: 1.60, y: 0.65,  depth: 0.072, drag_length: 0.30}
 dump: {x: 0.3, y: 1.9}
 sensors:
   bucket_cam: {enabled: false}

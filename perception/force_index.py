@@ -2,8 +2,9 @@
 
 F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
 point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
-kinematics); the force index is F as the bucket arrives there (by default the mean over the 0.1 s before it,
-which averages the pressure noise; after it the curl begins and the blade's load changes within a tick). A
+kinematics); the force index is F as the bucket arrives there (by default the mean over 0.1 s ending 0.05 s
+before it, which averages the pressure noise; right after it the curl begins and the blade's load drops within
+a tick, and the guard keeps a contact time a few ticks late out of that drop). A
 robust alternative is the median of F over the drag, which one pressure spike or an ambiguous lowest point (a
 flat drag, a bucket stopped at its lowest) cannot move much; experiments/FORCE_CALIBRATION.md compares them.
 Pure functions on arrays: no simulator, no recording reader.
@@ -16,6 +17,8 @@ from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
 CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long before the contact time (0: interpolated)
+CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~30 ms,
+# and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
 
 
@@ -120,14 +123,14 @@ def force_at(t_force, force, t_query: float) -> float:
     return float(np.interp(t_query, tf, f))
 
 
-def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0,
-                smooth_s: float = 0.0) -> tuple[float, np.ndarray, float]:
+def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_s: float = 0.0,
+                guard_s: float = 0.0) -> tuple[float, np.ndarray, float]:
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
-    force samples over the window_s s up to it, the force with which the bucket arrives at its lowest point
-    (one pressure sample's noise cannot move it much, and it does not straddle the turn into the curl, where
-    the load changes within a tick, so a few ms' error of the contact time moves it little). smooth_s: see
+    force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket arrives at its
+    lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
+    curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point.
     """
     cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
@@ -136,7 +139,10 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0,
     tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
     if tf.shape != f.shape:
         raise ValueError(f"force_index: times {tf.shape} and forces {f.shape} differ in shape")
-    near = (tf >= tc - window_s - 1e-9) & (tf <= tc + 1e-9)
+    # half-open, (t1 - window_s, t1]: a whole number of ticks, so that the blade's tick-to-tick chatter against
+    # the soil (where it chatters, F alternates by kN) averages out instead of counting one phase once more
+    t1 = tc - guard_s
+    near = (tf > t1 - window_s + 1e-6) & (tf <= t1 + 1e-6)
     if not near.any():
         return force_at(tf, f, tc), cp, tc
     return float(np.mean(f[near])), cp, tc
@@ -156,7 +162,7 @@ def force_index_median(t_force, force, drag_mask) -> float:
 
 def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
                     events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S,
-                    smooth_s: float = TIP_SMOOTH_S) -> dict:
+                    smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S) -> dict:
     """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n.
 
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
@@ -169,6 +175,6 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     fmask = phase_mask(tp, events, dig)
     if not fmask.any():
         raise ValueError(f"dig_force_index: dig {dig} has no pressure sample inside its contact phases")
-    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s)
+    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s, guard_s)
     med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
     return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med}

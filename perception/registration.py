@@ -3,7 +3,8 @@
 Methods (METHODS), each returning the 4x4 transform that maps source into target:
 - icp_point_to_plane (the default): Open3D point-to-plane ICP, coarse to fine with a Tukey kernel;
 - icp_point_to_point: Open3D point-to-point ICP over the same stages;
-- gicp: generalized ICP (Segal 2009) by small_gicp, plain distance threshold then a tight one;
+- gicp: generalized ICP (Segal 2009) by small_gicp, plain distance threshold then a tight one, finished by
+  the same cost without the pairs at either cloud's boundary (Gauss-Newton, here in numpy);
 - ndt: the point-to-distribution normal distributions transform (Magnusson 2009), here in numpy: a voxel grid
   of Gaussians over the target, the source's points scored by the Gaussian + uniform-outlier likelihood of the
   voxels around them, maximised by Gauss-Newton steps (iteratively reweighted least squares on the NDT kernel),
@@ -25,6 +26,11 @@ METHODS = ("icp_point_to_plane", "icp_point_to_point", "gicp", "ndt", "cpd")
 THREADS = 1  # small_gicp's worker threads: its parallel sums differ run to run in the last digits, and a rerun must give
 # the same numbers (the same recording, the same metrics)
 CPD_MAX_POINTS = 1500   # CPD costs N x M per iteration: ~1 s at 1.5k points a cloud, ~40 s at 5k (DEPENDENCIES.md)
+GICP_NEIGHBOURS = 20    # points a GICP covariance (and the boundary test) is taken over
+GICP_EDGE = 0.2         # a point is on its cloud's boundary when its neighbours' centroid lies this fraction of
+# their radius off it, in the tangent plane (an interior point's neighbours surround it: ~0.05; an edge's ~0.4)
+GICP_MAX_BOUNDARY = 0.2  # the boundary test needs a surface sampled evenly (a stereo elevation model: ~10 %
+# flagged); where it flags more of a cloud (a LiDAR scan's rings at 10 cm: 25-30 %) the finish is skipped
 NDT_MIN_POINTS = 5      # points a voxel needs for a Gaussian
 NDT_OUTLIER = 0.55      # NDT's outlier ratio (Magnusson 2009; PCL's default)
 NDT_NEIGHBOURS = 5      # voxel Gaussians a source point is scored against (the nearest means within a cell)
@@ -136,16 +142,77 @@ def _icp_point_to_point(source, target, T, max_distance, voxel, iterations) -> n
 
 def _gicp(source, target, T, max_distance, voxel, iterations) -> np.ndarray:
     import small_gicp
-    tgt, tree = small_gicp.preprocess_points(target, downsampling_resolution=voxel, num_neighbors=20,
+    tgt, tree = small_gicp.preprocess_points(target, downsampling_resolution=voxel, num_neighbors=GICP_NEIGHBOURS,
                                              num_threads=THREADS)
-    src, _ = small_gicp.preprocess_points(source, downsampling_resolution=voxel, num_neighbors=20,
+    src, _ = small_gicp.preprocess_points(source, downsampling_resolution=voxel, num_neighbors=GICP_NEIGHBOURS,
                                           num_threads=THREADS)
     # a wide first stage for the capture range, then one within two voxels so changed ground stops pulling
-    for dist in (max_distance, min(max_distance, 2.0 * voxel)):
+    fine = min(max_distance, 2.0 * voxel)
+    for dist in (max_distance, fine):
         r = small_gicp.align(tgt, src, tree, init_T_target_source=T, registration_type="GICP",
                              max_correspondence_distance=dist, num_threads=THREADS, max_iterations=iterations,
                              rotation_epsilon=1e-5, translation_epsilon=1e-6)
         T = np.asarray(r.T_target_source)
+    # finish without the pairs at either cloud's boundary: a stereo elevation model's rim cells read low (the
+    # twin's outer row by 9 mm on average, 25 mm at the far edge: depth noise cut off where the ground ends), the
+    # other cloud's grid, in another frame, cuts the rim elsewhere, and those pairs biased yaw and the horizontal
+    # shift by 0.1-0.2 deg and 3-8 mm at 2 deg / 5 cm, from any start, the true pose included (the same minimum)
+    return _gicp_interior(np.asarray(src.points())[:, :3], np.asarray(tgt.points())[:, :3],
+                          np.asarray(src.covs())[:, :3, :3], np.asarray(tgt.covs())[:, :3, :3], T, fine,
+                          iterations)
+
+
+def _boundary(points: np.ndarray, k: int = GICP_NEIGHBOURS) -> np.ndarray:
+    """Per point whether it lies on the cloud's boundary: the centroid of its k nearest neighbours off it, in
+    their tangent plane, by more than GICP_EDGE of the k-th neighbour's distance."""
+    from scipy.spatial import cKDTree
+    k = min(k, len(points))
+    d, nb = cKDTree(points).query(points, k)
+    nbp = points[nb]
+    mu = nbp.mean(axis=1)
+    X = nbp - mu[:, None]
+    n = np.linalg.eigh(np.einsum("nki,nkj->nij", X, X))[1][:, :, 0]  # the normal: the least spread
+    off = mu - points
+    off -= (off * n).sum(1, keepdims=True) * n
+    return np.linalg.norm(off, axis=1) > GICP_EDGE * np.maximum(d[:, -1], 1e-12)
+
+
+def _gicp_interior(src, tgt, Cs, Ct, T, dist, iterations, tol=1e-6) -> np.ndarray:
+    """GICP (Segal 2009: residual r = t - T s weighted by (Ct + R Cs R^T)^-1, small_gicp's plane covariances)
+    from T by Gauss-Newton, each source point paired with its nearest target point within dist m, the pairs
+    with either point on its cloud's boundary left out; T unchanged when fewer than 6 pairs remain or either
+    cloud has more than GICP_MAX_BOUNDARY of its points on a boundary."""
+    from scipy.spatial import cKDTree
+    s_in, t_in = ~_boundary(src), ~_boundary(tgt)
+    T = np.asarray(T, float).copy()
+    if min(s_in.mean(), t_in.mean()) < 1.0 - GICP_MAX_BOUNDARY:
+        return T  # not an even sample of a surface: its "boundary" would be half the cloud
+    tree = cKDTree(tgt)
+    for _ in range(iterations):
+        R = T[:3, :3]
+        q = src @ R.T + T[:3, 3]
+        d, j = tree.query(q, distance_upper_bound=dist)
+        ok = np.isfinite(d) & s_in
+        ok[ok] = t_in[j[ok]]
+        if ok.sum() < 6:
+            break
+        q, j = q[ok], j[ok]
+        r = tgt[j] - q
+        M = np.linalg.inv(Ct[j] + R @ Cs[ok] @ R.T)
+        Mr = (M @ r[:, :, None])[:, :, 0]
+        # the left perturbation q' = q + rho + phi x q: dr/d(rho, phi) = -[I, -[q]x]; Gauss-Newton on sum r^T M r
+        K = _skew(q)
+        MK = M @ K
+        H = np.empty((6, 6))
+        H[:3, :3] = M.sum(0)
+        H[:3, 3:] = -MK.sum(0)
+        H[3:, :3] = H[:3, 3:].T
+        H[3:, 3:] = -(K @ MK).sum(0)
+        b = -np.concatenate([Mr.sum(0), np.cross(q, Mr).sum(0)])
+        xi = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), b)
+        T = _exp_se3(xi) @ T
+        if np.linalg.norm(xi[:3]) < tol and np.linalg.norm(xi[3:]) < tol:
+            break
     return T
 
 

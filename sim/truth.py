@@ -18,7 +18,8 @@ from sim.terrain import cell_centres
 from sim.world import StepReport, World
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
-CONTACT_WINDOW_S = 0.10  # s before the contact time over which the force index is averaged
+CONTACT_WINDOW_S = 0.10  # s over which the force index is averaged, ending ...
+CONTACT_GUARD_S = 0.05   # s ... this long before the contact time (perception/force_index.py says why)
 BUCKET = CYLINDERS.index("bucket")
 
 
@@ -54,11 +55,13 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def _window_mean(samples: list, t_c: float) -> float | None:
-    """Mean force (N) of (t, F) samples over the CONTACT_WINDOW_S up to t_c (s); None without any."""
+    """Mean force (N) of (t, F) samples over (t1 - CONTACT_WINDOW_S, t1], t1 = t_c - CONTACT_GUARD_S (s); None
+    without any."""
     if math.isnan(t_c) or not samples:
         return None
     a = np.asarray(samples)
-    near = (a[:, 0] >= t_c - CONTACT_WINDOW_S - 1e-9) & (a[:, 0] <= t_c + 1e-9)
+    t1 = t_c - CONTACT_GUARD_S
+    near = (a[:, 0] > t1 - CONTACT_WINDOW_S + 1e-6) & (a[:, 0] <= t1 + 1e-6)  # half-open, as the pipeline's
     return float(np.mean(a[near, 1])) if near.any() else None
 
 
@@ -189,7 +192,7 @@ class TruthRecorder:
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 # None (JSON null) for a dig that never reached a contact phase
                 "contact_time_s": _finite_or_none(tr.contact_time_s),
-                # the mean true force within CONTACT_WINDOW_S of the contact time, as the pipeline takes it from
+                # the mean true force over the window before the contact time, as the pipeline takes it from
                 # the pressures: one tick's force swings by kN where the blade chatters against the soil
                 "force_index_truth_n": _window_mean(tr.contact_forces, tr.contact_time_s),
                 "force_index_truth_instant_n": _finite_or_none(tr.force_index_truth_n),

@@ -49,6 +49,26 @@ def test_contact_point_is_the_lowest_masked_tip_and_the_force_interpolates():
     assert fw == pytest.approx(1.5)  # the mean of the samples over the 0.15 s up to 0.3 s, not those after it
 
 
+def test_the_window_ends_a_guard_before_the_contact_and_holds_whole_ticks():
+    """The index is the mean over (t_c - guard - window, t_c - guard]: a contact time found a few ticks late
+    must not take the drop into the curl, and a tick-to-tick chatter must average out, not count once more."""
+    dt = 0.01
+    t = np.round(np.arange(0.0, 2.0, dt), 6)
+    tip = np.zeros((len(t), 3))
+    tip[:, 2] = np.abs(t - 1.0)  # lowest at 1.0 s
+    mask = np.ones(len(t), bool)
+    f = np.where(t <= 1.0, 2000.0, 200.0)  # the load drops right after the lowest point
+    f = f + np.where(np.arange(len(t)) % 2 == 0, 1500.0, -1500.0) * (t <= 1.0)  # and chatters before it
+    fi, _, tc = force_index(t, tip, mask, t, f, window_s=0.1, guard_s=0.05)
+    assert tc == pytest.approx(1.0) and fi == pytest.approx(2000.0)  # 10 ticks: five up, five down
+    late = tip.copy()
+    late[:, 2] = np.abs(t - 1.03)  # the contact found 30 ms late: the guard still keeps the drop out
+    fl, _, tl = force_index(t, late, mask, t, f, window_s=0.1, guard_s=0.05)
+    assert tl == pytest.approx(1.03) and fl == pytest.approx(2000.0)
+    fn, _, _ = force_index(t, late, mask, t, f, window_s=0.1, guard_s=0.0)
+    assert fn < 0.85 * 2000.0  # without the guard the late window reads the drop
+
+
 def test_contact_point_and_force_reject_bad_input():
     t = np.linspace(0.0, 1.0, 5)
     tip = np.zeros((5, 3))

@@ -153,3 +153,38 @@ def test_ndt_score_improves_and_alignment_converges():
     assert s1 < s0 < 0
     T, _ = reg.ndt_align(source, target, T0, [0.3, 0.15], 0.03)
     assert rotation_error_deg(T[:3, :3], R) < 0.05 and np.linalg.norm(T[:3, 3] - t) < 0.002
+
+
+# --- GICP at issue 10's check: the twin's own stereo clouds --------------------------------------------
+def _table():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "experiments" / "registration_table.py"
+    spec = importlib.util.spec_from_file_location("registration_table", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gicp_meets_the_target_after_two_degrees_and_five_centimetres_on_the_heaped_ground():
+    # the registration table's `--fixed 2,0.05` heaps / stereo 1x row: a stereo frame from a pose perturbed by
+    # exactly 2 deg and 5 cm, mapped with the nominal extrinsic, into the reference map, 8 draws. Before the
+    # boundary pairs were left out, 4 of 8 missed (0.11-0.18 deg, 3-8 mm: the map's rim cells read low)
+    rt = _table()
+    bench = rt.Bench(0, heaps=True)
+    for _ in range(8):
+        r = rt.trial(bench, "stereo", 1.0, ["gicp"], fixed=(2.0, 0.05))["gicp"]
+        assert not r["failed"] and r["rot"] <= 0.1 and r["trans"] <= 0.005, r
+
+
+def test_boundary_flags_a_grids_rim_and_hole_not_its_interior():
+    i, j = (a.ravel() for a in np.meshgrid(np.arange(41), np.arange(41)))  # a 2 m field of 5 cm cells
+    hole = np.maximum(abs(i - 20), abs(j - 20))  # Chebyshev distance (cells) from the centre: < 6 is the hole
+    keep = hole >= 6
+    i, j, hole = i[keep], j[keep], hole[keep]
+    p = np.column_stack([0.05 * i, 0.05 * j, 0.01 * np.sin(0.35 * i)])
+    b = reg._boundary(p)
+    to_rim = np.minimum.reduce([i, 40 - i, j, 40 - j, hole - 6])  # cells to the outer rim or the hole's
+    # the rim's cells but those at the hole's corners (three quarters of their neighbours around them), and
+    # nothing two cells or more inside
+    assert b[to_rim == 0].mean() > 0.95 and b[(i == 0) | (i == 40)].all() and not b[to_rim >= 2].any()

@@ -235,7 +235,9 @@ def test_monitor_cli_applies_a_calibration_and_refuses_a_bad_one(short_run, tmp_
 
 
 ARM = {"name": "arm_cam", "seed": 3, "terrain": {"material": "natural_ground_2"},
-       "digs": [{"x": 2.0, "y": -0.3, "depth": 0.08, "drag_length": 0.4}], "dump": {"x": 0.3, "y": 1.9},
+       # a dig that fills the bucket to its heaped capacity (0.0326 of 0.0332 m3): seen from the arm, only the
+       # rims' plane and the soil (at 0.08 m, 79 % full, its inner walls show and the pose is fixed without help)
+       "digs": [{"x": 2.0, "y": -0.3, "depth": 0.10, "drag_length": 0.4}], "dump": {"x": 0.3, "y": 1.9},
        "sensors": {"lidar": {"enabled": False}, "bucket_cam": {"mount": "arm", "show_holds": [[25, 10]]}}}
 
 

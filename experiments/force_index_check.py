@@ -58,13 +58,13 @@ def evaluate(run: Path) -> list[dict]:
         k = d["index"]
         r = dig_force_index(lk, p.t, p.strokes, p.swing, p.pressure_t["bucket/head"], p.pressure["bucket/head"],
                             p.pressure["bucket/rod"], c.head_area, c.rod_area, p.events, k)
-        ft = d["force_index_truth_n"]
+        ft = d["force_index_truth_n"] if d["force_index_truth_n"] is not None else math.nan
         err = (r["force_index_n"] - ft) / abs(ft) if ft else math.nan
-        fm = d["force_drag_median_truth_n"]
+        fm = d["force_drag_median_truth_n"] if d["force_drag_median_truth_n"] is not None else math.nan
         err_med = (r["force_drag_median_n"] - fm) / abs(fm) if fm else math.nan
         cp_err = float(np.linalg.norm(np.subtract(r["contact_point"], d["contact_point"])))
         rows.append({"index": k, "material": d["material"], "depth_m": d["contact_depth_m"], **r,
-                     "force_index_truth_n": ft, "force_drag_median_truth_n": d["force_drag_median_truth_n"],
+                     "force_index_truth_n": ft, "force_drag_median_truth_n": fm,
                      "error": err, "error_median": err_med, "contact_point_error_m": cp_err,
                      "contact_time_truth_s": d["contact_time_s"],
                      "in_paper_range": PAPER_RANGE_N[0] <= r["force_index_n"] <= PAPER_RANGE_N[1],
@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     n_med = sum(abs(r["error_median"]) <= TOLERANCE for r in rows)
     print(f"drag-median index (the robust alternative): {n_med} of {len(rows)} digs within 3 % of truth")
     return 1 if bad else 0
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -17,7 +17,7 @@ from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
 CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long before the contact time (0: interpolated)
-CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~30 ms,
+CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~40 ms,
 # and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
 
@@ -128,8 +128,8 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
-    force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket arrives at its
-    lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
+    force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket
+    arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
     curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point.
     """
@@ -166,7 +166,7 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n.
 
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
-    cylinder's transducers; events as (t s, dig index, phase). The window around the contact time takes
+    cylinder's transducers; events as (t s, dig index, phase). The window before the contact time takes
     only force samples inside the contact phases.
     """
     tip = tip_positions(lk, strokes, swing)

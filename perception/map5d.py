@@ -42,8 +42,12 @@ MIN_GAIN = 0.2
 # Classification: the stated sigma of each feature's Gaussian likelihood (classify_segments).
 SIGMA_INTENSITY = 3.0     # counts: the per-segment target (a segment mean within +-3 of the reflectivity)
 SIGMA_FORCE_N = 300.0     # N: Table 3's force indices lie 50-350 N apart, but they are the paper's digs': one
-# material's index moves by several hundred N with the dig's reach and depth (the twin: sand 1180 N dug at 1.6 m,
-# 2040 N at 2.3 m), so the force only decides between materials that intensity and the CNN cannot tell apart
+# material's index moves by several hundred N with the dig's reach and depth (the twin, held out: natural ground 1
+# 1920 N at scenario5d's 0.065 m, 3200 N dug 0.085 m at 2.3 m), so the force only decides between materials
+# that intensity and the CNN cannot tell apart ...
+FORCE_T_NU = 3.0          # ... and its likelihood is a Student t (3 degrees of freedom), not a Gaussian: an index
+# far from every table value (a deeper dig's) says little about which of them it is; a Gaussian made it outvote
+# a clear intensity (a 3.2 kN index in natural ground 1 read as natural ground 2)
 SIGMA_DEPTH_M = 0.10      # m: Table 3's dig depths are 'surface' (dumped) or 0.55-0.65 m (natural ground)
 CNN_P_CLIP = (0.02, 0.98)  # a CNN confidence never makes a material impossible or certain
 # Segmentation: an edge steeper than this between two undug cells splits regions. A dumped layer's edge stands
@@ -760,13 +764,21 @@ def _gauss_ll(x: np.ndarray, lo: float, hi: float, sigma: float) -> np.ndarray:
     return np.where(np.isfinite(x), -0.5 * (d / sigma) ** 2, 0.0)
 
 
+def _student_ll(x: np.ndarray, lo: float, hi: float, sigma: float, nu: float) -> np.ndarray:
+    """log of an unnormalised Student t (nu degrees of freedom, scale sigma) in the distance from x to [lo, hi];
+    0 where x is unknown. Near the expectation it is a Gaussian's (nu+1)/nu times; far from it, logarithmic."""
+    d = np.where(x < lo, lo - x, np.where(x > hi, x - hi, 0.0))
+    return np.where(np.isfinite(x), -0.5 * (nu + 1.0) * np.log1p((d / sigma) ** 2 / nu), 0.0)
+
+
 def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dict],
                            use: tuple[str, ...] = FUSED, sigmas: dict[str, float] | None = None) -> np.ndarray:
     """(K, M) log-likelihood of each segment under each material of the table (materials in table order).
 
     Independent features, each a Gaussian of stated sigma in the distance to the material's expectation
     (a scalar or a [lo, hi] range): 'intensity' against reflectivity (SIGMA_INTENSITY), 'force' against
-    force_index_n (SIGMA_FORCE_N), 'depth' against depth_m (SIGMA_DEPTH_M); 'cnn': log p with p the CNN's
+    force_index_n (SIGMA_FORCE_N, a Student t of FORCE_T_NU degrees of freedom: heavy-tailed), 'depth' against
+    depth_m (SIGMA_DEPTH_M); 'cnn': log p with p the CNN's
     confidence where the material's cnn_class is the segment's cnn_name, 1 - p where it is another, clipped
     to CNN_P_CLIP. A feature the segment lacks (NaN) or the material does not state adds 0: no evidence.
     """
@@ -795,7 +807,9 @@ def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dic
             if key not in f or f[key] is None:
                 continue
             lo, hi = _interval(f[key])
-            ll[:, m] += _gauss_ll(np.asarray(features[col], float), lo, hi, s[feat])
+            x = np.asarray(features[col], float)
+            ll[:, m] += _student_ll(x, lo, hi, s[feat], FORCE_T_NU) if feat == "force" else \
+                _gauss_ll(x, lo, hi, s[feat])
     return ll
 
 

@@ -183,8 +183,10 @@ def _gicp_interior(src, tgt, Cs, Ct, T, dist, iterations, tol=1e-6) -> np.ndarra
     with either point on its cloud's boundary left out; T unchanged when fewer than 6 pairs remain or either
     cloud has more than GICP_MAX_BOUNDARY of its points on a boundary."""
     from scipy.spatial import cKDTree
-    s_in, t_in = ~_boundary(src), ~_boundary(tgt)
     T = np.asarray(T, float).copy()
+    if min(len(src), len(tgt)) < GICP_NEIGHBOURS:
+        return T  # too few points for a neighbourhood, let alone a boundary
+    s_in, t_in = ~_boundary(src), ~_boundary(tgt)
     if min(s_in.mean(), t_in.mean()) < 1.0 - GICP_MAX_BOUNDARY:
         return T  # not an even sample of a surface: its "boundary" would be half the cloud
     tree = cKDTree(tgt)

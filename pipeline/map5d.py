@@ -294,8 +294,9 @@ def write_map5d(state: RunState) -> list[Path] | None:
 
 def map5d_truth(state: RunState) -> dict | None:
     """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
-    cells (truth_terrain.npz beside the truth file); dig -> the simulator's true net force (N): its median over
-    the true contact point ("force_index_n") and over the drag ("force_index_drag_median_n"), and that point (m)}."""
+    cells (truth_terrain.npz beside the truth file); dig -> the simulator's true net force (N): at the true
+    contact point ("force_index_n", the same window before it as the pipeline's), its median over the drag
+    ("force_index_drag_median_n"), and that point (m)}."""
     import json
     mp = state.map5d
     if mp is None:

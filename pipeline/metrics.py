@@ -78,7 +78,8 @@ def force_metrics(state: RunState, index: int) -> dict:
     mp = state.map5d
     f = mp.forces.get(index) if mp is not None else None
     if f is None:
-        return {"force_index_n": None, "contact_point": None, "force_note": "no force index for this dig"}
+        return {"force_index_n": None, "force_index_drag_median_n": None, "contact_point": None,
+                "force_note": "no force index for this dig"}
     row = {"force_index_n": f.force_index_n, "force_index_drag_median_n": f.force_index_drag_median_n,
            "contact_point": f.contact_point, "contact_time_s": f.contact_time_s, "force_cells": f.cells}
     if f.note:

@@ -134,7 +134,8 @@ def map5d_rows(state: RunState) -> list[str]:
               "|---|---|---|---|---|---|---|"]
     for i, f in sorted(mp.forces.items()):
         cp = "—" if f.contact_point is None else ", ".join(f"{v:.3f}" for v in f.contact_point)
-        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | {_fmt(f.force_index_drag_median_n, 0)} | "
+        lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | "
+                     f"{_fmt(f.force_index_drag_median_n, 0)} | "
                      f"{_fmt(fc.get(i), 0)} | {cp} | {f.cells} |" + (f" {f.note}" if f.note else ""))
     return lines + [""]
 

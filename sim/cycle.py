@@ -180,6 +180,8 @@ def dig_phase_trajectories(w: World, name: str, start: plan.Waypoint, wps: dict[
         names.append(RUNS_ON[names[-1]])
     if len(names) == 1:
         return [(name, *phase_trajectory(w, name, start, wps[name], label), SETTLE_S)]
+    # one straight path at the tool speed: right only for soil phases (the others clear the ground and piles)
+    assert set(names) <= set(SOIL_PHASES), names
     sw, q, cuts = plan.interpolate_path(w.lk, start, [wps[n] for n in names], CTRL_DT, plan.TOOL_SPEED, w.v_limit,
                                         w.servo.swing_speed, label)
     edges = [0, *cuts, len(sw)]

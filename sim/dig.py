@@ -87,12 +87,13 @@ def _segment(lk: Linkage, a: Waypoint, b: Waypoint, tool_speed: float | None, v_
 def interpolate_path(lk: Linkage, a: Waypoint, targets: list[Waypoint], dt: float, tool_speed: float | None,
                      v_limit: np.ndarray, swing_speed: float,
                      label: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """(swing (n,) rad, joint angles (n, 3) rad, the tick at which each target after the first is passed) of
-    one cosine time law over the straight segments a -> targets[0] -> targets[1] ...
+    """(swing (n,) rad, joint angles (n, 3) rad, for each target but the last the first tick past it) of one
+    cosine time law over the straight segments a -> targets[0] -> targets[1] ...
 
-    The path stops only at its ends. Each segment gets the share of the time its own cosine law would need,
-    so that no cylinder runs faster than it would there (the law's peak rate over a share of the time equals
-    the segment's own peak).
+    The path stops only at its ends. Each segment gets the share of the time its own cosine law would need:
+    the joined law's rate over a segment's share is at most that segment's own law's peak, so no cylinder runs
+    faster than STROKE_USE of its flow-limited speed (it may run faster than on the segment's own law, whose
+    peak can fall where the strokes change slowly).
     """
     pts = [a, *targets]
     segs = [_segment(lk, p, b, tool_speed, v_limit, swing_speed, label) for p, b in zip(pts, pts[1:])]

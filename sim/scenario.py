@@ -63,7 +63,8 @@ class Pile:
 class Dig:
     x: float = _f(2.0, "m", "world x where the bucket tip enters the ground")
     y: float = _f(0.0, "m", "world y where the bucket tip enters the ground")
-    depth: float = _f(0.12, "m", "tip depth below the local surface during the drag", 0.0, 1.0)
+    depth: float = _f(0.12, "m", "tip depth below the local surface during the drag, its mean (the drag falls "
+                      "4 cm: sim/dig.py DRAG_FALL_M)", 0.0, 1.0)
     drag_length: float = _f(0.45, "m", "drag length towards the machine", 0.0, 1.5)
 
 

@@ -55,14 +55,17 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def _window_mean(samples: list, t_c: float) -> float | None:
-    """Mean force (N) of (t, F) samples over (t1 - CONTACT_WINDOW_S, t1], t1 = t_c - CONTACT_GUARD_S (s); None
-    without any."""
+    """Mean force (N) of (t, F) samples over (t1 - CONTACT_WINDOW_S, t1], t1 = t_c - CONTACT_GUARD_S (s); where
+    that holds no sample (a contact right at a contact phase's start), the force at t_c, as the pipeline reads
+    it; None without any sample."""
     if math.isnan(t_c) or not samples:
         return None
     a = np.asarray(samples)
     t1 = t_c - CONTACT_GUARD_S
     near = (a[:, 0] > t1 - CONTACT_WINDOW_S + 1e-6) & (a[:, 0] <= t1 + 1e-6)  # half-open, as the pipeline's
-    return float(np.mean(a[near, 1])) if near.any() else None
+    if near.any():
+        return float(np.mean(a[near, 1]))
+    return float(np.interp(t_c, a[:, 0], a[:, 1]))
 
 
 class TruthRecorder:

@@ -155,3 +155,30 @@ def test_force_index_of_a_simulated_dig_matches_truth(short_run):
         # 3 % or 50 N (one pressure sample's noise on F is 47 N; the drag's median is only a few hundred N)
         tm = d["force_drag_median_truth_n"]
         assert abs(r["force_drag_median_n"] - tm) <= max(0.03 * abs(tm), 50.0), (d["index"], r)
+
+
+# --- the dig cycle's path: the drag runs on into the curl, lowest where it turns --------------------------------
+def test_drag_and_curl_run_on_one_time_law_lowest_where_they_meet():
+    from sim import dig as plan
+    lk = Linkage.default()
+    v_limit, swing_speed, dt = np.array([0.12, 0.15, 0.15]), 0.5, 0.01
+    pen = plan.Waypoint(0.1, 1.35, -0.10 + plan.DRAG_FALL_M / 2, plan.PEN_PHI)
+    drag = plan.Waypoint(0.1, 1.05, -0.10 - plan.DRAG_FALL_M / 2, plan.DRAG_PHI)
+    curl = plan.Waypoint(0.1, 0.97, 0.20, plan.CURL_PHI)
+    sw, q, cuts = plan.interpolate_path(lk, pen, [drag, curl], dt, plan.TOOL_SPEED, v_limit, swing_speed, "t")
+    assert len(cuts) == 1 and 0 < cuts[0] < len(sw)
+    tip = lk.tip(q)
+    k = cuts[0]
+    # the first tick past the drag's end: the one before it still on the drag, it on the curl's way up
+    assert tip[k - 1, 0] >= drag.r - 1e-9 and tip[k, 0] < drag.r and tip[k, 1] > drag.z
+    assert int(np.argmin(tip[:, 1])) in (k - 1, k) and tip[:, 1].min() == pytest.approx(drag.z, abs=2e-3)
+    assert np.allclose(tip[-1], [curl.r, curl.z], atol=1e-9)
+    # it does not stop at the drag's end (the old cycle's cosine law came to rest there)
+    v = np.linalg.norm(np.diff(tip, axis=0), axis=1) / dt
+    assert v[k - 1] > 0.3 * plan.TOOL_SPEED
+    # one segment is the plain cosine law; on the joined path no cylinder runs faster than the plan allows
+    sw1, q1 = plan.interpolate(lk, pen, drag, dt, plan.TOOL_SPEED, v_limit, swing_speed, "t")
+    sw2, q2, none = plan.interpolate_path(lk, pen, [drag], dt, plan.TOOL_SPEED, v_limit, swing_speed, "t")
+    assert none == [] and np.array_equal(q1, q2) and np.array_equal(sw1, sw2)
+    rate = np.abs(np.diff(lk.strokes(q), axis=0)).max(axis=0) / dt
+    assert np.all(rate <= plan.STROKE_USE * v_limit * 1.03), (rate, plan.STROKE_USE * v_limit)

@@ -434,6 +434,22 @@ def test_material_table_loader():
     assert M.classify_segments(f, table)[0] == ["sand", "soil"]  # no force index, no depth: intensity decides
 
 
+def test_a_force_far_from_every_table_value_does_not_outvote_a_clear_intensity():
+    """A deeper dig's index (3.2 kN) lies far from all of Table 3's (1.9-2.3 kN): it must not move a segment
+    whose intensity reads natural ground 1 (35) to natural ground 2 (27); near the table it still decides
+    between the two materials that reflect 27 alike."""
+    f = {"intensity_mean": np.array([35.0, 27.0, 27.0]), "force_index_n": np.array([3200.0, 2240.0, 2010.0]),
+         "depth_m": np.full(3, np.nan)}
+    names, post = M.classify_segments(f, TABLE, ("intensity", "force"))
+    assert names == ["natural_ground_1", "natural_ground_2", "sand_soil_mixture"], (names, post)
+    # a Gaussian of the same sigma would have put the first with natural ground 2 (the heavy tail is the point)
+    x = np.array([3200.0])
+    g = M.SIGMA_FORCE_N
+    force_for_ng1 = (M._gauss_ll(x, 1900.0, 1900.0, g) - M._gauss_ll(x, 2250.0, 2250.0, g))[0]
+    intensity_for_ng1 = -M._gauss_ll(np.array([35.0]), 27.0, 27.0, M.SIGMA_INTENSITY)[0]
+    assert force_for_ng1 + intensity_for_ng1 < 0
+
+
 def test_las_bytes_by_the_spec(tmp_path, cloud):
     """An independent reading of the header and the extra-bytes VLR straight from the LAS 1.4 spec's layout."""
     import struct

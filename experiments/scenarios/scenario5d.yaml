@@ -1,7 +1,8 @@
 # The paper's 5D-map experiment (Rasul et al. 2021, Fig. 10, Table 3): six 0.55 m x 0.6 m segments (x by y), one dig
 # each. Far row: the three dumped materials, a 0.20 m layer on top of the ground, dug at the surface
-# (0.10 m, inside the layer). Near row: the natural grounds, dug deeper in the paper's order of depth
-# (NG1 0.55 < NG3 0.58 < NG2 0.65 m there; a 0.4 m bucket here digs 0.10 < 0.115 < 0.13 m).
+# (0.07 m mean drag depth, inside the layer). Near row: the natural grounds, in the paper's order of depth
+# (NG1 0.55 < NG3 0.58 < NG2 0.65 m there; a 0.4 m bucket here digs 0.065 < 0.072 < 0.078 m). The depths and
+# the materials' cohesions put the force indices at Table 3's values (experiments/FORCE_CALIBRATION.md).
 # A 0.20 m gap between the rows keeps each dig's bucket inside its own segment. The bucket camera is off:
 # the force index and the map need the ground sensors only.
 name: scenario5d

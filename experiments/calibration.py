@@ -30,11 +30,24 @@ from sim.run import simulate  # noqa: E402
 SCENARIOS = ROOT / "experiments" / "scenarios"
 
 
+def simulator_digest() -> str:
+    """sha256 of what a simulation depends on besides its scenario: the simulator's sources and the models."""
+    import hashlib
+    h = hashlib.sha256()
+    models = ROOT / "models"
+    for f in sorted([*(ROOT / "sim").rglob("*.py"), *models.glob("*.yaml"), *models.glob("*.xml")]):
+        h.update(f.relative_to(ROOT).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def run(name: str, out: Path, cal: Path | None = None):
     """Simulate (unless already recorded) and monitor one scenario; the run state."""
     d = out / name
-    src = (SCENARIOS / f"{name}.yaml").read_text()
-    stamp = d / "scenario.yaml"  # the scenario it was simulated from: an edited one is simulated again
+    # the scenario it was simulated from and the simulator's digest: an edited scenario, material table or
+    # simulator is simulated again
+    src = (SCENARIOS / f"{name}.yaml").read_text() + f"\n# simulator {simulator_digest()}\n"
+    stamp = d / "scenario.yaml"
     if not ((d / "truth.json").is_file() and stamp.is_file() and stamp.read_text() == src):
         simulate(load_scenario(SCENARIOS / f"{name}.yaml"), d, progress=True)
         stamp.write_text(src)

@@ -199,19 +199,7 @@ def _gicp_interior(src, tgt, Cs, Ct, T, dist, iterations, tol=1e-6) -> np.ndarra
         if ok.sum() < 6:
             break
         q, j = q[ok], j[ok]
-        r = tgt[j] - q
-        M = np.linalg.inv(Ct[j] + R @ Cs[ok] @ R.T)
-        Mr = (M @ r[:, :, None])[:, :, 0]
-        # the left perturbation q' = q + rho + phi x q: dr/d(rho, phi) = -[I, -[q]x]; Gauss-Newton on sum r^T M r
-        K = _skew(q)
-        MK = M @ K
-        H = np.empty((6, 6))
-        H[:3, :3] = M.sum(0)
-        H[:3, 3:] = -MK.sum(0)
-        H[3:, :3] = H[:3, 3:].T
-        H[3:, 3:] = -(K @ MK).sum(0)
-        b = -np.concatenate([Mr.sum(0), np.cross(q, Mr).sum(0)])
-        xi = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), b)
+        xi = _gauss_newton_step(np.linalg.inv(Ct[j] + R @ Cs[ok] @ R.T), q - tgt[j], q)
         T = _exp_se3(xi) @ T
         if np.linalg.norm(xi[:3]) < tol and np.linalg.norm(xi[3:]) < tol:
             break
@@ -286,6 +274,22 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return K
 
 
+def _gauss_newton_step(W: np.ndarray, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(6,) Gauss-Newton step (rho m, phi rad) on sum x^T W x over (N, 3) residuals x = q - target with (N, 3, 3)
+    weights W, for the left perturbation q' = q + rho + phi x q, whose Jacobian is J = [I, -[q]x]: J^T W x =
+    [Wx, q x Wx] and J^T W J = [[W, -W K], [K W, -K W K]], K = [q]x; a 1e-9 relative damping keeps H regular."""
+    Wx = (W @ x[:, :, None])[:, :, 0]
+    K = _skew(q)
+    WK = W @ K
+    H = np.empty((6, 6))
+    H[:3, :3] = W.sum(0)
+    H[:3, 3:] = -WK.sum(0)
+    H[3:, :3] = H[:3, 3:].T
+    H[3:, 3:] = -(K @ WK).sum(0)
+    b = np.concatenate([Wx.sum(0), np.cross(q, Wx).sum(0)])
+    return -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), b)
+
+
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
     """4x4 of a twist (rho m, phi rad) applied on the left: rotation exp([phi]x), translation rho."""
     rho, phi = xi[:3], xi[3:]
@@ -326,18 +330,7 @@ def ndt_align(source: np.ndarray, target: np.ndarray, init: np.ndarray, cells: l
             e = np.exp(-0.5 * d2 * (x * Cx).sum(1))
             score = float(d1 * e.sum() / len(src))  # d1 < 0: the more likely, the lower
             w = -d1 * d2 * e  # > 0: the NDT kernel's weight of each point-Gaussian pair
-            # Gauss-Newton on sum w x^T C x with the left perturbation q' = q + rho + phi x q, whose Jacobian is
-            # J = [I, -[q]x]: J^T C x = [Cx, q x Cx] and J^T C J = [[C, -C K], [K C, -K C K]], K = [q]x
-            wC = w[:, None, None] * C
-            K = _skew(qp)
-            wCK = wC @ K
-            H = np.empty((6, 6))
-            H[:3, :3] = wC.sum(0)
-            H[:3, 3:] = -wCK.sum(0)
-            H[3:, :3] = H[:3, 3:].T
-            H[3:, 3:] = -(K @ wCK).sum(0)
-            b = np.concatenate([(w[:, None] * Cx).sum(0), (w[:, None] * np.cross(qp, Cx)).sum(0)])
-            xi = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), b)
+            xi = _gauss_newton_step(w[:, None, None] * C, x, qp)  # on sum w x^T C x
             T = _exp_se3(xi) @ T
             if np.linalg.norm(xi[:3]) < tol and np.linalg.norm(xi[3:]) < tol:
                 break

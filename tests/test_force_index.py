@@ -143,9 +143,9 @@ def test_force_index_of_a_simulated_dig_matches_truth(short_run):
         # the contact point from the noisy LVDTs lands on the true one within a few mm (tip noise <= 5 mm RMS)
         assert np.linalg.norm(np.subtract(r["contact_point"], d["contact_point"])) < 0.01, (d["index"], r)
         # the paper's index: the force as the bucket arrives at its lowest point, against the true force there.
-        # Issue 10's target is 3 %; this layout's sand dig reads -3.6 % (measured): the LVDT noise (2 mm RMS at
-        # the tip) leaves the contact time 13 ms RMS off, 10 ms early on average, where the force rises by
-        # ~1.4 % a 10 ms tick (FORCE_CALIBRATION.md). Asserted at the noise floor, 4 %; scenario5d's test holds 3 %.
+        # Issue 10's target is 3 %; this layout's sand dig reads -3.3 % (measured): the LVDT noise (2 mm RMS at
+        # the tip) leaves the contact time 13 ms RMS off (here 20 ms early) where the force still rises, and the
+        # pressure noise adds ~1 % (FORCE_CALIBRATION.md §7). Asserted at that floor, 4 %; scenario5d's holds 3 %.
         assert r["force_index_n"] == pytest.approx(d["force_index_truth_n"], rel=0.04), (d["index"], r)
         assert abs(r["contact_time_s"] - d["contact_time_s"]) <= 0.03
         # at its lowest point the bucket is at its fullest and deepest: the index is above the drag's median

@@ -20,6 +20,8 @@ CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long befor
 CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~40 ms,
 # and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
+HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
+# the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
 
 
 def _finite_1d(x, what: str) -> np.ndarray:
@@ -160,10 +162,27 @@ def force_index_median(t_force, force, drag_mask) -> float:
     return float(np.median(f[m]))
 
 
+def tip_speed(t, tip_xyz, t0: float, t1: float, avg_s: float = TIP_SMOOTH_S) -> float:
+    """Mean tip speed (m/s) from t0 to t1 (s): the distance between the tip's (N,3 m, times t s) mean positions
+    within +-avg_s of each (the LVDT noise averaged) over t1 - t0; NaN where either has no sample."""
+    tt = _finite_1d(t, "tip_speed: t")
+    tip = np.asarray(tip_xyz, dtype=float)
+    if tip.shape != (len(tt), 3):
+        raise ValueError(f"tip_speed: tip {tip.shape} must be ({len(tt)}, 3)")
+    if not t1 > t0:
+        raise ValueError(f"tip_speed: t1 {t1} must come after t0 {t0}")
+    near = [np.abs(tt - x) <= avg_s + 1e-9 for x in (t0, t1)]
+    if not (near[0].any() and near[1].any()):
+        return float("nan")
+    return float(np.linalg.norm(tip[near[1]].mean(0) - tip[near[0]].mean(0)) / (t1 - t0))
+
+
 def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
                     events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S,
                     smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S) -> dict:
-    """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n.
+    """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n,
+    contact_speed_m_s (the tip's mean speed over the index's window: below HOLD_SPEED_M_S the bucket stood still
+    as it reached its lowest point, and the index is a hold's transient rather than a cut's force).
 
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
     cylinder's transducers; events as (t s, dig index, phase). The window before the contact time takes
@@ -177,4 +196,5 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
         raise ValueError(f"dig_force_index: dig {dig} has no pressure sample inside its contact phases")
     fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s, guard_s)
     med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
-    return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med}
+    return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med,
+            "contact_speed_m_s": tip_speed(t, tip, tc - guard_s - window_s, tc - guard_s)}

@@ -140,8 +140,12 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
         f = d["force_index_n"]  # the paper's: at the contact point
         if cells.any() and f is not None and math.isfinite(f):
             m5.assign_force_index(g, cells, f)
+        v = d["contact_speed_m_s"]
+        note = (f"the bucket stood still at its lowest point (tip {v:.3f} m/s): the index there is a hold's "
+                f"transient, not a cut's force; force_index_drag_median_n is the robust value"
+                if math.isfinite(v) and v < fi.HOLD_SPEED_M_S else None)
         out[c.index] = DigForce(c.index, f, d["force_drag_median_n"], d["contact_point"], d["contact_time_s"],
-                                int(cells.sum()))
+                                int(cells.sum()), note=note)
     return out
 
 

@@ -182,3 +182,21 @@ def test_drag_and_curl_run_on_one_time_law_lowest_where_they_meet():
     assert none == [] and np.array_equal(q1, q2) and np.array_equal(sw1, sw2)
     rate = np.abs(np.diff(lk.strokes(q), axis=0)).max(axis=0) / dt
     assert np.all(rate <= plan.STROKE_USE * v_limit * 1.03), (rate, plan.STROKE_USE * v_limit)
+
+
+def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
+    from perception.force_index import HOLD_SPEED_M_S, tip_speed
+    rng = np.random.default_rng(0)
+    t = np.round(np.arange(0.0, 2.0, 0.01), 6)
+    tip = np.zeros((len(t), 3))
+    tip[:, 0] = 0.25 * t                      # a drag at 0.25 m/s ...
+    assert tip_speed(t, tip, 0.85, 0.95) == pytest.approx(0.25)
+    still = tip.copy()
+    still[(t > 0.7) & (t < 1.2), 0] = 0.2     # ... and a bucket held still
+    noisy = still + rng.normal(0.0, 0.002, still.shape)  # the LVDT noise at the tip: 2 mm
+    assert tip_speed(t, noisy, 0.85, 0.95) < HOLD_SPEED_M_S < tip_speed(t, tip + (noisy - still), 0.85, 0.95)
+    assert np.isnan(tip_speed(t, tip, 5.0, 6.0))
+    with pytest.raises(ValueError, match="must be"):
+        tip_speed(t, tip[:5], 0.85, 0.95)
+    with pytest.raises(ValueError, match="after"):
+        tip_speed(t, tip, 0.95, 0.85)

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.contract import CYLINDERS
+# the truth reads the force index as the pipeline does: the same phases and window, one definition
+from perception.force_index import CONTACT_GUARD_S, CONTACT_PHASES, CONTACT_WINDOW_S
 from perception.volume import polygon_mask
 from sim.hydraulics import net_force
 from sim.recording import BucketShowNote, CameraPoseNote, PressureMsg
@@ -17,9 +19,6 @@ from sim.sensors.base import Schedule
 from sim.terrain import cell_centres
 from sim.world import StepReport, World
 
-CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the contact point and the peak forces are taken
-CONTACT_WINDOW_S = 0.10  # s over which the force index is averaged, ending ...
-CONTACT_GUARD_S = 0.05   # s ... this long before the contact time (perception/force_index.py says why)
 BUCKET = CYLINDERS.index("bucket")
 
 

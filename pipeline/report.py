@@ -126,17 +126,17 @@ def map5d_rows(state: RunState) -> list[str]:
         lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
                   "the fused layers (intensity, force index, depth, CNN)."]
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
-    fc = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
+    fd = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
     lines += ["", "Force index: the paper's net force at the contact point (the lowest tip point; the map's layer), "
-              "the mean over the 0.1 s as the bucket arrives there; beside it the robust alternative, the median "
-              "over the drag.", "",
+              "the mean over the 0.1 s ending 0.05 s before the bucket reaches it; beside it the robust alternative, "
+              "the median over the drag.", "",
               "| dig | force index (N) | true (N) | drag median (N) | true (N) | contact point (m) | map cells |",
               "|---|---|---|---|---|---|---|"]
     for i, f in sorted(mp.forces.items()):
         cp = "—" if f.contact_point is None else ", ".join(f"{v:.3f}" for v in f.contact_point)
         lines.append(f"| {i} | {_fmt(f.force_index_n, 0)} | {_fmt(ft.get(i), 0)} | "
                      f"{_fmt(f.force_index_drag_median_n, 0)} | "
-                     f"{_fmt(fc.get(i), 0)} | {cp} | {f.cells} |" + (f" {f.note}" if f.note else ""))
+                     f"{_fmt(fd.get(i), 0)} | {cp} | {f.cells} |" + (f" {f.note}" if f.note else ""))
     return lines + [""]
 
 

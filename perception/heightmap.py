@@ -182,3 +182,160 @@ def fill_holes(hg: HeightGrid, mask: np.ndarray, edge_low: bool = True) -> Heigh
     out.count[holes] = 1
     out.filled = holes
     return out
+
+
+RAY_WINDOW_SIGMAS = 4.0   # a ray is followed this many range sigmas either side of its measured point (3: the
+# estimate's own bias at a wall puts some crossings past 3 sigma, and the floor in front of it stays 50 % higher)
+RAY_STEP_CELLS = 1.0      # samples along a ray this many cells apart, outward from the measured point
+RAY_REFINE = 1            # false-position steps inside the bracketing samples (more moved nothing measurable)
+RAY_CHUNK = 200_000       # rays per block of the search
+RAY_RELIEF_M = 0.02       # m: a 3 x 3 block of the estimate spanning more than this is relief (a plane to 19 deg
+# at 2 cm cells spans less); on a plane a range error moves a point along the plane and biases no cell's mean
+
+
+def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.ndarray | float, grid: Grid,
+                           iterations: int = 1) -> HeightGrid:
+    """(N,3) world points (m) seen from origin (3,) m with range noise sigma_m (1 sigma along each ray, m) ->
+    their height grid with each point counted in the column its ray meets the surface, not where its noise put it.
+
+    A range error moves a point along its ray, so at a grazing ray it lands cells away from the ground it hit: a
+    wall that faces the camera spreads its points over the floor in front of it and under the rim behind it, and
+    the plain per-cell mean reads the floor shallow and the rim deep. Each point's height is unbiased along its
+    ray; its column is not. So the grid is estimated, each ray is followed over +-RAY_WINDOW_SIGMAS sigma of its
+    measured range across the estimate (bilinear between cell centres), and the point is counted, with its
+    measured z, where the ray goes below the estimate nearest its measured range; the grid is re-estimated,
+    `iterations` times. A ray that meets no known surface in that window stays where it was measured."""
+    p = np.array(points, dtype=np.float64, copy=True)
+    hg = rasterize_heights(p, grid)
+    sig = np.broadcast_to(np.asarray(sigma_m, float), (len(p),))
+    if not len(p) or iterations <= 0 or not np.any(sig > 0):
+        return hg
+    o = np.asarray(origin, float)
+    mu = RAY_WINDOW_SIGMAS * sig
+    # only rays whose window reaches the grid can move
+    lo_x, hi_x = grid.x0 - 0.5 * grid.cell, grid.x0 + (grid.nx - 0.5) * grid.cell
+    lo_y, hi_y = grid.y0 - 0.5 * grid.cell, grid.y0 + (grid.ny - 0.5) * grid.cell
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero((sig > 0) & np.isfinite(p[:, 2]) & (p[:, 0] >= lo_x - mu) & (p[:, 0] < hi_x + mu)
+                             & (p[:, 1] >= lo_y - mu) & (p[:, 1] < hi_y + mu))
+    if idx.size:
+        idx = idx[_near_relief(hg, p[idx], float(np.median(mu[idx])))]
+    if not idx.size:
+        return hg
+    d = p[idx] - o
+    rho = np.linalg.norm(d, axis=1)
+    keep = rho > 0
+    idx, d, rho = idx[keep], d[keep], rho[keep]
+    u = d / rho[:, None]
+    mu = mu[idx]
+    xy0 = p[idx, :2].copy()
+    step = RAY_STEP_CELLS * grid.cell
+    for _ in range(iterations):
+        h = hg.mean
+        p[idx, :2] = xy0
+        for a in range(0, idx.size, RAY_CHUNK):
+            blk = slice(a, a + RAY_CHUNK)
+            rows, xy = _crossings(h, grid, o, u[blk], rho[blk], mu[blk], step)
+            p[idx[blk][rows], :2] = xy
+        hg = rasterize_heights(p, grid)
+    return hg
+
+
+def _crossings(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, rho: np.ndarray, mu: np.ndarray,
+               step: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, (r,2) x, y m): for the rays o + s u (u (m,3)) that go from above the bilinear surface h to below it
+    within mu m of their measured ranges rho m, where they do so nearest rho. Searched outward in samples `step`
+    m apart: most rays meet the surface within a step, and only the rest are followed further."""
+    g_c = _gap(h, grid, o, u, rho)
+    lo_s, hi_s = rho.copy(), rho.copy()        # the outermost samples so far, each side, and their gaps
+    lo_g, hi_g = g_c.copy(), g_c.copy()
+    out_rows, out_xy = [], []
+    ring = 1
+    live = np.arange(len(rho))
+    while live.size:
+        off = ring * step
+        live = live[mu[live] >= off - step]   # a ray is followed to its window's edge
+        if not live.size:
+            break
+        s_lo, s_hi = rho[live] - off, rho[live] + off
+        g_lo, g_hi = _gap(h, grid, o, u[live], s_lo), _gap(h, grid, o, u[live], s_hi)
+        with np.errstate(invalid="ignore"):
+            near = (g_lo >= 0) & (lo_g[live] < 0)     # toward the camera: above at s_lo, below one step later
+            far = (hi_g[live] >= 0) & (g_hi < 0)      # away: above one step before s_hi, below at s_hi
+        # both: the chords' zeros decide which is nearer the measured range
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_lo = s_lo + step * g_lo / (g_lo - lo_g[live])
+            z_hi = hi_s[live] + step * hi_g[live] / (hi_g[live] - g_hi)
+        use_far = far & (~near | (np.abs(z_hi - rho[live]) < np.abs(rho[live] - z_lo)))
+        use_near = near & ~use_far
+        for pick, s0, s1, g0, g1 in ((use_near, s_lo, lo_s[live], g_lo, lo_g[live]),
+                                     (use_far, hi_s[live], s_hi, hi_g[live], g_hi)):
+            if pick.any():
+                r = live[pick]
+                out_rows.append(r)
+                out_xy.append(_refined(h, grid, o, u[r], s0[pick], s1[pick], g0[pick], g1[pick]))
+        hit = use_near | use_far
+        lo_s[live], hi_s[live], lo_g[live], hi_g[live] = s_lo, s_hi, g_lo, g_hi
+        live = live[~hit]
+        ring += 1
+    if not out_rows:
+        return np.zeros(0, np.int64), np.zeros((0, 2))
+    return np.concatenate(out_rows), np.concatenate(out_xy)
+
+
+def _near_relief(hg: HeightGrid, p: np.ndarray, reach_m: float) -> np.ndarray:
+    """(N,) bool: which points (N,3) m lie within reach_m of relief in the estimate (RAY_RELIEF_M over a 3 x 3
+    block) or of the edge of its unknown cells, where a ray's window may cross ground of another height."""
+    from scipy import ndimage
+    known = hg.known
+    lo = ndimage.minimum_filter(np.where(known, hg.mean, np.inf), size=3, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(known, hg.mean, -np.inf), size=3, mode="nearest")
+    with np.errstate(invalid="ignore"):
+        relief = known & (hi - lo > RAY_RELIEF_M)
+    relief |= known & ndimage.binary_dilation(~known)
+    r = max(int(np.ceil(reach_m / hg.grid.cell)), 1)
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    zone = ndimage.binary_dilation(relief, structure=xx * xx + yy * yy <= r * r)
+    g = hg.grid
+    i = np.clip(np.floor((p[:, 0] - g.x0) / g.cell + 0.5).astype(np.int64), 0, g.nx - 1)
+    j = np.clip(np.floor((p[:, 1] - g.y0) / g.cell + 0.5).astype(np.int64), 0, g.ny - 1)
+    return zone[j, i]
+
+
+def _refined(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, s0, s1, g0, g1) -> np.ndarray:
+    """(m,2) world x, y m where the rays o + s u cross the surface h inside their brackets [s0, s1] (gap g0 >= 0
+    above, g1 < 0 below): RAY_REFINE steps of false position, then the last chord's zero."""
+    for _ in range(RAY_REFINE):
+        sm = s0 + (s1 - s0) * (g0 / (g0 - g1))
+        gm = _gap(h, grid, o, u, sm)
+        up = ~(gm < 0)           # above, or not known: the bracket's near side moves
+        gm = np.where(np.isfinite(gm), gm, 0.0)
+        s0, g0, s1, g1 = np.where(up, sm, s0), np.where(up, gm, g0), np.where(up, s1, sm), np.where(up, g1, gm)
+    sm = s0 + (s1 - s0) * (g0 / (g0 - g1))
+    return o[None, :2] + sm[:, None] * u[:, :2]
+
+
+def _gap(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Height of the points o + s u above the bilinear surface h (m); NaN where it is not known."""
+    x = o[0] + s * u[..., 0]
+    y = o[1] + s * u[..., 1]
+    return o[2] + s * u[..., 2] - _bilinear(h, grid, x, y)
+
+
+def _bilinear(h: np.ndarray, grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Heights h (ny, nx) m interpolated bilinearly between cell centres at world x, y m; NaN off the grid or
+    where a corner is unknown."""
+    fi = (x - grid.x0) * (1.0 / grid.cell)
+    fj = (y - grid.y0) * (1.0 / grid.cell)
+    with np.errstate(invalid="ignore"):
+        ok = (fi >= 0) & (fi < grid.nx - 1) & (fj >= 0) & (fj < grid.ny - 1)
+    fi, fj = np.where(ok, fi, 0.0), np.where(ok, fj, 0.0)
+    i0, j0 = fi.astype(np.int64), fj.astype(np.int64)   # floor: both are >= 0 here
+    a, b = fi - i0, fj - j0
+    flat = h.ravel()
+    c = j0 * grid.nx + i0
+    z0 = flat.take(c) * (1 - a) + flat.take(c + 1) * a
+    z1 = flat.take(c + grid.nx) * (1 - a) + flat.take(c + grid.nx + 1) * a
+    z = z0 * (1 - b) + z1 * b
+    z[~ok] = np.nan
+    return z

@@ -17,7 +17,7 @@ import numpy as np
 from perception.bucket import Bucket
 from perception.contract import REFERENCE, TF
 from perception.force_index import CONTACT_PHASES, phase_mask
-from perception.heightmap import HeightGrid, rasterize_heights
+from perception.heightmap import HeightGrid, rasterize_heights, ray_attributed_heights
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
@@ -131,6 +131,16 @@ def _depth_sigma(state: RunState, cam: CameraModel, r: np.ndarray) -> np.ndarray
     return r * r * cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * cfg.stereo_baseline_m)
 
 
+def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> HeightGrid:
+    """A capture's (N,3) world points (m) on the region's grid, each counted where its ray meets the ground
+    (perception.heightmap.ray_attributed_heights; cfg.ray_attribution), from the camera's depth noise."""
+    grid = state.region.grid
+    if not state.cfg.ray_attribution or cam.K is None or not len(points):
+        return rasterize_heights(points, grid)
+    r = np.linalg.norm(points - cam.origin, axis=1)
+    return ray_attributed_heights(points, cam.origin, _depth_sigma(state, cam, r), grid)
+
+
 def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePoser) -> Capture:
     cfg = state.cfg
     n = cap.frame_n if cap.frame_n is not None else np.array([len(cap.points)])
@@ -240,7 +250,7 @@ def occlusion(state: RunState) -> Occlusion:
     def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None):
         """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
         unseen)."""
-        raw = rasterize_heights(points, grid) if raw is None else raw
+        raw = seen_heights(state, points, cam) if raw is None else raw
         why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
@@ -257,8 +267,8 @@ def occlusion(state: RunState) -> Occlusion:
     def in_world(cap: Capture) -> np.ndarray:
         T = state.registration[cap.index].result.transform
         return cap.points @ T[:3, :3].T + T[:3, 3]
-    raw_of = {c.index: rasterize_heights(in_world(c), grid) for c in dig_caps
-              if state.registration[c.index].accepted}
+    raw_of = {c.index: seen_heights(state, in_world(c), _moved(cam0, state.registration[c.index].result.transform))
+              for c in dig_caps if state.registration[c.index].accepted}
     # The reference as it stands at the end, built before the maps: the cells its capture did not see from the
     # later views of ground no bucket had reached yet, then (reference_plane) the plane of the ground around them.
     # The maps are fused on the reference capture alone (prev, above) and settled on this one at the end

@@ -70,6 +70,8 @@ class MonitorConfig:
     bucket_self_filter_margin_m: float = 0.02  # m: the bucket camera's, close to the links on the bucket's back
     stereo_disparity_sigma_px: float = 0.1  # the ground camera's disparity noise, px (a ZED's)
     stereo_baseline_m: float = 0.12          # the ground camera's stereo baseline, m
+    # each stereo point counted in the column its ray meets the ground, not where its depth noise put it
+    ray_attribution: bool = True
     max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm
     lvdt_noise_m: float = 1e-4           # m, 1 sigma (the LVDTs' datasheet)
     rebuild_from_trajectory: bool = True

@@ -159,3 +159,81 @@ def test_a_hole_in_a_walls_shadow_takes_the_floor_not_a_blend_with_the_rim():
     assert np.abs(edge.mean[shadow] + depth).max() < 0.01  # the floor, within the noise
     assert np.allclose(edge.mean[flat_holes], blend.mean[flat_holes])  # flat ground: interpolation as before
     assert np.abs(edge.mean[flat_holes]).max() < 0.01
+
+
+# --- ray attribution: a point is counted where its ray meets the ground, not where its range noise put it ---
+
+from perception.heightmap import ray_attributed_heights  # noqa: E402
+
+CAM = np.array([4.0, 0.0, 1.2])                  # a camera 1.2 m up, 2-2.6 m from the trench: grazing rays
+WALL_FAR, WALL_NEAR, FLOOR = 1.6, 2.0, -0.1      # a trench 0.4 m long across x, 0.1 m deep; the camera at +x
+
+
+def _trench_cloud(rng: np.random.Generator, sigma: float, n: int = 120_000) -> np.ndarray:
+    """Rays from CAM to a trench with vertical walls (analytic first hits), each range off by N(0, sigma)."""
+    target = np.column_stack([rng.uniform(1.2, 2.4, n), rng.uniform(-0.2, 0.2, n), np.zeros(n)])
+    u = target - CAM
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    t0 = -CAM[2] / u[:, 2]                        # meets z = 0
+    x0 = CAM[0] + t0 * u[:, 0]
+    t = t0.copy()
+    inside = (x0 > WALL_FAR) & (x0 < WALL_NEAR)  # passed over the near wall into the trench
+    tf = (FLOOR - CAM[2]) / u[:, 2]
+    xf = CAM[0] + tf * u[:, 0]
+    t = np.where(inside & (xf >= WALL_FAR), tf, t)
+    tw = (WALL_FAR - CAM[0]) / u[:, 0]            # the far wall's face, which faces the camera
+    t = np.where(inside & (xf < WALL_FAR), tw, t)
+    t = t + rng.normal(0.0, sigma, n)
+    return CAM + t[:, None] * u
+
+
+def _trench_grid() -> tuple[Grid, np.ndarray]:
+    g = Grid(1.21, -0.19, 0.02, 60, 20)          # cell edges on the walls: every cell's true height is one value
+    x, _ = g.centres()
+    return g, np.where((x > WALL_FAR) & (x < WALL_NEAR), FLOOR, 0.0)
+
+
+@pytest.mark.parametrize("iterations, keep", [(1, 0.75), (2, 0.6)])
+def test_ray_attribution_cuts_the_range_noise_bias_at_a_wall_facing_the_camera(iterations, keep):
+    g, true = _trench_grid()
+    pts = _trench_cloud(np.random.default_rng(4), sigma=0.02)
+    plain = rasterize_heights(pts, g)
+    ray = ray_attributed_heights(pts, CAM, np.full(len(pts), 0.02), g, iterations)
+    both = plain.known & ray.known
+    x, _ = g.centres()
+    # the plain mean spreads the far wall's points over the floor in front of it (too high) and under the rim
+    # behind it (too low), three cells either way; the first pass finds the crossings on that biased estimate,
+    # a second on the first's, so each pass takes off more
+    floor = both & (x > WALL_FAR) & (x < WALL_FAR + 0.06)
+    rim = both & (x < WALL_FAR) & (x > WALL_FAR - 0.06)
+    (fp, fr), (rp, rr) = [((plain.mean - true)[m].mean(), (ray.mean - true)[m].mean()) for m in (floor, rim)]
+    assert fp > 0.02 and rp < -0.02
+    assert 0 < fr < keep * fp and 0 > rr > keep * rp
+    # within 0.1 m of either wall, the absolute height error falls by a tenth at least
+    walls = both & ((np.abs(x - WALL_FAR) < 0.1) | (np.abs(x - WALL_NEAR) < 0.1))
+    assert np.abs(ray.mean - true)[walls].sum() < 0.9 * np.abs(plain.mean - true)[walls].sum()
+
+
+def test_ray_attribution_of_noise_free_points_is_no_worse_and_without_sigma_is_the_plain_grid():
+    g, true = _trench_grid()
+    pts = _trench_cloud(np.random.default_rng(5), sigma=0.0)
+    plain = rasterize_heights(pts, g)
+    ray = ray_attributed_heights(pts, CAM, np.full(len(pts), 0.02), g)
+    assert np.array_equal(plain.known, ray.known)
+    x, _ = g.centres()
+    away = plain.known & (np.abs(x - WALL_FAR) > 0.03)   # off the wall, a point is where its ray meets the estimate
+    assert np.abs(ray.mean - plain.mean)[away].max() < 1e-9
+    # at the wall the face's points (no area) go to the columns either side instead of all to the floor's: the
+    # volume error (the signed sum) does not grow
+    assert abs((ray.mean - true)[plain.known].sum()) <= abs((plain.mean - true)[plain.known].sum())
+    zero = ray_attributed_heights(pts, CAM, 0.0, g)
+    assert np.array_equal(zero.mean, plain.mean, equal_nan=True) and np.array_equal(zero.count, plain.count)
+
+
+def test_ray_attribution_keeps_rays_that_meet_no_known_surface():
+    g = Grid(0.01, 0.01, 0.02, 10, 10)
+    pts = np.array([[0.05, 0.05, 0.0], [0.15, 0.15, 0.0], [5.0, 5.0, 0.0]])  # lone points, one off the grid
+    ray = ray_attributed_heights(pts, np.array([1.0, 0.0, 1.0]), 0.02, g)
+    plain = rasterize_heights(pts, g)
+    # no cell around either point is known on all four corners: nothing to meet, nothing moves
+    assert np.array_equal(ray.count, plain.count)

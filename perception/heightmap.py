@@ -189,6 +189,7 @@ RAY_WINDOW_SIGMAS = 4.0   # a ray is followed this many range sigmas either side
 RAY_STEP_CELLS = 1.0      # samples along a ray this many cells apart, outward from the measured point
 RAY_REFINE = 1            # false-position steps inside the bracketing samples (more moved nothing measurable)
 RAY_CHUNK = 200_000       # rays per block of the search
+RAY_MAX_WINDOW_M = 0.5    # m: no window longer (a stereo sigma of 12 cm is a range of ~8 m at the twin's ZED)
 RAY_RELIEF_M = 0.02       # m: a 3 x 3 block of the estimate spanning more than this is relief (a plane to 19 deg
 # at 2 cm cells spans less); on a plane a range error moves a point along the plane and biases no cell's mean
 
@@ -208,15 +209,16 @@ def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.n
     p = np.array(points, dtype=np.float64, copy=True)
     hg = rasterize_heights(p, grid)
     sig = np.broadcast_to(np.asarray(sigma_m, float), (len(p),))
-    if not len(p) or iterations <= 0 or not np.any(sig > 0):
-        return hg
+    if not len(p) or iterations <= 0 or not np.any(sig > 0) or grid.nx < 2 or grid.ny < 2:
+        return hg   # (a grid one cell wide has no bilinear surface to meet)
     o = np.asarray(origin, float)
-    mu = RAY_WINDOW_SIGMAS * sig
+    with np.errstate(invalid="ignore"):
+        mu = np.where(np.isfinite(sig) & (sig > 0), np.minimum(RAY_WINDOW_SIGMAS * sig, RAY_MAX_WINDOW_M), 0.0)
     # only rays whose window reaches the grid can move
     lo_x, hi_x = grid.x0 - 0.5 * grid.cell, grid.x0 + (grid.nx - 0.5) * grid.cell
     lo_y, hi_y = grid.y0 - 0.5 * grid.cell, grid.y0 + (grid.ny - 0.5) * grid.cell
     with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero((sig > 0) & np.isfinite(p[:, 2]) & (p[:, 0] >= lo_x - mu) & (p[:, 0] < hi_x + mu)
+        idx = np.flatnonzero((mu > 0) & np.isfinite(p[:, 2]) & (p[:, 0] >= lo_x - mu) & (p[:, 0] < hi_x + mu)
                              & (p[:, 1] >= lo_y - mu) & (p[:, 1] < hi_y + mu))
     if idx.size:
         idx = idx[_near_relief(hg, p[idx], float(np.median(mu[idx])))]
@@ -249,7 +251,7 @@ def _crossings(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, rho: np.
     g_c = _gap(h, grid, o, u, rho)
     lo_s, hi_s = rho.copy(), rho.copy()        # the outermost samples so far, each side, and their gaps
     lo_g, hi_g = g_c.copy(), g_c.copy()
-    out_rows, out_xy = [], []
+    out_rows, out_s = [], []
     ring = 1
     live = np.arange(len(rho))
     while live.size:
@@ -273,14 +275,17 @@ def _crossings(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, rho: np.
             if pick.any():
                 r = live[pick]
                 out_rows.append(r)
-                out_xy.append(_refined(h, grid, o, u[r], s0[pick], s1[pick], g0[pick], g1[pick]))
+                out_s.append(_refined(h, grid, o, u[r], s0[pick], s1[pick], g0[pick], g1[pick]))
         hit = use_near | use_far
         lo_s[live], hi_s[live], lo_g[live], hi_g[live] = s_lo, s_hi, g_lo, g_hi
         live = live[~hit]
         ring += 1
     if not out_rows:
         return np.zeros(0, np.int64), np.zeros((0, 2))
-    return np.concatenate(out_rows), np.concatenate(out_xy)
+    rows, sm = np.concatenate(out_rows), np.concatenate(out_s)
+    inside = np.abs(sm - rho[rows]) <= mu[rows]   # the last ring reaches up to a step past the window
+    rows, sm = rows[inside], sm[inside]
+    return rows, o[None, :2] + sm[:, None] * u[rows, :2]
 
 
 def _near_relief(hg: HeightGrid, p: np.ndarray, reach_m: float) -> np.ndarray:
@@ -303,7 +308,7 @@ def _near_relief(hg: HeightGrid, p: np.ndarray, reach_m: float) -> np.ndarray:
 
 
 def _refined(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, s0, s1, g0, g1) -> np.ndarray:
-    """(m,2) world x, y m where the rays o + s u cross the surface h inside their brackets [s0, s1] (gap g0 >= 0
+    """(m,) ranges m where the rays o + s u cross the surface h inside their brackets [s0, s1] (gap g0 >= 0
     above, g1 < 0 below): RAY_REFINE steps of false position, then the last chord's zero."""
     for _ in range(RAY_REFINE):
         sm = s0 + (s1 - s0) * (g0 / (g0 - g1))
@@ -311,8 +316,7 @@ def _refined(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, s0, s1, g0
         up = ~(gm < 0)           # above, or not known: the bracket's near side moves
         gm = np.where(np.isfinite(gm), gm, 0.0)
         s0, g0, s1, g1 = np.where(up, sm, s0), np.where(up, gm, g0), np.where(up, s1, sm), np.where(up, g1, gm)
-    sm = s0 + (s1 - s0) * (g0 / (g0 - g1))
-    return o[None, :2] + sm[:, None] * u[:, :2]
+    return s0 + (s1 - s0) * (g0 / (g0 - g1))
 
 
 def _gap(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -241,7 +241,9 @@ def occlusion_rows(state: RunState) -> list[str]:
         return []
     roi = state.region.roi
     lines = ["## Occlusion: the ground rebuilt from the bucket's trajectory (paper §4, §6.3)", "",
-             "Points on the machine (posed from the joint states) are removed first. Unseen cells are told apart "
+             "Points on the machine (posed from the joint states) are removed first"
+             + (", and each stereo point is counted where its ray meets the ground, not where its depth noise put "
+                "it (ray attribution)" if state.cfg.ray_attribution else "") + ". Unseen cells are told apart "
              "from the rays: out of view, in a shadow (terrain or machine), or a stereo dropout; only dropouts of "
              f"at most {state.cfg.max_hole_cells} cells are interpolated. Cells the bucket passed are rebuilt "
              "from its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",

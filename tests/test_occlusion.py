@@ -519,3 +519,26 @@ def test_seen_from_the_other_side_every_dig_meets_the_ground_volume_target(oppos
         assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
     for i, d in m["occlusion"]["digs"].items():
         assert d["occluded_dug_cells_empty"] == 0 and OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)
+
+
+def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occlusion_run):
+    """seen_heights: ray attribution from the camera's depth noise by default (and said in metrics.json); with
+    MonitorConfig.ray_attribution off, or without intrinsics, the plain per-cell mean."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from perception.heightmap import ray_attributed_heights
+    st, m, _ = occlusion_run
+    assert m["occlusion"]["ray_attribution"] is True
+    cam, pts = st.captures.camera, st.captures.reference.points
+    grid = st.region.grid
+    r = np.linalg.norm(pts - cam.origin, axis=1)
+    want = ray_attributed_heights(pts, cam.origin, occ_stage._depth_sigma(st, cam, r), grid)
+    got = occ_stage.seen_heights(st, pts, cam)
+    assert np.array_equal(got.count, want.count)
+    plain = rasterize_heights(pts, grid)
+    assert not np.array_equal(got.count, plain.count)    # it moved points on this recording's walls
+    off = SimpleNamespace(cfg=replace(st.cfg, ray_attribution=False), region=st.region)
+    assert np.array_equal(occ_stage.seen_heights(off, pts, cam).count, plain.count)
+    no_k = CameraModel(cam.origin, cam.R, None, None, None)
+    assert np.array_equal(occ_stage.seen_heights(st, pts, no_k).count, plain.count)

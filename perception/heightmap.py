@@ -46,6 +46,14 @@ class Grid:
         return np.meshgrid(self.x0 + np.arange(self.nx) * self.cell, self.y0 + np.arange(self.ny) * self.cell)
 
 
+def cell_index(grid: Grid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row j, column i, inside mask) of each (N, 2) world xy, m; j, i are clipped to the grid where outside."""
+    i = np.floor((xy[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
+    j = np.floor((xy[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
+    inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
+    return np.clip(j, 0, grid.ny - 1), np.clip(i, 0, grid.nx - 1), inside
+
+
 def _cell_for(w: float, h: float, cells: int) -> float:
     """The smallest cell, m, at which a w x h m box needs at most `cells` cells: (w/c + 1)(h/c + 1) <= cells,
     rounded up to two significant digits."""
@@ -301,9 +309,7 @@ def _near_relief(hg: HeightGrid, p: np.ndarray, reach_m: float) -> np.ndarray:
     r = max(int(np.ceil(reach_m / hg.grid.cell)), 1)
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     zone = ndimage.binary_dilation(relief, structure=xx * xx + yy * yy <= r * r)
-    g = hg.grid
-    i = np.clip(np.floor((p[:, 0] - g.x0) / g.cell + 0.5).astype(np.int64), 0, g.nx - 1)
-    j = np.clip(np.floor((p[:, 1] - g.y0) / g.cell + 0.5).astype(np.int64), 0, g.ny - 1)
+    j, i, _ = cell_index(hg.grid, p)
     return zone[j, i]
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from perception.heightmap import Grid
+from perception.heightmap import Grid, cell_index
 
 LAYERS = ("elevation", "count", "variance", "intensity_mean", "intensity_std", "force_index", "soil_class")
 UNKNOWN_CLASS = -1
@@ -195,14 +195,6 @@ def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1) -> np
 
 
 # ---------------------------------------------------------------------------------------------- accumulation
-
-def cell_index(grid: Grid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(row j, column i, inside mask) of each (N, 2) world xy, m; j, i are clipped to the grid where outside."""
-    i = np.floor((xy[:, 0] - grid.x0) / grid.cell + 0.5).astype(np.int64)
-    j = np.floor((xy[:, 1] - grid.y0) / grid.cell + 0.5).astype(np.int64)
-    inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
-    return np.clip(j, 0, grid.ny - 1), np.clip(i, 0, grid.nx - 1), inside
-
 
 def _merge(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
     """Chan et al.'s merge of (weight, mean, M2) moments; weights may be counts or sums of weights."""

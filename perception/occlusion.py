@@ -281,13 +281,17 @@ FALLBACK_MAX_M = 0.1   # m: a thicker layer over the bucket's lowest pass is a w
 
 
 def overflow_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, capacity_m3: float, swell: float,
-                min_cut_m: float = 0.01) -> tuple[float, float]:
-    """(loose m³ a full bucket spilled, m² of ground it cut): the bank volume the bucket's path swept out of the
-    previous map ((ny, nx) m, both), loosened by `swell`, beyond its heaped capacity (0 when it fits)."""
+                min_cut_m: float = 0.01, loose: np.ndarray | None = None) -> tuple[float, float]:
+    """(loose m³ a full bucket spilled, m² of ground it cut): the volume the bucket's path swept out of the
+    previous map ((ny, nx) m, both), the bank part loosened by `swell`, beyond its heaped capacity (0 when it
+    fits). loose: (ny, nx) m of loose soil on top of the previous map (an earlier spill), which does not swell
+    again when it is dug."""
     with np.errstate(invalid="ignore"):
         cut = np.isfinite(prev) & np.isfinite(envelope) & (envelope < prev - min_cut_m)
-    bank = float((prev - envelope)[cut].sum() * cell_area)
-    return max(bank * (1.0 + swell) - capacity_m3, 0.0), float(cut.sum() * cell_area)
+    removed = (prev - envelope)[cut]
+    on_top = np.zeros_like(removed) if loose is None else np.clip(np.nan_to_num(loose[cut]), 0.0, removed)
+    bulk = float(((removed - on_top) * (1.0 + swell) + on_top).sum() * cell_area)
+    return max(bulk - capacity_m3, 0.0), float(cut.sum() * cell_area)
 
 
 def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
@@ -315,6 +319,69 @@ def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelo
             continue
         out[patch] = min(float(np.median(res[near])), max_m)
     m = out > 0
+    fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
+    return out
+
+
+def path_stations(grid: Grid, cells: np.ndarray, tip_xy: np.ndarray, bin_m: float) -> np.ndarray:
+    """(ny, nx) int: for each of the `cells`, the bin_m-long station of the bucket's path (K,2) m nearest it
+    (its arc length from the path's start, in bins; -1 elsewhere): cells across a trench at one station were
+    cut at the same moment of the fill."""
+    from scipy.spatial import cKDTree
+    out = np.full(cells.shape, -1, np.int64)
+    p = np.asarray(tip_xy, float)
+    if len(p) < 2 or not cells.any():
+        return out
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    X, Y = grid.centres()
+    _, k = cKDTree(p).query(np.stack([X[cells], Y[cells]], 1))
+    out[cells] = (arc[k] // bin_m).astype(np.int64)
+    return out
+
+
+def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
+                     tip_xy: np.ndarray, spill_m3: float, ring_cells: int, bin_m: float = 0.04,
+                     min_cut_m: float = 0.03, max_m: float = FALLBACK_MAX_M, min_samples: int = 3) -> np.ndarray:
+    """Raise the rebuilt cells that the bucket cut by the soil that fell back behind it, station by station
+    along its path (path_stations): where the camera saw cells of the same station cut by at least min_cut_m,
+    their median layer over the lowest pass (a bucket spills once it is full, so the layer grows along the
+    drag and is alike across it); the stations no camera saw take what is left of the spill (loose m³, from
+    the bank the path swept) once the measured layers and the rise of the seen ground round the cut are taken
+    off, spread evenly over them and over the carried cells within ring_cells of the cut. The spill lands
+    there too, but those cells keep the previous map (carried: what the bucket did not cut), so their share
+    is left off the map. Returns the (ny, nx) layer added, m (0 where none)."""
+    from scipy.ndimage import binary_dilation
+    with np.errstate(invalid="ignore"):
+        base = np.fmin(prev, envelope)
+        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - 0.01)
+    out = np.zeros(labels.shape)
+    measured = np.isin(labels, (SEEN, FILLED))
+    target = cut & (labels == REBUILT)
+    if not target.any() or spill_m3 <= 0:
+        return out
+    area = fused.grid.cell ** 2
+    cap = min(spill_m3 / max(cut.sum() * area, area), max_m)
+    res = np.clip(fused.mean - base, 0.0, max_m)
+    deep = cut & measured & (envelope < prev - min_cut_m)
+    st = path_stations(fused.grid, cut, tip_xy, bin_m)
+    unresolved = np.zeros_like(target)
+    for b in np.unique(st[target]):
+        cells = target & (st == b)
+        near = deep & (st == b)
+        if near.sum() >= min_samples:
+            out[cells] = min(float(np.median(res[near])), cap)
+        else:
+            unresolved |= cells
+    if unresolved.any():
+        on_cut = float((fused.mean - base)[cut & measured].sum() * area)
+        ring = binary_dilation(cut, iterations=ring_cells) & ~cut & measured & np.isfinite(prev)
+        on_ring = float((fused.mean - prev)[ring].sum() * area)
+        rest = spill_m3 - on_cut - on_ring - float(out[target].sum() * area)
+        beside = binary_dilation(cut, iterations=ring_cells) & ~cut & (labels == CARRIED) & np.isfinite(prev)
+        if rest > 0:
+            layer = min(rest / ((unresolved.sum() + beside.sum()) * area), max_m)
+            out[unresolved] = layer
+    m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out
 

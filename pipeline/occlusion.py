@@ -22,7 +22,7 @@ from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
-                                  FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface, overflow_m3,
+                                  FALLBACK_MAX_M, CameraModel, add_fallback, station_fallback, classify_unseen, coarse_surface, overflow_m3,
                                   settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
@@ -221,6 +221,8 @@ def _labels_of(g: HeightGrid, roi: np.ndarray) -> np.ndarray:
 def occlusion(state: RunState) -> Occlusion:
     """Estimation stage: the reference map and each registered capture's map fused with the bucket's path."""
     cfg, region, caps = state.cfg, state.region, state.captures
+    if cfg.fallback_mode not in FALLBACK_MODES:
+        raise ValueError(f"MonitorConfig.fallback_mode: {cfg.fallback_mode!r} is not one of {FALLBACK_MODES}")
     grid, roi = region.grid, region.roi
     cam0 = caps.camera or CameraModel(np.zeros(3), np.eye(3), None, None, None)
     notes = []
@@ -287,14 +289,17 @@ def occlusion(state: RunState) -> Occlusion:
             _plane_cells(ref, ref_labels, roi, ceiling, cam0.origin[:2])
     ground0 = ref.mean.copy()
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
+    pending_tip: list[np.ndarray] = []  # and their tip paths (K,3) m
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
+    loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
     digs: dict[int, OcclusionDig] = {}
     for cap in dig_caps:
         env, tip, sigma = swept_envs[cap.index]
         if env is not None:
             pending = env if pending is None else np.fmin(pending, env)
+            pending_tip.append(tip)
             swept = np.fmin(swept, env)
         check = state.registration[cap.index]
         if not check.accepted:
@@ -312,10 +317,18 @@ def occlusion(state: RunState) -> Occlusion:
             # only a bucket that overflowed leaves soil behind it; its layer is at most the spill spread over
             # the ground it cut (the seen floor alone reads the walls in its cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
-            spill, area = overflow_m3(before, pending, grid.cell ** 2, sweep.bucket.heaped_m3, cfg.swell)
-            if spill > 0 and area > 0:
-                add_fallback(fused, labels, prev, pending, max(int(round(cfg.fallback_radius_m / grid.cell)), 1),
-                             max_m=min(spill / area, FALLBACK_MAX_M))
+            spill, area = overflow_m3(before, pending, grid.cell ** 2, sweep.bucket.heaped_m3, cfg.swell,
+                                      loose=loose)
+            ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
+            if spill > 0 and area > 0 and cfg.fallback_mode == "station" and pending_tip:
+                station_fallback(fused, labels, before, pending, np.concatenate(pending_tip)[:, :2], spill, ring)
+            elif spill > 0 and area > 0:
+                add_fallback(fused, labels, prev, pending, ring, max_m=min(spill / area, FALLBACK_MAX_M))
+        if pending is not None:
+            # the soil over the bucket's lowest pass is loose: a later pass takes it without swelling it again
+            with np.errstate(invalid="ignore"):
+                dug = np.isfinite(pending) & ~(pending >= np.where(np.isfinite(prev), prev, ground0) - 0.01)
+            loose[dug] = np.clip(fused.mean - pending, 0.0, FALLBACK_MAX_M)[dug]
         note = None
         if sweep is None and (labels[roi] == UNKNOWN).any():
             note = "no trajectory: the unseen cells stay unknown"
@@ -324,7 +337,7 @@ def occlusion(state: RunState) -> Occlusion:
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
-        pending = None
+        pending, pending_tip = None, []
     if cfg.reference_plane and sweep is not None:
         _carry_reference(ref, roi, digs, swept_by)
     if digs:
@@ -334,6 +347,7 @@ def occlusion(state: RunState) -> Occlusion:
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
 
 
+FALLBACK_MODES = ("station", "median")
 BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse
 BLOCKER_REACH_M = 10.0  # m around the dig region
 BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed ground is that ground (noise)

@@ -78,6 +78,10 @@ class MonitorConfig:
     # the soil fallen back over the bucket's lowest pass, measured on the seen cells it cut within this of a
     # rebuilt cell (0: none added)
     fallback_radius_m: float = 0.1
+    # "station": per station of the bucket's path, the seen cells' layer, and the rest of the spill where no
+    # camera saw the station (perception.occlusion.station_fallback); "median": the seen cells' median within
+    # fallback_radius_m (add_fallback)
+    fallback_mode: str = "station"
     swell: float = 0.3   # loose / bank - 1 of the ground dug (the material table's 0.12-0.35): when a bucket overflowed
     # reference cells no view showed before the bucket reached them: the robust plane of the ground around them
     reference_plane: bool = True

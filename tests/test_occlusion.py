@@ -308,6 +308,109 @@ def test_soil_fallen_behind_the_bucket_is_added_to_the_rebuilt_floor_as_the_seen
     assert np.allclose(fused.mean[far], -0.12) and not layer[far].any()
 
 
+def _trench_along_x(layer_of_x):
+    """A trench dug along -x (the bucket's path from x = 0.9 to 0.1 m) over a 2 cm grid, its fallen-back layer
+    a function of x: (grid, X, Y, prev, env, true floor, tip path (K,2))."""
+    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
+    X, Y = g.centres()
+    prev = np.zeros(X.shape)
+    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.15, np.nan)
+    floor = np.where(np.isfinite(env), env + layer_of_x(X), 0.0)
+    tip = np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1)
+    return g, X, Y, prev, env, floor, tip
+
+
+def test_the_fallen_back_layer_is_taken_from_seen_cells_cut_at_the_same_station_of_the_path():
+    """A bucket spills once it is full, so the layer changes along its path and not across it: seen from the
+    side (one half of the trench's width seen over its whole length) each hidden cell takes the layer of the seen
+    cells cut at its station. The median within a radius (add_fallback) mixes stations: with seen cells only at
+    the path's end (a camera looking along the trench), it gives the whole hidden floor the end's layer."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN, add_fallback, station_fallback
+    g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: 0.06 * x)   # 6 mm at the end .. 54 mm at the start
+    cut = np.isfinite(env)
+    labels = np.where(cut & (Y < 0.0), REBUILT, SEEN).astype(np.int8)
+    fused = HeightGrid(g, np.where(labels == SEEN, floor, env), np.ones(X.shape), np.zeros(X.shape))
+    station_fallback(fused, labels, prev, env, tip, spill_m3=1.0, ring_cells=5, bin_m=0.04)
+    hidden = labels == REBUILT
+    assert np.abs(fused.mean[hidden] - floor[hidden]).max() < 0.06 * 0.04 + 1e-9   # within one station's change
+    # a camera at the path's end: the seen cut cells are the last 0.2 m; the rest of the floor is hidden
+    labels = np.where(cut & (X > 0.3), REBUILT, SEEN).astype(np.int8)
+    mean = np.where(labels == SEEN, floor, env)
+    by_radius = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    add_fallback(by_radius, labels, prev, env, radius_cells=5)
+    hidden = labels == REBUILT
+    err_radius = abs(float((by_radius.mean - floor)[hidden].sum()))
+    # the spill the pipeline derives from the swept bank: here the true total layer
+    spill = float((floor - env)[cut].sum() * g.cell ** 2)
+    by_station = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    station_fallback(by_station, labels, prev, env, tip, spill_m3=spill, ring_cells=5, bin_m=0.04)
+    err_station = abs(float((by_station.mean - floor)[hidden].sum()))
+    assert err_station < 1e-6 * hidden.sum() and err_radius > 100 * err_station + 0.01 * hidden.sum()
+
+
+def test_stations_no_camera_saw_take_the_rest_of_the_spill_and_never_rise_above_the_previous_map():
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import CARRIED, SEEN, station_fallback
+    g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: np.full(x.shape, 0.02))
+    cut = np.isfinite(env)
+    A = g.cell ** 2
+    labels = np.where(cut & (X > 0.5), REBUILT, SEEN).astype(np.int8)
+    beside = ~cut & (np.abs(Y) < 0.26) & (X > 0.5)           # unseen, uncut ground beside the hidden half
+    labels[beside] = CARRIED
+    mean = np.where(labels == SEEN, floor, np.where(labels == REBUILT, env, prev))
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    hidden = labels == REBUILT
+    measured = float((floor - env)[cut & ~hidden].sum() * A)
+    rest = 0.02 * hidden.sum() * A
+    spill = measured + rest
+    layer = station_fallback(fused, labels, prev, env, tip, spill, ring_cells=3, bin_m=0.04)
+    from scipy.ndimage import binary_dilation
+    n_beside = int((beside & binary_dilation(cut, iterations=3)).sum())   # the carried cells within 3 of the cut
+    expect = rest / ((hidden.sum() + n_beside) * A)           # the beside cells' share is left off the map
+    assert n_beside > 0 and np.allclose(layer[hidden], expect)
+    assert np.allclose(fused.mean[beside], prev[beside])      # carried cells keep the previous map
+    assert (fused.mean[hidden] <= prev[hidden]).all()
+    # a bucket that did not overflow leaves nothing
+    fused0 = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    assert not station_fallback(fused0, labels, prev, env, tip, 0.0, 3).any()
+    assert np.array_equal(fused0.mean, mean, equal_nan=True)
+
+
+def test_loose_soil_a_later_pass_digs_does_not_swell_again():
+    from perception.occlusion import overflow_m3
+    g = Grid.covering(0.0, 0.2, 0.0, 0.2, 0.02)
+    prev = np.zeros(g.centres()[0].shape)
+    env = np.full(prev.shape, -0.10)
+    A, n = g.cell ** 2, prev.size
+    spill, area = overflow_m3(prev, env, A, capacity_m3=0.0, swell=0.3)
+    assert np.isclose(spill, 0.10 * 1.3 * A * n) and np.isclose(area, A * n)
+    loose = np.full(prev.shape, 0.04)                             # the top 4 cm fell back there on an earlier pass
+    spill, _ = overflow_m3(prev, env, A, 0.0, 0.3, loose=loose)
+    assert np.isclose(spill, (0.06 * 1.3 + 0.04) * A * n)
+    spill, _ = overflow_m3(prev, env, A, 0.0, 0.3, loose=np.full(prev.shape, 0.5))  # never more than was dug
+    assert np.isclose(spill, 0.10 * A * n)
+
+
+def test_path_stations_follow_the_arc_length_of_the_path():
+    from perception.occlusion import path_stations
+    g = Grid.covering(0.0, 1.0, 0.0, 0.2, 0.02)
+    X, _ = g.centres()
+    tip = np.stack([np.linspace(1.0, 0.0, 101), np.full(101, 0.1)], 1)   # the path runs towards -x
+    st = path_stations(g, np.ones(X.shape, bool), tip, 0.1)
+    assert st[X > 0.95].max() == 0 and st[X < 0.05].min() == 9
+    assert (np.diff(st[0]) <= 0).all()                        # stations grow along the path, not along +x
+    assert (path_stations(g, np.zeros(X.shape, bool), tip, 0.1) == -1).all()
+
+
+def test_an_unknown_fallback_mode_is_a_clear_error():
+    from types import SimpleNamespace
+    from pipeline.state import MonitorConfig
+    st = SimpleNamespace(cfg=MonitorConfig(fallback_mode="mean"), region=None, captures=None)
+    with pytest.raises(ValueError, match="fallback_mode.*'mean'"):
+        occ_stage.occlusion(st)
+
+
 @pytest.fixture(scope="module")
 def occlusion_run(tmp_path_factory):
     """The occlusion scenario (a pile between a low side camera and a four-dig pit), simulated and monitored."""

@@ -645,3 +645,28 @@ def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occ
     assert np.array_equal(occ_stage.seen_heights(off, pts, cam).count, plain.count)
     no_k = CameraModel(cam.origin, cam.R, None, None, None)
     assert np.array_equal(occ_stage.seen_heights(st, pts, no_k).count, plain.count)
+
+
+@pytest.fixture(scope="module")
+def farend_run(tmp_path_factory):
+    """occlusion_farend.yaml (a low camera at the pit's far end, two trenches each dug twice), simulated and
+    monitored."""
+    from models import SCENARIOS_DIR
+    from pipeline.metrics import metrics_dict
+    from sim import load_scenario, simulate
+    d = tmp_path_factory.mktemp("farend")
+    simulate(load_scenario(SCENARIOS_DIR / "occlusion_farend.yaml"), d / "run", progress=False)
+    return metrics_dict(run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json"))
+
+
+def test_behind_a_deep_trench_wall_every_dig_meets_the_ground_volume_target(farend_run):
+    """A third to a half of each cut is hidden and its bucket overflowed: the layer that fell back over the
+    hidden floor comes from the seen cells of the same station of the path, or from the rest of the spill.
+    With the seen cells' median within 0.1 m the digs missed by -0.0043, -0.0052, +0.0048 m³ at digs 1-3."""
+    m = farend_run
+    for d in m["digs"]:
+        est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
+        assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
+    for i, d in m["occlusion"]["digs"].items():
+        assert d["occluded_dug_cells"] > 300 and d["occluded_dug_cells_empty"] == 0, (i, d)
+        assert OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)

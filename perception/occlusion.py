@@ -280,14 +280,20 @@ def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, sa
 FALLBACK_MAX_M = 0.1   # m: a thicker layer over the bucket's lowest pass is a wall in the cell, not fallen soil
 
 
+def cut_cells(prev: np.ndarray, envelope: np.ndarray, min_cut_m: float = 0.01) -> np.ndarray:
+    """(ny, nx) bool: the cells the bucket's lowest pass (m) went more than min_cut_m below the previous map
+    (m; both NaN where unknown)."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - min_cut_m)
+
+
 def overflow_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, capacity_m3: float, swell: float,
                 min_cut_m: float = 0.01, loose: np.ndarray | None = None) -> tuple[float, float]:
     """(loose m³ a full bucket spilled, m² of ground it cut): the volume the bucket's path swept out of the
     previous map ((ny, nx) m, both), the bank part loosened by `swell`, beyond its heaped capacity (0 when it
     fits). loose: (ny, nx) m of loose soil on top of the previous map (an earlier spill), which does not swell
     again when it is dug."""
-    with np.errstate(invalid="ignore"):
-        cut = np.isfinite(prev) & np.isfinite(envelope) & (envelope < prev - min_cut_m)
+    cut = cut_cells(prev, envelope, min_cut_m)
     removed = (prev - envelope)[cut]
     on_top = np.zeros_like(removed) if loose is None else np.clip(np.nan_to_num(loose[cut]), 0.0, removed)
     bulk = float(((removed - on_top) * (1.0 + swell) + on_top).sum() * cell_area)
@@ -302,10 +308,9 @@ def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelo
     by at least min_cut_m (shallower ones are the trench's rim, whose cells hold the wall), at most max_m.
     Returns the (ny, nx) layer added, m (0 where none)."""
     from scipy.ndimage import binary_dilation
-    with np.errstate(invalid="ignore"):
-        base = np.fmin(prev, envelope)
-        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - 0.01)
-        deep = cut & (envelope < prev - min_cut_m) & (labels == SEEN)
+    base = np.fmin(prev, envelope)
+    cut = cut_cells(prev, envelope)
+    deep = cut & cut_cells(prev, envelope, min_cut_m) & (labels == SEEN)
     out = np.zeros(labels.shape)
     target = cut & (labels == REBUILT)
     if not deep.any() or not target.any():
@@ -324,63 +329,73 @@ def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelo
 
 
 def path_stations(grid: Grid, cells: np.ndarray, tip_xy: np.ndarray, bin_m: float) -> np.ndarray:
-    """(ny, nx) int: for each of the `cells`, the bin_m-long station of the bucket's path (K,2) m nearest it
-    (its arc length from the path's start, in bins; -1 elsewhere): cells across a trench at one station were
-    cut at the same moment of the fill."""
-    from scipy.spatial import cKDTree
+    """(ny, nx) int: for each of the `cells`, its bin_m-long station along the bucket's path (K,2) m: the
+    cell's projection on the path's main axis (its principal direction, pointing from the path's start to its
+    end), from the path's first point, in bins, clipped to the path's extent; -1 elsewhere and where fewer
+    than two finite path points are given. Cells across a trench at one station were cut at the same moment
+    of the fill; a projection, because the curl brings the tip back over the drag's last stations."""
+    if not bin_m > 0:
+        raise ValueError(f"path_stations: bin_m must be > 0 m, got {bin_m}")
     out = np.full(cells.shape, -1, np.int64)
-    p = np.asarray(tip_xy, float)
+    p = np.asarray(tip_xy, float).reshape(-1, 2)
+    p = p[np.isfinite(p).all(axis=1)]
     if len(p) < 2 or not cells.any():
         return out
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    c = p - p.mean(axis=0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    if np.dot(p[-1] - p[0], axis) < 0:
+        axis = -axis
+    along = p @ axis
     X, Y = grid.centres()
-    _, k = cKDTree(p).query(np.stack([X[cells], Y[cells]], 1))
-    out[cells] = (arc[k] // bin_m).astype(np.int64)
+    s = np.clip(np.stack([X[cells], Y[cells]], 1) @ axis, along.min(), along.max()) - along.min()
+    out[cells] = (s // bin_m).astype(np.int64)
     return out
 
 
 def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
-                     tip_xy: np.ndarray, spill_m3: float, ring_cells: int, bin_m: float = 0.04,
-                     min_cut_m: float = 0.03, max_m: float = FALLBACK_MAX_M, min_samples: int = 3) -> np.ndarray:
+                     stations: np.ndarray, spill_m3: float, ring_cells: int, min_cut_m: float = 0.03,
+                     max_m: float = FALLBACK_MAX_M, min_samples: int = 3,
+                     keep: np.ndarray | None = None) -> np.ndarray:
     """Raise the rebuilt cells that the bucket cut by the soil that fell back behind it, station by station
-    along its path (path_stations): where the camera saw cells of the same station cut by at least min_cut_m,
-    their median layer over the lowest pass (a bucket spills once it is full, so the layer grows along the
-    drag and is alike across it); the stations no camera saw take what is left of the spill (loose m³, from
-    the bank the path swept) once the measured layers and the rise of the seen ground round the cut are taken
-    off, spread evenly over them and over the carried cells within ring_cells of the cut. The spill lands
-    there too, but those cells keep the previous map (carried: what the bucket did not cut), so their share
-    is left off the map. Returns the (ny, nx) layer added, m (0 where none)."""
+    along its path (`stations`, (ny, nx) int from path_stations, -1: none). A bucket spills once it is full,
+    so the layer grows along the drag and is alike across it: where the camera saw (SEEN, not interpolated)
+    at least min_samples cells of the same station cut by min_cut_m or more, their median layer over the
+    lowest pass, at most the spill spread over the cut. The other hidden cells take what is left of the spill
+    (loose m³, from the bank the path swept), spread evenly, at most max_m: the spill less the measured layers
+    of the cells cut by min_cut_m or more (shallower ones are the trench's rim, whose cells hold the wall), the
+    rise of the seen ground within ring_cells of the cut (signed sums: noise cancels), and the layers already
+    given. The carried cells within ring_cells of the cut share it too, but keep the previous map (what the
+    bucket did not cut), so their share is left off the map. `keep` cells are never raised (the reference did
+    not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m (0 where none)."""
     from scipy.ndimage import binary_dilation
-    with np.errstate(invalid="ignore"):
-        base = np.fmin(prev, envelope)
-        cut = np.isfinite(envelope) & np.isfinite(prev) & (envelope < prev - 0.01)
+    cut = cut_cells(prev, envelope)
     out = np.zeros(labels.shape)
-    measured = np.isin(labels, (SEEN, FILLED))
-    target = cut & (labels == REBUILT)
+    target = cut & (labels == REBUILT) & (True if keep is None else ~keep)
     if not target.any() or spill_m3 <= 0:
         return out
+    base = np.fmin(prev, envelope)
     area = fused.grid.cell ** 2
-    cap = min(spill_m3 / max(cut.sum() * area, area), max_m)
+    cap = min(spill_m3 / (cut.sum() * area), max_m)
+    measured = np.isin(labels, (SEEN, FILLED))
+    deep = cut & measured & cut_cells(prev, envelope, min_cut_m)
+    samples = deep & (labels == SEEN)
     res = np.clip(fused.mean - base, 0.0, max_m)
-    deep = cut & measured & (envelope < prev - min_cut_m)
-    st = path_stations(fused.grid, cut, tip_xy, bin_m)
-    unresolved = np.zeros_like(target)
-    for b in np.unique(st[target]):
-        cells = target & (st == b)
-        near = deep & (st == b)
+    unresolved = target & (stations < 0)
+    for b in np.unique(stations[target & (stations >= 0)]):
+        cells = target & (stations == b)
+        near = samples & (stations == b)
         if near.sum() >= min_samples:
             out[cells] = min(float(np.median(res[near])), cap)
         else:
             unresolved |= cells
     if unresolved.any():
-        on_cut = float((fused.mean - base)[cut & measured].sum() * area)
-        ring = binary_dilation(cut, iterations=ring_cells) & ~cut & measured & np.isfinite(prev)
-        on_ring = float((fused.mean - prev)[ring].sum() * area)
+        grown = binary_dilation(cut, iterations=ring_cells) & ~cut & np.isfinite(prev)
+        on_cut = float((fused.mean - base)[deep].sum() * area)
+        on_ring = float((fused.mean - prev)[grown & measured].sum() * area)
         rest = spill_m3 - on_cut - on_ring - float(out[target].sum() * area)
-        beside = binary_dilation(cut, iterations=ring_cells) & ~cut & (labels == CARRIED) & np.isfinite(prev)
+        beside = grown & (labels == CARRIED)
         if rest > 0:
-            layer = min(rest / ((unresolved.sum() + beside.sum()) * area), max_m)
-            out[unresolved] = layer
+            out[unresolved] = min(rest / ((unresolved.sum() + beside.sum()) * area), max_m)
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

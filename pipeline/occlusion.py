@@ -22,7 +22,8 @@ from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
-                                  FALLBACK_MAX_M, CameraModel, add_fallback, station_fallback, classify_unseen, coarse_surface, overflow_m3,
+                                  FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface,
+                                  cut_cells, overflow_m3, path_stations, station_fallback,
                                   settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
@@ -289,7 +290,7 @@ def occlusion(state: RunState) -> Occlusion:
             _plane_cells(ref, ref_labels, roi, ceiling, cam0.origin[:2])
     ground0 = ref.mean.copy()
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
-    pending_tip: list[np.ndarray] = []  # and their tip paths (K,3) m
+    pending_digs: list[tuple] = []  # and each one's (envelope, tip path (K,3) m)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
     swept_by: dict[int, np.ndarray] = {}
     loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
@@ -299,7 +300,7 @@ def occlusion(state: RunState) -> Occlusion:
         env, tip, sigma = swept_envs[cap.index]
         if env is not None:
             pending = env if pending is None else np.fmin(pending, env)
-            pending_tip.append(tip)
+            pending_digs.append((env, tip))
             swept = np.fmin(swept, env)
         check = state.registration[cap.index]
         if not check.accepted:
@@ -314,21 +315,26 @@ def occlusion(state: RunState) -> Occlusion:
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
         if pending is not None and cfg.fallback_radius_m > 0:
-            # only a bucket that overflowed leaves soil behind it; its layer is at most the spill spread over
-            # the ground it cut (the seen floor alone reads the walls in its cells as fallen soil too)
+            # only a bucket that overflowed leaves soil behind it (the seen floor alone reads the walls in its
+            # cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
-            spill, area = overflow_m3(before, pending, grid.cell ** 2, sweep.bucket.heaped_m3, cfg.swell,
-                                      loose=loose)
+            spill, stations = spill_and_stations(before, pending_digs, loose, grid, sweep.bucket.heaped_m3,
+                                                 cfg.swell)
+            dug = cut_cells(before, pending)
+            layer = np.zeros(roi.shape)
             ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
-            if spill > 0 and area > 0 and cfg.fallback_mode == "station" and pending_tip:
-                station_fallback(fused, labels, before, pending, np.concatenate(pending_tip)[:, :2], spill, ring)
-            elif spill > 0 and area > 0:
-                add_fallback(fused, labels, prev, pending, ring, max_m=min(spill / area, FALLBACK_MAX_M))
-        if pending is not None:
-            # the soil over the bucket's lowest pass is loose: a later pass takes it without swelling it again
-            with np.errstate(invalid="ignore"):
-                dug = np.isfinite(pending) & ~(pending >= np.where(np.isfinite(prev), prev, ground0) - 0.01)
-            loose[dug] = np.clip(fused.mean - pending, 0.0, FALLBACK_MAX_M)[dug]
+            if spill > 0 and cfg.fallback_mode == "station":
+                layer = station_fallback(fused, labels, before, pending, stations, spill, ring,
+                                         keep=~np.isfinite(prev))
+            elif spill > 0:
+                layer = add_fallback(fused, labels, prev, pending, ring,
+                                     max_m=min(spill / (dug.sum() * grid.cell ** 2), FALLBACK_MAX_M))
+            # the soil over the bucket's lowest pass is loose, and a later pass takes it without swelling it
+            # again: the layer added, and on the seen cells cut 3 cm or more, the measured one (only where the
+            # bucket spilled: else it is the bank's noise, or a rim's wall in its cell)
+            deep_seen = dug & (labels == SEEN) & cut_cells(before, pending, 0.03) & (spill > 0)
+            measured = np.clip(np.nan_to_num(fused.mean - np.fmin(before, pending)), 0.0, FALLBACK_MAX_M)
+            loose[dug] = np.where(deep_seen, measured, layer)[dug]
         note = None
         if sweep is None and (labels[roi] == UNKNOWN).any():
             note = "no trajectory: the unseen cells stay unknown"
@@ -337,7 +343,7 @@ def occlusion(state: RunState) -> Occlusion:
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
-        pending, pending_tip = None, []
+        pending, pending_digs = None, []
     if cfg.reference_plane and sweep is not None:
         _carry_reference(ref, roi, digs, swept_by)
     if digs:
@@ -348,6 +354,28 @@ def occlusion(state: RunState) -> Occlusion:
 
 
 FALLBACK_MODES = ("station", "median")
+STATION_M = 0.04          # m along the bucket's path: one station of the fallen-back layer
+_STATIONS_PER_DIG = 1_000_000
+
+
+def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarray]], loose: np.ndarray,
+                       grid, capacity_m3: float, swell: float) -> tuple[float, np.ndarray]:
+    """(loose m³ the buckets of the digs since the last map spilled, each dig filling its own bucket from the
+    ground the one before left; (ny, nx) each cell's station of the path of the dig that cut it lowest, -1
+    where none). digs: (envelope (ny, nx) m, tip path (K,3) m) in order; before, loose (ny, nx) m."""
+    spill, ground, low = 0.0, before, np.full(before.shape, np.inf)
+    stations = np.full(before.shape, -1, np.int64)
+    loose = np.nan_to_num(loose)
+    for k, (env, tip) in enumerate(digs):
+        s, _ = overflow_m3(ground, env, grid.cell ** 2, capacity_m3, swell, loose=loose)
+        spill += s
+        with np.errstate(invalid="ignore"):
+            mine = np.isfinite(env) & (env < low)
+        st = path_stations(grid, mine, tip[:, :2], STATION_M)
+        stations[mine] = np.where(st[mine] >= 0, st[mine] + k * _STATIONS_PER_DIG, -1)
+        loose = np.where(cut_cells(ground, env), 0.0, loose)   # what the bucket took is gone
+        low, ground = np.fmin(low, env), np.fmin(ground, env)
+    return spill, stations
 BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse
 BLOCKER_REACH_M = 10.0  # m around the dig region
 BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed ground is that ground (noise)

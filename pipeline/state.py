@@ -75,12 +75,11 @@ class MonitorConfig:
     max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm
     lvdt_noise_m: float = 1e-4           # m, 1 sigma (the LVDTs' datasheet)
     rebuild_from_trajectory: bool = True
-    # the soil fallen back over the bucket's lowest pass, measured on the seen cells it cut within this of a
-    # rebuilt cell (0: none added)
+    # the soil fallen back over the bucket's lowest pass on the hidden cells it cut: "station", per station of
+    # the bucket's path the seen cells' layer, else the rest of the spill (perception.occlusion.station_fallback;
+    # the seen ground within fallback_radius_m of the cut counts as spill landed there); "median", the former
+    # rule: the seen cells' median within fallback_radius_m (add_fallback); fallback_radius_m 0: none added
     fallback_radius_m: float = 0.1
-    # "station": per station of the bucket's path, the seen cells' layer, and the rest of the spill where no
-    # camera saw the station (perception.occlusion.station_fallback); "median": the seen cells' median within
-    # fallback_radius_m (add_fallback)
     fallback_mode: str = "station"
     swell: float = 0.3   # loose / bank - 1 of the ground dug (the material table's 0.12-0.35): when a bucket overflowed
     # reference cells no view showed before the bucket reached them: the robust plane of the ground around them

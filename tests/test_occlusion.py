@@ -326,12 +326,13 @@ def test_the_fallen_back_layer_is_taken_from_seen_cells_cut_at_the_same_station_
     cells cut at its station. The median within a radius (add_fallback) mixes stations: with seen cells only at
     the path's end (a camera looking along the trench), it gives the whole hidden floor the end's layer."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import SEEN, add_fallback, station_fallback
+    from perception.occlusion import SEEN, add_fallback, path_stations, station_fallback
     g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: 0.06 * x)   # 6 mm at the end .. 54 mm at the start
     cut = np.isfinite(env)
+    st = path_stations(g, cut, tip, 0.04)
     labels = np.where(cut & (Y < 0.0), REBUILT, SEEN).astype(np.int8)
     fused = HeightGrid(g, np.where(labels == SEEN, floor, env), np.ones(X.shape), np.zeros(X.shape))
-    station_fallback(fused, labels, prev, env, tip, spill_m3=1.0, ring_cells=5, bin_m=0.04)
+    station_fallback(fused, labels, prev, env, st, spill_m3=1.0, ring_cells=5)
     hidden = labels == REBUILT
     assert np.abs(fused.mean[hidden] - floor[hidden]).max() < 0.06 * 0.04 + 1e-9   # within one station's change
     # a camera at the path's end: the seen cut cells are the last 0.2 m; the rest of the floor is hidden
@@ -340,41 +341,54 @@ def test_the_fallen_back_layer_is_taken_from_seen_cells_cut_at_the_same_station_
     by_radius = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
     add_fallback(by_radius, labels, prev, env, radius_cells=5)
     hidden = labels == REBUILT
-    err_radius = abs(float((by_radius.mean - floor)[hidden].sum()))
     # the spill the pipeline derives from the swept bank: here the true total layer
     spill = float((floor - env)[cut].sum() * g.cell ** 2)
     by_station = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
-    station_fallback(by_station, labels, prev, env, tip, spill_m3=spill, ring_cells=5, bin_m=0.04)
-    err_station = abs(float((by_station.mean - floor)[hidden].sum()))
-    assert err_station < 1e-6 * hidden.sum() and err_radius > 100 * err_station + 0.01 * hidden.sum()
+    station_fallback(by_station, labels, prev, env, st, spill_m3=spill, ring_cells=5)
+    err_radius = float((by_radius.mean - floor)[hidden].mean())
+    err_station = float((by_station.mean - floor)[hidden].mean())
+    assert err_radius < -0.015                     # the end's 6-18 mm given to a floor that holds up to 54 mm
+    assert abs(err_station) < 1e-6                 # the hidden stations share the rest of the spill
 
 
-def test_stations_no_camera_saw_take_the_rest_of_the_spill_and_never_rise_above_the_previous_map():
+def test_stations_no_camera_saw_take_the_rest_of_the_spill():
     from perception.heightmap import HeightGrid
-    from perception.occlusion import CARRIED, SEEN, station_fallback
+    from perception.occlusion import CARRIED, SEEN, path_stations, station_fallback
+    from scipy.ndimage import binary_dilation
     g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: np.full(x.shape, 0.02))
     cut = np.isfinite(env)
     A = g.cell ** 2
+    st = path_stations(g, cut, tip, 0.04)
     labels = np.where(cut & (X > 0.5), REBUILT, SEEN).astype(np.int8)
-    beside = ~cut & (np.abs(Y) < 0.26) & (X > 0.5)           # unseen, uncut ground beside the hidden half
-    labels[beside] = CARRIED
-    mean = np.where(labels == SEEN, floor, np.where(labels == REBUILT, env, prev))
-    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
     hidden = labels == REBUILT
-    measured = float((floor - env)[cut & ~hidden].sum() * A)
-    rest = 0.02 * hidden.sum() * A
-    spill = measured + rest
-    layer = station_fallback(fused, labels, prev, env, tip, spill, ring_cells=3, bin_m=0.04)
-    from scipy.ndimage import binary_dilation
-    n_beside = int((beside & binary_dilation(cut, iterations=3)).sum())   # the carried cells within 3 of the cut
-    expect = rest / ((hidden.sum() + n_beside) * A)           # the beside cells' share is left off the map
-    assert n_beside > 0 and np.allclose(layer[hidden], expect)
-    assert np.allclose(fused.mean[beside], prev[beside])      # carried cells keep the previous map
-    assert (fused.mean[hidden] <= prev[hidden]).all()
+    spill = float((floor - env)[cut].sum() * A)               # all of it fell back into the trench
+    mean = np.where(labels == SEEN, floor, env)
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused, labels, prev, env, st, spill, ring_cells=3)
+    assert np.allclose(layer[hidden], 0.02) and np.allclose(fused.mean[hidden], floor[hidden])
+    # unseen uncut ground beside the hidden half (carried): the spill landed there too, by as much per cell
+    beside = ~cut & (np.abs(Y) < 0.26) & (X > 0.5)
+    labels[beside] = CARRIED
+    n_beside = int((beside & binary_dilation(cut, iterations=3)).sum())
+    truth_beside = n_beside * 0.02 * A
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused, labels, prev, env, st, spill + truth_beside, ring_cells=3)
+    assert np.allclose(layer[hidden], 0.02)                   # the beside cells took their share of the spill
+    assert np.allclose(fused.mean[beside], prev[beside])      # but keep the previous map (carried)
+    # cells the previous map did not know yet (keep) are not raised; the rest goes to the others
+    keep = hidden & (X > 0.8)
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused, labels, prev, env, st, spill + truth_beside, ring_cells=3, keep=keep)
+    assert not layer[keep].any() and np.allclose(fused.mean[keep], env[keep])
+    assert (layer[hidden & ~keep] > 0.02).all()
     # a bucket that did not overflow leaves nothing
     fused0 = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
-    assert not station_fallback(fused0, labels, prev, env, tip, 0.0, 3).any()
+    assert not station_fallback(fused0, labels, prev, env, st, 0.0, 3).any()
     assert np.array_equal(fused0.mean, mean, equal_nan=True)
+    # no station at all (no path): every hidden cell is unresolved, none is one big station
+    fused1 = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused1, labels, prev, env, np.full(X.shape, -1), spill + truth_beside, 3)
+    assert np.allclose(layer[hidden], 0.02)
 
 
 def test_loose_soil_a_later_pass_digs_does_not_swell_again():
@@ -392,15 +406,47 @@ def test_loose_soil_a_later_pass_digs_does_not_swell_again():
     assert np.isclose(spill, 0.10 * A * n)
 
 
-def test_path_stations_follow_the_arc_length_of_the_path():
+def test_path_stations_follow_the_path_even_where_it_doubles_back():
     from perception.occlusion import path_stations
     g = Grid.covering(0.0, 1.0, 0.0, 0.2, 0.02)
     X, _ = g.centres()
-    tip = np.stack([np.linspace(1.0, 0.0, 101), np.full(101, 0.1)], 1)   # the path runs towards -x
+    tip = np.stack([np.linspace(1.0, 0.0, 101), np.full(101, 0.1)], 1)   # the drag runs towards -x
     st = path_stations(g, np.ones(X.shape, bool), tip, 0.1)
     assert st[X > 0.95].max() == 0 and st[X < 0.05].min() == 9
     assert (np.diff(st[0]) <= 0).all()                        # stations grow along the path, not along +x
+    # the curl brings the tip back over the drag's last 0.3 m: the stations stay the drag's
+    back = np.stack([np.linspace(0.0, 0.3, 31), np.full(31, 0.1)], 1)
+    assert np.array_equal(path_stations(g, np.ones(X.shape, bool), np.vstack([tip, back]), 0.1), st)
+    bad = np.vstack([tip, [[np.nan, np.nan]]])               # an unreadable sample is left out
+    assert np.array_equal(path_stations(g, np.ones(X.shape, bool), bad, 0.1), st)
     assert (path_stations(g, np.zeros(X.shape, bool), tip, 0.1) == -1).all()
+    assert (path_stations(g, np.ones(X.shape, bool), tip[:1], 0.1) == -1).all()
+    with pytest.raises(ValueError, match="bin_m"):
+        path_stations(g, np.ones(X.shape, bool), tip, 0.0)
+
+
+def test_digs_fused_together_each_fill_their_own_bucket_and_keep_their_own_stations():
+    """After a rejected registration two digs reach one map: each bucket spills what it swept beyond its own
+    capacity (not the two cuts against one capacity), and each cell takes the station of the dig that cut it
+    lowest."""
+    g, X, Y, prev, _, _, tip = _trench_along_x(lambda x: np.zeros(x.shape))
+    A = g.cell ** 2
+    env1 = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9) & (Y < 0), -0.10, np.nan)
+    env2 = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9) & (Y >= 0), -0.10, np.nan)
+    bank = float(np.isfinite(env1).sum() * 0.10 * A)
+    capacity = bank * 1.3 * 1.05                               # each bucket holds its own cut
+    spill, st = occ_stage.spill_and_stations(prev, [(env1, tip), (env2, tip + [0.0, 0.1])], np.zeros(X.shape),
+                                             g, capacity, 0.3)
+    assert spill == 0.0
+    one, _ = occ_stage.spill_and_stations(prev, [(np.fmin(env1, env2), tip)], np.zeros(X.shape), g, capacity, 0.3)
+    assert one > 0.9 * bank                                   # against one capacity both would have spilled
+    a, b = st[np.isfinite(env1)], st[np.isfinite(env2)]
+    assert (a >= 0).all() and (b >= 0).all() and not set(a) & set(b)
+    # the second bucket, over ground the first one already dug, takes its loose spill without swelling it
+    env3 = np.where(np.isfinite(env1), -0.2, np.nan)
+    loose = np.where(np.isfinite(env1), 0.05, 0.0)
+    s_loose, _ = occ_stage.spill_and_stations(prev, [(env3, tip)], loose, g, 0.0, 0.3)
+    assert np.isclose(s_loose, np.isfinite(env1).sum() * (0.15 * 1.3 + 0.05) * A)
 
 
 def test_an_unknown_fallback_mode_is_a_clear_error():

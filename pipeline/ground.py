@@ -9,6 +9,7 @@ import numpy as np
 
 from perception.contract import WORLD
 from perception.heightmap import HeightGrid, fill_holes, rasterize_heights
+from perception.occlusion import SEEN
 from perception.volume import cut_fill_volume
 from pipeline.recording import RecordingError
 from pipeline.state import DigRegion, GroundVolume, GroundVolumes, MonitorConfig, RunState
@@ -25,9 +26,9 @@ def ground_volumes(state: RunState) -> GroundVolumes:
     """The reference grid and, per dig with an accepted registration and enough coverage, its grid and volume:
     from the occlusion stage's fused maps (seen + rebuilt from the bucket's path) where that stage ran."""
     cfg, region, caps = state.cfg, state.region, state.captures
-    raw = rasterize_heights(caps.reference.points, region.grid)
     if state.occlusion is not None:
-        return _fused_volumes(state, raw)
+        return _fused_volumes(state)
+    raw = rasterize_heights(caps.reference.points, region.grid)
     seen = float((raw.known & region.roi).sum() / region.roi.sum())
     if seen == 0.0:
         source = "--region" if cfg.region is not None else "the metadata's dig region"
@@ -50,11 +51,11 @@ def ground_volumes(state: RunState) -> GroundVolumes:
     return GroundVolumes(ref, digs, notes)
 
 
-def _fused_volumes(state: RunState, raw_ref: HeightGrid) -> GroundVolumes:
+def _fused_volumes(state: RunState) -> GroundVolumes:
     """Volumes between the occlusion stage's reference and fused maps; coverage gate on what the map knows."""
     cfg, region, occ = state.cfg, state.region, state.occlusion
     roi = region.roi
-    if not (raw_ref.known & roi).any():
+    if not (roi & (occ.reference_labels == SEEN)).any():   # the reference capture's own points, not the plane
         source = "--region" if cfg.region is not None else "the metadata's dig region"
         raise RecordingError(f"{state.recording}: {source}: no reference point falls inside it (outside what "
                              f"the camera saw, or outside the terrain)")

@@ -352,6 +352,9 @@ def path_stations(grid: Grid, cells: np.ndarray, tip_xy: np.ndarray, bin_m: floa
     return out
 
 
+EDGE_CELLS = 1   # cells: the rim of a cut whose measured cells read their wall
+
+
 def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
                      stations: np.ndarray, spill_m3: float, ring_cells: int, min_cut_m: float = 0.03,
                      max_m: float = FALLBACK_MAX_M, min_samples: int = 3,
@@ -367,7 +370,7 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     given. The carried cells within ring_cells of the cut share it too, but keep the previous map (what the
     bucket did not cut), so their share is left off the map. `keep` cells are never raised (the reference did
     not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m (0 where none)."""
-    from scipy.ndimage import binary_dilation
+    from scipy.ndimage import binary_dilation, binary_erosion
     cut = cut_cells(prev, envelope)
     out = np.zeros(labels.shape)
     target = cut & (labels == REBUILT) & (True if keep is None else ~keep)
@@ -378,24 +381,32 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     cap = min(spill_m3 / (cut.sum() * area), max_m)
     measured = np.isin(labels, (SEEN, FILLED))
     deep = cut & measured & cut_cells(prev, envelope, min_cut_m)
-    samples = deep & (labels == SEEN)
+    # a measured cell on the cut's edge holds part of the wall beside it (the envelope is the lowest point over
+    # the cell): its reading is no layer; it is counted as holding its station's layer, as a hidden cell does
+    edge = deep & ~binary_erosion(cut, iterations=EDGE_CELLS) if EDGE_CELLS else np.zeros_like(deep)
+    samples = deep & ~edge & (labels == SEEN)
     res = np.clip(fused.mean - base, 0.0, max_m)
     unresolved = target & (stations < 0)
-    for b in np.unique(stations[target & (stations >= 0)]):
+    edge_unres = edge & (stations < 0)
+    held = 0.0   # m³ the edge cells hold at their resolved stations
+    for b in np.unique(stations[(target | edge) & (stations >= 0)]):
         cells = target & (stations == b)
         near = samples & (stations == b)
         if near.sum() >= min_samples:
-            out[cells] = min(float(np.median(res[near])), cap)
+            layer = min(float(np.median(res[near])), cap)
+            out[cells] = layer
+            held += layer * float((edge & (stations == b)).sum()) * area
         else:
             unresolved |= cells
+            edge_unres |= edge & (stations == b)
     if unresolved.any():
         grown = binary_dilation(cut, iterations=ring_cells) & ~cut & np.isfinite(prev)
-        on_cut = float((fused.mean - base)[deep].sum() * area)
+        on_cut = float((fused.mean - base)[deep & ~edge].sum() * area)
         on_ring = float((fused.mean - prev)[grown & measured].sum() * area)
-        rest = spill_m3 - on_cut - on_ring - float(out[target].sum() * area)
+        rest = spill_m3 - on_cut - on_ring - held - float(out[target].sum() * area)
         beside = grown & (labels == CARRIED)
         if rest > 0:
-            out[unresolved] = min(rest / ((unresolved.sum() + beside.sum()) * area), max_m)
+            out[unresolved] = min(rest / ((unresolved.sum() + edge_unres.sum() + beside.sum()) * area), max_m)
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

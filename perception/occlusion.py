@@ -367,8 +367,10 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     (loose m³, from the bank the path swept), spread evenly, at most max_m: the spill less the measured layers
     of the cells cut by min_cut_m or more (shallower ones are the trench's rim, whose cells hold the wall), the
     rise of the seen ground within ring_cells of the cut (signed sums: noise cancels), and the layers already
-    given. The carried cells within ring_cells of the cut share it too, but keep the previous map (what the
-    bucket did not cut), so their share is left off the map. `keep` cells are never raised (the reference did
+    given. A seen cell on the cut's edge (EDGE_CELLS from uncut ground) holds part of the wall beside it: it is
+    no sample, and counts as holding its station's layer. The carried cells within ring_cells of the cut share
+    the rest too, but keep the previous map (what the bucket did not cut), so their share is left off the map.
+    `keep` cells are never raised (the reference did
     not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m (0 where none)."""
     from scipy.ndimage import binary_dilation, binary_erosion
     cut = cut_cells(prev, envelope)

@@ -376,6 +376,8 @@ def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarr
         loose = np.where(cut_cells(ground, env), 0.0, loose)   # what the bucket took is gone
         low, ground = np.fmin(low, env), np.fmin(ground, env)
     return spill, stations
+
+
 BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse
 BLOCKER_REACH_M = 10.0  # m around the dig region
 BLOCKER_TOL_M = 0.08    # m along the ray: a hit this close before the guessed ground is that ground (noise)

@@ -124,12 +124,15 @@ def keep_off_machine(poser: MachinePoser | None, points: np.ndarray, origin: np.
     return ~on_machine(points, origin, poser.mesh_at(t), margin_m, margin_m + sigmas * np.asarray(sigma_m))
 
 
-def _depth_sigma(state: RunState, cam: CameraModel, r: np.ndarray) -> np.ndarray:
-    """1-sigma depth noise (m) of the ground camera at ranges r m: z^2 sigma_d / (f b); 0 without intrinsics."""
+def _range_sigma(state: RunState, cam: CameraModel, points: np.ndarray) -> np.ndarray:
+    """1-sigma range noise (m) of the ground camera along the rays to (N,3) world points m: the stereo depth
+    noise z^2 sigma_d / (f b) at the depth z, stretched by r / z along the ray; 0 without intrinsics."""
+    d = np.asarray(points, float) - cam.origin
     if cam.K is None:
-        return np.zeros_like(r)
+        return np.zeros(len(d))
     cfg = state.cfg
-    return r * r * cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * cfg.stereo_baseline_m)
+    z = np.abs(d @ cam.R[:, 2])
+    return z * np.linalg.norm(d, axis=1) * cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * cfg.stereo_baseline_m)
 
 
 def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> HeightGrid:
@@ -138,8 +141,7 @@ def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> Heigh
     grid = state.region.grid
     if not state.cfg.ray_attribution or cam.K is None or not len(points):
         return rasterize_heights(points, grid)
-    r = np.linalg.norm(points - cam.origin, axis=1)
-    return ray_attributed_heights(points, cam.origin, _depth_sigma(state, cam, r), grid)
+    return ray_attributed_heights(points, cam.origin, _range_sigma(state, cam, points), grid)
 
 
 def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePoser) -> Capture:
@@ -150,8 +152,7 @@ def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePos
     start = 0
     for t, k in zip(ts, n):
         p = cap.points[start:start + k]
-        r = np.linalg.norm(p - cam.origin, axis=1)
-        along = cfg.self_filter_margin_m + cfg.self_filter_sigmas * _depth_sigma(state, cam, r)
+        along = cfg.self_filter_margin_m + cfg.self_filter_sigmas * _range_sigma(state, cam, p)
         keep[start:start + k] = ~on_machine(p, cam.origin, poser.mesh_at(float(t)), cfg.self_filter_margin_m, along)
         start += k
     return Capture(cap.kind, cap.index, cap.t, cap.points[keep], cap.frames, cap.frame_t, cap.frame_n,

@@ -684,8 +684,13 @@ def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occ
     assert m["occlusion"]["ray_attribution"] is True
     cam, pts = st.captures.camera, st.captures.reference.points
     grid = st.region.grid
-    r = np.linalg.norm(pts - cam.origin, axis=1)
-    want = ray_attributed_heights(pts, cam.origin, occ_stage._depth_sigma(st, cam, r), grid)
+    d = pts - cam.origin
+    r = np.linalg.norm(d, axis=1)
+    z = d @ cam.R[:, 2]                                   # depth along the optical axis
+    sigma_z = z ** 2 * st.cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * st.cfg.stereo_baseline_m)
+    sigma_r = occ_stage._range_sigma(st, cam, pts)
+    assert np.allclose(sigma_r, sigma_z * r / z)          # the depth noise, along the ray
+    want = ray_attributed_heights(pts, cam.origin, sigma_r, grid)
     got = occ_stage.seen_heights(st, pts, cam)
     assert np.array_equal(got.count, want.count)
     plain = rasterize_heights(pts, grid)

@@ -102,6 +102,18 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
     return out
 
 
+def without_cells(hg: HeightGrid, cells: np.ndarray) -> HeightGrid:
+    """A copy of the grid with `cells` (ny, nx bool) unknown."""
+    def blank(a, fill):
+        if a is None:
+            return None
+        a = a.copy()
+        a[cells] = fill
+        return a
+    return HeightGrid(hg.grid, blank(hg.mean, np.nan), blank(hg.count, 0), blank(hg.var, np.nan),
+                      blank(hg.min, np.nan), blank(hg.max, np.nan), blank(hg.filled, False))
+
+
 def coarse_surface(points: np.ndarray, cell: float, centre: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Triangles (V,3), (F,3) m through the mean heights of (N,3) world points on a `cell` m grid, within
     reach_m of centre (x, y): the terrain around the work (piles, walls) that can block a line of sight."""
@@ -224,11 +236,12 @@ def smooth_joints(strokes: np.ndarray, swing: np.ndarray, samples: int = SMOOTH_
 
 
 def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
-                   edge: np.ndarray, sub_samples: int = 3) -> np.ndarray:
+                   edge: np.ndarray, sub_samples: int = 3, highest: bool = False):
     """(ny, nx) lowest height (m) that the bucket's surface reached over each cell, NaN where it never passed:
     the bucket mesh (V,3), (F,3) in its frame, at each of (K,4,4) poses (bucket -> world), and the swept
     surface of its cutting edge (2,3) (bucket frame) between consecutive poses, cast from below at
-    sub_samples^2 points of each cell's footprint."""
+    sub_samples^2 points of each cell's footprint. highest: also the highest of those points' lowest heights
+    (m; +inf where the bucket passed over only part of the cell): below it, the whole cell was cut."""
     P = np.asarray(poses, float)
     if P.ndim != 3 or P.shape[1:] != (4, 4) or not len(P):
         raise ValueError(f"swept_envelope: poses must be (K, 4, 4), got {P.shape}")
@@ -263,7 +276,13 @@ def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: n
         hit = np.isfinite(low).any(axis=1)
         z = np.full(X.size, np.nan)
         z[hit] = z0 + np.nanmin(low[hit], axis=1)
-    return z.reshape(X.shape)
+    if not highest:
+        return z.reshape(X.shape)
+    hi = np.full(X.size, np.nan)
+    whole = np.isfinite(low).all(axis=1)
+    hi[whole] = z0 + low[whole].max(axis=1)
+    hi[hit & ~whole] = np.inf
+    return z.reshape(X.shape), hi.reshape(X.shape)
 
 
 def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, samples: int = SMOOTH_SAMPLES,

@@ -23,7 +23,7 @@ from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
                                   FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface,
-                                  cut_cells, overflow_m3, path_stations, station_fallback,
+                                  cut_cells, overflow_m3, path_stations, station_fallback, without_cells,
                                   settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
@@ -196,20 +196,21 @@ class Sweep:
         self.grid = state.region.grid
         self.sigma_stroke = state.cfg.lvdt_noise_m
 
-    def of(self, index: int) -> tuple[np.ndarray | None, np.ndarray | None, float | None]:
-        """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m) of dig `index`'s contact phases."""
+    def of(self, index: int) -> tuple:
+        """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m, the envelope's highest point over each
+        cell (ny, nx) m: swept_envelope's `highest`) of dig `index`'s contact phases."""
         j = self.joints
         mask = phase_mask(j.t, j.events, index, CONTACT_PHASES)
         if mask.sum() < 2:
-            return None, None, None
+            return None, None, None, None
         s, sw = smooth_joints(j.strokes, j.swing)
         s, sw = s[mask], sw[mask]
         q = self.lk.joint_angles(s)
         poses = self.lk.bucket_pose(q, sw)
         mesh = self.bucket.mesh
-        env = swept_envelope(self.grid, np.asarray(mesh.vertices), np.asarray(mesh.faces), poses,
-                             self.bucket.cutting_edge)
-        return env, self.lk.tip_world(q, sw), tip_height_sigma(self.lk, s, self.sigma_stroke)
+        env, hi = swept_envelope(self.grid, np.asarray(mesh.vertices), np.asarray(mesh.faces), poses,
+                                 self.bucket.cutting_edge, highest=True)
+        return env, self.lk.tip_world(q, sw), tip_height_sigma(self.lk, s, self.sigma_stroke), hi
 
 
 def _labels_of(g: HeightGrid, roi: np.ndarray) -> np.ndarray:
@@ -251,10 +252,20 @@ def occlusion(state: RunState) -> Occlusion:
             out.append((m.vertices, m.faces))
         return out
 
-    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None):
+    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None,
+                  ceiling=None):
         """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
-        unseen)."""
+        unseen). ceiling: (ny, nx) m, the highest ground a cell can have (the bucket cut all of it, and at most
+        FALLBACK_MAX_M fell back): a cell measured above it holds a wall's points, not its ground (a trench's
+        far wall spreads its points over the floor in front of it, which the near wall hides); it is unknown,
+        and not interpolated."""
         raw = seen_heights(state, points, cam) if raw is None else raw
+        if ceiling is not None and cfg.wall_check:
+            with np.errstate(invalid="ignore"):
+                wall = roi & raw.known & (raw.mean > ceiling)
+            if wall.any():
+                raw = without_cells(raw, wall)
+                cut = wall if cut is None else cut | wall
         why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
@@ -266,7 +277,7 @@ def occlusion(state: RunState) -> Occlusion:
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
         return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
-    swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None, None, None) for c in dig_caps}
+    swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
 
     def in_world(cap: Capture) -> np.ndarray:
         T = state.registration[cap.index].result.transform
@@ -293,16 +304,18 @@ def occlusion(state: RunState) -> Occlusion:
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     pending_digs: list[tuple] = []  # and each one's (envelope, tip path (K,3) m)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
+    swept_hi = np.full(roi.shape, np.inf)  # below this the whole cell was cut (swept_envelope's highest)
     swept_by: dict[int, np.ndarray] = {}
     loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
     digs: dict[int, OcclusionDig] = {}
     for cap in dig_caps:
-        env, tip, sigma = swept_envs[cap.index]
+        env, tip, sigma, env_hi = swept_envs[cap.index]
         if env is not None:
             pending = env if pending is None else np.fmin(pending, env)
             pending_digs.append((env, tip))
             swept = np.fmin(swept, env)
+            swept_hi = np.fmin(swept_hi, env_hi)
         check = state.registration[cap.index]
         if not check.accepted:
             continue
@@ -311,7 +324,8 @@ def occlusion(state: RunState) -> Occlusion:
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index])
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index],
+                                 swept_hi + FALLBACK_MAX_M)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -416,13 +430,20 @@ UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surf
 
 def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, swept: np.ndarray,
                         roi: np.ndarray) -> None:
-    """Reference cells the first capture could not see (the bucket at rest in front of the camera, a pile) take
-    their height from a later capture that saw them, where the bucket never reached down to that ground: it is
-    the ground as it was before the digs. Marked CARRIED in the reference labels."""
+    """Reference cells the first capture could not see (the bucket at rest in front of the camera, a pile), or
+    whose dropout it interpolated, take their height from a later capture that measured them, where the bucket
+    never reached down to that ground: it is the ground as it was before the digs, and a measurement beats an
+    interpolation (at a grazing view the interpolated dropouts beside relief read high). Marked CARRIED in the
+    reference labels."""
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
     with np.errstate(invalid="ignore"):
         untouched = ~np.isfinite(swept) | (swept > seen.mean + UNTOUCHED_M)
     c = roi & ~ref.known & seen.known & ~filled & untouched
+    # an interpolated dropout only where no cut is near: beside a trench's wall a later view's reading is the
+    # wall's smear
+    from scipy.ndimage import binary_dilation
+    near_cut = binary_dilation(np.isfinite(swept), iterations=max(int(round(0.1 / ref.grid.cell)), 1))
+    c |= roi & (labels == FILLED) & seen.known & ~filled & ~near_cut
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
         labels[c] = CARRIED

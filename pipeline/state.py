@@ -81,6 +81,9 @@ class MonitorConfig:
     # rule: the seen cells' median within fallback_radius_m (add_fallback); fallback_radius_m 0: none added
     fallback_radius_m: float = 0.1
     fallback_mode: str = "station"
+    # a cell the bucket cut whole, measured more than FALLBACK_MAX_M above its lowest pass, holds a wall's
+    # points, not its ground: unknown (pipeline.occlusion seen_grid)
+    wall_check: bool = True
     swell: float = 0.3   # loose / bank - 1 of the ground dug (the material table's 0.12-0.35): when a bucket overflowed
     # reference cells no view showed before the bucket reached them: the robust plane of the ground around them
     reference_plane: bool = True

@@ -23,7 +23,7 @@ from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
                                   FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface,
-                                  cut_cells, overflow_m3, path_stations, station_fallback, without_cells,
+                                  cut_cells, overflow_m3, path_stations, station_fallback, wall_readings, without_cells,
                                   settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
                                   smooth_joints, swept_envelope, tip_height_sigma)
 from perception.volume import mean_variance
@@ -253,16 +253,14 @@ def occlusion(state: RunState) -> Occlusion:
         return out
 
     def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None,
-                  ceiling=None):
+                  lowest_pass_top=None):
         """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
-        unseen). ceiling: (ny, nx) m, the highest ground a cell can have (the bucket cut all of it, and at most
-        FALLBACK_MAX_M fell back): a cell measured above it holds a wall's points, not its ground (a trench's
-        far wall spreads its points over the floor in front of it, which the near wall hides); it is unknown,
-        and not interpolated."""
+        unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass over each cell it cut whole: a
+        cell measured far above it holds a wall's points, not its ground (perception.occlusion.wall_readings);
+        it is unknown, and not interpolated."""
         raw = seen_heights(state, points, cam) if raw is None else raw
-        if ceiling is not None and cfg.wall_check:
-            with np.errstate(invalid="ignore"):
-                wall = roi & raw.known & (raw.mean > ceiling)
+        if lowest_pass_top is not None and cfg.wall_check:
+            wall = roi & wall_readings(raw, lowest_pass_top)
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
@@ -325,7 +323,7 @@ def occlusion(state: RunState) -> Occlusion:
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
         seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index],
-                                 swept_hi + FALLBACK_MAX_M)
+                                 swept_hi)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())

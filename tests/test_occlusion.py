@@ -41,6 +41,47 @@ def test_the_swept_envelope_is_the_lowest_surface_the_bucket_passed():
     assert np.isnan(env[(np.abs(Y) > 0.17) | (X > 1.42) | (X < 0.28)]).all()
 
 
+def test_the_top_of_the_lowest_pass_tells_whole_cut_cells_from_cells_the_bucket_only_touched():
+    """swept_envelope(highest=True): over a cell the bucket covered entirely, the highest of its footprint's
+    lowest points (a tilted blade: the cell's high edge); +inf where it covered only part of the cell."""
+    g = Grid.covering(0.0, 2.0, -0.5, 0.5, 0.02)
+    v, f = box_mesh(0.2, 0.3, 0.1)
+    xs = np.linspace(0.3, 1.2, 90)
+    poses = np.tile(np.eye(4), (len(xs), 1, 1))
+    poses[:, 0, 3], poses[:, 2, 3] = xs, -0.10
+    # tilted about x by 2 deg: the bottom rises towards +y
+    a = np.radians(2.0)
+    poses[:, 1, 1], poses[:, 1, 2], poses[:, 2, 1], poses[:, 2, 2] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
+    edge = np.array([[0.2, -0.15, 0.0], [0.2, 0.15, 0.0]])
+    low, top = swept_envelope(g, v, f, poses, edge, highest=True)
+    assert np.array_equal(np.isnan(low), np.isnan(top))
+    X, Y = g.centres()
+    inside = (X > 0.35) & (X < 1.3) & (np.abs(Y) < 0.12)
+    slope = np.tan(a) * g.cell * 2 / 3                      # the footprint's outer sample rows, 2/3 cell apart
+    assert np.allclose(top[inside] - low[inside], slope, atol=2e-4)
+    side = np.isfinite(low) & ~np.isfinite(top)            # the bucket's rim passed through these cells
+    assert side.any() and np.isinf(top[side]).all() and not (side & inside).any()   # only the footprint's rim
+
+
+def test_a_whole_cut_cell_measured_far_above_its_lowest_pass_reads_a_wall():
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import FALLBACK_MAX_M, wall_readings
+    g = Grid.covering(0.0, 0.2, 0.0, 0.1, 0.02)
+    X, _ = g.centres()
+    top = np.full(X.shape, -0.30)                           # cut whole down to -0.30 m
+    top[:, :2] = np.inf                                     # cut in part (the wall runs through these cells)
+    top[:, -2:] = np.nan                                    # never passed
+    mean = np.full(X.shape, -0.30 + FALLBACK_MAX_M + 0.05)  # the far wall's points, mid-height
+    mean[0, 3] = -0.30 + 0.04                               # a real fallen-back layer
+    mean[1, 4] = np.nan                                     # not measured
+    hg = HeightGrid(g, mean, np.where(np.isfinite(mean), 3, 0), np.zeros(X.shape))
+    wall = wall_readings(hg, top)
+    whole = np.isfinite(top) & np.isfinite(mean)
+    assert wall[whole & (mean > -0.25)].all() and not wall[0, 3] and not wall[1, 4]
+    assert not wall[~np.isfinite(top)].any()
+    assert not wall_readings(hg, top, max_layer_m=0.2).any()
+
+
 def flat_with_wall(g):
     """Ground at z = 0 with a 0.4 m wall across x in [1.0, 1.1]; a trench 0.2 m deep behind it (x in [0.5, 0.95])."""
     X, Y = g.centres()

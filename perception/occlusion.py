@@ -393,14 +393,15 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     along its path (`stations`, (ny, nx) int from path_stations, -1: none). A bucket spills once it is full,
     so the layer grows along the drag and is alike across it: where the camera saw (SEEN, not interpolated)
     at least min_samples cells of the same station cut by min_cut_m or more, their median layer over the
-    lowest pass, at most the spill spread over the cut. The other hidden cells take what is left of the spill
-    (loose m³, from the bank the path swept), spread evenly, at most max_m: the spill less the measured layers
+    lowest pass. The other hidden cells take what is left of the spill (loose m³, from the bank the path
+    swept), spread evenly: the spill less the measured layers
     of the cells cut by min_cut_m or more (shallower ones are the trench's rim, whose cells hold the wall), the
     rise of the seen ground within ring_cells of the cut (signed sums: noise cancels), and the layers already
     given. A seen cell on the cut's edge (EDGE_CELLS from uncut ground) holds part of the wall beside it: it is
     no sample, and counts as holding its station's layer. The carried cells within ring_cells of the cut share
     the rest too, but keep the previous map (what the bucket did not cut), so their share is left off the map.
-    `keep` cells are never raised (the reference did
+    Every layer is at most the spill spread over the cut (a seen station's cells read their walls too), and
+    max_m. `keep` cells are never raised (the reference did
     not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m (0 where none)."""
     from scipy.ndimage import binary_dilation, binary_erosion
     cut = cut_cells(prev, envelope)
@@ -438,7 +439,7 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
         rest = spill_m3 - on_cut - on_ring - held - float(out[target].sum() * area)
         beside = grown & (labels == CARRIED)
         if rest > 0:
-            out[unresolved] = min(rest / ((unresolved.sum() + edge_unres.sum() + beside.sum()) * area), max_m)
+            out[unresolved] = min(rest / ((unresolved.sum() + edge_unres.sum() + beside.sum()) * area), cap)
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

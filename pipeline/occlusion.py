@@ -322,8 +322,15 @@ def occlusion(state: RunState) -> Occlusion:
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index],
-                                 swept_hi)
+        # the top of the lowest pass over the cells cut whole; a cell this dig did not cut may also keep what
+        # the last map knew of it (soil that piled up over several digs); without this dig's path, no check (a
+        # cell made unknown could be neither rebuilt nor carried)
+        top = None
+        if pending is not None:
+            with np.errstate(invalid="ignore"):
+                top = np.where(cut | np.isnan(swept_hi), swept_hi,
+                               np.fmax(swept_hi, np.where(np.isfinite(prev), prev, -np.inf)))
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index], top)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -423,6 +430,7 @@ def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceili
     ref_labels[done] = PLANE
 
 
+DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut takes a later view's reading
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
 
 
@@ -437,13 +445,14 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     with np.errstate(invalid="ignore"):
         untouched = ~np.isfinite(swept) | (swept > seen.mean + UNTOUCHED_M)
     c = roi & ~ref.known & seen.known & ~filled & untouched
-    # an interpolated dropout only where no cut is near: beside a trench's wall a later view's reading is the
-    # wall's smear
-    from scipy.ndimage import binary_dilation
-    near_cut = binary_dilation(np.isfinite(swept), iterations=max(int(round(0.1 / ref.grid.cell)), 1))
-    c |= roi & (labels == FILLED) & seen.known & ~filled & ~near_cut
+    # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
+    from scipy.ndimage import distance_transform_edt
+    cut_far = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell >= DROPOUT_CUT_CLEARANCE_M
+    c |= roi & (labels == FILLED) & seen.known & ~filled & cut_far
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
+        if ref.filled is not None:
+            ref.filled[c] = False
         labels[c] = CARRIED
 
 

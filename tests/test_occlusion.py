@@ -82,6 +82,31 @@ def test_a_whole_cut_cell_measured_far_above_its_lowest_pass_reads_a_wall():
     assert not wall_readings(hg, top, max_layer_m=0.2).any()
 
 
+def test_reference_dropouts_away_from_every_cut_take_a_later_views_measurement():
+    """_complete_reference: an interpolated dropout of the reference capture that a later capture measured,
+    0.1 m or more from every cell a bucket has passed, takes that measurement (a measurement beats an
+    interpolation), and is no longer counted as interpolated; one nearer a cut keeps its interpolation (a
+    later view reads a wall's smear there)."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import CARRIED, FILLED, SEEN
+    g = Grid.covering(0.0, 1.0, 0.0, 0.4, 0.02)
+    X, Y = g.centres()
+    roi = np.ones(X.shape, bool)
+    labels = np.full(X.shape, SEEN, np.int8)
+    drop = (np.abs(Y - 0.2) < 0.03) & ((np.abs(X - 0.2) < 0.03) | (np.abs(X - 0.75) < 0.03))
+    labels[drop] = FILLED
+    ref = HeightGrid(g, np.where(drop, 0.012, 0.0), np.where(drop, 1, 4), np.where(drop, 1e-6, 4e-6),
+                     filled=drop.copy())
+    later = HeightGrid(g, np.full(X.shape, 0.001), np.full(X.shape, 3), np.full(X.shape, 3e-6))
+    swept = np.where((X > 0.82) & (X < 0.95), -0.1, np.nan)   # a cut 0.07 m beyond the second dropout
+    occ_stage._complete_reference(ref, labels, later, swept, roi)
+    far, near = drop & (X < 0.5), drop & (X > 0.5)
+    assert np.allclose(ref.mean[far], 0.001) and (labels[far] == CARRIED).all() and not ref.filled[far].any()
+    assert np.allclose(ref.count[far], 3)
+    assert np.allclose(ref.mean[near], 0.012) and (labels[near] == FILLED).all() and ref.filled[near].all()
+    assert (labels[~drop] == SEEN).all() and np.allclose(ref.mean[~drop], 0.0)
+
+
 def flat_with_wall(g):
     """Ground at z = 0 with a 0.4 m wall across x in [1.0, 1.1]; a trench 0.2 m deep behind it (x in [0.5, 0.95])."""
     X, Y = g.centres()
@@ -380,7 +405,9 @@ def test_the_fallen_back_layer_is_taken_from_seen_cells_cut_at_the_same_station_
     hidden = labels == REBUILT
     inner = hidden & (X > 0.15) & (X < 0.85)    # (the end stations' seen cells are all on the cut's edge)
     assert np.abs(fused.mean[inner] - floor[inner]).max() < 0.06 * 0.04 + 1e-9   # within one station's change
-    # a camera at the path's end: the seen cut cells are the last 0.2 m; the rest of the floor is hidden
+    # a camera at the path's end: the seen cut cells are the last 0.2 m, where the layer is thickest; the rest
+    # of the floor is hidden
+    g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: 0.006 + 0.06 * (1.0 - x))
     labels = np.where(cut & (X > 0.3), REBUILT, SEEN).astype(np.int8)
     mean = np.where(labels == SEEN, floor, env)
     by_radius = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
@@ -391,7 +418,7 @@ def test_the_fallen_back_layer_is_taken_from_seen_cells_cut_at_the_same_station_
     station_fallback(by_station, labels, prev, env, st, spill_m3=spill, ring_cells=5)
     err_radius = float((by_radius.mean - floor)[hidden].mean())
     err_station = float((by_station.mean - floor)[hidden].mean())
-    assert err_radius < -0.015                     # the end's 6-18 mm given to a floor that holds up to 54 mm
+    assert err_radius > 0.015                      # the end's 48-60 mm given to a floor that holds 12-48 mm
     assert abs(err_station) < 0.002                # the hidden stations share the rest of the spill
 
 

@@ -322,6 +322,9 @@ def occlusion(state: RunState) -> Occlusion:
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
+            # nor in an earlier trench: the cells around a dropout there are its walls and rims; it is carried
+            dug = np.isfinite(swept) & (swept < ground0 - UNTOUCHED_M)
+            cut = dug if cut is None else cut | dug
         # the top of the lowest pass over the cells cut whole; a cell this dig did not cut may also keep what
         # the last map knew of it (soil that piled up over several digs); without this dig's path, no check (a
         # cell made unknown could be neither rebuilt nor carried)

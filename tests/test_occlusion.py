@@ -778,17 +778,29 @@ def farend_run(tmp_path_factory):
     from sim import load_scenario, simulate
     d = tmp_path_factory.mktemp("farend")
     simulate(load_scenario(SCENARIOS_DIR / "occlusion_farend.yaml"), d / "run", progress=False)
-    return metrics_dict(run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json"))
+    st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
+    return st, metrics_dict(st)
 
 
 def test_behind_a_deep_trench_wall_every_dig_meets_the_ground_volume_target(farend_run):
     """A third to a half of each cut is hidden and its bucket overflowed: the layer that fell back over the
     hidden floor comes from the seen cells of the same station of the path, or from the rest of the spill.
     With the seen cells' median within 0.1 m the digs missed by -0.0043, -0.0052, +0.0048 m³ at digs 1-3."""
-    m = farend_run
+    st, m = farend_run
     for d in m["digs"]:
         est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
         assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
     for i, d in m["occlusion"]["digs"].items():
         assert d["occluded_dug_cells"] > 300 and d["occluded_dug_cells_empty"] == 0, (i, d)
         assert OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)
+    # no dropout inside a trench is interpolated (its neighbours are the trench's walls and rims)
+    from perception.occlusion import FILLED
+    swept = np.full(st.region.roi.shape, np.nan)
+    ground0 = st.occlusion.reference.mean
+    for i in sorted(st.occlusion.digs):
+        od = st.occlusion.digs[i]
+        if od.envelope is not None:
+            swept = np.fmin(swept, od.envelope)
+        with np.errstate(invalid="ignore"):
+            dug = st.region.roi & np.isfinite(swept) & (swept < ground0 - 0.02)
+        assert dug.sum() > 300 and not (dug & (od.labels == FILLED)).any(), i

@@ -715,17 +715,21 @@ def test_link_chain_on_tf_gives_back_the_joint_states():
         far.joints(lk)
 
 
-@pytest.fixture(scope="module")
-def opposite_run(tmp_path_factory):
-    """occlusion.yaml's digs seen by the camera on the other side (occlusion_opposite.yaml), simulated and
-    monitored."""
+def _simulated_and_monitored(tmp_path_factory, scenario: str):
+    """(run state, metrics dict) of a bundled scenario, simulated and monitored with truth."""
     from models import SCENARIOS_DIR
     from pipeline.metrics import metrics_dict
     from sim import load_scenario, simulate
-    d = tmp_path_factory.mktemp("opp")
-    simulate(load_scenario(SCENARIOS_DIR / "occlusion_opposite.yaml"), d / "run", progress=False)
+    d = tmp_path_factory.mktemp(Path(scenario).stem)
+    simulate(load_scenario(SCENARIOS_DIR / scenario), d / "run", progress=False)
     st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
     return st, metrics_dict(st)
+
+
+@pytest.fixture(scope="module")
+def opposite_run(tmp_path_factory):
+    """occlusion.yaml's digs seen by the camera on the other side (occlusion_opposite.yaml)."""
+    return _simulated_and_monitored(tmp_path_factory, "occlusion_opposite.yaml")
 
 
 def test_seen_from_the_other_side_every_dig_meets_the_ground_volume_target(opposite_run):
@@ -771,15 +775,8 @@ def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occ
 
 @pytest.fixture(scope="module")
 def farend_run(tmp_path_factory):
-    """occlusion_farend.yaml (a low camera at the pit's far end, two trenches each dug twice), simulated and
-    monitored."""
-    from models import SCENARIOS_DIR
-    from pipeline.metrics import metrics_dict
-    from sim import load_scenario, simulate
-    d = tmp_path_factory.mktemp("farend")
-    simulate(load_scenario(SCENARIOS_DIR / "occlusion_farend.yaml"), d / "run", progress=False)
-    st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
-    return st, metrics_dict(st)
+    """occlusion_farend.yaml: a low camera at the pit's far end, two trenches each dug twice."""
+    return _simulated_and_monitored(tmp_path_factory, "occlusion_farend.yaml")
 
 
 def test_behind_a_deep_trench_wall_every_dig_meets_the_ground_volume_target(farend_run):

@@ -322,9 +322,10 @@ def occlusion(state: RunState) -> Occlusion:
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)
-            # nor in an earlier trench: the cells around a dropout there are its walls and rims; it is carried
-            dug = np.isfinite(swept) & (swept < ground0 - UNTOUCHED_M)
-            cut = dug if cut is None else cut | dug
+            # no dropout is interpolated in this dig's cut, nor in an earlier trench (the cells around it are
+            # its walls and rims): it is rebuilt or carried
+            trenched = np.isfinite(swept) & (swept < ground0 - UNTOUCHED_M)
+            no_fill = trenched if cut is None else cut | trenched
         # the top of the lowest pass over the cells cut whole; a cell this dig did not cut may also keep what
         # the last map knew of it (soil that piled up over several digs); without this dig's path, no check (a
         # cell made unknown could be neither rebuilt nor carried)
@@ -333,7 +334,8 @@ def occlusion(state: RunState) -> Occlusion:
             with np.errstate(invalid="ignore"):
                 top = np.where(cut | np.isnan(swept_hi), swept_hi,
                                np.fmax(swept_hi, np.where(np.isfinite(prev), prev, -np.inf)))
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), cut, raw_of[cap.index], top)
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), no_fill, raw_of[cap.index],
+                                 top)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())

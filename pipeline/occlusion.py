@@ -22,6 +22,7 @@ from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
+                                  WALL_READING,
                                   FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface,
                                   cut_cells, overflow_m3, path_stations, station_fallback, wall_readings, without_cells,
                                   settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
@@ -259,12 +260,14 @@ def occlusion(state: RunState) -> Occlusion:
         cell measured far above it holds a wall's points, not its ground (perception.occlusion.wall_readings);
         it is unknown, and not interpolated."""
         raw = seen_heights(state, points, cam) if raw is None else raw
+        wall = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
             wall = roi & wall_readings(raw, lowest_pass_top)
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
         why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
+        why[wall] = WALL_READING
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
     ref_block = blockers(caps.reference.points, caps.reference.t)  # built once: the ceilings reuse it
@@ -463,14 +466,16 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
 
 def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:
     """Cells of the ROI: occluded (unseen and not an interpolated dropout), of those rebuilt from the bucket's
-    path, carried from the previous map, and unresolved (still unknown)."""
+    path, carried from the previous map, and unresolved (still unknown); and why the unseen ones were unseen
+    (a wall reading: measured, but its points were a trench wall's)."""
     occluded = roi & np.isin(od.labels, (REBUILT, CARRIED, UNKNOWN))
     return {"occluded_cells": int(occluded.sum()), "filled_cells": int((occluded & (od.labels == REBUILT)).sum()),
             "carried_cells": int((occluded & (od.labels == CARRIED)).sum()),
             "unresolved_cells": int((occluded & (od.labels == UNKNOWN)).sum()),
             "shadow_cells": int((roi & (od.why == SHADOW)).sum()),
             "out_of_view_cells": int((roi & (od.why == OUT_OF_VIEW)).sum()),
-            "dropout_cells": int((roi & (od.why == DROPOUT)).sum())}
+            "dropout_cells": int((roi & (od.why == DROPOUT)).sum()),
+            "wall_reading_cells": int((roi & (od.why == WALL_READING)).sum())}
 
 
 def true_heights(state: RunState):

@@ -235,6 +235,7 @@ def bucket_rows(state: RunState) -> list[str]:
 def occlusion_rows(state: RunState) -> list[str]:
     """The occlusion section: per dig the fused map's cells (seen, rebuilt from the bucket's path, unknown) and,
     with truth, the rebuilt volume against the true surface."""
+    from perception.occlusion import FALLBACK_MAX_M
     from pipeline.occlusion import counts
     occ = state.occlusion
     if occ is None or not occ.digs:
@@ -245,17 +246,19 @@ def occlusion_rows(state: RunState) -> list[str]:
              + (", and each stereo point is counted where its ray meets the ground, not where its depth noise put "
                 "it (ray attribution)" if state.cfg.ray_attribution else "") + ". Unseen cells are told apart "
              "from the rays: out of view, in a shadow (terrain or machine), or a stereo dropout; only dropouts of "
-             f"at most {state.cfg.max_hole_cells} cells are interpolated. Cells the bucket passed are rebuilt "
+             f"at most {state.cfg.max_hole_cells} cells are interpolated. A cell the bucket cut whole that reads "
+             f"over {FALLBACK_MAX_M} m above its lowest pass holds a trench wall's points (wall readings): it is unknown. Cells the bucket passed are rebuilt "
              "from its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
              "| dig | seen | carried | rebuilt | unknown | occluded cells | rebuilt cells | unresolved | "
-             "rebuilt − true (m³) | occluded dug cells left empty |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "wall readings | rebuilt − true (m³) | occluded dug cells left empty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     truth = state.occlusion_truth or {}
     for i, od in sorted(occ.digs.items()):
         sp, c, t = od.split(roi), counts(od, roi), truth.get(i, {})
         dev = t.get("volume_deviation_m3")
         lines.append(f"| {i} | {sp['seen']:.3f} | {sp['carried']:.3f} | {sp['rebuilt']:.3f} | {sp['unknown']:.3f} | "
                      f"{c['occluded_cells']} | {c['filled_cells']} | {c['unresolved_cells']} | "
-                     f"{'—' if dev is None else f'{-dev:+.4f}'} | {t.get('occluded_dug_cells_empty', '—')} |")
+                     f"{c['wall_reading_cells']} | {'—' if dev is None else f'{-dev:+.4f}'} | {t.get('occluded_dug_cells_empty', '—')} |")
     removed = ", ".join(f"{k} {v}" for k, v in occ.removed_points.items())
     lines += ["", f"Self-filter: points removed as the machine's: {removed}." if removed else "", ""]
     if occ.note:

@@ -346,7 +346,7 @@ class OcclusionDig:
     index: int
     fused: HeightGrid
     labels: np.ndarray              # (ny, nx) int8 perception.occlusion SEEN ... UNKNOWN (UNKNOWN outside the ROI)
-    why: np.ndarray                 # (ny, nx) int8 why each unseen cell was unseen (DROPOUT, SHADOW, OUT_OF_VIEW)
+    why: np.ndarray                 # (ny, nx) int8 why each unseen cell was unseen (DROPOUT, SHADOW, OUT_OF_VIEW, WALL_READING)
     envelope: np.ndarray | None     # (ny, nx) lowest height the bucket reached in this dig, m (NaN: not passed)
     tip_path: np.ndarray | None     # (K, 3) the cutting edge's centre over the dig's contact phases, world m
     sigma_m: float | None = None    # 1 sigma of a rebuilt cell's height from the LVDT noise, m

@@ -470,6 +470,40 @@ def test_las_bytes_by_the_spec(tmp_path, cloud):
     assert dims == {"force_index": 9, "soil_class": 2}  # spec types: 9 float, 2 char (int8)
 
 
+def test_las_reads_in_laszip(tmp_path, cloud):
+    """LASzip (the reference C++ reader of LAStools, and PDAL's LAZ path) opens the file and reads every point:
+    1.4, format 6, the 64-bit count, the coordinates, the intensity and both extra dimensions in the record's
+    last five bytes (float32 force_index, int8 soil_class, in the extra-bytes VLR's order)."""
+    laszip = pytest.importorskip("laszip")
+    path = write_las(tmp_path / "map5d.las", **cloud)
+    r = laszip.LasZipDll()
+    r.open_reader(str(path))
+    try:
+        h = r.header()
+        assert (h.version_major, h.version_minor, h.point_data_format) == (1, 4, 6)
+        assert h.point_data_record_length == 35 and h.extended_number_of_point_records == len(cloud["xyz"])
+        assert h.number_of_point_records == 0  # the legacy count stays 0 for formats 6-10
+        scale = np.array([h.x_scale_factor, h.y_scale_factor, h.z_scale_factor])
+        offset = np.array([h.x_offset, h.y_offset, h.z_offset])
+        p = r.point()
+        n = len(cloud["xyz"])
+        xyz, inten, extra = np.empty((n, 3)), np.empty(n), np.empty((n, 5), np.uint8)
+        for k in range(n):
+            r.read_point()
+            xyz[k] = np.array([p.X, p.Y, p.Z]) * scale + offset
+            inten[k] = p.intensity
+            extra[k] = p.extra_bytes
+    finally:
+        r.close_reader()
+    np.testing.assert_allclose(xyz, cloud["xyz"], atol=0.0005 + 1e-9)
+    np.testing.assert_allclose(inten / LAS_INTENSITY_SCALE, np.nan_to_num(cloud["intensity"]),
+                               atol=0.5 / LAS_INTENSITY_SCALE)
+    force = extra[:, :4].copy().view("<f4")[:, 0]
+    np.testing.assert_array_equal(force, cloud["force_index"].astype(np.float32))
+    np.testing.assert_array_equal(extra[:, 4].view(np.int8), cloud["soil_class"])
+    assert (np.isnan(force) == np.isnan(cloud["force_index"])).all() and np.isfinite(force).any()
+
+
 @pytest.mark.parametrize("count, var, segments", [(30, 1e-4, 2), (1, np.nan, 1), (3, 0.05, 1)])
 def test_layer_edge_splits_only_when_measured(count, var, segments):
     """Equal intensity both sides of a 0.2 m step: split where the cells' means are sure, not on one noisy return."""

@@ -801,3 +801,11 @@ def test_behind_a_deep_trench_wall_every_dig_meets_the_ground_volume_target(fare
         with np.errstate(invalid="ignore"):
             dug = st.region.roi & np.isfinite(swept) & (swept < ground0 - 0.02)
         assert dug.sum() > 300 and not (dug & (od.labels == FILLED)).any(), i
+    # the cells whose points were a wall's are counted per capture, and none of them is kept as measured
+    from perception.occlusion import SEEN, WALL_READING
+    walls = {i: d["wall_reading_cells"] for i, d in m["occlusion"]["digs"].items()}
+    assert sum(walls.values()) > 0, walls
+    for i, od in st.occlusion.digs.items():
+        w = st.region.roi & (od.why == WALL_READING)
+        assert int(w.sum()) == walls.get(str(i), walls.get(i)), i
+        assert not np.isin(od.labels[w], (SEEN, FILLED)).any(), i

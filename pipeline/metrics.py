@@ -200,7 +200,8 @@ def occlusion_metrics(state: RunState) -> dict | None:
     roi = state.region.roi
     per = {}
     for i, od in sorted(occ.digs.items()):
-        per[i] = {**occ_stage.counts(od, roi), "coverage_split": od.split(roi), "rebuilt_sigma_m": od.sigma_m}
+        per[i] = {**occ_stage.counts(od, roi), "coverage_split": od.split(roi), "rebuilt_sigma_m": od.sigma_m,
+                  "swell": od.swell, "swell_source": od.swell_source}
         if od.note:
             per[i]["note"] = od.note
         if state.occlusion_truth and i in state.occlusion_truth:

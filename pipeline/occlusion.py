@@ -12,8 +12,11 @@ ground the bucket dug where no camera saw it rebuilt from the recorded trajector
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from models import MATERIALS_YAML
 from perception.bucket import Bucket
 from perception.contract import REFERENCE, TF
 from perception.force_index import CONTACT_PHASES, phase_mask
@@ -279,6 +282,8 @@ def occlusion(state: RunState) -> Occlusion:
         return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
+    swells = dig_swells(state, {i: e[0] for i, e in swept_envs.items()}, raw_ref.mean, notes) \
+        if sweep is not None and cfg.fallback_radius_m > 0 else {}
 
     def in_world(cap: Capture) -> np.ndarray:
         T = state.registration[cap.index].result.transform
@@ -314,7 +319,7 @@ def occlusion(state: RunState) -> Occlusion:
         env, tip, sigma, env_hi = swept_envs[cap.index]
         if env is not None:
             pending = env if pending is None else np.fmin(pending, env)
-            pending_digs.append((env, tip))
+            pending_digs.append((env, tip, swells.get(cap.index, (DEFAULT_SWELL, None))[0]))
             swept = np.fmin(swept, env)
             swept_hi = np.fmin(swept_hi, env_hi)
         check = state.registration[cap.index]
@@ -346,8 +351,7 @@ def occlusion(state: RunState) -> Occlusion:
             # only a bucket that overflowed leaves soil behind it (the seen floor alone reads the walls in its
             # cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
-            spill, stations = spill_and_stations(before, pending_digs, loose, grid, sweep.bucket.heaped_m3,
-                                                 cfg.swell)
+            spill, stations = spill_and_stations(before, pending_digs, loose, grid, sweep.bucket.heaped_m3)
             dug = cut_cells(before, pending)
             layer = np.zeros(roi.shape)
             ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
@@ -368,7 +372,8 @@ def occlusion(state: RunState) -> Occlusion:
             note = "no trajectory: the unseen cells stay unknown"
         elif sweep is not None and env is None:
             note = f"no joint states in dig {cap.index}'s contact phases: nothing rebuilt from it"
-        digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note)
+        swell, swell_from = swells.get(cap.index, (None, None))
+        digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note, swell, swell_from)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
         pending, pending_digs = None, []
@@ -386,15 +391,16 @@ STATION_M = 0.04          # m along the bucket's path: one station of the fallen
 _STATIONS_PER_DIG = 1_000_000
 
 
-def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarray]], loose: np.ndarray,
-                       grid, capacity_m3: float, swell: float) -> tuple[float, np.ndarray]:
+def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarray, float]], loose: np.ndarray,
+                       grid, capacity_m3: float) -> tuple[float, np.ndarray]:
     """(loose m³ the buckets of the digs since the last map spilled, each dig filling its own bucket from the
     ground the one before left; (ny, nx) each cell's station of the path of the dig that cut it lowest, -1
-    where none). digs: (envelope (ny, nx) m, tip path (K,3) m) in order; before, loose (ny, nx) m."""
+    where none). digs: (envelope (ny, nx) m, tip path (K,3) m, swell of its ground: loose / bank - 1) in order;
+    before, loose (ny, nx) m."""
     spill, ground, low = 0.0, before, np.full(before.shape, np.inf)
     stations = np.full(before.shape, -1, np.int64)
     loose = np.nan_to_num(loose)
-    for k, (env, tip) in enumerate(digs):
+    for k, (env, tip, swell) in enumerate(digs):
         s, _ = overflow_m3(ground, env, grid.cell ** 2, capacity_m3, swell, loose=loose)
         spill += s
         with np.errstate(invalid="ignore"):
@@ -404,6 +410,66 @@ def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarr
         loose = np.where(cut_cells(ground, env), 0.0, loose)   # what the bucket took is gone
         low, ground = np.fmin(low, env), np.fmin(ground, env)
     return spill, stations
+
+
+DEFAULT_SWELL = 0.3        # loose / bank - 1 of the natural grounds in models/materials.yaml
+# the swell over the soil CNN's class probabilities is taken where its spread is at most this: a 0.03 m³ bank
+# (a bucket's) then spills within 0.001 m³ of what it did, half the ground volume's tolerance
+MAX_SWELL_SPREAD = 0.03
+
+
+def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], reference: np.ndarray,
+               notes: list[str]) -> dict[int, tuple[float, str]]:
+    """Per dig, (the swell of the ground it dug: loose / bank - 1, where it came from): MonitorConfig.swell
+    where given; else the material table's swell averaged over the soil CNN's class probabilities of the
+    ground the bucket cut, as the reference image shows it (pipeline.soil_classes.footprint_classes), where
+    the classes agree on it (spread <= MAX_SWELL_SPREAD); else DEFAULT_SWELL. Appends a note where some digs
+    fell back to the default."""
+    import yaml
+
+    from pipeline.soil_classes import footprint_classes
+    cfg = state.cfg
+    given = [i for i, e in envelopes.items() if e is not None]
+    if cfg.swell is not None:
+        return {i: (float(cfg.swell), "MonitorConfig.swell") for i in given}
+    with np.errstate(invalid="ignore"):
+        feet = {i: state.region.roi & np.isfinite(envelopes[i]) & ~(envelopes[i] >= reference - UNTOUCHED_M)
+                for i in given}
+    classes, why = footprint_classes(state, {i: f for i, f in feet.items() if f.any()})
+    path = cfg.materials or MATERIALS_YAML
+    try:
+        table = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise RecordingError(f"{path}: cannot read the material table ({exc.__class__.__name__})") from None
+    out, missed = {}, []
+    for i in given:
+        sc = classes.get(i)
+        if sc is None or sc.cnn_class is None:
+            reason = why or (sc.note if sc is not None else "it cut no ground")
+        else:
+            probs = {c: p for c, p in (sc.probabilities or {}).items() if p >= 0.01}
+            loose = {c: (table.get(c) or {}).get("swell") for c in probs}
+            bad = [c for c, v in loose.items() if not isinstance(v, (int, float)) or not 1.0 <= v <= 5.0]
+            if bad:
+                reason = f"{path}: {bad[0]}: no swell (loose / bank, 1-5)"
+            else:
+                p = np.array(list(probs.values())) / sum(probs.values())
+                sw = np.array(list(loose.values()), float) - 1.0
+                mean = float(p @ sw)
+                spread = float(np.sqrt(p @ (sw - mean) ** 2))
+                where = sc.name.partition(" (")[2].rstrip(")")
+                if spread <= MAX_SWELL_SPREAD:
+                    out[i] = (mean, f"soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}"
+                              + (f", {where})" if where else ")"))
+                    continue
+                reason = (f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell "
+                          f"{mean:.2f} ± {spread:.2f}")
+        out[i] = (DEFAULT_SWELL, f"default ({reason})")
+        missed.append(f"dig {i}")
+    if missed:
+        notes.append(f"the swell of the spilled soil is the default {DEFAULT_SWELL} for "
+                     f"{', '.join(missed)} (occlusion.digs[].swell_source says why)")
+    return out
 
 
 BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse

@@ -157,22 +157,83 @@ def soil_classes(state: RunState) -> SoilClasses:
         m = masks[k] & hit
         for later in masks[k + 1:]:   # later segments win where they overlap
             m &= ~binary_dilation(later, iterations=EDGE_PX)
-        m = binary_erosion(m, iterations=EDGE_PX)
-        if not m.any():
-            out.append(SegmentClass(name, p.tolist(), None, None, None, note="not in the camera's view"))
-            continue
-        box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
-               int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
-        side, corners = _windows(m)
-        if not corners:
-            out.append(SegmentClass(name, p.tolist(), None, None, None, image_box=box,
-                                    note=f"too small in the image (largest square {max(side, 0)} px)"))
-            continue
-        probs = clf.probabilities([img[v:v + side, u:u + side] for v, u in corners]).mean(0)
-        c = int(probs.argmax())
-        out.append(SegmentClass(name, p.tolist(), clf.classes[c], float(probs[c]),
-                                {n: float(v) for n, v in zip(clf.classes, probs)}, len(corners), side, box))
+        out.append(_classified(clf, img, name, p.tolist(), binary_erosion(m, iterations=EDGE_PX)))
     return SoilClasses(out, wname, clf.classes, info, note)
+
+
+def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray) -> SegmentClass:
+    """The CNN's class of the image area m ((H, W) bool): square windows wholly inside it, probabilities
+    averaged."""
+    if not m.any():
+        return SegmentClass(name, polygon, None, None, None, note="not in the camera's view")
+    box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
+           int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
+    side, corners = _windows(m)
+    if not corners:
+        return SegmentClass(name, polygon, None, None, None, image_box=box,
+                            note=f"too small in the image (largest square {max(side, 0)} px)")
+    probs = clf.probabilities([img[v:v + side, u:u + side] for v, u in corners]).mean(0)
+    c = int(probs.argmax())
+    return SegmentClass(name, polygon, clf.classes[c], float(probs[c]),
+                        {n: float(v) for n, v in zip(clf.classes, probs)}, len(corners), side, box)
+
+
+FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its footprint's median is not that ground
+FOOTPRINT_GROW_M = (0.0, 0.1, 0.2, 0.4)  # m: the cut, else the ground this far around it
+
+
+def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
+    """Per dig, the soil CNN's class of the ground its bucket cut (footprints: (ny, nx) bool cells of the
+    region's grid), in the reference capture's first left image; ({}, why) without weights or images. The image
+    area is the pixels of the reference points that fell in those cells and near their ground: what the camera
+    saw of that ground, not a pile or the machine in front of it (the footprint's outline projected would
+    classify whatever hides it)."""
+    from scipy.ndimage import binary_closing, binary_dilation, binary_erosion
+    from perception.heightmap import cell_index
+    from perception.soil_cnn import SoilClassifier, SoilCnnError
+    if not footprints:
+        return {}, None
+    try:
+        clf = SoilClassifier.load(state.cfg.soil_weights)
+    except SoilCnnError as exc:
+        if state.cfg.soil_weights is not None:
+            raise RecordingError(str(exc)) from None
+        return {}, f"no soil classifier ({exc})"
+    ref = state.captures.reference
+    got = reference_image(state.recording, ref.t) if len(ref.points) else None
+    if got is None:
+        return {}, f"no {STEREO_IMAGE} at the reference capture"
+    img, K, R, t = got
+    h, w = img.shape[:2]
+    c = (ref.points - t) @ R       # optical frame: R is world <- optical
+    front = c[:, 2] > 0.05
+    u = np.full(len(c), -1, np.int64)
+    v = u.copy()
+    u[front] = np.floor(K[0, 0] * c[front, 0] / c[front, 2] + K[0, 2]).astype(np.int64)
+    v[front] = np.floor(K[1, 1] * c[front, 1] / c[front, 2] + K[1, 2]).astype(np.int64)
+    on_image = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    grid = state.region.grid
+    j, i, inside = cell_index(grid, ref.points[:, :2])
+
+    def area(cells: np.ndarray) -> np.ndarray:
+        sel = on_image & inside & cells[j, i]
+        if sel.sum() >= 10:
+            sel &= ref.points[:, 2] <= np.median(ref.points[sel, 2]) + FOOTPRINT_ABOVE_M
+        m = np.zeros((h, w), bool)
+        m[v[sel], u[sel]] = True
+        # the points sample the pixels sparsely where the ground is far: close the gaps, keep inside the edge
+        return binary_erosion(binary_closing(m, iterations=2), iterations=EDGE_PX) if sel.any() else m
+
+    out = {}
+    for k, cells in footprints.items():
+        # where a pile or the trench's own wall hides the cut, the ground around it (a layer is wider than a cut)
+        for grow in FOOTPRINT_GROW_M:
+            near = cells if grow == 0 else binary_dilation(cells, iterations=max(int(round(grow / grid.cell)), 1))
+            sc = _classified(clf, img, f"dig {k}" + (f" (within {grow} m)" if grow else ""), [], area(near))
+            if sc.cnn_class is not None:
+                break
+        out[k] = sc
+    return out, None
 
 
 def soil_truth(state: RunState) -> dict[str, str]:

@@ -84,7 +84,10 @@ class MonitorConfig:
     # a cell the bucket cut whole, measured more than FALLBACK_MAX_M above its lowest pass, holds a wall's
     # points, not its ground: unknown (pipeline.occlusion seen_grid)
     wall_check: bool = True
-    swell: float = 0.3   # loose / bank - 1 of the ground dug (the material table's 0.12-0.35): when a bucket overflowed
+    # loose / bank - 1 of the ground dug (the material table's 0.12-0.35), for the spill of an overflowing bucket;
+    # None: per dig, the material table's swell of the soil CNN's class of the ground it cut (pipeline.occlusion
+    # dig_swells), else 0.3
+    swell: float | None = None
     # reference cells no view showed before the bucket reached them: the robust plane of the ground around them
     reference_plane: bool = True
 
@@ -351,6 +354,8 @@ class OcclusionDig:
     tip_path: np.ndarray | None     # (K, 3) the cutting edge's centre over the dig's contact phases, world m
     sigma_m: float | None = None    # 1 sigma of a rebuilt cell's height from the LVDT noise, m
     note: str | None = None
+    swell: float | None = None      # loose / bank - 1 of the ground it dug, for its bucket's spill
+    swell_source: str | None = None  # where that swell came from (the soil class, the configuration, the default)
 
     def split(self, roi: np.ndarray) -> dict[str, float]:
         """Fractions of the ROI's cells: seen (measured or a filled dropout), carried, rebuilt, unknown."""

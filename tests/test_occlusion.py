@@ -506,18 +506,22 @@ def test_digs_fused_together_each_fill_their_own_bucket_and_keep_their_own_stati
     env2 = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9) & (Y >= 0), -0.10, np.nan)
     bank = float(np.isfinite(env1).sum() * 0.10 * A)
     capacity = bank * 1.3 * 1.05                               # each bucket holds its own cut
-    spill, st = occ_stage.spill_and_stations(prev, [(env1, tip), (env2, tip + [0.0, 0.1])], np.zeros(X.shape),
-                                             g, capacity, 0.3)
+    spill, st = occ_stage.spill_and_stations(prev, [(env1, tip, 0.3), (env2, tip + [0.0, 0.1], 0.3)],
+                                             np.zeros(X.shape), g, capacity)
     assert spill == 0.0
-    one, _ = occ_stage.spill_and_stations(prev, [(np.fmin(env1, env2), tip)], np.zeros(X.shape), g, capacity, 0.3)
+    one, _ = occ_stage.spill_and_stations(prev, [(np.fmin(env1, env2), tip, 0.3)], np.zeros(X.shape), g, capacity)
     assert one > 0.9 * bank                                   # against one capacity both would have spilled
     a, b = st[np.isfinite(env1)], st[np.isfinite(env2)]
     assert (a >= 0).all() and (b >= 0).all() and not set(a) & set(b)
     # the second bucket, over ground the first one already dug, takes its loose spill without swelling it
     env3 = np.where(np.isfinite(env1), -0.2, np.nan)
     loose = np.where(np.isfinite(env1), 0.05, 0.0)
-    s_loose, _ = occ_stage.spill_and_stations(prev, [(env3, tip)], loose, g, 0.0, 0.3)
+    s_loose, _ = occ_stage.spill_and_stations(prev, [(env3, tip, 0.3)], loose, g, 0.0)
     assert np.isclose(s_loose, np.isfinite(env1).sum() * (0.15 * 1.3 + 0.05) * A)
+    # each dig swells by its own ground's swell: sand (0.12) beside natural ground (0.30)
+    both, _ = occ_stage.spill_and_stations(prev, [(env1, tip, 0.12), (env2, tip + [0.0, 0.1], 0.30)],
+                                           np.zeros(X.shape), g, 0.0)
+    assert np.isclose(both, bank * 1.12 + float(np.isfinite(env2).sum() * 0.10 * A) * 1.30)
 
 
 def test_an_unknown_fallback_mode_is_a_clear_error():
@@ -715,13 +719,23 @@ def test_link_chain_on_tf_gives_back_the_joint_states():
         far.joints(lk)
 
 
-def _simulated_and_monitored(tmp_path_factory, scenario: str):
-    """(run state, metrics dict) of a bundled scenario, simulated and monitored with truth."""
+def _simulated_and_monitored(tmp_path_factory, scenario: str, material: str | None = None):
+    """(run state, metrics dict) of a bundled scenario (its ground of `material` where given), simulated and
+    monitored with truth."""
+    import yaml
+
     from models import SCENARIOS_DIR
     from pipeline.metrics import metrics_dict
     from sim import load_scenario, simulate
-    d = tmp_path_factory.mktemp(Path(scenario).stem)
-    simulate(load_scenario(SCENARIOS_DIR / scenario), d / "run", progress=False)
+    d = tmp_path_factory.mktemp(Path(scenario).stem + (f"_{material}" if material else ""))
+    path = SCENARIOS_DIR / scenario
+    if material:
+        data = yaml.safe_load(path.read_text())
+        data["terrain"]["material"] = material
+        data["name"] = f"{data['name']}_{material}"
+        path = d / f"{data['name']}.yaml"
+        path.write_text(yaml.safe_dump(data))
+    simulate(load_scenario(path), d / "run", progress=False)
     st = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json")
     return st, metrics_dict(st)
 
@@ -809,3 +823,90 @@ def test_behind_a_deep_trench_wall_every_dig_meets_the_ground_volume_target(fare
         w = st.region.roi & (od.why == WALL_READING)
         assert int(w.sum()) == walls.get(str(i), walls.get(i)), i
         assert not np.isin(od.labels[w], (SEEN, FILLED)).any(), i
+
+
+@pytest.fixture(scope="module")
+def farend_sand_run(tmp_path_factory):
+    """occlusion_farend.yaml dug in sand (swell 0.12, not the natural grounds' 0.30)."""
+    return _simulated_and_monitored(tmp_path_factory, "occlusion_farend.yaml", "sand")
+
+
+def test_the_spill_swells_by_the_soil_class_of_the_ground_dug(farend_sand_run):
+    """The spill over a hidden floor is the swept bank swelled, less the bucket's capacity. With the natural
+    grounds' 0.30 for every soil, a sand dig (0.12) computed a phantom spill that raised its hidden floors: all
+    four digs missed by -13 ... -16 %. The soil CNN's class of the ground each bucket cut (the reference image)
+    picks the material table's swell."""
+    from dataclasses import replace
+
+    from pipeline.metrics import metrics_dict
+    st, m = farend_sand_run
+    for i, d in m["occlusion"]["digs"].items():
+        assert abs(d["swell"] - 0.12) < 0.01 and d["swell_source"].startswith("soil class sand"), (i, d)
+    for d in m["digs"]:
+        est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
+        assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
+    fixed = run_pipeline(st.recording, st.truth_path, replace(st.cfg, swell=0.3))
+    fm = metrics_dict(fixed)
+    assert all(d["swell_source"] == "MonitorConfig.swell" for d in fm["occlusion"]["digs"].values())
+    missed = [d for d in fm["digs"]
+              if abs(d["ground_volume_m3"] - d["ground_volume_truth_m3"]) > GROUND_VOLUME.tolerance(d["ground_volume_truth_m3"])]
+    assert len(missed) >= 3, fm["digs"]
+
+
+def _swells_with(monkeypatch, probabilities, table: dict | None = None, swell=None, tmp_path=None):
+    """dig_swells for one dig whose footprint the CNN gives `probabilities` (None: no image)."""
+    import yaml
+    from types import SimpleNamespace
+
+    from pipeline import soil_classes
+    from pipeline.state import MonitorConfig, SegmentClass
+    g = Grid(0.0, 0.0, 0.02, 10, 10)
+    env = np.full((10, 10), -0.1)
+
+    def fake(state, feet):
+        if probabilities is None:
+            return {}, "no /stereo/left/image_raw at the reference capture"
+        c = max(probabilities, key=probabilities.get)
+        return {i: SegmentClass(f"dig {i}", [], c, probabilities[c], probabilities) for i in feet}, None
+    monkeypatch.setattr(soil_classes, "footprint_classes", fake)
+    materials = None
+    if table is not None:
+        materials = tmp_path / "materials.yaml"
+        materials.write_text(yaml.safe_dump(table))
+    state = SimpleNamespace(cfg=MonitorConfig(swell=swell, materials=materials),
+                            region=SimpleNamespace(grid=g, roi=np.ones((10, 10), bool)))
+    notes = []
+    return occ_stage.dig_swells(state, {0: env, 1: None}, np.zeros((10, 10)), notes), notes
+
+
+def test_dig_swells_from_the_class_probabilities(monkeypatch, tmp_path):
+    """A sure class gives its table swell (averaged over the probabilities); classes that disagree on the swell
+    (the mixture 0.20 against natural ground 0.30), no image, or a table without a swell give the default with
+    a note; a configured swell wins; a dig without a path gets none."""
+    got, notes = _swells_with(monkeypatch, {"sand": 0.96, "soil": 0.04})
+    assert set(got) == {0} and np.isclose(got[0][0], 0.96 * 0.12 + 0.04 * 0.25) and not notes
+    assert got[0][1] == "soil class sand (0.96)"
+    got, notes = _swells_with(monkeypatch, {"natural_ground_1": 0.5, "natural_ground_2": 0.3, "natural_ground_3": 0.2})
+    assert np.isclose(got[0][0], 0.31) and not notes              # the natural grounds agree within 0.05
+    got, notes = _swells_with(monkeypatch, {"sand_soil_mixture": 0.51, "natural_ground_1": 0.49})
+    assert got[0][0] == occ_stage.DEFAULT_SWELL and "leaves the swell 0.25 ± 0.05" in got[0][1]
+    assert len(notes) == 1 and "for dig 0 (" in notes[0]
+    got, notes = _swells_with(monkeypatch, None)
+    assert got[0] == (occ_stage.DEFAULT_SWELL, "default (no /stereo/left/image_raw at the reference capture)")
+    got, notes = _swells_with(monkeypatch, {"sand": 1.0}, table={"sand": {"reflectivity": 70.0}}, tmp_path=tmp_path)
+    assert got[0][0] == occ_stage.DEFAULT_SWELL and "materials.yaml: sand: no swell" in got[0][1]
+    got, notes = _swells_with(monkeypatch, {"sand": 1.0}, swell=0.2)
+    assert got == {0: (0.2, "MonitorConfig.swell")} and not notes
+
+
+def test_a_pile_in_front_of_the_cut_does_not_choose_its_swell(occlusion_run):
+    """occlusion.yaml: a soil pile stands between the camera and the natural ground dug, and the cuts are too
+    small in the image to classify alone (the ground around them is taken); the image area is the pixels of the
+    reference points on that ground, so no dig takes the pile's class."""
+    from pipeline.soil_classes import footprint_classes
+    st, m, _ = occlusion_run
+    feet = {i: st.region.roi & np.isfinite(od.envelope) for i, od in st.occlusion.digs.items()}
+    classes, why = footprint_classes(st, feet)
+    assert why is None and set(classes) == set(feet)
+    for i, sc in classes.items():
+        assert sc.cnn_class is not None and sc.cnn_class != "soil", (i, sc)

@@ -324,10 +324,32 @@ def overflow_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, capaci
     fits). loose: (ny, nx) m of loose soil on top of the previous map (an earlier spill), which does not swell
     again when it is dug."""
     cut = cut_cells(prev, envelope, min_cut_m)
+    bulk = float(swept_loose_m3(prev, envelope, cell_area, swell, min_cut_m, loose).sum())
+    return max(bulk - capacity_m3, 0.0), float(cut.sum() * cell_area)
+
+
+def swept_loose_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, swell: float,
+                   min_cut_m: float = 0.01, loose: np.ndarray | None = None) -> np.ndarray:
+    """(ny, nx) loose m³ the bucket's path took out of each cell of the previous map (both (ny, nx) m): the bank
+    part loosened by `swell`, the `loose` soil on top of it (m, an earlier spill) as it lies; 0 where not cut."""
+    cut = cut_cells(prev, envelope, min_cut_m)
+    out = np.zeros(prev.shape)
     removed = (prev - envelope)[cut]
     on_top = np.zeros_like(removed) if loose is None else np.clip(np.nan_to_num(loose[cut]), 0.0, removed)
-    bulk = float(((removed - on_top) * (1.0 + swell) + on_top).sum() * cell_area)
-    return max(bulk - capacity_m3, 0.0), float(cut.sum() * cell_area)
+    out[cut] = ((removed - on_top) * (1.0 + swell) + on_top) * cell_area
+    return out
+
+
+def station_spills(swept: np.ndarray, stations: np.ndarray, capacity_m3: float) -> dict[int, float]:
+    """Loose m³ spilled at each station of one dig's path (stations (ny, nx) int from path_stations, in the
+    order the bucket passed them): the bucket fills from the path's start, and what each station adds once the
+    heaped capacity is reached overflows there. swept: (ny, nx) loose m³ per cell (swept_loose_m3)."""
+    ok = stations >= 0
+    ids = np.unique(stations[ok])
+    vol = np.array([float(swept[ok & (stations == b)].sum()) for b in ids])
+    after = np.cumsum(vol)
+    spilled = np.clip(after - capacity_m3, 0.0, None) - np.clip(after - vol - capacity_m3, 0.0, None)
+    return {int(b): float(v) for b, v in zip(ids, spilled)}
 
 
 def add_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
@@ -388,7 +410,7 @@ EDGE_CELLS = 1   # cells: the rim of a cut whose measured cells read their wall
 def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, envelope: np.ndarray,
                      stations: np.ndarray, spill_m3: float, ring_cells: int, min_cut_m: float = 0.03,
                      max_m: float = FALLBACK_MAX_M, min_samples: int = 3,
-                     keep: np.ndarray | None = None) -> np.ndarray:
+                     keep: np.ndarray | None = None, spilled_at: dict[int, float] | None = None) -> np.ndarray:
     """Raise the rebuilt cells that the bucket cut by the soil that fell back behind it, station by station
     along its path (`stations`, (ny, nx) int from path_stations, -1: none). A bucket spills once it is full,
     so the layer grows along the drag and is alike across it: where the camera saw (SEEN, not interpolated)
@@ -400,9 +422,13 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     given. A seen cell on the cut's edge (EDGE_CELLS from uncut ground) holds part of the wall beside it: it is
     no sample, and counts as holding its station's layer. The carried cells within ring_cells of the cut share
     the rest too, but keep the previous map (what the bucket did not cut), so their share is left off the map.
-    Every layer is at most the spill spread over the cut (a seen station's cells read their walls too), and
-    max_m. `keep` cells are never raised (the reference did
-    not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m (0 where none)."""
+    With spilled_at (station -> loose m³ the bucket spilled there: station_spills) the rest goes to the hidden
+    stations in proportion to what each spilled, spread over its cells (a bucket fills before it spills: the
+    path's first stations get none), else evenly. A seen station's layer is at most the spill spread over the
+    cut (its cells read their walls too), every layer at most max_m; when the seen stations' layers together
+    hold more than the spill less what was measured, they are scaled down to it. `keep` cells are never raised
+    (the reference did not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m
+    (0 where none)."""
     from scipy.ndimage import binary_dilation, binary_erosion
     cut = cut_cells(prev, envelope)
     out = np.zeros(labels.shape)
@@ -432,14 +458,29 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
         else:
             unresolved |= cells
             edge_unres |= edge & (stations == b)
-    if unresolved.any():
-        grown = binary_dilation(cut, iterations=ring_cells) & ~cut & np.isfinite(prev)
-        on_cut = float((fused.mean - base)[deep & ~edge].sum() * area)
-        on_ring = float((fused.mean - prev)[grown & measured].sum() * area)
-        rest = spill_m3 - on_cut - on_ring - held - float(out[target].sum() * area)
+    grown = binary_dilation(cut, iterations=ring_cells) & ~cut & np.isfinite(prev)
+    on_cut = float((fused.mean - base)[deep & ~edge].sum() * area)
+    on_ring = float((fused.mean - prev)[grown & measured].sum() * area)
+    given = held + float(out[target].sum() * area)
+    rest = spill_m3 - on_cut - on_ring - given
+    if rest < 0 and given > 0:
+        # the seen stations' layers, spread over their hidden cells, hold more soil than the bucket spilled
+        # beyond what the camera measured: their seen cells read the trench's walls (a low side view of a trench
+        # dug again in place); together they are scaled to the spill that is left
+        out[target] *= max(spill_m3 - on_cut - on_ring, 0.0) / given
+    if unresolved.any() and rest > 0:
         beside = grown & (labels == CARRIED)
-        if rest > 0:
-            out[unresolved] = min(rest / ((unresolved.sum() + edge_unres.sum() + beside.sum()) * area), cap)
+        n_all = unresolved.sum() + edge_unres.sum() + beside.sum()
+        ids = np.unique(stations[unresolved & (stations >= 0)])
+        w = np.array([max(spilled_at.get(int(b), 0.0), 0.0) for b in ids]) if spilled_at is not None else None
+        if w is None or not w.sum() > 0:
+            out[unresolved] = min(rest / (n_all * area), cap)
+        else:
+            # the station cells' part of the rest, in proportion to what the bucket spilled at each station
+            part = rest * (n_all - beside.sum()) / n_all
+            for b, wb in zip(ids, w / w.sum()):
+                n_b = (unresolved & (stations == b)).sum() + (edge_unres & (stations == b)).sum()
+                out[unresolved & (stations == b)] = min(part * wb / (n_b * area), max_m)
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

@@ -24,12 +24,11 @@ from perception.heightmap import HeightGrid, rasterize_heights, ray_attributed_h
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
-from perception.occlusion import (CARRIED, DROPOUT, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW, UNKNOWN,
-                                  WALL_READING,
-                                  FALLBACK_MAX_M, CameraModel, add_fallback, classify_unseen, coarse_surface,
-                                  cut_cells, overflow_m3, path_stations, station_fallback, wall_readings, without_cells,
-                                  settle_blind_cells, shadow_ceiling, fill_dropouts, fuse, plane_fill,
-                                  smooth_joints, swept_envelope, tip_height_sigma)
+from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW,
+                                  UNKNOWN, WALL_READING, CameraModel, add_fallback, classify_unseen, coarse_surface,
+                                  cut_cells, fill_dropouts, fuse, overflow_m3, path_stations, plane_fill,
+                                  settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, station_spills,
+                                  swept_envelope, swept_loose_m3, tip_height_sigma, wall_readings, without_cells)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
@@ -351,13 +350,15 @@ def occlusion(state: RunState) -> Occlusion:
             # only a bucket that overflowed leaves soil behind it (the seen floor alone reads the walls in its
             # cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
-            spill, stations = spill_and_stations(before, pending_digs, loose, grid, sweep.bucket.heaped_m3)
+            spill, stations, spilled_at = spill_and_stations(before, pending_digs, loose, grid,
+                                                             sweep.bucket.heaped_m3)
             dug = cut_cells(before, pending)
             layer = np.zeros(roi.shape)
             ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
             if spill > 0 and cfg.fallback_mode == "station":
                 layer = station_fallback(fused, labels, before, pending, stations, spill, ring,
-                                         keep=~np.isfinite(prev))
+                                         keep=~np.isfinite(prev),
+                                         spilled_at=spilled_at if cfg.spill_by_fill else None)
             elif spill > 0:
                 layer = add_fallback(fused, labels, prev, pending, ring,
                                      max_m=min(spill / (dug.sum() * grid.cell ** 2), FALLBACK_MAX_M))
@@ -392,24 +393,28 @@ _STATIONS_PER_DIG = 1_000_000
 
 
 def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarray, float]], loose: np.ndarray,
-                       grid, capacity_m3: float) -> tuple[float, np.ndarray]:
+                       grid, capacity_m3: float) -> tuple[float, np.ndarray, dict[int, float]]:
     """(loose m³ the buckets of the digs since the last map spilled, each dig filling its own bucket from the
     ground the one before left; (ny, nx) each cell's station of the path of the dig that cut it lowest, -1
-    where none). digs: (envelope (ny, nx) m, tip path (K,3) m, swell of its ground: loose / bank - 1) in order;
-    before, loose (ny, nx) m."""
+    where none; station -> loose m³ spilled there, perception.occlusion.station_spills). digs: (envelope
+    (ny, nx) m, tip path (K,3) m, swell of its ground: loose / bank - 1) in order; before, loose (ny, nx) m."""
     spill, ground, low = 0.0, before, np.full(before.shape, np.inf)
     stations = np.full(before.shape, -1, np.int64)
+    spilled_at: dict[int, float] = {}
     loose = np.nan_to_num(loose)
     for k, (env, tip, swell) in enumerate(digs):
         s, _ = overflow_m3(ground, env, grid.cell ** 2, capacity_m3, swell, loose=loose)
         spill += s
+        swept = swept_loose_m3(ground, env, grid.cell ** 2, swell, loose=loose)
+        own = path_stations(grid, swept > 0, tip[:, :2], STATION_M)
+        spilled_at.update({b + k * _STATIONS_PER_DIG: v for b, v in station_spills(swept, own, capacity_m3).items()})
         with np.errstate(invalid="ignore"):
             mine = np.isfinite(env) & (env < low)
         st = path_stations(grid, mine, tip[:, :2], STATION_M)
         stations[mine] = np.where(st[mine] >= 0, st[mine] + k * _STATIONS_PER_DIG, -1)
         loose = np.where(cut_cells(ground, env), 0.0, loose)   # what the bucket took is gone
         low, ground = np.fmin(low, env), np.fmin(ground, env)
-    return spill, stations
+    return spill, stations, spilled_at
 
 
 DEFAULT_SWELL = 0.3        # loose / bank - 1 of the natural grounds in models/materials.yaml

@@ -81,6 +81,11 @@ class MonitorConfig:
     # rule: the seen cells' median within fallback_radius_m (add_fallback); fallback_radius_m 0: none added
     fallback_radius_m: float = 0.1
     fallback_mode: str = "station"
+    # the hidden stations share the rest of the spill as the bucket filled: none before it was full, then what
+    # each station added (perception.occlusion.station_spills); off (default): evenly. Measured both ways in the
+    # README (Occlusion): it helps side views of trenches dug again in place, and misses the soil slumped over
+    # a deep trench's first stations under a far-end view
+    spill_by_fill: bool = False
     # a cell the bucket cut whole, measured more than FALLBACK_MAX_M above its lowest pass, holds a wall's
     # points, not its ground: unknown (pipeline.occlusion seen_grid)
     wall_check: bool = True

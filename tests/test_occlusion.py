@@ -462,6 +462,80 @@ def test_stations_no_camera_saw_take_the_rest_of_the_spill():
     assert np.allclose(layer[hidden], 0.02)
 
 
+def test_station_spills_fill_the_bucket_first():
+    """Each station's swept loose volume fills the bucket in path order; what a station adds beyond the heaped
+    capacity spills there: none before the bucket is full, the overflow's sum is the dig's spill."""
+    from perception.occlusion import overflow_m3, path_stations, station_spills, swept_loose_m3
+    g, X, Y, prev, env, _, tip = _trench_along_x(lambda x: np.zeros(x.shape))
+    A = g.cell ** 2
+    swept = swept_loose_m3(prev, env, A, 0.25)
+    assert np.isclose(swept.sum(), np.isfinite(env).sum() * 0.15 * 1.25 * A) and not swept[~np.isfinite(env)].any()
+    st = path_stations(g, swept > 0, tip, 0.04)
+    cap = 0.6 * swept.sum()
+    got = station_spills(swept, st, cap)
+    order = sorted(got)
+    vol = np.array([swept[st == b].sum() for b in order])
+    full = np.cumsum(vol) > cap
+    spilled = np.array([got[b] for b in order])
+    assert not spilled[~full][:-1].any() and np.isclose(spilled.sum(), overflow_m3(prev, env, A, cap, 0.25)[0])
+    assert np.allclose(spilled[full][1:], vol[full][1:])       # once full, every later station spills its all
+    assert np.mean(X[st == order[0]]) > np.mean(X[st == order[-1]])   # the path runs from x = 0.9 to 0.1
+    assert not any(station_spills(swept, st, 2 * swept.sum()).values())
+    assert station_spills(swept, np.full(st.shape, -1), 0.0) == {}
+
+
+def test_the_rest_goes_to_the_hidden_stations_by_what_each_spilled():
+    """spilled_at: the hidden stations share the rest of the spill in proportion to what the bucket spilled at
+    each (none at the path's first stations, before it was full); without it, or with nothing spilled at any
+    hidden station, evenly."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN, path_stations, station_fallback, station_spills, swept_loose_m3
+    g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: np.zeros(x.shape))
+    A = g.cell ** 2
+    cut = np.isfinite(env)
+    st = path_stations(g, cut, tip, 0.04)
+    labels = np.where(cut, REBUILT, SEEN).astype(np.int8)          # all of the cut hidden
+    swept = swept_loose_m3(prev, env, A, 0.3)
+    at = station_spills(swept, st, 0.5 * swept.sum())
+    spill = sum(at.values()) / 3                                   # the rest landed beyond the trench
+    ground = np.where(cut, env, prev)
+    fused = HeightGrid(g, ground.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused, labels, prev, env, st, spill, ring_cells=3, spilled_at=at)
+    first = cut & (X > 0.55)                                       # the first half of the path: filling
+    assert not layer[first].any() and np.isclose(layer[cut].sum() * A, spill)
+    assert np.allclose(layer[cut & (X < 0.45)], 0.15 * 1.3 / 3)  # then each station spills what it swept
+    even = station_fallback(HeightGrid(g, ground.copy(), np.ones(X.shape), np.zeros(X.shape)), labels, prev, env, st,
+                            spill, ring_cells=3)
+    assert np.allclose(even[cut], even[cut][0]) and np.isclose(even[cut].sum() * A, spill)
+    none = {b: 0.0 for b in at}
+    flat = station_fallback(HeightGrid(g, ground.copy(), np.ones(X.shape), np.zeros(X.shape)), labels, prev, env, st,
+                            spill, ring_cells=3, spilled_at=none)
+    assert np.allclose(flat[cut], even[cut])
+
+
+def test_seen_stations_never_hold_more_than_the_spill_left():
+    """A low side view of a trench dug again in place: its few seen cells read the walls, 80 mm over the
+    lowest pass, where the bucket spilled 20 mm over the cut. Each seen station's layer is capped at the spill
+    spread over the cut, and all of them together at the spill less what the camera measured."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN, path_stations, station_fallback
+    g, X, Y, prev, env, floor, tip = _trench_along_x(lambda x: np.zeros(x.shape))
+    A = g.cell ** 2
+    cut = np.isfinite(env)
+    st = path_stations(g, cut, tip, 0.04)
+    seen = cut & (np.abs(Y - 0.1) < 0.021)                           # three rows of cells along the trench
+    labels = np.where(cut & ~seen, REBUILT, SEEN).astype(np.int8)
+    mean = np.where(seen, env + 0.08, np.where(cut, env, prev))
+    spill = 0.02 * float(cut.sum()) * A
+    fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    layer = station_fallback(fused, labels, prev, env, st, spill, ring_cells=3)
+    hidden = labels == REBUILT
+    measured = float((mean - env)[seen & (X > 0.13) & (X < 0.87)].sum() * A)   # (the ends' cells: their wall)
+    inner = hidden & (X > 0.15) & (X < 0.85)
+    assert layer[hidden].sum() * A + measured <= spill + 1e-12      # uncapped 20 mm each: 2.2x the spill left
+    assert np.allclose(layer[inner], layer[inner][0]) and 0.005 < layer[inner][0] < 0.02
+
+
 def test_loose_soil_a_later_pass_digs_does_not_swell_again():
     from perception.occlusion import overflow_m3
     g = Grid.covering(0.0, 0.2, 0.0, 0.2, 0.02)
@@ -506,21 +580,23 @@ def test_digs_fused_together_each_fill_their_own_bucket_and_keep_their_own_stati
     env2 = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9) & (Y >= 0), -0.10, np.nan)
     bank = float(np.isfinite(env1).sum() * 0.10 * A)
     capacity = bank * 1.3 * 1.05                               # each bucket holds its own cut
-    spill, st = occ_stage.spill_and_stations(prev, [(env1, tip, 0.3), (env2, tip + [0.0, 0.1], 0.3)],
-                                             np.zeros(X.shape), g, capacity)
+    spill, st, at = occ_stage.spill_and_stations(prev, [(env1, tip, 0.3), (env2, tip + [0.0, 0.1], 0.3)],
+                                                 np.zeros(X.shape), g, capacity)
     assert spill == 0.0
-    one, _ = occ_stage.spill_and_stations(prev, [(np.fmin(env1, env2), tip, 0.3)], np.zeros(X.shape), g, capacity)
+    one, _, _ = occ_stage.spill_and_stations(prev, [(np.fmin(env1, env2), tip, 0.3)], np.zeros(X.shape), g,
+                                             capacity)
     assert one > 0.9 * bank                                   # against one capacity both would have spilled
     a, b = st[np.isfinite(env1)], st[np.isfinite(env2)]
     assert (a >= 0).all() and (b >= 0).all() and not set(a) & set(b)
+    assert set(a) | set(b) <= set(at) and not any(at.values())   # each dig's own stations, neither spilled
     # the second bucket, over ground the first one already dug, takes its loose spill without swelling it
     env3 = np.where(np.isfinite(env1), -0.2, np.nan)
     loose = np.where(np.isfinite(env1), 0.05, 0.0)
-    s_loose, _ = occ_stage.spill_and_stations(prev, [(env3, tip, 0.3)], loose, g, 0.0)
+    s_loose, _, _ = occ_stage.spill_and_stations(prev, [(env3, tip, 0.3)], loose, g, 0.0)
     assert np.isclose(s_loose, np.isfinite(env1).sum() * (0.15 * 1.3 + 0.05) * A)
     # each dig swells by its own ground's swell: sand (0.12) beside natural ground (0.30)
-    both, _ = occ_stage.spill_and_stations(prev, [(env1, tip, 0.12), (env2, tip + [0.0, 0.1], 0.30)],
-                                           np.zeros(X.shape), g, 0.0)
+    both, _, _ = occ_stage.spill_and_stations(prev, [(env1, tip, 0.12), (env2, tip + [0.0, 0.1], 0.30)],
+                                              np.zeros(X.shape), g, 0.0)
     assert np.isclose(both, bank * 1.12 + float(np.isfinite(env2).sum() * 0.10 * A) * 1.30)
 
 

@@ -200,3 +200,49 @@ def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
         tip_speed(t, tip[:5], 0.85, 0.95)
     with pytest.raises(ValueError, match="after"):
         tip_speed(t, tip, 0.95, 0.85)
+
+
+def test_the_resistance_ramps_with_the_tips_speed_along_its_direction():
+    """sim.tool.Resistance.at: -u * fee * tanh(speed along u / FEE_SPEED), no pull once the tip moves back, its
+    torque about the COM through the tip; BucketTool.wrench is the load plus that at the given velocity."""
+    from sim.tool import FEE_SPEED, Resistance
+    u = np.array([-1.0, 0.0, 0.0])
+    r = Resistance(2000.0, u, np.array([0.0, 0.0, -0.3]))
+    f, t = r.at(np.array([-0.1, 0.05, 0.0]))
+    assert np.allclose(f, -u * 2000.0 * np.tanh(0.1 / FEE_SPEED)) and np.allclose(t, np.cross([0, 0, -0.3], f))
+    assert not r.at(np.array([0.1, 0.0, 0.0]))[0].any() and not r.at(np.zeros(3))[0].any()
+    slow = r.at(np.array([-0.2 * FEE_SPEED, 0.0, 0.0]))[0]
+    assert 0 < np.linalg.norm(slow) < 0.25 * 2000.0   # standing still, the blade is hardly resisted
+
+
+def test_far_reach_drag_does_not_chatter_and_its_index_meets_the_truth(tmp_path):
+    """A dig at 2.5 m reach in natural ground 1. With the resistance's speed ramp held for a whole 10 ms tick,
+    the blade vibrated through the drag: the net force jumped by a median 1.9 kN from its neighbours from tick
+    to tick, and the index at the contact point read 13 % under the true force. The ramp now follows the tip
+    through the 1 ms physics substeps (sim.world.World.step)."""
+    import json
+
+    import yaml
+
+    from pipeline.recording import load_proprio
+    from sim import load_scenario, simulate
+    path = tmp_path / "far_reach_ng1.yaml"
+    path.write_text(yaml.safe_dump({"name": "far_reach_ng1", "seed": 23, "terrain": {"material": "natural_ground_1"},
+                                    "digs": [{"x": 2.50, "y": -0.60, "depth": 0.085, "drag_length": 0.30}],
+                                    "dump": {"x": 0.3, "y": 1.9},
+                                    "sensors": {"bucket_cam": {"enabled": False}, "lidar": {"enabled": False}}}))
+    simulate(load_scenario(path), tmp_path / "run", progress=False)
+    tmp_path = tmp_path / "run"
+    truth = json.loads((tmp_path / "truth.json").read_text())["digs"][0]
+    p = load_proprio(tmp_path / "recording.mcap")
+    m = Machine.load()
+    c = m.cylinders["bucket"]
+    r = dig_force_index(Linkage.from_machine(m), p.t, p.strokes, p.swing, p.pressure_t["bucket/head"],
+                        p.pressure["bucket/head"], p.pressure["bucket/rod"], c.head_area, c.rod_area, p.events, 0)
+    assert r["force_index_n"] == pytest.approx(truth["force_index_truth_n"], rel=0.03), (r, truth)
+    F = p.pressure["bucket/head"] * c.head_area - p.pressure["bucket/rod"] * c.rod_area
+    t = p.pressure_t["bucket/head"]
+    drag = next(tt for tt, k, name in p.events if k == 0 and name == "drag")
+    f = F[(t >= drag) & (t < truth["contact_time_s"])]
+    jump = np.abs(f[1:-1] - 0.5 * (f[:-2] + f[2:]))
+    assert len(f) > 100 and np.median(jump) < 1000.0, np.median(jump)

@@ -250,20 +250,30 @@ def occlusion_rows(state: RunState) -> list[str]:
              f"over {FALLBACK_MAX_M} m above its lowest pass holds a trench wall's points (wall readings): it is unknown. Cells the bucket passed are rebuilt "
              "from its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
              "| dig | seen | carried | rebuilt | unknown | occluded cells | rebuilt cells | unresolved | "
-             "wall readings | rebuilt − true (m³) | occluded dug cells left empty |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "wall readings | spill's swell | rebuilt − true (m³) | occluded dug cells left empty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     truth = state.occlusion_truth or {}
     for i, od in sorted(occ.digs.items()):
         sp, c, t = od.split(roi), counts(od, roi), truth.get(i, {})
         dev = t.get("volume_deviation_m3")
         lines.append(f"| {i} | {sp['seen']:.3f} | {sp['carried']:.3f} | {sp['rebuilt']:.3f} | {sp['unknown']:.3f} | "
                      f"{c['occluded_cells']} | {c['filled_cells']} | {c['unresolved_cells']} | "
-                     f"{c['wall_reading_cells']} | {'—' if dev is None else f'{-dev:+.4f}'} | {t.get('occluded_dug_cells_empty', '—')} |")
+                     f"{c['wall_reading_cells']} | {_swell_cell(od)} | {'—' if dev is None else f'{-dev:+.4f}'} | {t.get('occluded_dug_cells_empty', '—')} |")
     removed = ", ".join(f"{k} {v}" for k, v in occ.removed_points.items())
     lines += ["", f"Self-filter: points removed as the machine's: {removed}." if removed else "", ""]
     if occ.note:
         lines += [f"**Note:** {occ.note}", ""]
     return lines
+
+
+def _swell_cell(od) -> str:
+    """A dig's spill swell and where it came from, short: "0.12 (sand)", "0.30 (default)", "0.20 (configured)"."""
+    if od.swell is None:
+        return "—"
+    src = od.swell_source or ""
+    how = (src.split()[2] if src.startswith("soil class") else "configured" if src.startswith("MonitorConfig")
+           else "default")
+    return f"{od.swell:.2f} ({how})"
 
 
 def write_report(state: RunState) -> Path:

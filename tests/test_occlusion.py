@@ -629,7 +629,17 @@ def test_extwin_monitor_without_truth_fuses_the_same_maps(occlusion_run, capsys)
     assert field["volume_deviation_m3"] is None and "occluded_dug_cells_empty" not in field["digs"]["0"]
     for k in ("occluded_cells", "filled_cells", "unresolved_cells"):
         assert field[k] == m["occlusion"][k]
-    assert "## Occlusion" in (d / "mon" / "report.md").read_text()
+    text = (d / "mon" / "report.md").read_text()
+    assert "## Occlusion" in text
+    # its table: per dig the wall readings and the spill's swell, as metrics.json has them
+    head = next(line for line in text.splitlines() if line.startswith("| dig | seen |"))
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    rows = {r[0]: r for r in ([c.strip() for c in line.strip("|").split("|")] for line in text.splitlines()
+                              if line.startswith("| ") and len(line.split("|")) == len(cols) + 2)}
+    for i, dm in field["digs"].items():
+        r = rows[str(i)]
+        assert int(r[cols.index("wall readings")]) == dm["wall_reading_cells"]
+        assert r[cols.index("spill's swell")].startswith(f"{dm['swell']:.2f} ("), (r, dm["swell_source"])
 
 
 def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run):

@@ -33,24 +33,6 @@ class CutReport:
     released_kg: float = 0.0
 
 
-@dataclass(frozen=True)
-class Resistance:
-    """The FEE resistance the blade meets in one tick: its value at full speed (N), the unit direction of travel
-    it opposes, and the lever from the bucket's COM to the tip (m). The physics substeps scale it by the tip's
-    speed along that direction as it is then (`at`): held for the whole 10 ms tick, the ramp from standstill
-    (FEE_SPEED) was an explicit coupling that kept the blade vibrating through a far-reach drag, its force
-    alternating by several kN from tick to tick."""
-    fee_n: float
-    u: np.ndarray
-    arm: np.ndarray
-
-    def at(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(force, torque about the COM) at tip velocity v (m/s): none once the blade no longer moves along u."""
-        along = max(float(v[0] * self.u[0] + v[1] * self.u[1] + v[2] * self.u[2]), 0.0)
-        f = -self.u * (self.fee_n * math.tanh(along / FEE_SPEED))
-        return f, cross3(self.arm, f)
-
-
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """3-vector cross product without np.cross's per-call overhead (this runs every tick)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
@@ -108,52 +90,38 @@ class BucketTool:
 
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
                resist: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Force and torque about the bucket's COM (N, N m) at tip velocity v: the contents' weight and the FEE
-        resistance (load_wrench + resistance(...).at(v))."""
-        force, torque = self.load_wrench(R, p, com)
-        res = self.resistance(R, tip, com, v, resist)
-        if res is not None:
-            f, t = res.at(v)
-            force, torque = force + f, torque + t
-        return force, torque
+        """Force and torque about the bucket's COM (N, N m): the contents' weight and the FEE resistance.
 
-    def load_wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The contents' weight as force and torque about the bucket's COM (N, N m)."""
+        The resistance acts whenever the blade moves into soil, whatever the machine is doing, with the
+        depth of cut counted from the ground remembered at the dig's start.
+        """
         force, torque = np.zeros(3), np.zeros(3)
         mass = float(self.load.sum())
         if mass > 0:
-            force = np.array([0.0, 0.0, -mass * G])
-            torque = cross3(p + R @ self.cavity_centre - com, force)
-        return force, torque
-
-    def resistance(self, R: np.ndarray, tip: np.ndarray, com: np.ndarray, v: np.ndarray,
-                   resist: bool = True) -> Resistance | None:
-        """The FEE resistance against the tip moving at v (m/s), or None where the blade cuts no soil.
-
-        It acts whenever the blade moves into soil, whatever the machine is doing, with the depth of cut
-        counted from the ground remembered at the dig's start.
-        """
+            f = np.array([0.0, 0.0, -mass * G])
+            force += f
+            torque += cross3(p + R @ self.cavity_centre - com, f)
         speed = float(np.linalg.norm(v))
-        if not resist or speed <= 1e-6:
-            return None
-        u = v / speed
-        h_ahead = self.surface_ahead(tip, u)
-        if h_ahead is None:
-            return None
-        ref = self.ground_ref_at(tip[:2])
-        depth = max(ref[0], h_ahead) - tip[2]
-        # the plate runs from the edge back into the bucket: moving back along it (into its own cut) the
-        # blade meets no new soil; leading with the edge, or sideways (the side plates, as a 90 deg blade),
-        # it cuts. McKyes' rake is the plate's angle to the travel direction behind the edge: acos(-plate.u).
-        # Resisting any motion (and with acos(+plate.u), a 90 deg blade at every cut) made the explicit
-        # 10 ms force reverse the tip every tick: a 50 Hz chatter of several kN in the cylinder force.
-        lead = -float(np.dot(R @ self.plate, u))
-        if not (depth > 0 and lead >= 0.0):
-            return None
-        mat = self.materials[ref[1]]
-        rake = math.acos(min(lead, 1.0))
-        q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
-        return Resistance(fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref[2]), u, tip - com)
+        u = v / speed if speed > 1e-6 else v
+        h_ahead = self.surface_ahead(tip, u) if resist and speed > 1e-6 else None
+        if h_ahead is not None:
+            ref = self.ground_ref_at(tip[:2])
+            depth = max(ref[0], h_ahead) - tip[2]
+            # the plate runs from the edge back into the bucket: moving back along it (into its own cut) the
+            # blade meets no new soil; leading with the edge, or sideways (the side plates, as a 90 deg blade),
+            # it cuts. McKyes' rake is the plate's angle to the travel direction behind the edge: acos(-plate.u).
+            # Resisting any motion (and with acos(+plate.u), a 90 deg blade at every cut) made the explicit
+            # 10 ms force reverse the tip every tick: a 50 Hz chatter of several kN in the cylinder force.
+            lead = -float(np.dot(R @ self.plate, u))
+            if depth > 0 and lead >= 0.0:
+                mat = self.materials[ref[1]]
+                rake = math.acos(min(lead, 1.0))
+                q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
+                fee = fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref[2])
+                f = -u * fee * math.tanh(speed / FEE_SPEED)
+                force += f
+                torque += cross3(tip - com, f)
+        return force, torque
 
     # --- cutting ----------------------------------------------------------------------------------
     def carve(self, R: np.ndarray, p: np.ndarray) -> CutReport | None:

@@ -129,18 +129,10 @@ class World:
         ex, d = self.ex, self.ex.data
         b = ex.body["bucket"]
         R, p = ex.bucket_frame()
-        com, tip = d.xipos[b].copy(), ex.tip()
-        force, torque = self.tool.load_wrench(R, p, com)
-        res = self.tool.resistance(R, tip, com, ex.tip_velocity(), self.soil_acts)
-
-        def apply() -> None:
-            f, t = force, torque
-            if res is not None:   # the resistance's speed ramp follows the tip within the tick
-                fr, tr = res.at(ex.tip_velocity())
-                f, t = force + fr, torque + tr
-            d.xfrc_applied[b, :3] = f
-            d.xfrc_applied[b, 3:] = t
-        self._step_physics(apply)
+        force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(), self.soil_acts)
+        d.xfrc_applied[b, :3] = force
+        d.xfrc_applied[b, 3:] = torque
+        self._step_physics()
         self.t += CTRL_DT
         R, p = ex.bucket_frame()
         cut = self.tool.carve(R, p) if self.soil_acts else None
@@ -186,17 +178,11 @@ class World:
             below = i0 < i1 and j0 < j1 and lowest < s.height(slice(j0, j1), slice(i0, i1)).max() + CULL_MARGIN
             m.geom_contype[g] = on if below else 0
 
-    def _step_physics(self, before_substep=None) -> None:
-        """One tick of physics: SUBSTEPS steps, before_substep() (if given) called before each."""
+    def _step_physics(self) -> None:
         self._cull_ground_contacts()
         t0 = time.perf_counter()
         d = self.ex.data
-        if before_substep is None:
-            mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
-        else:
-            for _ in range(SUBSTEPS):
-                before_substep()
-                mujoco.mj_step(self.model, d)
+        mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
         self.physics_wall += time.perf_counter() - t0
         bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number + d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number
         if bad:  # MuJoCo has already reset the state to qpos0: going on would simulate nonsense

@@ -446,16 +446,22 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
         table = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise RecordingError(f"{path}: cannot read the material table ({exc.__class__.__name__})") from None
+    if not isinstance(table, dict) or not all(isinstance(v, dict) for v in table.values()):
+        raise RecordingError(f"{path}: the material table must map each material name to its fields")
     out, missed = {}, []
     for i in given:
         sc = classes.get(i)
         if sc is None or sc.cnn_class is None:
             reason = why or (sc.note if sc is not None else "it cut no ground")
         else:
-            probs = {c: p for c, p in (sc.probabilities or {}).items() if p >= 0.01}
+            # no probabilities (another classifier): its class alone
+            probs = {c: p for c, p in (sc.probabilities or {}).items() if p >= 0.01} or {sc.cnn_class: 1.0}
             loose = {c: (table.get(c) or {}).get("swell") for c in probs}
+            absent = [c for c in probs if c not in table]
             bad = [c for c, v in loose.items() if not isinstance(v, (int, float)) or not 1.0 <= v <= 5.0]
-            if bad:
+            if absent:
+                reason = f"{path}: its soil class {absent[0]} is not in the material table"
+            elif bad:
                 reason = f"{path}: {bad[0]}: no swell (loose / bank, 1-5)"
             else:
                 p = np.array(list(probs.values())) / sum(probs.values())

@@ -200,7 +200,9 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
             raise RecordingError(str(exc)) from None
         return {}, f"no soil classifier ({exc})"
     ref = state.captures.reference
-    got = reference_image(state.recording, ref.t) if len(ref.points) else None
+    if not len(ref.points):
+        return {}, "no points in the reference capture"
+    got = reference_image(state.recording, ref.t)
     if got is None:
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got
@@ -209,8 +211,9 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
     front = c[:, 2] > 0.05
     u = np.full(len(c), -1, np.int64)
     v = u.copy()
-    u[front] = np.floor(K[0, 0] * c[front, 0] / c[front, 2] + K[0, 2]).astype(np.int64)
-    v[front] = np.floor(K[1, 1] * c[front, 1] / c[front, 2] + K[1, 2]).astype(np.int64)
+    # pixel centres at integers, as the cameras cast them (CameraModel.in_view)
+    u[front] = np.floor(K[0, 0] * c[front, 0] / c[front, 2] + K[0, 2] + 0.5).astype(np.int64)
+    v[front] = np.floor(K[1, 1] * c[front, 1] / c[front, 2] + K[1, 2] + 0.5).astype(np.int64)
     on_image = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     grid = state.region.grid
     j, i, inside = cell_index(grid, ref.points[:, :2])

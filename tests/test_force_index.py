@@ -200,3 +200,30 @@ def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
         tip_speed(t, tip[:5], 0.85, 0.95)
     with pytest.raises(ValueError, match="after"):
         tip_speed(t, tip, 0.95, 0.85)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag chatters and its contact-point index "
+                   "misses the 3 % target (-13 %); experiments/FORCE_CALIBRATION.md sections 7-8")
+def test_far_reach_index_meets_the_truth(tmp_path):
+    """A dig at 2.5 m reach in natural ground 1: the blade vibrates through the drag (the net force jumps by a
+    median 1.9 kN from its neighbours from tick to tick) and the index at the contact point reads 13 % under
+    the true force. Strict: a change that mends it turns this red until the mark is taken off."""
+    import json
+
+    import yaml
+
+    from pipeline.recording import load_proprio
+    from sim import load_scenario, simulate
+    path = tmp_path / "far_reach_ng1.yaml"
+    path.write_text(yaml.safe_dump({"name": "far_reach_ng1", "seed": 23, "terrain": {"material": "natural_ground_1"},
+                                    "digs": [{"x": 2.50, "y": -0.60, "depth": 0.085, "drag_length": 0.30}],
+                                    "dump": {"x": 0.3, "y": 1.9},
+                                    "sensors": {"bucket_cam": {"enabled": False}, "lidar": {"enabled": False}}}))
+    simulate(load_scenario(path), tmp_path / "run", progress=False)
+    truth = json.loads((tmp_path / "run" / "truth.json").read_text())["digs"][0]
+    p = load_proprio(tmp_path / "run" / "recording.mcap")
+    m = Machine.load()
+    c = m.cylinders["bucket"]
+    r = dig_force_index(Linkage.from_machine(m), p.t, p.strokes, p.swing, p.pressure_t["bucket/head"],
+                        p.pressure["bucket/head"], p.pressure["bucket/rod"], c.head_area, c.rod_area, p.events, 0)
+    assert r["force_index_n"] == pytest.approx(truth["force_index_truth_n"], rel=0.03), (r, truth)

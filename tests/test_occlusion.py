@@ -952,6 +952,8 @@ def _swells_with(monkeypatch, probabilities, table: dict | None = None, swell=No
     def fake(state, feet):
         if probabilities is None:
             return {}, "no /stereo/left/image_raw at the reference capture"
+        if not probabilities:
+            return {i: SegmentClass(f"dig {i}", [], "soil", 1.0, {}) for i in feet}, None
         c = max(probabilities, key=probabilities.get)
         return {i: SegmentClass(f"dig {i}", [], c, probabilities[c], probabilities) for i in feet}, None
     monkeypatch.setattr(soil_classes, "footprint_classes", fake)
@@ -983,6 +985,14 @@ def test_dig_swells_from_the_class_probabilities(monkeypatch, tmp_path):
     assert got[0][0] == occ_stage.DEFAULT_SWELL and "materials.yaml: sand: no swell" in got[0][1]
     got, notes = _swells_with(monkeypatch, {"sand": 1.0}, swell=0.2)
     assert got == {0: (0.2, "MonitorConfig.swell")} and not notes
+    got, notes = _swells_with(monkeypatch, {"gravel": 0.9, "sand": 0.1})        # another classifier's classes
+    assert got[0][0] == occ_stage.DEFAULT_SWELL and "gravel is not in the material table" in got[0][1]
+    got, notes = _swells_with(monkeypatch, {})                                  # a class without probabilities
+    assert got[0] == (0.25, "soil class soil (1.00)") or np.isclose(got[0][0], 0.25)
+    from pipeline.recording import RecordingError
+    for bad in (["sand"], {"sand": 1.12}):
+        with pytest.raises(RecordingError, match="material table must map"):
+            _swells_with(monkeypatch, {"sand": 1.0}, table=bad, tmp_path=tmp_path)
 
 
 def test_a_pile_in_front_of_the_cut_does_not_choose_its_swell(occlusion_run):

@@ -13,6 +13,7 @@ Scoring stage `soil_truth`: each segment's material from truth.json's `segments`
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -99,8 +100,8 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
     return np.column_stack([K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2], K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]])
 
 
-def _windows(mask: np.ndarray) -> tuple[int, list[tuple[int, int]]]:
-    """(side, top-left corners) of up to MAX_WINDOWS square windows wholly inside mask."""
+def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS) -> tuple[int, list[tuple[int, int]]]:
+    """(side, top-left corners) of up to max_windows square windows wholly inside mask."""
     from scipy.ndimage import distance_transform_cdt
     d = distance_transform_cdt(np.pad(mask, 1), metric="chessboard")[1:-1, 1:-1]  # square half-sides
     side = int(min(WINDOW_PX, 2 * d.max() - 1))
@@ -115,8 +116,8 @@ def _windows(mask: np.ndarray) -> tuple[int, list[tuple[int, int]]]:
         keep.setdefault((v // step, u // step), (v - r, u - r))
     corners = [c for c in sorted(keep.values()) if c[0] >= 0 and c[1] >= 0
                and mask[c[0]:c[0] + side, c[1]:c[1] + side].all()]
-    if len(corners) > MAX_WINDOWS:
-        corners = [corners[int(k)] for k in np.linspace(0, len(corners) - 1, MAX_WINDOWS).round()]
+    if len(corners) > max_windows:
+        corners = [corners[int(k)] for k in np.linspace(0, len(corners) - 1, max_windows).round()]
     return side, corners
 
 
@@ -161,25 +162,41 @@ def soil_classes(state: RunState) -> SoilClasses:
     return SoilClasses(out, wname, clf.classes, info, note)
 
 
-def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray) -> SegmentClass:
-    """The CNN's class of the image area m ((H, W) bool): square windows wholly inside it, probabilities
-    averaged."""
+def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray,
+                max_windows: int = MAX_WINDOWS) -> SegmentClass:
+    """The CNN's class of the image area m ((H, W) bool): up to max_windows square windows wholly inside it,
+    probabilities averaged."""
+    sc, crops = _unclassified(img, name, polygon, m, max_windows)
+    return _with_probabilities(sc, clf, clf.probabilities(crops)) if crops else sc
+
+
+def _unclassified(img: np.ndarray, name: str, polygon: list, m: np.ndarray,
+                  max_windows: int) -> tuple[SegmentClass, list[np.ndarray]]:
+    """(the segment without a class yet, with its image box, window count and size, or the note why it has
+    none; its window crops)."""
     if not m.any():
-        return SegmentClass(name, polygon, None, None, None, note="not in the camera's view")
+        return SegmentClass(name, polygon, None, None, None, note="not in the camera's view"), []
     box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
            int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
-    side, corners = _windows(m)
+    side, corners = _windows(m, max_windows)
     if not corners:
         return SegmentClass(name, polygon, None, None, None, image_box=box,
-                            note=f"too small in the image (largest square {max(side, 0)} px)")
-    probs = clf.probabilities([img[v:v + side, u:u + side] for v, u in corners]).mean(0)
-    c = int(probs.argmax())
-    return SegmentClass(name, polygon, clf.classes[c], float(probs[c]),
-                        {n: float(v) for n, v in zip(clf.classes, probs)}, len(corners), side, box)
+                            note=f"too small in the image (largest square {max(side, 0)} px)"), []
+    return (SegmentClass(name, polygon, None, None, None, len(corners), side, box),
+            [img[v:v + side, u:u + side] for v, u in corners])
+
+
+def _with_probabilities(sc: SegmentClass, clf, probs: np.ndarray) -> SegmentClass:
+    """The segment with the class of its windows' (K, classes) probabilities, averaged."""
+    mean = probs.mean(0)
+    c = int(mean.argmax())
+    return replace(sc, cnn_class=clf.classes[c], cnn_confidence=float(mean[c]),
+                   probabilities={n: float(v) for n, v in zip(clf.classes, mean)})
 
 
 FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its footprint's median is not that ground
 FOOTPRINT_GROW_M = (0.0, 0.1, 0.2, 0.4)  # m: the cut, else the ground this far around it
+FOOTPRINT_WINDOWS = 8    # windows a dig's ground is classified from (a swell, not a segment's report)
 
 
 def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
@@ -227,15 +244,21 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
         # the points sample the pixels sparsely where the ground is far: close the gaps, keep inside the edge
         return binary_erosion(binary_closing(m, iterations=2), iterations=EDGE_PX) if sel.any() else m
 
-    out = {}
+    out, crops = {}, {}
     for k, cells in footprints.items():
         # where a pile or the trench's own wall hides the cut, the ground around it (a layer is wider than a cut)
         for grow in FOOTPRINT_GROW_M:
             near = cells if grow == 0 else binary_dilation(cells, iterations=max(int(round(grow / grid.cell)), 1))
-            sc = _classified(clf, img, f"dig {k}" + (f" (within {grow} m)" if grow else ""), [], area(near))
-            if sc.cnn_class is not None:
+            out[k], crops[k] = _unclassified(img, f"dig {k}" + (f" (within {grow} m)" if grow else ""), [],
+                                             area(near), FOOTPRINT_WINDOWS)
+            if crops[k]:
                 break
-        out[k] = sc
+    todo = [k for k in out if crops[k]]
+    if todo:   # one batch for every dig's windows
+        probs = clf.probabilities([c for k in todo for c in crops[k]])
+        at = np.cumsum([0] + [len(crops[k]) for k in todo])
+        for n, k in enumerate(todo):
+            out[k] = _with_probabilities(out[k], clf, probs[at[n]:at[n + 1]])
     return out, None
 
 

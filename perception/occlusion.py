@@ -41,17 +41,22 @@ class CameraModel:
     height: int | None
     max_range: float = np.inf
 
-    def in_view(self, points: np.ndarray) -> np.ndarray:
-        """(N,) bool: which (N,3) world points (m) fall inside the image and the range (all, without intrinsics)."""
-        d = np.asarray(points, float) - self.origin
-        ok = np.linalg.norm(d, axis=1) <= self.max_range
-        if self.K is None or self.width is None or self.height is None:
-            return ok
-        c = d @ self.R  # optical frame
+    def pixels(self, points: np.ndarray, min_depth_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((N,) u, (N,) v px, pixel centres at integers; (N,) bool: deeper than min_depth_m in front of the
+        camera) of (N,3) world points (m). Needs the intrinsics."""
+        c = (np.asarray(points, float) - self.origin) @ self.R  # optical frame
         with np.errstate(divide="ignore", invalid="ignore"):
             u = self.K[0, 0] * c[:, 0] / c[:, 2] + self.K[0, 2]
             v = self.K[1, 1] * c[:, 1] / c[:, 2] + self.K[1, 2]
-        return ok & (c[:, 2] > 0) & (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
+        return u, v, c[:, 2] > min_depth_m
+
+    def in_view(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which (N,3) world points (m) fall inside the image and the range (all, without intrinsics)."""
+        ok = np.linalg.norm(np.asarray(points, float) - self.origin, axis=1) <= self.max_range
+        if self.K is None or self.width is None or self.height is None:
+            return ok
+        u, v, front = self.pixels(points)
+        return ok & front & (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
 
 
 def surface_triangles(grid: Grid, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -323,9 +328,8 @@ def overflow_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, capaci
     previous map ((ny, nx) m, both), the bank part loosened by `swell`, beyond its heaped capacity (0 when it
     fits). loose: (ny, nx) m of loose soil on top of the previous map (an earlier spill), which does not swell
     again when it is dug."""
-    cut = cut_cells(prev, envelope, min_cut_m)
-    bulk = float(swept_loose_m3(prev, envelope, cell_area, swell, min_cut_m, loose).sum())
-    return max(bulk - capacity_m3, 0.0), float(cut.sum() * cell_area)
+    swept = swept_loose_m3(prev, envelope, cell_area, swell, min_cut_m, loose)
+    return max(float(swept.sum()) - capacity_m3, 0.0), float((swept > 0).sum() * cell_area)
 
 
 def swept_loose_m3(prev: np.ndarray, envelope: np.ndarray, cell_area: float, swell: float,

@@ -12,8 +12,6 @@ ground the bucket dug where no camera saw it rebuilt from the recorded trajector
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from models import MATERIALS_YAML
@@ -26,7 +24,7 @@ from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW,
                                   UNKNOWN, WALL_READING, CameraModel, add_fallback, classify_unseen, coarse_surface,
-                                  cut_cells, fill_dropouts, fuse, overflow_m3, path_stations, plane_fill,
+                                  cut_cells, fill_dropouts, fuse, path_stations, plane_fill,
                                   settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, station_spills,
                                   swept_envelope, swept_loose_m3, tip_height_sigma, wall_readings, without_cells)
 from perception.volume import mean_variance
@@ -403,9 +401,8 @@ def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarr
     spilled_at: dict[int, float] = {}
     loose = np.nan_to_num(loose)
     for k, (env, tip, swell) in enumerate(digs):
-        s, _ = overflow_m3(ground, env, grid.cell ** 2, capacity_m3, swell, loose=loose)
-        spill += s
         swept = swept_loose_m3(ground, env, grid.cell ** 2, swell, loose=loose)
+        spill += max(float(swept.sum()) - capacity_m3, 0.0)   # overflow_m3's spill
         own = path_stations(grid, swept > 0, tip[:, :2], STATION_M)
         spilled_at.update({b + k * _STATIONS_PER_DIG: v for b, v in station_spills(swept, own, capacity_m3).items()})
         with np.errstate(invalid="ignore"):
@@ -432,6 +429,7 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
     fell back to the default."""
     import yaml
 
+    from perception.map5d import load_material_table
     from pipeline.soil_classes import footprint_classes
     cfg = state.cfg
     given = [i for i, e in envelopes.items() if e is not None]
@@ -442,12 +440,10 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
                 for i in given}
     classes, why = footprint_classes(state, {i: f for i, f in feet.items() if f.any()})
     path = cfg.materials or MATERIALS_YAML
-    try:
-        table = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise RecordingError(f"{path}: cannot read the material table ({exc.__class__.__name__})") from None
-    if not isinstance(table, dict) or not all(isinstance(v, dict) for v in table.values()):
-        raise RecordingError(f"{path}: the material table must map each material name to its fields")
+    try:   # the 5D map's reader: a mapping of names to fields
+        table = load_material_table(path)
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise RecordingError(f"{path}: cannot read the material table ({' '.join(str(exc).split())})") from None
     out, missed = {}, []
     for i in given:
         sc = classes.get(i)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.contract import STEREO_FRAME, STEREO_IMAGE, STEREO_INFO, TF_STATIC, WORLD
+from perception.occlusion import CameraModel
 from perception.volume import polygon_mask
 from pipeline.recording import RecordingError, iter_messages
 from pipeline.state import RunState, SegmentClass, SoilClasses
@@ -94,10 +95,8 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
         for s in np.linspace(0, 1, 16, endpoint=False):
             pts.append(a + s * (b - a))
     p = np.column_stack([np.array(pts), np.full(len(pts), z)])
-    c = (p - t) @ R            # optical frame: R is world <- optical
-    if (c[:, 2] <= 0.05).any():
-        return None
-    return np.column_stack([K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2], K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]])
+    u, v, front = CameraModel(t, R, K, None, None).pixels(p, 0.05)   # R is world <- optical
+    return np.column_stack([u, v]) if front.all() else None
 
 
 def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS) -> tuple[int, list[tuple[int, int]]]:
@@ -224,13 +223,9 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got
     h, w = img.shape[:2]
-    c = (ref.points - t) @ R       # optical frame: R is world <- optical
-    front = c[:, 2] > 0.05
-    u = np.full(len(c), -1, np.int64)
-    v = u.copy()
-    # pixel centres at integers, as the cameras cast them (CameraModel.in_view)
-    u[front] = np.floor(K[0, 0] * c[front, 0] / c[front, 2] + K[0, 2] + 0.5).astype(np.int64)
-    v[front] = np.floor(K[1, 1] * c[front, 1] / c[front, 2] + K[1, 2] + 0.5).astype(np.int64)
+    pu, pv, front = CameraModel(t, R, K, w, h).pixels(ref.points, 0.05)
+    u = np.where(front, np.floor(np.nan_to_num(pu) + 0.5), -1).astype(np.int64)   # pixel centres at integers
+    v = np.where(front, np.floor(np.nan_to_num(pv) + 0.5), -1).astype(np.int64)
     on_image = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     grid = state.region.grid
     j, i, inside = cell_index(grid, ref.points[:, :2])

@@ -991,7 +991,7 @@ def test_dig_swells_from_the_class_probabilities(monkeypatch, tmp_path):
     assert got[0] == (0.25, "soil class soil (1.00)") or np.isclose(got[0][0], 0.25)
     from pipeline.recording import RecordingError
     for bad in (["sand"], {"sand": 1.12}):
-        with pytest.raises(RecordingError, match="material table must map"):
+        with pytest.raises(RecordingError, match="cannot read the material table"):
             _swells_with(monkeypatch, {"sand": 1.0}, table=bad, tmp_path=tmp_path)
 
 

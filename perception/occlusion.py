@@ -50,6 +50,20 @@ class CameraModel:
             v = self.K[1, 1] * c[:, 1] / c[:, 2] + self.K[1, 2]
         return u, v, c[:, 2] > min_depth_m
 
+    def footprint_px(self, centres: np.ndarray, cell: float) -> np.ndarray:
+        """(N,) area in px² of the horizontal square cells of side `cell` m centred at (N,3) world points, as
+        the image sees them (their projected corners); +inf without intrinsics, 0 behind the camera."""
+        c = np.asarray(centres, float)
+        if self.K is None:
+            return np.full(len(c), np.inf)
+        h = cell / 2.0
+        corners = [c + np.array([dx, dy, 0.0]) for dx, dy in ((-h, -h), (h, -h), (h, h), (-h, h))]
+        uv = [self.pixels(k, 1e-6) for k in corners]
+        u, v = np.stack([q[0] for q in uv]), np.stack([q[1] for q in uv])
+        area = 0.5 * np.abs(sum(u[i] * v[(i + 1) % 4] - u[(i + 1) % 4] * v[i] for i in range(4)))
+        front = np.logical_and.reduce([q[2] for q in uv])
+        return np.where(front, np.nan_to_num(area), 0.0)
+
     def in_view(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: which (N,3) world points (m) fall inside the image and the range (all, without intrinsics)."""
         ok = np.linalg.norm(np.asarray(points, float) - self.origin, axis=1) <= self.max_range
@@ -204,7 +218,7 @@ def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top:
                    tol_m: float | None = None, iters: int = 12) -> np.ndarray:
     """(K,) the highest ground (m) each of the `cells` (ny, nx bool, K of them) can have and still be hidden from
     the camera: the sight line over what hid it, found by bisection between z_top (K,) and depth_m below it
-    (z_top where even that is hidden). A shadow's ground lies below it."""
+    (z_top where even that is hidden, or where nothing hides depth_m below it). A shadow's ground lies below it."""
     g = seen.grid
     X, Y = g.centres()
     sc = _blocker_scene(seen, blockers)
@@ -220,12 +234,14 @@ def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top:
         rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
         return sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < r - tol
 
-    top_hidden = hidden(hi)
-    for _ in range(iters):  # invariant: lo hidden, hi visible (where the top is visible)
+    # z_top where even that is hidden, and where nothing hides even depth_m below it: such a cell went unseen
+    # for another reason (a dropout), and no sight line bounds it
+    free = hidden(hi) | ~hidden(lo)
+    for _ in range(iters):  # invariant: lo hidden, hi visible (where neither is free)
         mid = 0.5 * (lo + hi)
         h = hidden(mid)
         lo, hi = np.where(h, mid, lo), np.where(h, hi, mid)
-    return np.where(top_hidden, z_top, lo)
+    return np.where(free, z_top, lo)
 
 
 def fill_dropouts(seen: HeightGrid, why: np.ndarray, max_hole_cells: int,

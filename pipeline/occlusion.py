@@ -302,7 +302,7 @@ def occlusion(state: RunState) -> Occlusion:
             if cap.index in raw_of:
                 _complete_reference(ref, ref_labels, raw_of[cap.index], swept0, roi)
         if cfg.reference_plane:
-            _plane_cells(ref, ref_labels, roi, ceiling, cam0.origin[:2])
+            _plane_cells(ref, ref_labels, roi, ceiling, cam0)
     ground0 = ref.mean.copy()
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     pending_digs: list[tuple] = []  # and each one's (envelope, tip path (K,3) m)
@@ -499,18 +499,29 @@ def _carry_reference(ref: HeightGrid, roi: np.ndarray, digs: dict[int, Occlusion
             od.labels[c] = CARRIED
 
 
-def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, camera_xy) -> None:
+def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, cam: CameraModel) -> None:
     """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
     through the ground around them, but never above the sight line over what hid them (ceiling(cells, z) ->
-    the highest hidden ground: behind a step the plane of both levels would stand too high) (PLANE)."""
+    the highest hidden ground: behind a step the plane of both levels would stand too high) where the camera
+    would have sampled them at the plane's height (PLANE)."""
     known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
     patch = roi & (ref_labels == UNKNOWN)
-    done = plane_fill(ref, patch, known, far_from=camera_xy)
+    done = plane_fill(ref, patch, known, far_from=cam.origin[:2])
     if ceiling is not None and done.any():
-        ref.mean[done] = np.fmin(ref.mean[done], ceiling(done, ref.mean[done]))
+        # A cell smaller in the image than a pixel can fall between the pixels' rays: its being unseen is no
+        # evidence that anything hid it, and the sight line over its nearer neighbours would only lower it (a
+        # camera 0.2 m above the ground 3 m away: such cells took the ceiling 43 mm under their plane, whose
+        # error was -1.6 mm over the cut cells)
+        X, Y = ref.grid.centres()
+        sampled = np.zeros_like(done)
+        sampled[done] = cam.footprint_px(np.stack([X[done], Y[done], ref.mean[done]], 1),
+                                         ref.grid.cell) >= SAMPLED_PX
+        if sampled.any():
+            ref.mean[sampled] = np.fmin(ref.mean[sampled], ceiling(sampled, ref.mean[sampled]))
     ref_labels[done] = PLANE
 
 
+SAMPLED_PX = 1.0  # px²: a visible cell covering at least this much of the image shows up in a capture
 DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut takes a later view's reading
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
 

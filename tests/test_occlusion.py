@@ -351,6 +351,56 @@ def test_a_patch_no_view_showed_takes_the_plane_of_the_ground_around_it_not_the_
     assert hg.filled[hidden].all() and not hg.filled[~hidden].any()
 
 
+def test_a_cells_footprint_in_the_image_is_its_projected_area():
+    h, f, cell = 2.0, 300.0, 0.02
+    origin = np.array([0.0, 0.0, h])
+    K = np.array([[f, 0, 319.5], [0, f, 179.5], [0, 0, 1]])
+    down = CameraModel(origin, optical_frame(origin, np.array([0.0, 0.0, 0.0]), 0.0), K, 640, 360)
+    below = np.array([[0.0, 0.0, 0.0]])
+    assert down.footprint_px(below, cell)[0] == pytest.approx((f * cell / h) ** 2, rel=1e-6)
+    # seen at a grazing angle a cell covers less of the image: its projected solid angle, sin(e) A / r^2
+    low = np.array([0.0, 0.0, 0.2])
+    ahead = CameraModel(low, optical_frame(low, np.array([3.0, 0.0, 0.0]), 0.0), K, 640, 360)
+    r = np.hypot(3.0, 0.2)
+    assert ahead.footprint_px(np.array([[3.0, 0.0, 0.0]]), cell)[0] == pytest.approx(
+        cell ** 2 * (0.2 / r) / r ** 2 * f * f, rel=0.02)
+    assert ahead.footprint_px(np.array([[-3.0, 0.0, 0.0]]), cell)[0] == 0.0          # behind the camera
+    assert np.isinf(CameraModel(low, ahead.R, None, None, None).footprint_px(below, cell)).all()
+
+
+@pytest.mark.parametrize("focal_px, lowered", [(300.0, False), (3000.0, True)])
+def test_the_sight_line_lowers_an_unseen_patch_only_where_the_camera_would_have_sampled_it(focal_px, lowered):
+    """A camera 0.2 m above flat ground, 3 m away: its cells cover 0.27 px² at 300 px of focal length. A patch
+    that no pixel sampled there was hidden by nothing, yet the sight line over its nearer rim took its far end
+    14 mm under the ground (side_low_layer, held out: cells of the reference plane 28 mm low where the bucket
+    later cut, -0.0084 m³). At 3000 px the same cells cover 27 px²: unseen, they must lie below that line."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import PLANE, shadow_ceiling
+    g = Grid.covering(2.4, 3.6, -0.4, 0.4, 0.02)
+    X, Y = g.centres()
+    patch = (np.abs(X - 3.0) < 0.1) & (np.abs(Y) < 0.1)
+    origin = np.array([0.0, 0.0, 0.2])
+    K = np.array([[focal_px, 0, 319.5], [0, focal_px, 179.5], [0, 0, 1]])
+    cam = CameraModel(origin, optical_frame(origin, np.array([3.0, 0.0, 0.0]), 0.0), K, 640, 360)
+    mean = np.where(patch, np.nan, 0.0)
+    raw = HeightGrid(g, mean.copy(), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    ref = HeightGrid(g, mean.copy(), raw.count.copy(), raw.var.copy())
+    labels = np.where(patch, UNKNOWN, 0)
+    roi = np.ones(patch.shape, bool)
+    near = [(np.array([[0.1, -2, 0], [2.41, -2, 0], [2.41, 2, 0], [0.1, 2, 0]], float),
+             np.array([[0, 1, 2], [0, 2, 3]]))]            # the ground between the camera and the grid
+    occ_stage._plane_cells(ref, labels, roi, lambda cells, z: shadow_ceiling(raw, cells, cam, z, near, tol_m=0.08),
+                           cam)
+    assert (labels[patch] == PLANE).all()
+    # without the ground in front nothing hides these cells at any depth: no sight line bounds them
+    assert np.allclose(shadow_ceiling(raw, patch, cam, np.zeros(patch.sum()), tol_m=0.08), 0.0)
+    far = patch & (X > 3.06)
+    if lowered:   # under the line over the patch's near rim, 0.2 m over 3 m: 4 mm at 0.06 m behind it
+        assert ref.mean[far].max() < -0.003 and ref.mean[patch].min() > -0.02
+    else:
+        assert np.abs(ref.mean[patch]).max() < 1e-6
+
+
 def test_soil_fallen_behind_the_bucket_is_added_to_the_rebuilt_floor_as_the_seen_floor_shows_it():
     from perception.heightmap import HeightGrid
     from perception.occlusion import SEEN, add_fallback

@@ -39,11 +39,13 @@ STAGES: tuple[Stage, ...] = (
     Stage("region", reading.dig_region),
     Stage("captures", reading.captures),
     Stage("registration", registration.registrations),
+    # the bucket's loads before the occlusion stage: where the soil class of a cut is unknown, the load of a dig
+    # whose bucket did not fill tells the swell of its spill (occlusion.bucket_swells)
+    Stage("bucket_scans", bucket.bucket_scans, view=bucket.view_bucket_scans),
+    Stage("bucket_volumes", bucket.bucket_volumes, view=bucket.view_bucket_volumes),
     Stage("occlusion", occlusion.occlusion, view=occlusion.view_occlusion),
     Stage("ground", ground.ground_volumes, view=ground.view_ground),
     Stage("soil_classes", soil_classes.soil_classes),
-    Stage("bucket_scans", bucket.bucket_scans, view=bucket.view_bucket_scans),
-    Stage("bucket_volumes", bucket.bucket_volumes, view=bucket.view_bucket_volumes),
     Stage("calibration", calibration.calibration, view=calibration.view_calibration),
     Stage("map5d", map5d.map5d, view=map5d.view_map5d),
     # new estimation stages (occlusion fill, ...) go here

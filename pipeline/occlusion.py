@@ -279,8 +279,6 @@ def occlusion(state: RunState) -> Occlusion:
         return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
-    swells = dig_swells(state, {i: e[0] for i, e in swept_envs.items()}, raw_ref.mean, notes) \
-        if sweep is not None and cfg.fallback_radius_m > 0 else {}
 
     def in_world(cap: Capture) -> np.ndarray:
         T = state.registration[cap.index].result.transform
@@ -304,6 +302,8 @@ def occlusion(state: RunState) -> Occlusion:
         if cfg.reference_plane:
             _plane_cells(ref, ref_labels, roi, ceiling, cam0)
     ground0 = ref.mean.copy()
+    swells = dig_swells(state, {i: e[0] for i, e in swept_envs.items()}, raw_ref.mean, notes, ground0,
+                        sweep.bucket.heaped_m3) if sweep is not None and cfg.fallback_radius_m > 0 else {}
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     pending_digs: list[tuple] = []  # and each one's (envelope, tip path (K,3) m)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
@@ -420,13 +420,46 @@ DEFAULT_SWELL = 0.3        # loose / bank - 1 of the natural grounds in models/m
 MAX_SWELL_SPREAD = 0.03
 
 
+BUCKET_FULL = 0.98   # of the heaped capacity: a load measured this full may have spilled, and tells no swell
+MIN_BANK_M3 = 0.005  # m³: a smaller swept bank tells no swell (the two volumes' errors over a small ratio)
+
+
+def bucket_swells(state: RunState, envelopes: dict[int, np.ndarray | None], ground: np.ndarray,
+                  capacity_m3: float) -> dict[int, tuple[float, np.ndarray]]:
+    """Per dig whose load the bucket camera measured under BUCKET_FULL of the heaped capacity (nothing spilled):
+    (its loose volume over the bank its path swept out of `ground` ((ny, nx) m, the ground before the first dig)
+    as the digs before it left it, - 1; the (x, y) m centroid of that cut). The paper's indirect volume against
+    the direct one, dig by dig: the swell of what the bucket took."""
+    bv = state.bucket_volumes
+    out: dict[int, tuple[float, np.ndarray]] = {}
+    if bv is None or not bv.digs:
+        return out
+    grid = state.region.grid
+    X, Y = grid.centres()
+    ground = ground.copy()
+    for i in sorted(envelopes):
+        env = envelopes[i]
+        if env is None:
+            continue
+        bank = swept_loose_m3(ground, env, grid.cell ** 2, 0.0, min_cut_m=0.0)
+        est = bv.digs.get(i)
+        v, b = (est.volume_m3 if est is not None else None), float(bank.sum())
+        if v is not None and b >= MIN_BANK_M3 and v < BUCKET_FULL * capacity_m3 and 0.0 <= v / b - 1.0 <= 1.0:
+            w = bank / b
+            out[i] = (v / b - 1.0, np.array([float((w * X).sum()), float((w * Y).sum())]))
+        ground = np.fmin(ground, env)
+    return out
+
+
 def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], reference: np.ndarray,
-               notes: list[str]) -> dict[int, tuple[float, str]]:
+               notes: list[str], ground: np.ndarray | None = None,
+               capacity_m3: float | None = None) -> dict[int, tuple[float, str]]:
     """Per dig, (the swell of the ground it dug: loose / bank - 1, where it came from): MonitorConfig.swell
     where given; else the material table's swell averaged over the soil CNN's class probabilities of the
     ground the bucket cut, as the reference image shows it (pipeline.soil_classes.footprint_classes), where
-    the classes agree on it (spread <= MAX_SWELL_SPREAD); else DEFAULT_SWELL. Appends a note where some digs
-    fell back to the default."""
+    the classes agree on it (spread <= MAX_SWELL_SPREAD); else, with the ground before the digs and the
+    bucket's heaped capacity, the swell measured from the load of the nearest dig whose bucket did not fill
+    (bucket_swells); else DEFAULT_SWELL. Appends a note where some digs fell back to the default."""
     import yaml
 
     from perception.map5d import load_material_table
@@ -472,7 +505,27 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
                 reason = (f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell "
                           f"{mean:.2f} ± {spread:.2f}")
         out[i] = (DEFAULT_SWELL, f"default ({reason})")
-        missed.append(f"dig {i}")
+        missed.append(i)
+    measured = bucket_swells(state, envelopes, ground, capacity_m3) if missed and ground is not None else {}
+    known = [v["swell"] - 1.0 for v in table.values() if isinstance(v, dict)
+             and isinstance(v.get("swell"), (int, float)) and 1.0 <= v["swell"] <= 5.0]
+    if measured and known:
+        # a cut too small in the image (a camera low over the ground sees it as a sliver a few pixels high),
+        # or one the classes leave unsure: the nearest cut whose load the bucket camera measured, within the
+        # swells the material table knows (a bank a few mm off over a shallow cut moves the ratio by 0.2)
+        lo, hi = min(known), max(known)
+        measured = {j: (min(max(sw, lo), hi), c) for j, (sw, c) in measured.items()}
+        js = sorted(measured)
+        at = np.array([measured[j][1] for j in js])
+        for i in missed:
+            foot = feet.get(i)
+            X, Y = state.region.grid.centres()
+            c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
+            j = js[int(np.argmin(np.hypot(*(at - c).T)))]
+            why = out[i][1].removeprefix("default (").removesuffix(")")
+            out[i] = (measured[j][0], f"bucket load of dig {j} (no soil class: {why})")
+        missed = []
+    missed = [f"dig {i}" for i in missed]
     if missed:
         notes.append(f"the swell of the spilled soil is the default {DEFAULT_SWELL} for "
                      f"{', '.join(missed)} (occlusion.digs[].swell_source says why)")

@@ -1045,6 +1045,63 @@ def test_dig_swells_from_the_class_probabilities(monkeypatch, tmp_path):
             _swells_with(monkeypatch, {"sand": 1.0}, table=bad, tmp_path=tmp_path)
 
 
+def _loads_state(loads: dict[int, float | None]):
+    """A 1 m x 1 m region of 2 cm cells on flat ground at z = 0, and the bucket camera's loose volume per dig."""
+    from types import SimpleNamespace
+
+    from pipeline.state import BucketEstimate, BucketVolumes, MonitorConfig
+    g = Grid(0.01, 0.01, 0.02, 50, 50)
+    digs = {i: BucketEstimate(i, None if v is None else SimpleNamespace(volume_m3=v), None) for i, v in loads.items()}
+    return SimpleNamespace(cfg=MonitorConfig(), region=SimpleNamespace(grid=g, roi=np.ones((50, 50), bool)),
+                           bucket_volumes=BucketVolumes(digs, "bucket.stl")), g
+
+
+def _cut(g, x0, x1, y0, y1, z):
+    X, Y = g.centres()
+    return np.where((X > x0) & (X < x1) & (Y > y0) & (Y < y1), z, np.nan)
+
+
+def test_a_load_that_did_not_fill_the_bucket_tells_the_swell_of_what_it_dug():
+    """Bank swept from the ground the digs before left, against the bucket camera's loose volume. A full bucket
+    (it may have spilled), a load the camera did not measure and a tiny bank tell none."""
+    capacity = 0.0332
+    state, g = _loads_state({0: 0.028, 1: 0.0330, 2: 0.0275, 3: None, 4: 0.001})
+    envs = {0: _cut(g, 0.0, 0.5, 0.0, 0.5, -0.1),      # 0.025 m³ bank
+            1: _cut(g, 0.5, 1.0, 0.0, 0.5, -0.12),     # 0.030 m³ bank, a full bucket
+            2: _cut(g, 0.0, 0.5, 0.0, 0.5, -0.2),      # the same trench again: 0.025 m³ more, not 0.05
+            3: _cut(g, 0.0, 0.5, 0.5, 1.0, -0.1), 4: _cut(g, 0.5, 0.6, 0.5, 0.6, -0.1), 5: None}
+    got = occ_stage.bucket_swells(state, envs, np.zeros((50, 50)), capacity)
+    assert set(got) == {0, 2}
+    assert got[0][0] == pytest.approx(0.028 / 0.025 - 1) and got[2][0] == pytest.approx(0.0275 / 0.025 - 1)
+    assert np.allclose(got[0][1], [0.25, 0.25], atol=0.011)
+
+
+def test_a_cut_without_a_soil_class_takes_the_swell_of_the_nearest_measured_load(monkeypatch):
+    """A camera low over the ground sees a cut as a sliver a few pixels high: no class. The swell of its spill
+    then comes from the nearest dig whose bucket did not fill, and no default note is left."""
+    from pipeline import soil_classes
+    monkeypatch.setattr(soil_classes, "footprint_classes",
+                        lambda state, feet: ({}, "too small in the image (largest square 3 px)"))
+    state, g = _loads_state({0: 0.028, 1: 0.0333, 2: 0.0325})
+    envs = {0: _cut(g, 0.0, 0.5, 0.0, 0.5, -0.1), 1: _cut(g, 0.0, 0.5, 0.0, 0.5, -0.2),
+            2: _cut(g, 0.5, 1.0, 0.5, 1.0, -0.1)}
+    notes = []
+    got = occ_stage.dig_swells(state, envs, np.zeros((50, 50)), notes, np.zeros((50, 50)), 0.0332)
+    assert got[1][0] == pytest.approx(0.12) and got[1][1].startswith("bucket load of dig 0 (no soil class: too small")
+    assert got[0][0] == pytest.approx(0.12) and got[2][0] == pytest.approx(0.30)
+    assert not notes
+    # without the ground before the digs (or any measured load) the default stays, with its note
+    got = occ_stage.dig_swells(state, envs, np.zeros((50, 50)), notes)
+    assert got[1][0] == occ_stage.DEFAULT_SWELL and len(notes) == 1
+    # a ratio beyond every swell of the material table (a bank read a few mm shallow) is held to its range
+    state, g = _loads_state({0: 0.0375, 1: 0.0251})
+    got = occ_stage.dig_swells(state, {0: envs[0], 1: envs[2]}, np.zeros((50, 50)), [], np.zeros((50, 50)), 0.05)
+    from models import MATERIALS_YAML
+    from perception.map5d import load_material_table
+    swells = [m["swell"] - 1.0 for m in load_material_table(MATERIALS_YAML).values()]
+    assert got[0][0] == pytest.approx(max(swells)) and got[1][0] == pytest.approx(min(swells))
+
+
 def test_a_pile_in_front_of_the_cut_does_not_choose_its_swell(occlusion_run):
     """occlusion.yaml: a soil pile stands between the camera and the natural ground dug, and the cuts are too
     small in the image to classify alone (the ground around them is taken); the image area is the pixels of the

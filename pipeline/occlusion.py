@@ -420,6 +420,7 @@ DEFAULT_SWELL = 0.3        # loose / bank - 1 of the natural grounds in models/m
 MAX_SWELL_SPREAD = 0.03
 
 
+LIKELY_CLASS = 0.1   # a class this probable bounds the swell that a dig's measured load can give it
 BUCKET_FULL = 0.98   # of the heaped capacity: a load measured this full may have spilled, and tells no swell
 MIN_BANK_M3 = 0.005  # m³: a smaller swept bank tells no swell (the two volumes' errors over a small ratio)
 
@@ -459,7 +460,7 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
     ground the bucket cut, as the reference image shows it (pipeline.soil_classes.footprint_classes), where
     the classes agree on it (spread <= MAX_SWELL_SPREAD); else, with the ground before the digs and the
     bucket's heaped capacity, the swell measured from the load of the nearest dig whose bucket did not fill
-    (bucket_swells); else DEFAULT_SWELL. Appends a note where some digs fell back to the default."""
+    (bucket_swells), within the swells of its likely classes (or of the table); else DEFAULT_SWELL. Appends a note where some digs fell back to the default."""
     import yaml
 
     from perception.map5d import load_material_table
@@ -478,6 +479,7 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
     except (OSError, ValueError, yaml.YAMLError) as exc:
         raise RecordingError(f"{path}: cannot read the material table ({' '.join(str(exc).split())})") from None
     out, missed = {}, []
+    allowed: dict[int, tuple[float, float] | None] = {}   # the swells an unsure dig's likely classes span
     for i in given:
         sc = classes.get(i)
         if sc is None or sc.cnn_class is None:
@@ -504,6 +506,8 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
                     continue
                 reason = (f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell "
                           f"{mean:.2f} ± {spread:.2f}")
+                likely = sw[p >= LIKELY_CLASS]
+                allowed[i] = (float(likely.min()), float(likely.max())) if len(likely) else None
         out[i] = (DEFAULT_SWELL, f"default ({reason})")
         missed.append(i)
     measured = bucket_swells(state, envelopes, ground, capacity_m3) if missed and ground is not None else {}
@@ -513,8 +517,7 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
         # a cut too small in the image (a camera low over the ground sees it as a sliver a few pixels high),
         # or one the classes leave unsure: the nearest cut whose load the bucket camera measured, within the
         # swells the material table knows (a bank a few mm off over a shallow cut moves the ratio by 0.2)
-        lo, hi = min(known), max(known)
-        measured = {j: (min(max(sw, lo), hi), c) for j, (sw, c) in measured.items()}
+        table_range = (min(known), max(known))
         js = sorted(measured)
         at = np.array([measured[j][1] for j in js])
         for i in missed:
@@ -522,8 +525,9 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
             X, Y = state.region.grid.centres()
             c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
             j = js[int(np.argmin(np.hypot(*(at - c).T)))]
+            lo, hi = allowed.get(i) or table_range   # where the classes are unsure, the swells they allow
             why = out[i][1].removeprefix("default (").removesuffix(")")
-            out[i] = (measured[j][0], f"bucket load of dig {j} (no soil class: {why})")
+            out[i] = (min(max(measured[j][0], lo), hi), f"bucket load of dig {j} (no soil class: {why})")
         missed = []
     missed = [f"dig {i}" for i in missed]
     if missed:

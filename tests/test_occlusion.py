@@ -1100,6 +1100,14 @@ def test_a_cut_without_a_soil_class_takes_the_swell_of_the_nearest_measured_load
     from perception.map5d import load_material_table
     swells = [m["swell"] - 1.0 for m in load_material_table(MATERIALS_YAML).values()]
     assert got[0][0] == pytest.approx(max(swells)) and got[1][0] == pytest.approx(min(swells))
+    # classes that disagree (the mixture 0.20 against natural ground 2 0.30) bound it to the swells they allow
+    from pipeline.state import SegmentClass
+    p = {"sand_soil_mixture": 0.52, "natural_ground_2": 0.45, "sand": 0.03}
+    monkeypatch.setattr(soil_classes, "footprint_classes", lambda state, feet: (
+        {i: SegmentClass(f"dig {i}", [], "sand_soil_mixture", 0.52, p) for i in feet}, None))
+    state, g = _loads_state({0: 0.0345})
+    got = occ_stage.dig_swells(state, {0: envs[0]}, np.zeros((50, 50)), [], np.zeros((50, 50)), 0.05)
+    assert got[0][0] == pytest.approx(0.30) and "leaves the swell" in got[0][1]
 
 
 def test_a_pile_in_front_of_the_cut_does_not_choose_its_swell(occlusion_run):

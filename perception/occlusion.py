@@ -121,8 +121,10 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
     return out
 
 
-def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray, max_layer_m: float = None) -> np.ndarray:
-    """(ny, nx) bool: the known cells measured more than max_layer_m (default FALLBACK_MAX_M) above the highest
+def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,
+                  max_layer_m: float | np.ndarray | None = None) -> np.ndarray:
+    """(ny, nx) bool: the known cells measured more than max_layer_m (m, or (ny, nx) m per cell; default
+    FALLBACK_MAX_M) above the highest
     point of the bucket's lowest pass over them (lowest_pass_top, m: swept_envelope's `highest`, +inf where the
     bucket cut only part of a cell, NaN where it never passed). The bucket cut all of such a cell and no more
     than that layer fell back on it, so its points are not its floor but a wall's: seen from above at an

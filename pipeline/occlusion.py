@@ -254,7 +254,7 @@ def occlusion(state: RunState) -> Occlusion:
         return out
 
     def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None,
-                  lowest_pass_top=None):
+                  lowest_pass_top=None, wall_top=None):
         """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
         unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass over each cell it cut whole: a
         cell measured far above it holds a wall's points, not its ground (perception.occlusion.wall_readings);
@@ -262,7 +262,7 @@ def occlusion(state: RunState) -> Occlusion:
         raw = seen_heights(state, points, cam) if raw is None else raw
         wall = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
-            wall = roi & wall_readings(raw, lowest_pass_top)
+            wall = roi & wall_readings(raw, lowest_pass_top, wall_top)
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
@@ -339,18 +339,24 @@ def occlusion(state: RunState) -> Occlusion:
             with np.errstate(invalid="ignore"):
                 top = np.where(cut | np.isnan(swept_hi), swept_hi,
                                np.fmax(swept_hi, np.where(np.isfinite(prev), prev, -np.inf)))
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), no_fill, raw_of[cap.index],
-                                 top)
-        fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
-        blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
-                            None if pending is None else pending.copy())
-        if pending is not None and cfg.fallback_radius_m > 0:
+        spilling = pending is not None and cfg.fallback_radius_m > 0
+        wall_top = None
+        if spilling:
             # only a bucket that overflowed leaves soil behind it (the seen floor alone reads the walls in its
             # cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
             spill, stations, spilled_at = spill_and_stations(before, pending_digs, loose, grid,
                                                              sweep.bucket.heaped_m3)
             dug = cut_cells(before, pending)
+            if top is not None:
+                front = cut & before_far_wall(grid, cut, _moved(cam0, T).origin[:2], FAR_WALL_BAND_M)
+                wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
+        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), no_fill, raw_of[cap.index],
+                                 top, wall_top)
+        fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
+        blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
+                            None if pending is None else pending.copy())
+        if spilling:
             layer = np.zeros(roi.shape)
             ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
             if spill > 0 and cfg.fallback_mode == "station":
@@ -383,6 +389,34 @@ def occlusion(state: RunState) -> Occlusion:
         settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
+
+
+WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise
+WALL_LAYER_PEAK = 3.0     # the spill's layer at its thickest against its mean over the cut (room for the station
+                          # rule, which heaps it where the bucket was full)
+FAR_WALL_BAND_M = 0.1     # m in front of a cut's far wall (seen from the camera) where its points land
+
+
+def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
+    """The most soil (m) a dig's cut cells can hold over the bucket's lowest pass: its spill's layer at its
+    thickest (WALL_LAYER_PEAK times its mean over the cut) and the noise margin, at most FALLBACK_MAX_M."""
+    mean = spill_m3 / cut_area_m2 if cut_area_m2 > 0 else 0.0
+    return min(FALLBACK_MAX_M, WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
+
+
+def before_far_wall(grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
+    """(ny, nx) bool: the cells from which, looking away from the camera (x, y m), the `cut` (ny, nx bool) ends
+    within band_m: the floor in front of the wall that faces the camera, where its points fall."""
+    X, Y = grid.centres()
+    d = np.stack([X - camera_xy[0], Y - camera_xy[1]])
+    d /= np.maximum(np.linalg.norm(d, axis=0), 1e-9)
+    out = np.zeros(cut.shape, bool)
+    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
+        i = np.floor((X + s * d[0] - grid.x0) / grid.cell + 0.5).astype(int)
+        j = np.floor((Y + s * d[1] - grid.y0) / grid.cell + 0.5).astype(int)
+        inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
+        out |= inside & ~cut[np.clip(j, 0, grid.ny - 1), np.clip(i, 0, grid.nx - 1)]
+    return out
 
 
 FALLBACK_MODES = ("station", "median")

@@ -494,7 +494,8 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
     ground the bucket cut, as the reference image shows it (pipeline.soil_classes.footprint_classes), where
     the classes agree on it (spread <= MAX_SWELL_SPREAD); else, with the ground before the digs and the
     bucket's heaped capacity, the swell measured from the load of the nearest dig whose bucket did not fill
-    (bucket_swells), within the swells of its likely classes (or of the table); else DEFAULT_SWELL. Appends a note where some digs fell back to the default."""
+    (bucket_swells), within the swells of its likely classes (or of the table); else DEFAULT_SWELL. Appends a
+    note where some digs fell back to the default."""
     import yaml
 
     from perception.map5d import load_material_table
@@ -550,13 +551,14 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
     if measured and known:
         # a cut too small in the image (a camera low over the ground sees it as a sliver a few pixels high),
         # or one the classes leave unsure: the nearest cut whose load the bucket camera measured, within the
-        # swells the material table knows (a bank a few mm off over a shallow cut moves the ratio by 0.2)
+        # swells its likely classes allow, else those the material table knows (a bank a few mm off over a
+        # shallow cut moves the ratio by 0.2)
         table_range = (min(known), max(known))
         js = sorted(measured)
         at = np.array([measured[j][1] for j in js])
+        X, Y = state.region.grid.centres()
         for i in missed:
             foot = feet.get(i)
-            X, Y = state.region.grid.centres()
             c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
             j = js[int(np.argmin(np.hypot(*(at - c).T)))]
             lo, hi = allowed.get(i) or table_range   # where the classes are unsure, the swells they allow

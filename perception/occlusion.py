@@ -18,7 +18,7 @@ import numpy as np
 import open3d as o3d
 from scipy.ndimage import label, uniform_filter1d
 
-from perception.heightmap import Grid, HeightGrid, fill_holes
+from perception.heightmap import Grid, HeightGrid, cell_index, fill_holes
 from perception.kinematics import Linkage
 
 # labels of a fused map's cells
@@ -132,6 +132,33 @@ def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,
     top = FALLBACK_MAX_M if max_layer_m is None else max_layer_m
     with np.errstate(invalid="ignore"):
         return seen.known & (seen.mean > lowest_pass_top + top)
+
+
+WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise
+WALL_LAYER_PEAK = 3.0     # the spill's layer at its thickest against its mean over the cut (room for the station
+                          # rule, which heaps it where the bucket was full)
+FAR_WALL_BAND_M = 0.1     # m in front of a cut's far wall (seen from the camera) where its points land
+
+
+def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
+    """The most soil (m) a dig's cut cells can hold over the bucket's lowest pass: its spill's layer at its
+    thickest (WALL_LAYER_PEAK times its mean over the cut) and the noise margin, at most FALLBACK_MAX_M."""
+    mean = spill_m3 / cut_area_m2 if cut_area_m2 > 0 else 0.0
+    return min(FALLBACK_MAX_M, WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
+
+
+def before_far_wall(grid: Grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
+    """(ny, nx) bool: the cells from which, looking away from the camera (x, y m), the `cut` (ny, nx bool) ends
+    within band_m: the floor in front of the wall that faces the camera, where its points fall."""
+    X, Y = grid.centres()
+    xy = np.stack([X.ravel(), Y.ravel()], 1)
+    d = xy - np.asarray(camera_xy, float)[:2]
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    out = np.zeros(cut.size, bool)
+    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
+        j, i, inside = cell_index(grid, xy + s * d)
+        out |= inside & ~cut[j, i]
+    return out.reshape(cut.shape)
 
 
 def without_cells(hg: HeightGrid, cells: np.ndarray) -> HeightGrid:

@@ -22,11 +22,12 @@ from perception.heightmap import HeightGrid, rasterize_heights, ray_attributed_h
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
-from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FILLED, OUT_OF_VIEW, PLANE, REBUILT, SEEN, SHADOW,
-                                  UNKNOWN, WALL_READING, CameraModel, add_fallback, classify_unseen, coarse_surface,
-                                  cut_cells, fill_dropouts, fuse, path_stations, plane_fill,
-                                  settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, station_spills,
-                                  swept_envelope, swept_loose_m3, tip_height_sigma, wall_readings, without_cells)
+from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
+                                  REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
+                                  before_far_wall, classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
+                                  path_stations, plane_fill, settle_blind_cells, shadow_ceiling, smooth_joints,
+                                  station_fallback, station_spills, swept_envelope, swept_loose_m3, tip_height_sigma,
+                                  wall_layer_m, wall_readings, without_cells)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
@@ -339,6 +340,7 @@ def occlusion(state: RunState) -> Occlusion:
             with np.errstate(invalid="ignore"):
                 top = np.where(cut | np.isnan(swept_hi), swept_hi,
                                np.fmax(swept_hi, np.where(np.isfinite(prev), prev, -np.inf)))
+        cam = _moved(cam0, T)
         spilling = pending is not None and cfg.fallback_radius_m > 0
         wall_top = None
         if spilling:
@@ -349,10 +351,9 @@ def occlusion(state: RunState) -> Occlusion:
                                                              sweep.bucket.heaped_m3)
             dug = cut_cells(before, pending)
             if top is not None:
-                front = cut & before_far_wall(grid, cut, _moved(cam0, T).origin[:2], FAR_WALL_BAND_M)
+                front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
                 wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
-        seen, _, why = seen_grid(pts, _moved(cam0, T), guess, blockers(pts, cap.t), no_fill, raw_of[cap.index],
-                                 top, wall_top)
+        seen, _, why = seen_grid(pts, cam, guess, blockers(pts, cap.t), no_fill, raw_of[cap.index], top, wall_top)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -389,34 +390,6 @@ def occlusion(state: RunState) -> Occlusion:
         settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
-
-
-WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise
-WALL_LAYER_PEAK = 3.0     # the spill's layer at its thickest against its mean over the cut (room for the station
-                          # rule, which heaps it where the bucket was full)
-FAR_WALL_BAND_M = 0.1     # m in front of a cut's far wall (seen from the camera) where its points land
-
-
-def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
-    """The most soil (m) a dig's cut cells can hold over the bucket's lowest pass: its spill's layer at its
-    thickest (WALL_LAYER_PEAK times its mean over the cut) and the noise margin, at most FALLBACK_MAX_M."""
-    mean = spill_m3 / cut_area_m2 if cut_area_m2 > 0 else 0.0
-    return min(FALLBACK_MAX_M, WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
-
-
-def before_far_wall(grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
-    """(ny, nx) bool: the cells from which, looking away from the camera (x, y m), the `cut` (ny, nx bool) ends
-    within band_m: the floor in front of the wall that faces the camera, where its points fall."""
-    X, Y = grid.centres()
-    d = np.stack([X - camera_xy[0], Y - camera_xy[1]])
-    d /= np.maximum(np.linalg.norm(d, axis=0), 1e-9)
-    out = np.zeros(cut.shape, bool)
-    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
-        i = np.floor((X + s * d[0] - grid.x0) / grid.cell + 0.5).astype(int)
-        j = np.floor((Y + s * d[1] - grid.y0) / grid.cell + 0.5).astype(int)
-        inside = (i >= 0) & (i < grid.nx) & (j >= 0) & (j < grid.ny)
-        out |= inside & ~cut[np.clip(j, 0, grid.ny - 1), np.clip(i, 0, grid.nx - 1)]
-    return out
 
 
 FALLBACK_MODES = ("station", "median")

@@ -88,18 +88,18 @@ def test_the_floor_before_a_far_wall_is_checked_against_the_spill_the_dig_could_
     reading more than the dig's spill could leave above the lowest pass is a wall's; elsewhere the 0.1 m bound
     stays."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import wall_readings
+    from perception.occlusion import FALLBACK_MAX_M, before_far_wall, wall_layer_m, wall_readings
     g = Grid(0.01, 0.01, 0.02, 100, 50)
     X, Y = g.centres()
     cut = (X > 0.8) & (X < 1.2) & (Y > 0.3) & (Y < 0.7)
-    band = occ_stage.before_far_wall(g, cut, np.array([5.0, 0.5]), 0.1)
+    band = before_far_wall(g, cut, np.array([5.0, 0.5]), 0.1)
     assert band[cut & (X < 0.88)].all() and not band[cut & (X > 0.92)].any()
-    assert occ_stage.wall_layer_m(0.0, 0.16) == pytest.approx(0.03)
-    assert occ_stage.wall_layer_m(0.001, 0.16) == pytest.approx(0.03 + 3 * 0.001 / 0.16)
-    assert occ_stage.wall_layer_m(0.01, 0.16) == occ_stage.FALLBACK_MAX_M
+    assert wall_layer_m(0.0, 0.16) == pytest.approx(0.03)
+    assert wall_layer_m(0.001, 0.16) == pytest.approx(0.03 + 3 * 0.001 / 0.16)
+    assert wall_layer_m(0.01, 0.16) == FALLBACK_MAX_M
     top = np.where(cut, -0.2, np.nan)
     seen = HeightGrid(g, np.where(cut, -0.16, 0.0), np.full(cut.shape, 4), np.full(cut.shape, 1e-6))
-    limit = np.where(cut & band, occ_stage.wall_layer_m(0.0, 0.16), occ_stage.FALLBACK_MAX_M)
+    limit = np.where(cut & band, wall_layer_m(0.0, 0.16), FALLBACK_MAX_M)
     wall = wall_readings(seen, top, limit)
     assert (wall == (cut & band)).all()
     assert not wall_readings(seen, top).any()

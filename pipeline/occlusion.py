@@ -348,7 +348,7 @@ def occlusion(state: RunState) -> Occlusion:
             # cells as fallen soil too)
             before = np.where(np.isfinite(prev), prev, ground0)
             spill, stations, spilled_at = spill_and_stations(before, pending_digs, loose, grid,
-                                                             sweep.bucket.heaped_m3)
+                                                             sweep.bucket.heaped_m3, cfg.spill_by_fill)
             dug = cut_cells(before, pending)
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
@@ -398,11 +398,12 @@ _STATIONS_PER_DIG = 1_000_000
 
 
 def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarray, float]], loose: np.ndarray,
-                       grid, capacity_m3: float) -> tuple[float, np.ndarray, dict[int, float]]:
+                       grid, capacity_m3: float, by_fill: bool = True) -> tuple[float, np.ndarray, dict[int, float]]:
     """(loose m³ the buckets of the digs since the last map spilled, each dig filling its own bucket from the
     ground the one before left; (ny, nx) each cell's station of the path of the dig that cut it lowest, -1
-    where none; station -> loose m³ spilled there, perception.occlusion.station_spills). digs: (envelope
-    (ny, nx) m, tip path (K,3) m, swell of its ground: loose / bank - 1) in order; before, loose (ny, nx) m."""
+    where none; station -> loose m³ spilled there, perception.occlusion.station_spills, only `by_fill` (else
+    {})). digs: (envelope (ny, nx) m, tip path (K,3) m, swell of its ground: loose / bank - 1) in order;
+    before, loose (ny, nx) m."""
     spill, ground, low = 0.0, before, np.full(before.shape, np.inf)
     stations = np.full(before.shape, -1, np.int64)
     spilled_at: dict[int, float] = {}
@@ -410,8 +411,10 @@ def spill_and_stations(before: np.ndarray, digs: list[tuple[np.ndarray, np.ndarr
     for k, (env, tip, swell) in enumerate(digs):
         swept = swept_loose_m3(ground, env, grid.cell ** 2, swell, loose=loose)
         spill += max(float(swept.sum()) - capacity_m3, 0.0)   # overflow_m3's spill
-        own = path_stations(grid, swept > 0, tip[:, :2], STATION_M)
-        spilled_at.update({b + k * _STATIONS_PER_DIG: v for b, v in station_spills(swept, own, capacity_m3).items()})
+        if by_fill:
+            own = path_stations(grid, swept > 0, tip[:, :2], STATION_M)
+            at = station_spills(swept, own, capacity_m3)
+            spilled_at.update({b + k * _STATIONS_PER_DIG: v for b, v in at.items()})
         with np.errstate(invalid="ignore"):
             mine = np.isfinite(env) & (env < low)
         st = path_stations(grid, mine, tip[:, :2], STATION_M)
@@ -459,15 +462,61 @@ def bucket_swells(state: RunState, envelopes: dict[int, np.ndarray | None], grou
     return out
 
 
+def class_swell(sc, table: dict, path) -> tuple[float | None, str, tuple[float, float] | None]:
+    """(the swell (loose / bank - 1) of one dig's ground from its soil classes, None where they do not tell it;
+    where it came from, or why not; the swells its likely classes (p >= LIKELY_CLASS) span where they were
+    unsure, else None). sc: the dig's footprint class (pipeline.soil_classes.footprint_classes) with a CNN
+    class; table: the material table read from `path`."""
+    # no probabilities (another classifier): its class alone
+    probs = {c: p for c, p in (sc.probabilities or {}).items() if p >= 0.01} or {sc.cnn_class: 1.0}
+    loose = {c: (table.get(c) or {}).get("swell") for c in probs}
+    absent = [c for c in probs if c not in table]
+    bad = [c for c, v in loose.items() if not isinstance(v, (int, float)) or not 1.0 <= v <= 5.0]
+    if absent:
+        return None, f"{path}: its soil class {absent[0]} is not in the material table", None
+    if bad:
+        return None, f"{path}: {bad[0]}: no swell (loose / bank, 1-5)", None
+    p = np.array(list(probs.values())) / sum(probs.values())
+    sw = np.array(list(loose.values()), float) - 1.0
+    mean = float(p @ sw)
+    spread = float(np.sqrt(p @ (sw - mean) ** 2))
+    if spread <= MAX_SWELL_SPREAD:
+        where = sc.name.partition(" (")[2].rstrip(")")
+        return mean, f"soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}" + (f", {where})" if where else ")"), None
+    likely = sw[p >= LIKELY_CLASS]
+    why = f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell {mean:.2f} ± {spread:.2f}"
+    return None, why, (float(likely.min()), float(likely.max())) if len(likely) else None
+
+
+def nearest_load_swells(grid, missed: dict[int, str], feet: dict[int, np.ndarray],
+                        allowed: dict[int, tuple[float, float] | None], measured: dict[int, tuple[float, np.ndarray]],
+                        table_range: tuple[float, float]) -> dict[int, tuple[float, str]]:
+    """Per dig without a swell from its classes (missed: dig -> why), the swell measured from the load of the
+    nearest dig whose bucket did not fill (measured: bucket_swells; nearest by cut centroid, feet: each dig's
+    cut cells), held within the swells its likely classes allow where they were unsure (allowed), else within
+    the material table's (table_range). A cut too small in the image (a camera low over the ground sees it as
+    a sliver a few pixels high) or one the classes leave unsure; the bounds, because a bank a few mm off over
+    a shallow cut moves the ratio by 0.2."""
+    js = sorted(measured)
+    at = np.array([measured[j][1] for j in js])
+    X, Y = grid.centres()
+    out = {}
+    for i, why in missed.items():
+        foot = feet.get(i)
+        c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
+        j = js[int(np.argmin(np.hypot(*(at - c).T)))]
+        lo, hi = allowed.get(i) or table_range
+        out[i] = (min(max(measured[j][0], lo), hi), f"bucket load of dig {j} (no soil class: {why})")
+    return out
+
+
 def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], reference: np.ndarray,
                notes: list[str], ground: np.ndarray | None = None,
                capacity_m3: float | None = None) -> dict[int, tuple[float, str]]:
     """Per dig, (the swell of the ground it dug: loose / bank - 1, where it came from): MonitorConfig.swell
-    where given; else the material table's swell averaged over the soil CNN's class probabilities of the
-    ground the bucket cut, as the reference image shows it (pipeline.soil_classes.footprint_classes), where
-    the classes agree on it (spread <= MAX_SWELL_SPREAD); else, with the ground before the digs and the
-    bucket's heaped capacity, the swell measured from the load of the nearest dig whose bucket did not fill
-    (bucket_swells), within the swells of its likely classes (or of the table); else DEFAULT_SWELL. Appends a
+    where given; else from the soil CNN's class probabilities of the ground the bucket cut, as the reference
+    image shows it (class_swell); else, with the ground before the digs and the bucket's heaped capacity, from
+    the load of the nearest dig whose bucket did not fill (nearest_load_swells); else DEFAULT_SWELL. Appends a
     note where some digs fell back to the default."""
     import yaml
 
@@ -486,63 +535,30 @@ def dig_swells(state: RunState, envelopes: dict[int, np.ndarray | None], referen
         table = load_material_table(path)
     except (OSError, ValueError, yaml.YAMLError) as exc:
         raise RecordingError(f"{path}: cannot read the material table ({' '.join(str(exc).split())})") from None
-    out, missed = {}, []
-    allowed: dict[int, tuple[float, float] | None] = {}   # the swells an unsure dig's likely classes span
+    out: dict[int, tuple[float, str]] = {}
+    missed: dict[int, str] = {}   # dig -> why its classes gave no swell
+    allowed: dict[int, tuple[float, float] | None] = {}
     for i in given:
         sc = classes.get(i)
         if sc is None or sc.cnn_class is None:
-            reason = why or (sc.note if sc is not None else "it cut no ground")
+            missed[i] = why or (sc.note if sc is not None else "it cut no ground")
+            continue
+        swell, source, allowed[i] = class_swell(sc, table, path)
+        if swell is None:
+            missed[i] = source
         else:
-            # no probabilities (another classifier): its class alone
-            probs = {c: p for c, p in (sc.probabilities or {}).items() if p >= 0.01} or {sc.cnn_class: 1.0}
-            loose = {c: (table.get(c) or {}).get("swell") for c in probs}
-            absent = [c for c in probs if c not in table]
-            bad = [c for c, v in loose.items() if not isinstance(v, (int, float)) or not 1.0 <= v <= 5.0]
-            if absent:
-                reason = f"{path}: its soil class {absent[0]} is not in the material table"
-            elif bad:
-                reason = f"{path}: {bad[0]}: no swell (loose / bank, 1-5)"
-            else:
-                p = np.array(list(probs.values())) / sum(probs.values())
-                sw = np.array(list(loose.values()), float) - 1.0
-                mean = float(p @ sw)
-                spread = float(np.sqrt(p @ (sw - mean) ** 2))
-                where = sc.name.partition(" (")[2].rstrip(")")
-                if spread <= MAX_SWELL_SPREAD:
-                    out[i] = (mean, f"soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}"
-                              + (f", {where})" if where else ")"))
-                    continue
-                reason = (f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell "
-                          f"{mean:.2f} ± {spread:.2f}")
-                likely = sw[p >= LIKELY_CLASS]
-                allowed[i] = (float(likely.min()), float(likely.max())) if len(likely) else None
-        out[i] = (DEFAULT_SWELL, f"default ({reason})")
-        missed.append(i)
+            out[i] = (swell, source)
     measured = bucket_swells(state, envelopes, ground, capacity_m3) if missed and ground is not None else {}
     known = [v["swell"] - 1.0 for v in table.values() if isinstance(v, dict)
              and isinstance(v.get("swell"), (int, float)) and 1.0 <= v["swell"] <= 5.0]
     if measured and known:
-        # a cut too small in the image (a camera low over the ground sees it as a sliver a few pixels high),
-        # or one the classes leave unsure: the nearest cut whose load the bucket camera measured, within the
-        # swells its likely classes allow, else those the material table knows (a bank a few mm off over a
-        # shallow cut moves the ratio by 0.2)
-        table_range = (min(known), max(known))
-        js = sorted(measured)
-        at = np.array([measured[j][1] for j in js])
-        X, Y = state.region.grid.centres()
-        for i in missed:
-            foot = feet.get(i)
-            c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
-            j = js[int(np.argmin(np.hypot(*(at - c).T)))]
-            lo, hi = allowed.get(i) or table_range   # where the classes are unsure, the swells they allow
-            why = out[i][1].removeprefix("default (").removesuffix(")")
-            out[i] = (min(max(measured[j][0], lo), hi), f"bucket load of dig {j} (no soil class: {why})")
-        missed = []
-    missed = [f"dig {i}" for i in missed]
+        out.update(nearest_load_swells(state.region.grid, missed, feet, allowed, measured, (min(known), max(known))))
+        missed = {}
+    out.update({i: (DEFAULT_SWELL, f"default ({reason})") for i, reason in missed.items()})
     if missed:
         notes.append(f"the swell of the spilled soil is the default {DEFAULT_SWELL} for "
-                     f"{', '.join(missed)} (occlusion.digs[].swell_source says why)")
-    return out
+                     f"{', '.join(f'dig {i}' for i in missed)} (occlusion.digs[].swell_source says why)")
+    return dict(sorted(out.items()))
 
 
 BLOCKER_CELL_M = 0.05   # m: the capture's terrain as a line-of-sight blocker, this coarse

@@ -662,6 +662,10 @@ def test_digs_fused_together_each_fill_their_own_bucket_and_keep_their_own_stati
     a, b = st[np.isfinite(env1)], st[np.isfinite(env2)]
     assert (a >= 0).all() and (b >= 0).all() and not set(a) & set(b)
     assert set(a) | set(b) <= set(at) and not any(at.values())   # each dig's own stations, neither spilled
+    # without the fill order (MonitorConfig.spill_by_fill off) the same spill and stations, and no station's
+    spill_e, st_e, at_e = occ_stage.spill_and_stations(prev, [(env1, tip, 0.3), (env2, tip + [0.0, 0.1], 0.3)],
+                                                       np.zeros(X.shape), g, capacity, by_fill=False)
+    assert spill_e == spill and np.array_equal(st_e, st) and at_e == {}
     # the second bucket, over ground the first one already dug, takes its loose spill without swelling it
     env3 = np.where(np.isfinite(env1), -0.2, np.nan)
     loose = np.where(np.isfinite(env1), 0.05, 0.0)

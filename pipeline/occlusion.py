@@ -12,13 +12,15 @@ ground the bucket dug where no camera saw it rebuilt from the recorded trajector
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from models import MATERIALS_YAML
 from perception.bucket import Bucket
 from perception.contract import REFERENCE, TF
 from perception.force_index import CONTACT_PHASES, phase_mask
-from perception.heightmap import HeightGrid, rasterize_heights, ray_attributed_heights
+from perception.heightmap import Grid, HeightGrid, rasterize_heights, ray_attributed_heights
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
@@ -32,7 +34,7 @@ from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
 from pipeline.scoring import read_truth_terrain, truth_on_grid
-from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState
+from pipeline.state import Capture, Captures, Occlusion, OcclusionDig, RunState, SegmentClass
 from pipeline.viewer import ViewLog, log_part_layers
 
 ROUND_RAD = 1e-4     # machine poses within this (rad, per joint) share one posed mesh: the burst's frames
@@ -462,7 +464,8 @@ def bucket_swells(state: RunState, envelopes: dict[int, np.ndarray | None], grou
     return out
 
 
-def class_swell(sc, table: dict, path) -> tuple[float | None, str, tuple[float, float] | None]:
+def class_swell(sc: SegmentClass, table: dict,
+                path: str | Path) -> tuple[float | None, str, tuple[float, float] | None]:
     """(the swell (loose / bank - 1) of one dig's ground from its soil classes, None where they do not tell it;
     where it came from, or why not; the swells its likely classes (p >= LIKELY_CLASS) span where they were
     unsure, else None). sc: the dig's footprint class (pipeline.soil_classes.footprint_classes) with a CNN
@@ -488,7 +491,7 @@ def class_swell(sc, table: dict, path) -> tuple[float | None, str, tuple[float, 
     return None, why, (float(likely.min()), float(likely.max())) if len(likely) else None
 
 
-def nearest_load_swells(grid, missed: dict[int, str], feet: dict[int, np.ndarray],
+def nearest_load_swells(grid: Grid, missed: dict[int, str], feet: dict[int, np.ndarray],
                         allowed: dict[int, tuple[float, float] | None], measured: dict[int, tuple[float, np.ndarray]],
                         table_range: tuple[float, float]) -> dict[int, tuple[float, str]]:
     """Per dig without a swell from its classes (missed: dig -> why), the swell measured from the load of the

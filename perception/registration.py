@@ -302,6 +302,24 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def mean_pose_correction(relative: list[np.ndarray]) -> np.ndarray:
+    """4x4 that moves the reference capture's frame onto the mean pose of all the camera's captures, from the
+    (4,4) registrations of the others onto the reference (each maps a capture into the reference's frame).
+
+    A post's sway scatters each capture's pose about the calibrated mount, the reference's too: the mean of
+    n + 1 poses lies sqrt(n + 1) times nearer the mount than the reference alone (first order in the sway:
+    the poses are averaged as (translation m, rotation vector rad))."""
+    from scipy.spatial.transform import Rotation
+    T = [np.asarray(t, float) for t in relative]
+    if any(t.shape != (4, 4) or not np.isfinite(t).all() for t in T):
+        raise ValueError("mean_pose_correction: each registration must be a finite 4x4")
+    if not T:
+        return np.eye(4)
+    xi = np.array([np.r_[t[:3, 3], Rotation.from_matrix(t[:3, :3]).as_rotvec()] for t in T])
+    # the reference's own registration is the identity: n + 1 poses, and the reference's is their mean's inverse
+    return _exp_se3(-xi.sum(axis=0) / (len(T) + 1))
+
+
 def ndt_align(source: np.ndarray, target: np.ndarray, init: np.ndarray, cells: list[float], voxel: float,
               iterations: int = 30, tol: float = 1e-6) -> tuple[np.ndarray, float]:
     """P2D-NDT of (N,3) source onto (M,3) target (m) from init (4x4), one stage per NDT cell size (m, coarse

@@ -28,7 +28,8 @@ def ground_volumes(state: RunState) -> GroundVolumes:
     cfg, region, caps = state.cfg, state.region, state.captures
     if state.occlusion is not None:
         return _fused_volumes(state)
-    raw = rasterize_heights(caps.reference.points, region.grid)
+    M = state.reference_to_world()
+    raw = rasterize_heights(caps.reference.points @ M[:3, :3].T + M[:3, 3], region.grid)
     seen = float((raw.known & region.roi).sum() / region.roi.sum())
     if seen == 0.0:
         source = "--region" if cfg.region is not None else "the metadata's dig region"
@@ -40,7 +41,7 @@ def ground_volumes(state: RunState) -> GroundVolumes:
         check = state.registration[cap.index]
         if not check.accepted:
             continue  # a wrong alignment would give a wrong volume: none is better
-        T = check.result.transform
+        T = state.capture_to_world(cap.index)
         g = height_grid(cap.points @ T[:3, :3].T + T[:3, 3], region, cfg)
         v = cut_fill_volume(ref, g, region.roi, cfg.lod_k)
         if v.coverage < cfg.min_coverage:

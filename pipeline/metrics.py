@@ -11,6 +11,7 @@ import numpy as np
 from perception.contract import DIG_KEYS, METRICS_KEYS, PAPER_CALIBRATION_OFFSET_M3
 from perception.files import atomic_write
 from perception.occlusion import CARRIED, FILLED, PLANE, SEEN, UNKNOWN
+from perception.registration import rotation_error_deg
 from pipeline import calibration as cal
 from pipeline import occlusion as occ_stage
 from pipeline.scoring import TRUTH_FIELDS
@@ -222,6 +223,16 @@ def occlusion_metrics(state: RunState) -> dict | None:
     return out
 
 
+def mount_metrics(state: RunState) -> dict | None:
+    """Where the maps put the reference capture's frame in world (pipeline.registration.mount)."""
+    mt = state.mount
+    if mt is None:
+        return None
+    return {"transform": mt.transform.tolist(), "translation_m": mt.transform[:3, 3].tolist(),
+            "rotation_deg": rotation_error_deg(mt.transform[:3, :3], np.eye(3)), "captures": mt.captures,
+            "note": mt.note}
+
+
 def metrics_dict(state: RunState) -> dict:
     """The metrics of a run (DESIGN.md keys; JSON-ready)."""
     g = state.region.grid
@@ -230,7 +241,7 @@ def metrics_dict(state: RunState) -> dict:
          "recording": recording_metrics(state),
          "digs": [dig_metrics(state, e) for e in state.estimates()],
          "map5d": map5d_metrics(state), "calibration": calibration_metrics(state),
-         "occlusion": occlusion_metrics(state)}
+         "occlusion": occlusion_metrics(state), "mount": mount_metrics(state)}
     for k in METRICS_KEYS:
         m.setdefault(k, None)
     m["timing_s"] = dict(state.timing_s)

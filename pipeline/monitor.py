@@ -39,6 +39,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("region", reading.dig_region),
     Stage("captures", reading.captures),
     Stage("registration", registration.registrations),
+    Stage("mount", registration.mount),
     # the bucket's loads before the occlusion stage: where the soil class of a cut is unknown, the load of a dig
     # whose bucket did not fill tells the swell of its spill (occlusion.bucket_swells)
     Stage("bucket_scans", bucket.bucket_scans, view=bucket.view_bucket_scans),

@@ -273,20 +273,22 @@ def occlusion(state: RunState) -> Occlusion:
         why[wall] = WALL_READING
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
-    ref_block = blockers(caps.reference.points, caps.reference.t)  # built once: the ceilings reuse it
-    ref, raw_ref, ref_why = seen_grid(caps.reference.points, cam0, np.full(roi.shape, np.nan), ref_block)
+    M = state.reference_to_world()
+    ref_points, cam_ref = caps.reference.points @ M[:3, :3].T + M[:3, 3], _moved(cam0, M)
+    ref_block = blockers(ref_points, caps.reference.t)  # built once: the ceilings reuse it
+    ref, raw_ref, ref_why = seen_grid(ref_points, cam_ref, np.full(roi.shape, np.nan), ref_block)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
 
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
-        return shadow_ceiling(raw_ref, cells, cam0, z_top, ref_block, tol_m=BLOCKER_TOL_M)
+        return shadow_ceiling(raw_ref, cells, cam_ref, z_top, ref_block, tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
 
     def in_world(cap: Capture) -> np.ndarray:
-        T = state.registration[cap.index].result.transform
+        T = state.capture_to_world(cap.index)
         return cap.points @ T[:3, :3].T + T[:3, 3]
-    raw_of = {c.index: seen_heights(state, in_world(c), _moved(cam0, state.registration[c.index].result.transform))
+    raw_of = {c.index: seen_heights(state, in_world(c), _moved(cam0, state.capture_to_world(c.index)))
               for c in dig_caps if state.registration[c.index].accepted}
     # The reference as it stands at the end, built before the maps: the cells its capture did not see from the
     # later views of ground no bucket had reached yet, then (reference_plane) the plane of the ground around them.
@@ -303,7 +305,7 @@ def occlusion(state: RunState) -> Occlusion:
             if cap.index in raw_of:
                 _complete_reference(ref, ref_labels, raw_of[cap.index], swept0, roi)
         if cfg.reference_plane:
-            _plane_cells(ref, ref_labels, roi, ceiling, cam0)
+            _plane_cells(ref, ref_labels, roi, ceiling, cam_ref)
     ground0 = ref.mean.copy()
     swells = dig_swells(state, {i: e[0] for i, e in swept_envs.items()}, raw_ref.mean, notes, ground0,
                         sweep.bucket.heaped_m3) if sweep is not None and cfg.fallback_radius_m > 0 else {}
@@ -325,7 +327,7 @@ def occlusion(state: RunState) -> Occlusion:
         check = state.registration[cap.index]
         if not check.accepted:
             continue
-        T = check.result.transform
+        T = state.capture_to_world(cap.index)
         pts = in_world(cap)
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):

@@ -2,17 +2,22 @@
 
 The clouds outside the dig region (grown by cfg.stable_margin) are averaged into an elevation model first:
 stereo depth noise per point swamps point-to-plane normals, the cell means do not.
+
+Stage `mount`: the registrations align every capture to the reference, whose own pose the post's sway moved
+as much as any other's. The calibrated extrinsic is where the camera sits on average, so the reference's frame
+is put in world at the mean of all the captures' poses (perception.registration.mean_pose_correction); the
+bucket's path, from the kinematics, is in world and meets the maps there.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from perception.heightmap import elevation_points
-from perception.registration import register
+from perception.registration import mean_pose_correction, register
 from perception.volume import polygon_mask
 from perception.contract import REFERENCE
 from pipeline.recording import RecordingError
-from pipeline.state import RegistrationCheck, RunState
+from pipeline.state import Mount, RegistrationCheck, RunState
 
 MIN_POINTS = 10  # elevation cells below which there is nothing to register on
 
@@ -49,3 +54,14 @@ def registrations(state: RunState) -> dict[int, RegistrationCheck]:
                      voxel=cfg.registration_cell / 2)
         out[cap.index] = RegistrationCheck(r, r.fitness >= cfg.min_fitness and r.rmse <= cfg.max_rmse)
     return out
+
+
+def mount(state: RunState) -> Mount:
+    """Estimation stage: the reference capture's frame in world, at the mean pose of the reference and every
+    capture whose registration was accepted (cfg.mount_mean; else the reference's recorded pose)."""
+    if not state.cfg.mount_mean:
+        return Mount(np.eye(4), 1, "MonitorConfig.mount_mean off: the maps on the reference capture's pose")
+    used = [r.result.transform for r in (state.registration or {}).values() if r.accepted]
+    if not used:
+        return Mount(np.eye(4), 1, "no accepted registration: the maps on the reference capture's pose")
+    return Mount(mean_pose_correction(used), len(used) + 1)

@@ -136,19 +136,18 @@ def soil_classes(state: RunState) -> SoilClasses:
     wname = str(weights) if weights is not None else "models/soil_cnn.pt (shipped)"
     if not segs:
         return SoilClasses([], wname, clf.classes, info, note)
-    ref = state.captures.reference
-    got = reference_image(state.recording, ref.t)
+    ref_points, got = _reference_in_world(state)
     if got is None:
         return SoilClasses([SegmentClass(n, p.tolist(), None, None, None, note="no left image in the recording")
                             for n, p in segs], wname, clf.classes, info, f"no {STEREO_IMAGE} in the recording")
     img, K, R, t = got
     h, w = img.shape[:2]
     vv, uu = np.mgrid[0:h, 0:w]
-    ground = np.median(ref.points[:, 2]) if len(ref.points) else 0.0
+    ground = np.median(ref_points[:, 2]) if len(ref_points) else 0.0
     masks = []
     for name, p in segs:
-        inside = polygon_mask(ref.points[:, 0], ref.points[:, 1], p) if len(ref.points) else np.zeros(0, bool)
-        z = float(np.median(ref.points[inside, 2])) if inside.sum() >= 10 else float(ground)
+        inside = polygon_mask(ref_points[:, 0], ref_points[:, 1], p) if len(ref_points) else np.zeros(0, bool)
+        z = float(np.median(ref_points[inside, 2])) if inside.sum() >= 10 else float(ground)
         outline = _project(p, z, K, R, t)
         masks.append(np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline))
     out = []
@@ -198,6 +197,18 @@ FOOTPRINT_GROW_M = (0.0, 0.1, 0.2, 0.4)  # m: the cut, else the ground this far 
 FOOTPRINT_WINDOWS = 8    # windows a dig's ground is classified from (a swell, not a segment's report)
 
 
+def _reference_in_world(state: RunState):
+    """(the reference capture's (N,3) points in world (the mount's mean, RunState.reference_to_world), the
+    reference image as reference_image gives it with its camera moved likewise, or None)."""
+    M = state.reference_to_world()
+    ref = state.captures.reference
+    got = reference_image(state.recording, ref.t)
+    if got is not None:
+        img, K, R, t = got
+        got = img, K, M[:3, :3] @ R, M[:3, :3] @ t + M[:3, 3]
+    return ref.points @ M[:3, :3].T + M[:3, 3], got
+
+
 def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
     """Per dig, the soil CNN's class of the ground its bucket cut (footprints: (ny, nx) bool cells of the
     region's grid), in the reference capture's first left image; ({}, why) without weights or images. The image
@@ -215,25 +226,24 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
         if state.cfg.soil_weights is not None:
             raise RecordingError(str(exc)) from None
         return {}, f"no soil classifier ({exc})"
-    ref = state.captures.reference
-    if not len(ref.points):
+    ref_points, got = _reference_in_world(state)
+    if not len(ref_points):
         return {}, "no points in the reference capture"
-    got = reference_image(state.recording, ref.t)
     if got is None:
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got
     h, w = img.shape[:2]
-    pu, pv, front = CameraModel(t, R, K, w, h).pixels(ref.points, 0.05)
+    pu, pv, front = CameraModel(t, R, K, w, h).pixels(ref_points, 0.05)
     u = np.where(front, np.floor(np.nan_to_num(pu) + 0.5), -1).astype(np.int64)   # pixel centres at integers
     v = np.where(front, np.floor(np.nan_to_num(pv) + 0.5), -1).astype(np.int64)
     on_image = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     grid = state.region.grid
-    j, i, inside = cell_index(grid, ref.points[:, :2])
+    j, i, inside = cell_index(grid, ref_points[:, :2])
 
     def area(cells: np.ndarray) -> np.ndarray:
         sel = on_image & inside & cells[j, i]
         if sel.sum() >= 10:
-            sel &= ref.points[:, 2] <= np.median(ref.points[sel, 2]) + FOOTPRINT_ABOVE_M
+            sel &= ref_points[:, 2] <= np.median(ref_points[sel, 2]) + FOOTPRINT_ABOVE_M
         m = np.zeros((h, w), bool)
         m[v[sel], u[sel]] = True
         # the points sample the pixels sparsely where the ground is far: close the gaps, keep inside the edge

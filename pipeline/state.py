@@ -30,6 +30,9 @@ class MonitorConfig:
     max_distance: float = 0.04      # m, ICP correspondence distance
     registration_cell: float = 0.05  # m, the clouds are averaged into an elevation model this fine first
     stable_margin: float = 0.25     # m kept clear around the dig region when registering
+    # the maps in world on the mean of the ground camera's poses, not on the reference capture's alone: a post's
+    # sway scatters every capture's pose about the calibrated mount (perception.registration.mean_pose_correction)
+    mount_mean: bool = True
     fill_holes: bool = True
     lod_k: float = LOD_K            # cut / fill count a cell beyond lod_k standard errors of its height change
     min_coverage: float = 0.5       # a dig whose region is measured less than this has no volume, a note
@@ -163,6 +166,16 @@ class RegistrationCheck:
         r = self.result
         return None if self.accepted else \
             f"registration rejected (fitness {r.fitness:.2f}, rmse {r.rmse * 1000:.1f} mm)"
+
+
+@dataclass(frozen=True)
+class Mount:
+    """Where the reference capture's frame lies in world: transform 4x4 (world <- the reference's frame), from
+    the mean of `captures` poses of the camera (the reference's and its accepted registrations); the identity,
+    with a note, where it was not estimated."""
+    transform: np.ndarray
+    captures: int
+    note: str | None = None
 
 
 @dataclass
@@ -394,6 +407,7 @@ class RunState:
     region: DigRegion | None = None
     captures: Captures | None = None
     registration: dict[int, RegistrationCheck] | None = None
+    mount: Mount | None = None                          # pipeline.registration: the reference's frame in world
     occlusion: Occlusion | None = None                  # pipeline.occlusion: fused maps (seen + rebuilt)
     ground: GroundVolumes | None = None
     bucket_scans: dict[int, BucketScan] | None = None   # pipeline.bucket: the merged bucket-camera scans
@@ -415,6 +429,14 @@ class RunState:
     metrics_file: Path | None = None
     timing_s: dict[str, float] = field(default_factory=dict)
     viewlog: Any = None   # pipeline.viewer.ViewLog: the view.rrd the stages' view hooks log into, while open
+
+    def reference_to_world(self) -> np.ndarray:
+        """4x4: the reference capture's points (as recorded) into world (the mount's mean; else the identity)."""
+        return np.eye(4) if self.mount is None else self.mount.transform
+
+    def capture_to_world(self, index: int) -> np.ndarray:
+        """4x4: the capture after dig `index` into world, through its registration onto the reference."""
+        return self.reference_to_world() @ self.registration[index].result.transform
 
     def estimates(self) -> list[DigEstimate]:
         """Per-dig estimates in capture order."""

@@ -734,6 +734,26 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
     assert all(v > 10_000 for v in occ["self_filter"]["removed_points"].values())  # the machine was in view
 
 
+def test_the_maps_sit_in_world_at_the_mean_of_the_cameras_poses(occlusion_run):
+    """The post's sway moved the reference capture 3.9 mm high over the region (the truth's camera pose), and
+    every map registered onto it with it, while the bucket's path is in world: on the mean of the reference's
+    and the four captures' poses the reference map's seen cells lie within 1.5 mm of the true ground."""
+    from dataclasses import replace
+
+    from perception.occlusion import SEEN
+    from pipeline.state import Mount
+    st, m, _ = occlusion_run
+    assert m["mount"]["captures"] == 5 and m["mount"]["note"] is None
+    H0 = occ_stage.true_heights(st)[0]
+
+    def offset(occ) -> float:
+        seen = st.region.roi & (occ.reference_labels == SEEN)
+        return float(np.mean(occ.reference.mean[seen] - H0[seen]))
+    on_reference = replace(st, mount=Mount(np.eye(4), 1), occlusion=None)
+    assert abs(offset(occ_stage.occlusion(on_reference))) > 2.5e-3
+    assert abs(offset(st.occlusion)) < 1.5e-3
+
+
 def test_where_the_bucket_passed_unseen_the_ground_only_went_down(occlusion_run):
     """A rebuilt cell is min(previous map, envelope): never above the previous map where that is known, also
     where the previous map learnt the cell only after it was fused (the reference's late views and plane)."""

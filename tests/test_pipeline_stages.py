@@ -15,7 +15,7 @@ from pipeline.monitor import OUTPUT, SCORE, STAGES, MonitorConfig, RunState, mon
 from pipeline.recording import RecordingError, RecordingStatus
 from pipeline.scoring import TRUTH_FIELDS
 from pipeline.state import (BucketVolumes, Calibration, Map5D, Occlusion, Captures, SoilClasses, DigRegion, DigScore, GroundVolumes, Metadata, RegistrationCheck, Truth,
-                            TruthDig)
+                            TruthDig, Mount)
 from test_pipeline_fieldlog import PIT_M3, REGION, write_field_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,6 +55,7 @@ def test_stage_list_is_ordered_estimate_score_output_and_names_state_fields():
 def test_stages_run_in_order_and_each_adds_its_typed_part(log, tmp_path):
     rec, truth = log
     expected = {"recording_status": RecordingStatus, "metadata": Metadata, "region": DigRegion, "captures": Captures, "registration": dict,
+                "mount": Mount,
                 "ground": GroundVolumes, "truth": Truth, "scores": dict, "plots": list, "report": Path,
                 "metrics_file": Path, "soil_classes": SoilClasses, "soil_truth": dict,
                 "bucket_scans": (dict, type(None)), "bucket_volumes": BucketVolumes, "calibration": Calibration,

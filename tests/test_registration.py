@@ -44,3 +44,32 @@ def test_bad_arguments():
         register(np.zeros((20, 3)), np.zeros((20, 3)), method="magic")
     with pytest.raises(ValueError, match="source"):
         register(np.zeros((3, 3)), np.zeros((20, 3)))
+
+
+def sway(rng, sigma_m, sigma_deg):
+    """A post's sway: a 4x4 about the mount, translation and rotation drawn with these sigmas."""
+    w = rng.normal(0.0, np.radians(sigma_deg), 3)
+    T = np.eye(4)
+    T[:3, :3] = rot(w, np.degrees(np.linalg.norm(w)))
+    T[:3, 3] = rng.normal(0.0, sigma_m, 3)
+    return T
+
+
+def test_the_reference_frame_is_put_at_the_mean_of_the_cameras_poses():
+    """Every capture's pose is the mount's plus the sway: from the others' registrations onto the reference the
+    reference's own sway comes back, n/(n+1) of it when the others sat exactly at the mount."""
+    from perception.registration import mean_pose_correction
+    rng = np.random.default_rng(4)
+    E_ref = sway(rng, 0.005, 0.1)
+    n = 4
+    M = mean_pose_correction([np.linalg.inv(E_ref)] * n)
+    assert np.allclose(M[:3, 3], n / (n + 1) * E_ref[:3, 3], atol=1e-4)  # first order: sway m x rad
+    # many captures: the reference's sway, to the sampling error of the mean (sigma / sqrt(n + 1))
+    E = [sway(rng, 0.003, 0.05) for _ in range(400)]
+    M = mean_pose_correction([np.linalg.inv(E_ref) @ e for e in E])
+    assert np.abs(M[:3, 3] - E_ref[:3, 3]).max() < 4 * 0.003 / np.sqrt(401) + 1e-5
+    assert np.degrees(np.arccos(np.clip((np.trace(M[:3, :3].T @ E_ref[:3, :3]) - 1) / 2, -1, 1))) < 0.02
+    # the reference alone: nothing to average
+    assert np.allclose(mean_pose_correction([]), np.eye(4))
+    with pytest.raises(ValueError, match="finite 4x4"):
+        mean_pose_correction([np.full((4, 4), np.nan)])

@@ -182,11 +182,13 @@ class MachineModel:
 
 
 def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m: float,
-               along_m: np.ndarray | float | None = None) -> np.ndarray:
+               along_m: np.ndarray | float | None = None, silhouettes: bool = False) -> np.ndarray:
     """(N,) bool: which of (N,3) world points (m) a camera at origin (3,) m saw on the machine, or within
     margin_m of it. A point is the machine's when its ray meets the machine before reaching the point plus
     along_m (per point, default margin_m: the depth noise lies along the ray, so a machine point measured
-    short still counts), or when it lies within margin_m of the machine's surface."""
+    short still counts), or when it lies within margin_m of the machine's surface. silhouettes: also when its
+    ray passes within margin_m of the surface within along_m of the point, on either side (at a silhouette the
+    ray misses the posed machine by millimetres, and the noise along it carries the point beyond the margin)."""
     p = np.asarray(points, float)
     out = np.zeros(len(p), bool)
     if not len(p) or not len(mesh.faces):
@@ -202,11 +204,27 @@ def on_machine(points: np.ndarray, origin: np.ndarray, mesh: PosedMesh, margin_m
         rays[:, 3:] = d / np.where(r > 0, r, 1.0)[:, None]
     rays[~ok] = 0.0
     t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    along = margin_m if along_m is None else np.asarray(along_m, float)
+    along = np.broadcast_to(np.asarray(margin_m if along_m is None else along_m, float), r.shape)
     out |= ok & (t <= r + along)
-    near = np.flatnonzero(ok & ~out & np.all((p >= lo) & (p <= hi), axis=1))
-    if len(near):
+    reach = float(along[ok].max()) if ok.any() and silhouettes else 0.0
+    near = np.flatnonzero(ok & ~out & np.all((p >= lo - reach) & (p <= hi + reach), axis=1))
+    if len(near) and not reach:
         out[near[_within(sc, p[near], margin_m)]] = True
+        return out
+    if len(near):
+        near = near[_within(sc, p[near], margin_m + reach)]
+    if len(near):
+        u = rays[near, 3:].astype(float)
+        # stations along each ray over +-along, at most margin_m apart, each tested at margin_m: a stretch that
+        # passes within sqrt(3) / 2 margin_m of the surface always has a station within margin_m of it
+        steps = max(int(np.ceil(2.0 * reach / margin_m)), 0) if margin_m > 0 else 0
+        for f in (np.linspace(-1.0, 1.0, steps + 1) if steps else [0.0]):
+            left = ~out[near]
+            if not left.any():
+                break
+            k = near[left]
+            q = p[k] + (f * along[k])[:, None] * u[left]
+            out[k[_within(sc, q, margin_m)]] = True
     return out
 
 

@@ -97,6 +97,7 @@ class MachinePoser:
             raise RecordingError(str(exc)) from None
         self.lk = Linkage.from_machine(machine)
         self.joints = joints
+        self.silhouettes = state.cfg.self_filter_silhouettes
         self._cache: dict[tuple, PosedMesh] = {}
 
     def joint_angles_at(self, t: float) -> tuple[np.ndarray, float]:
@@ -125,7 +126,8 @@ def keep_off_machine(poser: MachinePoser | None, points: np.ndarray, origin: np.
     (posed from the joint states; sigma_m the depth noise along each ray, m). All, without a poser."""
     if poser is None or not len(points):
         return np.ones(len(points), bool)
-    return ~on_machine(points, origin, poser.mesh_at(t), margin_m, margin_m + sigmas * np.asarray(sigma_m))
+    return ~on_machine(points, origin, poser.mesh_at(t), margin_m, margin_m + sigmas * np.asarray(sigma_m),
+                       poser.silhouettes)
 
 
 def _range_sigma(state: RunState, cam: CameraModel, points: np.ndarray) -> np.ndarray:
@@ -157,7 +159,8 @@ def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePos
     for t, k in zip(ts, n):
         p = cap.points[start:start + k]
         along = cfg.self_filter_margin_m + cfg.self_filter_sigmas * _range_sigma(state, cam, p)
-        keep[start:start + k] = ~on_machine(p, cam.origin, poser.mesh_at(float(t)), cfg.self_filter_margin_m, along)
+        keep[start:start + k] = ~on_machine(p, cam.origin, poser.mesh_at(float(t)), cfg.self_filter_margin_m, along,
+                                            cfg.self_filter_silhouettes)
         start += k
     return Capture(cap.kind, cap.index, cap.t, cap.points[keep], cap.frames, cap.frame_t, cap.frame_n,
                    int((~keep).sum()))

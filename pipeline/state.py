@@ -31,8 +31,9 @@ class MonitorConfig:
     registration_cell: float = 0.05  # m, the clouds are averaged into an elevation model this fine first
     stable_margin: float = 0.25     # m kept clear around the dig region when registering
     # the maps in world on the mean of the ground camera's poses, not on the reference capture's alone: a post's
-    # sway scatters every capture's pose about the calibrated mount (perception.registration.mean_pose_correction)
-    mount_mean: bool = True
+    # sway scatters every capture's pose about the calibrated mount (perception.registration.mean_pose_correction);
+    # off, measured in the README (Monitoring)
+    mount_mean: bool = False
     fill_holes: bool = True
     lod_k: float = LOD_K            # cut / fill count a cell beyond lod_k standard errors of its height change
     min_coverage: float = 0.5       # a dig whose region is measured less than this has no volume, a note
@@ -69,6 +70,9 @@ class MonitorConfig:
     self_filter: bool = True
     self_filter_margin_m: float = 0.05   # m around the machine's surface (a field rig's self filter grows it so)
     self_filter_sigmas: float = 3.0      # plus this many depth-noise sigmas along each ray
+    # also the points whose ray passes within the margin of the machine within that noise of the point (a
+    # silhouette's; perception.machine_model.on_machine): off, measured in the README (Occlusion)
+    self_filter_silhouettes: bool = False
     lidar_range_sigma_m: float = 0.03    # the LiDAR's range noise, 1 sigma (a VLP-16's)
     bucket_self_filter_margin_m: float = 0.02  # m: the bucket camera's, close to the links on the bucket's back
     stereo_disparity_sigma_px: float = 0.1  # the ground camera's disparity noise, px (a ZED's)

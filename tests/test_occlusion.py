@@ -236,6 +236,27 @@ def test_the_self_filter_takes_the_machines_points_and_leaves_the_ground(world):
     assert not mask[len(on):].any()
 
 
+def test_a_machine_point_past_its_silhouette_by_the_depth_noise_is_the_machines():
+    """At a silhouette the camera's ray grazes the machine: noise along it carries the point beyond the margin
+    while the ray, posed a few millimetres off, misses the machine. Such points stood 5-7 cm off the bucket in
+    occlusion_opposite's reference and made 22 cells there 5-35 cm high (+2.0 L of false cut at dig 0)."""
+    from perception.machine_model import PosedMesh
+    v, f = box_mesh(1.0, 1.0, 1.0)                       # [0, 1] x [-0.5, 0.5] x [0, 1]
+    mesh = PosedMesh(v, f, np.zeros(len(f), int), ["box"], np.zeros((1, 3)))
+    origin = np.array([-3.0, 0.0, 1.01])                 # level with the top face, 1 cm above it
+    u = np.array([1.0, 0.0, 0.0])                        # grazes the top face 1 cm up, never meets the box
+    past = origin + u * 4.08                             # 8 cm past the far edge: 8 cm off the box
+    short = origin + u * 2.92                            # 8 cm before the near edge
+    far = origin + u * 4.3                               # 30 cm past: farther than the noise reaches
+    p = np.vstack([past, short, far])
+    assert not on_machine(p, origin, mesh, 0.05, 0.1).any()             # the ray and the margin miss them
+    assert not on_machine(p, origin, mesh, 0.05, 0.01, silhouettes=True).any()  # 1 cm of noise cannot reach
+    np.testing.assert_array_equal(on_machine(p, origin, mesh, 0.05, 0.1, silhouettes=True), [True, True, False])
+    # per point: the noise along each ray
+    np.testing.assert_array_equal(on_machine(p, origin, mesh, 0.05, np.array([0.1, 0.01, 0.1]), silhouettes=True),
+                                  [True, False, False])
+
+
 @pytest.mark.parametrize("margin", [0.02, 0.05])
 def test_near_machine_test_is_exact(margin):
     """The self-filter's distance test, pruned per cube, marks exactly the points that the distance to every
@@ -737,21 +758,24 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
 def test_the_maps_sit_in_world_at_the_mean_of_the_cameras_poses(occlusion_run):
     """The post's sway moved the reference capture 3.9 mm high over the region (the truth's camera pose), and
     every map registered onto it with it, while the bucket's path is in world: on the mean of the reference's
-    and the four captures' poses the reference map's seen cells lie within 1.5 mm of the true ground."""
+    and the four captures' poses (MonitorConfig.mount_mean) the reference map's seen cells lie within 1.5 mm of
+    the true ground."""
     from dataclasses import replace
 
     from perception.occlusion import SEEN
-    from pipeline.state import Mount
+    from pipeline.registration import mount
     st, m, _ = occlusion_run
-    assert m["mount"]["captures"] == 5 and m["mount"]["note"] is None
+    assert m["mount"]["captures"] == 1 and "mount_mean off" in m["mount"]["note"]   # the default
     H0 = occ_stage.true_heights(st)[0]
 
     def offset(occ) -> float:
         seen = st.region.roi & (occ.reference_labels == SEEN)
         return float(np.mean(occ.reference.mean[seen] - H0[seen]))
-    on_reference = replace(st, mount=Mount(np.eye(4), 1), occlusion=None)
-    assert abs(offset(occ_stage.occlusion(on_reference))) > 2.5e-3
-    assert abs(offset(st.occlusion)) < 1.5e-3
+    on = replace(st, cfg=replace(st.cfg, mount_mean=True), occlusion=None)
+    on = replace(on, mount=mount(on))
+    assert on.mount.captures == 5 and on.mount.note is None
+    assert abs(offset(st.occlusion)) > 2.5e-3
+    assert abs(offset(occ_stage.occlusion(on))) < 1.5e-3
 
 
 def test_where_the_bucket_passed_unseen_the_ground_only_went_down(occlusion_run):

@@ -28,8 +28,7 @@ def ground_volumes(state: RunState) -> GroundVolumes:
     cfg, region, caps = state.cfg, state.region, state.captures
     if state.occlusion is not None:
         return _fused_volumes(state)
-    M = state.reference_to_world()
-    raw = rasterize_heights(caps.reference.points @ M[:3, :3].T + M[:3, 3], region.grid)
+    raw = rasterize_heights(state.reference_points(), region.grid)
     seen = float((raw.known & region.roi).sum() / region.roi.sum())
     if seen == 0.0:
         source = "--region" if cfg.region is not None else "the metadata's dig region"

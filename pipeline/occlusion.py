@@ -276,8 +276,7 @@ def occlusion(state: RunState) -> Occlusion:
         why[wall] = WALL_READING
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
-    M = state.reference_to_world()
-    ref_points, cam_ref = caps.reference.points @ M[:3, :3].T + M[:3, 3], _moved(cam0, M)
+    ref_points, cam_ref = state.reference_points(), _moved(cam0, state.reference_to_world())
     ref_block = blockers(ref_points, caps.reference.t)  # built once: the ceilings reuse it
     ref, raw_ref, ref_why = seen_grid(ref_points, cam_ref, np.full(roi.shape, np.nan), ref_block)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
@@ -331,7 +330,7 @@ def occlusion(state: RunState) -> Occlusion:
         if not check.accepted:
             continue
         T = state.capture_to_world(cap.index)
-        pts = in_world(cap)
+        pts = cap.points @ T[:3, :3].T + T[:3, 3]
         guess = prev if pending is None else np.fmin(prev, pending)
         with np.errstate(invalid="ignore"):
             cut = None if pending is None else np.isfinite(pending) & ~(pending >= prev - UNTOUCHED_M)

@@ -201,12 +201,12 @@ def _reference_in_world(state: RunState):
     """(the reference capture's (N,3) points in world (the mount's mean, RunState.reference_to_world), the
     reference image as reference_image gives it with its camera moved likewise, or None)."""
     M = state.reference_to_world()
-    ref = state.captures.reference
-    got = reference_image(state.recording, ref.t)
+    points = state.reference_points()
+    got = reference_image(state.recording, state.captures.reference.t)
     if got is not None:
         img, K, R, t = got
         got = img, K, M[:3, :3] @ R, M[:3, :3] @ t + M[:3, 3]
-    return ref.points @ M[:3, :3].T + M[:3, 3], got
+    return points, got
 
 
 def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
@@ -226,9 +226,9 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
         if state.cfg.soil_weights is not None:
             raise RecordingError(str(exc)) from None
         return {}, f"no soil classifier ({exc})"
-    ref_points, got = _reference_in_world(state)
-    if not len(ref_points):
+    if not len(state.captures.reference.points):   # before the image is read
         return {}, "no points in the reference capture"
+    ref_points, got = _reference_in_world(state)
     if got is None:
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got

@@ -438,6 +438,11 @@ class RunState:
         """4x4: the reference capture's points (as recorded) into world (the mount's mean; else the identity)."""
         return np.eye(4) if self.mount is None else self.mount.transform
 
+    def reference_points(self) -> np.ndarray:
+        """(N,3) the reference capture's points in world, m (through reference_to_world)."""
+        M = self.reference_to_world()
+        return self.captures.reference.points @ M[:3, :3].T + M[:3, 3]
+
     def capture_to_world(self, index: int) -> np.ndarray:
         """4x4: the capture after dig `index` into world, through its registration onto the reference."""
         return self.reference_to_world() @ self.registration[index].result.transform

@@ -684,6 +684,7 @@ def test_digs_fused_together_each_fill_their_own_bucket_and_keep_their_own_stati
     assert (a >= 0).all() and (b >= 0).all() and not set(a) & set(b)
     assert set(a) | set(b) <= set(at) and not any(at.values())   # each dig's own stations, neither spilled
     # without the fill order (MonitorConfig.spill_by_fill off) the same spill and stations, and no station's
+    # spill of its own
     spill_e, st_e, at_e = occ_stage.spill_and_stations(prev, [(env1, tip, 0.3), (env2, tip + [0.0, 0.1], 0.3)],
                                                        np.zeros(X.shape), g, capacity, by_fill=False)
     assert spill_e == spill and np.array_equal(st_e, st) and at_e == {}

@@ -205,7 +205,14 @@ RAY_RELIEF_M = 0.02       # m: a 3 x 3 block of the estimate spanning more than 
 def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.ndarray | float, grid: Grid,
                            iterations: int = 1) -> HeightGrid:
     """(N,3) world points (m) seen from origin (3,) m with range noise sigma_m (1 sigma along each ray, m) ->
-    their height grid with each point counted in the column its ray meets the surface, not where its noise put it.
+    their height grid with each point counted in the column its ray meets the surface (ray_attributed_points)."""
+    return rasterize_heights(ray_attributed_points(points, origin, sigma_m, grid, iterations), grid)
+
+
+def ray_attributed_points(points: np.ndarray, origin: np.ndarray, sigma_m: np.ndarray | float, grid: Grid,
+                          iterations: int = 1) -> np.ndarray:
+    """(N,3) world points (m) seen from origin (3,) m with range noise sigma_m (1 sigma along each ray, m) ->
+    a copy (N,3) m with each point's x, y moved to the column its ray meets the surface, not where its noise put it.
 
     A range error moves a point along its ray, so at a grazing ray it lands cells away from the ground it hit: a
     wall that faces the camera spreads its points over the floor in front of it and under the rim behind it, and
@@ -218,7 +225,7 @@ def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.n
     hg = rasterize_heights(p, grid)
     sig = np.broadcast_to(np.asarray(sigma_m, float), (len(p),))
     if not len(p) or iterations <= 0 or not np.any(sig > 0) or grid.nx < 2 or grid.ny < 2:
-        return hg   # (a grid one cell wide has no bilinear surface to meet)
+        return p   # (a grid one cell wide has no bilinear surface to meet)
     o = np.asarray(origin, float)
     with np.errstate(invalid="ignore"):
         mu = np.where(np.isfinite(sig) & (sig > 0), np.minimum(RAY_WINDOW_SIGMAS * sig, RAY_MAX_WINDOW_M), 0.0)
@@ -231,7 +238,7 @@ def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.n
     if idx.size:
         idx = idx[_near_relief(hg, p[idx], float(np.median(mu[idx])))]
     if not idx.size:
-        return hg
+        return p
     d = p[idx] - o
     rho = np.linalg.norm(d, axis=1)
     keep = rho > 0
@@ -240,15 +247,16 @@ def ray_attributed_heights(points: np.ndarray, origin: np.ndarray, sigma_m: np.n
     mu = mu[idx]
     xy0 = p[idx, :2].copy()
     step = RAY_STEP_CELLS * grid.cell
-    for _ in range(iterations):
+    for k in range(iterations):
         h = hg.mean
         p[idx, :2] = xy0
         for a in range(0, idx.size, RAY_CHUNK):
             blk = slice(a, a + RAY_CHUNK)
             rows, xy = _crossings(h, grid, o, u[blk], rho[blk], mu[blk], step)
             p[idx[blk][rows], :2] = xy
-        hg = rasterize_heights(p, grid)
-    return hg
+        if k + 1 < iterations:
+            hg = rasterize_heights(p, grid)
+    return p
 
 
 def _crossings(h: np.ndarray, grid: Grid, o: np.ndarray, u: np.ndarray, rho: np.ndarray, mu: np.ndarray,

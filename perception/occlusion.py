@@ -134,6 +134,44 @@ def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,
         return seen.known & (seen.mean > lowest_pass_top + top)
 
 
+def centre_pass_top(highest: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(ny, nx) m: swept_envelope's `highest`, and where the bucket cut only part of a cell (+inf there) but
+    passed over its centre, its lowest pass there (`centre`, m): a cell is the ground at its centre, so a
+    reading far above that pass is a wall's (wall_readings), as in a cell cut whole."""
+    return np.where(np.isinf(highest) & np.isfinite(centre), centre, highest)
+
+
+def beside_cut_heights(seen: HeightGrid, points: np.ndarray, passed: np.ndarray) -> HeightGrid:
+    """A copy of `seen` (its (N,3) world points m, in the columns they were counted in) where each known cell
+    beside the `passed` cells ((ny, nx) bool: the bucket passed over their centres) but not one of them reads the
+    mean z (m) of its points in the half of its square away from them; cells with no point there keep theirs.
+
+    A cell is the ground at its centre. The surface runs from a cut cell's centre to its neighbour's, so the near
+    half of the neighbour's square holds the trench wall and its points read the rim low; the far half is the
+    ground around the centre. (Its cut side: wall_readings against the pass over the centre.)"""
+    from scipy import ndimage
+    out = HeightGrid(seen.grid, seen.mean.copy(), seen.count, seen.var, seen.min, seen.max, seen.filled)
+    passed = np.asarray(passed, bool)
+    beside = seen.known & ~passed & ndimage.binary_dilation(passed, structure=np.ones((3, 3), bool))
+    p = np.asarray(points, float)
+    if not beside.any() or not len(p):
+        return out
+    g = seen.grid
+    # away from the cut: up the (smoothed) distance to the passed cells, in cells
+    dy, dx = np.gradient(ndimage.gaussian_filter(ndimage.distance_transform_edt(~passed), 1.0))
+    j, i, inside = cell_index(g, p)
+    sel = np.flatnonzero(inside & np.isfinite(p[:, :3]).all(axis=1))
+    sel = sel[beside[j[sel], i[sel]]]
+    jj, ii = j[sel], i[sel]
+    away = ((p[sel, 0] - (g.x0 + ii * g.cell)) * dx[jj, ii] + (p[sel, 1] - (g.y0 + jj * g.cell)) * dy[jj, ii]) >= 0
+    flat = (jj * g.nx + ii)[away]
+    n = np.bincount(flat, minlength=g.nx * g.ny).reshape(g.ny, g.nx)
+    s = np.bincount(flat, p[sel[away], 2], minlength=g.nx * g.ny).reshape(g.ny, g.nx)
+    use = beside & (n > 0)
+    out.mean[use] = s[use] / n[use]
+    return out
+
+
 WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise
 WALL_LAYER_PEAK = 3.0     # the spill's layer at its thickest against its mean over the cut (room for the station
                           # rule, which heaps it where the bucket was full)
@@ -302,7 +340,8 @@ def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: n
     the bucket mesh (V,3), (F,3) in its frame, at each of (K,4,4) poses (bucket -> world), and the swept
     surface of its cutting edge (2,3) (bucket frame) between consecutive poses, cast from below at
     sub_samples^2 points of each cell's footprint. highest: also the highest of those points' lowest heights
-    (m; +inf where the bucket passed over only part of the cell): below it, the whole cell was cut."""
+    (m; +inf where the bucket passed over only part of the cell): below it, the whole cell was cut; and the
+    lowest height it reached over the cell's centre (m; NaN where it did not pass there)."""
     P = np.asarray(poses, float)
     if P.ndim != 3 or P.shape[1:] != (4, 4) or not len(P):
         raise ValueError(f"swept_envelope: poses must be (K, 4, 4), got {P.shape}")
@@ -327,11 +366,17 @@ def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: n
     # bucket reached anywhere over it (a tilted plate is lower at one edge of the cell than at its centre)
     off = (np.arange(sub_samples) + 0.5) / sub_samples - 0.5
     ox, oy = (a.ravel() * grid.cell for a in np.meshgrid(off, off))
+    if highest:   # and the centre, last
+        ox, oy = np.append(ox, 0.0), np.append(oy, 0.0)
     rays = np.zeros((X.size * len(ox), 6), np.float32)
     rays[:, 0] = (X.ravel()[:, None] + ox[None]).ravel()
     rays[:, 1] = (Y.ravel()[:, None] + oy[None]).ravel()
     rays[:, 2], rays[:, 5] = z0, 1.0
     t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(X.size, len(ox))
+    centre = None
+    if highest:
+        centre = np.where(np.isfinite(t[:, -1]), z0 + t[:, -1], np.nan).reshape(X.shape)
+        t = t[:, :-1]
     with np.errstate(invalid="ignore"):
         low = np.where(np.isfinite(t), t, np.nan)
         hit = np.isfinite(low).any(axis=1)
@@ -343,7 +388,7 @@ def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: n
     whole = np.isfinite(low).all(axis=1)
     hi[whole] = z0 + low[whole].max(axis=1)
     hi[hit & ~whole] = np.inf
-    return z.reshape(X.shape), hi.reshape(X.shape)
+    return z.reshape(X.shape), hi.reshape(X.shape), centre
 
 
 def tip_height_sigma(lk: Linkage, strokes: np.ndarray, sigma_stroke_m: float, samples: int = SMOOTH_SAMPLES,

@@ -218,7 +218,8 @@ def occlusion_metrics(state: RunState) -> dict | None:
                           "unknown_cells": int((roi & (occ.reference_labels == UNKNOWN)).sum())},
                self_filter={"removed_points": occ.removed_points,
                             "note": state.captures.self_filter_note if state.captures else None},
-               max_hole_cells=state.cfg.max_hole_cells, ray_attribution=state.cfg.ray_attribution, digs=per,
+               max_hole_cells=state.cfg.max_hole_cells, ray_attribution=state.cfg.ray_attribution,
+               cut_edge_cells=state.cfg.cut_edge_cells, digs=per,
                note=occ.note)
     return out
 

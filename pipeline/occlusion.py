@@ -20,16 +20,17 @@ from models import MATERIALS_YAML
 from perception.bucket import Bucket
 from perception.contract import REFERENCE, TF
 from perception.force_index import CONTACT_PHASES, phase_mask
-from perception.heightmap import Grid, HeightGrid, rasterize_heights, ray_attributed_heights
+from perception.heightmap import Grid, HeightGrid, rasterize_heights, ray_attributed_points
 from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
-                                  before_far_wall, classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
-                                  path_stations, plane_fill, settle_blind_cells, shadow_ceiling, smooth_joints,
-                                  station_fallback, station_spills, swept_envelope, swept_loose_m3, tip_height_sigma,
-                                  wall_layer_m, wall_readings, without_cells)
+                                  before_far_wall, beside_cut_heights, centre_pass_top, classify_unseen,
+                                  coarse_surface, cut_cells, fill_dropouts, fuse, path_stations, plane_fill,
+                                  settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, station_spills,
+                                  swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m, wall_readings,
+                                  without_cells)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
@@ -141,13 +142,17 @@ def _range_sigma(state: RunState, cam: CameraModel, points: np.ndarray) -> np.nd
     return z * np.linalg.norm(d, axis=1) * cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * cfg.stereo_baseline_m)
 
 
-def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> HeightGrid:
-    """A capture's (N,3) world points (m) on the region's grid, each counted where its ray meets the ground
-    (perception.heightmap.ray_attributed_heights; cfg.ray_attribution), from the camera's depth noise."""
-    grid = state.region.grid
+def seen_points(state: RunState, points: np.ndarray, cam: CameraModel) -> np.ndarray:
+    """A capture's (N,3) world points (m), each moved to the column where its ray meets the ground
+    (perception.heightmap.ray_attributed_points; cfg.ray_attribution), from the camera's depth noise."""
     if not state.cfg.ray_attribution or cam.K is None or not len(points):
-        return rasterize_heights(points, grid)
-    return ray_attributed_heights(points, cam.origin, _range_sigma(state, cam, points), grid)
+        return np.asarray(points, float)
+    return ray_attributed_points(points, cam.origin, _range_sigma(state, cam, points), state.region.grid)
+
+
+def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> HeightGrid:
+    """A capture's (N,3) world points (m) on the region's grid, each counted where its ray meets the ground."""
+    return rasterize_heights(seen_points(state, points, cam), state.region.grid)
 
 
 def _filtered(state: RunState, cap: Capture, cam: CameraModel, poser: MachinePoser) -> Capture:
@@ -202,6 +207,7 @@ class Sweep:
         self.joints = joints
         self.grid = state.region.grid
         self.sigma_stroke = state.cfg.lvdt_noise_m
+        self.edge_cells = state.cfg.cut_edge_cells
 
     def of(self, index: int) -> tuple:
         """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m, the envelope's highest point over each
@@ -215,8 +221,10 @@ class Sweep:
         q = self.lk.joint_angles(s)
         poses = self.lk.bucket_pose(q, sw)
         mesh = self.bucket.mesh
-        env, hi = swept_envelope(self.grid, np.asarray(mesh.vertices), np.asarray(mesh.faces), poses,
-                                 self.bucket.cutting_edge, highest=True)
+        env, hi, centre = swept_envelope(self.grid, np.asarray(mesh.vertices), np.asarray(mesh.faces), poses,
+                                         self.bucket.cutting_edge, highest=True)
+        if self.edge_cells:
+            hi = centre_pass_top(hi, centre)
         return env, self.lk.tip_world(q, sw), tip_height_sigma(self.lk, s, self.sigma_stroke), hi
 
 
@@ -260,14 +268,17 @@ def occlusion(state: RunState) -> Occlusion:
         return out
 
     def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None,
-                  lowest_pass_top=None, wall_top=None):
+                  lowest_pass_top=None, wall_top=None, attributed=None):
         """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
-        unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass over each cell it cut whole: a
-        cell measured far above it holds a wall's points, not its ground (perception.occlusion.wall_readings);
-        it is unknown, and not interpolated."""
+        unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass over each cell it cut whole
+        (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds a wall's points, not its
+        ground (perception.occlusion.wall_readings); it is unknown, and not interpolated. attributed: the
+        capture's points in the columns raw counted them in, for the cells beside the cut (beside_cut_heights)."""
         raw = seen_heights(state, points, cam) if raw is None else raw
         wall = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
+            if cfg.cut_edge_cells and attributed is not None:
+                raw = beside_cut_heights(raw, attributed, np.isfinite(lowest_pass_top))
             wall = roi & wall_readings(raw, lowest_pass_top, wall_top)
             if wall.any():
                 raw = without_cells(raw, wall)
@@ -290,8 +301,9 @@ def occlusion(state: RunState) -> Occlusion:
     def in_world(cap: Capture) -> np.ndarray:
         T = state.capture_to_world(cap.index)
         return cap.points @ T[:3, :3].T + T[:3, 3]
-    raw_of = {c.index: seen_heights(state, in_world(c), _moved(cam0, state.capture_to_world(c.index)))
-              for c in dig_caps if state.registration[c.index].accepted}
+    attributed_of = {c.index: seen_points(state, in_world(c), _moved(cam0, state.capture_to_world(c.index)))
+                     for c in dig_caps if state.registration[c.index].accepted}
+    raw_of = {i: rasterize_heights(p, grid) for i, p in attributed_of.items()}
     # The reference as it stands at the end, built before the maps: the cells its capture did not see from the
     # later views of ground no bucket had reached yet, then (reference_plane) the plane of the ground around them.
     # The maps are fused on the reference capture alone (prev, above) and settled on this one at the end
@@ -359,7 +371,8 @@ def occlusion(state: RunState) -> Occlusion:
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
                 wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
-        seen, _, why = seen_grid(pts, cam, guess, blockers(pts, cap.t), no_fill, raw_of[cap.index], top, wall_top)
+        seen, _, why = seen_grid(pts, cam, guess, blockers(pts, cap.t), no_fill, raw_of[cap.index], top, wall_top,
+                                 attributed_of[cap.index])
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())

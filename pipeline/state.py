@@ -96,6 +96,10 @@ class MonitorConfig:
     # a cell the bucket cut whole, measured more than FALLBACK_MAX_M above its lowest pass, holds a wall's
     # points, not its ground: unknown (pipeline.occlusion seen_grid)
     wall_check: bool = True
+    # a cell is the ground at its centre: one the bucket cut in part is checked against the pass over its centre,
+    # and one beside the cut reads the half of its square away from it (perception.occlusion.beside_cut_heights);
+    # off: the cells cut whole only, and every point of a cell (measured in the README, Occlusion)
+    cut_edge_cells: bool = True
     # loose / bank - 1 of the ground dug (the material table's 0.12-0.35), for the spill of an overflowing bucket;
     # None: per dig, the material table's swell of the soil CNN's class of the ground it cut (pipeline.occlusion
     # dig_swells), else 0.3

@@ -53,7 +53,7 @@ def test_the_top_of_the_lowest_pass_tells_whole_cut_cells_from_cells_the_bucket_
     a = np.radians(2.0)
     poses[:, 1, 1], poses[:, 1, 2], poses[:, 2, 1], poses[:, 2, 2] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
     edge = np.array([[0.2, -0.15, 0.0], [0.2, 0.15, 0.0]])
-    low, top = swept_envelope(g, v, f, poses, edge, highest=True)
+    low, top, centre = swept_envelope(g, v, f, poses, edge, highest=True)
     assert np.array_equal(np.isnan(low), np.isnan(top))
     X, Y = g.centres()
     inside = (X > 0.35) & (X < 1.3) & (np.abs(Y) < 0.12)
@@ -61,6 +61,65 @@ def test_the_top_of_the_lowest_pass_tells_whole_cut_cells_from_cells_the_bucket_
     assert np.allclose(top[inside] - low[inside], slope, atol=2e-4)
     side = np.isfinite(low) & ~np.isfinite(top)            # the bucket's rim passed through these cells
     assert side.any() and np.isinf(top[side]).all() and not (side & inside).any()   # only the footprint's rim
+    # over each cell's centre: the tilted bottom's height there (the bucket's -y side is at 0.15 m: it passed
+    # over the centres of the cells in the rows at y = -0.14 and 0.14, not of those at -0.16 or 0.16)
+    bottom = -0.10 + np.tan(a) * Y                         # the box's bottom, rotated about x
+    under = (X > 0.32) & (X < 1.4) & (np.abs(Y) < 0.145)
+    assert np.allclose(centre[under], bottom[under], atol=2e-4)
+    assert np.isnan(centre[np.abs(Y) > 0.155]).all() and np.isnan(centre[np.isnan(low)]).all()
+    part = side & np.isfinite(centre)                       # cut in part, over the centre too
+    assert part.any()
+
+
+def test_a_cell_cut_over_its_centre_and_read_at_mid_wall_is_a_wall_reading():
+    """The far wall of a trench seen at a grazing angle leaves its points on the cells at the cut's edge, which
+    the bucket cut only in part (held-out low-camera layouts: those cells read 40-150 mm above the floor at
+    their centres). wall_readings checked only cells cut whole, so these stayed SEEN; against the pass over the
+    cell's centre (centre_pass_top) they are walls, and a cell whose centre the bucket did not pass is not."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import centre_pass_top, wall_readings
+    g = Grid.covering(0.0, 0.1, 0.0, 0.04, 0.02)
+    X, _ = g.centres()
+    highest = np.full(X.shape, -0.30)
+    highest[:, 2:4] = np.inf                                # cut in part
+    highest[:, 4:] = np.nan                                 # never passed
+    centre = np.where(np.isnan(highest), np.nan, -0.30)
+    centre[:, 3] = np.nan                                   # the bucket passed over part of it, not its centre
+    hg = HeightGrid(g, np.full(X.shape, -0.30 + 0.14), np.full(X.shape, 5), np.zeros(X.shape))  # mid-wall
+    assert not wall_readings(hg, highest)[:, 2].any()       # the defect: cut in part, never checked
+    wall = wall_readings(hg, centre_pass_top(highest, centre))
+    assert wall[:, :3].all() and not wall[:, 3:].any()
+    assert np.array_equal(centre_pass_top(highest, centre)[:, [0, 1, 3, 4]], highest[:, [0, 1, 3, 4]],
+                          equal_nan=True)
+
+
+def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
+    """The twin's surface runs from cell centre to cell centre, so the near half of the square beside a cut holds
+    the trench wall: its points' mean reads the rim a sixth of the depth low (a face-on wall's points twice as
+    dense as the ground's). beside_cut_heights reads the far half: the ground at the cell's centre."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import beside_cut_heights
+    rng = np.random.default_rng(5)
+    g = Grid(0.0, 0.0, 0.02, 12, 8)
+    node = np.where(np.arange(12) < 6, -0.12, 0.0)          # a step between the columns 5 and 6 (x 0.10-0.12)
+    x = rng.uniform(-0.01, 0.23, 40_000)
+    y = rng.uniform(-0.01, 0.15, 40_000)
+    z = np.interp(x, np.arange(12) * 0.02, node)            # through the cell centres, linear between them
+    face = (x > 0.10) & (x < 0.12)
+    x, y, z = np.r_[x, x[face]], np.r_[y, y[face]], np.r_[z, z[face]]   # the wall, face on: twice as dense
+    pts = np.c_[x, y, z + rng.normal(0.0, 0.001, len(z))]
+    hg = rasterize_heights(pts, g)
+    passed = np.zeros((8, 12), bool)
+    passed[:, :6] = True
+    assert (hg.mean[:, 6] < -0.015).all()                    # the defect: the rim next to the cut reads low
+    out = beside_cut_heights(hg, pts, passed)
+    assert np.abs(out.mean[:, 6]).max() < 0.002
+    keep = np.ones(12, bool)
+    keep[6] = False
+    assert np.array_equal(out.mean[:, keep], hg.mean[:, keep])   # the cut, and cells not beside it, as they were
+    assert np.array_equal(out.count, hg.count) and hg.mean[0, 6] < -0.015   # a copy: the input is untouched
+    empty = beside_cut_heights(hg, pts[:0], passed)
+    assert np.array_equal(empty.mean, hg.mean)
 
 
 def test_a_whole_cut_cell_measured_far_above_its_lowest_pass_reads_a_wall():
@@ -965,6 +1024,32 @@ def test_seen_from_the_other_side_every_dig_meets_the_ground_volume_target(oppos
         assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
     for i, d in m["occlusion"]["digs"].items():
         assert d["occluded_dug_cells_empty"] == 0 and OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)
+
+
+def test_the_cells_at_the_cuts_edge_read_nearer_their_centres_than_their_points_mean(occlusion_run):
+    """MonitorConfig.cut_edge_cells (said in metrics.json): on the occlusion scenario the seen cells just outside
+    each true cut read the wall's ramp, 17-19 mm low, with every point of their squares counted; the far half of
+    the square reads them 2-4 mm nearer the truth, and no dig's volume moves by more than 0.0005 m³."""
+    from dataclasses import replace
+
+    from scipy.ndimage import distance_transform_edt
+
+    from perception.occlusion import SEEN
+    st, m, d = occlusion_run
+    assert m["occlusion"]["cut_edge_cells"] is True
+    off = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json", replace(st.cfg, cut_edge_cells=False),
+                       stages=[s for s in STAGES if s.kind != "output"])
+    H = occ_stage.true_heights(st)
+    for i in st.occlusion.digs:
+        dug = (H[0] - H[i + 1]) > 0.01
+        rim = st.region.roi & ~dug & (distance_transform_edt(~dug) <= 1)
+        err = {}
+        for name, run in (("on", st), ("off", off)):
+            od = run.occlusion.digs[i]
+            cells = rim & (od.labels == SEEN)
+            err[name] = float(np.mean(od.fused.mean[cells] - H[i + 1][cells]))
+        assert err["off"] < -0.012 and err["on"] > err["off"] + 0.0015, (i, err)
+        assert abs(st.scores[i].error_m3 - off.scores[i].error_m3) < 5e-4
 
 
 def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occlusion_run):

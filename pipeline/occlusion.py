@@ -326,7 +326,7 @@ def occlusion(state: RunState) -> Occlusion:
     pending = None  # the envelope of digs since the last fused capture (a rejected registration skips one)
     pending_digs: list[tuple] = []  # and each one's (envelope, tip path (K,3) m)
     swept = np.full(roi.shape, np.nan)  # the lowest the bucket has reached so far
-    swept_hi = np.full(roi.shape, np.inf)  # below this the whole cell was cut (swept_envelope's highest)
+    swept_hi = np.full(roi.shape, np.inf)  # below this the cell was cut (swept_envelope's highest; Sweep.of)
     swept_by: dict[int, np.ndarray] = {}
     loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
@@ -350,7 +350,7 @@ def occlusion(state: RunState) -> Occlusion:
             # its walls and rims): it is rebuilt or carried
             trenched = np.isfinite(swept) & (swept < ground0 - UNTOUCHED_M)
             no_fill = trenched if cut is None else cut | trenched
-        # the top of the lowest pass over the cells cut whole; a cell this dig did not cut may also keep what
+        # the top of the lowest pass over the cells cut whole (cfg.cut_edge_cells: or over their centres); a cell this dig did not cut may also keep what
         # the last map knew of it (soil that piled up over several digs); without this dig's path, no check (a
         # cell made unknown could be neither rebuilt nor carried)
         top = None

@@ -98,7 +98,8 @@ class MonitorConfig:
     wall_check: bool = True
     # a cell is the ground at its centre: one the bucket cut in part is checked against the pass over its centre,
     # and one beside the cut reads the half of its square away from it (perception.occlusion.beside_cut_heights);
-    # off: the cells cut whole only, and every point of a cell (measured in the README, Occlusion)
+    # off: the cells cut whole only, and every point of a cell (measured in the README, Occlusion). Both run
+    # with wall_check, on the captures of digs with a recorded path
     cut_edge_cells: bool = True
     # loose / bank - 1 of the ground dug (the material table's 0.12-0.35), for the spill of an overflowing bucket;
     # None: per dig, the material table's swell of the soil CNN's class of the ground it cut (pipeline.occlusion

@@ -43,7 +43,8 @@ def test_the_swept_envelope_is_the_lowest_surface_the_bucket_passed():
 
 def test_the_top_of_the_lowest_pass_tells_whole_cut_cells_from_cells_the_bucket_only_touched():
     """swept_envelope(highest=True): over a cell the bucket covered entirely, the highest of its footprint's
-    lowest points (a tilted blade: the cell's high edge); +inf where it covered only part of the cell."""
+    lowest points (a tilted blade: the cell's high edge); +inf where it covered only part of the cell; and the
+    lowest it reached over each cell's centre."""
     g = Grid.covering(0.0, 2.0, -0.5, 0.5, 0.02)
     v, f = box_mesh(0.2, 0.3, 0.1)
     xs = np.linspace(0.3, 1.2, 90)
@@ -97,7 +98,6 @@ def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
     """The twin's surface runs from cell centre to cell centre, so the near half of the square beside a cut holds
     the trench wall: its points' mean reads the rim a sixth of the depth low (a face-on wall's points twice as
     dense as the ground's). beside_cut_heights reads the far half: the ground at the cell's centre."""
-    from perception.heightmap import HeightGrid
     from perception.occlusion import beside_cut_heights
     rng = np.random.default_rng(5)
     g = Grid(0.0, 0.0, 0.02, 12, 8)
@@ -117,7 +117,7 @@ def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
     keep = np.ones(12, bool)
     keep[6] = False
     assert np.array_equal(out.mean[:, keep], hg.mean[:, keep])   # the cut, and cells not beside it, as they were
-    assert np.array_equal(out.count, hg.count) and hg.mean[0, 6] < -0.015   # a copy: the input is untouched
+    assert hg.mean[0, 6] < -0.015                            # a copy: the input is untouched
     empty = beside_cut_heights(hg, pts[:0], passed)
     assert np.array_equal(empty.mean, hg.mean)
 

@@ -144,32 +144,41 @@ def centre_pass_top(highest: np.ndarray, centre: np.ndarray) -> np.ndarray:
 def beside_cut_heights(seen: HeightGrid, points: np.ndarray, passed: np.ndarray) -> HeightGrid:
     """A copy of `seen` (its (N,3) world points m, in the columns they were counted in) where each known cell
     beside the `passed` cells ((ny, nx) bool: the bucket passed over their centres) but not one of them reads the
-    mean z (m) of its points in the half of its square away from them; cells with no point there keep theirs.
+    mean z (m), count and variance of its points in the half of its square away from them; cells with no point
+    there, or between two cuts (no one way away), keep theirs.
 
     A cell is the ground at its centre. The surface runs from a cut cell's centre to its neighbour's, so the near
     half of the neighbour's square holds the trench wall and its points read the rim low; the far half is the
     ground around the centre. (Its cut side: wall_readings against the pass over the centre.)"""
     from scipy import ndimage
-    out = HeightGrid(seen.grid, seen.mean.copy(), seen.count, seen.var, seen.min, seen.max, seen.filled)
+    out = HeightGrid(seen.grid, seen.mean.copy(), seen.count.copy(), seen.var.copy(), seen.min, seen.max,
+                     seen.filled)
     passed = np.asarray(passed, bool)
     beside = seen.known & ~passed & ndimage.binary_dilation(passed, structure=np.ones((3, 3), bool))
     p = np.asarray(points, float)
     if not beside.any() or not len(p):
         return out
     g = seen.grid
-    # away from the cut: up the (smoothed) distance to the passed cells, in cells
+    # away from the cut: up the (smoothed) distance to the passed cells, in cells per cell (~1 beside one cut)
     dy, dx = np.gradient(ndimage.gaussian_filter(ndimage.distance_transform_edt(~passed), 1.0))
+    beside &= np.hypot(dx, dy) >= BESIDE_MIN_SLOPE
     j, i, inside = cell_index(g, p)
     sel = np.flatnonzero(inside & np.isfinite(p[:, :3]).all(axis=1))
     sel = sel[beside[j[sel], i[sel]]]
     jj, ii = j[sel], i[sel]
     away = ((p[sel, 0] - (g.x0 + ii * g.cell)) * dx[jj, ii] + (p[sel, 1] - (g.y0 + jj * g.cell)) * dy[jj, ii]) >= 0
     flat = (jj * g.nx + ii)[away]
+    z = p[sel[away], 2]
     n = np.bincount(flat, minlength=g.nx * g.ny).reshape(g.ny, g.nx)
-    s = np.bincount(flat, p[sel[away], 2], minlength=g.nx * g.ny).reshape(g.ny, g.nx)
     use = beside & (n > 0)
-    out.mean[use] = s[use] / n[use]
+    mean = np.bincount(flat, z, minlength=g.nx * g.ny).reshape(g.ny, g.nx)[use] / n[use]
+    dz = z - np.bincount(flat, z, minlength=g.nx * g.ny)[flat] / np.maximum(n.ravel()[flat], 1)
+    var = np.bincount(flat, dz * dz, minlength=g.nx * g.ny).reshape(g.ny, g.nx)[use] / n[use]
+    out.mean[use], out.count[use], out.var[use] = mean, n[use], var
     return out
+
+
+BESIDE_MIN_SLOPE = 0.25   # cells per cell: a flatter distance to the cut (a cell between two cuts) has no way away
 
 
 WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise

@@ -118,6 +118,12 @@ def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
     keep[6] = False
     assert np.array_equal(out.mean[:, keep], hg.mean[:, keep])   # the cut, and cells not beside it, as they were
     assert hg.mean[0, 6] < -0.015                            # a copy: the input is untouched
+    # its count and variance are those of the far half's points: a third of them (the near half is the wall's,
+    # twice as dense), and the ground's noise alone
+    assert np.all(out.count[:, 6] < 0.45 * hg.count[:, 6]) and np.all(out.var[:, 6] < 4e-6) and np.all(hg.var[:, 6] > 4e-6)
+    both = passed.copy()
+    both[:, 7:] = True                                       # column 6 between two cuts: no way away from them
+    assert np.array_equal(beside_cut_heights(hg, pts, both).mean[:, 6], hg.mean[:, 6])
     empty = beside_cut_heights(hg, pts[:0], passed)
     assert np.array_equal(empty.mean, hg.mean)
 

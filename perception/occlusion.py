@@ -12,6 +12,7 @@ sweep a surface, and the lowest of it per cell is where the bucket left the grou
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,6 +133,42 @@ def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,
     top = FALLBACK_MAX_M if max_layer_m is None else max_layer_m
     with np.errstate(invalid="ignore"):
         return seen.known & (seen.mean > lowest_pass_top + top)
+
+
+SPIKE_M = 0.08          # m above the median of the ground around it (a pile's summit at the angle of repose,
+                        # 35 deg, stands ~4 cm over the median of the cells within 0.1 m)
+SPIKE_REACH_CELLS = 5   # cells: the median over a square 2 x this + 1 cells wide
+SPIKE_MAX_CELLS = 25    # cells: a larger cluster is ground (a pile, a mound), not strays (0.01 m2 at 2 cm)
+
+
+def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int = SPIKE_REACH_CELLS,
+                    max_cells: int = SPIKE_MAX_CELLS) -> np.ndarray:
+    """(ny, nx) bool: the known cells more than height_m (m) above the median of the known cells within
+    reach_cells, in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
+    stray points of a silhouette (the machine's, past the self-filter's margin by the depth noise) stand up to
+    35 cm over single cells, and the dropouts around them would be filled from them."""
+    from scipy import ndimage
+    known = hg.known
+    high = np.zeros(known.shape, bool)
+    if not known.any():
+        return high
+    # the median over the known cells alone: filling the unknown ones from their nearest would let a spike in
+    # sparse ground raise its own median
+    r = reach_cells
+    pad = np.pad(np.where(known, hg.mean, np.nan), r, constant_values=np.nan)
+    rows = np.flatnonzero(known.any(axis=1))
+    for a in range(0, len(rows), 64):   # a band of rows at a time: (rows, nx, (2r+1)^2) floats
+        j = rows[a:a + 64]
+        win = np.lib.stride_tricks.sliding_window_view(pad[j[0]:j[-1] + 2 * r + 1], (2 * r + 1, 2 * r + 1))
+        with warnings.catch_warnings():   # the windows of unknown cells may hold no known one
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(win[j - j[0]].reshape(len(j), known.shape[1], -1), axis=2)
+        with np.errstate(invalid="ignore"):
+            high[j] = known[j] & (hg.mean[j] - med > height_m)
+    lab, n = ndimage.label(high, structure=np.ones((3, 3), bool))
+    if not n:
+        return high
+    return high & (np.bincount(lab.ravel())[lab] <= max_cells)
 
 
 def centre_pass_top(highest: np.ndarray, centre: np.ndarray) -> np.ndarray:

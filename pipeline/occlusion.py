@@ -27,10 +27,10 @@ from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
                                   before_far_wall, beside_cut_heights, centre_pass_top, classify_unseen,
-                                  coarse_surface, cut_cells, fill_dropouts, fuse, path_stations, plane_fill,
-                                  settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, station_spills,
-                                  swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m, wall_readings,
-                                  without_cells)
+                                  coarse_surface, cut_cells, fill_dropouts, fuse, isolated_spikes, path_stations,
+                                  plane_fill, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback,
+                                  station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
+                                  wall_readings, without_cells)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of
 from pipeline.recording import Proprio, RecordingError
@@ -289,7 +289,11 @@ def occlusion(state: RunState) -> Occlusion:
 
     ref_points, cam_ref = state.reference_points(), _moved(cam0, state.reference_to_world())
     ref_block = blockers(ref_points, caps.reference.t)  # built once: the ceilings reuse it
-    ref, raw_ref, ref_why = seen_grid(ref_points, cam_ref, np.full(roi.shape, np.nan), ref_block)
+    raw_ref = seen_heights(state, ref_points, cam_ref)
+    spikes = isolated_spikes(raw_ref) if cfg.reference_despike else np.zeros(roi.shape, bool)
+    if spikes.any():
+        raw_ref = without_cells(raw_ref, spikes)
+    ref, raw_ref, ref_why = seen_grid(ref_points, cam_ref, np.full(roi.shape, np.nan), ref_block, raw=raw_ref)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
 
@@ -408,7 +412,7 @@ def occlusion(state: RunState) -> Occlusion:
         order = sorted(digs)
         settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
-    return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None)
+    return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None, int((roi & spikes).sum()))
 
 
 FALLBACK_MODES = ("station", "median")

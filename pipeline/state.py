@@ -101,6 +101,10 @@ class MonitorConfig:
     # off: the cells cut whole only, and every point of a cell (measured in the README, Occlusion). Both run
     # with wall_check, on the captures of digs with a recorded path
     cut_edge_cells: bool = True
+    # the reference capture's isolated spikes (small clusters of cells far above the ground around them: a
+    # silhouette's stray points) are made unknown before its dropouts are filled from them
+    # (perception.occlusion.isolated_spikes)
+    reference_despike: bool = True
     # loose / bank - 1 of the ground dug (the material table's 0.12-0.35), for the spill of an overflowing bucket;
     # None: per dig, the material table's swell of the soil CNN's class of the ground it cut (pipeline.occlusion
     # dig_swells), else 0.3
@@ -401,6 +405,7 @@ class Occlusion:
     digs: dict[int, OcclusionDig]
     removed_points: dict[str, int] = field(default_factory=dict)   # self-filter: "reference", "dig <i>"
     note: str | None = None
+    reference_spike_cells: int = 0   # region cells of the reference made unknown as isolated spikes
 
 
 @dataclass

@@ -94,6 +94,35 @@ def test_a_cell_cut_over_its_centre_and_read_at_mid_wall_is_a_wall_reading():
                           equal_nan=True)
 
 
+def test_isolated_spikes_are_a_silhouettes_strays_not_a_pile_or_the_grounds_noise():
+    """A far-end camera 0.32 m up (a held-out layout) saw the bucket at home against the ground: the strays at its
+    silhouette stood 5-35 cm over single reference cells, the dropouts around them were filled from them, and
+    every dig read +0.012 m³ high. isolated_spikes finds such clusters; a pile, a slope and the noise are not."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SPIKE_MAX_CELLS, isolated_spikes
+    rng = np.random.default_rng(11)
+    g = Grid(0.0, 0.0, 0.02, 80, 60)
+    X, Y = g.centres()
+    z = 0.1 * X + rng.normal(0.0, 0.004, X.shape)              # a 6 deg slope, 4 mm of noise
+    z += np.maximum(0.0, 0.2 - 0.7 * np.hypot(X - 1.2, Y - 0.6))   # a pile at the angle of repose, 35 deg
+    stray = np.zeros(X.shape, bool)
+    stray[10, 10] = stray[10, 11] = stray[11, 10] = True       # a cluster of three cells
+    stray[40, 20] = True                                       # and one alone
+    stray[44:49, 5:10] = True                                  # 25 cells: still strays
+    z[stray] += rng.uniform(0.09, 0.35, stray.sum())
+    z[50, 5] = np.nan                                          # not measured
+    hg = HeightGrid(g, z, np.where(np.isfinite(z), 4, 0), np.full(X.shape, 1e-5))
+    got = isolated_spikes(hg)
+    assert np.array_equal(got, stray) and SPIKE_MAX_CELLS == 25
+    # a mound of 30 cells 0.1 m high is ground
+    big = np.zeros(X.shape, bool)
+    big[5:10, 40:46] = True
+    z2 = np.where(big, z + 0.1, z)
+    assert not isolated_spikes(HeightGrid(g, z2, hg.count, hg.var))[big].any()
+    empty = HeightGrid(g, np.full(X.shape, np.nan), np.zeros(X.shape, int), np.full(X.shape, np.nan))
+    assert not isolated_spikes(empty).any()
+
+
 def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
     """The twin's surface runs from cell centre to cell centre, so the near half of the square beside a cut holds
     the trench wall: its points' mean reads the rim a sixth of the depth low (a face-on wall's points twice as
@@ -818,6 +847,7 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
         split = d["coverage_split"]
         assert abs(sum(split.values()) - 1.0) < 1e-9 and split["rebuilt"] + split["carried"] > 0.05
     assert occ["reference"]["unknown_cells"] == 0 and occ["reference"]["plane_cells"] > 100
+    assert 0 < occ["reference"]["spike_cells"] < 50   # the bucket at home: strays at its silhouette
     assert all(v > 10_000 for v in occ["self_filter"]["removed_points"].values())  # the machine was in view
 
 

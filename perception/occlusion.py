@@ -128,8 +128,8 @@ def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,
     FALLBACK_MAX_M) above the highest point of the bucket's lowest pass over them (lowest_pass_top, m:
     swept_envelope's `highest`, +inf where the bucket cut only part of a cell, NaN where it never passed; or
     centre_pass_top's, the pass over the centre of a cell cut in part). The bucket cut such a cell's ground and
-    no more than that layer fell back on it, so its points are not its floor but a wall's: seen from above at an angle, a trench's far wall spreads its points over the floor in front of
-    it, which the near wall hides."""
+    no more than that layer fell back on it, so its points are not its floor but a wall's: seen from above at an
+    angle, a trench's far wall spreads its points over the floor in front of it, which the near wall hides."""
     top = FALLBACK_MAX_M if max_layer_m is None else max_layer_m
     with np.errstate(invalid="ignore"):
         return seen.known & (seen.mean > lowest_pass_top + top)

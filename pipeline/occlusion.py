@@ -354,9 +354,9 @@ def occlusion(state: RunState) -> Occlusion:
             # its walls and rims): it is rebuilt or carried
             trenched = np.isfinite(swept) & (swept < ground0 - UNTOUCHED_M)
             no_fill = trenched if cut is None else cut | trenched
-        # the top of the lowest pass over the cells cut whole (cfg.cut_edge_cells: or over their centres); a cell this dig did not cut may also keep what
-        # the last map knew of it (soil that piled up over several digs); without this dig's path, no check (a
-        # cell made unknown could be neither rebuilt nor carried)
+        # the top of the lowest pass over the cells cut whole (cfg.cut_edge_cells: or over their centres); a cell
+        # this dig did not cut may also keep what the last map knew of it (soil that piled up over several digs);
+        # without this dig's path, no check (a cell made unknown could be neither rebuilt nor carried)
         top = None
         if pending is not None:
             with np.errstate(invalid="ignore"):

@@ -157,8 +157,8 @@ def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int 
     r = reach_cells
     pad = np.pad(np.where(known, hg.mean, np.nan), r, constant_values=np.nan)
     rows = np.flatnonzero(known.any(axis=1))
-    for a in range(0, len(rows), 64):   # a band of rows at a time: (rows, nx, (2r+1)^2) floats
-        j = rows[a:a + 64]
+    for a in range(0, len(rows), 16):   # a band of rows at a time: (rows, nx, (2r+1)^2) floats
+        j = rows[a:a + 16]
         win = np.lib.stride_tricks.sliding_window_view(pad[j[0]:j[-1] + 2 * r + 1], (2 * r + 1, 2 * r + 1))
         with warnings.catch_warnings():   # the windows of unknown cells may hold no known one
             warnings.simplefilter("ignore", RuntimeWarning)

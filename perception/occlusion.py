@@ -178,6 +178,9 @@ def centre_pass_top(highest: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return np.where(np.isinf(highest) & np.isfinite(centre), centre, highest)
 
 
+BESIDE_MIN_SLOPE = 0.25   # cells per cell: a flatter distance to the cut (a cell between two cuts) has no way away
+
+
 def beside_cut_heights(seen: HeightGrid, points: np.ndarray, passed: np.ndarray) -> HeightGrid:
     """A copy of `seen` (its (N,3) world points m, in the columns they were counted in) where each known cell
     beside the `passed` cells ((ny, nx) bool: the bucket passed over their centres) but not one of them reads the
@@ -206,16 +209,13 @@ def beside_cut_heights(seen: HeightGrid, points: np.ndarray, passed: np.ndarray)
     away = ((p[sel, 0] - (g.x0 + ii * g.cell)) * dx[jj, ii] + (p[sel, 1] - (g.y0 + jj * g.cell)) * dy[jj, ii]) >= 0
     flat = (jj * g.nx + ii)[away]
     z = p[sel[away], 2]
-    n = np.bincount(flat, minlength=g.nx * g.ny).reshape(g.ny, g.nx)
-    use = beside & (n > 0)
-    mean = np.bincount(flat, z, minlength=g.nx * g.ny).reshape(g.ny, g.nx)[use] / n[use]
-    dz = z - np.bincount(flat, z, minlength=g.nx * g.ny)[flat] / np.maximum(n.ravel()[flat], 1)
-    var = np.bincount(flat, dz * dz, minlength=g.nx * g.ny).reshape(g.ny, g.nx)[use] / n[use]
-    out.mean[use], out.count[use], out.var[use] = mean, n[use], var
+    n = np.bincount(flat, minlength=g.nx * g.ny)
+    mean = np.bincount(flat, z, minlength=g.nx * g.ny) / np.maximum(n, 1)
+    dz = z - mean[flat]
+    var = np.bincount(flat, dz * dz, minlength=g.nx * g.ny) / np.maximum(n, 1)
+    use = beside & (n.reshape(g.ny, g.nx) > 0)
+    out.mean[use], out.count[use], out.var[use] = (a.reshape(g.ny, g.nx)[use] for a in (mean, n, var))
     return out
-
-
-BESIDE_MIN_SLOPE = 0.25   # cells per cell: a flatter distance to the cut (a cell between two cuts) has no way away
 
 
 WALL_MARGIN_M = 0.03      # m over the thickest layer a dig's spill can leave: the cell means' and the path's noise

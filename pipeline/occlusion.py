@@ -267,14 +267,14 @@ def occlusion(state: RunState) -> Occlusion:
             out.append((m.vertices, m.faces))
         return out
 
-    def seen_grid(points: np.ndarray, cam: CameraModel, guess: np.ndarray, block: list, cut=None, raw=None,
+    def seen_grid(raw: HeightGrid, cam: CameraModel, guess: np.ndarray, block: list, cut=None,
                   lowest_pass_top=None, wall_top=None, attributed=None):
-        """(the capture's grid, dropouts filled; its raw grid (given, or rasterized); why each unseen cell is
-        unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass over each cell it cut whole
-        (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds a wall's points, not its
-        ground (perception.occlusion.wall_readings); it is unknown, and not interpolated. attributed: the
-        capture's points in the columns raw counted them in, for the cells beside the cut (beside_cut_heights)."""
-        raw = seen_heights(state, points, cam) if raw is None else raw
+        """(the capture's grid (raw: seen_heights), dropouts filled; its raw grid as checked, wall readings
+        out; why each unseen cell is unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass
+        over each cell it cut whole (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds
+        a wall's points, not its ground (perception.occlusion.wall_readings); it is unknown, and not
+        interpolated. attributed: the capture's points in the columns raw counted them in, for the cells beside
+        the cut (beside_cut_heights)."""
         wall = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
             if cfg.cut_edge_cells and attributed is not None:
@@ -293,7 +293,7 @@ def occlusion(state: RunState) -> Occlusion:
     spikes = isolated_spikes(raw_ref) if cfg.reference_despike else np.zeros(roi.shape, bool)
     if spikes.any():
         raw_ref = without_cells(raw_ref, spikes)
-    ref, raw_ref, ref_why = seen_grid(ref_points, cam_ref, np.full(roi.shape, np.nan), ref_block, raw=raw_ref)
+    ref, raw_ref, ref_why = seen_grid(raw_ref, cam_ref, np.full(roi.shape, np.nan), ref_block)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
 
@@ -375,7 +375,7 @@ def occlusion(state: RunState) -> Occlusion:
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
                 wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
-        seen, _, why = seen_grid(pts, cam, guess, blockers(pts, cap.t), no_fill, raw_of[cap.index], top, wall_top,
+        seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
                                  attributed_of[cap.index])
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,

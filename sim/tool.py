@@ -38,6 +38,27 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Lowest world z (m) where the vertical line through each world xy (N,2) m meets the bucket posed at (R, p):
+    its closed cross-section `profile` ((K,2) x, z in the bucket frame, m) extruded over `width` m along the
+    frame's y; inf where the line misses it."""
+    c = np.column_stack([xy - p[:2], np.full(len(xy), -p[2])]) @ R   # the line's point at world z = 0, bucket frame
+    d = R[2]                                                          # world +z in the bucket frame
+    closed = np.vstack([profile, profile[:1]])
+    best = np.full(len(xy), np.inf)
+    for a, e in zip(closed[:-1], closed[1:]):
+        ex, ez = e - a
+        den = d[0] * ez - d[2] * ex
+        if abs(den) < 1e-12:     # a face parallel to the line: its neighbours bound the solid there
+            continue
+        t = -((c[:, 0] - a[0]) * ez - (c[:, 2] - a[1]) * ex) / den   # world z of the crossing
+        xb, zb, yb = c[:, 0] + t * d[0], c[:, 2] + t * d[2], c[:, 1] + t * d[1]
+        u = ((xb - a[0]) * ex + (zb - a[1]) * ez) / (ex * ex + ez * ez)
+        hit = (u >= 0.0) & (u <= 1.0) & (np.abs(yb) <= 0.5 * width) & (t < best)
+        best[hit] = t[hit]
+    return best
+
+
 class BucketTool:
     """The bucket as a soil tool: its contents (kg per material) and what it does to the soil."""
 
@@ -137,7 +158,7 @@ class BucketTool:
         j0, j1 = (min(max(math.floor((y - s.y0) / s.cell + 0.5) + k, 0), ny) for y, k in ((y0, 0), (y1, 1)))
         if j0 >= j1 or i0 >= i1 or lo >= s.height(slice(j0, j1), slice(i0, i1)).max():
             return None
-        cut = s.carve(self.envelope @ R.T + p)
+        cut = s.carve(self.centre_floor(R, p, slice(j0, j1), slice(i0, i1)))
         if cut.mass.sum() <= 0:
             return None
         self.load += cut.mass
@@ -155,6 +176,21 @@ class BucketTool:
                 self.spill_window = box if w is None else (min(w[0], box[0]), max(w[1], box[1]),
                                                            min(w[2], box[2]), max(w[3], box[3]))
         return CutReport(cut.bank_volume, cut.mass, spill)
+
+    def centre_floor(self, R: np.ndarray, p: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
+        """(N,3) world points m: the bucket's lowest surface at pose (R, p) over the centre of each cell of the
+        window that it lies over.
+
+        The height field is its cells' centre heights (the physics' and the cameras' terrain runs through them),
+        so a cut lowers a cell to the bucket at its centre. Lowering it to the lowest bucket point anywhere over
+        its square (the envelope's points in it) widened every trench by half a cell each side on average: 7-12 %
+        more bank than the bucket sweeps on a 0.4 m drag (`tests/test_soil_tool.py`)."""
+        s = self.soil
+        jj, ii = np.mgrid[rows, cols]
+        x, y = s.x0 + ii.ravel() * s.cell, s.y0 + jj.ravel() * s.cell
+        z = prism_floor(self.bucket.profile, self.bucket.width, R, p, np.stack([x, y], axis=1))
+        ok = np.isfinite(z)
+        return np.stack([x[ok], y[ok], z[ok]], axis=1)
 
     def _spill_cells(self, footprint: tuple[np.ndarray, np.ndarray], volume: float) -> tuple[np.ndarray, np.ndarray]:
         """The ring round the footprint that takes a tick's overflow of `volume` m^3 (loose): SPILL_RING cells

@@ -210,3 +210,36 @@ def test_a_ticks_overflow_ring_is_widened_until_it_rises_at_most_the_bound():
     m0 = s.total_mass()
     s.deposit(rj, ri, np.ones(len(rj)), 1500.0, NAMES.index("soil"))
     assert s.total_mass() - m0 == pytest.approx(1500.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, math.pi / 4])
+def test_a_drag_cuts_the_volume_the_bucket_sweeps_at_the_cells_centres(yaw):
+    """The height field is its cells' centre heights, so a cut lowers a cell to the bucket at its centre.
+    Lowering every cell to the lowest bucket point anywhere over its square (the former rule) cut 7-12 % more
+    bank than the bucket sweeps on this drag, and the bucket's load and its measured swell read high with it."""
+    import open3d as o3d
+    from perception.bucket import Bucket
+    from sim.tool import BucketTool
+    bucket = Bucket.load()
+    s = flat_soil(ny=130, nx=130, z=0.0)
+    tool = BucketTool(bucket, s, MATS)
+    pitch = math.radians(120)
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    R = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    lowest = float((bucket.envelope(0.005) @ R.T)[:, 2].min())
+    poses = [np.array([1.0 + t * cy + 0.003, 1.0 + t * sy + 0.007, -0.08 - lowest]) for t in np.linspace(0, 0.4, 60)]
+    bank = sum(rep.bank_volume for p in poses if (rep := tool.carve(R, p)) is not None)
+    # the same drag, independently: rays up through every cell centre against the posed CAD mesh
+    X, Y = np.meshgrid(s.x0 + np.arange(130) * s.cell, s.y0 + np.arange(130) * s.cell)
+    floor = np.zeros(X.shape)
+    for p in poses:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor((np.asarray(bucket.mesh.vertices) @ R.T + p).astype(np.float32)),
+                            o3d.core.Tensor(np.asarray(bucket.mesh.faces).astype(np.uint32)))
+        rays = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, -1.0), np.zeros((X.size, 2)), np.ones(X.size)])
+        z = -1.0 + scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        floor = np.minimum(floor, z.reshape(X.shape))
+    swept = float(-floor.sum() * s.cell_area)
+    assert bank == pytest.approx(-float(s.height().sum() - 0.0) * s.cell_area, rel=1e-9)   # all of it bank
+    assert 0.014 < swept < 0.02
+    assert bank == pytest.approx(swept, rel=0.015)

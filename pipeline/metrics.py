@@ -220,7 +220,8 @@ def occlusion_metrics(state: RunState) -> dict | None:
                self_filter={"removed_points": occ.removed_points,
                             "note": state.captures.self_filter_note if state.captures else None},
                max_hole_cells=state.cfg.max_hole_cells, ray_attribution=state.cfg.ray_attribution,
-               cut_edge_cells=state.cfg.cut_edge_cells, reference_despike=state.cfg.reference_despike, digs=per,
+               cut_edge_cells=state.cfg.cut_edge_cells, envelope_at_centre=state.cfg.envelope_at_centre,
+               reference_despike=state.cfg.reference_despike, digs=per,
                note=occ.note)
     return out
 

@@ -208,6 +208,7 @@ class Sweep:
         self.grid = state.region.grid
         self.sigma_stroke = state.cfg.lvdt_noise_m
         self.edge_cells = state.cfg.cut_edge_cells
+        self.at_centre = state.cfg.envelope_at_centre
 
     def of(self, index: int) -> tuple:
         """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m, the envelope's highest point over each
@@ -225,6 +226,8 @@ class Sweep:
                                          self.bucket.cutting_edge, highest=True)
         if self.edge_cells:
             hi = centre_pass_top(hi, centre)
+        if self.at_centre:
+            env = centre
         return env, self.lk.tip_world(q, sw), tip_height_sigma(self.lk, s, self.sigma_stroke), hi
 
 

@@ -101,6 +101,9 @@ class MonitorConfig:
     # off: the cells cut whole only, and every point of a cell (measured in the README, Occlusion). Both run
     # with wall_check, on the captures of digs with a recorded path
     cut_edge_cells: bool = True
+    # the bucket's envelope over a cell is its pass over the cell's centre (the height field is its cells' centre
+    # heights, and the twin cuts a cell to the bucket at its centre); False: the lowest of 3 x 3 points over it
+    envelope_at_centre: bool = True
     # the reference capture's isolated spikes (small clusters of cells far above the ground around them: a
     # silhouette's stray points) are made unknown before its dropouts are filled from them
     # (perception.occlusion.isolated_spikes)

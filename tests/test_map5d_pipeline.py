@@ -73,7 +73,8 @@ def test_map5d_las_and_ply_read_back_by_independent_readers(run5d):
     observed = int((g.layers["count"] > 0).sum())
     assert len(las.points) == observed
     fi = np.asarray(las["force_index"])
-    dug = np.isfinite(g.layers["force_index"]).sum()
+    # the file holds the observed cells: a dug cell no beam returned from is not in it
+    dug = (np.isfinite(g.layers["force_index"]) & (g.layers["count"] > 0) & np.isfinite(g.layers["elevation"])).sum()
     assert np.isfinite(fi).sum() == dug and np.nanmin(fi) >= PAPER_FORCE_N[0]
     assert np.asarray(las.intensity).max() > 0
     # the soil CNN's class over its classified segments (a field code: an index into its classes)

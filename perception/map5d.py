@@ -674,9 +674,10 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points
     of the segment's interior (itself eroded by one cell, less its edge cells (edge_cells at trim_slope), where
     that holds any), inverse-variance weighted,
-    counts; force_index_n: median over the segment's dug cells, NaN if none; depth_m: reference_z minus the
-    lowest elevation of its dug cells (the dig's bottom: Table 3's digging depth; a cell's mean of tens of
-    returns is steady to about a cm), or the median of all its cells when none was dug, NaN without a
+    counts; force_index_n: median over the cells of the digs it holds most of (a dig's cells share its index), NaN
+    if none; depth_m: reference_z minus the lowest elevation of those cells (the dig's bottom: Table 3's
+    digging depth; a cell's mean of tens of returns is steady to about a cm), or the median of all its cells
+    when it holds no dig, NaN without a
     reference; cnn_class: the majority known soil_class code (-1 none) and cnn_confidence its share of the
     segment's classified cells; cnn_name (class_names[code], "" unknown) where class_names is given.
     """
@@ -693,6 +694,15 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     out["centroid_xy"] = np.full((K, 2), np.nan)
     out["cnn_class"] = np.full(K, UNKNOWN_CLASS)
     edge = edge_cells(g, trim_slope)
+    # each dig's cells hold its own force index: a dig belongs to the segment that holds most of its cells, so
+    # that the few edge cells it swept in a neighbour give that neighbour no index and no depth
+    fl = L["force_index"]
+    own = np.zeros(g.shape, bool)
+    on = np.isfinite(fl) & (lab >= 0)
+    if on.any() and K:
+        vals, inv = np.unique(fl[on], return_inverse=True)
+        n = np.bincount(lab[on] * len(vals) + inv, minlength=K * len(vals)).reshape(K, len(vals))
+        own[on] = np.argmax(n, axis=0)[inv] == lab[on]
     for k in range(K):
         m = lab == k
         out["cells"][k] = int(m.sum())
@@ -708,12 +718,12 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
             out["intensity_mean"][k] = mean
             # pooled over the points: sum w (rho_hat - mean)^2 = sum (I - mean a)^2
             out["intensity_std"][k] = math.sqrt(max((II - 2 * mean * AI + mean * mean * W) / W, 0.0))
-        f = L["force_index"][m]
+        f = fl[m & own]
         dug = np.isfinite(f)
         if dug.any():
             out["force_index_n"][k] = float(np.median(f[dug]))
         if reference_z is not None:
-            z = L["elevation"][m & np.isfinite(L["force_index"])] if dug.any() else L["elevation"][m]
+            z = L["elevation"][m & own] if dug.any() else L["elevation"][m]
             z = z[np.isfinite(z)]
             if z.size:
                 out["depth_m"][k] = float(reference_z) - float(z.min() if dug.any() else np.median(z))

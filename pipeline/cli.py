@@ -151,8 +151,8 @@ def _monitor(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(volume_table(st))
-    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}" + _map5d_written(st, args.target)
-          + _view_written(st, args.target))
+    print(f"wrote {args.target / 'metrics.json'}, {args.target / 'report.md'}, {args.target / 'plots'}"
+          + _map5d_written(st, args.target) + _view_written(st, args.target))
     return 0
 
 

@@ -508,7 +508,8 @@ def class_swell(sc: SegmentClass, table: dict,
         where = sc.name.partition(" (")[2].rstrip(")")
         return mean, f"soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}" + (f", {where})" if where else ")"), None
     likely = sw[p >= LIKELY_CLASS]
-    why = f"its soil class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell {mean:.2f} ± {spread:.2f}"
+    why = (f"the soil CNN is unsure: its class {sc.cnn_class} ({sc.cnn_confidence:.2f}) leaves the swell "
+           f"{mean:.2f} ± {spread:.2f}")
     return None, why, (float(likely.min()), float(likely.max())) if len(likely) else None
 
 
@@ -530,7 +531,7 @@ def nearest_load_swells(grid: Grid, missed: dict[int, str], feet: dict[int, np.n
         c = np.array([X[foot].mean(), Y[foot].mean()]) if foot is not None and foot.any() else at.mean(0)
         j = js[int(np.argmin(np.hypot(*(at - c).T)))]
         lo, hi = allowed.get(i) or table_range
-        out[i] = (min(max(measured[j][0], lo), hi), f"bucket load of dig {j} (no soil class: {why})")
+        out[i] = (min(max(measured[j][0], lo), hi), f"bucket load of dig {j} (no swell from a soil class: {why})")
     return out
 
 

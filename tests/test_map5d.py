@@ -674,3 +674,29 @@ def test_twin_scenario5d_reference_map():
     ok = labels >= 0
     agree = float((np.array([names.index(m) for m in maj])[labels[ok]] == truth[ok]).mean())
     assert agree >= 0.9, agree
+
+
+def test_a_digs_edge_cells_in_a_neighbouring_segment_give_it_no_force_index_or_depth():
+    """A dig cut at a segment's edge sweeps a few cells of the ground beside it: that undug neighbour took the
+    dig's index (1521 N on a held-out layout's base, whose ground no bucket dug) and its depth."""
+    g = M.make_grid((0.0, 2.0), (0.0, 2.0), 0.1)
+    g.layers["elevation"][:] = 0.0
+    labels = np.zeros(g.shape, int)
+    labels[:, 10:] = 1                                  # segment 1 on the right, segment 0 on the left
+    cut = np.zeros(g.shape, bool)
+    cut[5:12, 10:16] = True                             # the dig, in segment 1 ...
+    cut[5:12, 9] = True                                 # ... and one column of segment 0 at its edge
+    g.layers["elevation"][cut] = -0.3
+    M.assign_force_index(g, cut, 2100.0)
+    other = np.zeros(g.shape, bool)
+    other[14:18, 2:6] = True                            # a dig of segment 0's own
+    g.layers["elevation"][other] = -0.2
+    M.assign_force_index(g, other, 1800.0)
+    f = M.segment_features(g, labels, reference_z=0.0)
+    assert f["force_index_n"][1] == 2100.0 and f["depth_m"][1] == pytest.approx(0.3)
+    assert f["force_index_n"][0] == 1800.0 and f["depth_m"][0] == pytest.approx(0.2)
+    # without its own dig, segment 0 has none
+    g.layers["force_index"][other] = np.nan
+    g.layers["elevation"][other] = 0.0
+    f = M.segment_features(g, labels, reference_z=0.0)
+    assert np.isnan(f["force_index_n"][0]) and f["depth_m"][0] == pytest.approx(0.0)

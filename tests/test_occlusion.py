@@ -1280,7 +1280,8 @@ def test_a_cut_without_a_soil_class_takes_the_swell_of_the_nearest_measured_load
             2: _cut(g, 0.5, 1.0, 0.5, 1.0, -0.1)}
     notes = []
     got = occ_stage.dig_swells(state, envs, np.zeros((50, 50)), notes, np.zeros((50, 50)), 0.0332)
-    assert got[1][0] == pytest.approx(0.12) and got[1][1].startswith("bucket load of dig 0 (no soil class: too small")
+    assert got[1][0] == pytest.approx(0.12)
+    assert got[1][1].startswith("bucket load of dig 0 (no swell from a soil class: too small")
     assert got[0][0] == pytest.approx(0.12) and got[2][0] == pytest.approx(0.30)
     assert not notes
     # without the ground before the digs (or any measured load) the default stays, with its note
@@ -1314,3 +1315,17 @@ def test_a_pile_in_front_of_the_cut_does_not_choose_its_swell(occlusion_run):
     assert why is None and set(classes) == set(feet)
     for i, sc in classes.items():
         assert sc.cnn_class is not None and sc.cnn_class != "soil", (i, sc)
+
+
+def test_the_reports_swell_column_names_where_each_swell_came_from():
+    """A swell from a bucket load was shown as "(default)" beside metrics.json's "bucket load of dig 0"."""
+    from types import SimpleNamespace
+
+    from pipeline.report import _swell_cell
+    cell = lambda sw, src: _swell_cell(SimpleNamespace(swell=sw, swell_source=src))  # noqa: E731
+    assert cell(0.12, "soil class sand (0.98)") == "0.12 (sand)"
+    assert cell(0.16, "bucket load of dig 0 (no swell from a soil class: too small in the image)") == \
+        "0.16 (load of dig 0)"
+    assert cell(0.3, "default (it cut no ground)") == "0.30 (default)"
+    assert cell(0.2, "MonitorConfig.swell") == "0.20 (configured)"
+    assert cell(None, None) == "—"

@@ -172,3 +172,20 @@ def test_a_second_extwin_run_into_a_busy_folder_refuses_in_one_line(tmp_path, ca
         assert main(["monitor", str(tmp_path / "any.mcap"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "another extwin run" in err
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_an_atomically_written_output_gets_the_mode_the_umask_gives(tmp_path, umask):
+    """mkstemp's temporary is owner-only: metrics.json, truth.json and map5d.las came out 0600 beside a 0644
+    recording.mcap."""
+    import os
+
+    from perception.files import atomic_write
+    old = os.umask(umask)
+    try:
+        p = atomic_write(tmp_path / "metrics.json", lambda t: t.write_text("{}"))
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+    finally:
+        os.umask(old)
+    assert p.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777 == 0o666 & ~umask

@@ -183,8 +183,8 @@ class BucketTool:
 
         The height field is its cells' centre heights (the physics' and the cameras' terrain runs through them),
         so a cut lowers a cell to the bucket at its centre. Lowering it to the lowest bucket point anywhere over
-        its square (the envelope's points in it) widened every trench by half a cell each side on average: 7-12 %
-        more bank than the bucket sweeps on a 0.4 m drag (`tests/test_soil_tool.py`)."""
+        its square (the envelope's points in it) widened every trench by half a cell each side: 7-12 % more bank
+        than the bucket sweeps on a 0.4 m drag, by heading and pitch (9-10 % in `tests/test_soil.py`)."""
         s = self.soil
         jj, ii = np.mgrid[rows, cols]
         x, y = s.x0 + ii.ravel() * s.cell, s.y0 + jj.ravel() * s.cell

@@ -41,6 +41,19 @@ def read_yaml(path: str | Path, error: type[Exception], what: str, max_bytes: in
         raise error(f"{p}: nested too deeply to be a {what}") from None
 
 
+def _umask() -> int:
+    """The process's umask: from /proc where Linux gives it, else set and restored at once."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | Path, write) -> Path:
     """Run write(tmp_path) on a temporary file beside `path` (same suffix), then os.replace it into place: a
     failure never leaves a half-written or corrupted output, and the temporary is removed."""
@@ -48,11 +61,10 @@ def atomic_write(path: str | Path, write) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
-    # mkstemp makes the file owner-only; an output gets the mode open() would give it (0666 less the umask)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
     try:
+        # mkstemp makes the file owner-only; an output gets the mode a new file from open() would (0666 less
+        # the umask, read without changing it)
+        os.chmod(tmp, 0o666 & ~_umask())
         write(Path(tmp))
         os.replace(tmp, path)
     except BaseException:

@@ -696,13 +696,16 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     edge = edge_cells(g, trim_slope)
     # each dig's cells hold its own force index: a dig belongs to the segment that holds most of its cells, so
     # that the few edge cells it swept in a neighbour give that neighbour no index and no depth
+    # (the unlabelled cells, -1, vote too: a dig lying mostly outside every segment belongs to none; a dig is
+    # told by its index, so two digs of bit-equal indices would count as one)
     fl = L["force_index"]
     own = np.zeros(g.shape, bool)
-    on = np.isfinite(fl) & (lab >= 0)
+    on = np.isfinite(fl) & (lab >= -1)
     if on.any() and K:
         vals, inv = np.unique(fl[on], return_inverse=True)
-        n = np.bincount(lab[on] * len(vals) + inv, minlength=K * len(vals)).reshape(K, len(vals))
-        own[on] = np.argmax(n, axis=0)[inv] == lab[on]
+        voter = lab[on] + 1
+        n = np.bincount(voter * len(vals) + inv, minlength=(K + 1) * len(vals)).reshape(K + 1, len(vals))
+        own[on] = (np.argmax(n, axis=0)[inv] == voter) & (voter > 0)
     for k in range(K):
         m = lab == k
         out["cells"][k] = int(m.sum())

@@ -408,8 +408,9 @@ def swept_envelope(grid: Grid, vertices: np.ndarray, faces: np.ndarray, poses: n
                      o3d.core.Tensor(np.concatenate(tri_f).astype(np.uint32)))
     X, Y = grid.centres()
     z0 = float(np.concatenate(tri_v)[:, 2].min()) - 1.0
-    # sub_samples x sub_samples rays over each cell's footprint: a cut cell is as low as the lowest point the
-    # bucket reached anywhere over it (a tilted plate is lower at one edge of the cell than at its centre)
+    # sub_samples x sub_samples rays over each cell's footprint (the lowest point the bucket reached anywhere
+    # over it: a tilted plate is lower at one edge of the cell than at its centre), and with `highest` the ray
+    # through its centre, which the pipeline takes by default (MonitorConfig.envelope_at_centre)
     off = (np.arange(sub_samples) + 0.5) / sub_samples - 0.5
     ox, oy = (a.ravel() * grid.cell for a in np.meshgrid(off, off))
     if highest:   # and the centre, last

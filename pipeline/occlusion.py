@@ -211,8 +211,9 @@ class Sweep:
         self.at_centre = state.cfg.envelope_at_centre
 
     def of(self, index: int) -> tuple:
-        """(envelope (ny, nx) m or None, tip path (K,3) m, 1-sigma m, the envelope's highest point over each
-        cell (ny, nx) m: swept_envelope's `highest`) of dig `index`'s contact phases."""
+        """(envelope (ny, nx) m or None: the lowest pass over each cell's centre (cfg.envelope_at_centre; else
+        over its footprint), tip path (K,3) m, 1-sigma m, the envelope's highest point over each cell (ny, nx) m:
+        swept_envelope's `highest`) of dig `index`'s contact phases."""
         j = self.joints
         mask = phase_mask(j.t, j.events, index, CONTACT_PHASES)
         if mask.sum() < 2:

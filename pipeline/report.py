@@ -108,8 +108,8 @@ def map5d_rows(state: RunState) -> list[str]:
     lines += [f"LiDAR scans in `world` by the extrinsic: {mp.reference_scans} before the digs, {mp.scans} after "
               f"the last; cells of {g.cell} m; {_fmt(100 * mp.coverage, 1) if mp.coverage is not None else '—'} % "
               "of the dig region's cells observed. Intensity corrected for range and incidence; force index: the "
-              "bucket cylinder's net force (eq. 14) at each dig's contact point (its mean over the 0.1 s before the "
-              "lowest tip point), on the cells its edge swept. "
+              "bucket cylinder's net force (eq. 14) at each dig's contact point (its mean over the 0.1 s ending "
+              "0.05 s before the lowest tip point), on the cells its edge swept. "
               "Files: `map5d.las` (LAS 1.4, extra dimensions force_index, soil_class), `map5d.ply`.", ""]
     truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
     lines += ["| segment | cells | intensity | force index (N) | dig depth (m) | CNN class | material (intensity) "

@@ -202,7 +202,7 @@ class Soil:
 
     # --- carving ----------------------------------------------------------------------------------
     def carve(self, points: np.ndarray) -> CutResult:
-        """Lower every cell above the lowest of (P,3) world points falling in it (the bucket's envelope)."""
+        """Lower every cell above the lowest of (P,3) world points falling in it (the bucket at its centres)."""
         from sim.soil_kernels import carve_cells  # compiled on first use (numba, cached on disk)
         nmat = len(self.materials)
         foot_j, foot_i, jj, ii, cut, d_bank, m_loose, lm, bm = carve_cells(

@@ -1,7 +1,7 @@
 """Soil-tool interaction: the bucket cuts the soil, carries it, spills its overflow, resists, and dumps.
 
 The bucket never collides with the height field; the soil acts on it only through what is here: carving
-the cells above its cutting envelope, the weight of its contents, and the Fundamental Earthmoving
+the cells above the bucket at their centres, the weight of its contents, and the Fundamental Earthmoving
 Equation's resistance against the tip's motion.
 """
 from __future__ import annotations
@@ -41,7 +41,9 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Lowest world z (m) where the vertical line through each world xy (N,2) m meets the bucket posed at (R, p):
     its closed cross-section `profile` ((K,2) x, z in the bucket frame, m) extruded over `width` m along the
-    frame's y; inf where the line misses it."""
+    frame's y; inf where the line misses it. The prism's end caps are not crossed: the bucket's y axis stays
+    horizontal (the twin's joints are a swing about z and hinges about y), so a vertical line meets its sides
+    only through the extruded faces."""
     c = np.column_stack([xy - p[:2], np.full(len(xy), -p[2])]) @ R   # the line's point at world z = 0, bucket frame
     d = R[2]                                                          # world +z in the bucket frame
     closed = np.vstack([profile, profile[:1]])
@@ -146,8 +148,8 @@ class BucketTool:
 
     # --- cutting ----------------------------------------------------------------------------------
     def carve(self, R: np.ndarray, p: np.ndarray) -> CutReport | None:
-        """Lower the cells above the bucket's envelope at pose (R, p); the cut enters the bucket."""
-        box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the full envelope
+        """Lower the cells above the bucket at pose (R, p) to it at their centres; the cut enters the bucket."""
+        box = self.box @ R.T + p  # cheap test on the bucket's bounding box before the cells under it
         lo = float(box[:, 2].min())
         s = self.soil
         if lo >= s.top:

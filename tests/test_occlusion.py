@@ -888,6 +888,10 @@ def test_the_maps_sit_in_world_at_the_mean_of_the_cameras_poses(occlusion_run):
     dz = (g @ on.mount.transform.T)[:, 2] - (g @ truth.T)[:, 2]
     assert np.abs(dz).max() < 1e-3, np.abs(dz).max()
     assert np.abs((g @ truth.T)[:, 2] - g[:, 2]).max() > 1e-3     # the correction is no identity
+    # and the maps take it: the reference map's seen cells move as the correction moves the ground there
+    moved = occ_stage.occlusion(on)
+    shift = float(np.mean(moved.reference.mean[seen] - st.occlusion.reference.mean[seen]))
+    assert shift == pytest.approx(float(np.mean((g @ on.mount.transform.T)[:, 2] - g[:, 2])), abs=5e-4)
 
 
 def test_where_the_bucket_passed_unseen_the_ground_only_went_down(occlusion_run):
@@ -1072,17 +1076,22 @@ OPPOSITE_MISSES = (2, 3)     # -0.0024 m³ against 0.0022, -0.0033 against 0.002
 FAREND_MISSES = (3,)         # +0.0031 m³ against 0.0029
 
 
-def _digs_within_target(m: dict, misses: tuple[int, ...] = (), slack: float = 1.0) -> None:
+def _digs_within_target(m: dict, misses: tuple[int, ...] = ()) -> None:
     for d in m["digs"]:
         est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
-        allowed = GROUND_VOLUME.tolerance(truth) * (1.25 if d["index"] in misses else slack)
+        allowed = GROUND_VOLUME.tolerance(truth) * (1.25 if d["index"] in misses else 1.0)
         assert abs(est - truth) <= allowed, (d["index"], est, truth)
 
 
-@pytest.mark.xfail(strict=True, reason="OPPOSITE_MISSES and FAREND_MISSES: their seen cut cells read high")
-def test_the_bundled_occlusion_scenarios_known_misses_meet_the_target(opposite_run, farend_run):
-    """Every dig of occlusion_opposite.yaml and occlusion_farend.yaml within max(3 %, 0.002 m³)."""
+@pytest.mark.xfail(strict=True, reason="OPPOSITE_MISSES: its seen cut cells read high")
+def test_seen_from_the_other_side_the_known_misses_meet_the_target(opposite_run):
+    """Every dig of occlusion_opposite.yaml within max(3 %, 0.002 m³)."""
     _digs_within_target(opposite_run[1])
+
+
+@pytest.mark.xfail(strict=True, reason="FAREND_MISSES: its seen cut cells read high")
+def test_behind_a_deep_trench_wall_the_known_misses_meet_the_target(farend_run):
+    """Every dig of occlusion_farend.yaml within max(3 %, 0.002 m³)."""
     _digs_within_target(farend_run[1])
 
 
@@ -1126,6 +1135,30 @@ def test_the_cells_at_the_cuts_edge_read_nearer_their_centres_than_their_points_
         assert abs(st.scores[i].error_m3 - off.scores[i].error_m3) < 5e-4
         gains.append(err["on"] - err["off"])
     assert np.mean(gains) > 0.0015, gains
+
+
+def test_the_envelope_is_the_buckets_pass_over_each_cells_centre_unless_told_not_to(occlusion_run):
+    """MonitorConfig.envelope_at_centre (said in metrics.json): the twin cuts a cell to the bucket at its
+    centre, and the envelope the stage rebuilds from is the pass over each cell's centre; off, the lowest of 3 x 3
+    points over the cell, which also reaches cells whose centre the bucket did not pass, and reads lower."""
+    from dataclasses import replace
+    st, m, _ = occlusion_run
+    assert m["occlusion"]["envelope_at_centre"] is True
+    on = occ_stage.Sweep(st, st.captures.joints)
+    off = occ_stage.Sweep(replace(st, cfg=replace(st.cfg, envelope_at_centre=False)), st.captures.joints)
+    H = occ_stage.true_heights(st)
+    for i in sorted(st.occlusion.digs):
+        c, f = on.of(i)[0], off.of(i)[0]
+        both = np.isfinite(c) & np.isfinite(f)
+        assert (np.isfinite(c) <= np.isfinite(f)).all() and (np.isfinite(f) & ~np.isfinite(c)).sum() > 20
+        assert (f[both] <= c[both] + 1e-9).all()
+        assert np.array_equal(np.isfinite(st.occlusion.digs[i].envelope), np.isfinite(c))
+    # the cells the first dig's 3 x 3 envelope takes beyond the centre's: the twin did not lower them (on the
+    # bundled recording 47 cells, none lowered), where that envelope stands a median 25 mm under them
+    c, f = on.of(0)[0], off.of(0)[0]
+    extra = np.isfinite(f) & ~np.isfinite(c) & st.region.roi
+    assert extra.sum() > 20
+    assert np.mean(H[0][extra] - H[1][extra] < 0.005) > 0.9 and np.median(H[0][extra] - f[extra]) > 0.01
 
 
 def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occlusion_run):

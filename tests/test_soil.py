@@ -215,7 +215,7 @@ def test_a_ticks_overflow_ring_is_widened_until_it_rises_at_most_the_bound():
 @pytest.mark.parametrize("yaw", [0.0, 0.3, math.pi / 4])
 def test_a_drag_cuts_the_volume_the_bucket_sweeps_at_the_cells_centres(yaw):
     """The height field is its cells' centre heights, so a cut lowers a cell to the bucket at its centre.
-    Lowering every cell to the lowest bucket point anywhere over its square (the former rule) cut 7-12 % more
+    Lowering every cell to the lowest bucket point anywhere over its square (the former rule) cut 9-10 % more
     bank than the bucket sweeps on this drag, and the bucket's load and its measured swell read high with it."""
     import open3d as o3d
     from perception.bucket import Bucket
@@ -240,6 +240,6 @@ def test_a_drag_cuts_the_volume_the_bucket_sweeps_at_the_cells_centres(yaw):
         z = -1.0 + scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
         floor = np.minimum(floor, z.reshape(X.shape))
     swept = float(-floor.sum() * s.cell_area)
-    assert bank == pytest.approx(-float(s.height().sum() - 0.0) * s.cell_area, rel=1e-9)   # all of it bank
+    assert bank == pytest.approx(-float(s.height().sum()) * s.cell_area, rel=1e-9)   # all of it bank
     assert 0.014 < swept < 0.02
     assert bank == pytest.approx(swept, rel=0.015)

@@ -69,8 +69,9 @@ class BucketTool:
         self.soil = soil
         self.materials = materials
         self.capacity = bucket.heaped_m3
-        self.envelope = bucket.envelope(0.7 * soil.cell)
-        lo, hi = self.envelope.min(0), self.envelope.max(0)
+        # the prism's bounding box (bucket frame): a cheap "is it near the ground" test before each cut
+        (x_lo, z_lo), (x_hi, z_hi) = bucket.profile.min(0), bucket.profile.max(0)
+        lo, hi = (x_lo, -0.5 * bucket.width, z_lo), (x_hi, 0.5 * bucket.width, z_hi)
         self.box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         self.cavity_centre = bucket.cavity_centre
         self.plate = bucket.floor_direction

@@ -231,6 +231,19 @@ def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
     return min(FALLBACK_MAX_M, WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
 
 
+def beyond_spill_layers(layer: np.ndarray | float, cut: np.ndarray, reach_cells: int) -> np.ndarray:
+    """(ny, nx) m: `layer` (the most soil a cell may hold over the top wall_readings checks it against) on the
+    dig's `cut` cells (ny, nx bool) and within reach_cells of them, WALL_MARGIN_M farther off.
+
+    Why: a cell of an earlier trench is checked against what the last map knew of it, and only this dig's spill,
+    which falls beside its own cut, can raise it. A low camera across an older trench reads its far wall's top
+    in the cells in front of it, 5-10 cm over a floor that its near wall hides: within FALLBACK_MAX_M."""
+    from scipy import ndimage
+    cut = np.asarray(cut, bool)
+    near = ndimage.binary_dilation(cut, np.ones((3, 3), bool), iterations=reach_cells) if reach_cells > 0 else cut
+    return np.where(near, layer, WALL_MARGIN_M)
+
+
 def before_far_wall(grid: Grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
     """(ny, nx) bool: the cells from which, looking away from the camera (x, y m), the `cut` (ny, nx bool) ends
     within band_m: the floor in front of the wall that faces the camera, where its points fall."""

@@ -26,8 +26,9 @@ from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
-                                  before_far_wall, beside_cut_heights, centre_pass_top, classify_unseen,
-                                  coarse_surface, cut_cells, fill_dropouts, fuse, isolated_spikes, path_stations,
+                                  before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
+                                  classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
+                                  isolated_spikes, path_stations,
                                   plane_fill, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
@@ -379,6 +380,11 @@ def occlusion(state: RunState) -> Occlusion:
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
                 wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
+        if top is not None and cfg.older_trench_check:
+            # the cells beyond the reach of this dig's spill (it falls beside its own cut) rise by no more than
+            # the noise over the last map
+            wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut,
+                                           max(int(round(cfg.fallback_radius_m / grid.cell)), 0))
         seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
                                  attributed_of[cap.index])
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)

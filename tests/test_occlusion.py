@@ -199,6 +199,30 @@ def test_the_floor_before_a_far_wall_is_checked_against_the_spill_the_dig_could_
     assert not wall_readings(seen, top).any()
 
 
+def test_beyond_the_reach_of_a_digs_spill_an_older_trench_rises_by_the_noise_only():
+    """The second trench's spill falls beside it: the first trench, 0.3 m off, may read at most WALL_MARGIN_M over
+    what the last map had (its far wall's top, 8 cm over the floor, is a wall's reading); the second's own cut and
+    the cells within the reach keep the dig's bound."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import FALLBACK_MAX_M, WALL_MARGIN_M, beyond_spill_layers, wall_readings
+    g = Grid(0.01, 0.01, 0.02, 50, 100)
+    X, Y = g.centres()
+    cut = (Y > 1.3) & (Y < 1.7) & (X > 0.2) & (X < 0.8)      # this dig's
+    older = (Y > 0.6) & (Y < 1.0) & (X > 0.2) & (X < 0.8)    # an earlier trench, 0.3 m away
+    limit = beyond_spill_layers(FALLBACK_MAX_M, cut, 5)
+    assert (limit[cut] == FALLBACK_MAX_M).all() and (limit[older] == WALL_MARGIN_M).all()
+    assert (limit[(Y > 1.2) & (Y < 1.28) & (X > 0.3) & (X < 0.7)] == FALLBACK_MAX_M).all()   # within 0.1 m
+    front = np.where(cut & (Y < 1.4), 0.05, FALLBACK_MAX_M)   # a per-cell bound (before a far wall) is kept
+    assert (beyond_spill_layers(front, cut, 5)[cut] == front[cut]).all()
+    assert (beyond_spill_layers(FALLBACK_MAX_M, cut, 0) == np.where(cut, FALLBACK_MAX_M, WALL_MARGIN_M)).all()
+    top = np.where(cut | older, -0.2, np.nan)
+    mean = np.where(cut | older, -0.2 + 0.08, 0.0)           # 8 cm over the top, everywhere
+    seen = HeightGrid(g, mean, np.full(X.shape, 4), np.zeros(X.shape))
+    wall = wall_readings(seen, top, limit)
+    assert (wall == older).all()
+    assert not wall_readings(seen, top).any()                 # the one bound everywhere let the older trench in
+
+
 def test_reference_dropouts_away_from_every_cut_take_a_later_views_measurement():
     """_complete_reference: an interpolated dropout of the reference capture that a later capture measured,
     0.1 m or more from every cell a bucket has passed, takes that measurement (a measurement beats an
@@ -1072,7 +1096,6 @@ def opposite_run(tmp_path_factory):
 # Digs of the bundled scenarios that miss the ground volume target since the twin cuts each cell at its centre
 # (README, Occlusion): their seen cut cells read high (a grazing view of the trench's walls). They are held
 # within 1.25 x the tolerance here, and the strict expected failures below say when they meet it.
-OPPOSITE_MISSES = (2, 3)     # -0.0024 m³ against 0.0022, -0.0033 against 0.0029
 FAREND_MISSES = (3,)         # +0.0031 m³ against 0.0029
 
 
@@ -1081,12 +1104,6 @@ def _digs_within_target(m: dict, misses: tuple[int, ...] = ()) -> None:
         est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
         allowed = GROUND_VOLUME.tolerance(truth) * (1.25 if d["index"] in misses else 1.0)
         assert abs(est - truth) <= allowed, (d["index"], est, truth)
-
-
-@pytest.mark.xfail(strict=True, reason="OPPOSITE_MISSES: its seen cut cells read high")
-def test_seen_from_the_other_side_the_known_misses_meet_the_target(opposite_run):
-    """Every dig of occlusion_opposite.yaml within max(3 %, 0.002 m³)."""
-    _digs_within_target(opposite_run[1])
 
 
 @pytest.mark.xfail(strict=True, reason="FAREND_MISSES: its seen cut cells read high")
@@ -1099,9 +1116,11 @@ def test_seen_from_the_other_side_the_digs_meet_the_ground_volume_target(opposit
     """The overflow that bounds the soil fallen back over the rebuilt cells counts the ground the reference did
     not see from the completed reference (later views, then the plane): from the reference capture alone its
     plane stood 59 mm low over dig 0's cut, the bound fell to 5 mm against a true 20 mm layer, and dig 0 missed
-    by +0.0031 m³."""
+    by +0.0031 m³. Every dig within max(3 %, 0.002 m³): digs 2 and 3 read -0.0024 and -0.0033 m³ (targets 0.0022
+    and 0.0029) until the first trench's cells beyond the later digs' spill were held to the last map's
+    (MonitorConfig.older_trench_check): -0.0012 and -0.0019."""
     st, m = opposite_run
-    _digs_within_target(m, misses=OPPOSITE_MISSES)
+    _digs_within_target(m)
     for i, d in m["occlusion"]["digs"].items():
         assert d["occluded_dug_cells_empty"] == 0 and OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)
 
@@ -1159,6 +1178,50 @@ def test_the_envelope_is_the_buckets_pass_over_each_cells_centre_unless_told_not
     extra = np.isfinite(f) & ~np.isfinite(c) & st.region.roi
     assert extra.sum() > 20
     assert np.mean(H[0][extra] - H[1][extra] < 0.005) > 0.9 and np.median(H[0][extra] - f[extra]) > 0.01
+
+
+TWO_TRENCHES = {"name": "two_trenches_low_side", "seed": 31, "terrain": {"material": "sand_soil_mixture"},
+                "digs": [{"x": 2.0, "y": 0.30, "depth": 0.13, "drag_length": 0.40},
+                         {"x": 2.0, "y": -0.30, "depth": 0.12, "drag_length": 0.40}],
+                "dump": {"x": 0.3, "y": 1.9},
+                "sensors": {"stereo": {"position": [2.4, 3.4, 0.15], "look_at": [2.0, 0.0, -0.45]},
+                            "lidar": {"enabled": False}, "bucket_cam": {"enabled": False}}}
+
+
+def test_a_second_trench_leaves_the_first_as_the_last_map_had_it(tmp_path):
+    """Two trenches 0.6 m apart under a camera 0.55 m above the ground at the side: the second dig's spill cannot
+    reach the first trench, whose floor the near wall hides, and whose far wall's top the camera reads in the
+    cells in front of it. Those readings are walls' (MonitorConfig.older_trench_check, said in metrics.json):
+    the first trench's cells stay as the last map had them. Off, they read that wall: the first trench's
+    summed |error| grew by 27 % at the second dig, and the second dig's volume error by 1 L."""
+    from dataclasses import replace
+
+    import yaml
+
+    from pipeline.metrics import metrics_dict
+    from pipeline.state import MonitorConfig
+    from sim import load_scenario, simulate
+    path = tmp_path / "two_trenches.yaml"
+    path.write_text(yaml.safe_dump(TWO_TRENCHES))
+    simulate(load_scenario(path), tmp_path / "run", progress=False)
+    rec, truth = tmp_path / "run" / "recording.mcap", tmp_path / "run" / "truth.json"
+    stages = tuple(s for s in STAGES if s.adds in {"recording_status", "metadata", "region", "captures",
+                                                   "registration", "mount", "bucket_scans", "bucket_volumes",
+                                                   "occlusion", "ground", "truth", "scores"})
+    on = run_pipeline(rec, truth, stages=stages)
+    off = run_pipeline(rec, truth, replace(MonitorConfig(), older_trench_check=False), stages=stages)
+    assert metrics_dict(on)["occlusion"]["older_trench_check"] is True
+    H = occ_stage.true_heights(on)
+    first = on.region.roi & (H[0] - H[1] > 0.01)
+    area = on.region.grid.cell ** 2
+
+    def l1(st, i):   # m^3: the first trench's summed |error| on dig i's map
+        return float(np.nansum(np.abs(st.occlusion.digs[i].fused.mean - H[i + 1])[first])) * area
+    assert l1(on, 0) == l1(off, 0)                 # the first dig has no older trench
+    assert l1(on, 1) <= 1.1 * l1(on, 0), (l1(on, 0), l1(on, 1))
+    assert l1(off, 1) > 1.15 * l1(off, 0)          # the layout shows the defect
+    e = [abs(on.scores[i].error_m3) for i in (0, 1)]
+    assert e[1] <= e[0] + 5e-4 and abs(off.scores[1].error_m3) > e[1] + 5e-4, (e, off.scores[1].error_m3)
 
 
 def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occlusion_run):

@@ -203,11 +203,12 @@ def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag chatters and its contact-point index "
-                   "misses the 3 % target (-13 %); experiments/FORCE_CALIBRATION.md sections 7-8")
+                   "misses the 3 % target (+22.5 %); experiments/FORCE_CALIBRATION.md sections 7-8, 12")
 def test_far_reach_index_meets_the_truth(tmp_path):
     """A dig at 2.5 m reach in natural ground 1: the blade vibrates through the drag (the net force jumps by a
-    median 1.9 kN from its neighbours from tick to tick) and the index at the contact point reads 13 % under
-    the true force. Strict: a change that mends it turns this red until the mark is taken off."""
+    median 3.2 kN from its neighbours from tick to tick; 1.9 kN before the twin cut at cells' centres) and the
+    index at the contact point reads 22.5 % over the true force (13 % under it before). Strict: a change that
+    mends it turns this red until the mark is taken off."""
     import json
 
     import yaml

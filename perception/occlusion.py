@@ -233,7 +233,8 @@ def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
 
 def beyond_spill_layers(layer: np.ndarray | float, cut: np.ndarray, reach_cells: int) -> np.ndarray:
     """(ny, nx) m: `layer` (the most soil a cell may hold over the top wall_readings checks it against) on the
-    dig's `cut` cells (ny, nx bool) and within reach_cells of them, WALL_MARGIN_M farther off.
+    dig's `cut` cells (ny, nx bool) and within reach_cells of them (a square reach: 8-connected steps),
+    WALL_MARGIN_M farther off.
 
     Why: a cell of an earlier trench is checked against what the last map knew of it, and only this dig's spill,
     which falls beside its own cut, can raise it. A low camera across an older trench reads its far wall's top
@@ -575,7 +576,9 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     rise of the seen ground within ring_cells of the cut (signed sums: noise cancels), and the layers already
     given. A seen cell on the cut's edge (EDGE_CELLS from uncut ground) holds part of the wall beside it: it is
     no sample, and counts as holding its station's layer. The carried cells within ring_cells of the cut share
-    the rest too, but keep the previous map (what the bucket did not cut), so their share is left off the map.
+    the rest too, as much per cell as the even share: the camera did not see them, and the soil fell there (an
+    older trench beside the cut; left off the map, as before, it read 13 mm low over occlusion_farend.yaml's
+    first trench at its last dig).
     With spilled_at (station -> loose m³ the bucket spilled there: station_spills) the rest goes to the hidden
     stations in proportion to what each spilled, spread over its cells (a bucket fills before it spills: the
     path's first stations get none), else evenly. A seen station's layer is at most the spill spread over the
@@ -627,14 +630,17 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
         n_all = unresolved.sum() + edge_unres.sum() + beside.sum()
         ids = np.unique(stations[unresolved & (stations >= 0)])
         w = np.array([max(spilled_at.get(int(b), 0.0), 0.0) for b in ids]) if spilled_at is not None else None
+        share = min(rest / (n_all * area), cap)
         if w is None or not w.sum() > 0:
-            out[unresolved] = min(rest / (n_all * area), cap)
+            out[unresolved] = share
         else:
             # the station cells' part of the rest, in proportion to what the bucket spilled at each station
             part = rest * (n_all - beside.sum()) / n_all
             for b, wb in zip(ids, w / w.sum()):
                 n_b = (unresolved & (stations == b)).sum() + (edge_unres & (stations == b)).sum()
                 out[unresolved & (stations == b)] = min(part * wb / (n_b * area), max_m)
+        out[beside] = share
+        fused.mean[beside] = prev[beside] + share
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

@@ -380,11 +380,11 @@ def occlusion(state: RunState) -> Occlusion:
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
                 wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
-        if top is not None and cfg.older_trench_check:
-            # the cells beyond the reach of this dig's spill (it falls beside its own cut) rise by no more than
-            # the noise over the last map
+        if top is not None and cfg.wall_check and cfg.older_trench_check:
+            # the cells beyond the reach of this dig's spill (it falls beside its own cut: at least the ring of
+            # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
             wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut,
-                                           max(int(round(cfg.fallback_radius_m / grid.cell)), 0))
+                                           max(int(round(cfg.fallback_radius_m / grid.cell)), 1))
         seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
                                  attributed_of[cap.index])
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)

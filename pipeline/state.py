@@ -99,7 +99,8 @@ class MonitorConfig:
     # with wall_check, a cell of an earlier trench that this dig's spill cannot reach (farther than
     # fallback_radius_m from its cut) may read at most WALL_MARGIN_M over what the last map knew of it; a higher
     # reading is the far wall's top seen over a floor that the near wall hides: unknown, so carried
-    # (perception.occlusion.beyond_spill_layers; off: FALLBACK_MAX_M, as in the dig's own cut)
+    # (perception.occlusion.beyond_spill_layers; at least one cell's reach; off: FALLBACK_MAX_M, as in the
+    # dig's own cut)
     older_trench_check: bool = True
     # a cell is the ground at its centre: one the bucket cut in part is checked against the pass over its centre,
     # and one beside the cut reads the half of its square away from it (perception.occlusion.beside_cut_heights);

@@ -657,7 +657,9 @@ def test_stations_no_camera_saw_take_the_rest_of_the_spill():
     fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
     layer = station_fallback(fused, labels, prev, env, st, spill + truth_beside, ring_cells=3)
     assert np.allclose(layer[hidden], 0.02)                   # the beside cells took their share of the spill
-    assert np.allclose(fused.mean[beside], prev[beside])      # but keep the previous map (carried)
+    near = beside & binary_dilation(cut, iterations=3)        # and hold it over the previous map (carried)
+    assert np.allclose(fused.mean[near], prev[near] + 0.02) and np.allclose(layer[near], 0.02)
+    assert np.allclose(fused.mean[beside & ~near], prev[beside & ~near])
     # cells the previous map did not know yet (keep) are not raised; the rest goes to the others
     keep = hidden & (X > 0.8)
     fused = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
@@ -1093,23 +1095,10 @@ def opposite_run(tmp_path_factory):
     return _simulated_and_monitored(tmp_path_factory, "occlusion_opposite.yaml")
 
 
-# Digs of the bundled scenarios that miss the ground volume target since the twin cuts each cell at its centre
-# (README, Occlusion): their seen cut cells read high (a grazing view of the trench's walls). They are held
-# within 1.25 x the tolerance here, and the strict expected failures below say when they meet it.
-FAREND_MISSES = (3,)         # +0.0031 m³ against 0.0029
-
-
-def _digs_within_target(m: dict, misses: tuple[int, ...] = ()) -> None:
+def _digs_within_target(m: dict) -> None:
     for d in m["digs"]:
         est, truth = d["ground_volume_m3"], d["ground_volume_truth_m3"]
-        allowed = GROUND_VOLUME.tolerance(truth) * (1.25 if d["index"] in misses else 1.0)
-        assert abs(est - truth) <= allowed, (d["index"], est, truth)
-
-
-@pytest.mark.xfail(strict=True, reason="FAREND_MISSES: its seen cut cells read high")
-def test_behind_a_deep_trench_wall_the_known_misses_meet_the_target(farend_run):
-    """Every dig of occlusion_farend.yaml within max(3 %, 0.002 m³)."""
-    _digs_within_target(farend_run[1])
+        assert abs(est - truth) <= GROUND_VOLUME.tolerance(truth), (d["index"], est, truth)
 
 
 def test_seen_from_the_other_side_the_digs_meet_the_ground_volume_target(opposite_run):
@@ -1261,9 +1250,11 @@ def farend_run(tmp_path_factory):
 def test_behind_a_deep_trench_wall_the_digs_meet_the_ground_volume_target(farend_run):
     """A third to a half of each cut is hidden and its bucket overflowed: the layer that fell back over the
     hidden floor comes from the seen cells of the same station of the path, or from the rest of the spill.
-    With the seen cells' median within 0.1 m the digs missed by -0.0043, -0.0052, +0.0048 m³ at digs 1-3."""
+    With the seen cells' median within 0.1 m the digs missed by -0.0043, -0.0052, +0.0048 m³ at digs 1-3. The
+    first trench's hidden cells beside the second take their share of its spill: kept at the last map, they read
+    13 mm low at the last dig, which missed by +0.0032 m³ (target 0.0029; now +0.0029)."""
     st, m = farend_run
-    _digs_within_target(m, misses=FAREND_MISSES)
+    _digs_within_target(m)
     for i, d in m["occlusion"]["digs"].items():
         assert d["occluded_dug_cells"] > 300 and d["occluded_dug_cells_empty"] == 0, (i, d)
         assert OCCLUDED_VOLUME.within(d["volume_deviation_m3"], 0.0), (i, d)

@@ -340,6 +340,7 @@ def occlusion(state: RunState) -> Occlusion:
     loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
     digs: dict[int, OcclusionDig] = {}
+    ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)  # cells: where a dig's spill lands beside its cut
     for cap in dig_caps:
         env, tip, sigma, env_hi = swept_envs[cap.index]
         if env is not None:
@@ -383,8 +384,7 @@ def occlusion(state: RunState) -> Occlusion:
         if top is not None and cfg.wall_check and cfg.older_trench_check:
             # the cells beyond the reach of this dig's spill (it falls beside its own cut: at least the ring of
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
-            wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut,
-                                           max(int(round(cfg.fallback_radius_m / grid.cell)), 1))
+            wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut, ring)
         seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
                                  attributed_of[cap.index])
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
@@ -392,7 +392,6 @@ def occlusion(state: RunState) -> Occlusion:
                             None if pending is None else pending.copy())
         if spilling:
             layer = np.zeros(roi.shape)
-            ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)
             if spill > 0 and cfg.fallback_mode == "station":
                 layer = station_fallback(fused, labels, before, pending, stations, spill, ring,
                                          keep=~np.isfinite(prev),

@@ -31,6 +31,7 @@ DEFAULT_NOISE_M = 0.003  # depth noise assumed when the recording has no bucket 
 HOLD_MARGIN_S = 0.05    # joint states this far before the first and after the last frame of a hold are averaged
 SLOW_STROKE_M = 3e-3    # a hold whose strokes move more than this across its frames is not fitted by a line
 SLOW_SWING_RAD = 3e-3
+SLOPE_SIGNIFICANCE = 3.0  # a hold's fitted slope below this many standard errors is taken as none (a still bucket)
 MOUNT_LINKS = LINKS[1:]  # links whose pose the kinematics gives (house: the swing alone, not a mount here)
 NO_BUCKET_CAM = f"no bucket camera in the recording (no {BUCKET_CAM_POINTS} frames): no bucket volumes"
 
@@ -102,7 +103,8 @@ def bucket_scans(state: RunState) -> dict[int, BucketScan] | None:
 
 def _hold_joints(pro, times: np.ndarray, path) -> np.ndarray:
     """(F, 4) strokes and swing (m, rad) at each frame time of one hold (s): a straight line through the joint
-    states around the hold while the bucket holds about still, else interpolated at each frame.
+    states around the hold while the bucket holds about still (flat where the noise explains its slope), else
+    interpolated at each frame.
 
     Why: LVDT noise of 0.1 mm on the boom and arm reaches the bucket amplified by their levers, so poses
     from single samples scattered the frames of one hold by 2-6 mm; averaging HOLD_MARGIN_S's samples
@@ -123,6 +125,11 @@ def _hold_joints(pro, times: np.ndarray, path) -> np.ndarray:
         slope = (tt @ (q - q.mean(0))) / max(float(tt @ tt), 1e-12)
         moved = np.abs(slope) * (t1 - t0)
         if np.all(moved[:-1] < SLOW_STROKE_M) and moved[-1] < SLOW_SWING_RAD:
+            # a slope within SLOPE_SIGNIFICANCE standard errors is the noise's: fitted, it tilted the frames at
+            # the hold's ends against each other by ~0.1 deg on a bucket held still
+            res = q - q.mean(0) - tt[:, None] * slope
+            se = np.sqrt((res ** 2).sum(0) / max(len(tt) - 2, 1) / max(float(tt @ tt), 1e-12))
+            slope = np.where(np.abs(slope) > SLOPE_SIGNIFICANCE * se, slope, 0.0)
             return q.mean(0) + (times - tm)[:, None] * slope
     return np.column_stack([np.interp(times, pro.t, pro.strokes[:, j]) for j in range(pro.strokes.shape[1])]
                            + [np.interp(times, pro.t, pro.swing)])

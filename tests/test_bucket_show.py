@@ -310,3 +310,37 @@ def test_bucket_frames_without_usable_joint_states_say_why():
     assert st.bucket_scans == {}
     note = bucket_volumes(st).note
     assert "missing joints boom" in note and "no bucket volume" in note and "\n" not in note
+
+
+def _hold_rms(sag_m_per_s: float, seeds: int = 300):
+    """RMS (m) of the strokes that `_hold_joints` gives three frames of a show hold, and of the window's plain
+    mean, against the true strokes, over seeded draws of 0.1 mm LVDT noise at 100 Hz."""
+    from pipeline.bucket import HOLD_MARGIN_S, _hold_joints
+    from pipeline.recording import Proprio
+    frames = np.array([20.0, 20.07, 20.14])
+    t = np.arange(19.0, 21.0, 0.01)
+    true = np.array([0.30, 0.25, 0.20])[None, :] + sag_m_per_s * (t - 20.07)[:, None]
+    err, err_mean = [], []
+    for s in range(seeds):
+        g = np.random.default_rng(s)
+        pro = Proprio(t, 0.4 + g.normal(0.0, 1e-4, len(t)), true + g.normal(0.0, 1e-4, true.shape))
+        q = _hold_joints(pro, frames, "hold.mcap")
+        q_true = np.column_stack([np.interp(frames, t, true[:, j]) for j in range(3)])
+        err.append(q[:, :3] - q_true)
+        w = (t >= frames[0] - HOLD_MARGIN_S) & (t <= frames[-1] + HOLD_MARGIN_S)
+        err_mean.append(pro.strokes[w].mean(0) - true[w].mean(0))
+    return float(np.sqrt(np.mean(np.square(err)))), float(np.sqrt(np.mean(np.square(err_mean))))
+
+
+def test_a_still_hold_gives_its_frames_the_mean_pose_not_a_fitted_slope():
+    """A bucket held still: the line through the hold's noisy strokes had a slope of noise alone, which tilted
+    the frames at the hold's ends by up to 0.1 deg against each other and blurred the merged scan. A slope the
+    noise explains is left out: each frame is as good as the window's mean."""
+    rms, rms_mean = _hold_rms(0.0)
+    assert rms <= 1.1 * rms_mean, (rms, rms_mean)
+
+
+def test_a_sagging_hold_is_followed_by_its_frames():
+    """A bucket sagging 2 mm/s through its hold: the frames follow the sag, within a few times the mean's noise."""
+    rms, rms_mean = _hold_rms(2e-3)
+    assert rms <= 1.5 * rms_mean, (rms, rms_mean)

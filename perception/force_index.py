@@ -20,6 +20,9 @@ CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long befor
 CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~40 ms,
 # and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
+CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's drop into the curl within this of
+# the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
+DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
 HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
 # the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
 
@@ -125,17 +128,47 @@ def force_at(t_force, force, t_query: float) -> float:
     return float(np.interp(t_query, tf, f))
 
 
+def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigmas: float = DROP_SIGMAS,
+               before_s: float = 0.5) -> float | None:
+    """The time (s) of the last force sample before the net force's largest tick-to-tick drop within reach_s of
+    t_near (s), where it exceeds `sigmas` times the robust spread (1.4826 MAD) of F's tick-to-tick change over
+    the before_s s before that reach; None without such a drop.
+
+    Why: at the lowest point the drag ends and the curl begins, and the curl unloads the bucket cylinder within a
+    tick (0.3-0.8 kN in the twin), where the tip's height, from LVDT strokes 2 mm noisy at the tip, is flat to
+    within that noise over ±30 ms: the force's sharp drop times the end of the contact better than the height."""
+    tf, f = np.asarray(t_force, float), np.asarray(force, float)
+    w = np.flatnonzero((tf > t_near - reach_s) & (tf <= t_near + reach_s))
+    if len(w) < 2:
+        return None
+    drops = f[w[:-1]] - f[w[1:]]
+    k = int(np.argmax(drops))
+    ref = np.flatnonzero((tf > t_near - reach_s - before_s) & (tf <= t_near - reach_s))
+    if len(ref) < 10:
+        return None
+    dif = np.diff(f[ref])
+    spread = 1.4826 * float(np.median(np.abs(dif - np.median(dif))))
+    return float(tf[w[k]]) if drops[k] > sigmas * max(spread, 1e-9) else None
+
+
 def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_s: float = 0.0,
-                guard_s: float = 0.0) -> tuple[float, np.ndarray, float]:
+                guard_s: float = 0.0, curl_drop: bool = False) -> tuple[float, np.ndarray, float]:
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
     force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket
     arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
     curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
-    contact_point.
+    contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
+    has one (curl_onset), and the contact point the tip there.
     """
     cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
+    if curl_drop:
+        onset = curl_onset(t_force, force, tc)
+        if onset is not None:
+            tt = np.asarray(t, float)
+            k = int(np.argmin(np.abs(tt - onset)))
+            cp, tc = np.asarray(tip_xyz, float)[k].copy(), onset
     if window_s <= 0.0:
         return force_at(t_force, force, tc), cp, tc
     tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
@@ -179,14 +212,15 @@ def tip_speed(t, tip_xyz, t0: float, t1: float, avg_s: float = TIP_SMOOTH_S) -> 
 
 def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
                     events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S,
-                    smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S) -> dict:
+                    smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S, curl_drop: bool = True) -> dict:
     """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n,
     contact_speed_m_s (the tip's mean speed over the index's window: below HOLD_SPEED_M_S the bucket stood still
     as it reached its lowest point, and the index is a hold's transient rather than a cut's force).
 
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
     cylinder's transducers; events as (t s, dig index, phase). The window before the contact time takes
-    only force samples inside the contact phases.
+    only force samples inside the contact phases. curl_drop: the contact time from the force's drop into the
+    curl near the lowest tip point (curl_onset), where it has one.
     """
     tip = tip_positions(lk, strokes, swing)
     f = net_force(p_head, p_rod, a_head, a_rod)
@@ -194,7 +228,8 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     fmask = phase_mask(tp, events, dig)
     if not fmask.any():
         raise ValueError(f"dig_force_index: dig {dig} has no pressure sample inside its contact phases")
-    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s, guard_s)
+    fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s, guard_s,
+                             curl_drop)
     med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
     return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med,
             "contact_speed_m_s": tip_speed(t, tip, tc - guard_s - window_s, tc - guard_s)}

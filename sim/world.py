@@ -26,6 +26,7 @@ from sim.tool import BucketTool, CutReport
 
 CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
+NEAR_SOIL_M = 0.05      # m: the bucket this close above the highest soil takes its wrench every substep
 CULL_MARGIN = 0.1        # m a link may move within one control period, kept clear before culling its contacts
 SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
 STREAMS = ("terrain", "proprio", "stereo", "texture", "bucket_cam", "lidar")  # append only: earlier streams keep their seeds
@@ -128,11 +129,17 @@ class World:
         self._apply_ctrl(s_ref, sw_ref)
         ex, d = self.ex, self.ex.data
         b = ex.body["bucket"]
-        R, p = ex.bucket_frame()
-        force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(), self.soil_acts)
-        d.xfrc_applied[b, :3] = force
-        d.xfrc_applied[b, 3:] = torque
-        self._step_physics()
+
+        def apply() -> None:
+            R, p = ex.bucket_frame()
+            force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(), self.soil_acts)
+            d.xfrc_applied[b, :3] = force
+            d.xfrc_applied[b, 3:] = torque
+        apply()
+        # Near the soil the wrench follows the bucket through the 1 ms substeps: held for a whole 10 ms tick, the
+        # resistance (its value, direction and the edge-leads test from the tip's motion at the tick) was an
+        # explicit coupling that kept a far-reach drag vibrating, its force alternating by kN from tick to tick.
+        self._step_physics(apply if self.soil_acts and self._bucket_near_soil() else None)
         self.t += CTRL_DT
         R, p = ex.bucket_frame()
         cut = self.tool.carve(R, p) if self.soil_acts else None
@@ -178,11 +185,24 @@ class World:
             below = i0 < i1 and j0 < j1 and lowest < s.height(slice(j0, j1), slice(i0, i1)).max() + CULL_MARGIN
             m.geom_contype[g] = on if below else 0
 
-    def _step_physics(self) -> None:
+    def _bucket_near_soil(self) -> bool:
+        """Whether the bucket's lowest point is within one tick's travel of the highest soil (it may cut)."""
+        R, p = self.ex.bucket_frame()
+        return float((self.tool.box @ R.T + p)[:, 2].min()) < self.soil.top + NEAR_SOIL_M
+
+    def _step_physics(self, before_substep=None) -> None:
+        """One tick of physics: SUBSTEPS steps; before_substep(), if given, sets the applied forces before each
+        with the kinematics of that substep's state."""
         self._cull_ground_contacts()
         t0 = time.perf_counter()
         d = self.ex.data
-        mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
+        if before_substep is None:
+            mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
+        else:
+            for _ in range(SUBSTEPS):
+                mujoco.mj_step1(self.model, d)
+                before_substep()
+                mujoco.mj_step2(self.model, d)
         self.physics_wall += time.perf_counter() - t0
         bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number + d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number
         if bad:  # MuJoCo has already reset the state to qpos0: going on would simulate nonsense

@@ -202,13 +202,43 @@ def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
         tip_speed(t, tip, 0.95, 0.85)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag chatters and its contact-point index "
-                   "misses the 3 % target (+22.5 %); experiments/FORCE_CALIBRATION.md sections 7-8, 12")
+def test_the_curl_onset_is_the_forces_sharp_drop_near_the_lowest_point():
+    """curl_onset: the last sample before F's largest one-tick drop within the reach of the lowest point, where it
+    stands 4 robust spreads over F's tick-to-tick change before it; none in a steady or oscillating force."""
+    from perception.force_index import curl_onset, force_index
+    rng = np.random.default_rng(3)
+    t = np.round(np.arange(10.0, 12.0, 0.01), 6)
+    f = 1500.0 + 2500.0 * (t - 10.0) + rng.normal(0.0, 47.0, len(t))   # rising into the contact, 47 N noise
+    after = t > 11.5
+    f[after] -= 600.0                                                   # the curl unloads the cylinder
+    assert curl_onset(t, f, 11.53) == pytest.approx(11.50)
+    assert curl_onset(t, f, 11.47) == pytest.approx(11.50)              # a lowest point 30 ms early or late
+    assert curl_onset(t, f, 11.30) is None                              # the drop lies beyond the reach
+    steady = 1500.0 + 2500.0 * (t - 10.0) + rng.normal(0.0, 47.0, len(t))
+    assert curl_onset(t, steady, 11.5) is None
+    shaky = f + 500.0 * np.sin(2 * np.pi * 15.0 * t)                     # a 15 Hz oscillation of +-0.5 kN
+    assert curl_onset(t, shaky, 11.5) is None
+    assert curl_onset(t[-5:], f[-5:], 11.97) is None                     # no drag before it to compare with
+    # the index reads the window before the onset, and the contact point is the tip there
+    tip = np.zeros((len(t), 3))
+    tip[:, 2] = -0.3 - 0.03 * (t - 10.0) + np.where(after, 0.2 * (t - 11.5), 0.0)
+    tip[:, 2] += rng.normal(0.0, 0.002, len(t))                          # the LVDT tip's 2 mm noise
+    mask = np.ones(len(t), bool)
+    fi, cp, tc = force_index(t, tip, mask, t, f, 0.1, 0.02, 0.05, curl_drop=True)
+    assert tc == pytest.approx(11.50) and cp[2] == tip[np.argmin(np.abs(t - 11.5)), 2]
+    near = (t > 11.35 + 1e-6) & (t <= 11.45 + 1e-6)
+    assert fi == pytest.approx(f[near].mean())
+
+
+@pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag's index misses the 3 % target (-6.9 %): "
+                   "its contact time reads 30 ms early on a rising force; experiments/FORCE_CALIBRATION.md §12")
 def test_far_reach_index_meets_the_truth(tmp_path):
-    """A dig at 2.5 m reach in natural ground 1: the blade vibrates through the drag (the net force jumps by a
-    median 3.2 kN from its neighbours from tick to tick; 1.9 kN before the twin cut at cells' centres) and the
-    index at the contact point reads 22.5 % over the true force (13 % under it before). Strict: a change that
-    mends it turns this red until the mark is taken off."""
+    """A dig at 2.5 m reach in natural ground 1. The tick-rate chatter is gone since the soil's wrench follows
+    the bucket through the physics substeps (the net force's median jump from its neighbours, tick to tick, over
+    the last second before the contact: 3.2 kN -> 0.2 kN; the index +22.5 % -> -6.9 %), but the blade still
+    oscillates at ~15 Hz (+-0.4 kN) there, so the force's drop into the curl is not significant (curl_onset) and
+    the contact time is the LVDT tip's lowest point, 30 ms early, on a force rising into it at ~3 kN/s. Strict:
+    a change that mends it turns this red until the mark is taken off."""
     import json
 
     import yaml

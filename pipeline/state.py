@@ -32,8 +32,8 @@ class MonitorConfig:
     stable_margin: float = 0.25     # m kept clear around the dig region when registering
     # the maps in world on the mean of the ground camera's poses, not on the reference capture's alone: a post's
     # sway scatters every capture's pose about the calibrated mount (perception.registration.mean_pose_correction);
-    # off, measured in the README (Monitoring)
-    mount_mean: bool = False
+    # measured in the README (Monitoring)
+    mount_mean: bool = True
     fill_holes: bool = True
     lod_k: float = LOD_K            # cut / fill count a cell beyond lod_k standard errors of its height change
     min_coverage: float = 0.5       # a dig whose region is measured less than this has no volume, a note

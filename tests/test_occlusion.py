@@ -879,24 +879,27 @@ def test_behind_a_pile_every_dug_cell_is_rebuilt_within_the_target(occlusion_run
 
 def test_the_maps_sit_in_world_at_the_mean_of_the_cameras_poses(occlusion_run):
     """The post's sway moved the reference capture 2.5 mm or more high over the region (the truth's camera pose),
-    and every map registered onto it with it, while the bucket's path is in world. MonitorConfig.mount_mean puts
-    the maps on the mean of the reference's and the four captures' poses: the correction it finds from the
-    registrations moves the region's ground within 1 mm of where the same mean of the true poses moves it (what
-    is left is the mean of five sways, which depends on the draws)."""
+    and every map registered onto it with it, while the bucket's path is in world. MonitorConfig.mount_mean (the
+    default) puts the maps on the mean of the reference's and the four captures' poses: the correction it finds
+    from the registrations moves the region's ground within 1 mm of where the same mean of the true poses moves
+    it (what is left is the mean of five sways, which depends on the draws). Off, the maps stay on the reference
+    capture's pose."""
     import json
     from dataclasses import replace
 
     from perception.occlusion import SEEN
     from perception.registration import mean_pose_correction
     from pipeline.registration import mount
-    st, m, _ = occlusion_run
-    assert m["mount"]["captures"] == 1 and "mount_mean off" in m["mount"]["note"]   # the default
+    on, m, _ = occlusion_run
+    assert m["mount"]["captures"] == 5 and on.mount.note is None   # the default
+    off = replace(on, cfg=replace(on.cfg, mount_mean=False), occlusion=None)
+    off = replace(off, mount=mount(off))
+    assert off.mount.captures == 1 and "mount_mean off" in off.mount.note
+    off = replace(off, occlusion=occ_stage.occlusion(off))
+    st = off
     H0 = occ_stage.true_heights(st)[0]
     seen = st.region.roi & (st.occlusion.reference_labels == SEEN)
     assert abs(float(np.mean(st.occlusion.reference.mean[seen] - H0[seen]))) > 2.5e-3
-    on = replace(st, cfg=replace(st.cfg, mount_mean=True), occlusion=None)
-    on = replace(on, mount=mount(on))
-    assert on.mount.captures == 5 and on.mount.note is None
     # the truth's: each capture's pose relative to the reference's, as a perfect registration would give it
     cam = st.captures.camera
     N = np.eye(4)
@@ -915,7 +918,7 @@ def test_the_maps_sit_in_world_at_the_mean_of_the_cameras_poses(occlusion_run):
     assert np.abs(dz).max() < 1e-3, np.abs(dz).max()
     assert np.abs((g @ truth.T)[:, 2] - g[:, 2]).max() > 1e-3     # the correction is no identity
     # and the maps take it: the reference map's seen cells move as the correction moves the ground there
-    moved = occ_stage.occlusion(on)
+    moved = on.occlusion
     shift = float(np.mean(moved.reference.mean[seen] - st.occlusion.reference.mean[seen]))
     assert shift == pytest.approx(float(np.mean((g @ on.mount.transform.T)[:, 2] - g[:, 2])), abs=5e-4)
 

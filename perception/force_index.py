@@ -23,6 +23,7 @@ TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height
 CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's drop into the curl within this of
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
 DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
+DROP_FLOOR_N = 1.0       # N: the least spread that drop is measured against (a quantised force's MAD can be 0)
 HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
 # the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
 
@@ -135,9 +136,15 @@ def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigm
     the before_s s before that reach; None without such a drop.
 
     Why: at the lowest point the drag ends and the curl begins, and the curl unloads the bucket cylinder within a
-    tick (0.3-0.8 kN in the twin), where the tip's height, from LVDT strokes 2 mm noisy at the tip, is flat to
-    within that noise over ±30 ms: the force's sharp drop times the end of the contact better than the height."""
-    tf, f = np.asarray(t_force, float), np.asarray(force, float)
+    tick (0.5-0.7 kN on scenario5d's digs), where the tip's height, from LVDT strokes 2 mm noisy at the tip, is
+    flat to within that noise over ±30 ms: the force's sharp drop times the end of the contact better than the
+    height. The spread has a floor (a tenth of the changes' standard deviation, and DROP_FLOOR_N): a quantised or
+    noise-free force has a MAD of 0, and any step would stand out of it."""
+    tf, f = _finite_1d(t_force, "curl_onset: t_force"), _finite_1d(force, "curl_onset: force")
+    if tf.shape != f.shape:
+        raise ValueError(f"curl_onset: {len(tf)} force times but {len(f)} forces")
+    if np.any(np.diff(tf) < 0):
+        raise ValueError("curl_onset: force times must be non-decreasing")
     w = np.flatnonzero((tf > t_near - reach_s) & (tf <= t_near + reach_s))
     if len(w) < 2:
         return None
@@ -147,8 +154,8 @@ def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigm
     if len(ref) < 10:
         return None
     dif = np.diff(f[ref])
-    spread = 1.4826 * float(np.median(np.abs(dif - np.median(dif))))
-    return float(tf[w[k]]) if drops[k] > sigmas * max(spread, 1e-9) else None
+    spread = max(1.4826 * float(np.median(np.abs(dif - np.median(dif)))), 0.1 * float(np.std(dif)), DROP_FLOOR_N)
+    return float(tf[w[k]]) if drops[k] > sigmas * spread else None
 
 
 def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_s: float = 0.0,

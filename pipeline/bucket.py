@@ -108,7 +108,10 @@ def _hold_joints(pro, times: np.ndarray, path) -> np.ndarray:
 
     Why: LVDT noise of 0.1 mm on the boom and arm reaches the bucket amplified by their levers, so poses
     from single samples scattered the frames of one hold by 2-6 mm; averaging HOLD_MARGIN_S's samples
-    brings that down by their square root. A bucket moving faster is followed sample by sample instead.
+    brings that down by their square root. A bucket moving faster is followed sample by sample instead. A sag
+    whose slope stays within SLOPE_SIGNIFICANCE standard errors (about 0.8 mm/s with 0.1 mm LVDTs over a 0.24 s
+    window) is taken as none: the hold's end frames are then off by up to ~0.06 mm of stroke, about what the
+    mean's own noise leaves.
     """
     for tf_ in times:
         k = int(np.searchsorted(pro.t, tf_))

@@ -186,7 +186,8 @@ class World:
             m.geom_contype[g] = on if below else 0
 
     def _bucket_near_soil(self) -> bool:
-        """Whether the bucket's lowest point is within one tick's travel of the highest soil (it may cut)."""
+        """Whether the bucket's lowest point is within NEAR_SOIL_M of the highest soil anywhere on the site (it
+        may cut within the tick)."""
         R, p = self.ex.bucket_frame()
         return float((self.tool.box @ R.T + p)[:, 2].min()) < self.soil.top + NEAR_SOIL_M
 

@@ -230,6 +230,28 @@ def test_the_curl_onset_is_the_forces_sharp_drop_near_the_lowest_point():
     assert fi == pytest.approx(f[near].mean())
 
 
+def test_the_curl_onset_refuses_bad_input_and_measures_a_quantised_force_against_a_floor():
+    """Mismatched, NaN or unordered samples are one-line errors. A noise-free or quantised force has a MAD of 0:
+    its spread has a floor (DROP_FLOOR_N), so a step of a few newtons is no onset, and the curl's drop still is."""
+    from perception.force_index import DROP_FLOOR_N, DROP_SIGMAS, curl_onset
+    t = np.round(np.arange(10.0, 12.0, 0.01), 6)
+    f = np.full(len(t), 1500.0)
+    with pytest.raises(ValueError, match="force times but"):
+        curl_onset(t, f[:-1], 11.5)
+    bad = f.copy()
+    bad[50] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        curl_onset(t, bad, 11.5)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        curl_onset(t[::-1], f, 11.5)
+    small = f.copy()
+    small[t > 11.5] -= 0.5 * DROP_SIGMAS * DROP_FLOOR_N   # half the least drop that counts
+    assert curl_onset(t, small, 11.5) is None
+    big = f.copy()
+    big[t > 11.5] -= 600.0
+    assert curl_onset(t, big, 11.5) == pytest.approx(11.50)
+
+
 @pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag's index misses the 3 % target (-6.9 %): "
                    "its contact time reads 30 ms early on a rising force; experiments/FORCE_CALIBRATION.md §12")
 def test_far_reach_index_meets_the_truth(tmp_path):

@@ -135,11 +135,13 @@ class World:
             force, torque = self.tool.wrench(R, p, d.xipos[b], ex.tip(), ex.tip_velocity(), self.soil_acts)
             d.xfrc_applied[b, :3] = force
             d.xfrc_applied[b, 3:] = torque
-        apply()
         # Near the soil the wrench follows the bucket through the 1 ms substeps: held for a whole 10 ms tick, the
         # resistance (its value, direction and the edge-leads test from the tip's motion at the tick) was an
         # explicit coupling that kept a far-reach drag vibrating, its force alternating by kN from tick to tick.
-        self._step_physics(apply if self.soil_acts and self._bucket_near_soil() else None)
+        near = self.soil_acts and self._bucket_near_soil()
+        if not near:  # else each substep sets it
+            apply()
+        self._step_physics(apply if near else None)
         self.t += CTRL_DT
         R, p = ex.bucket_frame()
         cut = self.tool.carve(R, p) if self.soil_acts else None

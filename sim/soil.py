@@ -6,6 +6,7 @@ its thickness is mass / loose density. Cell (j, i) is the square centred at (x0 
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -327,22 +328,34 @@ def _neighbour_slices(shape: tuple[int, int]) -> list[tuple[tuple, tuple, float]
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _fee_fans(friction_deg: float, wall_friction_deg: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """The rake-independent parts of the FEE over the failure-plane angles: (delta rad, tan(beta + phi), cot beta,
+    1 + cot beta / tan(beta + phi)); cached, as the resistance is evaluated every physics substep of a cut."""
+    phi = math.radians(friction_deg)
+    beta = np.radians(np.linspace(5.0, 85.0, 161))
+    tan_bp, cot_b = np.tan(beta + phi), 1.0 / np.tan(beta)
+    for a in (tan_bp, cot_b):
+        a.flags.writeable = False
+    nc_num = 1.0 + cot_b / tan_bp
+    nc_num.flags.writeable = False
+    return math.radians(wall_friction_deg), tan_bp, cot_b, nc_num
+
+
 def fee_resistance(mat: Material, depth: float, width: float, rake: float, surcharge: float,
                    loose: bool) -> float:
     """Fundamental Earthmoving Equation (McKyes): cutting resistance in N for a blade at `rake` rad, depth m."""
     if depth <= 0.0:
         return 0.0
-    phi = math.radians(mat.friction_deg)
-    delta = math.radians(mat.wall_friction_deg)
+    delta, tan_bp, cot_b, nc_num = _fee_fans(mat.friction_deg, mat.wall_friction_deg)
     c = 0.0 if loose else mat.cohesion
     gamma = (mat.loose_density if loose else mat.density) * G
     rho = min(max(rake, math.radians(10.0)), math.radians(90.0))
-    beta = np.radians(np.linspace(5.0, 85.0, 161))
-    den = math.cos(rho + delta) + math.sin(rho + delta) / np.tan(beta + phi)
+    den = math.cos(rho + delta) + math.sin(rho + delta) / tan_bp
     den = np.where(den > 1e-6, den, np.nan)
-    cot_r, cot_b = 1.0 / math.tan(rho), 1.0 / np.tan(beta)
+    cot_r = 1.0 / math.tan(rho)
     n_gamma = (cot_r + cot_b) / (2.0 * den)
-    n_c = (1.0 + cot_b / np.tan(beta + phi)) / den
+    n_c = nc_num / den
     n_q = (cot_r + cot_b) / den
     f = width * (gamma * depth ** 2 * n_gamma + c * depth * n_c + surcharge * depth * n_q)
     f = f[np.isfinite(f) & (f > 0)]

@@ -33,11 +33,6 @@ class CutReport:
     released_kg: float = 0.0
 
 
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3-vector cross product without np.cross's per-call overhead (this runs every tick)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Lowest world z (m) where the vertical line through each world xy (N,2) m meets the bucket posed at (R, p):
     its closed cross-section `profile` ((K,2) x, z in the bucket frame, m) extruded over `width` m along the
@@ -46,19 +41,20 @@ def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray,
     only through the extruded faces."""
     c = np.column_stack([xy - p[:2], np.full(len(xy), -p[2])]) @ R   # the line's point at world z = 0, bucket frame
     d = R[2]                                                          # world +z in the bucket frame
-    closed = np.vstack([profile, profile[:1]])
-    best = np.full(len(xy), np.inf)
-    for a, e in zip(closed[:-1], closed[1:]):
-        ex, ez = e - a
-        den = d[0] * ez - d[2] * ex
-        if abs(den) < 1e-12:     # a face parallel to the line: its neighbours bound the solid there
-            continue
-        t = -((c[:, 0] - a[0]) * ez - (c[:, 2] - a[1]) * ex) / den   # world z of the crossing
-        xb, zb, yb = c[:, 0] + t * d[0], c[:, 2] + t * d[2], c[:, 1] + t * d[1]
-        u = ((xb - a[0]) * ex + (zb - a[1]) * ez) / (ex * ex + ez * ez)
-        hit = (u >= 0.0) & (u <= 1.0) & (np.abs(yb) <= 0.5 * width) & (t < best)
-        best[hit] = t[hit]
-    return best
+    a = profile
+    e = np.roll(profile, -1, axis=0)                                  # the faces a -> e of the closed section
+    ex, ez = (e - a).T
+    den = d[0] * ez - d[2] * ex
+    face = np.abs(den) >= 1e-12   # a face parallel to the line: its neighbours bound the solid there
+    a, ex, ez, den = a[face, :, None], ex[face, None], ez[face, None], den[face, None]
+    # all faces at once, (faces, lines): the per-face loop's Python overhead ran at every tick of a cut
+    t = -((c[:, 0] - a[:, 0]) * ez - (c[:, 2] - a[:, 1]) * ex) / den   # world z of the crossing
+    xb, zb, yb = c[:, 0] + t * d[0], c[:, 2] + t * d[2], c[:, 1] + t * d[1]
+    u = ((xb - a[:, 0]) * ex + (zb - a[:, 1]) * ez) / (ex * ex + ez * ez)
+    hit = (u >= 0.0) & (u <= 1.0) & (np.abs(yb) <= 0.5 * width)
+    if not len(t):
+        return np.full(len(xy), np.inf)
+    return np.where(hit, t, np.inf).min(axis=0)
 
 
 class BucketTool:
@@ -106,46 +102,68 @@ class BucketTool:
         return float(self.ref_height[j, i]), int(self.ref_mat[j, i]), bool(self.ref_loose[j, i])
 
     # --- forces -----------------------------------------------------------------------------------
-    def surface_ahead(self, tip: np.ndarray, u: np.ndarray) -> float | None:
-        """Ground height one cell ahead of the blade moving along unit u, if the blade meets soil there (m)."""
-        ahead = tip + u * self.soil.cell
-        h = self.soil.height_at_point(float(ahead[0]), float(ahead[1]))
-        return h if h > ahead[2] else None  # NaN (off the grid) compares False too
+    def near_soil(self, tip: np.ndarray, margin: float) -> bool:
+        """Whether the blade at world `tip` (m) is within `margin` m of the soil it could resist on (wrench reads
+        the ground one cell ahead of the tip): the highest cell within one cell and `margin` of it. The local
+        soil, not the site's highest: a dump pile or a raised layer elsewhere would keep it true over most of a
+        cycle."""
+        s = self.soil
+        x, y, z = float(tip[0]), float(tip[1]), float(tip[2])
+        if z >= s.top + margin:
+            return False
+        ny, nx = s.shape
+        grow = s.cell + margin
+        i0 = min(max(math.floor((x - grow - s.x0) / s.cell + 0.5), 0), nx)
+        i1 = min(max(math.floor((x + grow - s.x0) / s.cell + 0.5) + 1, 0), nx)
+        j0 = min(max(math.floor((y - grow - s.y0) / s.cell + 0.5), 0), ny)
+        j1 = min(max(math.floor((y + grow - s.y0) / s.cell + 0.5) + 1, 0), ny)
+        if i0 >= i1 or j0 >= j1:
+            return False  # off the grid: no soil to cut
+        return z < float(s.height(slice(j0, j1), slice(i0, i1)).max()) + margin
 
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
                resist: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Force and torque about the bucket's COM (N, N m): the contents' weight and the FEE resistance.
 
         The resistance acts whenever the blade moves into soil, whatever the machine is doing, with the
-        depth of cut counted from the ground remembered at the dig's start.
+        depth of cut counted from the ground remembered at the dig's start. It reads the ground one cell ahead
+        of the tip along its motion. In scalars: this runs at every physics substep near the soil, where numpy's
+        per-call overhead on 3-vectors was most of its cost.
         """
-        force, torque = np.zeros(3), np.zeros(3)
+        fx = fy = fz = tx = ty = tz = 0.0
         mass = float(self.load.sum())
         if mass > 0:
-            f = np.array([0.0, 0.0, -mass * G])
-            force += f
-            torque += cross3(p + R @ self.cavity_centre - com, f)
-        speed = float(np.linalg.norm(v))
-        u = v / speed if speed > 1e-6 else v
-        h_ahead = self.surface_ahead(tip, u) if resist and speed > 1e-6 else None
-        if h_ahead is not None:
-            ref = self.ground_ref_at(tip[:2])
-            depth = max(ref[0], h_ahead) - tip[2]
-            # the plate runs from the edge back into the bucket: moving back along it (into its own cut) the
-            # blade meets no new soil; leading with the edge, or sideways (the side plates, as a 90 deg blade),
-            # it cuts. McKyes' rake is the plate's angle to the travel direction behind the edge: acos(-plate.u).
-            # Resisting any motion (and with acos(+plate.u), a 90 deg blade at every cut) made the explicit
-            # 10 ms force reverse the tip every tick: a 50 Hz chatter of several kN in the cylinder force.
-            lead = -float(np.dot(R @ self.plate, u))
-            if depth > 0 and lead >= 0.0:
-                mat = self.materials[ref[1]]
-                rake = math.acos(min(lead, 1.0))
-                q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
-                fee = fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref[2])
-                f = -u * fee * math.tanh(speed / FEE_SPEED)
-                force += f
-                torque += cross3(tip - com, f)
-        return force, torque
+            fz = -mass * G
+            c = p + R @ self.cavity_centre - com
+            tx, ty = float(c[1]) * fz, -float(c[0]) * fz   # (c x (0, 0, fz))
+        vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if resist and speed > 1e-6:
+            ux, uy, uz = vx / speed, vy / speed, vz / speed
+            x, y, z = float(tip[0]), float(tip[1]), float(tip[2])
+            cell = self.soil.cell
+            h_ahead = self.soil.height_at_point(x + ux * cell, y + uy * cell)
+            if h_ahead > z + uz * cell:  # the blade meets soil ahead (NaN, off the grid, compares False)
+                ref_h, ref_mat, ref_loose = self.ground_ref_at((x, y))
+                depth = max(ref_h, h_ahead) - z
+                # the plate runs from the edge back into the bucket: moving back along it (into its own cut) the
+                # blade meets no new soil; leading with the edge, or sideways (the side plates, as a 90 deg
+                # blade), it cuts. McKyes' rake is the plate's angle to the travel direction behind the edge:
+                # acos(-plate.u). Resisting any motion (and with acos(+plate.u), a 90 deg blade at every cut)
+                # made the explicit 10 ms force reverse the tip every tick: a 50 Hz chatter of several kN.
+                pl = R @ self.plate
+                lead = -(float(pl[0]) * ux + float(pl[1]) * uy + float(pl[2]) * uz)
+                if depth > 0 and lead >= 0.0:
+                    mat = self.materials[ref_mat]
+                    rake = math.acos(min(lead, 1.0))
+                    q = mat.loose_density * G * self.loose_volume() / (self.bucket.width * 0.3)
+                    k = -fee_resistance(mat, depth, self.bucket.width, rake, q, loose=ref_loose) \
+                        * math.tanh(speed / FEE_SPEED)
+                    gx, gy, gz = ux * k, uy * k, uz * k
+                    rx, ry, rz = x - float(com[0]), y - float(com[1]), z - float(com[2])
+                    fx, fy, fz = fx + gx, fy + gy, fz + gz
+                    tx, ty, tz = tx + ry * gz - rz * gy, ty + rz * gx - rx * gz, tz + rx * gy - ry * gx
+        return np.array([fx, fy, fz]), np.array([tx, ty, tz])
 
     # --- cutting ----------------------------------------------------------------------------------
     def carve(self, R: np.ndarray, p: np.ndarray) -> CutReport | None:

@@ -26,7 +26,7 @@ from sim.tool import BucketTool, CutReport
 
 CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
-NEAR_SOIL_M = 0.05      # m: the bucket this close above the highest soil takes its wrench every substep
+NEAR_SOIL_M = 0.05      # m: the bucket this close above the soil beneath it takes its wrench every substep
 CULL_MARGIN = 0.1        # m a link may move within one control period, kept clear before culling its contacts
 SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
 STREAMS = ("terrain", "proprio", "stereo", "texture", "bucket_cam", "lidar")  # append only: earlier streams keep their seeds
@@ -188,10 +188,9 @@ class World:
             m.geom_contype[g] = on if below else 0
 
     def _bucket_near_soil(self) -> bool:
-        """Whether the bucket's lowest point is within NEAR_SOIL_M of the highest soil anywhere on the site (it
-        may cut within the tick)."""
-        R, p = self.ex.bucket_frame()
-        return float((self.tool.box @ R.T + p)[:, 2].min()) < self.soil.top + NEAR_SOIL_M
+        """Whether the blade may meet soil within the tick (BucketTool.near_soil, NEAR_SOIL_M): then the resistance
+        must follow it through the substeps."""
+        return self.tool.near_soil(self.ex.data.site_xpos[self.ex.site["bucket_T"]], NEAR_SOIL_M)
 
     def _step_physics(self, before_substep=None) -> None:
         """One tick of physics: SUBSTEPS steps; before_substep(), if given, sets the applied forces before each

@@ -121,6 +121,33 @@ def test_resistance_acts_wherever_the_blade_meets_soil():
     assert np.allclose(up, 0.0)
 
 
+def test_the_substep_gate_is_the_soil_under_the_blade_and_covers_every_resisting_pose():
+    """BucketTool.near_soil gates the wrench's per-substep path: wherever the blade resists (any motion, from any
+    pose a tick's 2 cm of travel reaches), it is near; above flat ground, a pile 0.4 m high elsewhere does not
+    make it near (the site's highest soil did: the substep path ran over most of a cycle)."""
+    from perception.bucket import Bucket
+    from sim.tool import BucketTool
+    soil = pile_soil()
+    tool = BucketTool(Bucket.load(), soil, MATS)
+    margin = 0.05
+    assert not tool.near_soil(np.array([0.25, 0.25, -0.30]), margin)   # 0.1 m over the flat ground, under the pile top
+    assert tool.near_soil(np.array([0.25, 0.25, -0.36]), margin)
+    assert not tool.near_soil(np.array([9.0, 9.0, -1.0]), margin)     # off the grid
+    rng = np.random.default_rng(11)
+    R, com = np.eye(3), np.zeros(3)
+    resisting = 0
+    for _ in range(5000):
+        tip = np.array([rng.uniform(0.0, 2.0), rng.uniform(0.0, 2.0), rng.uniform(-0.45, 0.05)])
+        v = rng.normal(size=3)
+        v *= rng.uniform(0.05, 2.0) / np.linalg.norm(v)                 # up to 2 m/s: 2 cm in a 10 ms tick
+        f = tool.wrench(R, tip, com, tip, v)[0]
+        if np.linalg.norm(f) > 0:
+            resisting += 1
+            start = tip - v * 0.01                                      # where the tick began
+            assert tool.near_soil(start, margin), (tip, v)
+    assert resisting > 300
+
+
 def test_a_dig_into_a_static_pile_carves_it(tmp_path, monkeypatch):
     from conftest import write_scenario
     from sim import load_scenario

@@ -67,6 +67,11 @@ MERGE_TAU = 0.04
 # A segment needs a core (2x2 opening of its non-edge cells) of this area, m^2: a third of a 0.55 x 0.6 m patch,
 # what is left of one when its mixed boundary and its layer edges are trimmed.
 MIN_SEGMENT_AREA_M2 = 0.1
+# ... or, for a region the layer edges isolate, an interior that holds a square this wide (half a bucket's width),
+# m, within TRIM_CELLS cells of trimmed ones that make up the area (_stands_alone): a layer edge's cells either
+# side of its break and the smoothed normals' cell beside them
+MIN_ALONE_WIDTH_M = 0.2
+TRIM_CELLS = 2
 INTENSITY_ONLY = ("intensity",)
 FUSED = ("intensity", "force", "depth", "cnn")
 
@@ -541,9 +546,27 @@ def _attach(lab: np.ndarray, u: np.ndarray, free: np.ndarray, means: dict[int, f
                 lab[j, i] = max(set(ks), key=lambda k: (ks.count(k), -k))
 
 
-def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells: float) -> np.ndarray:
+def _stands_alone(m: np.ndarray, lab: np.ndarray, interior: np.ndarray, known: np.ndarray,
+                  min_cells: float, width_cells: int) -> bool:
+    """Whether an isolated region `m` (no labelled 4-neighbour: edge or unknown cells all round) is the interior
+    of a patch of its own: its interior cells hold a square of width_cells, and with the unlabelled known cells
+    within TRIM_CELLS of it (what the layer edges and the normals' smoothing trimmed) it holds min_cells. A lone
+    raised layer loses two cells each side to its edges: a 0.55 x 0.6 m one at 0.1 m cells keeps a 3 x 3
+    interior; a narrow strip between two layers (a gap of the ground beneath) is no patch."""
+    w = max(int(width_cells), 1)
+    if not ndimage.binary_erosion(m & interior, np.ones((w, w), bool), border_value=0).any():
+        return False
+    near = ndimage.binary_dilation(m, np.ones((3, 3), bool), iterations=TRIM_CELLS) & known & (lab < 0)
+    return int((m | near).sum()) >= min_cells
+
+
+def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells: float,
+                 known: np.ndarray | None = None, width_cells: int = 2) -> np.ndarray:
     """Fold every region whose core (_region_core of its interior cells) holds fewer than min_cells cells into
-    the touching region of nearest mean, smallest first, until none is left; isolated ones are dropped (-1)."""
+    the touching region of nearest mean, smallest first, until none is left; isolated ones are dropped (-1)
+    unless they stand alone (_stands_alone, over the `known` cells, default the interior, and a square of
+    width_cells)."""
+    known = interior if known is None else known
     lab = lab.copy()
     four = ndimage.generate_binary_structure(2, 1)
     while True:
@@ -573,13 +596,15 @@ def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells
     for k in np.unique(lab[lab >= 0]):
         m = lab == k
         if _region_core(m & interior).sum() < min_cells and not (ndimage.binary_dilation(m, four) & ~m
-                                                                  & (lab >= 0)).any():
+                                                                  & (lab >= 0)).any() \
+                and not _stands_alone(m, lab, interior, known, min_cells, width_cells):
             lab[m] = -1
     return _dense(lab)
 
 
 def _segment_cells(logv: np.ndarray, interior: np.ndarray, ex: np.ndarray, ey: np.ndarray, z: float,
-                   need: float) -> tuple[np.ndarray, np.ndarray, float]:
+                   need: float, known: np.ndarray | None = None,
+                   width_cells: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
     """Regions of the interior cells (merge, fold the small, merge again) and the smoothed log values behind
     them, with the cell scatter sigma0 (log) they were tested against."""
     u = _nan_median3(np.where(interior, logv, np.nan))
@@ -587,7 +612,7 @@ def _segment_cells(logv: np.ndarray, interior: np.ndarray, ex: np.ndarray, ey: n
     # floored so that a noiseless synthetic map still merges its equal cells
     sigma0 = max(_log_scale(np.where(interior, logv, np.nan), ex, ey), 1e-3)
     lab = _merge_regions(u, ex, ey, sigma0, z)
-    lab = _merge_small(lab, u, interior, need)
+    lab = _merge_small(lab, u, interior, need, known, width_cells)
     # the folds join regions that touched only through small ones: test those pairs too
     return _dense(_merge_regions(u, ex, ey, sigma0, z, init=lab)), u, sigma0
 
@@ -608,7 +633,9 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
        MERGE_TAU; never across a layer edge, nor between cells of different non-negative `split_by` codes
        (e.g. the CNN's soil_class);
     4. regions whose core (the 2x2 opening of their interior cells: a one-cell strip has none) is under
-       min_area_m2 (min_cells cells, if given) fold into the touching region of nearest mean;
+       min_area_m2 (min_cells cells, if given) fold into the touching region of nearest mean; one that touches
+       none (the layer edges isolate it: a lone raised layer) stays where it holds a MIN_ALONE_WIDTH_M square
+       and its trimmed cells make up the area (_stands_alone), else it is dropped;
     5. each edge cell joins the touching segment nearest its value (a patch that is all edge cells, e.g.
        one dug all over where the map holds no force index, is not found: it has no interior); then segments
        that meet, not across a break (layer_edges at max_slope; None: none) nor a split_by code, merge by
@@ -637,7 +664,8 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
         logv = np.where(known, np.log(np.where(known, raw, 1.0)), np.nan)
     ex = interior[:, :-1] & interior[:, 1:] & ~bx & ~sx
     ey = interior[:-1, :] & interior[1:, :] & ~by & ~sy
-    lab, u, sigma0 = _segment_cells(logv, interior, ex, ey, z, need)
+    lab, u, sigma0 = _segment_cells(logv, interior, ex, ey, z, need, known,
+                                    math.ceil(MIN_ALONE_WIDTH_M / cell - 1e-9))
     means = _region_means(lab, u, interior)
     measured = interior & (lab >= 0)  # what each segment's mean stands on; attached cells do not move it
     lab = _attach(lab, logv, known & (lab < 0), means, sx, sy)
@@ -666,14 +694,26 @@ def _open_boundaries(lab: np.ndarray, bx: np.ndarray, by: np.ndarray) -> tuple[n
     return good[:nx1].reshape(lab[:, :-1].shape), good[nx1:].reshape(lab[:-1, :].shape)
 
 
+def _weighted_median(ai: np.ndarray, w: np.ndarray) -> float:
+    """Median of the cells' mean intensities ai / w, each weighted by its w; NaN where no cell has weight."""
+    ok = w > 0
+    if not ok.any():
+        return math.nan
+    v, ww = ai[ok] / w[ok], w[ok]
+    o = np.argsort(v, kind="stable")
+    c = np.cumsum(ww[o])
+    return float(v[o][np.searchsorted(c, 0.5 * c[-1])])
+
+
 def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = None,
                      class_names: tuple[str, ...] | None = None,
                      trim_slope: float | None = LAYER_EDGE_SLOPE) -> dict[str, np.ndarray]:
     """Per segment k (label k): columns of (K,) arrays, units in the names.
 
-    cells; centroid_xy (K,2) m; intensity_mean / intensity_std: the pooled corrected intensity of the points
-    of the segment's interior (itself eroded by one cell, less its edge cells (edge_cells at trim_slope), where
-    that holds any), inverse-variance weighted,
+    cells; centroid_xy (K,2) m; intensity_mean: the median of the corrected intensities of the cells of the
+    segment's interior (itself eroded by one cell, less its edge cells (edge_cells at trim_slope), where that
+    holds any), each cell weighted by its inverse-variance weight (a median: a strip of other ground the
+    segment took at its side does not pull it), intensity_std: the pooled spread of their points,
     counts; force_index_n: median over the cells of the digs it holds most of (a dig's cells share its index), NaN
     if none; depth_m: reference_z minus the lowest elevation of those cells (the dig's bottom: Table 3's
     digging depth; a cell's mean of tens of returns is steady to about a cm), or the median of all its cells
@@ -718,8 +758,8 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
         W, AI, II = A["w"][mi].sum(), A["ai"][mi].sum(), A["ii"][mi].sum()
         if W > 0:
             mean = AI / W
-            out["intensity_mean"][k] = mean
-            # pooled over the points: sum w (rho_hat - mean)^2 = sum (I - mean a)^2
+            out["intensity_mean"][k] = _weighted_median(A["ai"][mi], A["w"][mi])
+            # pooled over the points about their mean: sum w (rho_hat - mean)^2 = sum (I - mean a)^2
             out["intensity_std"][k] = math.sqrt(max((II - 2 * mean * AI + mean * mean * W) / W, 0.0))
         f = fl[m & own]
         dug = np.isfinite(f)

@@ -215,8 +215,11 @@ def _fill_unseen(state: RunState, ref, build) -> int:
 def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
     """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
     are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`."""
-    ref.layers["force_index"] = g.layers["force_index"]  # the dug cells: a pit's own wall never splits
+    # segmented on its own force layer: none before the digs (a dug cell never breaks a layer edge, which is meant
+    # for a pit's walls; the final map's cells made a dig at a patch's rim unbreak the edge in the reference);
+    # with no reference, `ref` is `g`, whose pits hold their force index
     labels = m5.segment_intensity(ref)
+    ref.layers["force_index"] = g.layers["force_index"]  # the features' force index: the dug cells of `g`
     feats = m5.segment_features(ref, labels)
     K = len(feats["cells"])
     # (the force index, the median over the dug cells, comes with the features: ref holds g's force layer)

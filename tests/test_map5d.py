@@ -554,43 +554,44 @@ SMALL = [  # name, reflectivity, box (x0, x1, y0, y1), raised
 ]
 
 
-def small_patch_of(x, y):
-    """Index into SMALL of each (x, y); -1 on the surrounding natural ground 1."""
+def small_patch_of(x, y, layout=SMALL):
+    """Index into the layout (default SMALL) of each (x, y); -1 on the surrounding ground."""
     out = np.full(np.shape(x), -1)
-    for k, (*_, (x0, x1, y0, y1), _) in enumerate(SMALL):
+    for k, (*_, (x0, x1, y0, y1), _) in enumerate(layout):
         out[(x >= x0) & (x < x1) & (y >= y0) & (y < y1)] = k
     return out
 
 
-def small_surface(x, y):
+def small_surface(x, y, layout=SMALL):
     """True z, m: a gentle tilt, and each raised patch SMALL_LAYER_M up, its edge falling over SMALL_RAMP_M
     outside its box."""
     z = 0.01 * x + 0.005 * y
     top = np.zeros(np.shape(x))
-    for *_, (x0, x1, y0, y1), raised in SMALL:
+    for *_, (x0, x1, y0, y1), raised in layout:
         if raised:
             d = np.hypot(np.maximum(np.maximum(x0 - x, x - x1), 0), np.maximum(np.maximum(y0 - y, y - y1), 0))
             top = np.maximum(top, np.clip(1.0 - d / SMALL_RAMP_M, 0.0, 1.0))
     return z + SMALL_LAYER_M * top
 
 
-def build_small(seed=4, cell=CELL, sub=5):
-    """The small-patch map at `cell` m: per cell the mean reflectivity and z of sub x sub points of its area,
-    the layer-edge cells biased, 1 count of noise (seeded), 30 returns of 1 cm z spread per cell."""
+def build_small(seed=4, cell=CELL, sub=5, layout=SMALL, base=35.0):
+    """The small-patch map at `cell` m (patches `layout` on ground of reflectivity `base`): per cell the mean
+    reflectivity and z of sub x sub points of its area, the layer-edge cells biased, 1 count of noise (seeded),
+    30 returns of 1 cm z spread per cell."""
     rng = np.random.default_rng(seed)
     g = M.make_grid((0.5, 3.9), (-0.2, 2.7), cell)
     X, Y = g.grid.centres()
     off = (np.arange(sub) + 0.5) / sub - 0.5
     px = (X[..., None, None] + cell * off[None, None, :, None] + 0 * off[None, None, None, :])
     py = (Y[..., None, None] + 0 * off[None, None, :, None] + cell * off[None, None, None, :])
-    k = small_patch_of(px, py)
-    rho = np.where(k >= 0, np.array([s[1] for s in SMALL], float)[np.maximum(k, 0)], 35.0).mean(axis=(-2, -1))
-    z = small_surface(px, py).mean(axis=(-2, -1))
+    k = small_patch_of(px, py, layout)
+    rho = np.where(k >= 0, np.array([s[1] for s in layout], float)[np.maximum(k, 0)], base).mean(axis=(-2, -1))
+    z = small_surface(px, py, layout).mean(axis=(-2, -1))
     # within one cell of a step: biased by the side the slope faces (the sensor looks along +x)
     zmax, zmin = ndimage.maximum_filter(z, 3), ndimage.minimum_filter(z, 3)
     near = zmax - zmin > SMALL_LAYER_M / 2
     cx = np.zeros_like(z)
-    for *_, (x0, x1, _, _), raised in SMALL:
+    for *_, (x0, x1, _, _), raised in layout:
         if raised:
             cx = np.where((X > x0 - 2 * cell) & (X < x1 + 2 * cell), (x0 + x1) / 2, cx)
     rho = np.where(near, rho * np.where(X < cx, 1.4, 0.5), rho)
@@ -606,10 +607,10 @@ def build_small(seed=4, cell=CELL, sub=5):
     return g
 
 
-def check_six(g, labels, truth, names, tol=3.0):
-    """Each material of `names` has exactly one segment (natural ground 1 is also the surroundings), each
+def check_six(g, labels, truth, names, tol=3.0, layout=SMALL):
+    """Each material of `names` has exactly one segment (the surroundings' material is also a patch's), each
     segment's intensity within tol of its majority material's reflectivity; returns the cell agreement."""
-    refl = {n: r for n, r, *_ in SMALL}
+    refl = {n: r for n, r, *_ in layout}
     feats = M.segment_features(g, labels)
     maj = [int(np.bincount(truth[labels == k], minlength=len(names)).argmax()) for k in range(labels.max() + 1)]
     assert sorted(names[m] for m in maj) == sorted(names), [names[m] for m in maj]
@@ -619,11 +620,11 @@ def check_six(g, labels, truth, names, tol=3.0):
     return float((np.array(maj)[labels[ok]] == truth[ok]).mean())
 
 
-def small_truth(g):
+def small_truth(g, layout=SMALL, base="natural_ground_1"):
     X, Y = g.grid.centres()
-    k = small_patch_of(X, Y)
-    names = [s[0] for s in SMALL]
-    return np.where(k >= 0, k, names.index("natural_ground_1")), names
+    k = small_patch_of(X, Y, layout)
+    names = [s[0] for s in layout]
+    return np.where(k >= 0, k, names.index(base)), names
 
 
 def test_small_raised_patches_with_biased_edges():
@@ -638,6 +639,79 @@ def test_small_raised_patches_with_biased_edges():
     assert check_six(g, labels, truth, names) >= 0.9
 
 
+# A held-out-like layout on natural ground 2: the rows swapped and the materials permuted, so that a raised layer
+# stands alone between two level grounds (soil between natural grounds 3 and 1) and each raised patch's edges
+# run all round it. Natural ground 2's patch is the surroundings' own material.
+SWAPPED = [
+    ("natural_ground_3", 21, (1.98, 2.53, 0.23, 0.83), False),
+    ("soil", 14, (1.98, 2.53, 0.93, 1.53), True),
+    ("natural_ground_1", 35, (1.98, 2.53, 1.63, 2.23), False),
+    ("sand_soil_mixture", 27, (1.13, 1.68, 0.23, 0.83), True),
+    ("natural_ground_2", 27, (1.13, 1.68, 0.93, 1.53), False),
+    ("sand", 70, (1.13, 1.68, 1.63, 2.23), True),
+]
+
+
+def test_a_raised_patch_alone_keeps_its_segment():
+    """A lone raised 0.55 x 0.6 m patch at 0.1 m cells: its layer edges all round and the cells their normals
+    bias leave it an interior core under min_area_m2, but the layer edge encloses it: it is a segment of its
+    own, not folded into a neighbour (the soil into natural ground 3, the mixture into natural ground 2 of equal
+    reflectivity). Six segments, each within +-3."""
+    g = build_small(layout=SWAPPED, base=27.0)
+    truth, names = small_truth(g, SWAPPED, "natural_ground_2")
+    labels = M.segment_intensity(g)
+    assert labels.max() + 1 == 6
+    assert check_six(g, labels, truth, names, layout=SWAPPED) >= 0.9
+
+
+def test_the_digs_cells_do_not_unbreak_the_reference_maps_layer_edges():
+    """The pipeline segments the ground before the digs (the reference map) and takes each segment's force index
+    from the final map's dug cells. It had copied that force layer into the reference before segmenting it, and
+    a dug cell never breaks (meant for a pit's own walls, which the reference does not hold): where a dig
+    reached a raised patch's rim, its layer edge stopped splitting, and the mixture merged into the natural
+    ground 2 around it (equal reflectivity; 6 -> 5 segments on the held-out layout's map)."""
+    import copy
+    import types
+
+    from pipeline.map5d import _segments
+    ref = build_small(layout=SWAPPED, base=27.0)
+    g = copy.deepcopy(ref)
+    X, Y = g.grid.centres()
+    force = {}
+    for k, (name, _, (x0, x1, y0, y1), _) in enumerate(SWAPPED):   # each dig's sweep, out to its patch's rim
+        cut = (np.abs(X - (x1 - 0.2)) <= 0.2) & (np.abs(Y - (y0 + y1) / 2) <= 0.3)
+        force[name] = 1900.0 + 50.0 * k
+        M.assign_force_index(g, cut, force[name])
+        g.layers["elevation"][cut] -= 0.07
+    state = types.SimpleNamespace(soil_classes=None, cfg=types.SimpleNamespace(materials=None))
+    labels, segs = _segments(state, g, ref)
+    truth, names = small_truth(ref, SWAPPED, "natural_ground_2")
+    assert len(segs) == 6
+    assert check_six(ref, labels, truth, names, layout=SWAPPED) >= 0.9
+    for s in segs:   # each its own dig's index (natural ground 2's patch is its surroundings')
+        maj = names[int(np.bincount(truth[labels == s.label]).argmax())]
+        assert s.force_index_n == force[maj], (maj, s.force_index_n)
+
+
+def test_a_segments_intensity_is_robust_to_a_strip_of_other_ground_it_took():
+    """A segment that took a strip of other ground at its side (scenario5d's natural ground 2 took 22 cells of
+    the level gap before the raised far row, reading 35-56 off that layer's face) keeps its intensity: the
+    weighted median of its cells' intensities, not their pooled mean (which read 30.4 for 27)."""
+    g = M.make_grid((0.0, 1.0), (0.0, 0.8), 0.1)
+    X, _ = g.grid.centres()
+    inten = np.where(X < 0.65, 27.0, 45.0) + np.random.default_rng(2).normal(0.0, 1.0, g.shape)
+    g.layers["elevation"][:] = 0.0
+    g.layers["intensity_mean"] = inten
+    g.acc["w"] = np.full(g.shape, 30.0)
+    g.acc["ai"] = inten * 30.0
+    g.acc["ii"] = (inten ** 2 + 1.0) * 30.0
+    labels = np.zeros(g.shape, int)
+    f = M.segment_features(g, labels)
+    pooled = float(g.acc["ai"][1:-1, 1:-1].sum() / g.acc["w"][1:-1, 1:-1].sum())
+    assert pooled > 30.0                                   # the mean the strip pulls off
+    assert abs(f["intensity_mean"][0] - 27.0) <= 1.0
+
+
 def test_min_area_is_an_area():
     """The size limit is in m^2: the scene at 0.05 m cells gives the same six segments; a limit above a patch's
     core merges patches away."""
@@ -648,13 +722,17 @@ def test_min_area_is_an_area():
     assert M.segment_intensity(build_small(), min_area_m2=0.5).max() + 1 < 6
 
 
-def test_twin_scenario5d_reference_map():
-    """The twin's own reference map of scenario5d (11 LiDAR scans, 0.1 m cells; fixture of its layers and the
-    true top material per cell): the six materials found, each segment within +-3."""
+@pytest.mark.parametrize("fixture", ["map5d_scenario5d.npz", "map5d_swapped.npz"])
+def test_twin_scenario5d_reference_map(fixture):
+    """The twin's own reference maps (11 LiDAR scans, 0.1 m cells; fixtures of their layers and the true top
+    material per cell): the six materials found, each segment within +-3. scenario5d's, and a held-out layout's:
+    its rows swapped and the materials permuted on natural ground 2 (a raised soil layer alone between natural
+    grounds 3 and 1, whose layer edges leave it a 3 x 3 cell interior; the raised mixture inside natural ground 2
+    of equal reflectivity)."""
     from pathlib import Path
     from perception.heightmap import Grid
 
-    f = np.load(Path(__file__).parent / "fixtures" / "map5d_scenario5d.npz")
+    f = np.load(Path(__file__).parent / "fixtures" / fixture)
     x0, y0, cell, nx, ny = f["grid"]
     g = M.Grid5D(Grid(float(x0), float(y0), float(cell), int(nx), int(ny)))
     for name in M.LAYERS:

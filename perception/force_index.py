@@ -131,9 +131,11 @@ def force_at(t_force, force, t_query: float) -> float:
 
 def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigmas: float = DROP_SIGMAS,
                before_s: float = 0.5) -> float | None:
-    """The time (s) of the last force sample before the net force's largest tick-to-tick drop within reach_s of
-    t_near (s), where it exceeds `sigmas` times the robust spread (1.4826 MAD) of F's tick-to-tick change over
-    the before_s s before that reach; None without such a drop.
+    """The time (s) of the last force sample before the net force's first tick-to-tick drop within reach_s of
+    t_near (s) that exceeds `sigmas` times the robust spread (1.4826 MAD) of F's tick-to-tick change over the
+    before_s s before that reach; None without such a drop. The first, not the largest: the drag's thrust ends
+    with a drop, the curl takes up part of the load, and unloads the cylinder with a larger drop ticks later
+    (a held-out mixture dig read that one 60 ms late, -3.1 %).
 
     Why: at the lowest point the drag ends and the curl begins, and the curl unloads the bucket cylinder within a
     tick (0.5-0.7 kN on scenario5d's digs), where the tip's height, from LVDT strokes 2 mm noisy at the tip, is
@@ -149,13 +151,13 @@ def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigm
     if len(w) < 2:
         return None
     drops = f[w[:-1]] - f[w[1:]]
-    k = int(np.argmax(drops))
     ref = np.flatnonzero((tf > t_near - reach_s - before_s) & (tf <= t_near - reach_s))
     if len(ref) < 10:
         return None
     dif = np.diff(f[ref])
     spread = max(1.4826 * float(np.median(np.abs(dif - np.median(dif)))), 0.1 * float(np.std(dif)), DROP_FLOOR_N)
-    return float(tf[w[k]]) if drops[k] > sigmas * spread else None
+    sure = np.flatnonzero(drops > sigmas * spread)
+    return float(tf[w[sure[0]]]) if len(sure) else None
 
 
 def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_s: float = 0.0,

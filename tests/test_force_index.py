@@ -230,6 +230,28 @@ def test_the_curl_onset_is_the_forces_sharp_drop_near_the_lowest_point():
     assert fi == pytest.approx(f[near].mean())
 
 
+def test_the_curl_onset_is_the_first_significant_drop_not_the_largest():
+    """The drag's thrust ends with a drop (the contact's end), the force recovers part of it as the curl starts,
+    and the curl unloads the cylinder with a larger drop a few ticks later. A held-out layout's mixture dig
+    (seed 31) read that later drop, 60 ms late, and its index -3.1 % (the mean over a window reaching into the
+    dip); the first drop that stands 4 spreads out is the contact's end."""
+    from perception.force_index import curl_onset, force_index
+    rng = np.random.default_rng(5)
+    t = np.round(np.arange(131.0, 133.2, 0.01), 6)
+    f = 1300.0 + 800.0 * (t - 131.0) / 2.0 + rng.normal(0.0, 40.0, len(t))   # the drag, 40 N noise
+    end, curl = t > 133.01 + 1e-6, t > 133.07 + 1e-6
+    f[end] -= 500.0                                                          # the thrust ends ...
+    f[end & ~curl] += 60.0 * np.arange(1, int((end & ~curl).sum()) + 1)      # ... the curl takes up some load
+    f[curl] -= 900.0                                                         # ... and unloads it
+    assert curl_onset(t, f, 133.02) == pytest.approx(133.01)
+    tip = np.zeros((len(t), 3))
+    tip[:, 2] = -0.25 - 0.02 * np.minimum(t - 131.0, 2.02) + 0.3 * np.maximum(t - 133.02, 0.0) \
+        + rng.normal(0.0, 0.0005, len(t))                                    # lowest at 133.02 s
+    fi, _, tc = force_index(t, tip, np.ones(len(t), bool), t, f, 0.1, 0.0, 0.0, curl_drop=True)
+    near = (t > 132.91 + 1e-6) & (t <= 133.01 + 1e-6)
+    assert tc == pytest.approx(133.01) and fi == pytest.approx(f[near].mean())
+
+
 def test_the_curl_onset_refuses_bad_input_and_measures_a_quantised_force_against_a_floor():
     """Mismatched, NaN or unordered samples are one-line errors. A noise-free or quantised force has a MAD of 0:
     its spread has a floor (DROP_FLOOR_N), so a step of a few newtons is no onset, and the curl's drop still is."""

@@ -647,23 +647,27 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
 
 
 def settle_blind_cells(start: np.ndarray, maps: list[np.ndarray], blind: list[np.ndarray],
-                       carried: list[np.ndarray], envelopes: list[np.ndarray | None]) -> int:
+                       carried: list[np.ndarray], envelopes: list[np.ndarray | None],
+                       layers: list[np.ndarray | None] | None = None) -> int:
     """Redo, in dig order, the cells each fused map took while its previous map did not know them (the
     reference's cells that only a later view or the ground plane filled): where the bucket passed unseen
     (blind) the lower of the now-known previous height and the bucket's envelope (alone, the envelope is only
     an upper bound: a bucket lowered through the air over the cell leaves it there); where the map carried
-    the previous height (carried), that height. start: the completed reference; maps (each (ny, nx) m)
-    are changed in place. Returns the cells changed."""
+    the previous height (carried), that height plus the map's layer over it (`layers`, each (ny, nx) m or
+    None: the spill station_fallback gave the carried cells beside a cut; else none). start: the completed
+    reference; maps (each (ny, nx) m) are changed in place. Returns the cells changed."""
     prev, changed = start, 0
-    for m, b, c, env in zip(maps, blind, carried, envelopes):
+    for k, (m, b, c, env) in enumerate(zip(maps, blind, carried, envelopes)):
         b = b & np.isfinite(prev)
         if env is not None and b.any():
             new = np.fmin(prev[b], env[b])
             changed += int((new != m[b]).sum())
             m[b] = new
-        c = c & np.isfinite(prev) & (m != prev)
+        lay = None if layers is None else layers[k]
+        want = prev if lay is None else prev + np.nan_to_num(lay)
+        c = c & np.isfinite(prev) & (m != want)
         changed += int(c.sum())
-        m[c] = prev[c]
+        m[c] = want[c]
         prev = m
     return changed
 

@@ -339,6 +339,7 @@ def occlusion(state: RunState) -> Occlusion:
     swept_by: dict[int, np.ndarray] = {}
     loose = np.zeros(roi.shape)  # m of loose soil on the map (spill over the bucket's lowest passes)
     blind: dict[int, tuple] = {}  # per dig: (rebuilt while the previous map did not know them, carried, envelope)
+    carried_layers: dict[int, np.ndarray] = {}
     digs: dict[int, OcclusionDig] = {}
     ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)  # cells: where a dig's spill lands beside its cut
     for cap in dig_caps:
@@ -411,6 +412,9 @@ def occlusion(state: RunState) -> Occlusion:
         elif sweep is not None and env is None:
             note = f"no joint states in dig {cap.index}'s contact phases: nothing rebuilt from it"
         swell, swell_from = swells.get(cap.index, (None, None))
+        # the carried cells' layer over the last map (their share of the spill): settling keeps it
+        with np.errstate(invalid="ignore"):
+            carried_layers[cap.index] = np.where((labels == CARRIED) & np.isfinite(prev), fused.mean - prev, 0.0)
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note, swell, swell_from)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
@@ -419,7 +423,8 @@ def occlusion(state: RunState) -> Occlusion:
         _carry_reference(ref, roi, digs, swept_by)
     if digs:
         order = sorted(digs)
-        settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)))
+        settle_blind_cells(ref.mean, [digs[i].fused.mean for i in order], *zip(*(blind[i] for i in order)),
+                           [carried_layers[i] for i in order])
     removed = {REFERENCE: caps.reference.removed, **{f"dig {c.index}": c.removed for c in caps.digs}}
     return Occlusion(ref, ref_labels, ref_why, digs, removed, "; ".join(notes) or None, int((roi & spikes).sum()))
 

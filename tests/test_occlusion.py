@@ -307,6 +307,35 @@ def test_a_cell_the_reference_learnt_late_is_not_left_at_the_buckets_height_in_t
     assert m1[0, 3] == -0.02 and m2[0, 3] == -0.02         # no reference there: the envelope still bounds it
 
 
+def test_a_carried_cell_keeps_the_spill_it_took_when_the_maps_settle():
+    """station_fallback gives the carried cells beside a cut their share of its spill (an older trench the soil
+    fell into). Settling the maps in dig order set every carried cell back to the previous map's height, and
+    the share was lost: occlusion_farend.yaml's first trench read 0.0014 and 0.0010 m³ low over its carried
+    cells at the last two digs, and the last dig missed by +0.0032 m³ (target 0.0029). A carried cell now keeps
+    its layer over the previous map, and follows that map where settling changed it."""
+    nan = np.nan
+    ref = np.array([[-0.40, -0.40, -0.40]])                  # completed: cell 2 learnt late (a later view)
+    m0 = np.array([[-0.40, -0.40, nan]])                    # dig 0 as fused: cell 2 unknown then
+    m1 = np.array([[-0.39, -0.40, -0.50]])                  # dig 1: cell 0 carried with a 1 cm share of spill,
+    blind = [np.zeros((1, 3), bool), np.array([[False, False, True]])]   # cell 1 carried, cell 2 rebuilt blind
+    carried = [np.zeros((1, 3), bool), np.array([[True, True, False]])]
+    layers = [np.zeros((1, 3)), np.array([[0.01, 0.0, 0.0]])]
+    m0[0, 2] = ref[0, 2]                                    # carried from the completed reference
+    settle_blind_cells(ref, [m0, m1], blind, carried, [None, np.array([[nan, nan, -0.50]])], layers)
+    assert m1[0, 0] == pytest.approx(-0.39) and m1[0, 1] == pytest.approx(-0.40)
+    assert m1[0, 2] == pytest.approx(-0.50)
+    # the previous map settled lower under a carried cell: it follows, keeping its share
+    m0 = np.array([[-0.40, -0.40, -0.40]])
+    m1 = np.array([[-0.39, -0.40, -0.40]])
+    m2 = np.array([[-0.38, -0.40, -0.40]])                  # dig 2 carried cell 0 with another 1 cm
+    blind = [np.zeros((1, 3), bool), np.array([[True, False, False]]), np.zeros((1, 3), bool)]
+    carried = [np.zeros((1, 3), bool), np.zeros((1, 3), bool), np.array([[True, True, True]])]
+    layers = [np.zeros((1, 3)), np.zeros((1, 3)), np.array([[0.01, 0.0, 0.0]])]
+    env = np.array([[-0.45, nan, nan]])                     # dig 1 passed cell 0 unseen at -0.45
+    settle_blind_cells(ref, [m0, m1, m2], blind, carried, [None, env, None], layers)
+    assert m1[0, 0] == pytest.approx(-0.45) and m2[0, 0] == pytest.approx(-0.44)
+
+
 @pytest.fixture(scope="module")
 def world():
     from sim.cycle import home_pose

@@ -5,7 +5,8 @@ Estimation stage `soil_classes`: the segments are the recording's scenario segme
 field log, `MonitorConfig.segments` ({"name", "x": [min, max], "y": [min, max]} boxes or {"name", "polygon"}).
 Each segment's outline, at the ground height the reference cloud measures inside it, is projected into the
 first left image of the reference burst (`/stereo/left/image_raw`, K from `/stereo/left/camera_info`, the
-extrinsic from `/tf_static`); square windows that lie wholly inside the segment's image area (a few pixels in
+extrinsic from `/tf_static`), less what hides its ground (only the pixels of the reference points inside it and
+near that height: the machine's points are filtered out, a pile's stand above it); square windows that lie wholly inside the segment's image area (a few pixels in
 from its edge, later segments cut out: they win, as in the scenario) are classified by the soil CNN and their
 probabilities averaged: `cnn_class`, `cnn_confidence`. A segment the camera does not see gets a note.
 Scoring stage `soil_truth`: each segment's material from truth.json's `segments`, only with a truth file.
@@ -144,12 +145,18 @@ def soil_classes(state: RunState) -> SoilClasses:
     h, w = img.shape[:2]
     vv, uu = np.mgrid[0:h, 0:w]
     ground = np.median(ref_points[:, 2]) if len(ref_points) else 0.0
+    pixel_of = _point_pixels(ref_points, K, R, t, w, h)
     masks = []
     for name, p in segs:
         inside = polygon_mask(ref_points[:, 0], ref_points[:, 1], p) if len(ref_points) else np.zeros(0, bool)
         z = float(np.median(ref_points[inside, 2])) if inside.sum() >= 10 else float(ground)
         outline = _project(p, z, K, R, t)
-        masks.append(np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline))
+        m = np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline)
+        if inside.sum() >= 10:
+            # what the camera saw of that ground: the outline projected classified whatever hid it (the parked
+            # arm and bucket over a near segment read as the sand+soil mixture)
+            m &= _ground_area(pixel_of, inside & (ref_points[:, 2] <= z + FOOTPRINT_ABOVE_M), h, w, erode=False)
+        masks.append(m)
     out = []
     hit = img.any(axis=2)   # black: no ground hit
     for k, (name, p) in enumerate(segs):
@@ -158,6 +165,28 @@ def soil_classes(state: RunState) -> SoilClasses:
             m &= ~binary_dilation(later, iterations=EDGE_PX)
         out.append(_classified(clf, img, name, p.tolist(), binary_erosion(m, iterations=EDGE_PX)))
     return SoilClasses(out, wname, clf.classes, info, note)
+
+
+def _point_pixels(points: np.ndarray, K, R, t, w: int, h: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, on_image) integer pixels of (N,3) world points in the camera (R world <- optical, t)."""
+    pu, pv, front = CameraModel(t, R, K, w, h).pixels(points, 0.05)
+    u = np.where(front, np.floor(np.nan_to_num(pu) + 0.5), -1).astype(np.int64)   # pixel centres at integers
+    v = np.where(front, np.floor(np.nan_to_num(pv) + 0.5), -1).astype(np.int64)
+    return u, v, front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+def _ground_area(pixel_of, sel: np.ndarray, h: int, w: int, erode: bool = True) -> np.ndarray:
+    """(h, w) bool: the pixels of the selected points, their gaps closed (the points sample the pixels sparsely
+    where the ground is far), kept EDGE_PX inside their edge where `erode`."""
+    from scipy.ndimage import binary_closing, binary_erosion
+    u, v, on_image = pixel_of
+    sel = sel & on_image
+    m = np.zeros((h, w), bool)
+    m[v[sel], u[sel]] = True
+    if not sel.any():
+        return m
+    m = binary_closing(m, iterations=2)
+    return binary_erosion(m, iterations=EDGE_PX) if erode else m
 
 
 def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray,
@@ -215,7 +244,7 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
     area is the pixels of the reference points that fell in those cells and near their ground: what the camera
     saw of that ground, not a pile or the machine in front of it (the footprint's outline projected would
     classify whatever hides it)."""
-    from scipy.ndimage import binary_closing, binary_dilation, binary_erosion
+    from scipy.ndimage import binary_dilation
     from perception.heightmap import cell_index
     from perception.soil_cnn import SoilClassifier, SoilCnnError
     if not footprints:
@@ -233,21 +262,15 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got
     h, w = img.shape[:2]
-    pu, pv, front = CameraModel(t, R, K, w, h).pixels(ref_points, 0.05)
-    u = np.where(front, np.floor(np.nan_to_num(pu) + 0.5), -1).astype(np.int64)   # pixel centres at integers
-    v = np.where(front, np.floor(np.nan_to_num(pv) + 0.5), -1).astype(np.int64)
-    on_image = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    pixel_of = _point_pixels(ref_points, K, R, t, w, h)
     grid = state.region.grid
     j, i, inside = cell_index(grid, ref_points[:, :2])
 
     def area(cells: np.ndarray) -> np.ndarray:
-        sel = on_image & inside & cells[j, i]
+        sel = pixel_of[2] & inside & cells[j, i]
         if sel.sum() >= 10:
             sel &= ref_points[:, 2] <= np.median(ref_points[sel, 2]) + FOOTPRINT_ABOVE_M
-        m = np.zeros((h, w), bool)
-        m[v[sel], u[sel]] = True
-        # the points sample the pixels sparsely where the ground is far: close the gaps, keep inside the edge
-        return binary_erosion(binary_closing(m, iterations=2), iterations=EDGE_PX) if sel.any() else m
+        return _ground_area(pixel_of, sel, h, w)
 
     out, crops = {}, {}
     for k, cells in footprints.items():

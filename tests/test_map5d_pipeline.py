@@ -48,6 +48,20 @@ def test_each_segment_gets_its_material_from_the_fused_layers(run5d):
     assert mp["coverage"] >= 0.8  # of the dig region's map cells, from one capture's scans
 
 
+def test_the_cnn_classifies_the_ground_it_sees_not_the_arm_over_it(run5d):
+    """The machine parks its arm and bucket over the near row's middle segment (natural ground 2) in the
+    reference image. The projected outline classified them: the sand+soil mixture, 0.55. The image area is now
+    the pixels of the reference points on the segment's ground: that segment is too small in the image to
+    classify (a note), and every segment the CNN does classify is right."""
+    _, _, m, _ = run5d
+    segs = m["map5d"]["terrain_segments"]
+    classified = [s for s in segs if s["cnn_class"] is not None]
+    assert len(classified) >= 5 and all(s["cnn_correct"] for s in classified), \
+        [(s["material_truth"], s["cnn_class"]) for s in segs]
+    hidden = [s for s in segs if s["cnn_class"] is None]
+    assert all(s["material_truth"] == "natural_ground_2" and "too small" in s["note"] for s in hidden), hidden
+
+
 def test_force_index_per_dig_against_the_true_net_force(run5d):
     _, _, m, truth = run5d
     for d, t in zip(m["digs"], truth["digs"]):

@@ -157,6 +157,9 @@ def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigm
     dif = np.diff(f[ref])
     spread = max(1.4826 * float(np.median(np.abs(dif - np.median(dif)))), 0.1 * float(np.std(dif)), DROP_FLOOR_N)
     sure = np.flatnonzero(drops > sigmas * spread)
+    # the first: the curl may load the cylinder again, even above the drag's level, before it unloads it (a
+    # held-out sand dig: -586 N at the contact's end, then +1.4 kN over five ticks), so neither the largest drop
+    # nor one that the force must not recover from marks the contact's end
     return float(tf[w[sure[0]]]) if len(sure) else None
 
 

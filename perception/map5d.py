@@ -67,11 +67,9 @@ MERGE_TAU = 0.04
 # A segment needs a core (2x2 opening of its non-edge cells) of this area, m^2: a third of a 0.55 x 0.6 m patch,
 # what is left of one when its mixed boundary and its layer edges are trimmed.
 MIN_SEGMENT_AREA_M2 = 0.1
-# ... or, for a region the layer edges isolate, an interior that holds a square this wide (half a bucket's width),
-# m, within TRIM_CELLS cells of trimmed ones that make up the area (_stands_alone): a layer edge's cells either
-# side of its break and the smoothed normals' cell beside them
+# ... or, for a region the layer edges isolate (_stands_alone), an interior that holds a square this wide, m (half
+# a bucket's width)
 MIN_ALONE_WIDTH_M = 0.2
-TRIM_CELLS = 2
 INTENSITY_ONLY = ("intensity",)
 FUSED = ("intensity", "force", "depth", "cnn")
 
@@ -546,27 +544,21 @@ def _attach(lab: np.ndarray, u: np.ndarray, free: np.ndarray, means: dict[int, f
                 lab[j, i] = max(set(ks), key=lambda k: (ks.count(k), -k))
 
 
-def _stands_alone(m: np.ndarray, lab: np.ndarray, interior: np.ndarray, known: np.ndarray,
-                  min_cells: float, width_cells: int) -> bool:
+def _stands_alone(m: np.ndarray, width_cells: int) -> bool:
     """Whether an isolated region `m` (no labelled 4-neighbour: edge or unknown cells all round) is the interior
-    of a patch of its own: its interior cells hold a square of width_cells, and with the unlabelled known cells
-    within TRIM_CELLS of it (what the layer edges and the normals' smoothing trimmed) it holds min_cells. A lone
-    raised layer loses two cells each side to its edges: a 0.55 x 0.6 m one at 0.1 m cells keeps a 3 x 3
-    interior; a narrow strip between two layers (a gap of the ground beneath) is no patch."""
+    of a patch of its own: it holds a square of width_cells. A lone raised layer loses two cells each side to
+    its edges (the cells either side of the break, and the smoothed normals' cell beside them): a 0.55 x 0.6 m
+    one at 0.1 m cells keeps a 3 x 3 interior; a narrow strip between two layers (a gap of the ground beneath)
+    is no patch."""
     w = max(int(width_cells), 1)
-    if not ndimage.binary_erosion(m & interior, np.ones((w, w), bool), border_value=0).any():
-        return False
-    near = ndimage.binary_dilation(m, np.ones((3, 3), bool), iterations=TRIM_CELLS) & known & (lab < 0)
-    return int((m | near).sum()) >= min_cells
+    return bool(ndimage.binary_erosion(m, np.ones((w, w), bool), border_value=0).any())
 
 
 def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells: float,
-                 known: np.ndarray | None = None, width_cells: int = 2) -> np.ndarray:
+                 width_cells: int) -> np.ndarray:
     """Fold every region whose core (_region_core of its interior cells) holds fewer than min_cells cells into
     the touching region of nearest mean, smallest first, until none is left; isolated ones are dropped (-1)
-    unless they stand alone (_stands_alone, over the `known` cells, default the interior, and a square of
-    width_cells)."""
-    known = interior if known is None else known
+    unless they stand alone (_stands_alone: a square of width_cells)."""
     lab = lab.copy()
     four = ndimage.generate_binary_structure(2, 1)
     while True:
@@ -597,14 +589,13 @@ def _merge_small(lab: np.ndarray, u: np.ndarray, interior: np.ndarray, min_cells
         m = lab == k
         if _region_core(m & interior).sum() < min_cells and not (ndimage.binary_dilation(m, four) & ~m
                                                                   & (lab >= 0)).any() \
-                and not _stands_alone(m, lab, interior, known, min_cells, width_cells):
+                and not _stands_alone(m & interior, width_cells):
             lab[m] = -1
     return _dense(lab)
 
 
 def _segment_cells(logv: np.ndarray, interior: np.ndarray, ex: np.ndarray, ey: np.ndarray, z: float,
-                   need: float, known: np.ndarray | None = None,
-                   width_cells: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
+                   need: float, width_cells: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Regions of the interior cells (merge, fold the small, merge again) and the smoothed log values behind
     them, with the cell scatter sigma0 (log) they were tested against."""
     u = _nan_median3(np.where(interior, logv, np.nan))
@@ -612,7 +603,7 @@ def _segment_cells(logv: np.ndarray, interior: np.ndarray, ex: np.ndarray, ey: n
     # floored so that a noiseless synthetic map still merges its equal cells
     sigma0 = max(_log_scale(np.where(interior, logv, np.nan), ex, ey), 1e-3)
     lab = _merge_regions(u, ex, ey, sigma0, z)
-    lab = _merge_small(lab, u, interior, need, known, width_cells)
+    lab = _merge_small(lab, u, interior, need, width_cells)
     # the folds join regions that touched only through small ones: test those pairs too
     return _dense(_merge_regions(u, ex, ey, sigma0, z, init=lab)), u, sigma0
 
@@ -635,7 +626,7 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
     4. regions whose core (the 2x2 opening of their interior cells: a one-cell strip has none) is under
        min_area_m2 (min_cells cells, if given) fold into the touching region of nearest mean; one that touches
        none (the layer edges isolate it: a lone raised layer) stays where it holds a MIN_ALONE_WIDTH_M square
-       and its trimmed cells make up the area (_stands_alone), else it is dropped;
+       (_stands_alone), else it is dropped;
     5. each edge cell joins the touching segment nearest its value (a patch that is all edge cells, e.g.
        one dug all over where the map holds no force index, is not found: it has no interior); then segments
        that meet, not across a break (layer_edges at max_slope; None: none) nor a split_by code, merge by
@@ -664,8 +655,7 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
         logv = np.where(known, np.log(np.where(known, raw, 1.0)), np.nan)
     ex = interior[:, :-1] & interior[:, 1:] & ~bx & ~sx
     ey = interior[:-1, :] & interior[1:, :] & ~by & ~sy
-    lab, u, sigma0 = _segment_cells(logv, interior, ex, ey, z, need, known,
-                                    math.ceil(MIN_ALONE_WIDTH_M / cell - 1e-9))
+    lab, u, sigma0 = _segment_cells(logv, interior, ex, ey, z, need, math.ceil(MIN_ALONE_WIDTH_M / cell - 1e-9))
     means = _region_means(lab, u, interior)
     measured = interior & (lab >= 0)  # what each segment's mean stands on; attached cells do not move it
     lab = _attach(lab, logv, known & (lab < 0), means, sx, sy)
@@ -695,31 +685,40 @@ def _open_boundaries(lab: np.ndarray, bx: np.ndarray, by: np.ndarray) -> tuple[n
 
 
 def _weighted_median(ai: np.ndarray, w: np.ndarray) -> float:
-    """Median of the cells' mean intensities ai / w, each weighted by its w; NaN where no cell has weight."""
-    ok = w > 0
+    """Weighted median of the cells' mean intensities ai / w, each weighted by its w (where the cumulative
+    weight reaches exactly half, the mean of the two values there); NaN where no finite cell has weight."""
+    ok = (w > 0) & np.isfinite(ai) & np.isfinite(w)
     if not ok.any():
         return math.nan
     v, ww = ai[ok] / w[ok], w[ok]
     o = np.argsort(v, kind="stable")
-    c = np.cumsum(ww[o])
-    return float(v[o][np.searchsorted(c, 0.5 * c[-1])])
+    v, c = v[o], np.cumsum(ww[o])
+    half = 0.5 * c[-1]
+    k = int(np.searchsorted(c, half))
+    if k + 1 < len(v) and math.isclose(c[k], half, rel_tol=1e-12):
+        return float(0.5 * (v[k] + v[k + 1]))
+    return float(v[k])
 
 
 def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = None,
                      class_names: tuple[str, ...] | None = None,
-                     trim_slope: float | None = LAYER_EDGE_SLOPE) -> dict[str, np.ndarray]:
+                     trim_slope: float | None = LAYER_EDGE_SLOPE,
+                     force: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per segment k (label k): columns of (K,) arrays, units in the names.
 
     cells; centroid_xy (K,2) m; intensity_mean: the median of the corrected intensities of the cells of the
     segment's interior (itself eroded by one cell, less its edge cells (edge_cells at trim_slope), where that
     holds any), each cell weighted by its inverse-variance weight (a median: a strip of other ground the
-    segment took at its side does not pull it), intensity_std: the pooled spread of their points,
+    segment took at its side does not pull it), intensity_std: the pooled spread of their points about their
+    (weighted) mean,
     counts; force_index_n: median over the cells of the digs it holds most of (a dig's cells share its index), NaN
     if none; depth_m: reference_z minus the lowest elevation of those cells (the dig's bottom: Table 3's
     digging depth; a cell's mean of tens of returns is steady to about a cm), or the median of all its cells
     when it holds no dig, NaN without a
     reference; cnn_class: the majority known soil_class code (-1 none) and cnn_confidence its share of the
     segment's classified cells; cnn_name (class_names[code], "" unknown) where class_names is given.
+    force: the (ny, nx) force-index layer the digs' cells hold (N, NaN not dug), default g's own; another map's
+    (the final map's, for segments of the ground before the digs) leaves g's layer edges as they were there.
     """
     lab = np.asarray(labels)
     if lab.shape != g.shape:
@@ -738,7 +737,9 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     # that the few edge cells it swept in a neighbour give that neighbour no index and no depth
     # (the unlabelled cells, -1, vote too: a dig lying mostly outside every segment belongs to none; a dig is
     # told by its index, so two digs of bit-equal indices would count as one)
-    fl = L["force_index"]
+    fl = L["force_index"] if force is None else np.asarray(force, float)
+    if fl.shape != g.shape:
+        raise ValueError(f"force: shape {fl.shape} does not match the grid {g.shape}")
     own = np.zeros(g.shape, bool)
     on = np.isfinite(fl) & (lab >= -1)
     if on.any() and K:

@@ -656,6 +656,8 @@ def settle_blind_cells(start: np.ndarray, maps: list[np.ndarray], blind: list[np
     the previous height (carried), that height plus the map's layer over it (`layers`, each (ny, nx) m or
     None: the spill station_fallback gave the carried cells beside a cut; else none). start: the completed
     reference; maps (each (ny, nx) m) are changed in place. Returns the cells changed."""
+    if layers is not None and len(layers) != len(maps):
+        raise ValueError(f"settle_blind_cells: {len(layers)} layers for {len(maps)} maps")
     prev, changed = start, 0
     for k, (m, b, c, env) in enumerate(zip(maps, blind, carried, envelopes)):
         b = b & np.isfinite(prev)

@@ -219,10 +219,9 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
     # for a pit's walls; the final map's cells made a dig at a patch's rim unbreak the edge in the reference);
     # with no reference, `ref` is `g`, whose pits hold their force index
     labels = m5.segment_intensity(ref)
-    ref.layers["force_index"] = g.layers["force_index"]  # the features' force index: the dug cells of `g`
-    feats = m5.segment_features(ref, labels)
+    # the force index, the median over the dug cells, comes with the features: from g's force layer
+    feats = m5.segment_features(ref, labels, force=g.layers["force_index"])
     K = len(feats["cells"])
-    # (the force index, the median over the dug cells, comes with the features: ref holds g's force layer)
     # depth: the reference surface over the segment minus its lowest dug cell in the final map (Table 3's
     # digging depth)
     dug = np.isfinite(g.layers["force_index"])

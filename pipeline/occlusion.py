@@ -391,8 +391,8 @@ def occlusion(state: RunState) -> Occlusion:
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
+        layer = np.zeros(roi.shape)   # m added over the fused map: the soil that fell back, the carried cells' share
         if spilling:
-            layer = np.zeros(roi.shape)
             if spill > 0 and cfg.fallback_mode == "station":
                 layer = station_fallback(fused, labels, before, pending, stations, spill, ring,
                                          keep=~np.isfinite(prev),
@@ -413,8 +413,7 @@ def occlusion(state: RunState) -> Occlusion:
             note = f"no joint states in dig {cap.index}'s contact phases: nothing rebuilt from it"
         swell, swell_from = swells.get(cap.index, (None, None))
         # the carried cells' layer over the last map (their share of the spill): settling keeps it
-        with np.errstate(invalid="ignore"):
-            carried_layers[cap.index] = np.where((labels == CARRIED) & np.isfinite(prev), fused.mean - prev, 0.0)
+        carried_layers[cap.index] = np.where(labels == CARRIED, layer, 0.0)
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note, swell, swell_from)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)

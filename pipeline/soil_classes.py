@@ -6,9 +6,9 @@ field log, `MonitorConfig.segments` ({"name", "x": [min, max], "y": [min, max]} 
 Each segment's outline, at the ground height the reference cloud measures inside it, is projected into the
 first left image of the reference burst (`/stereo/left/image_raw`, K from `/stereo/left/camera_info`, the
 extrinsic from `/tf_static`), less what hides its ground (only the pixels of the reference points inside it and
-near that height: the machine's points are filtered out, a pile's stand above it); square windows that lie wholly inside the segment's image area (a few pixels in
-from its edge, later segments cut out: they win, as in the scenario) are classified by the soil CNN and their
-probabilities averaged: `cnn_class`, `cnn_confidence`. A segment the camera does not see gets a note.
+near that height: the machine's points are filtered out, a pile's stand above it); square windows that lie
+wholly inside the segment's image area (a few pixels in from its edge, later segments cut out: they win, as in
+the scenario) are classified by the soil CNN and their probabilities averaged: `cnn_class`, `cnn_confidence`. A segment the camera does not see gets a note.
 Scoring stage `soil_truth`: each segment's material from truth.json's `segments`, only with a truth file.
 """
 from __future__ import annotations
@@ -29,6 +29,8 @@ WINDOW_PX = 64      # the largest window (the shipped model's input size)
 MIN_WINDOW_PX = 20  # a segment whose image area holds no square this large is not classified
 EDGE_PX = 3         # windows keep this far inside a segment's projected outline
 MAX_WINDOWS = 24
+FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its area's ground (a dig footprint's median, a
+# terrain segment's) is not that ground
 
 
 def _segments(state: RunState) -> tuple[list[tuple[str, np.ndarray]], str | None]:
@@ -221,7 +223,6 @@ def _with_probabilities(sc: SegmentClass, clf, probs: np.ndarray) -> SegmentClas
                    probabilities={n: float(v) for n, v in zip(clf.classes, mean)})
 
 
-FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its footprint's median is not that ground
 FOOTPRINT_GROW_M = (0.0, 0.1, 0.2, 0.4)  # m: the cut, else the ground this far around it
 FOOTPRINT_WINDOWS = 8    # windows a dig's ground is classified from (a swell, not a segment's report)
 

@@ -41,6 +41,8 @@ def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray,
     only through the extruded faces."""
     c = np.column_stack([xy - p[:2], np.full(len(xy), -p[2])]) @ R   # the line's point at world z = 0, bucket frame
     d = R[2]                                                          # world +z in the bucket frame
+    if not len(xy):
+        return np.full(0, np.inf)
     a = profile
     e = np.roll(profile, -1, axis=0)                                  # the faces a -> e of the closed section
     ex, ez = (e - a).T
@@ -52,7 +54,7 @@ def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray,
     xb, zb, yb = c[:, 0] + t * d[0], c[:, 2] + t * d[2], c[:, 1] + t * d[1]
     u = ((xb - a[:, 0]) * ex + (zb - a[:, 1]) * ez) / (ex * ex + ez * ez)
     hit = (u >= 0.0) & (u <= 1.0) & (np.abs(yb) <= 0.5 * width)
-    if not len(t):
+    if not len(t):   # every face parallel to the line
         return np.full(len(xy), np.inf)
     return np.where(hit, t, np.inf).min(axis=0)
 
@@ -103,13 +105,14 @@ class BucketTool:
 
     # --- forces -----------------------------------------------------------------------------------
     def near_soil(self, tip: np.ndarray, margin: float) -> bool:
-        """Whether the blade at world `tip` (m) is within `margin` m of the soil it could resist on (wrench reads
-        the ground one cell ahead of the tip): the highest cell within one cell and `margin` of it. The local
-        soil, not the site's highest: a dump pile or a raised layer elsewhere would keep it true over most of a
-        cycle."""
+        """Whether the blade at world `tip` (m) may resist within `margin` m of travel: wrench reads the ground
+        one cell ahead of the tip along its motion (down, that point lies up to a cell below it), so the tip
+        within margin + one cell of the highest cell within one cell and `margin` of it. The local soil, not the
+        site's highest: a dump pile or a raised layer elsewhere would keep it true over most of a cycle."""
         s = self.soil
         x, y, z = float(tip[0]), float(tip[1]), float(tip[2])
-        if z >= s.top + margin:
+        reach = margin + s.cell
+        if z >= s.top + reach:
             return False
         ny, nx = s.shape
         grow = s.cell + margin
@@ -119,7 +122,7 @@ class BucketTool:
         j1 = min(max(math.floor((y + grow - s.y0) / s.cell + 0.5) + 1, 0), ny)
         if i0 >= i1 or j0 >= j1:
             return False  # off the grid: no soil to cut
-        return z < float(s.height(slice(j0, j1), slice(i0, i1)).max()) + margin
+        return z < float(s.height(slice(j0, j1), slice(i0, i1)).max()) + reach
 
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
                resist: bool = True) -> tuple[np.ndarray, np.ndarray]:

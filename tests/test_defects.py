@@ -13,8 +13,8 @@ MATS = load_materials()
 NAMES = [m.name for m in MATS]
 
 
-def pile_soil():
-    t = Terrain(x0=0.0, y0=0.0, size_x=2.0, size_y=2.0, roughness=0.0, ground_z=-0.4)
+def pile_soil(cell=0.02):
+    t = Terrain(x0=0.0, y0=0.0, size_x=2.0, size_y=2.0, roughness=0.0, ground_z=-0.4, cell=cell)
     return build_soil(t, [Pile(x=1.0, y=1.0, height=0.4, radius=0.6, material="sand")], MATS,
                       np.random.default_rng(0))
 
@@ -121,17 +121,20 @@ def test_resistance_acts_wherever_the_blade_meets_soil():
     assert np.allclose(up, 0.0)
 
 
-def test_the_substep_gate_is_the_soil_under_the_blade_and_covers_every_resisting_pose():
+@pytest.mark.parametrize("cell", [0.02, 0.1])
+def test_the_substep_gate_is_the_soil_under_the_blade_and_covers_every_resisting_pose(cell):
     """BucketTool.near_soil gates the wrench's per-substep path: wherever the blade resists (any motion, from any
-    pose a tick's 2 cm of travel reaches), it is near; above flat ground, a pile 0.4 m high elsewhere does not
-    make it near (the site's highest soil did: the substep path ran over most of a cycle)."""
+    pose a tick's 2 cm of travel reaches), it is near, at fine and coarse cells (the wrench reads the soil a cell
+    ahead, down to a cell below the tip); above flat ground, a pile 0.4 m high elsewhere does not make it near
+    (the site's highest soil did: the substep path ran over most of a cycle)."""
     from perception.bucket import Bucket
     from sim.tool import BucketTool
-    soil = pile_soil()
+    soil = pile_soil(cell)
     tool = BucketTool(Bucket.load(), soil, MATS)
     margin = 0.05
-    assert not tool.near_soil(np.array([0.25, 0.25, -0.30]), margin)   # 0.1 m over the flat ground, under the pile top
-    assert tool.near_soil(np.array([0.25, 0.25, -0.36]), margin)
+    above = -0.4 + margin + cell + 0.01                                # just beyond the gate over the flat ground
+    assert not tool.near_soil(np.array([0.25, 0.25, above]), margin) and above < soil.top   # under the pile top
+    assert tool.near_soil(np.array([0.25, 0.25, above - 0.02]), margin)
     assert not tool.near_soil(np.array([9.0, 9.0, -1.0]), margin)     # off the grid
     rng = np.random.default_rng(11)
     R, com = np.eye(3), np.zeros(3)

@@ -697,19 +697,27 @@ def test_a_segments_intensity_is_robust_to_a_strip_of_other_ground_it_took():
     """A segment that took a strip of other ground at its side (scenario5d's natural ground 2 took 22 cells of
     the level gap before the raised far row, reading 35-56 off that layer's face) keeps its intensity: the
     weighted median of its cells' intensities, not their pooled mean (which read 30.4 for 27)."""
+    rng = np.random.default_rng(2)
     g = M.make_grid((0.0, 1.0), (0.0, 0.8), 0.1)
     X, _ = g.grid.centres()
-    inten = np.where(X < 0.65, 27.0, 45.0) + np.random.default_rng(2).normal(0.0, 1.0, g.shape)
+    inten = np.where(X < 0.65, 27.0, 45.0) + rng.normal(0.0, 1.0, g.shape)
+    w = rng.uniform(10.0, 60.0, g.shape)                   # cells of unequal weight (returns, incidence)
     g.layers["elevation"][:] = 0.0
     g.layers["intensity_mean"] = inten
-    g.acc["w"] = np.full(g.shape, 30.0)
-    g.acc["ai"] = inten * 30.0
-    g.acc["ii"] = (inten ** 2 + 1.0) * 30.0
+    g.acc["w"] = w
+    g.acc["ai"] = inten * w
+    g.acc["ii"] = (inten ** 2 + 1.0) * w
     labels = np.zeros(g.shape, int)
     f = M.segment_features(g, labels)
-    pooled = float(g.acc["ai"][1:-1, 1:-1].sum() / g.acc["w"][1:-1, 1:-1].sum())
+    pooled = float(g.acc["ai"].sum() / g.acc["w"].sum())
     assert pooled > 30.0                                   # the mean the strip pulls off
     assert abs(f["intensity_mean"][0] - 27.0) <= 1.0
+    # the median is weighted: the cells' weights decide where half of it lies (ai: a cell's intensity x weight)
+    v, wt = np.array([10.0, 20.0, 30.0]), np.array([1.0, 1.0, 5.0])
+    assert M._weighted_median(v * wt, wt) == 30.0
+    assert M._weighted_median(np.array([10.0, 20.0, 30.0, 40.0]), np.ones(4)) == 25.0
+    assert M._weighted_median(np.array([np.nan, 20.0]), np.ones(2)) == 20.0
+    assert np.isnan(M._weighted_median(np.array([5.0]), np.array([0.0])))
 
 
 def test_min_area_is_an_area():

@@ -59,7 +59,7 @@ def test_the_cnn_classifies_the_ground_it_sees_not_the_arm_over_it(run5d):
     assert len(classified) >= 5 and all(s["cnn_correct"] for s in classified), \
         [(s["material_truth"], s["cnn_class"]) for s in segs]
     hidden = [s for s in segs if s["cnn_class"] is None]
-    assert all(s["material_truth"] == "natural_ground_2" and "too small" in s["note"] for s in hidden), hidden
+    assert len(hidden) == 1 and hidden[0]["material_truth"] == "natural_ground_2" and "too small" in hidden[0]["note"]
 
 
 def test_force_index_per_dig_against_the_true_net_force(run5d):

@@ -33,6 +33,8 @@ class CutReport:
     released_kg: float = 0.0
 
 
+BLADE_TICK_TRAVEL_M = 0.02  # m the blade travels in one 10 ms tick near the soil, at most (2 m/s)
+
 def prism_floor(profile: np.ndarray, width: float, R: np.ndarray, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Lowest world z (m) where the vertical line through each world xy (N,2) m meets the bucket posed at (R, p):
     its closed cross-section `profile` ((K,2) x, z in the bucket frame, m) extruded over `width` m along the
@@ -105,17 +107,18 @@ class BucketTool:
 
     # --- forces -----------------------------------------------------------------------------------
     def near_soil(self, tip: np.ndarray, margin: float) -> bool:
-        """Whether the blade at world `tip` (m) may resist within `margin` m of travel: wrench reads the ground
-        one cell ahead of the tip along its motion (down, that point lies up to a cell below it), so the tip
-        within margin + one cell of the highest cell within one cell and `margin` of it. The local soil, not the
-        site's highest: a dump pile or a raised layer elsewhere would keep it true over most of a cycle."""
+        """Whether the blade at world `tip` (m) may resist within the tick: the tip within `reach` of the highest
+        cell within one cell and `reach` of it, reach = max(margin, one cell + BLADE_TICK_TRAVEL_M). wrench reads
+        the ground one cell ahead of the tip along its motion (down, that point lies up to a cell below it), so
+        coarse cells need more than the margin. The local soil, not the site's highest: a dump pile or a raised
+        layer elsewhere would keep it true over most of a cycle."""
         s = self.soil
         x, y, z = float(tip[0]), float(tip[1]), float(tip[2])
-        reach = margin + s.cell
+        reach = max(margin, s.cell + BLADE_TICK_TRAVEL_M)
         if z >= s.top + reach:
             return False
         ny, nx = s.shape
-        grow = s.cell + margin
+        grow = s.cell + reach
         i0 = min(max(math.floor((x - grow - s.x0) / s.cell + 0.5), 0), nx)
         i1 = min(max(math.floor((x + grow - s.x0) / s.cell + 0.5) + 1, 0), nx)
         j0 = min(max(math.floor((y - grow - s.y0) / s.cell + 0.5), 0), ny)

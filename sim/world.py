@@ -26,7 +26,9 @@ from sim.tool import BucketTool, CutReport
 
 CTRL_DT = 0.01          # s, control, soil and sensor tick
 SUBSTEPS = 10           # physics steps per tick (1 ms each)
-NEAR_SOIL_M = 0.05      # m of travel within which the blade may meet soil: then the wrench follows every substep
+# m: the blade this near the soil takes its wrench every substep (a tick's travel and a 0.02 m cell's look-ahead,
+# with room; BucketTool.near_soil widens it for coarser cells)
+NEAR_SOIL_M = 0.05
 CULL_MARGIN = 0.1        # m a link may move within one control period, kept clear before culling its contacts
 SETTLE_STEPS = 50       # ticks that settle the loop constraint and the servos under gravity after a reset
 STREAMS = ("terrain", "proprio", "stereo", "texture", "bucket_cam", "lidar")  # append only: earlier streams keep their seeds

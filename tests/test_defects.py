@@ -132,7 +132,8 @@ def test_the_substep_gate_is_the_soil_under_the_blade_and_covers_every_resisting
     soil = pile_soil(cell)
     tool = BucketTool(Bucket.load(), soil, MATS)
     margin = 0.05
-    above = -0.4 + margin + cell + 0.01                                # just beyond the gate over the flat ground
+    from sim.tool import BLADE_TICK_TRAVEL_M
+    above = -0.4 + max(margin, cell + BLADE_TICK_TRAVEL_M) + 0.01      # just beyond the gate over the flat ground
     assert not tool.near_soil(np.array([0.25, 0.25, above]), margin) and above < soil.top   # under the pile top
     assert tool.near_soil(np.array([0.25, 0.25, above - 0.02]), margin)
     assert not tool.near_soil(np.array([9.0, 9.0, -1.0]), margin)     # off the grid

@@ -8,7 +8,8 @@ first left image of the reference burst (`/stereo/left/image_raw`, K from `/ster
 extrinsic from `/tf_static`), less what hides its ground (only the pixels of the reference points inside it and
 near that height: the machine's points are filtered out, a pile's stand above it); square windows that lie
 wholly inside the segment's image area (a few pixels in from its edge, later segments cut out: they win, as in
-the scenario) are classified by the soil CNN and their probabilities averaged: `cnn_class`, `cnn_confidence`. A segment the camera does not see gets a note.
+the scenario) are classified by the soil CNN and their probabilities averaged: `cnn_class`, `cnn_confidence`.
+A segment the camera does not see gets a note.
 Scoring stage `soil_truth`: each segment's material from truth.json's `segments`, only with a truth file.
 """
 from __future__ import annotations

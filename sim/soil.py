@@ -307,6 +307,16 @@ class Soil:
             r0, c0 = rows.start, cols.start
         return total
 
+    def box_window(self, x0: float, x1: float, y0: float, y1: float) -> tuple[slice, slice] | None:
+        """Row and column slices of the cells whose nearest-cell squares meet the world box [x0, x1] x [y0, y1]
+        (m), clipped to the grid; None where that is empty (off the grid)."""
+        ny, nx = self.shape
+        i0 = min(max(math.floor((x0 - self.x0) / self.cell + 0.5), 0), nx)
+        i1 = min(max(math.floor((x1 - self.x0) / self.cell + 0.5) + 1, 0), nx)
+        j0 = min(max(math.floor((y0 - self.y0) / self.cell + 0.5), 0), ny)
+        j1 = min(max(math.floor((y1 - self.y0) / self.cell + 0.5) + 1, 0), ny)
+        return None if i0 >= i1 or j0 >= j1 else (slice(j0, j1), slice(i0, i1))
+
     def window(self, jj: np.ndarray, ii: np.ndarray, margin: int) -> tuple[slice, slice]:
         """Slices of the cells' bounding box grown by `margin` cells, clipped to the grid."""
         ny, nx = self.shape

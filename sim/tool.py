@@ -117,15 +117,11 @@ class BucketTool:
         reach = max(margin, s.cell + BLADE_TICK_TRAVEL_M)
         if z >= s.top + reach:
             return False
-        ny, nx = s.shape
         grow = s.cell + reach
-        i0 = min(max(math.floor((x - grow - s.x0) / s.cell + 0.5), 0), nx)
-        i1 = min(max(math.floor((x + grow - s.x0) / s.cell + 0.5) + 1, 0), nx)
-        j0 = min(max(math.floor((y - grow - s.y0) / s.cell + 0.5), 0), ny)
-        j1 = min(max(math.floor((y + grow - s.y0) / s.cell + 0.5) + 1, 0), ny)
-        if i0 >= i1 or j0 >= j1:
+        win = s.box_window(x - grow, x + grow, y - grow, y + grow)
+        if win is None:
             return False  # off the grid: no soil to cut
-        return z < float(s.height(slice(j0, j1), slice(i0, i1)).max()) + reach
+        return z < float(s.height(*win).max()) + reach
 
     def wrench(self, R: np.ndarray, p: np.ndarray, com: np.ndarray, tip: np.ndarray, v: np.ndarray,
                resist: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -180,12 +176,10 @@ class BucketTool:
         if lo >= s.top:
             return None
         (x0, y0), (x1, y1) = box[:, :2].min(0), box[:, :2].max(0)
-        ny, nx = s.shape
-        i0, i1 = (min(max(math.floor((x - s.x0) / s.cell + 0.5) + k, 0), nx) for x, k in ((x0, 0), (x1, 1)))
-        j0, j1 = (min(max(math.floor((y - s.y0) / s.cell + 0.5) + k, 0), ny) for y, k in ((y0, 0), (y1, 1)))
-        if j0 >= j1 or i0 >= i1 or lo >= s.height(slice(j0, j1), slice(i0, i1)).max():
+        win = s.box_window(float(x0), float(x1), float(y0), float(y1))
+        if win is None or lo >= s.height(*win).max():
             return None
-        cut = s.carve(self.centre_floor(R, p, slice(j0, j1), slice(i0, i1)))
+        cut = s.carve(self.centre_floor(R, p, *win))
         if cut.mass.sum() <= 0:
             return None
         self.load += cut.mass

@@ -11,8 +11,9 @@ Estimation stage `map5d`:
   from the LVDT strokes and the bucket cylinder's pressures) goes to the cells the bucket's edge swept in
   those phases;
 - the final map's intensity layer is clustered into segments; each gets its intensity, force index and dig
-  depth (the reference surface minus the lowest dug cell), the soil CNN's class where a classified terrain
-  segment holds its centre, and a material from intensity alone and from the fused layers.
+  depth (the reference surface minus the lowest dug cell), the soil CNN's class (a classified terrain
+  segment's where one holds most of it, else its own ground's in the reference image), and a material
+  from intensity alone and from the fused layers.
 Output stage `map5d_files`: map5d.las (LAS 1.4, extra dimensions force_index and soil_class) and map5d.ply.
 Scoring stage `map5d_truth`: each segment's true material, the majority of truth_terrain.npz's final top
 material over its cells.
@@ -149,16 +150,42 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
     return out
 
 
-def _cnn_of(state: RunState, xy) -> tuple[str | None, float | None]:
-    """The soil CNN's class of the classified terrain segment holding point xy (m), if any (later ones win)."""
+def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[str | None, float | None]]:
+    """(CNN class, confidence) per map segment k (labels == k): that of the terrain segment holding over half of
+    its cells where it is classified (later terrain segments win where they overlap, as in the scenario), else
+    the soil CNN's on the ground the reference image shows of the segment's own cells, in windows spanning
+    MIN_WINDOW_GROUND_M of ground or more. A terrain segment's outline is whole where a map segment's is trimmed
+    at its layer edges, so its image area is the larger; the segment's own ground classifies what no terrain
+    segment outlines: the base ground around the patches, a segment the intensity merged over several
+    outlines, a field log's with no configured segments. The cells classified by their own ground take its
+    class code in g's soil_class layer where no terrain segment gave them one."""
+    from pipeline.soil_classes import MIN_WINDOW_GROUND_M, ground_classes
     sc = state.soil_classes
-    if sc is None:
-        return None, None
-    hit = (None, None)
-    for s in sc.segments:
-        if s.cnn_class is not None and polygon_mask(np.array([xy[0]]), np.array([xy[1]]), s.polygon)[0]:
-            hit = (s.cnn_class, s.cnn_confidence)
-    return hit
+    terrain = sc.segments if sc is not None else []
+    X, Y = g.grid.centres()
+    which = np.full(g.shape, -1)
+    for n, s in enumerate(terrain):
+        which[polygon_mask(X, Y, s.polygon)] = n
+    out: list[tuple[str | None, float | None]] = [(None, None)] * K
+    areas = {}
+    for k in range(K):
+        m = labels == k
+        n = np.bincount(which[m] + 1, minlength=len(terrain) + 1)[1:]
+        s = terrain[int(n.argmax())] if n.size and n.max() > 0.5 * m.sum() else None
+        if s is not None and s.cnn_class is not None:
+            out[k] = (s.cnn_class, s.cnn_confidence)
+            continue
+        areas[k] = m
+    own, _ = ground_classes(state, areas, g.grid, "map_segment", min_window_m=MIN_WINDOW_GROUND_M)
+    layer = g.layers["soil_class"]
+    for k, c in own.items():
+        if c.cnn_class is None:
+            continue
+        out[k] = (c.cnn_class, c.cnn_confidence)
+        classes = list(c.probabilities or {})
+        if c.cnn_class in classes:
+            layer[(labels == k) & (layer < 0)] = classes.index(c.cnn_class)
+    return out
 
 
 def _cnn_layer(state: RunState, g, X: np.ndarray, Y: np.ndarray) -> None:
@@ -232,7 +259,7 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
         if np.isfinite(r).any() and np.isfinite(e).any():
             depth[k] = float(np.nanmedian(r) - np.nanmin(e))
     feats["depth_m"] = depth
-    cnn = [_cnn_of(state, feats["centroid_xy"][k]) for k in range(K)]
+    cnn = _segment_cnn(state, g, labels, K)
     feats["cnn_name"] = np.array([c[0] or "" for c in cnn], dtype=object)
     feats["cnn_confidence"] = np.array([np.nan if c[1] is None else c[1] for c in cnn])
     table = _table(state)

@@ -15,6 +15,7 @@ Scoring stage `soil_truth`: each segment's material from truth.json's `segments`
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +31,11 @@ WINDOW_PX = 64      # the largest window (the shipped model's input size)
 MIN_WINDOW_PX = 20  # a segment whose image area holds no square this large is not classified
 EDGE_PX = 3         # windows keep this far inside a segment's projected outline
 MAX_WINDOWS = 24
+# m: the least ground a map segment's window spans. The CNN's training crops (experiments/soil_dataset.py) are
+# 64 px at 0.005-0.014 m per px: 0.32 m of ground or more. A smaller window, resized to 64 px, shows a texture
+# magnified beyond any the CNN saw. On four twin layouts' 24 map segments, windows of 21-31 px read natural
+# grounds 1-3 as the sand+soil mixture four times (0.47-0.87); with this floor 20 are classified, all rightly.
+MIN_WINDOW_GROUND_M = 0.32
 FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its area's ground (a dig footprint's median, a
 # terrain segment's) is not that ground
 
@@ -103,12 +109,13 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
     return np.column_stack([u, v]) if front.all() else None
 
 
-def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS) -> tuple[int, list[tuple[int, int]]]:
-    """(side, top-left corners) of up to max_windows square windows wholly inside mask."""
+def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX
+             ) -> tuple[int, list[tuple[int, int]]]:
+    """(side, top-left corners) of up to max_windows square windows wholly inside mask, none under min_px."""
     from scipy.ndimage import distance_transform_cdt
     d = distance_transform_cdt(np.pad(mask, 1), metric="chessboard")[1:-1, 1:-1]  # square half-sides
     side = int(min(WINDOW_PX, 2 * d.max() - 1))
-    if side < MIN_WINDOW_PX:
+    if side < max(min_px, MIN_WINDOW_PX):
         return side, []
     r = side // 2
     ok = d >= (side + 1) // 2 + (0 if side % 2 else 1)   # a side x side square centred here fits
@@ -201,17 +208,18 @@ def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray,
 
 
 def _unclassified(img: np.ndarray, name: str, polygon: list, m: np.ndarray,
-                  max_windows: int) -> tuple[SegmentClass, list[np.ndarray]]:
+                  max_windows: int, min_px: int = MIN_WINDOW_PX) -> tuple[SegmentClass, list[np.ndarray]]:
     """(the segment without a class yet, with its image box, window count and size, or the note why it has
     none; its window crops)."""
     if not m.any():
         return SegmentClass(name, polygon, None, None, None, note="not in the camera's view"), []
     box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
            int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
-    side, corners = _windows(m, max_windows)
+    side, corners = _windows(m, max_windows, min_px)
     if not corners:
+        need = f", {min_px} px needed" if min_px > MIN_WINDOW_PX else ""
         return SegmentClass(name, polygon, None, None, None, image_box=box,
-                            note=f"too small in the image (largest square {max(side, 0)} px)"), []
+                            note=f"too small in the image (largest square {max(side, 0)} px{need})"), []
     return (SegmentClass(name, polygon, None, None, None, len(corners), side, box),
             [img[v:v + side, u:u + side] for v, u in corners])
 
@@ -242,14 +250,26 @@ def _reference_in_world(state: RunState):
 
 def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
     """Per dig, the soil CNN's class of the ground its bucket cut (footprints: (ny, nx) bool cells of the
-    region's grid), in the reference capture's first left image; ({}, why) without weights or images. The image
-    area is the pixels of the reference points that fell in those cells and near their ground: what the camera
-    saw of that ground, not a pile or the machine in front of it (the footprint's outline projected would
-    classify whatever hides it)."""
+    region's grid), in the reference capture's first left image; ({}, why) without weights or images. Where a
+    pile or the trench's own wall hides the cut, the ground around it (a layer is wider than a cut)."""
+    return ground_classes(state, footprints, state.region.grid, "dig", FOOTPRINT_WINDOWS, FOOTPRINT_GROW_M)
+
+
+def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: str,
+                   max_windows: int = MAX_WINDOWS, grow_m: tuple[float, ...] = (0.0,),
+                   min_window_m: float | None = None) -> tuple[dict[int, SegmentClass], str | None]:
+    """Per key, the soil CNN's class of the ground of its cells (areas: (ny, nx) bool cells of `grid`,
+    perception.heightmap.Grid) in the reference capture's first left image, named f"{label} {key}"; ({}, why)
+    without weights or images. The image area is the pixels of the reference points that fell in those cells
+    and near their ground: what the camera saw of that ground, not a pile or the machine in front of it (the
+    cells' outline projected would classify whatever hides it). Where that holds no window, the cells grown
+    by each of grow_m (m) in turn. min_window_m: the least ground a window spans, m (its side in px times the
+    ground sampling distance at its points' median depth), as the CNN's training crops did (MIN_WINDOW_GROUND_M);
+    None: MIN_WINDOW_PX alone."""
     from scipy.ndimage import binary_dilation
     from perception.heightmap import cell_index
     from perception.soil_cnn import SoilClassifier, SoilCnnError
-    if not footprints:
+    if not areas:
         return {}, None
     try:
         clf = SoilClassifier.load(state.cfg.soil_weights)
@@ -265,26 +285,30 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
     img, K, R, t = got
     h, w = img.shape[:2]
     pixel_of = _point_pixels(ref_points, K, R, t, w, h)
-    grid = state.region.grid
     j, i, inside = cell_index(grid, ref_points[:, :2])
 
-    def area(cells: np.ndarray) -> np.ndarray:
+    depth = (ref_points - t) @ R[:, 2]   # along the optical axis, m
+
+    def area(cells: np.ndarray) -> tuple[np.ndarray, int]:
         sel = pixel_of[2] & inside & cells[j, i]
         if sel.sum() >= 10:
             sel &= ref_points[:, 2] <= np.median(ref_points[sel, 2]) + FOOTPRINT_ABOVE_M
-        return _ground_area(pixel_of, sel, h, w)
+        min_px = MIN_WINDOW_PX
+        if min_window_m is not None and sel.any():
+            min_px = int(math.ceil(min_window_m * float(K[0][0]) / float(np.median(depth[sel]))))
+        return _ground_area(pixel_of, sel, h, w), min_px
 
     out, crops = {}, {}
-    for k, cells in footprints.items():
-        # where a pile or the trench's own wall hides the cut, the ground around it (a layer is wider than a cut)
-        for grow in FOOTPRINT_GROW_M:
+    for k, cells in areas.items():
+        for grow in grow_m:
             near = cells if grow == 0 else binary_dilation(cells, iterations=max(int(round(grow / grid.cell)), 1))
-            out[k], crops[k] = _unclassified(img, f"dig {k}" + (f" (within {grow} m)" if grow else ""), [],
-                                             area(near), FOOTPRINT_WINDOWS)
+            m, min_px = area(near)
+            out[k], crops[k] = _unclassified(img, f"{label} {k}" + (f" (within {grow} m)" if grow else ""), [],
+                                             m, max_windows, min_px)
             if crops[k]:
                 break
     todo = [k for k in out if crops[k]]
-    if todo:   # one batch for every dig's windows
+    if todo:   # one batch for every area's windows
         probs = clf.probabilities([c for k in todo for c in crops[k]])
         at = np.cumsum([0] + [len(crops[k]) for k in todo])
         for n, k in enumerate(todo):

@@ -62,6 +62,35 @@ def test_the_cnn_classifies_the_ground_it_sees_not_the_arm_over_it(run5d):
     assert len(hidden) == 1 and hidden[0]["material_truth"] == "natural_ground_2" and "too small" in hidden[0]["note"]
 
 
+def test_a_map_segment_no_terrain_segment_outlines_is_classified_from_its_own_ground(run5d):
+    """The ground around the patches (natural ground 1, the largest segment) lies in no terrain segment; its
+    CNN class had been that of the terrain segment holding its centre: none. On a held-out layout (scenario5d's
+    rows swapped, natural ground 2 around them) that left its natural ground 2 to the force index alone, 2073 N
+    between the mixture's 2000 and its own 2250, and read the mixture. Now a segment no classified terrain
+    segment holds the most of is classified from its own ground in the reference image; with no terrain
+    segments at all (a field log's), five of six are, and rightly. The sixth, natural ground 2 under the parked
+    arm, shows windows of 21 px, 0.2 m of ground: under the 0.32 m the CNN's training crops span, it read the
+    mixture (0.87) and is now left unclassified."""
+    from dataclasses import replace
+    from pipeline.map5d import _segment_cnn
+    _, st, m, _ = run5d
+    segs = m["map5d"]["segments"]
+    base = max(segs, key=lambda s: s["cells"])
+    assert base["cnn_class"] == base["material_truth"] == "natural_ground_1", base
+    assert all(s["cnn_class"] == s["material_truth"] for s in segs if s["cnn_class"] is not None), segs
+    g, labels = st.map5d.grid, st.map5d.labels
+    k = segs.index(base)
+    code = st.soil_classes.classes.index("natural_ground_1")
+    assert (g.layers["soil_class"][labels == k] == code).mean() > 0.5  # the layer holds it too
+    # a field log: no terrain segments
+    field = replace(st, soil_classes=replace(st.soil_classes, segments=[]))
+    g2 = replace(g, layers={**g.layers, "soil_class": np.full(g.shape, -1.0)})
+    got = _segment_cnn(field, g2, labels, len(segs))
+    named = [(c, s["material_truth"]) for (c, _), s in zip(got, segs) if c is not None]
+    assert len(named) >= 4 and all(c == t for c, t in named), got
+    assert (g2.layers["soil_class"][labels == k] == code).mean() > 0.5
+
+
 def test_force_index_per_dig_against_the_true_net_force(run5d):
     _, _, m, truth = run5d
     for d, t in zip(m["digs"], truth["digs"]):

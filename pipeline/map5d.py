@@ -159,9 +159,11 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
     segment outlines: the base ground around the patches, a segment the intensity merged over several
     outlines, a field log's with no configured segments. The cells classified by their own ground take its
     class code in g's soil_class layer where no terrain segment gave them one."""
-    from pipeline.soil_classes import MIN_WINDOW_GROUND_M, ground_classes
+    from pipeline.soil_classes import ground_classes
     sc = state.soil_classes
-    terrain = sc.segments if sc is not None else []
+    if sc is None:   # no soil-class stage ran: no CNN
+        return [(None, None)] * K
+    terrain = sc.segments
     X, Y = g.grid.centres()
     which = np.full(g.shape, -1)
     for n, s in enumerate(terrain):
@@ -176,7 +178,7 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
             out[k] = (s.cnn_class, s.cnn_confidence)
             continue
         areas[k] = m
-    own, _ = ground_classes(state, areas, g.grid, "map_segment", min_window_m=MIN_WINDOW_GROUND_M)
+    own, _ = ground_classes(state, areas, g.grid, "map_segment")
     layer = g.layers["soil_class"]
     for k, c in own.items():
         if c.cnn_class is None:

@@ -8,7 +8,8 @@ first left image of the reference burst (`/stereo/left/image_raw`, K from `/ster
 extrinsic from `/tf_static`), less what hides its ground (only the pixels of the reference points inside it and
 near that height: the machine's points are filtered out, a pile's stand above it); square windows that lie
 wholly inside the segment's image area (a few pixels in from its edge, later segments cut out: they win, as in
-the scenario) are classified by the soil CNN and their probabilities averaged: `cnn_class`, `cnn_confidence`.
+the scenario) and span MIN_WINDOW_GROUND_M of its ground at least are classified by the soil CNN and their
+probabilities averaged: `cnn_class`, `cnn_confidence`.
 A segment the camera does not see gets a note.
 Scoring stage `soil_truth`: each segment's material from truth.json's `segments`, only with a truth file.
 """
@@ -27,14 +28,17 @@ from perception.volume import polygon_mask
 from pipeline.recording import RecordingError, iter_messages
 from pipeline.state import RunState, SegmentClass, SoilClasses
 
-WINDOW_PX = 64      # the largest window (the shipped model's input size)
+WINDOW_PX = 64      # the largest window (the shipped model's input size), unless MIN_WINDOW_GROUND_M needs more
 MIN_WINDOW_PX = 20  # a segment whose image area holds no square this large is not classified
 EDGE_PX = 3         # windows keep this far inside a segment's projected outline
 MAX_WINDOWS = 24
-# m: the least ground a map segment's window spans. The CNN's training crops (experiments/soil_dataset.py) are
-# 64 px at 0.005-0.014 m per px: 0.32 m of ground or more. A smaller window, resized to 64 px, shows a texture
-# magnified beyond any the CNN saw. On four twin layouts' 24 map segments, windows of 21-31 px read natural
-# grounds 1-3 as the sand+soil mixture four times (0.47-0.87); with this floor 20 are classified, all rightly.
+# m: the least ground a window spans (its side times the ground sampling distance at its points' depth). The
+# CNN's training crops (experiments/soil_dataset.py) are 64 px at 0.005-0.014 m/px: 0.32 m of ground or more.
+# A smaller window, resized to the CNN's 64 px, shows a texture magnified beyond any it saw. Measured on 13
+# twin recordings (4 layouts of six segments, 9 occlusion layouts): with windows of whatever size the area held
+# (20-64 px, 0.09-0.55 m), 20 of 58 dig footprints were classified wrong, 17 of them a natural ground read as
+# the sand+soil mixture, and 1 of 22 map segments; with this floor, where the ground offers it, 4 of 58
+# footprints (3 of them unsure, <= 0.69) and none of 21 map segments. Sand and soil read right at any size.
 MIN_WINDOW_GROUND_M = 0.32
 FOOTPRINT_ABOVE_M = 0.1  # m: a reference point this far above its area's ground (a dig footprint's median, a
 # terrain segment's) is not that ground
@@ -111,10 +115,11 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
 
 def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX
              ) -> tuple[int, list[tuple[int, int]]]:
-    """(side, top-left corners) of up to max_windows square windows wholly inside mask, none under min_px."""
+    """(side, top-left corners) of up to max_windows square windows wholly inside mask, none under min_px, none
+    over the larger of WINDOW_PX and min_px (the CNN resizes them to its input)."""
     from scipy.ndimage import distance_transform_cdt
     d = distance_transform_cdt(np.pad(mask, 1), metric="chessboard")[1:-1, 1:-1]  # square half-sides
-    side = int(min(WINDOW_PX, 2 * d.max() - 1))
+    side = int(min(max(WINDOW_PX, min_px), 2 * d.max() - 1))
     if side < max(min_px, MIN_WINDOW_PX):
         return side, []
     r = side // 2
@@ -156,9 +161,14 @@ def soil_classes(state: RunState) -> SoilClasses:
     vv, uu = np.mgrid[0:h, 0:w]
     ground = np.median(ref_points[:, 2]) if len(ref_points) else 0.0
     pixel_of = _point_pixels(ref_points, K, R, t, w, h)
-    masks = []
+    depth = (ref_points - t) @ R[:, 2]   # along the optical axis, m
+    masks, need = [], []
     for name, p in segs:
         inside = polygon_mask(ref_points[:, 0], ref_points[:, 1], p) if len(ref_points) else np.zeros(0, bool)
+        # windows spanning MIN_WINDOW_GROUND_M of the segment's ground at least (its points' median depth)
+        d = depth[inside] if inside.sum() >= 10 else depth
+        need.append(int(math.ceil(MIN_WINDOW_GROUND_M * float(K[0][0]) / float(np.median(d)))) if len(d)
+                    else MIN_WINDOW_PX)
         z = float(np.median(ref_points[inside, 2])) if inside.sum() >= 10 else float(ground)
         outline = _project(p, z, K, R, t)
         m = np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline)
@@ -173,7 +183,7 @@ def soil_classes(state: RunState) -> SoilClasses:
         m = masks[k] & hit
         for later in masks[k + 1:]:   # later segments win where they overlap
             m &= ~binary_dilation(later, iterations=EDGE_PX)
-        out.append(_classified(clf, img, name, p.tolist(), binary_erosion(m, iterations=EDGE_PX)))
+        out.append(_classified(clf, img, name, p.tolist(), binary_erosion(m, iterations=EDGE_PX), min_px=need[k]))
     return SoilClasses(out, wname, clf.classes, info, note)
 
 
@@ -200,10 +210,10 @@ def _ground_area(pixel_of, sel: np.ndarray, h: int, w: int, erode: bool = True) 
 
 
 def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray,
-                max_windows: int = MAX_WINDOWS) -> SegmentClass:
+                max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX) -> SegmentClass:
     """The CNN's class of the image area m ((H, W) bool): up to max_windows square windows wholly inside it,
-    probabilities averaged."""
-    sc, crops = _unclassified(img, name, polygon, m, max_windows)
+    none under min_px, probabilities averaged."""
+    sc, crops = _unclassified(img, name, polygon, m, max_windows, min_px)
     return _with_probabilities(sc, clf, clf.probabilities(crops)) if crops else sc
 
 
@@ -252,20 +262,23 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
     """Per dig, the soil CNN's class of the ground its bucket cut (footprints: (ny, nx) bool cells of the
     region's grid), in the reference capture's first left image; ({}, why) without weights or images. Where a
     pile or the trench's own wall hides the cut, the ground around it (a layer is wider than a cut)."""
-    return ground_classes(state, footprints, state.region.grid, "dig", FOOTPRINT_WINDOWS, FOOTPRINT_GROW_M)
+    return ground_classes(state, footprints, state.region.grid, "dig", FOOTPRINT_WINDOWS, FOOTPRINT_GROW_M,
+                          strict=False)
 
 
 def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: str,
                    max_windows: int = MAX_WINDOWS, grow_m: tuple[float, ...] = (0.0,),
-                   min_window_m: float | None = None) -> tuple[dict[int, SegmentClass], str | None]:
+                   min_window_m: float = MIN_WINDOW_GROUND_M, strict: bool = True
+                   ) -> tuple[dict[int, SegmentClass], str | None]:
     """Per key, the soil CNN's class of the ground of its cells (areas: (ny, nx) bool cells of `grid`,
     perception.heightmap.Grid) in the reference capture's first left image, named f"{label} {key}"; ({}, why)
     without weights or images. The image area is the pixels of the reference points that fell in those cells
     and near their ground: what the camera saw of that ground, not a pile or the machine in front of it (the
-    cells' outline projected would classify whatever hides it). Where that holds no window, the cells grown
-    by each of grow_m (m) in turn. min_window_m: the least ground a window spans, m (its side in px times the
-    ground sampling distance at its points' median depth), as the CNN's training crops did (MIN_WINDOW_GROUND_M);
-    None: MIN_WINDOW_PX alone."""
+    cells' outline projected would classify whatever hides it). Its windows span min_window_m of ground or more
+    (the side in px times the ground sampling distance at its points' median depth, m/px): the least the
+    CNN's training crops span (MIN_WINDOW_GROUND_M). Where the cells hold none, the cells grown by each of
+    grow_m (m) in turn; where none of those does either, not strict: the largest windows any of them holds
+    (MIN_WINDOW_PX or more), which tell sand and soil well but not the natural grounds from the mixture."""
     from scipy.ndimage import binary_dilation
     from perception.heightmap import cell_index
     from perception.soil_cnn import SoilClassifier, SoilCnnError
@@ -286,27 +299,33 @@ def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: s
     h, w = img.shape[:2]
     pixel_of = _point_pixels(ref_points, K, R, t, w, h)
     j, i, inside = cell_index(grid, ref_points[:, :2])
-
     depth = (ref_points - t) @ R[:, 2]   # along the optical axis, m
 
-    def area(cells: np.ndarray) -> tuple[np.ndarray, int]:
+    def area(cells: np.ndarray) -> tuple[np.ndarray, float]:
+        """(the image area of the cells' ground, its ground sampling distance m/px)."""
         sel = pixel_of[2] & inside & cells[j, i]
         if sel.sum() >= 10:
             sel &= ref_points[:, 2] <= np.median(ref_points[sel, 2]) + FOOTPRINT_ABOVE_M
-        min_px = MIN_WINDOW_PX
-        if min_window_m is not None and sel.any():
-            min_px = int(math.ceil(min_window_m * float(K[0][0]) / float(np.median(depth[sel]))))
-        return _ground_area(pixel_of, sel, h, w), min_px
+        gsd = float(np.median(depth[sel])) / float(K[0][0]) if sel.any() else math.inf
+        return _ground_area(pixel_of, sel, h, w), gsd
 
     out, crops = {}, {}
     for k, cells in areas.items():
+        best = None   # (ground span m, the class, its crops) of the largest windows below the floor
         for grow in grow_m:
             near = cells if grow == 0 else binary_dilation(cells, iterations=max(int(round(grow / grid.cell)), 1))
-            m, min_px = area(near)
-            out[k], crops[k] = _unclassified(img, f"{label} {k}" + (f" (within {grow} m)" if grow else ""), [],
-                                             m, max_windows, min_px)
+            m, gsd = area(near)
+            name = f"{label} {k}" + (f" (within {grow} m)" if grow else "")
+            need = int(math.ceil(min_window_m / gsd)) if math.isfinite(gsd) else MIN_WINDOW_PX
+            out[k], crops[k] = _unclassified(img, name, [], m, max_windows, need)
             if crops[k]:
                 break
+            if not strict:
+                sc, cr = _unclassified(img, name, [], m, max_windows)
+                if cr and (best is None or sc.window_px * gsd > best[0]):
+                    best = (sc.window_px * gsd, sc, cr)
+        if not crops[k] and best is not None:
+            out[k], crops[k] = best[1], best[2]
     todo = [k for k in out if crops[k]]
     if todo:   # one batch for every area's windows
         probs = clf.probabilities([c for k in todo for c in crops[k]])

@@ -91,6 +91,26 @@ def test_a_map_segment_no_terrain_segment_outlines_is_classified_from_its_own_gr
     assert (g2.layers["soil_class"][labels == k] == code).mean() > 0.5
 
 
+def test_a_digs_ground_is_classified_in_windows_spanning_the_cnns_training_scale(run5d):
+    """The CNN's training crops span 0.32 m of ground or more (64 px at 0.005-0.014 m/px). A dig's footprint
+    had been classified in whatever windows it held: 27-35 px here, 0.24-0.32 m, and natural ground 1 and 3 read
+    as the sand+soil mixture (0.70, 0.42), whose swell is 0.20 for their 0.30 and 0.35. Now the footprint grows
+    until its windows span the floor, and every dig's ground is its own material; where no growth reaches the
+    floor (natural ground 2, under the parked arm), the largest windows it holds."""
+    from pipeline.soil_classes import MIN_WINDOW_GROUND_M, footprint_classes
+    _, st, _, truth = run5d
+    feet = {i: st.region.roi & np.isfinite(od.envelope) for i, od in st.occlusion.digs.items()}
+    classes, why = footprint_classes(st, feet)
+    assert why is None and set(classes) == set(feet) == set(range(len(truth["digs"])))
+    for i, sc in classes.items():
+        assert sc.cnn_class == truth["digs"][i]["material"], (i, sc)
+    # at the floor where it was reached: natural grounds 1 and 3 sure of it (0.74, 0.87 here)
+    for i, sc in classes.items():
+        if truth["digs"][i]["material"] in ("natural_ground_1", "natural_ground_3"):
+            assert sc.cnn_confidence >= 0.7 and "too small" not in (sc.note or ""), (i, sc)
+    assert 0.3 <= MIN_WINDOW_GROUND_M <= 0.35
+
+
 def test_force_index_per_dig_against_the_true_net_force(run5d):
     _, _, m, truth = run5d
     for d, t in zip(m["digs"], truth["digs"]):

@@ -156,3 +156,25 @@ def test_pipeline_classifies_each_segment(short_run):
     m = metrics_dict(st)["map5d"]
     assert "material_truth" not in m["terrain_segments"][0] and m["terrain_segments"][0]["cnn_class"] == "sand"
     assert m["terrain_segments"][1]["cnn_class"] is None and m["terrain_segments"][1]["note"]
+
+
+def test_windows_are_never_smaller_than_the_floor_and_may_exceed_the_input_size():
+    """A window spans the CNN's training scale of ground or more (pipeline.soil_classes.MIN_WINDOW_GROUND_M):
+    in px, a floor that a close camera (0.0035 m/px: 92 px for 0.32 m) puts above the CNN's 64 px input, so a
+    window may be larger than the input (it is resized); an area holding no square that large gets none, and
+    the note names the size needed."""
+    from pipeline.soil_classes import MIN_WINDOW_PX, WINDOW_PX, _unclassified, _windows
+    mask = np.zeros((200, 300), bool)
+    mask[20:140, 30:250] = True                     # holds a 120 px square
+    side, corners = _windows(mask)
+    assert side == WINDOW_PX and corners
+    side, corners = _windows(mask, min_px=92)
+    assert side == 92 and corners
+    assert all(mask[v:v + side, u:u + side].all() for v, u in corners)
+    assert _windows(mask, min_px=130)[1] == []        # no 130 px square fits
+    small = np.zeros((200, 300), bool)
+    small[50:80, 50:90] = True                      # a 30 px square at most
+    assert _windows(small)[0] >= MIN_WINDOW_PX and _windows(small)[1]
+    img = np.zeros((200, 300, 3), np.uint8)
+    sc, crops = _unclassified(img, "dig 0", [], small, 8, 40)
+    assert crops == [] and sc.cnn_class is None and "40 px needed" in sc.note

@@ -159,7 +159,7 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
     segment outlines: the base ground around the patches, a segment the intensity merged over several
     outlines, a field log's with no configured segments. The cells classified by their own ground take its
     class code in g's soil_class layer where no terrain segment gave them one."""
-    from pipeline.soil_classes import ground_classes
+    from pipeline.soil_classes import capture_in_world, ground_classes
     sc = state.soil_classes
     if sc is None:   # no soil-class stage ran: no CNN
         return [(None, None)] * K
@@ -179,6 +179,23 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
             continue
         areas[k] = m
     own, _ = ground_classes(state, areas, g.grid, "map_segment")
+    # ... and where the reference image shows too little of it (the machine parks its arm over the near ground
+    # before the first dig), each capture's image after a dig in turn, on the segment's ground no bucket had
+    # dug by then: the machine has swung away, and what that ground is made of has not changed
+    todo = {k: a for k, a in areas.items() if own.get(k) is None or own[k].cnn_class is None}
+    swept = _swept_by_dig(state, g) if todo else None
+    for c in sorted(state.captures.digs, key=lambda c: c.index) if swept else []:
+        view = capture_in_world(state, c.index)
+        if view is None:
+            continue
+        later, _ = ground_classes(state, {k: a & ~swept[c.index] for k, a in todo.items()}, g.grid,
+                                  f"map_segment (capture after dig {c.index})", view=view)
+        for k, v in later.items():
+            if v.cnn_class is not None:
+                own[k] = v
+                del todo[k]
+        if not todo:
+            break
     layer = g.layers["soil_class"]
     for k, c in own.items():
         if c.cnn_class is None:
@@ -207,24 +224,39 @@ def _table(state: RunState) -> dict:
     return {k: {"cnn_class": k, **v} for k, v in table.items()}
 
 
+def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
+    """Per dig capture's index, in capture order, the (ny, nx) map cells any bucket had swept by then (its
+    contact phases' tip path from the LVDT strokes, the bucket's half width and a cell either side); None
+    without joint states."""
+    caps, joints = state.captures, state.captures.joints
+    if joints is None:
+        return None
+    machine = machine_of(state)
+    lk, half = Linkage.from_machine(machine), 0.5 * float(machine.bucket_width) + g.grid.cell
+    dug = np.zeros(g.shape, bool)
+    out = {}
+    for c in sorted(caps.digs, key=lambda c: c.index):
+        mask = fi.phase_mask(joints.t, joints.events, c.index)
+        if mask.any():
+            tip = fi.tip_positions(lk, joints.strokes[mask], joints.swing[mask])
+            dug = dug | swept_cells(g, tip[:, :2], half)
+        out[c.index] = dug
+    return out
+
+
 def _fill_unseen(state: RunState, ref, build) -> int:
     """Reference cells no scan hit (the machine at rest stood in the beam, a pile) take the layers of the first
     capture window whose scans hit them before any bucket dug there: the machine has moved away by then, and
     what that ground is made of has not changed. build(t) -> (Grid5D, scans) of the window at t. Returns the
     cells filled."""
-    caps, joints = state.captures, state.captures.joints
+    caps = state.captures
     hole = ref.layers["count"] == 0
-    if not hole.any() or joints is None:
+    swept = _swept_by_dig(state, ref) if hole.any() else None
+    if swept is None:
         return 0
-    machine = machine_of(state)
-    lk, half = Linkage.from_machine(machine), 0.5 * float(machine.bucket_width) + ref.grid.cell
-    dug = np.zeros(hole.shape, bool)
     filled = 0
     for c in sorted(caps.digs, key=lambda c: c.index):
-        mask = fi.phase_mask(joints.t, joints.events, c.index)
-        if mask.any():
-            tip = fi.tip_positions(lk, joints.strokes[mask], joints.swing[mask])
-            dug |= swept_cells(ref, tip[:, :2], half)
+        dug = swept[c.index]
         gk, n = build(c.t)
         take = hole & ~dug & (gk.layers["count"] > 0)
         if n and take.any():

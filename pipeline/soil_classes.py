@@ -258,6 +258,24 @@ def _reference_in_world(state: RunState):
     return points, got
 
 
+def capture_in_world(state: RunState, index: int):
+    """(the capture after dig `index`'s (N,3) points in world through its registration onto the reference,
+    its first left image as reference_image gives it with its camera moved likewise), or None where that
+    capture, its registration or its image is missing."""
+    c = next((c for c in state.captures.digs if c.index == index), None)
+    try:
+        M = state.capture_to_world(index)
+    except (KeyError, IndexError, TypeError, AttributeError):
+        return None
+    if c is None or M is None or not len(c.points):
+        return None
+    got = reference_image(state.recording, c.t)
+    if got is None:
+        return None
+    img, K, R, t = got
+    return c.points @ M[:3, :3].T + M[:3, 3], (img, K, M[:3, :3] @ R, M[:3, :3] @ t + M[:3, 3])
+
+
 def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tuple[dict[int, SegmentClass], str | None]:
     """Per dig, the soil CNN's class of the ground its bucket cut (footprints: (ny, nx) bool cells of the
     region's grid), in the reference capture's first left image; ({}, why) without weights or images. Where a
@@ -268,7 +286,7 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
 
 def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: str,
                    max_windows: int = MAX_WINDOWS, grow_m: tuple[float, ...] = (0.0,),
-                   min_window_m: float = MIN_WINDOW_GROUND_M, strict: bool = True
+                   min_window_m: float = MIN_WINDOW_GROUND_M, strict: bool = True, view=None
                    ) -> tuple[dict[int, SegmentClass], str | None]:
     """Per key, the soil CNN's class of the ground of its cells (areas: (ny, nx) bool cells of `grid`,
     perception.heightmap.Grid) in the reference capture's first left image, named f"{label} {key}"; ({}, why)
@@ -278,7 +296,8 @@ def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: s
     (the side in px times the ground sampling distance at its points' median depth, m/px): the least the
     CNN's training crops span (MIN_WINDOW_GROUND_M). Where the cells hold none, the cells grown by each of
     grow_m (m) in turn; where none of those does either, not strict: the largest windows any of them holds
-    (MIN_WINDOW_PX or more), which tell sand and soil well but not the natural grounds from the mixture."""
+    (MIN_WINDOW_PX or more), which tell sand and soil well but not the natural grounds from the mixture.
+    view: (points in world, (image, K, R, t)) of another capture (capture_in_world), default the reference's."""
     from scipy.ndimage import binary_dilation
     from perception.heightmap import cell_index
     from perception.soil_cnn import SoilClassifier, SoilCnnError
@@ -290,9 +309,9 @@ def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: s
         if state.cfg.soil_weights is not None:
             raise RecordingError(str(exc)) from None
         return {}, f"no soil classifier ({exc})"
-    if not len(state.captures.reference.points):   # before the image is read
+    if view is None and not len(state.captures.reference.points):   # before the image is read
         return {}, "no points in the reference capture"
-    ref_points, got = _reference_in_world(state)
+    ref_points, got = _reference_in_world(state) if view is None else view
     if got is None:
         return {}, f"no {STEREO_IMAGE} at the reference capture"
     img, K, R, t = got

@@ -67,27 +67,28 @@ def test_a_map_segment_no_terrain_segment_outlines_is_classified_from_its_own_gr
     CNN class had been that of the terrain segment holding its centre: none. On a held-out layout (scenario5d's
     rows swapped, natural ground 2 around them) that left its natural ground 2 to the force index alone, 2073 N
     between the mixture's 2000 and its own 2250, and read the mixture. Now a segment no classified terrain
-    segment holds the most of is classified from its own ground in the reference image; with no terrain
-    segments at all (a field log's), five of six are, and rightly. The sixth, natural ground 2 under the parked
-    arm, shows windows of 21 px, 0.2 m of ground: under the 0.32 m the CNN's training crops span, it read the
-    mixture (0.87) and is now left unclassified."""
+    segment holds the most of is classified from its own ground in the reference image, in windows spanning
+    0.32 m of ground or more; where that image shows too little of it (natural ground 2 under the parked arm:
+    21 px windows, 0.19 m, which read the mixture at 0.87), from the first capture after a dig that shows its
+    ground undug. With no terrain segments at all (a field log's), every segment is classified, and rightly."""
     from dataclasses import replace
     from pipeline.map5d import _segment_cnn
     _, st, m, _ = run5d
     segs = m["map5d"]["segments"]
     base = max(segs, key=lambda s: s["cells"])
     assert base["cnn_class"] == base["material_truth"] == "natural_ground_1", base
-    assert all(s["cnn_class"] == s["material_truth"] for s in segs if s["cnn_class"] is not None), segs
+    assert all(s["cnn_class"] == s["material_truth"] for s in segs), segs
     g, labels = st.map5d.grid, st.map5d.labels
     k = segs.index(base)
     code = st.soil_classes.classes.index("natural_ground_1")
     assert (g.layers["soil_class"][labels == k] == code).mean() > 0.5  # the layer holds it too
+    hidden = next(n for n, s in enumerate(segs) if s["material_truth"] == "natural_ground_2")
+    assert (g.layers["soil_class"][labels == hidden] == st.soil_classes.classes.index("natural_ground_2")).mean() > 0.5
     # a field log: no terrain segments
     field = replace(st, soil_classes=replace(st.soil_classes, segments=[]))
     g2 = replace(g, layers={**g.layers, "soil_class": np.full(g.shape, -1.0)})
     got = _segment_cnn(field, g2, labels, len(segs))
-    named = [(c, s["material_truth"]) for (c, _), s in zip(got, segs) if c is not None]
-    assert len(named) >= 4 and all(c == t for c, t in named), got
+    assert [c for c, _ in got] == [s["material_truth"] for s in segs], got
     assert (g2.layers["soil_class"][labels == k] == code).mean() > 0.5
 
 

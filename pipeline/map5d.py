@@ -185,11 +185,15 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
     todo = {k: a for k, a in areas.items() if own.get(k) is None or own[k].cnn_class is None}
     swept = _swept_by_dig(state, g) if todo else None
     for c in sorted(state.captures.digs, key=lambda c: c.index) if swept else []:
+        if c.index not in swept:
+            break
         view = capture_in_world(state, c.index)
         if view is None:
             continue
-        later, _ = ground_classes(state, {k: a & ~swept[c.index] for k, a in todo.items()}, g.grid,
-                                  f"map_segment (capture after dig {c.index})", view=view)
+        later, why = ground_classes(state, {k: a & ~swept[c.index] for k, a in todo.items()}, g.grid,
+                                    f"map_segment (capture after dig {c.index})", view=view)
+        if why is not None:   # no classifier: no capture will do better
+            break
         for k, v in later.items():
             if v.cnn_class is not None:
                 own[k] = v
@@ -226,8 +230,8 @@ def _table(state: RunState) -> dict:
 
 def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
     """Per dig capture's index, in capture order, the (ny, nx) map cells any bucket had swept by then (its
-    contact phases' tip path from the LVDT strokes, the bucket's half width and a cell either side); None
-    without joint states."""
+    contact phases' tip path from the LVDT strokes, the bucket's half width and a cell either side), up to the
+    first dig without contact phases in the events (what it swept is unknown); None without joint states."""
     caps, joints = state.captures, state.captures.joints
     if joints is None:
         return None
@@ -237,9 +241,10 @@ def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
     out = {}
     for c in sorted(caps.digs, key=lambda c: c.index):
         mask = fi.phase_mask(joints.t, joints.events, c.index)
-        if mask.any():
-            tip = fi.tip_positions(lk, joints.strokes[mask], joints.swing[mask])
-            dug = dug | swept_cells(g, tip[:, :2], half)
+        if not mask.any():
+            break
+        tip = fi.tip_positions(lk, joints.strokes[mask], joints.swing[mask])
+        dug = dug | swept_cells(g, tip[:, :2], half)
         out[c.index] = dug
     return out
 
@@ -256,6 +261,8 @@ def _fill_unseen(state: RunState, ref, build) -> int:
         return 0
     filled = 0
     for c in sorted(caps.digs, key=lambda c: c.index):
+        if c.index not in swept:   # what this dig swept is unknown
+            break
         dug = swept[c.index]
         gk, n = build(c.t)
         take = hole & ~dug & (gk.layers["count"] > 0)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.contract import STEREO_FRAME, STEREO_IMAGE, STEREO_INFO, TF_STATIC, WORLD
+from perception.heightmap import Grid
 from perception.occlusion import CameraModel
 from perception.volume import polygon_mask
 from pipeline.recording import RecordingError, iter_messages
@@ -113,13 +114,13 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
     return np.column_stack([u, v]) if front.all() else None
 
 
-def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX
-             ) -> tuple[int, list[tuple[int, int]]]:
+def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX,
+             max_px: int | None = None) -> tuple[int, list[tuple[int, int]]]:
     """(side, top-left corners) of up to max_windows square windows wholly inside mask, none under min_px, none
-    over the larger of WINDOW_PX and min_px (the CNN resizes them to its input)."""
+    over max_px (default the larger of WINDOW_PX and min_px; the CNN resizes them to its input)."""
     from scipy.ndimage import distance_transform_cdt
     d = distance_transform_cdt(np.pad(mask, 1), metric="chessboard")[1:-1, 1:-1]  # square half-sides
-    side = int(min(max(WINDOW_PX, min_px), 2 * d.max() - 1))
+    side = int(min(max(WINDOW_PX, min_px) if max_px is None else max_px, 2 * d.max() - 1))
     if side < max(min_px, MIN_WINDOW_PX):
         return side, []
     r = side // 2
@@ -217,15 +218,15 @@ def _classified(clf, img: np.ndarray, name: str, polygon: list, m: np.ndarray,
     return _with_probabilities(sc, clf, clf.probabilities(crops)) if crops else sc
 
 
-def _unclassified(img: np.ndarray, name: str, polygon: list, m: np.ndarray,
-                  max_windows: int, min_px: int = MIN_WINDOW_PX) -> tuple[SegmentClass, list[np.ndarray]]:
+def _unclassified(img: np.ndarray, name: str, polygon: list, m: np.ndarray, max_windows: int,
+                  min_px: int = MIN_WINDOW_PX, max_px: int | None = None) -> tuple[SegmentClass, list[np.ndarray]]:
     """(the segment without a class yet, with its image box, window count and size, or the note why it has
     none; its window crops)."""
     if not m.any():
         return SegmentClass(name, polygon, None, None, None, note="not in the camera's view"), []
     box = [int(np.nonzero(m.any(0))[0][0]), int(np.nonzero(m.any(1))[0][0]),
            int(np.nonzero(m.any(0))[0][-1]) + 1, int(np.nonzero(m.any(1))[0][-1]) + 1]
-    side, corners = _windows(m, max_windows, min_px)
+    side, corners = _windows(m, max_windows, min_px, max_px)
     if not corners:
         need = f", {min_px} px needed" if min_px > MIN_WINDOW_PX else ""
         return SegmentClass(name, polygon, None, None, None, image_box=box,
@@ -258,13 +259,18 @@ def _reference_in_world(state: RunState):
     return points, got
 
 
-def capture_in_world(state: RunState, index: int):
-    """(the capture after dig `index`'s (N,3) points in world through its registration onto the reference,
-    its first left image as reference_image gives it with its camera moved likewise), or None where that
-    capture, its registration or its image is missing."""
+View = tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None]
+
+
+def capture_in_world(state: RunState, index: int) -> View | None:
+    """(the capture after dig `index`'s (N,3) points in world, m, through its registration onto the reference;
+    its first left image as reference_image gives it (image, K, R world<-optical, t m) with its camera moved
+    likewise), or None where that capture, an accepted registration of it, or its image is missing (a rejected
+    alignment would place the wrong ground under the image: none is better)."""
     c = next((c for c in state.captures.digs if c.index == index), None)
     try:
-        M = state.capture_to_world(index)
+        check = state.registration[index]
+        M = state.capture_to_world(index) if check.accepted else None
     except (KeyError, IndexError, TypeError, AttributeError):
         return None
     if c is None or M is None or not len(c.points):
@@ -284,9 +290,9 @@ def footprint_classes(state: RunState, footprints: dict[int, np.ndarray]) -> tup
                           strict=False)
 
 
-def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: str,
+def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid: Grid, label: str,
                    max_windows: int = MAX_WINDOWS, grow_m: tuple[float, ...] = (0.0,),
-                   min_window_m: float = MIN_WINDOW_GROUND_M, strict: bool = True, view=None
+                   min_window_m: float = MIN_WINDOW_GROUND_M, strict: bool = True, view: View | None = None
                    ) -> tuple[dict[int, SegmentClass], str | None]:
     """Per key, the soil CNN's class of the ground of its cells (areas: (ny, nx) bool cells of `grid`,
     perception.heightmap.Grid) in the reference capture's first left image, named f"{label} {key}"; ({}, why)
@@ -339,8 +345,8 @@ def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid, label: s
             out[k], crops[k] = _unclassified(img, name, [], m, max_windows, need)
             if crops[k]:
                 break
-            if not strict:
-                sc, cr = _unclassified(img, name, [], m, max_windows)
+            if not strict:   # the largest windows it holds, up to the floor
+                sc, cr = _unclassified(img, name, [], m, max_windows, MIN_WINDOW_PX, max(WINDOW_PX, need))
                 if cr and (best is None or sc.window_px * gsd > best[0]):
                     best = (sc.window_px * gsd, sc, cr)
         if not crops[k] and best is not None:

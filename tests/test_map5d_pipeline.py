@@ -98,7 +98,7 @@ def test_a_digs_ground_is_classified_in_windows_spanning_the_cnns_training_scale
     as the sand+soil mixture (0.70, 0.42), whose swell is 0.20 for their 0.30 and 0.35. Now the footprint grows
     until its windows span the floor, and every dig's ground is its own material; where no growth reaches the
     floor (natural ground 2, under the parked arm), the largest windows it holds."""
-    from pipeline.soil_classes import MIN_WINDOW_GROUND_M, footprint_classes
+    from pipeline.soil_classes import footprint_classes
     _, st, _, truth = run5d
     feet = {i: st.region.roi & np.isfinite(od.envelope) for i, od in st.occlusion.digs.items()}
     classes, why = footprint_classes(st, feet)
@@ -109,7 +109,6 @@ def test_a_digs_ground_is_classified_in_windows_spanning_the_cnns_training_scale
     for i, sc in classes.items():
         if truth["digs"][i]["material"] in ("natural_ground_1", "natural_ground_3"):
             assert sc.cnn_confidence >= 0.7 and "too small" not in (sc.note or ""), (i, sc)
-    assert 0.3 <= MIN_WINDOW_GROUND_M <= 0.35
 
 
 def test_force_index_per_dig_against_the_true_net_force(run5d):

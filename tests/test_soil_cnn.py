@@ -178,3 +178,32 @@ def test_windows_are_never_smaller_than_the_floor_and_may_exceed_the_input_size(
     img = np.zeros((200, 300, 3), np.uint8)
     sc, crops = _unclassified(img, "dig 0", [], small, 8, 40)
     assert crops == [] and sc.cnn_class is None and "40 px needed" in sc.note
+
+
+def test_the_fallback_takes_the_largest_windows_up_to_the_floor_not_the_input_size():
+    """Where no growth of a footprint holds windows at the floor (a close camera: 92 px), the fallback takes the
+    largest windows the area holds: a 79 px square, not the CNN's 64 px input (0.28 m of ground, not 0.22)."""
+    from pipeline.soil_classes import _windows
+    mask = np.zeros((200, 300), bool)
+    mask[20:99, 30:250] = True                      # 79 px high
+    assert _windows(mask, min_px=92)[1] == []
+    side, corners = _windows(mask, max_px=92)
+    assert side == 79 and corners
+
+
+def test_a_later_capture_without_an_accepted_registration_gives_no_view():
+    """A capture whose registration was rejected (or is missing) would put the wrong ground under its image: the
+    map's segments are not classified from it."""
+    from types import SimpleNamespace
+
+    from pipeline.soil_classes import capture_in_world
+    cap = SimpleNamespace(index=1, t=10.0, points=np.zeros((5, 3)))
+    def boom(index):
+        raise AssertionError("a rejected alignment was used")
+    state = SimpleNamespace(captures=SimpleNamespace(digs=[cap]), registration={1: SimpleNamespace(accepted=False)},
+                            capture_to_world=boom, recording="missing.mcap")
+    assert capture_in_world(state, 1) is None
+    state.registration = {}
+    assert capture_in_world(state, 1) is None
+    state.registration = None
+    assert capture_in_world(state, 1) is None

@@ -629,8 +629,8 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
        (_stands_alone), else it is dropped;
     5. each edge cell joins the touching segment nearest its value (a patch that is all edge cells, e.g.
        one dug all over where the map holds no force index, is not found: it has no interior); then segments
-       that meet, not across a break (layer_edges at max_slope; None: none) nor a split_by code, merge by
-       the same test as in 3.
+       that meet, not across a break (layer_edges at max_slope; None: none) nor a split_by code, along
+       MIN_ALONE_WIDTH_M at least, merge by the same test as in 3.
     """
     raw = g.layers["intensity_mean"]
     known = np.isfinite(raw) & (raw > 0)
@@ -663,22 +663,30 @@ def segment_intensity(g: Grid5D, min_area_m2: float = MIN_SEGMENT_AREA_M2, z: fl
     # sure break) meet now; test those pairs too, on the interior cells' values, never across a break
     # ... where most of their shared boundary is no break: a layer's ramp is breaks nearly all along, and a
     # few gentle pairs at its foot do not join what it separates
-    ax, ay = _open_boundaries(lab, bx | sx, by | sy)
+    # ... and where they meet along half a bucket's width at least: the edge cells at a raised layer's foot
+    # join the layer, and the gap's cells beside them another patch, which then touch through a cell or two of
+    # gentle ground with the layer's break inside the first (a held-out layout's natural ground 2 merged into
+    # the raised mixture 0.25 m from it, both reflecting 27)
+    ax, ay = _open_boundaries(lab, bx | sx, by | sy, math.ceil(MIN_ALONE_WIDTH_M / cell - 1e-9))
     return _dense(_merge_regions(np.where(measured, u, np.nan), ax, ay, sigma0, z, init=lab))
 
 
-def _open_boundaries(lab: np.ndarray, bx: np.ndarray, by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _open_boundaries(lab: np.ndarray, bx: np.ndarray, by: np.ndarray,
+                     min_pairs: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """4-neighbour pairs (along x, along y) of two labelled cells, not a break, between regions whose shared
-    boundary has more such pairs than breaks."""
+    boundary has more such pairs than breaks, and min_pairs of them at least (a contact narrower than that is
+    a leak through attached cells, not shared ground)."""
     pa = np.concatenate([lab[:, :-1].ravel(), lab[:-1, :].ravel()])
     pb = np.concatenate([lab[:, 1:].ravel(), lab[1:, :].ravel()])
     brk = np.concatenate([bx.ravel(), by.ravel()])
     ok = (pa >= 0) & (pb >= 0) & (pa != pb)
     key = np.minimum(pa, pb) * (int(lab.max()) + 1) + np.maximum(pa, pb)
     votes: dict[int, int] = {}
+    opens: dict[int, int] = {}
     for k, b in zip(key[ok].tolist(), brk[ok].tolist()):
         votes[k] = votes.get(k, 0) + (-1 if b else 1)
-    openk = np.array([k for k, v in votes.items() if v > 0], dtype=np.int64)
+        opens[k] = opens.get(k, 0) + (0 if b else 1)
+    openk = np.array([k for k, v in votes.items() if v > 0 and opens[k] >= min_pairs], dtype=np.int64)
     good = ok & ~brk & np.isin(key, openk)
     nx1 = lab[:, :-1].size
     return good[:nx1].reshape(lab[:, :-1].shape), good[nx1:].reshape(lab[:-1, :].shape)

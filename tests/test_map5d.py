@@ -730,13 +730,18 @@ def test_min_area_is_an_area():
     assert M.segment_intensity(build_small(), min_area_m2=0.5).max() + 1 < 6
 
 
-@pytest.mark.parametrize("fixture", ["map5d_scenario5d.npz", "map5d_swapped.npz"])
-def test_twin_scenario5d_reference_map(fixture):
+@pytest.mark.parametrize("fixture,segments", [("map5d_scenario5d.npz", 6), ("map5d_swapped.npz", 6),
+                                              ("map5d_layout_d.npz", None)])
+def test_twin_scenario5d_reference_map(fixture, segments):
     """The twin's own reference maps (11 LiDAR scans, 0.1 m cells; fixtures of their layers and the true top
-    material per cell): the six materials found, each segment within +-3. scenario5d's, and a held-out layout's:
-    its rows swapped and the materials permuted on natural ground 2 (a raised soil layer alone between natural
-    grounds 3 and 1, whose layer edges leave it a 3 x 3 cell interior; the raised mixture inside natural ground 2
-    of equal reflectivity)."""
+    material per cell): the six materials found, each segment within +-3. scenario5d's, and held-out layouts':
+    - its rows swapped and the materials permuted on natural ground 2 (a raised soil layer alone between natural
+      grounds 3 and 1, whose layer edges leave it a 3 x 3 cell interior; the raised mixture inside natural
+      ground 2 of equal reflectivity);
+    - layout d, on soil: natural ground 2 level with it, 0.25 m from the raised mixture in the same column (both
+      27). The mixture's foot and the gap's cells, attached to the two, touched through one cell pair of gentle
+      ground, and the two merged into one segment: natural ground 2 was not found. (The base, split by the
+      raised row, is more than one segment there.)"""
     from pathlib import Path
     from perception.heightmap import Grid
 
@@ -754,7 +759,7 @@ def test_twin_scenario5d_reference_map(fixture):
     refl = {"sand": 70, "sand_soil_mixture": 27, "soil": 14, "natural_ground_1": 35, "natural_ground_2": 27,
             "natural_ground_3": 21}
     maj = [names[int(np.bincount(truth[labels == k]).argmax())] for k in range(labels.max() + 1)]
-    assert sorted(set(maj)) == sorted(refl) and len(maj) == 6, maj
+    assert sorted(set(maj)) == sorted(refl) and (segments is None or len(maj) == segments), maj
     for k, m in enumerate(maj):
         assert abs(feats["intensity_mean"][k] - refl[m]) <= 3.0, (m, feats["intensity_mean"][k])
     ok = labels >= 0

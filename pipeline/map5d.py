@@ -12,8 +12,9 @@ Estimation stage `map5d`:
   those phases;
 - the final map's intensity layer is clustered into segments; each gets its intensity, force index and dig
   depth (the reference surface minus the lowest dug cell), the soil CNN's class (a classified terrain
-  segment's where one holds most of it, else its own ground's in the reference image), and a material
-  from intensity alone and from the fused layers.
+  segment's where one holds most of it, else its own ground's in the reference image or, where that shows
+  too little of it, in the first capture after a dig that shows it undug), and a material from intensity
+  alone and from the fused layers.
 Output stage `map5d_files`: map5d.las (LAS 1.4, extra dimensions force_index and soil_class) and map5d.ply.
 Scoring stage `map5d_truth`: each segment's true material, the majority of truth_terrain.npz's final top
 material over its cells.
@@ -157,8 +158,10 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
     MIN_WINDOW_GROUND_M of ground or more. A terrain segment's outline is whole where a map segment's is trimmed
     at its layer edges, so its image area is the larger; the segment's own ground classifies what no terrain
     segment outlines: the base ground around the patches, a segment the intensity merged over several
-    outlines, a field log's with no configured segments. The cells classified by their own ground take its
-    class code in g's soil_class layer where no terrain segment gave them one."""
+    outlines, a field log's with no configured segments. Where the reference image shows too little of the
+    segment, the first capture after a dig that does, on its cells no bucket had swept by then
+    (_swept_by_dig; through an accepted registration only). The cells classified by their own ground take
+    its class code in g's soil_class layer where no terrain segment gave them one."""
     from pipeline.soil_classes import capture_in_world, ground_classes
     sc = state.soil_classes
     if sc is None:   # no soil-class stage ran: no CNN

@@ -208,9 +208,8 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
         if c.cnn_class is None:
             continue
         out[k] = (c.cnn_class, c.cnn_confidence)
-        classes = list(c.probabilities or {})
-        if c.cnn_class in classes:
-            layer[(labels == k) & (layer < 0)] = classes.index(c.cnn_class)
+        if c.cnn_class in sc.classes:   # the code as _cnn_layer writes it
+            layer[(labels == k) & (layer < 0)] = sc.classes.index(c.cnn_class)
     return out
 
 

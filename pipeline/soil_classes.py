@@ -114,6 +114,18 @@ def _project(poly_xy: np.ndarray, z: float, K, R, t) -> np.ndarray | None:
     return np.column_stack([u, v]) if front.all() else None
 
 
+def _floor_px(depth_m: np.ndarray, fx: float, min_window_m: float = MIN_WINDOW_GROUND_M) -> int:
+    """The side in px a window needs to span min_window_m (m) of ground at the median of the depths (m, along
+    the optical axis) of the points it shows, fx the focal length in px; MIN_WINDOW_PX without points."""
+    d = np.asarray(depth_m, float)
+    return int(math.ceil(min_window_m * float(fx) / float(np.median(d)))) if d.size else MIN_WINDOW_PX
+
+
+def _optical_depth(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N,) depth along the optical axis, m, of (N,3) world points (R world <- optical, t the camera, m)."""
+    return (points - t) @ R[:, 2]
+
+
 def _windows(mask: np.ndarray, max_windows: int = MAX_WINDOWS, min_px: int = MIN_WINDOW_PX,
              max_px: int | None = None) -> tuple[int, list[tuple[int, int]]]:
     """(side, top-left corners) of up to max_windows square windows wholly inside mask, none under min_px, none
@@ -162,14 +174,12 @@ def soil_classes(state: RunState) -> SoilClasses:
     vv, uu = np.mgrid[0:h, 0:w]
     ground = np.median(ref_points[:, 2]) if len(ref_points) else 0.0
     pixel_of = _point_pixels(ref_points, K, R, t, w, h)
-    depth = (ref_points - t) @ R[:, 2]   # along the optical axis, m
+    depth = _optical_depth(ref_points, R, t)
     masks, need = [], []
     for name, p in segs:
         inside = polygon_mask(ref_points[:, 0], ref_points[:, 1], p) if len(ref_points) else np.zeros(0, bool)
         # windows spanning MIN_WINDOW_GROUND_M of the segment's ground at least (its points' median depth)
-        d = depth[inside] if inside.sum() >= 10 else depth
-        need.append(int(math.ceil(MIN_WINDOW_GROUND_M * float(K[0][0]) / float(np.median(d)))) if len(d)
-                    else MIN_WINDOW_PX)
+        need.append(_floor_px(depth[inside] if inside.sum() >= 10 else depth, K[0][0]))
         z = float(np.median(ref_points[inside, 2])) if inside.sum() >= 10 else float(ground)
         outline = _project(p, z, K, R, t)
         m = np.zeros((h, w), bool) if outline is None else polygon_mask(uu + 0.0, vv + 0.0, outline)
@@ -324,24 +334,23 @@ def ground_classes(state: RunState, areas: dict[int, np.ndarray], grid: Grid, la
     h, w = img.shape[:2]
     pixel_of = _point_pixels(ref_points, K, R, t, w, h)
     j, i, inside = cell_index(grid, ref_points[:, :2])
-    depth = (ref_points - t) @ R[:, 2]   # along the optical axis, m
+    depth = _optical_depth(ref_points, R, t)
 
-    def area(cells: np.ndarray) -> tuple[np.ndarray, float]:
-        """(the image area of the cells' ground, its ground sampling distance m/px)."""
+    def area(cells: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """(the image area of the cells' ground, its ground sampling distance m/px, the floor in px)."""
         sel = pixel_of[2] & inside & cells[j, i]
         if sel.sum() >= 10:
             sel &= ref_points[:, 2] <= np.median(ref_points[sel, 2]) + FOOTPRINT_ABOVE_M
         gsd = float(np.median(depth[sel])) / float(K[0][0]) if sel.any() else math.inf
-        return _ground_area(pixel_of, sel, h, w), gsd
+        return _ground_area(pixel_of, sel, h, w), gsd, _floor_px(depth[sel], K[0][0], min_window_m)
 
     out, crops = {}, {}
     for k, cells in areas.items():
         best = None   # (ground span m, the class, its crops) of the largest windows below the floor
         for grow in grow_m:
             near = cells if grow == 0 else binary_dilation(cells, iterations=max(int(round(grow / grid.cell)), 1))
-            m, gsd = area(near)
+            m, gsd, need = area(near)
             name = f"{label} {k}" + (f" (within {grow} m)" if grow else "")
-            need = int(math.ceil(min_window_m / gsd)) if math.isfinite(gsd) else MIN_WINDOW_PX
             out[k], crops[k] = _unclassified(img, name, [], m, max_windows, need)
             if crops[k]:
                 break

@@ -283,48 +283,134 @@ def coarse_surface(points: np.ndarray, cell: float, centre: np.ndarray, reach_m:
     return surface_triangles(g, rasterize_heights(p, g).mean)
 
 
+def behind_patch(grid: Grid, cells: np.ndarray, patch: np.ndarray, eye_xy: np.ndarray, reach_m: float,
+                 towards: bool = True) -> np.ndarray:
+    """(ny, nx) bool: the `cells` beyond the `patch` (both (ny, nx) bool) as seen from eye_xy (x, y m): a walk
+    of at most reach_m from the cell towards it enters the patch (towards=False: away from it, the cells in
+    front of the patch). The ground going on behind what hid the patch, and not the hider's own edge: a camera
+    diagonal to a raised segment's step has the step's top farther away than the shadow behind it too (by
+    distance alone that top tilted the plane of the base ground behind it up to the step, +0.1 m over 80
+    cells the bucket then passed over)."""
+    j, i = np.nonzero(cells)
+    out = np.zeros(cells.shape, bool)
+    if not len(j):
+        return out
+    X, Y = grid.centres()
+    xy = np.stack([X[j, i], Y[j, i]], 1)
+    d = np.asarray(eye_xy, float)[:2] - xy
+    dist = np.linalg.norm(d, axis=1, keepdims=True)
+    u = (d if towards else -d) / np.maximum(dist, 1e-9)
+    hit = np.zeros(len(j), bool)
+    for t in np.arange(0.5 * grid.cell, reach_m + grid.cell, 0.5 * grid.cell):
+        jj, ii, inside = cell_index(grid, xy + u * (np.minimum(t, dist) if towards else t))
+        hit |= inside & patch[jj, ii]
+    out[j[hit], i[hit]] = True
+    return out
+
+
 PLANE_RING_M = 0.3        # m of known ground around an unseen patch that its plane is fitted to
 PLANE_REJECT_MAD = 2.5    # cells farther than this many MADs from the plane are not ground (a pile, a wall)
+ONE_SURFACE_M = 0.015     # m: a ring whose robust plane's kept residuals spread less is one surface, no step in it
+# (the ground's relief and the stereo noise: a few mm; a 0.2 m layer's step in a ring: several cm)
+
+
+def _surface_terms(X: np.ndarray, Y: np.ndarray, quadratic: bool) -> np.ndarray:
+    cols = [np.ones(len(X)), X, Y]
+    if quadratic:
+        cols += [X * X, X * Y, Y * Y]
+    return np.stack(cols, 1)
+
+
+def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray,
+                    quadratic: bool = False) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """(coefficients over _surface_terms, residuals of the cells kept, whether they spread less than
+    ONE_SURFACE_M) of the plane (or quadric) through (x, y, z) m, refitted without the cells beyond
+    PLANE_REJECT_MAD; None where too few cells are left."""
+    if len(z) < 2 * (6 if quadratic else 3):
+        return None
+    A = _surface_terms(X, Y, quadratic)
+    use = np.ones(len(z), bool)
+    for _ in range(3):
+        c, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
+        r = z - A @ c
+        mad = float(np.median(np.abs(r[use] - np.median(r[use])))) + 1e-6
+        use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
+        if use.sum() < 2 * A.shape[1]:
+            return None
+    return c, r[use], bool(np.std(r[use]) <= ONE_SURFACE_M)
 
 
 def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M,
-               far_from: np.ndarray | None = None) -> np.ndarray:
+               far_from: np.ndarray | None = None, hides=None) -> np.ndarray:
     """(ny, nx) bool: the cells of `mask` given a height, each connected patch from a robust plane through the
     `known` cells within ring_m of it (fitted, then refitted without the cells beyond PLANE_REJECT_MAD: the
-    visible face of the pile that hid it is not the ground under it). With far_from (x, y of the camera, m) only
-    the ring beyond the patch is used where it has enough cells: the near side is what hid the patch, the far
-    side is the ground going on. Writes mean, var (the fit's residual variance), count 1 and filled into hg."""
+    visible face of the pile that hid it is not the ground under it). Where that ring is not one surface (a
+    step in it, ONE_SURFACE_M), the widest of 2/3 and 1/3 of it that is, else the narrowest: the ground
+    nearest the patch (a strip between two raised layers 0.2 m apart: the 0.3 m ring's plane through both
+    levels read 61 mm low).
+
+    With far_from (x, y of the camera, m), the ring behind the patch along the sight lines (behind_patch)
+    where it has enough cells: the near side is what hid the patch, the far side is the ground going on.
+    With hides too (hides(cells (ny, nx) bool, z (K,) m) -> (K,) bool: the terrain lies across the sight line
+    to each cell at that height), that holds only for a patch the terrain hides at the far side's plane. One it
+    does not (the machine stood over it, a stereo dropout) lies at the level of the ground in front of it:
+    - a ring that is one surface takes a robust quadric through the whole of it, which interpolates curved
+      ground (a camera over the parked arm, ground rising towards it: the far side's plane, extrapolated,
+      read 9.6 mm low over 408 cells; a plane through a 0.3 m ring round a crest stands under it by the
+      curvature times the ring's squared reach);
+    - a ring with a step in it takes the plane of the ring in front of the patch (a step behind it rises
+      beyond it; one falling away would have hidden it).
+    Writes mean, var (the fit's residual variance), count 1 and filled into hg."""
     from scipy.ndimage import binary_dilation
     lab, n = label(mask)
     X, Y = hg.grid.centres()
-    ring_cells = max(int(round(ring_m / hg.grid.cell)), 1)
     done = np.zeros(mask.shape, bool)
     if hg.filled is None:
         hg.filled = np.zeros(mask.shape, bool)
+    widths = [w for w in (ring_m, ring_m * 2 / 3, ring_m / 3) if w >= hg.grid.cell] or [hg.grid.cell]
+
+    def surface(cells: np.ndarray, quadratic: bool = False):
+        return _robust_surface(X[cells], Y[cells], hg.mean[cells], quadratic) if cells.sum() >= 10 else None
+
+    def nearest_surface(rings: dict, side=None):
+        """the fit of the widest ring (of `side`, a (ring, width) -> cells selection) that is one surface"""
+        last = None
+        for w in widths:
+            fit = surface(rings[w] if side is None else side(rings[w], w))
+            if fit is not None:
+                if fit[2]:
+                    return fit
+                last = fit
+        return last
     for k in range(1, n + 1):
         patch = lab == k
-        ring = binary_dilation(patch, iterations=ring_cells) & known & ~patch
-        if ring.sum() < 10:
+        grown = binary_dilation(patch, iterations=max(int(round(widths[0] / hg.grid.cell)), 1))
+        rings = {w: grown & known & ~patch & (binary_dilation(patch, iterations=max(int(round(w / hg.grid.cell)), 1))
+                                              if w != widths[0] else True) for w in widths}
+        fit, quad = nearest_surface(rings), False
+        if fit is None:
             continue
         if far_from is not None:
-            dist = np.hypot(X - far_from[0], Y - far_from[1])
-            far = ring & (dist > np.median(dist[patch]))
-            if far.sum() >= 10:
-                ring = far
-        A = np.stack([np.ones(ring.sum()), X[ring], Y[ring]], 1)
-        z = hg.mean[ring]
-        use = np.ones(len(z), bool)
-        for _ in range(3):
-            c, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
-            r = z - A @ c
-            mad = float(np.median(np.abs(r[use] - np.median(r[use])))) + 1e-6
-            use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
-            if use.sum() < 3:
-                break
-        if use.sum() < 3:
-            continue
-        hg.mean[patch] = c[0] + c[1] * X[patch] + c[2] * Y[patch]
-        hg.var[patch] = float(np.var(r[use]))
+            def behind(cells: np.ndarray, w: float) -> np.ndarray:
+                far = behind_patch(hg.grid, cells, patch, far_from, w)
+                if far.sum() < 10:
+                    dist = np.hypot(X - far_from[0], Y - far_from[1])
+                    far = cells & (dist > np.median(dist[patch]))
+                return far
+            fit_far = nearest_surface(rings, behind)
+            if fit_far is not None and (hides is None or np.mean(hides(
+                    patch, _surface_terms(X[patch], Y[patch], False) @ fit_far[0])) > 0.5):
+                fit = fit_far
+            elif fit_far is not None:   # not the terrain's shadow
+                whole = surface(rings[widths[0]])
+                one = whole is not None and whole[2]
+                alt = (surface(rings[widths[0]], True) if one else nearest_surface(
+                    rings, lambda cells, w: behind_patch(hg.grid, cells, patch, far_from, w, towards=False)))
+                if alt is not None:
+                    fit, quad = alt, one
+        c, r, _ = fit
+        hg.mean[patch] = _surface_terms(X[patch], Y[patch], quad) @ c
+        hg.var[patch] = float(np.var(r))
         hg.count[patch] = 1
         hg.filled[patch] = True
         done |= patch
@@ -338,6 +424,26 @@ def _blocker_scene(seen: HeightGrid, blockers) -> o3d.t.geometry.RaycastingScene
         if len(bf):
             sc.add_triangles(o3d.core.Tensor(np.asarray(bv, np.float32)), o3d.core.Tensor(np.asarray(bf, np.uint32)))
     return sc
+
+
+def _hidden_in(sc: o3d.t.geometry.RaycastingScene, cam: CameraModel, xy: np.ndarray, z: np.ndarray,
+               tol: float) -> np.ndarray:
+    target = np.column_stack([xy, z])
+    d = target - cam.origin
+    r = np.linalg.norm(d, axis=1)
+    rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
+    return sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < r - tol
+
+
+def terrain_hides(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z: np.ndarray,
+                  blockers: list[tuple[np.ndarray, np.ndarray]] = (), tol_m: float | None = None) -> np.ndarray:
+    """(K,) bool: the surface of `seen` (and the blockers' triangles) lies across the camera's sight line to
+    each of the `cells` (ny, nx bool, K of them) at height z (K,) m, more than tol_m (default 2 cells) before
+    it: the terrain, not the machine, hides that ground."""
+    X, Y = seen.grid.centres()
+    tol = 2.0 * seen.grid.cell if tol_m is None else tol_m
+    return _hidden_in(_blocker_scene(seen, blockers), cam, np.stack([X[cells], Y[cells]], 1),
+                      np.asarray(z, float), tol)
 
 
 def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top: np.ndarray,
@@ -355,11 +461,7 @@ def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top:
     lo = hi - depth_m
 
     def hidden(z):
-        target = np.column_stack([xy, z])
-        d = target - cam.origin
-        r = np.linalg.norm(d, axis=1)
-        rays = np.concatenate([np.broadcast_to(cam.origin, d.shape), d / r[:, None]], 1).astype(np.float32)
-        return sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < r - tol
+        return _hidden_in(sc, cam, xy, z, tol)
 
     # z_top where even that is hidden, and where nothing hides even depth_m below it: such a cell went unseen
     # for another reason (a dropout), and no sight line bounds it

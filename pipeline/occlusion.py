@@ -28,8 +28,8 @@ from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAN
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
-                                  isolated_spikes, path_stations,
-                                  plane_fill, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback,
+                                  isolated_spikes, path_stations, plane_fill, settle_blind_cells, shadow_ceiling,
+                                  smooth_joints, station_fallback, terrain_hides,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
 from perception.volume import mean_variance
@@ -304,6 +304,10 @@ def occlusion(state: RunState) -> Occlusion:
 
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
         return shadow_ceiling(raw_ref, cells, cam_ref, z_top, ref_block, tol_m=BLOCKER_TOL_M)
+
+    def hides(cells: np.ndarray, z: np.ndarray) -> np.ndarray:
+        # the terrain alone (blockers' first entry): where the machine hid a patch, the ground before it is ground
+        return terrain_hides(raw_ref, cells, cam_ref, z, ref_block[:1], tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
 
@@ -328,7 +332,7 @@ def occlusion(state: RunState) -> Occlusion:
             if cap.index in raw_of:
                 _complete_reference(ref, ref_labels, raw_of[cap.index], swept0, roi)
         if cfg.reference_plane:
-            _plane_cells(ref, ref_labels, roi, ceiling, cam_ref)
+            _plane_cells(ref, ref_labels, roi, ceiling, cam_ref, hides)
     ground0 = ref.mean.copy()
     swells = dig_swells(state, {i: e[0] for i, e in swept_envs.items()}, raw_ref.mean, notes, ground0,
                         sweep.bucket.heaped_m3) if sweep is not None and cfg.fallback_radius_m > 0 else {}
@@ -619,14 +623,16 @@ def _carry_reference(ref: HeightGrid, roi: np.ndarray, digs: dict[int, Occlusion
             od.labels[c] = CARRIED
 
 
-def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, cam: CameraModel) -> None:
+def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, cam: CameraModel,
+                 hides=None) -> None:
     """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
-    through the ground around them, but never above the sight line over what hid them (ceiling(cells, z) ->
+    through the ground around them (the far side alone where the terrain hid them, hides(cells, z) -> bool;
+    perception.occlusion.plane_fill), but never above the sight line over what hid them (ceiling(cells, z) ->
     the highest hidden ground: behind a step the plane of both levels would stand too high) where the camera
     would have sampled them at the plane's height (PLANE)."""
     known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
     patch = roi & (ref_labels == UNKNOWN)
-    done = plane_fill(ref, patch, known, far_from=cam.origin[:2])
+    done = plane_fill(ref, patch, known, far_from=cam.origin[:2], hides=hides)
     if ceiling is not None and done.any():
         # A cell smaller in the image than a pixel can fall between the pixels' rays: its being unseen is no
         # evidence that anything hid it, and the sight line over its nearer neighbours would only lower it (a

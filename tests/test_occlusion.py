@@ -542,6 +542,87 @@ def test_a_patch_no_view_showed_takes_the_plane_of_the_ground_around_it_not_the_
     assert hg.filled[hidden].all() and not hg.filled[~hidden].any()
 
 
+def test_a_patch_the_machine_hid_takes_the_surface_through_all_the_ground_around_it():
+    """A camera over the parked arm (boomview, held out): the terrain hides nothing there, so the ground on the
+    near side is ground like the far side's. Before, the far side's plane alone, extrapolated over a patch on
+    ground rising towards the camera, read 9.6 mm low over 408 cells the bucket then dug (-1.6 L)."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import plane_fill, terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(0.6, 2.4, -0.8, 0.8, 0.02)
+    X, Y = g.centres()
+    true = -0.4 - 0.12 * (X - 1.3) ** 2 - 0.06 * Y ** 2 + 0.02 * Y
+    origin = np.array([0.4, 0.9, 1.0])
+    cam = CameraModel(origin, optical_frame(origin, np.array([1.5, 0.0, -0.4]), 0.0), K, 640, 360)
+    patch = (np.abs(X - 1.45) < 0.12) & (np.abs(Y - 0.05) < 0.13)
+    raw = HeightGrid(g, np.where(patch, np.nan, true), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    assert not terrain_hides(raw, patch, cam, true[patch], tol_m=0.08).any()
+
+    def fill(hides):
+        ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+        labels = np.where(patch, UNKNOWN, 0)
+        occ_stage._plane_cells(ref, labels, np.ones(patch.shape, bool), None, cam, hides)
+        return ref.mean[patch] - true[patch]
+    err = fill(lambda cells, z: terrain_hides(raw, cells, cam, z, tol_m=0.08))
+    assert np.abs(err).max() < 0.001
+    assert np.abs(fill(None)).max() > 0.005          # the far side's plane alone, as before
+    whole = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+    plane_fill(whole, patch, ~patch)
+    assert np.abs(whole.mean[patch] - true[patch]).mean() > 0.005   # a plane through a ring around a crest
+
+
+def test_the_ground_behind_a_raised_layers_step_takes_the_plane_of_the_ground_beyond_it():
+    """A camera diagonal to a raised 0.2 m layer (pile3, held out): the step's top is farther from the camera
+    than much of the shadow behind it, so the ring beyond the shadow by distance held the top, and the plane
+    of the base ground behind the step rose to it: +80 mm over 332 cells, and the bucket's pass over 80 of
+    them 'cut' +2.0 L that was never there. The far side is what lies behind the shadow along the sight lines."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import behind_patch, terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(1.0, 2.6, -0.4, 1.2, 0.02)
+    X, Y = g.centres()
+    z = -0.4 + 0.01 * np.sin(3 * X) * np.cos(2 * Y)
+    z = np.where((X > 1.75) & (X < 2.45) & (Y > 0.05) & (Y < 0.8), z + 0.2, z)
+    origin = np.array([3.55, -1.95, 0.55])
+    cam = CameraModel(origin, optical_frame(origin, np.array([2.05, 0.0, -0.45]), 0.0), K, 640, 360)
+    everywhere = np.ones(z.shape, bool)
+    surface = HeightGrid(g, z.copy(), np.full(z.shape, 4), np.full(z.shape, 1e-6))
+    shadow = terrain_hides(surface, everywhere, cam, z.ravel(), tol_m=0.08).reshape(z.shape)
+    roi = (X > 1.3) & (X < 2.5) & (Y > -0.3) & (Y < 0.78)
+    patch = shadow & roi
+    assert patch.sum() > 200 and (X[patch] < 1.76).mean() > 0.9      # behind the step at x = 1.75
+    raw = HeightGrid(g, np.where(shadow, np.nan, z), np.where(shadow, 0, 4), np.where(shadow, np.nan, 1e-6))
+    ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+    labels = np.where(shadow, UNKNOWN, 0)
+    occ_stage._plane_cells(ref, labels, roi, None, cam, lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
+    assert np.abs(ref.mean[patch] - z[patch]).max() < 0.01
+    # what the fit took: ground beyond the shadow, none of the layer's top
+    beyond = behind_patch(g, ~shadow & ~patch, patch, origin[:2], 0.3)
+    assert beyond.sum() > 50 and (z[beyond] < -0.35).all()
+
+
+def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest_it():
+    """Held-out 5D layout e: a 3-cell strip of base ground between two raised layers 0.25 m apart, hidden
+    behind the far layer's step. The 0.3 m ring behind it held the near layer's top too, and its plane through
+    both levels read 61 mm low; with every ring taken as one surface (no step test) it reads ~90 mm low here."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(0.8, 2.8, -0.6, 0.6, 0.02)
+    X, Y = g.centres()
+    z = -0.4 + 0.005 * np.sin(4 * X + 1.0) * np.cos(3 * Y)
+    z = np.where(((X > 1.1) & (X < 1.7) | (X > 1.95) & (X < 2.5)) & (np.abs(Y) < 0.3), z + 0.2, z)
+    origin = np.array([3.0, 0.0, 0.8])
+    cam = CameraModel(origin, optical_frame(origin, np.array([1.8, 0.0, -0.4]), 0.0), K, 640, 360)
+    patch = (X > 1.89) & (X < 1.95) & (np.abs(Y) < 0.25)
+    raw = HeightGrid(g, np.where(patch, np.nan, z), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    assert terrain_hides(raw, patch, cam, z[patch], tol_m=0.08).all()
+    ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+    occ_stage._plane_cells(ref, np.where(patch, UNKNOWN, 0), np.ones(patch.shape, bool), None, cam,
+                           lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
+    assert np.abs(ref.mean[patch] - z[patch]).max() < 0.005
+
+
 def test_a_cells_footprint_in_the_image_is_its_projected_area():
     h, f, cell = 2.0, 300.0, 0.02
     origin = np.array([0.0, 0.0, h])

@@ -311,7 +311,10 @@ def behind_patch(grid: Grid, cells: np.ndarray, patch: np.ndarray, eye_xy: np.nd
 PLANE_RING_M = 0.3        # m of known ground around an unseen patch that its plane is fitted to
 PLANE_REJECT_MAD = 2.5    # cells farther than this many MADs from the plane are not ground (a pile, a wall)
 ONE_SURFACE_M = 0.015     # m: a ring whose robust plane's kept residuals spread less is one surface, no step in it
-# (the ground's relief and the stereo noise: a few mm; a 0.2 m layer's step in a ring: several cm)
+# (the ground's relief and the stereo noise: a few mm; a 0.2 m layer's step in a ring: several cm) ...
+ONE_SURFACE_NOISE = 3.0   # ... or less than this many times the ring's own cell-to-cell noise (a noisy capture's
+# ring is no step: one frame at 0.2 px of disparity noise reads 21 mm rms per cell)
+NARROW_RING_CELLS = 30    # a narrower ring is fitted only with this many cells (a plane through 12 extrapolates)
 
 
 def _surface_terms(X: np.ndarray, Y: np.ndarray, quadratic: bool) -> np.ndarray:
@@ -321,11 +324,21 @@ def _surface_terms(X: np.ndarray, Y: np.ndarray, quadratic: bool) -> np.ndarray:
     return np.stack(cols, 1)
 
 
-def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray,
-                    quadratic: bool = False) -> tuple[np.ndarray, np.ndarray, bool] | None:
+def cell_noise(z: np.ndarray, cells: np.ndarray) -> float:
+    """Robust cell-to-cell noise (m) of the heights z (ny, nx) m over the `cells`: 1.4826 MAD of the height
+    differences between 4-neighbours both in `cells`, over sqrt 2. A step in them moves only the pairs across
+    it: the median stays the noise. 0 with no such pair."""
+    d = [(z[:, 1:] - z[:, :-1])[cells[:, 1:] & cells[:, :-1]], (z[1:] - z[:-1])[cells[1:] & cells[:-1]]]
+    d = np.concatenate(d)
+    d = d[np.isfinite(d)]
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0)) if len(d) else 0.0
+
+
+def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray, quadratic: bool = False,
+                    noise_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """(coefficients over _surface_terms, residuals of the cells kept, whether they spread less than
-    ONE_SURFACE_M) of the plane (or quadric) through (x, y, z) m, refitted without the cells beyond
-    PLANE_REJECT_MAD; None where too few cells are left."""
+    ONE_SURFACE_M or ONE_SURFACE_NOISE x noise_m: one surface) of the plane (or quadric) through (x, y, z) m,
+    refitted without the cells beyond PLANE_REJECT_MAD; None where too few cells are left."""
     if len(z) < 2 * (6 if quadratic else 3):
         return None
     A = _surface_terms(X, Y, quadratic)
@@ -337,7 +350,7 @@ def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray,
         use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
         if use.sum() < 2 * A.shape[1]:
             return None
-    return c, r[use], bool(np.std(r[use]) <= ONE_SURFACE_M)
+    return c, r[use], bool(np.std(r[use]) <= max(ONE_SURFACE_M, ONE_SURFACE_NOISE * noise_m))
 
 
 def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M,
@@ -345,7 +358,8 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
     """(ny, nx) bool: the cells of `mask` given a height, each connected patch from a robust plane through the
     `known` cells within ring_m of it (fitted, then refitted without the cells beyond PLANE_REJECT_MAD: the
     visible face of the pile that hid it is not the ground under it). Where that ring is not one surface (a
-    step in it, ONE_SURFACE_M), the widest of 2/3 and 1/3 of it that is, else the narrowest: the ground
+    step in it beyond ONE_SURFACE_M and the ring's own noise), the widest of 2/3 and 1/3 of it that is, else the
+    narrowest of NARROW_RING_CELLS cells or more: the ground
     nearest the patch (a strip between two raised layers 0.2 m apart: the 0.3 m ring's plane through both
     levels read 61 mm low).
 
@@ -369,14 +383,18 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
         hg.filled = np.zeros(mask.shape, bool)
     widths = [w for w in (ring_m, ring_m * 2 / 3, ring_m / 3) if w >= hg.grid.cell] or [hg.grid.cell]
 
-    def surface(cells: np.ndarray, quadratic: bool = False):
-        return _robust_surface(X[cells], Y[cells], hg.mean[cells], quadratic) if cells.sum() >= 10 else None
+    def surface(cells: np.ndarray, quadratic: bool = False, least: int = 10):
+        if cells.sum() < least:
+            return None
+        return _robust_surface(X[cells], Y[cells], hg.mean[cells], quadratic, cell_noise(hg.mean, cells))
 
     def nearest_surface(rings: dict, side=None):
-        """the fit of the widest ring (of `side`, a (ring, width) -> cells selection) that is one surface"""
+        """the fit of the widest ring (of `side`, a (ring, width) -> cells selection) that is one surface, else
+        of the narrowest with NARROW_RING_CELLS cells (else the widest)"""
         last = None
-        for w in widths:
-            fit = surface(rings[w] if side is None else side(rings[w], w))
+        for n_w, w in enumerate(widths):
+            cells = rings[w] if side is None else side(rings[w], w)
+            fit = surface(cells, least=10 if n_w == 0 else NARROW_RING_CELLS)
             if fit is not None:
                 if fit[2]:
                     return fit

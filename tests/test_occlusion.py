@@ -594,7 +594,8 @@ def test_the_ground_behind_a_raised_layers_step_takes_the_plane_of_the_ground_be
     raw = HeightGrid(g, np.where(shadow, np.nan, z), np.where(shadow, 0, 4), np.where(shadow, np.nan, 1e-6))
     ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
     labels = np.where(shadow, UNKNOWN, 0)
-    occ_stage._plane_cells(ref, labels, roi, None, cam, lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
+    occ_stage._plane_cells(ref, labels, roi, None, cam,
+                           lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
     assert np.abs(ref.mean[patch] - z[patch]).max() < 0.01
     # what the fit took: ground beyond the shadow, none of the layer's top
     beyond = behind_patch(g, ~shadow & ~patch, patch, origin[:2], 0.3)
@@ -621,6 +622,29 @@ def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest
     occ_stage._plane_cells(ref, np.where(patch, UNKNOWN, 0), np.ones(patch.shape, bool), None, cam,
                            lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
     assert np.abs(ref.mean[patch] - z[patch]).max() < 0.005
+
+
+def test_a_noisy_capture_is_no_step_and_keeps_the_whole_ring():
+    """One stereo frame at 0.2 px of disparity noise reads ~20 mm rms per cell (a sweep's tiny run): no ring is
+    within ONE_SURFACE_M of a plane, yet there is no step. Judged by that alone, the fit narrowed to a ring
+    of 12 cells, whose plane extrapolated -68 mm over the patch (-1.5 L of a 0.022 m³ dig). The ring's own
+    cell-to-cell noise (cell_noise) tells noise from a step."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import cell_noise, terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(0.6, 2.4, -0.8, 0.8, 0.02)
+    X, Y = g.centres()
+    true = -0.4 + 0.03 * X - 0.02 * Y
+    z = true + np.random.default_rng(11).normal(0.0, 0.02, X.shape)
+    origin = np.array([3.2, 0.4, 0.6])
+    cam = CameraModel(origin, optical_frame(origin, np.array([1.5, 0.0, -0.4]), 0.0), K, 640, 360)
+    patch = (np.abs(X - 1.45) < 0.1) & (np.abs(Y - 0.05) < 0.1)
+    raw = HeightGrid(g, np.where(patch, np.nan, z), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    assert cell_noise(raw.mean, ~patch) == pytest.approx(0.02, rel=0.1)
+    ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+    occ_stage._plane_cells(ref, np.where(patch, UNKNOWN, 0), np.ones(patch.shape, bool), None, cam,
+                           lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
+    assert np.abs(ref.mean[patch] - true[patch]).max() < 0.006     # the 0.3 m ring's mean of ~1000 cells
 
 
 def test_a_cells_footprint_in_the_image_is_its_projected_area():

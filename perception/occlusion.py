@@ -289,8 +289,8 @@ def behind_patch(grid: Grid, cells: np.ndarray, patch: np.ndarray, eye_xy: np.nd
     of at most reach_m from the cell towards it enters the patch (towards=False: away from it, the cells in
     front of the patch). The ground going on behind what hid the patch, and not the hider's own edge: a camera
     diagonal to a raised segment's step has the step's top farther away than the shadow behind it too (by
-    distance alone that top tilted the plane of the base ground behind it up to the step, +0.1 m over 80
-    cells the bucket then passed over)."""
+    distance alone that top tilted the plane of the base ground behind it up to the step: +80 mm over 332
+    cells, 80 of which the bucket then passed over)."""
     j, i = np.nonzero(cells)
     out = np.zeros(cells.shape, bool)
     if not len(j):
@@ -310,11 +310,12 @@ def behind_patch(grid: Grid, cells: np.ndarray, patch: np.ndarray, eye_xy: np.nd
 
 PLANE_RING_M = 0.3        # m of known ground around an unseen patch that its plane is fitted to
 PLANE_REJECT_MAD = 2.5    # cells farther than this many MADs from the plane are not ground (a pile, a wall)
-ONE_SURFACE_M = 0.015     # m: a ring whose robust plane's kept residuals spread less is one surface, no step in it
+ONE_SURFACE_M = 0.015     # m: a ring whose robust fit's kept residuals spread less is one surface, no step in it
 # (the ground's relief and the stereo noise: a few mm; a 0.2 m layer's step in a ring: several cm) ...
 ONE_SURFACE_NOISE = 3.0   # ... or less than this many times the ring's own cell-to-cell noise (a noisy capture's
 # ring is no step: one frame at 0.2 px of disparity noise reads 21 mm rms per cell)
 NARROW_RING_CELLS = 30    # a narrower ring is fitted only with this many cells (a plane through 12 extrapolates)
+ENCLOSING_SECTORS = 11    # of 12 sectors of 30 deg round a patch's centroid holding ring cells: the ring encloses it
 
 
 def _surface_terms(X: np.ndarray, Y: np.ndarray, quadratic: bool) -> np.ndarray:
@@ -324,33 +325,67 @@ def _surface_terms(X: np.ndarray, Y: np.ndarray, quadratic: bool) -> np.ndarray:
     return np.stack(cols, 1)
 
 
+@dataclass
+class _Surface:
+    """A robust plane or quadric, in coordinates centred on its cells (no slope invented from absolute ones)."""
+    coef: np.ndarray
+    centre: tuple[float, float]
+    quadratic: bool
+    residuals: np.ndarray   # of the cells kept, m
+    one: bool               # one surface: its residuals spread within ONE_SURFACE_M or the ring's noise
+
+    def at(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        return _surface_terms(X - self.centre[0], Y - self.centre[1], self.quadratic) @ self.coef
+
+
 def cell_noise(z: np.ndarray, cells: np.ndarray) -> float:
     """Robust cell-to-cell noise (m) of the heights z (ny, nx) m over the `cells`: 1.4826 MAD of the height
-    differences between 4-neighbours both in `cells`, over sqrt 2. A step in them moves only the pairs across
-    it: the median stays the noise. 0 with no such pair."""
-    d = [(z[:, 1:] - z[:, :-1])[cells[:, 1:] & cells[:, :-1]], (z[1:] - z[:-1])[cells[1:] & cells[:-1]]]
-    d = np.concatenate(d)
-    d = d[np.isfinite(d)]
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0)) if len(d) else 0.0
+    differences between 4-neighbours both in `cells`, each direction's about its own median (a slope's steady
+    difference is no noise), over sqrt 2. A step in them moves only the pairs across it: the median stays the
+    noise. 0 with no such pair."""
+    parts = []
+    for d in ((z[:, 1:] - z[:, :-1])[cells[:, 1:] & cells[:, :-1]], (z[1:] - z[:-1])[cells[1:] & cells[:-1]]):
+        d = d[np.isfinite(d)]
+        if len(d):
+            parts.append(d - np.median(d))
+    if not parts:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(np.concatenate(parts))) / np.sqrt(2.0))
 
 
 def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray, quadratic: bool = False,
-                    noise_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, bool] | None:
-    """(coefficients over _surface_terms, residuals of the cells kept, whether they spread less than
-    ONE_SURFACE_M or ONE_SURFACE_NOISE x noise_m: one surface) of the plane (or quadric) through (x, y, z) m,
-    refitted without the cells beyond PLANE_REJECT_MAD; None where too few cells are left."""
-    if len(z) < 2 * (6 if quadratic else 3):
+                    noise_m: float = 0.0) -> _Surface | None:
+    """The plane (or quadric) through (x, y, z) m, refitted without the cells beyond PLANE_REJECT_MAD; None where
+    too few cells are left (3 for a plane, 12 for a quadric) or a quadric's cells do not span one. A plane whose
+    cells lie on a line is their median height (no slope across the line can be told)."""
+    cols = 6 if quadratic else 3
+    least = 2 * cols if quadratic else 3
+    if len(z) < least:
         return None
-    A = _surface_terms(X, Y, quadratic)
+    cx, cy = float(np.mean(X)), float(np.mean(Y))
+    A = _surface_terms(X - cx, Y - cy, quadratic)
     use = np.ones(len(z), bool)
     for _ in range(3):
-        c, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
+        c, _, rank, _ = np.linalg.lstsq(A[use], z[use], rcond=None)
+        if rank < cols:
+            if quadratic:
+                return None
+            c = np.array([float(np.median(z[use])), 0.0, 0.0])
         r = z - A @ c
         mad = float(np.median(np.abs(r[use] - np.median(r[use])))) + 1e-6
         use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
-        if use.sum() < 2 * A.shape[1]:
+        if use.sum() < least:
             return None
-    return c, r[use], bool(np.std(r[use]) <= max(ONE_SURFACE_M, ONE_SURFACE_NOISE * noise_m))
+    one = bool(np.std(r[use]) <= max(ONE_SURFACE_M, ONE_SURFACE_NOISE * noise_m))
+    return _Surface(c, (cx, cy), quadratic, r[use], one)
+
+
+def _encloses(X: np.ndarray, Y: np.ndarray, ring: np.ndarray, patch: np.ndarray) -> bool:
+    """Whether the ring's cells lie all round the patch (ENCLOSING_SECTORS of 12 around its centroid): a quadric
+    interpolates there, and beyond a one-sided ring it extrapolates without bound."""
+    cx, cy = float(X[patch].mean()), float(Y[patch].mean())
+    ang = np.arctan2(Y[ring] - cy, X[ring] - cx)
+    return len(np.unique(np.floor((ang + np.pi) / (np.pi / 6)).astype(int) % 12)) >= ENCLOSING_SECTORS
 
 
 def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: float = PLANE_RING_M,
@@ -358,80 +393,91 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
     """(ny, nx) bool: the cells of `mask` given a height, each connected patch from a robust plane through the
     `known` cells within ring_m of it (fitted, then refitted without the cells beyond PLANE_REJECT_MAD: the
     visible face of the pile that hid it is not the ground under it). Where that ring is not one surface (a
-    step in it beyond ONE_SURFACE_M and the ring's own noise), the widest of 2/3 and 1/3 of it that is, else the
-    narrowest of NARROW_RING_CELLS cells or more: the ground
-    nearest the patch (a strip between two raised layers 0.2 m apart: the 0.3 m ring's plane through both
-    levels read 61 mm low).
+    step in it beyond ONE_SURFACE_M and the ring's own noise), the widest of 2/3 and 1/3 of it that is, with
+    NARROW_RING_CELLS cells or more; else the narrowest such, else the whole ring: the ground nearest the patch
+    (a strip between two raised layers 0.25 m apart: the 0.3 m ring's plane through both levels read 61 mm low).
 
     With far_from (x, y of the camera, m), the ring behind the patch along the sight lines (behind_patch)
-    where it has enough cells: the near side is what hid the patch, the far side is the ground going on.
-    With hides too (hides(cells (ny, nx) bool, z (K,) m) -> (K,) bool: the terrain lies across the sight line
-    to each cell at that height), that holds only for a patch the terrain hides at the far side's plane. One it
-    does not (the machine stood over it, a stereo dropout) lies at the level of the ground in front of it:
-    - a ring that is one surface takes a robust quadric through the whole of it, which interpolates curved
-      ground (a camera over the parked arm, ground rising towards it: the far side's plane, extrapolated,
-      read 9.6 mm low over 408 cells; a plane through a 0.3 m ring round a crest stands under it by the
-      curvature times the ring's squared reach);
-    - a ring with a step in it takes the plane of the ring in front of the patch (a step behind it rises
-      beyond it; one falling away would have hidden it).
-    Writes mean, var (the fit's residual variance), count 1 and filled into hg."""
-    from scipy.ndimage import binary_dilation
+    where it has 10 cells or more (else, at the whole width only, the ring's half farther from the camera): the
+    near side is what hid the patch, the far side is the ground going on. With hides too (hides(cells (ny, nx)
+    bool, z (K,) m) -> (K,) bool: the terrain lies across the sight line to each cell at that height), that
+    holds only for a patch the terrain hides, over half of its cells, at the far side's plane. One it does not
+    (the machine stood over it, a stereo dropout) lies at the level of the ground in front of it:
+    - a ring that encloses it (_encloses) and is one surface to a robust quadric takes that quadric, which
+      interpolates curved ground (a camera over the parked arm, ground rising towards it: the far side's plane,
+      extrapolated, read 9.6 mm low over 408 cells; a plane through a 0.3 m ring round a crest stands under it
+      by the curvature times the ring's squared reach);
+    - else a ring that is one surface to a plane takes that plane;
+    - else (a step in it) the plane of the ring in front of the patch (a step behind it rises beyond it; one
+      falling away would have hidden it).
+    Each patch works on its own box of the grid. Writes mean, var (the fit's residual variance), count 1 and
+    filled into hg."""
+    from scipy.ndimage import binary_dilation, find_objects
     lab, n = label(mask)
-    X, Y = hg.grid.centres()
+    known = np.asarray(known, bool) & np.isfinite(hg.mean)
     done = np.zeros(mask.shape, bool)
     if hg.filled is None:
         hg.filled = np.zeros(mask.shape, bool)
-    widths = [w for w in (ring_m, ring_m * 2 / 3, ring_m / 3) if w >= hg.grid.cell] or [hg.grid.cell]
+    g = hg.grid
+    widths = [w for w in (ring_m, ring_m * 2 / 3, ring_m / 3) if w >= g.cell] or [g.cell]
+    pad = max(int(round(widths[0] / g.cell)), 1) + 1
+    for k, box in enumerate(find_objects(lab), start=1):
+        if box is None:
+            continue
+        sj = slice(max(box[0].start - pad, 0), min(box[0].stop + pad, mask.shape[0]))
+        si = slice(max(box[1].start - pad, 0), min(box[1].stop + pad, mask.shape[1]))
+        sub = Grid(g.x0 + si.start * g.cell, g.y0 + sj.start * g.cell, g.cell, si.stop - si.start, sj.stop - sj.start)
+        X, Y = sub.centres()
+        patch, kn, z = lab[sj, si] == k, known[sj, si], hg.mean[sj, si]
 
-    def surface(cells: np.ndarray, quadratic: bool = False, least: int = 10):
-        if cells.sum() < least:
-            return None
-        return _robust_surface(X[cells], Y[cells], hg.mean[cells], quadratic, cell_noise(hg.mean, cells))
+        def surface(cells: np.ndarray, quadratic: bool = False, least: int = 10) -> _Surface | None:
+            if cells.sum() < least:
+                return None
+            return _robust_surface(X[cells], Y[cells], z[cells], quadratic, cell_noise(z, cells))
 
-    def nearest_surface(rings: dict, side=None):
-        """the fit of the widest ring (of `side`, a (ring, width) -> cells selection) that is one surface, else
-        of the narrowest with NARROW_RING_CELLS cells (else the widest)"""
-        last = None
-        for n_w, w in enumerate(widths):
-            cells = rings[w] if side is None else side(rings[w], w)
-            fit = surface(cells, least=10 if n_w == 0 else NARROW_RING_CELLS)
-            if fit is not None:
-                if fit[2]:
-                    return fit
-                last = fit
-        return last
-    for k in range(1, n + 1):
-        patch = lab == k
-        grown = binary_dilation(patch, iterations=max(int(round(widths[0] / hg.grid.cell)), 1))
-        rings = {w: grown & known & ~patch & (binary_dilation(patch, iterations=max(int(round(w / hg.grid.cell)), 1))
-                                              if w != widths[0] else True) for w in widths}
-        fit, quad = nearest_surface(rings), False
+        def nearest_surface(side=None) -> _Surface | None:
+            last = None
+            for n_w, w in enumerate(widths):
+                ring = binary_dilation(patch, iterations=max(int(round(w / g.cell)), 1)) & kn & ~patch
+                fit = surface(ring if side is None else side(ring, w, n_w == 0),
+                              least=10 if n_w == 0 else NARROW_RING_CELLS)
+                if fit is not None:
+                    if fit.one:
+                        return fit
+                    last = fit
+            return last
+        whole_ring = binary_dilation(patch, iterations=max(int(round(widths[0] / g.cell)), 1)) & kn & ~patch
+        fit = nearest_surface()
         if fit is None:
             continue
         if far_from is not None:
-            def behind(cells: np.ndarray, w: float) -> np.ndarray:
-                far = behind_patch(hg.grid, cells, patch, far_from, w)
-                if far.sum() < 10:
+            def behind(cells: np.ndarray, w: float, widest: bool) -> np.ndarray:
+                far = behind_patch(sub, cells, patch, far_from, w)
+                if far.sum() < 10 and widest:
                     dist = np.hypot(X - far_from[0], Y - far_from[1])
                     far = cells & (dist > np.median(dist[patch]))
                 return far
-            fit_far = nearest_surface(rings, behind)
-            if fit_far is not None and (hides is None or np.mean(hides(
-                    patch, _surface_terms(X[patch], Y[patch], False) @ fit_far[0])) > 0.5):
+            fit_far = nearest_surface(behind)
+            full = np.zeros(mask.shape, bool)
+            full[sj, si] = patch
+            if fit_far is not None and (hides is None or np.mean(hides(full, fit_far.at(X[patch], Y[patch]))) > 0.5):
                 fit = fit_far
-            elif fit_far is not None:   # not the terrain's shadow
-                whole = surface(rings[widths[0]])
-                one = whole is not None and whole[2]
-                alt = (surface(rings[widths[0]], True) if one else nearest_surface(
-                    rings, lambda cells, w: behind_patch(hg.grid, cells, patch, far_from, w, towards=False)))
-                if alt is not None:
-                    fit, quad = alt, one
-        c, r, _ = fit
-        hg.mean[patch] = _surface_terms(X[patch], Y[patch], quad) @ c
-        hg.var[patch] = float(np.var(r))
-        hg.count[patch] = 1
-        hg.filled[patch] = True
-        done |= patch
+            elif hides is not None:   # not the terrain's shadow (or no far side to tell)
+                quad = surface(whole_ring, True) if _encloses(X, Y, whole_ring, patch) else None
+                plane = surface(whole_ring)
+                if quad is not None and quad.one:
+                    fit = quad
+                elif plane is not None and plane.one:
+                    fit = plane
+                else:
+                    front = nearest_surface(lambda cells, w, widest: behind_patch(sub, cells, patch, far_from, w,
+                                                                                 towards=False))
+                    fit = front or fit
+        hg.mean[sj, si][patch] = fit.at(X[patch], Y[patch])
+        hg.var[sj, si][patch] = float(np.var(fit.residuals))
+        hg.count[sj, si][patch] = 1
+        hg.filled[sj, si][patch] = True
+        done[sj, si] |= patch
     return done
 
 
@@ -453,15 +499,27 @@ def _hidden_in(sc: o3d.t.geometry.RaycastingScene, cam: CameraModel, xy: np.ndar
     return sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < r - tol
 
 
+def terrain_hider(seen: HeightGrid, cam: CameraModel, blockers: list[tuple[np.ndarray, np.ndarray]] = (),
+                  tol_m: float | None = None):
+    """hides(cells (ny, nx) bool, z (K,) m) -> (K,) bool: terrain_hides over one ray-casting scene, built at the
+    first call and kept (plane_fill asks once a patch)."""
+    scene = []
+    X, Y = seen.grid.centres()
+    tol = 2.0 * seen.grid.cell if tol_m is None else tol_m
+
+    def hides(cells: np.ndarray, z: np.ndarray) -> np.ndarray:
+        if not scene:
+            scene.append(_blocker_scene(seen, blockers))
+        return _hidden_in(scene[0], cam, np.stack([X[cells], Y[cells]], 1), np.asarray(z, float), tol)
+    return hides
+
+
 def terrain_hides(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z: np.ndarray,
                   blockers: list[tuple[np.ndarray, np.ndarray]] = (), tol_m: float | None = None) -> np.ndarray:
     """(K,) bool: the surface of `seen` (and the blockers' triangles) lies across the camera's sight line to
     each of the `cells` (ny, nx bool, K of them) at height z (K,) m, more than tol_m (default 2 cells) before
     it: the terrain, not the machine, hides that ground."""
-    X, Y = seen.grid.centres()
-    tol = 2.0 * seen.grid.cell if tol_m is None else tol_m
-    return _hidden_in(_blocker_scene(seen, blockers), cam, np.stack([X[cells], Y[cells]], 1),
-                      np.asarray(z, float), tol)
+    return terrain_hider(seen, cam, blockers, tol_m)(cells, z)
 
 
 def shadow_ceiling(seen: HeightGrid, cells: np.ndarray, cam: CameraModel, z_top: np.ndarray,

@@ -29,7 +29,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAN
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
                                   isolated_spikes, path_stations, plane_fill, settle_blind_cells, shadow_ceiling,
-                                  smooth_joints, station_fallback, terrain_hides,
+                                  smooth_joints, station_fallback, terrain_hider,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
 from perception.volume import mean_variance
@@ -305,9 +305,8 @@ def occlusion(state: RunState) -> Occlusion:
     def ceiling(cells: np.ndarray, z_top: np.ndarray) -> np.ndarray:
         return shadow_ceiling(raw_ref, cells, cam_ref, z_top, ref_block, tol_m=BLOCKER_TOL_M)
 
-    def hides(cells: np.ndarray, z: np.ndarray) -> np.ndarray:
-        # the terrain alone (blockers' first entry): where the machine hid a patch, the ground before it is ground
-        return terrain_hides(raw_ref, cells, cam_ref, z, ref_block[:1], tol_m=BLOCKER_TOL_M)
+    # the terrain alone (blockers' first entry): where the machine hid a patch, the ground before it is ground
+    hides = terrain_hider(raw_ref, cam_ref, ref_block[:1], tol_m=BLOCKER_TOL_M)
     dig_caps = sorted(caps.digs, key=lambda c: c.index)
     swept_envs = {c.index: sweep.of(c.index) if sweep is not None else (None,) * 4 for c in dig_caps}
 
@@ -625,11 +624,11 @@ def _carry_reference(ref: HeightGrid, roi: np.ndarray, digs: dict[int, Occlusion
 
 def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceiling, cam: CameraModel,
                  hides=None) -> None:
-    """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust plane
-    through the ground around them (the far side alone where the terrain hid them, hides(cells, z) -> bool;
-    perception.occlusion.plane_fill), but never above the sight line over what hid them (ceiling(cells, z) ->
-    the highest hidden ground: behind a step the plane of both levels would stand too high) where the camera
-    would have sampled them at the plane's height (PLANE)."""
+    """Reference cells no view ever showed before the bucket touched them: the undisturbed ground's robust surface
+    through the ground around them (the far side's plane where the terrain hid them, hides(cells, z) -> bool; a
+    quadric or the near side's plane where it did not: perception.occlusion.plane_fill), but never above the
+    sight line over what hid them (ceiling(cells, z) -> the highest hidden ground: behind a step the plane of
+    both levels would stand too high) where the camera would have sampled them at the plane's height (PLANE)."""
     known = ref.known & ~np.isin(ref_labels, (UNKNOWN,)) | (ref.known & ~roi)
     patch = roi & (ref_labels == UNKNOWN)
     done = plane_fill(ref, patch, known, far_from=cam.origin[:2], hides=hides)

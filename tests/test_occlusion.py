@@ -597,15 +597,16 @@ def test_the_ground_behind_a_raised_layers_step_takes_the_plane_of_the_ground_be
     occ_stage._plane_cells(ref, labels, roi, None, cam,
                            lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
     assert np.abs(ref.mean[patch] - z[patch]).max() < 0.01
-    # what the fit took: ground beyond the shadow, none of the layer's top
+    # the ground behind the shadow along the sight lines is the base, none of the layer's top
     beyond = behind_patch(g, ~shadow & ~patch, patch, origin[:2], 0.3)
     assert beyond.sum() > 50 and (z[beyond] < -0.35).all()
 
 
 def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest_it():
-    """Held-out 5D layout e: a 3-cell strip of base ground between two raised layers 0.25 m apart, hidden
-    behind the far layer's step. The 0.3 m ring behind it held the near layer's top too, and its plane through
-    both levels read 61 mm low; with every ring taken as one surface (no step test) it reads ~90 mm low here."""
+    """Held-out 5D layout e: a 3-cell strip of base ground between two raised layers 0.25 m apart, in the
+    shadow of the camera-side layer's step. The 0.3 m ring behind it held the other layer's top too, and its
+    plane through both levels read 61 mm low; with every ring taken as one surface (no step test) it reads ~90 mm
+    low here."""
     from perception.heightmap import HeightGrid
     from perception.occlusion import terrain_hides
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
@@ -627,7 +628,7 @@ def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest
 def test_a_noisy_capture_is_no_step_and_keeps_the_whole_ring():
     """One stereo frame at 0.2 px of disparity noise reads ~20 mm rms per cell (a sweep's tiny run): no ring is
     within ONE_SURFACE_M of a plane, yet there is no step. Judged by that alone, the fit narrowed to a ring
-    of 12 cells, whose plane extrapolated -68 mm over the patch (-1.5 L of a 0.022 m³ dig). The ring's own
+    of 12 cells, whose plane extrapolated -68 mm over the patch (the dig's error -1.5 -> -2.9 L). The ring's own
     cell-to-cell noise (cell_noise) tells noise from a step."""
     from perception.heightmap import HeightGrid
     from perception.occlusion import cell_noise, terrain_hides
@@ -645,6 +646,65 @@ def test_a_noisy_capture_is_no_step_and_keeps_the_whole_ring():
     occ_stage._plane_cells(ref, np.where(patch, UNKNOWN, 0), np.ones(patch.shape, bool), None, cam,
                            lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
     assert np.abs(ref.mean[patch] - true[patch]).max() < 0.006     # the 0.3 m ring's mean of ~1000 cells
+
+
+def test_a_dropout_strip_at_the_foot_of_a_raised_face_takes_the_level_in_front_of_it():
+    """A strip the camera did not see at the foot of a raised layer's face, on its side: the terrain does not
+    hide it, and its ring holds both levels (a step). The ground in front of it goes on under it; the layer's
+    top behind it would put it 0.2 m high."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(0.8, 2.8, -0.6, 0.6, 0.02)
+    X, Y = g.centres()
+    z = -0.4 + 0.004 * np.sin(5 * X) * np.cos(4 * Y)
+    z = np.where((X > 1.95) & (np.abs(Y) < 0.4), z + 0.2, z)
+    origin = np.array([0.5, 0.0, 0.9])
+    cam = CameraModel(origin, optical_frame(origin, np.array([2.0, 0.0, -0.4]), 0.0), K, 640, 360)
+    patch = (X > 1.87) & (X < 1.95) & (np.abs(Y) < 0.2)
+    raw = HeightGrid(g, np.where(patch, np.nan, z), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    assert not terrain_hides(raw, patch, cam, z[patch], tol_m=0.08).any()
+    ref = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+    occ_stage._plane_cells(ref, np.where(patch, UNKNOWN, 0), np.ones(patch.shape, bool), None, cam,
+                           lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08))
+    assert np.abs(ref.mean[patch] - z[patch]).max() < 0.005
+
+
+def test_a_patch_fit_never_extrapolates_from_a_ring_on_one_side_or_on_one_line():
+    """A quadric through a ring on one side of a patch (the region's edge beyond it) extrapolates without bound
+    (234 mm over flat ground): it is taken only where the ring encloses the patch. A ring on one line tells no
+    slope across it: its plane is its median (a minimum-norm fit in absolute coordinates invented 160 mm)."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import plane_fill
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(0.0, 1.0, 0.0, 1.0, 0.02)
+    X, Y = g.centres()
+    z = -0.4 + np.random.default_rng(0).normal(0, 0.003, X.shape)
+    patch = Y < 0.9
+    origin = np.array([0.5, -3.0, 1.0])
+    cam = CameraModel(origin, optical_frame(origin, np.array([0.5, 0.5, -0.4]), 0.0), K, 640, 360)
+    hg = HeightGrid(g, np.where(patch, np.nan, z), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    assert plane_fill(hg, patch, ~patch, far_from=cam.origin[:2], hides=lambda c, zz: np.zeros(int(c.sum()), bool))[
+        patch].all()
+    assert np.abs(hg.mean[patch] + 0.4).max() < 0.005
+    g = Grid.covering(0.0, 1.0, 1.0, 2.0, 0.02)
+    _, Y = g.centres()
+    patch = Y < 1.99
+    hg = HeightGrid(g, np.where(patch, np.nan, -0.4), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    plane_fill(hg, patch, ~patch)
+    assert np.abs(hg.mean[patch] + 0.4).max() < 1e-9
+
+
+def test_cell_noise_is_the_noise_not_the_slope_nor_a_step():
+    from perception.occlusion import cell_noise
+    g = Grid.covering(0.0, 1.0, 0.0, 1.0, 0.02)
+    X, Y = g.centres()
+    everywhere = np.ones(X.shape, bool)
+    assert cell_noise(1.0 * X - 0.5 * Y, everywhere) < 1e-9        # a steady slope differs steadily
+    noisy = 0.3 * X + np.random.default_rng(5).normal(0.0, 0.004, X.shape)
+    assert cell_noise(noisy, everywhere) == pytest.approx(0.004, rel=0.1)
+    assert cell_noise(noisy + np.where(X > 0.5, 0.2, 0.0), everywhere) == pytest.approx(0.004, rel=0.15)
+    assert cell_noise(noisy, np.zeros(X.shape, bool)) == 0.0
 
 
 def test_a_cells_footprint_in_the_image_is_its_projected_area():

@@ -435,10 +435,11 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
                 return None
             return _robust_surface(X[cells], Y[cells], z[cells], quadratic, cell_noise(z, cells))
 
+        rings = [binary_dilation(patch, iterations=max(int(round(w / g.cell)), 1)) & kn & ~patch for w in widths]
+
         def nearest_surface(side=None) -> _Surface | None:
             last = None
-            for n_w, w in enumerate(widths):
-                ring = binary_dilation(patch, iterations=max(int(round(w / g.cell)), 1)) & kn & ~patch
+            for n_w, (w, ring) in enumerate(zip(widths, rings)):
                 fit = surface(ring if side is None else side(ring, w, n_w == 0),
                               least=10 if n_w == 0 else NARROW_RING_CELLS)
                 if fit is not None:
@@ -446,7 +447,7 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
                         return fit
                     last = fit
             return last
-        whole_ring = binary_dilation(patch, iterations=max(int(round(widths[0] / g.cell)), 1)) & kn & ~patch
+        whole_ring = rings[0]
         fit = nearest_surface()
         if fit is None:
             continue

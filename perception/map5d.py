@@ -72,6 +72,13 @@ MIN_SEGMENT_AREA_M2 = 0.1
 MIN_ALONE_WIDTH_M = 0.2
 INTENSITY_ONLY = ("intensity",)
 FUSED = ("intensity", "force", "depth", "cnn")
+# Splitting a segment by its digs' force indices (split_by_force): two groups of digs split it where their indices
+# lie this share of the two materials' table gap apart at least (indices either side of the midpoint but close
+# together are one material's scatter, not two materials)
+SPLIT_GAP_SHARE = 0.5
+# ... and the undug rest joins the group whose material its own intensity and CNN make this many times likelier
+# than any other group's (join_remainders); nothing tells them apart (no CNN): it stays a segment of its own
+JOIN_LIKELIHOOD_RATIO = 3.0
 
 
 @dataclass
@@ -708,6 +715,23 @@ def _weighted_median(ai: np.ndarray, w: np.ndarray) -> float:
     return float(v[k])
 
 
+def dig_owned(labels: np.ndarray, force: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: the dug cells (finite force, N) of a segment that holds most of their dig's cells.
+
+    A dig is told by its index (its cells share it); the unlabelled cells (-1) vote too, so a dig lying mostly
+    outside every segment belongs to none. Two digs of bit-equal indices count as one."""
+    lab = np.asarray(labels)
+    K = int(lab.max()) + 1 if (lab >= 0).any() else 0
+    own = np.zeros(lab.shape, bool)
+    on = np.isfinite(force) & (lab >= -1)
+    if on.any() and K:
+        vals, inv = np.unique(force[on], return_inverse=True)
+        voter = lab[on] + 1
+        n = np.bincount(voter * len(vals) + inv, minlength=(K + 1) * len(vals)).reshape(K + 1, len(vals))
+        own[on] = (np.argmax(n, axis=0)[inv] == voter) & (voter > 0)
+    return own
+
+
 def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = None,
                      class_names: tuple[str, ...] | None = None,
                      trim_slope: float | None = LAYER_EDGE_SLOPE,
@@ -743,18 +767,11 @@ def segment_features(g: Grid5D, labels: np.ndarray, reference_z: float | None = 
     edge = edge_cells(g, trim_slope)
     # each dig's cells hold its own force index: a dig belongs to the segment that holds most of its cells, so
     # that the few edge cells it swept in a neighbour give that neighbour no index and no depth
-    # (the unlabelled cells, -1, vote too: a dig lying mostly outside every segment belongs to none; a dig is
-    # told by its index, so two digs of bit-equal indices would count as one)
+    # (dig_owned)
     fl = L["force_index"] if force is None else np.asarray(force, float)
     if fl.shape != g.shape:
         raise ValueError(f"force: shape {fl.shape} does not match the grid {g.shape}")
-    own = np.zeros(g.shape, bool)
-    on = np.isfinite(fl) & (lab >= -1)
-    if on.any() and K:
-        vals, inv = np.unique(fl[on], return_inverse=True)
-        voter = lab[on] + 1
-        n = np.bincount(voter * len(vals) + inv, minlength=(K + 1) * len(vals)).reshape(K + 1, len(vals))
-        own[on] = (np.argmax(n, axis=0)[inv] == voter) & (voter > 0)
+    own = dig_owned(lab, fl)
     for k in range(K):
         m = lab == k
         out["cells"][k] = int(m.sum())
@@ -879,3 +896,85 @@ def classify_segments(features: dict[str, np.ndarray], table: dict[str, dict], u
     post = np.exp(ll - ll.max(axis=1, keepdims=True)) if len(ll) else ll
     post = post / post.sum(axis=1, keepdims=True) if len(ll) else post
     return [names[k] for k in np.argmax(ll, axis=1)], post
+
+
+# ------------------------------------------------------------------------------------ splitting by the force index
+
+def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict],
+                   force: np.ndarray | None = None) -> tuple[np.ndarray, dict[int, tuple[int | None, list[int]]]]:
+    """Segments whose digs' force indices read different materials, split: labels and, per split segment,
+    (the label of its undug rest or None, the labels of its dig groups).
+
+    The intensity segmentation makes one segment of level grounds of one reflectivity (Table 3's sand+soil
+    mixture and natural ground 2 both reflect 27); the paper's case for the force index is that it tells them
+    apart. Each dig a segment owns (dig_owned) is classified by the segment's intensity and the dig's index
+    (N, the (ny, nx) layer `force`, default g's); digs of one material make a group. Where two groups or more
+    result, each pair's median indices SPLIT_GAP_SHARE of their materials' table gap apart at least, each group's
+    cells become a segment and the segment's undug rest another (join_remainders may rejoin it). A dig's cells
+    are where the map knows the material; the boundary between the grounds across undug cells it does not."""
+    lab = np.asarray(labels).copy()
+    fl = g.layers["force_index"] if force is None else np.asarray(force, float)
+    if lab.shape != g.shape or fl.shape != g.shape:
+        raise ValueError(f"labels, force: shapes {lab.shape}, {fl.shape} do not match the grid {g.shape}")
+    K = int(lab.max()) + 1 if (lab >= 0).any() else 0
+    if K == 0:
+        return lab, []
+    own = dig_owned(lab, fl)
+    feats = segment_features(g, lab, force=fl, trim_slope=LAYER_EDGE_SLOPE)
+    stated = {n: _interval(f["force_index_n"]) for n, f in table.items() if f.get("force_index_n") is not None}
+    nxt, split = K, []
+    for k in range(K):
+        mk = (lab == k) & own
+        digs = np.unique(fl[mk])
+        if len(digs) < 2 or not math.isfinite(feats["intensity_mean"][k]):
+            continue
+        names, _ = classify_segments({"intensity_mean": np.full(len(digs), feats["intensity_mean"][k]),
+                                      "force_index_n": digs}, table, ("intensity", "force"))
+        groups: dict[str, np.ndarray] = {}
+        for n in dict.fromkeys(names):
+            groups[n] = digs[np.array(names) == n]
+        if len(groups) < 2 or not all(n in stated for n in groups):
+            continue
+        med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
+        gn = list(groups)
+        apart = all(abs(med[a] - med[b]) >= SPLIT_GAP_SHARE * abs(np.mean(stated[a]) - np.mean(stated[b]))
+                    for i, a in enumerate(gn) for b in gn[i + 1:])
+        if not apart:
+            continue
+        parts = []
+        for n in gn:
+            lab[mk & np.isin(fl, groups[n])] = nxt
+            parts.append(nxt)
+            nxt += 1
+        split.append(((k if (lab == k).any() else None), parts))
+    return _relabel(lab, split)
+
+
+def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:
+    """Labels renumbered densely (_dense) and the split list's labels with them."""
+    new = _dense(lab)
+    to = {int(o): int(n) for o, n in zip(lab[lab >= 0], new[lab >= 0])}
+    return new, [((to[r] if r is not None else None), [to[q] for q in p]) for r, p in split]
+
+
+def join_remainders(labels: np.ndarray, split: list[tuple[int | None, list[int]]],
+                    features: dict[str, np.ndarray], group_material: list[str],
+                    table: dict[str, dict]) -> tuple[np.ndarray, dict[int, int]]:
+    """Labels with each split segment's undug rest joined to the dig group whose material (group_material, by
+    label) its own intensity and CNN (features, by label) make JOIN_LIKELIHOOD_RATIO times likelier than any
+    other group's, and new label -> the old label whose CNN reading it keeps (the rest's: the larger ground)."""
+    lab = np.asarray(labels).copy()
+    names = list(table)
+    ll = segment_log_likelihood(features, table, ("intensity", "cnn")) if len(features["cells"]) else None
+    for rest, parts in split:
+        if rest is None or ll is None:
+            continue
+        cand = {group_material[q]: q for q in parts}
+        score = sorted(((ll[rest, names.index(n)], q) for n, q in cand.items() if n in names), reverse=True)
+        if len(score) >= 2 and score[0][0] - score[1][0] >= math.log(JOIN_LIKELIHOOD_RATIO):
+            lab[lab == score[0][1]] = rest
+    new = _dense(lab)
+    keep = {}
+    for o in np.unique(lab[lab >= 0]):
+        keep[int(new[lab == o][0])] = int(o)
+    return new, keep

@@ -282,13 +282,9 @@ def _fill_unseen(state: RunState, ref, build) -> int:
     return filled
 
 
-def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
-    """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
-    are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`."""
-    # segmented on its own force layer: none before the digs (a dug cell never breaks a layer edge, which is meant
-    # for a pit's walls; the final map's cells made a dig at a patch's rim unbreak the edge in the reference);
-    # with no reference, `ref` is `g`, whose pits hold their force index
-    labels = m5.segment_intensity(ref)
+def _features(ref, g, labels: np.ndarray, cnn: list) -> dict:
+    """Per segment of `labels`: the features (perception.map5d.segment_features) on the reference's intensity,
+    the force index and dig depth from `g`, and the CNN readings `cnn` (class, confidence) by label."""
     # the force index, the median over the dug cells, comes with the features: from g's force layer
     feats = m5.segment_features(ref, labels, force=g.layers["force_index"])
     K = len(feats["cells"])
@@ -302,12 +298,40 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
         if np.isfinite(r).any() and np.isfinite(e).any():
             depth[k] = float(np.nanmedian(r) - np.nanmin(e))
     feats["depth_m"] = depth
-    cnn = _segment_cnn(state, g, labels, K)
     feats["cnn_name"] = np.array([c[0] or "" for c in cnn], dtype=object)
     feats["cnn_confidence"] = np.array([np.nan if c[1] is None else c[1] for c in cnn])
+    return feats
+
+
+def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], list[str]]:
+    """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
+    are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`; a
+    segment whose digs' force indices read different materials split by them (perception.map5d.split_by_force),
+    its undug rest rejoining the group its own intensity and CNN favour (join_remainders)."""
+    # segmented on its own force layer: none before the digs (a dug cell never breaks a layer edge, which is meant
+    # for a pit's walls; the final map's cells made a dig at a patch's rim unbreak the edge in the reference);
+    # with no reference, `ref` is `g`, whose pits hold their force index
     table = _table(state)
-    by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
+    labels, split = m5.split_by_force(ref, m5.segment_intensity(ref), table, force=g.layers["force_index"])
+    cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
+    feats = _features(ref, g, labels, cnn)
     by_f, post = m5.classify_segments(feats, table, m5.FUSED)
+    notes = []
+    if split:
+        pieces, pieces_f, pieces_mat = labels, feats["force_index_n"], by_f
+        labels, keep = m5.join_remainders(labels, split, feats, by_f, table)
+        cnn = [cnn[keep[k]] for k in range(len(keep))]
+        feats = _features(ref, g, labels, cnn)
+        by_f, post = m5.classify_segments(feats, table, m5.FUSED)
+        to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
+        for rest, parts in split:
+            digs = ", ".join(f"map_segment_{to[q]} {pieces_mat[q]} at {pieces_f[q]:.0f} N" for q in parts)
+            end = ("no undug rest" if rest is None else f"its undug rest, map_segment_{to[rest]}, " +
+                   ("joined the dig group its CNN reading favours" if to[rest] in {to[q] for q in parts}
+                    else "stands alone (nothing tells which of them it is)"))
+            notes.append(f"one segment of one intensity held digs of different force indices: {digs}; {end}")
+    by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
+    K = len(feats["cells"])
     names = list(table)
 
     def num(v):
@@ -317,7 +341,7 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D]]:
                       num(feats["force_index_n"][k]), num(feats["depth_m"][k]), cnn[k][0], num(cnn[k][1]),
                       by_i[k], by_f[k], {n: round(float(p), 4) for n, p in zip(names, post[k])})
             for k in range(K)]
-    return labels, segs
+    return labels, segs, notes
 
 
 def map5d(state: RunState) -> Map5D:
@@ -353,8 +377,8 @@ def map5d(state: RunState) -> Map5D:
     if n_ref:
         _fill_unseen(state, ref, lambda t0: _build(box, cfg.map5d_cell, scans, extr, t0, cfg.map5d_window_s,
                                                    ref_range, keep))
-    labels, segs = _segments(state, g, ref if n_ref else g)
-    return Map5D(g, labels, segs, forces, n, n_ref, cov)
+    labels, segs, splits = _segments(state, g, ref if n_ref else g)
+    return Map5D(g, labels, segs, forces, n, n_ref, cov, splits=splits)
 
 
 def write_map5d(state: RunState) -> list[Path] | None:

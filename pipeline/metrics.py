@@ -165,6 +165,8 @@ def map5d_metrics(state: RunState) -> dict | None:
         out["segments"].append(row)
     if truth is not None and mp.segments:
         out["accuracy"] = {k: v / len(mp.segments) for k, v in hits.items()}
+    if mp.splits:
+        out["splits"] = list(mp.splits)
     if mp.note:
         out["note"] = mp.note
     return out

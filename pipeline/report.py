@@ -126,6 +126,7 @@ def map5d_rows(state: RunState) -> list[str]:
         n = len(mp.segments)
         lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
                   "the fused layers (intensity, force index, depth, CNN)."]
+    lines += [""] + [f"Split by the force index: {n}." for n in mp.splits] if mp.splits else []
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
     fd = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
     lines += ["", "Force index: the paper's net force at the contact point (the lowest tip point; the map's layer), "

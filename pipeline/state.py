@@ -381,6 +381,7 @@ class Map5D:
     note: str | None = None
     las: Path | None = None
     ply: Path | None = None
+    splits: list[str] = field(default_factory=list)   # segments the digs' force indices split, in words
 
 
 @dataclass

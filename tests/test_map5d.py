@@ -791,3 +791,75 @@ def test_a_digs_edge_cells_in_a_neighbouring_segment_give_it_no_force_index_or_d
     g.layers["elevation"][other] = 0.0
     f = M.segment_features(g, labels, reference_z=0.0)
     assert np.isnan(f["force_index_n"][0]) and f["depth_m"][0] == pytest.approx(0.0)
+
+
+# Held-out 5D layout f: a level natural ground 2 patch inside a sand+soil mixture base, both reflecting 27, one dig
+# in each (the twin: 2216 N and 1395 N). The intensity made one segment of them, and its force index was the
+# median over both digs' cells.
+LEVEL_NG2 = [("natural_ground_2", 27, (1.13, 1.68, 0.93, 1.53), False)]
+NG2_DIG, BASE_DIG = (1.2, 1.6, 1.0, 1.45), (2.9, 3.4, 0.3, 0.7)
+
+
+def level_ng2_map(force_ng2=2216.0, force_base=1395.0, seed=4):
+    g = build_small(seed=seed, layout=LEVEL_NG2, base=27.0)
+    X, Y = g.grid.centres()
+    boxes = []
+    for (x0, x1, y0, y1), f in ((NG2_DIG, force_ng2), (BASE_DIG, force_base)):
+        cut = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+        M.assign_force_index(g, cut, f)
+        boxes.append(cut)
+    return g, boxes
+
+
+def test_digs_whose_force_indices_read_two_materials_split_a_segment_of_one_intensity():
+    """split_by_force makes each dig's cells a segment and the undug rest another; the rest rejoins the group its
+    CNN reading favours (join_remainders), and with no CNN it stays apart: nothing tells which ground it is."""
+    g, (ng2, base) = level_ng2_map()
+    labels0 = M.segment_intensity(g)
+    assert labels0.max() + 1 == 1                      # the defect: one segment of two materials
+    f0 = M.segment_features(g, labels0)
+    assert f0["force_index_n"][0] == pytest.approx(1805.5)   # 25 cells each: a median of neither dig
+    labels, split = M.split_by_force(g, labels0, TABLE)
+    assert labels.max() + 1 == 3 and len(split) == 1
+    rest, parts = split[0]
+    assert {int(np.unique(labels[ng2])[0]), int(np.unique(labels[base])[0])} == set(parts)
+    assert len(np.unique(labels[ng2])) == 1 and len(np.unique(labels[base])) == 1
+    assert not np.isin(labels[~(ng2 | base) & (labels0 >= 0)], parts).any() and rest not in parts
+    f = M.segment_features(g, labels)
+    by_f, _ = M.classify_segments(f, TABLE)
+    assert by_f[labels[ng2][0]] == "natural_ground_2" and by_f[labels[base][0]] == "sand_soil_mixture"
+    # the rest's own ground, read by the CNN as the mixture: it joins the mixture's dig
+    f["cnn_name"] = np.array(["sand_soil_mixture" if k == rest else "" for k in range(3)], dtype=object)
+    f["cnn_confidence"] = np.array([0.9 if k == rest else np.nan for k in range(3)])
+    table = {k: {"cnn_class": k, **v} for k, v in TABLE.items()}   # a material is its own CNN class
+    assert M.join_remainders(labels, split, f, by_f, TABLE)[0].max() + 1 == 3   # a table of no CNN classes
+    joined, keep = M.join_remainders(labels, split, f, by_f, table)
+    assert joined.max() + 1 == 2
+    assert (joined[base] == joined[~ng2 & (labels0 >= 0)][0]).all() and (joined[ng2] != joined[base][0]).all()
+    assert keep[int(joined[base][0])] == rest
+    fj = M.segment_features(g, joined)
+    assert fj["force_index_n"][joined[base][0]] == 1395.0 and fj["force_index_n"][joined[ng2][0]] == 2216.0
+    # no CNN: the rest stays a segment of its own
+    f["cnn_name"] = np.array([""] * 3, dtype=object)
+    assert M.join_remainders(labels, split, f, by_f, table)[0].max() + 1 == 3
+
+
+@pytest.mark.parametrize("forces", [(2110.0, 2140.0), (1900.0, 1950.0)])
+def test_digs_of_one_material_never_split_its_segment(forces):
+    """Indices either side of the mixture/natural ground 2 midpoint (2125 N) but 30 N apart (under half their
+    table gap), or both reading one material: one segment."""
+    g, _ = level_ng2_map(*forces)
+    labels0 = M.segment_intensity(g)
+    labels, split = M.split_by_force(g, labels0, TABLE)
+    assert split == [] and np.array_equal(labels, labels0)
+
+
+def test_a_reflectivity_of_its_own_decides_over_the_force_index():
+    """Natural ground 1 (35, unique in the table) dug shallow and deep, 1900 N and 3200 N: the intensity tells the
+    material, both digs read natural ground 1, no split."""
+    g = build_small(seed=4, layout=[("natural_ground_1", 35, (1.13, 1.68, 0.93, 1.53), False)], base=35.0)
+    X, _ = g.grid.centres()
+    M.assign_force_index(g, X < 1.2, 1900.0)
+    M.assign_force_index(g, X > 3.2, 3200.0)
+    labels0 = M.segment_intensity(g)
+    assert M.split_by_force(g, labels0, TABLE)[1] == []

@@ -195,3 +195,32 @@ def test_an_unreadable_lidar_is_a_one_line_note_naming_the_file_and_topic(tmp_pa
     w.close()
     with pytest.raises(RecordingError, match=f"{path.name}: {LIDAR_POINTS} at [0-9.]+ s: .*'intensity'"):
         _scans(RunState(path))
+
+
+def test_a_level_ground_of_the_same_reflectivity_is_found_by_its_digs_force_index(tmp_path):
+    """Natural ground 2 level inside a sand+soil mixture base (both reflect 27, no step between them), one dig in
+    each: the intensity makes one segment of both (before: one segment, the mixture, at the base dig's index),
+    and the digs' force indices split it. Natural ground 2 is a segment of its own, at its dig's index, and the
+    base keeps the mixture's dig."""
+    from pipeline.metrics import metrics_dict
+    from pipeline.monitor import run_pipeline
+    from sim import load_scenario, simulate
+    sc = {"name": "level_ng2_in_mixture", "seed": 71,
+          "terrain": {"material": "sand_soil_mixture",
+                      "segments": [{"material": "natural_ground_2", "x": [1.70, 2.30], "y": [-0.20, 0.40]}]},
+          "digs": [{"x": 2.20, "y": 0.10, "depth": 0.078, "drag_length": 0.30},
+                   {"x": 2.20, "y": -0.75, "depth": 0.07, "drag_length": 0.30}],
+          "dump": {"x": 0.3, "y": -1.9}, "sensors": {"bucket_cam": {"enabled": False}}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(sc))
+    simulate(load_scenario(tmp_path / "s.yaml"), tmp_path / "run", progress=False)
+    st = run_pipeline(tmp_path / "run" / "recording.mcap", tmp_path / "run" / "truth.json", out=tmp_path / "mon")
+    m = metrics_dict(st)
+    segs = m["map5d"]["segments"]
+    assert all(s["correct"] for s in segs), [(s["material_estimate"], s["material_truth"]) for s in segs]
+    by = {s["material_truth"]: s for s in segs}
+    assert set(by) == {"natural_ground_2", "sand_soil_mixture"}
+    f = [d["force_index_n"] for d in m["digs"]]
+    assert by["natural_ground_2"]["force_index_n"] == pytest.approx(f[0])
+    assert by["sand_soil_mixture"]["force_index_n"] == pytest.approx(f[1])
+    assert len(m["map5d"]["splits"]) == 1 and "natural_ground_2" in m["map5d"]["splits"][0]
+    assert "Split by the force index" in (tmp_path / "mon" / "report.md").read_text()

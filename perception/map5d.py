@@ -76,8 +76,14 @@ FUSED = ("intensity", "force", "depth", "cnn")
 # lie this share of the two materials' table gap apart at least (indices either side of the midpoint but close
 # together are one material's scatter, not two materials)
 SPLIT_GAP_SHARE = 0.5
+# ... each dig's material as many times likelier than any other's at least, from the segment's intensity, the
+# dig's index and the CNN on its ground (the index alone never is between the mixture and natural ground 2: with
+# SIGMA_FORCE_N a dig at one's table value is 1.5 times likelier that one; a held-out mixture dug 0.1 m deep read
+# 3867 N, nearer natural ground 2's) ...
+SURE_LIKELIHOOD_RATIO = 3.0
 # ... and the undug rest joins the group whose material its own intensity and CNN make this many times likelier
-# than any other group's (join_remainders); nothing tells them apart (no CNN): it stays a segment of its own
+# than any other group's (join_remainders); where nothing tells (no CNN), each of its cells takes the group of the
+# dug cell nearest it: grounds come in patches
 JOIN_LIKELIHOOD_RATIO = 3.0
 
 
@@ -900,46 +906,66 @@ def classify_segments(features: dict[str, np.ndarray], table: dict[str, dict], u
 
 # ------------------------------------------------------------------------------------ splitting by the force index
 
-def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict],
-                   force: np.ndarray | None = None) -> tuple[np.ndarray, dict[int, tuple[int | None, list[int]]]]:
-    """Segments whose digs' force indices read different materials, split: labels and, per split segment,
-    (the label of its undug rest or None, the labels of its dig groups).
+def segment_digs(labels: np.ndarray, force: np.ndarray) -> dict[int, np.ndarray]:
+    """Per segment holding two digs or more: the force indices (N) of the digs it owns (dig_owned), sorted."""
+    lab = np.asarray(labels)
+    own = dig_owned(lab, force)
+    out = {}
+    for k in np.unique(lab[own]):
+        v = np.unique(force[own & (lab == k)])
+        if len(v) >= 2:
+            out[int(k)] = v
+    return out
+
+
+def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force: np.ndarray | None = None,
+                   dig_cnn: dict[float, tuple[str, float]] | None = None
+                   ) -> tuple[np.ndarray, list[tuple[int | None, list[int]]]]:
+    """Segments whose digs read different materials, split: labels and, per split segment, (the label of its
+    undug rest or None, the labels of its dig groups).
 
     The intensity segmentation makes one segment of level grounds of one reflectivity (Table 3's sand+soil
     mixture and natural ground 2 both reflect 27); the paper's case for the force index is that it tells them
-    apart. Each dig a segment owns (dig_owned) is classified by the segment's intensity and the dig's index
-    (N, the (ny, nx) layer `force`, default g's); digs of one material make a group. Where two groups or more
-    result, each pair's median indices SPLIT_GAP_SHARE of their materials' table gap apart at least, each group's
-    cells become a segment and the segment's undug rest another (join_remainders may rejoin it). A dig's cells
-    are where the map knows the material; the boundary between the grounds across undug cells it does not."""
+    apart. Each dig a segment owns (segment_digs) is classified by the segment's intensity, the dig's index (N,
+    the (ny, nx) layer `force`, default g's) and, where dig_cnn gives one (a dig's index -> the CNN's class and
+    confidence on the ground it dug), the CNN's reading of its ground: one material's index moves by hundreds of
+    N with the dig's depth and reach, so the index alone may put two grounds' digs on the same side of their
+    table values. Digs of one material make a group. Where two groups or more result, each pair's median
+    indices SPLIT_GAP_SHARE of their materials' table gap apart at least, each group's cells become a segment
+    and the segment's undug rest another (join_remainders may rejoin it). A dig's cells are where the map knows
+    the material; the boundary between the grounds across undug cells it does not."""
     lab = np.asarray(labels).copy()
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
         raise ValueError(f"labels, force: shapes {lab.shape}, {fl.shape} do not match the grid {g.shape}")
-    K = int(lab.max()) + 1 if (lab >= 0).any() else 0
-    if K == 0:
+    many = segment_digs(lab, fl)
+    if not many:
         return lab, []
     own = dig_owned(lab, fl)
-    feats = segment_features(g, lab, force=fl, trim_slope=LAYER_EDGE_SLOPE)
+    feats = segment_features(g, lab, force=fl)
     stated = {n: _interval(f["force_index_n"]) for n, f in table.items() if f.get("force_index_n") is not None}
-    nxt, split = K, []
-    for k in range(K):
-        mk = (lab == k) & own
-        digs = np.unique(fl[mk])
-        if len(digs) < 2 or not math.isfinite(feats["intensity_mean"][k]):
+    nxt, split = int(lab.max()) + 1, []
+    for k, digs in many.items():
+        if not math.isfinite(feats["intensity_mean"][k]):
             continue
-        names, _ = classify_segments({"intensity_mean": np.full(len(digs), feats["intensity_mean"][k]),
-                                      "force_index_n": digs}, table, ("intensity", "force"))
-        groups: dict[str, np.ndarray] = {}
-        for n in dict.fromkeys(names):
-            groups[n] = digs[np.array(names) == n]
+        cnn = [(dig_cnn or {}).get(float(v), ("", math.nan)) for v in digs]
+        ll = segment_log_likelihood({"intensity_mean": np.full(len(digs), feats["intensity_mean"][k]),
+                                     "force_index_n": digs,
+                                     "cnn_name": np.array([c[0] or "" for c in cnn], dtype=object),
+                                     "cnn_confidence": np.array([c[1] for c in cnn], float)},
+                                    table, ("intensity", "force", "cnn"))
+        top = np.sort(ll, axis=1)
+        sure = top[:, -1] - top[:, -2] >= math.log(SURE_LIKELIHOOD_RATIO) if ll.shape[1] > 1 else \
+            np.ones(len(digs), bool)
+        names = np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object)
+        groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
         if len(groups) < 2 or not all(n in stated for n in groups):
             continue
+        mk = (lab == k) & own
         med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
         gn = list(groups)
-        apart = all(abs(med[a] - med[b]) >= SPLIT_GAP_SHARE * abs(np.mean(stated[a]) - np.mean(stated[b]))
-                    for i, a in enumerate(gn) for b in gn[i + 1:])
-        if not apart:
+        if not all(abs(med[a] - med[b]) >= SPLIT_GAP_SHARE * abs(np.mean(stated[a]) - np.mean(stated[b]))
+                   for i, a in enumerate(gn) for b in gn[i + 1:]):
             continue
         parts = []
         for n in gn:
@@ -960,19 +986,27 @@ def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:
 def join_remainders(labels: np.ndarray, split: list[tuple[int | None, list[int]]],
                     features: dict[str, np.ndarray], group_material: list[str],
                     table: dict[str, dict]) -> tuple[np.ndarray, dict[int, int]]:
-    """Labels with each split segment's undug rest joined to the dig group whose material (group_material, by
-    label) its own intensity and CNN (features, by label) make JOIN_LIKELIHOOD_RATIO times likelier than any
-    other group's, and new label -> the old label whose CNN reading it keeps (the rest's: the larger ground)."""
+    """Labels with each split segment's undug rest joined to its dig groups, and new label -> the old label whose
+    CNN reading it keeps. The rest joins whole the group whose material (group_material, by label) its own
+    intensity and CNN (features, by label) make JOIN_LIKELIHOOD_RATIO times likelier than any other group's (it
+    keeps the rest's reading: the larger ground); where they do not, each of its cells joins the group of the dug
+    cell nearest it (each group keeps its own reading)."""
     lab = np.asarray(labels).copy()
     names = list(table)
     ll = segment_log_likelihood(features, table, ("intensity", "cnn")) if len(features["cells"]) else None
     for rest, parts in split:
-        if rest is None or ll is None:
+        if rest is None:
             continue
-        cand = {group_material[q]: q for q in parts}
-        score = sorted(((ll[rest, names.index(n)], q) for n, q in cand.items() if n in names), reverse=True)
+        # each group is one material (split_by_force)
+        score = sorted(((ll[rest, names.index(group_material[q])], q) for q in parts
+                        if group_material[q] in names), reverse=True) if ll is not None else []
         if len(score) >= 2 and score[0][0] - score[1][0] >= math.log(JOIN_LIKELIHOOD_RATIO):
             lab[lab == score[0][1]] = rest
+            continue
+        dug = np.isin(lab, parts)
+        _, (jj, ii) = ndimage.distance_transform_edt(~dug, return_indices=True)
+        r = lab == rest
+        lab[r] = lab[jj[r], ii[r]]
     new = _dense(lab)
     keep = {}
     for o in np.unique(lab[lab >= 0]):

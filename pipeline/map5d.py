@@ -251,6 +251,45 @@ def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
     return out
 
 
+def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray) -> dict[float, tuple[str, float]]:
+    """A dig's force index (N) -> the soil CNN's (class, confidence) on the ground it dug, read as a map segment's
+    (_segment_cnn: a terrain segment holding most of it, else its own ground before any bucket reached it, in
+    windows of MIN_WINDOW_GROUND_M strictly), for the digs of segments that hold two or more
+    (perception.map5d.segment_digs); where a dig's cells are too small a ground for that, its footprint's (the
+    largest windows it holds, or the ground just around it), else the reading of its segment's undug cells (a cut
+    lies in a ground wider than itself, and a dig of another ground than the segment's shows by its own
+    reading); {} without a CNN."""
+    from pipeline.soil_classes import FOOTPRINT_GROW_M, FOOTPRINT_WINDOWS, ground_classes
+    many = m5.segment_digs(labels, force)
+    if state.soil_classes is None or not many:
+        return {}
+    own = m5.dig_owned(labels, force)
+    values = [float(v) for vs in many.values() for v in vs]
+    areas = np.full(labels.shape, -1)
+    for n, v in enumerate(values):
+        areas[own & (force == v)] = n
+    segs = list(many)
+    for n, k in enumerate(segs):   # ... and the whole segment's, for a dig whose own ground gives none
+        areas[(labels == k) & ~own] = len(values) + n
+    got = _segment_cnn(state, g, areas, len(values) + len(segs))
+    whole = {k: got[len(values) + n] for n, k in enumerate(segs)}
+    # ... a dig too small for those windows: the footprint's reading (the largest windows its cut holds, or the
+    # ground just around it: pipeline.soil_classes.footprint_classes), else its segment's
+    small = {v: areas == n for n, v in enumerate(values) if got[n][0] is None}
+    foot, _ = ground_classes(state, small, g.grid, "map dig", FOOTPRINT_WINDOWS, FOOTPRINT_GROW_M,
+                             strict=False) if small else ({}, None)
+    out = {}
+    for k, vs in many.items():
+        for v in vs:
+            c, p = got[values.index(float(v))]
+            if c is None and foot.get(float(v)) is not None and foot[float(v)].cnn_class is not None:
+                c, p = foot[float(v)].cnn_class, foot[float(v)].cnn_confidence
+            c, p = (c, p) if c is not None else whole[k]
+            if c is not None:
+                out[float(v)] = (c, float(p))
+    return out
+
+
 def _fill_unseen(state: RunState, ref, build) -> int:
     """Reference cells no scan hit (the machine at rest stood in the beam, a pile) take the layers of the first
     capture window whose scans hit them before any bucket dug there: the machine has moved away by then, and
@@ -312,8 +351,17 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], lis
     # for a pit's walls; the final map's cells made a dig at a patch's rim unbreak the edge in the reference);
     # with no reference, `ref` is `g`, whose pits hold their force index
     table = _table(state)
-    labels, split = m5.split_by_force(ref, m5.segment_intensity(ref), table, force=g.layers["force_index"])
+    labels = m5.segment_intensity(ref)
+    fl = g.layers["force_index"]
+    dig_cnn = _dig_cnn(state, g, labels, fl)
+    labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn)
     cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
+    for q in (q for _, parts in split for q in parts):
+        # a dig group's cells are a bucket's cut: too small for the segment's strict windows, often; its digs'
+        # footprint reading (the one of most cells) is what split it
+        v, n = np.unique(fl[(labels == q) & np.isfinite(fl)], return_counts=True)
+        if cnn[q][0] is None and len(v) and float(v[np.argmax(n)]) in dig_cnn:
+            cnn[q] = dig_cnn[float(v[np.argmax(n)])]
     feats = _features(ref, g, labels, cnn)
     by_f, post = m5.classify_segments(feats, table, m5.FUSED)
     notes = []
@@ -326,10 +374,12 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], lis
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
         for rest, parts in split:
             digs = ", ".join(f"map_segment_{to[q]} {pieces_mat[q]} at {pieces_f[q]:.0f} N" for q in parts)
-            end = ("no undug rest" if rest is None else f"its undug rest, map_segment_{to[rest]}, " +
-                   ("joined the dig group its CNN reading favours" if to[rest] in {to[q] for q in parts}
-                    else "stands alone (nothing tells which of them it is)"))
-            notes.append(f"one segment of one intensity held digs of different force indices: {digs}; {end}")
+            end = ("no undug rest" if rest is None else
+                   f"its undug rest joined map_segment_{to[rest]}, the group its CNN reading favours"
+                   if keep[to[rest]] == rest else
+                   "its undug cells each joined the group of the dug cell nearest them (no CNN reading tells)")
+            notes.append(f"one segment of one intensity held digs of different materials (their force indices and "
+                         f"the CNN on their ground): {digs}; {end}")
     by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
     K = len(feats["cells"])
     names = list(table)

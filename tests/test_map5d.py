@@ -684,7 +684,7 @@ def test_the_digs_cells_do_not_unbreak_the_reference_maps_layer_edges():
         M.assign_force_index(g, cut, force[name])
         g.layers["elevation"][cut] -= 0.07
     state = types.SimpleNamespace(soil_classes=None, cfg=types.SimpleNamespace(materials=None))
-    labels, segs = _segments(state, g, ref)
+    labels, segs, _ = _segments(state, g, ref)
     truth, names = small_truth(ref, SWAPPED, "natural_ground_2")
     assert len(segs) == 6
     assert check_six(ref, labels, truth, names, layout=SWAPPED) >= 0.9
@@ -811,46 +811,61 @@ def level_ng2_map(force_ng2=2216.0, force_base=1395.0, seed=4):
     return g, boxes
 
 
-def test_digs_whose_force_indices_read_two_materials_split_a_segment_of_one_intensity():
-    """split_by_force makes each dig's cells a segment and the undug rest another; the rest rejoins the group its
-    CNN reading favours (join_remainders), and with no CNN it stays apart: nothing tells which ground it is."""
+CNN_TABLE = {k: {"cnn_class": k, **v} for k, v in TABLE.items()}   # a material is its own CNN class
+DIG_CNN = {2216.0: ("natural_ground_2", 0.9), 1395.0: ("sand_soil_mixture", 0.9)}   # each dig's ground, read
+
+
+def test_digs_of_two_materials_split_a_segment_of_one_intensity():
+    """split_by_force makes each dig's cells a segment and the undug rest another, where each dig's material is
+    sure (the index and the CNN on its ground) and the two differ; the rest rejoins the group its own CNN reading
+    favours (join_remainders), and with no reading each of its cells joins the group of the dug cell nearest it."""
     g, (ng2, base) = level_ng2_map()
     labels0 = M.segment_intensity(g)
     assert labels0.max() + 1 == 1                      # the defect: one segment of two materials
     f0 = M.segment_features(g, labels0)
     assert f0["force_index_n"][0] == pytest.approx(1805.5)   # 25 cells each: a median of neither dig
-    labels, split = M.split_by_force(g, labels0, TABLE)
+    # the index alone is never sure between the mixture and natural ground 2 (Student t, 300 N): no split
+    assert M.split_by_force(g, labels0, CNN_TABLE)[1] == []
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=DIG_CNN)
     assert labels.max() + 1 == 3 and len(split) == 1
     rest, parts = split[0]
     assert {int(np.unique(labels[ng2])[0]), int(np.unique(labels[base])[0])} == set(parts)
     assert len(np.unique(labels[ng2])) == 1 and len(np.unique(labels[base])) == 1
     assert not np.isin(labels[~(ng2 | base) & (labels0 >= 0)], parts).any() and rest not in parts
     f = M.segment_features(g, labels)
-    by_f, _ = M.classify_segments(f, TABLE)
+    f["cnn_name"] = np.array(["natural_ground_2" if k == labels[ng2][0] else "sand_soil_mixture"
+                              if k == labels[base][0] else "" for k in range(3)], dtype=object)
+    f["cnn_confidence"] = np.array([0.9, 0.9, 0.9])
+    by_f, _ = M.classify_segments(f, CNN_TABLE)
     assert by_f[labels[ng2][0]] == "natural_ground_2" and by_f[labels[base][0]] == "sand_soil_mixture"
     # the rest's own ground, read by the CNN as the mixture: it joins the mixture's dig
-    f["cnn_name"] = np.array(["sand_soil_mixture" if k == rest else "" for k in range(3)], dtype=object)
-    f["cnn_confidence"] = np.array([0.9 if k == rest else np.nan for k in range(3)])
-    table = {k: {"cnn_class": k, **v} for k, v in TABLE.items()}   # a material is its own CNN class
-    assert M.join_remainders(labels, split, f, by_f, TABLE)[0].max() + 1 == 3   # a table of no CNN classes
-    joined, keep = M.join_remainders(labels, split, f, by_f, table)
+    f["cnn_name"][rest] = "sand_soil_mixture"
+    joined, keep = M.join_remainders(labels, split, f, by_f, CNN_TABLE)
     assert joined.max() + 1 == 2
     assert (joined[base] == joined[~ng2 & (labels0 >= 0)][0]).all() and (joined[ng2] != joined[base][0]).all()
     assert keep[int(joined[base][0])] == rest
     fj = M.segment_features(g, joined)
     assert fj["force_index_n"][joined[base][0]] == 1395.0 and fj["force_index_n"][joined[ng2][0]] == 2216.0
-    # no CNN: the rest stays a segment of its own
-    f["cnn_name"] = np.array([""] * 3, dtype=object)
-    assert M.join_remainders(labels, split, f, by_f, table)[0].max() + 1 == 3
+    # no reading of the rest: its cells go to the nearest dig's group (natural ground 2's patch to its own dig)
+    f["cnn_name"][rest] = ""
+    near, keep = M.join_remainders(labels, split, f, by_f, CNN_TABLE)
+    assert near.max() + 1 == 2 and set(keep.values()) == set(parts)
+    X, Y = g.grid.centres()
+    patch = (X > 1.13) & (X < 1.68) & (Y > 0.93) & (Y < 1.53)
+    assert (near[patch] == near[ng2][0]).all() and (near[(X > 2.8) & (Y < 0.9)] == near[base][0]).all()
 
 
-@pytest.mark.parametrize("forces", [(2110.0, 2140.0), (1900.0, 1950.0)])
-def test_digs_of_one_material_never_split_its_segment(forces):
-    """Indices either side of the mixture/natural ground 2 midpoint (2125 N) but 30 N apart (under half their
-    table gap), or both reading one material: one segment."""
+@pytest.mark.parametrize("forces, cnn", [((2110.0, 2140.0), ("sand_soil_mixture", "natural_ground_2")),
+                                         ((1900.0, 1950.0), ("sand_soil_mixture", "sand_soil_mixture")),
+                                         ((1395.0, 3867.0), (None, None))])
+def test_digs_of_one_material_never_split_its_segment(forces, cnn):
+    """Indices 30 N apart (under half the mixture/natural ground 2 table gap), even where the CNN reads the two
+    grounds differently; both digs read one material; a deep dig's 3867 N with no CNN (nearer natural ground 2's
+    table value than the mixture's, which the held-out mixture dug 0.1 m deep read): one segment."""
     g, _ = level_ng2_map(*forces)
     labels0 = M.segment_intensity(g)
-    labels, split = M.split_by_force(g, labels0, TABLE)
+    dig_cnn = {f: (c, 0.9) for f, c in zip(forces, cnn) if c is not None}
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn)
     assert split == [] and np.array_equal(labels, labels0)
 
 
@@ -862,4 +877,4 @@ def test_a_reflectivity_of_its_own_decides_over_the_force_index():
     M.assign_force_index(g, X < 1.2, 1900.0)
     M.assign_force_index(g, X > 3.2, 3200.0)
     labels0 = M.segment_intensity(g)
-    assert M.split_by_force(g, labels0, TABLE)[1] == []
+    assert M.split_by_force(g, labels0, CNN_TABLE)[1] == []

@@ -200,7 +200,7 @@ def test_an_unreadable_lidar_is_a_one_line_note_naming_the_file_and_topic(tmp_pa
 def test_a_level_ground_of_the_same_reflectivity_is_found_by_its_digs_force_index(tmp_path):
     """Natural ground 2 level inside a sand+soil mixture base (both reflect 27, no step between them), one dig in
     each: the intensity makes one segment of both (before: one segment, the mixture, at the base dig's index),
-    and the digs' force indices split it. Natural ground 2 is a segment of its own, at its dig's index, and the
+    and the digs (their force indices and the CNN on their ground) split it. Natural ground 2 is a segment of its own, at its dig's index, and the
     base keeps the mixture's dig."""
     from pipeline.metrics import metrics_dict
     from pipeline.monitor import run_pipeline

@@ -2,7 +2,7 @@
 
 F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
 point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
-kinematics); the force index is F as the bucket arrives there (by default the mean over 0.1 s ending 0.05 s
+kinematics); the force index is F as the bucket arrives there (by default the mean over 0.15 s ending 0.05 s
 before it, which averages the pressure noise; right after it the curl begins and the blade's load drops within
 a tick, and the guard keeps a contact time a few ticks late out of that drop). A
 robust alternative is the median of F over the drag, which one pressure spike or an ambiguous lowest point (a
@@ -16,13 +16,20 @@ import numpy as np
 from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
-CONTACT_WINDOW_S = 0.10  # s: the contact force is the mean over this long before the contact time (0: interpolated)
+CONTACT_WINDOW_S = 0.15  # s: the contact force is the mean over this long before the contact time (0: interpolated):
+# 1.5-2 periods of the blade's 10-15 Hz oscillation under load (+-0.4-1 kN), so that a contact time one tick off
+# moves it by 1.5 %, not 3 % (the 90th percentile over 136 digs of 31 twin recordings; 0.1 s before 2026-12-16)
 CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~40 ms,
 # and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
 CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's drop into the curl within this of
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
 DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
+ANCHOR_SIGMAS = 3.0      # the drag's end (the curl's marker) is the lowest point where the tip's smoothed height there
+# lies within this many of its noise's sigmas of the lowest: on a flat drag the LVDT's lowest point wanders by up to
+# 120 ms (held out: the index -11.7 %), while the true lowest lies within -50 ... +30 ms of the drag's end (158 digs)
+ANCHOR_DROP_S = 0.03     # ... and the curl's drop is looked for within this of it (a 60 ms reach took a drop
+# of the blade's 15 Hz oscillation 50-60 ms early)
 DROP_FLOOR_N = 1.0       # N: the least spread that drop is measured against (a quantised force's MAD can be 0)
 HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
 # the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
@@ -105,16 +112,25 @@ def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0) -> tuple[np.ndarray, 
         raise ValueError("contact_point: no sample inside the contact phases")
     if not np.all(np.isfinite(tip[m])):
         raise ValueError("contact_point: tip positions in the contact phases contain NaN or inf")
-    z = tip[:, 2].copy()
-    if smooth_s > 0.0 and len(tt) > 1:
-        dt = float(np.median(np.diff(tt)))
-        half = int(round(smooth_s / dt)) if dt > 0 else 0
-        zm = np.where(m, z, 0.0)
-        # average only over contact-phase samples: the approach above the ground must not lift the ends
-        z = _moving_average(zm, half) / np.maximum(_moving_average(m.astype(float), half), 1e-12)
-    z = np.where(m, z, np.inf)
+    z = _smoothed_heights(tt, tip[:, 2], m, smooth_s)[0]
     k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
     return tip[k].copy(), float(tt[k]), k
+
+
+def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray, smooth_s: float) -> tuple[np.ndarray, float]:
+    """(the tip heights averaged over +-smooth_s s within the mask, inf outside it; their noise's sigma, m, from
+    the masked heights' tick-to-tick changes about their median: the LVDT noise, not the motion)."""
+    half = 0
+    if smooth_s > 0.0 and len(t) > 1:
+        dt = float(np.median(np.diff(t)))
+        half = int(round(smooth_s / dt)) if dt > 0 else 0
+    zs = z.copy()
+    if half:
+        # average only over contact-phase samples: the approach above the ground must not lift the ends
+        zs = _moving_average(np.where(m, z, 0.0), half) / np.maximum(_moving_average(m.astype(float), half), 1e-12)
+    dz = np.diff(z[m])
+    sigma = 1.4826 * float(np.median(np.abs(dz - np.median(dz)))) / np.sqrt(2.0 * (2 * half + 1)) if len(dz) else 0.0
+    return np.where(m, zs, np.inf), sigma
 
 
 def force_at(t_force, force, t_query: float) -> float:
@@ -164,7 +180,8 @@ def curl_onset(t_force, force, t_near: float, reach_s: float = CURL_DROP_S, sigm
 
 
 def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_s: float = 0.0,
-                guard_s: float = 0.0, curl_drop: bool = False) -> tuple[float, np.ndarray, float]:
+                guard_s: float = 0.0, curl_drop: bool = False,
+                drag_end: float | None = None) -> tuple[float, np.ndarray, float]:
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
@@ -172,11 +189,20 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
     curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
-    has one (curl_onset), and the contact point the tip there.
+    has one (curl_onset), and the contact point the tip there. drag_end (s, the curl's marker): where the tip's
+    smoothed height there lies within ANCHOR_SIGMAS of its noise of the lowest (a flat drag), the lowest point
+    is the drag's end, and the drop is looked for within ANCHOR_DROP_S of it.
     """
     cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
+    reach = CURL_DROP_S
+    if drag_end is not None:
+        tt, m = np.asarray(t, float), np.asarray(mask, bool)
+        zs, sigma = _smoothed_heights(tt, np.asarray(tip_xyz, float)[:, 2], m, smooth_s)
+        k = int(np.searchsorted(tt, drag_end - 1e-6))
+        if k < len(tt) and np.isfinite(zs[k]) and zs[k] - zs.min() <= ANCHOR_SIGMAS * sigma:
+            cp, tc, reach = np.asarray(tip_xyz, float)[k].copy(), float(tt[k]), ANCHOR_DROP_S
     if curl_drop:
-        onset = curl_onset(t_force, force, tc)
+        onset = curl_onset(t_force, force, tc, reach)
         if onset is not None:
             tt = np.asarray(t, float)
             k = int(np.argmin(np.abs(tt - onset)))
@@ -224,7 +250,8 @@ def tip_speed(t, tip_xyz, t0: float, t1: float, avg_s: float = TIP_SMOOTH_S) -> 
 
 def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a_head: float, a_rod: float,
                     events: list[tuple[float, int, str]], dig: int, window_s: float = CONTACT_WINDOW_S,
-                    smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S, curl_drop: bool = True) -> dict:
+                    smooth_s: float = TIP_SMOOTH_S, guard_s: float = CONTACT_GUARD_S, curl_drop: bool = True,
+                    anchor: bool = True) -> dict:
     """Per dig from recorded arrays: force_index_n, contact_point [x,y,z], contact_time_s, force_drag_median_n,
     contact_speed_m_s (the tip's mean speed over the index's window: below HOLD_SPEED_M_S the bucket stood still
     as it reached its lowest point, and the index is a hold's transient rather than a cut's force).
@@ -232,7 +259,8 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
     cylinder's transducers; events as (t s, dig index, phase). The window before the contact time takes
     only force samples inside the contact phases. curl_drop: the contact time from the force's drop into the
-    curl near the lowest tip point (curl_onset), where it has one.
+    curl near the lowest tip point (curl_onset), where it has one. anchor: on a flat drag the lowest point is
+    the drag's end, the dig's curl marker (force_index's drag_end), where the events have one.
     """
     tip = tip_positions(lk, strokes, swing)
     f = net_force(p_head, p_rod, a_head, a_rod)
@@ -240,8 +268,9 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     fmask = phase_mask(tp, events, dig)
     if not fmask.any():
         raise ValueError(f"dig_force_index: dig {dig} has no pressure sample inside its contact phases")
+    curl = [e[0] for e in events if e[1] == dig and e[2] == "curl"]
     fi, cp, tc = force_index(t, tip, phase_mask(t, events, dig), tp[fmask], f[fmask], window_s, smooth_s, guard_s,
-                             curl_drop)
+                             curl_drop, min(curl) if curl and anchor else None)
     med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
     return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med,
             "contact_speed_m_s": tip_speed(t, tip, tc - guard_s - window_s, tc - guard_s)}

@@ -920,9 +920,9 @@ def segment_digs(labels: np.ndarray, force: np.ndarray) -> dict[int, np.ndarray]
 
 def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force: np.ndarray | None = None,
                    dig_cnn: dict[float, tuple[str, float]] | None = None
-                   ) -> tuple[np.ndarray, list[tuple[int | None, list[int]]]]:
+                   ) -> tuple[np.ndarray, list[tuple[int | None, list[int], list[str]]]]:
     """Segments whose digs read different materials, split: labels and, per split segment, (the label of its
-    undug rest or None, the labels of its dig groups).
+    undug rest or None, the labels of its dig groups, their materials).
 
     The intensity segmentation makes one segment of level grounds of one reflectivity (Table 3's sand+soil
     mixture and natural ground 2 both reflect 27); the paper's case for the force index is that it tells them
@@ -930,10 +930,11 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     the (ny, nx) layer `force`, default g's) and, where dig_cnn gives one (a dig's index -> the CNN's class and
     confidence on the ground it dug), the CNN's reading of its ground: one material's index moves by hundreds of
     N with the dig's depth and reach, so the index alone may put two grounds' digs on the same side of their
-    table values. Digs of one material make a group. Where two groups or more result, each pair's median
-    indices SPLIT_GAP_SHARE of their materials' table gap apart at least, each group's cells become a segment
-    and the segment's undug rest another (join_remainders may rejoin it). A dig's cells are where the map knows
-    the material; the boundary between the grounds across undug cells it does not."""
+    table values. The digs SURE_LIKELIHOOD_RATIO sure of one material make a group. Where two groups or more
+    result, and each pair's median indices lie in their materials' table order, SPLIT_GAP_SHARE of the table gap
+    apart at least (a CNN reading against the index splits nothing), each group's cells become a segment and the
+    segment's undug rest (with the digs no group took) another: join_remainders rejoins it. A dig's cells are
+    where the map knows the material; the boundary between the grounds across undug cells it does not."""
     lab = np.asarray(labels).copy()
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
@@ -943,7 +944,8 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
         return lab, []
     own = dig_owned(lab, fl)
     feats = segment_features(g, lab, force=fl)
-    stated = {n: _interval(f["force_index_n"]) for n, f in table.items() if f.get("force_index_n") is not None}
+    stated = {n: float(np.mean(_interval(f["force_index_n"]))) for n, f in table.items()
+              if f.get("force_index_n") is not None}
     nxt, split = int(lab.max()) + 1, []
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
@@ -964,7 +966,7 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
         mk = (lab == k) & own
         med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
         gn = list(groups)
-        if not all(abs(med[a] - med[b]) >= SPLIT_GAP_SHARE * abs(np.mean(stated[a]) - np.mean(stated[b]))
+        if not all((med[a] - med[b]) * (stated[a] - stated[b]) >= SPLIT_GAP_SHARE * (stated[a] - stated[b]) ** 2 > 0
                    for i, a in enumerate(gn) for b in gn[i + 1:]):
             continue
         parts = []
@@ -972,41 +974,69 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             lab[mk & np.isin(fl, groups[n])] = nxt
             parts.append(nxt)
             nxt += 1
-        split.append(((k if (lab == k).any() else None), parts))
+        split.append(((k if (lab == k).any() else None), parts, gn))
     return _relabel(lab, split)
 
 
 def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:
     """Labels renumbered densely (_dense) and the split list's labels with them."""
     new = _dense(lab)
-    to = {int(o): int(n) for o, n in zip(lab[lab >= 0], new[lab >= 0])}
-    return new, [((to[r] if r is not None else None), [to[q] for q in p]) for r, p in split]
+    ok = lab >= 0
+    to = dict(zip(*np.unique(np.stack([lab[ok], new[ok]]), axis=1).tolist()))
+    return new, [((to[r] if r is not None else None), [to[q] for q in p], list(n)) for r, p, n in split]
 
 
-def join_remainders(labels: np.ndarray, split: list[tuple[int | None, list[int]]],
-                    features: dict[str, np.ndarray], group_material: list[str],
-                    table: dict[str, dict]) -> tuple[np.ndarray, dict[int, int]]:
+def _grow_within(lab: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """lab with each `free` cell given the label of the labelled cell nearest it through free cells (4-neighbour
+    steps; ties to the larger label), where one reaches it."""
+    out = lab.copy()
+    todo = free & (out < 0)
+    while todo.any():
+        grown = ndimage.grey_dilation(out + 1, footprint=ndimage.generate_binary_structure(2, 1)) - 1
+        take = todo & (grown >= 0)
+        if not take.any():
+            break
+        out[take] = grown[take]
+        todo &= ~take
+    return out
+
+
+def join_remainders(labels: np.ndarray, split: list[tuple[int | None, list[int], list[str]]],
+                    features: dict[str, np.ndarray], table: dict[str, dict],
+                    force: np.ndarray | None = None) -> tuple[np.ndarray, dict[int, int]]:
     """Labels with each split segment's undug rest joined to its dig groups, and new label -> the old label whose
-    CNN reading it keeps. The rest joins whole the group whose material (group_material, by label) its own
-    intensity and CNN (features, by label) make JOIN_LIKELIHOOD_RATIO times likelier than any other group's (it
-    keeps the rest's reading: the larger ground); where they do not, each of its cells joins the group of the dug
-    cell nearest it (each group keeps its own reading)."""
+    CNN reading it keeps. The rest joins whole the group whose material (split's) its own intensity and CNN
+    (features, by label) make JOIN_LIKELIHOOD_RATIO times likelier than any other group's (it keeps the rest's
+    reading where it has one: the ground around the digs; else the group's); where they do not, each of its
+    cells joins the group nearest it within the segment (_grow_within; straight-line where the segment does not
+    connect them), each group keeping its own reading. A dig in the rest (no group took it) goes whole to the
+    group most of its cells went to: a dig is one index (force, (ny, nx) N), and one segment owns it."""
     lab = np.asarray(labels).copy()
     names = list(table)
     ll = segment_log_likelihood(features, table, ("intensity", "cnn")) if len(features["cells"]) else None
-    for rest, parts in split:
+    has_cnn = [bool(n) for n in features.get("cnn_name", [""] * len(features["cells"]))]
+    for rest, parts, materials in split:
         if rest is None:
             continue
-        # each group is one material (split_by_force)
-        score = sorted(((ll[rest, names.index(group_material[q])], q) for q in parts
-                        if group_material[q] in names), reverse=True) if ll is not None else []
+        score = sorted(((ll[rest, names.index(m)], q) for q, m in zip(parts, materials) if m in names),
+                       reverse=True) if ll is not None else []
         if len(score) >= 2 and score[0][0] - score[1][0] >= math.log(JOIN_LIKELIHOOD_RATIO):
-            lab[lab == score[0][1]] = rest
+            q = score[0][1]
+            if has_cnn[rest]:
+                lab[lab == q] = rest
+            else:
+                lab[lab == rest] = q
             continue
-        dug = np.isin(lab, parts)
-        _, (jj, ii) = ndimage.distance_transform_edt(~dug, return_indices=True)
         r = lab == rest
-        lab[r] = lab[jj[r], ii[r]]
+        grown = _grow_within(np.where(np.isin(lab, parts), lab, -1), r)
+        if (grown[r] < 0).any():
+            _, (jj, ii) = ndimage.distance_transform_edt(grown < 0, return_indices=True)
+            grown = np.where(grown < 0, grown[jj, ii], grown)
+        lab[r] = grown[r]
+        if force is not None:
+            for v in np.unique(force[r & np.isfinite(force)]):
+                c = r & (force == v)
+                lab[c] = int(np.bincount(lab[c]).argmax())
     new = _dense(lab)
     keep = {}
     for o in np.unique(lab[lab >= 0]):

@@ -151,7 +151,8 @@ def _forces(state: RunState, g) -> dict[int, DigForce]:
     return out
 
 
-def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[str | None, float | None]]:
+def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int,
+                 write: bool = True) -> list[tuple[str | None, float | None]]:
     """(CNN class, confidence) per map segment k (labels == k): that of the terrain segment holding over half of
     its cells where it is classified (later terrain segments win where they overlap, as in the scenario), else
     the soil CNN's on the ground the reference image shows of the segment's own cells, in windows spanning
@@ -161,7 +162,8 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
     outlines, a field log's with no configured segments. Where the reference image shows too little of the
     segment, the first capture after a dig that does, on its cells no bucket had swept by then
     (_swept_by_dig; through an accepted registration only). The cells classified by their own ground take
-    its class code in g's soil_class layer where no terrain segment gave them one."""
+    its class code in g's soil_class layer where no terrain segment gave them one (write=False: not, for a
+    reading that is no segment's, e.g. a dig's ground)."""
     from pipeline.soil_classes import capture_in_world, ground_classes
     sc = state.soil_classes
     if sc is None:   # no soil-class stage ran: no CNN
@@ -208,7 +210,7 @@ def _segment_cnn(state: RunState, g, labels: np.ndarray, K: int) -> list[tuple[s
         if c.cnn_class is None:
             continue
         out[k] = (c.cnn_class, c.cnn_confidence)
-        if c.cnn_class in sc.classes:   # the code as _cnn_layer writes it
+        if write and c.cnn_class in sc.classes:   # the code as _cnn_layer writes it
             layer[(labels == k) & (layer < 0)] = sc.classes.index(c.cnn_class)
     return out
 
@@ -271,7 +273,7 @@ def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray) -> dict[
     segs = list(many)
     for n, k in enumerate(segs):   # ... and the whole segment's, for a dig whose own ground gives none
         areas[(labels == k) & ~own] = len(values) + n
-    got = _segment_cnn(state, g, areas, len(values) + len(segs))
+    got = _segment_cnn(state, g, areas, len(values) + len(segs), write=False)
     whole = {k: got[len(values) + n] for n, k in enumerate(segs)}
     # ... a dig too small for those windows: the footprint's reading (the largest windows its cut holds, or the
     # ground just around it: pipeline.soil_classes.footprint_classes), else its segment's
@@ -356,30 +358,33 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], lis
     dig_cnn = _dig_cnn(state, g, labels, fl)
     labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn)
     cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
-    for q in (q for _, parts in split for q in parts):
+    for q in (q for _, parts, _ in split for q in parts):
         # a dig group's cells are a bucket's cut: too small for the segment's strict windows, often; its digs'
-        # footprint reading (the one of most cells) is what split it
+        # reading (the one of most cells) is what split it
         v, n = np.unique(fl[(labels == q) & np.isfinite(fl)], return_counts=True)
         if cnn[q][0] is None and len(v) and float(v[np.argmax(n)]) in dig_cnn:
             cnn[q] = dig_cnn[float(v[np.argmax(n)])]
     feats = _features(ref, g, labels, cnn)
-    by_f, post = m5.classify_segments(feats, table, m5.FUSED)
     notes = []
     if split:
-        pieces, pieces_f, pieces_mat = labels, feats["force_index_n"], by_f
-        labels, keep = m5.join_remainders(labels, split, feats, by_f, table)
+        pieces = labels
+        labels, keep = m5.join_remainders(labels, split, feats, table, force=fl)
         cnn = [cnn[keep[k]] for k in range(len(keep))]
         feats = _features(ref, g, labels, cnn)
-        by_f, post = m5.classify_segments(feats, table, m5.FUSED)
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
-        for rest, parts in split:
-            digs = ", ".join(f"map_segment_{to[q]} {pieces_mat[q]} at {pieces_f[q]:.0f} N" for q in parts)
-            end = ("no undug rest" if rest is None else
-                   f"its undug rest joined map_segment_{to[rest]}, the group its CNN reading favours"
-                   if keep[to[rest]] == rest else
-                   "its undug cells each joined the group of the dug cell nearest them (no CNN reading tells)")
+        for rest, parts, materials in split:
+            digs = ", ".join(f"{m} (map_segment_{to[q]}, {feats['force_index_n'][to[q]]:.0f} N)"
+                             for q, m in zip(parts, materials))
+            if rest is None:
+                end = "no undug rest"
+            elif len(np.unique(labels[pieces == rest])) == 1:
+                end = f"its undug rest joined map_segment_{to[rest]}, 3x likelier by its intensity and CNN reading"
+            else:
+                end = ("its undug cells each joined the group nearest them (their intensity and CNN reading leave "
+                       "no group 3x likelier)")
             notes.append(f"one segment of one intensity held digs of different materials (their force indices and "
                          f"the CNN on their ground): {digs}; {end}")
+    by_f, post = m5.classify_segments(feats, table, m5.FUSED)
     by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
     K = len(feats["cells"])
     names = list(table)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 from perception.contract import (BUCKET_VOLUME, CALIBRATED_GROUND_VOLUME, GROUND_VOLUME,
                                   PAPER_CALIBRATION_OFFSET_M3)
+from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S
 from pipeline import calibration as cal
 from pipeline.plots import OCCLUSION_PLOT
 from pipeline.state import CalibrationFit, DigEstimate, RunState
@@ -108,8 +109,9 @@ def map5d_rows(state: RunState) -> list[str]:
     lines += [f"LiDAR scans in `world` by the extrinsic: {mp.reference_scans} before the digs, {mp.scans} after "
               f"the last; cells of {g.cell} m; {_fmt(100 * mp.coverage, 1) if mp.coverage is not None else '—'} % "
               "of the dig region's cells observed. Intensity corrected for range and incidence; force index: the "
-              "bucket cylinder's net force (eq. 14) at each dig's contact point (its mean over the 0.1 s ending "
-              "0.05 s before the lowest tip point), on the cells its edge swept. "
+              "bucket cylinder's net force (eq. 14) at each dig's contact point (its mean over the "
+              f"{CONTACT_WINDOW_S:g} s ending {CONTACT_GUARD_S:g} s before the lowest tip point), on the cells its "
+              "edge swept. "
               "Files: `map5d.las` (LAS 1.4, extra dimensions force_index, soil_class), `map5d.ply`.", ""]
     truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
     lines += ["| segment | cells | intensity | force index (N) | dig depth (m) | CNN class | material (intensity) "
@@ -130,7 +132,8 @@ def map5d_rows(state: RunState) -> list[str]:
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
     fd = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
     lines += ["", "Force index: the paper's net force at the contact point (the lowest tip point; the map's layer), "
-              "the mean over the 0.1 s ending 0.05 s before the bucket reaches it; beside it the robust alternative, "
+              f"the mean over the {CONTACT_WINDOW_S:g} s ending {CONTACT_GUARD_S:g} s before the bucket reaches it; "
+              "beside it the robust alternative, "
               "the median over the drag.", "",
               "| dig | force index (N) | true (N) | drag median (N) | true (N) | contact point (m) | map cells |",
               "|---|---|---|---|---|---|---|"]

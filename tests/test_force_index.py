@@ -274,15 +274,14 @@ def test_the_curl_onset_refuses_bad_input_and_measures_a_quantised_force_against
     assert curl_onset(t, big, 11.5) == pytest.approx(11.50)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10, open: a far-reach drag's index misses the 3 % target (-6.9 %): "
-                   "its contact time reads 30 ms early on a rising force; experiments/FORCE_CALIBRATION.md §12")
 def test_far_reach_index_meets_the_truth(tmp_path):
     """A dig at 2.5 m reach in natural ground 1. The tick-rate chatter is gone since the soil's wrench follows
     the bucket through the physics substeps (the net force's median jump from its neighbours, tick to tick, over
     the last second before the contact: 3.2 kN -> 0.2 kN; the index +22.5 % -> -6.9 %), but the blade still
-    oscillates at ~15 Hz (+-0.4 kN) there, so the force's drop into the curl is not significant (curl_onset) and
-    the contact time is the LVDT tip's lowest point, 30 ms early, on a force rising into it at ~3 kN/s. Strict:
-    a change that mends it turns this red until the mark is taken off."""
+    oscillates at ~15 Hz (+-0.4 kN) there, so the force's drop into the curl is not significant (curl_onset).
+    The contact time was the LVDT tip's lowest point, 30 ms early, and the 0.1 s window's mean moved with the
+    oscillation: -6.9 % (a strict xfail until 2026-12-16). Now the flat drag's lowest point is its end, and the
+    window 0.15 s."""
     import json
 
     import yaml
@@ -302,3 +301,27 @@ def test_far_reach_index_meets_the_truth(tmp_path):
     r = dig_force_index(Linkage.from_machine(m), p.t, p.strokes, p.swing, p.pressure_t["bucket/head"],
                         p.pressure["bucket/head"], p.pressure["bucket/rod"], c.head_area, c.rod_area, p.events, 0)
     assert r["force_index_n"] == pytest.approx(truth["force_index_truth_n"], rel=0.03), (r, truth)
+
+
+def test_a_flat_drags_lowest_point_is_its_end_where_the_tip_lies_within_its_noise_of_the_lowest():
+    """On a flat drag the LVDT tip (2 mm noise) is lowest anywhere along it: a held-out dig's read 120 ms before
+    the drag's end, with a force oscillating at 15 Hz and no significant drop into the curl, and its index
+    -11.7 %. drag_end (the curl's marker) is the lowest point where the tip's smoothed height there lies within
+    ANCHOR_SIGMAS of its noise of the lowest; a drag whose tip truly dips lower before its end keeps the dip."""
+    from perception.force_index import force_index
+    rng = np.random.default_rng(11)
+    t = np.round(np.arange(10.0, 12.0, 0.01), 6)
+    end = 11.5
+    z = -0.47 + np.where(t > end, 0.5 * (t - end) ** 2, 0.0)            # flat, then the curl lifts the tip
+    tip = np.zeros((len(t), 3))
+    tip[:, 2] = z + rng.normal(0.0, 0.002, len(t))
+    f = 1400.0 + 400.0 * np.sin(2 * np.pi * 15.0 * t) + rng.normal(0.0, 40.0, len(t))
+    mask = t <= 11.9
+    _, _, free = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True)
+    assert abs(free - end) > 0.05                                         # the noise's lowest point, not the end
+    _, cp, tc = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
+    assert tc == pytest.approx(end) and cp[2] == tip[np.argmin(np.abs(t - end)), 2]
+    dip = tip.copy()
+    dip[:, 2] -= 0.02 * np.exp(-0.5 * ((t - 10.8) / 0.05) ** 2)           # 20 mm deeper 0.7 s before the end
+    _, _, td = force_index(t, dip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
+    assert abs(td - 10.8) <= 0.05

@@ -828,7 +828,7 @@ def test_digs_of_two_materials_split_a_segment_of_one_intensity():
     assert M.split_by_force(g, labels0, CNN_TABLE)[1] == []
     labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=DIG_CNN)
     assert labels.max() + 1 == 3 and len(split) == 1
-    rest, parts = split[0]
+    rest, parts, materials = split[0]
     assert {int(np.unique(labels[ng2])[0]), int(np.unique(labels[base])[0])} == set(parts)
     assert len(np.unique(labels[ng2])) == 1 and len(np.unique(labels[base])) == 1
     assert not np.isin(labels[~(ng2 | base) & (labels0 >= 0)], parts).any() and rest not in parts
@@ -838,9 +838,10 @@ def test_digs_of_two_materials_split_a_segment_of_one_intensity():
     f["cnn_confidence"] = np.array([0.9, 0.9, 0.9])
     by_f, _ = M.classify_segments(f, CNN_TABLE)
     assert by_f[labels[ng2][0]] == "natural_ground_2" and by_f[labels[base][0]] == "sand_soil_mixture"
+    assert dict(zip(parts, materials)) == {labels[ng2][0]: "natural_ground_2", labels[base][0]: "sand_soil_mixture"}
     # the rest's own ground, read by the CNN as the mixture: it joins the mixture's dig
     f["cnn_name"][rest] = "sand_soil_mixture"
-    joined, keep = M.join_remainders(labels, split, f, by_f, CNN_TABLE)
+    joined, keep = M.join_remainders(labels, split, f, CNN_TABLE)
     assert joined.max() + 1 == 2
     assert (joined[base] == joined[~ng2 & (labels0 >= 0)][0]).all() and (joined[ng2] != joined[base][0]).all()
     assert keep[int(joined[base][0])] == rest
@@ -848,7 +849,7 @@ def test_digs_of_two_materials_split_a_segment_of_one_intensity():
     assert fj["force_index_n"][joined[base][0]] == 1395.0 and fj["force_index_n"][joined[ng2][0]] == 2216.0
     # no reading of the rest: its cells go to the nearest dig's group (natural ground 2's patch to its own dig)
     f["cnn_name"][rest] = ""
-    near, keep = M.join_remainders(labels, split, f, by_f, CNN_TABLE)
+    near, keep = M.join_remainders(labels, split, f, CNN_TABLE)
     assert near.max() + 1 == 2 and set(keep.values()) == set(parts)
     X, Y = g.grid.centres()
     patch = (X > 1.13) & (X < 1.68) & (Y > 0.93) & (Y < 1.53)
@@ -857,11 +858,13 @@ def test_digs_of_two_materials_split_a_segment_of_one_intensity():
 
 @pytest.mark.parametrize("forces, cnn", [((2110.0, 2140.0), ("sand_soil_mixture", "natural_ground_2")),
                                          ((1900.0, 1950.0), ("sand_soil_mixture", "sand_soil_mixture")),
-                                         ((1395.0, 3867.0), (None, None))])
+                                         ((1395.0, 3867.0), (None, None)),
+                                         ((2450.0, 1800.0), ("sand_soil_mixture", "natural_ground_2"))])
 def test_digs_of_one_material_never_split_its_segment(forces, cnn):
     """Indices 30 N apart (under half the mixture/natural ground 2 table gap), even where the CNN reads the two
     grounds differently; both digs read one material; a deep dig's 3867 N with no CNN (nearer natural ground 2's
-    table value than the mixture's, which the held-out mixture dug 0.1 m deep read): one segment."""
+    table value than the mixture's, which the held-out mixture dug 0.1 m deep read); the CNN's readings against
+    the indices' order (the mixture's dig 650 N harder than natural ground 2's): one segment."""
     g, _ = level_ng2_map(*forces)
     labels0 = M.segment_intensity(g)
     dig_cnn = {f: (c, 0.9) for f, c in zip(forces, cnn) if c is not None}
@@ -878,3 +881,45 @@ def test_a_reflectivity_of_its_own_decides_over_the_force_index():
     M.assign_force_index(g, X > 3.2, 3200.0)
     labels0 = M.segment_intensity(g)
     assert M.split_by_force(g, labels0, CNN_TABLE)[1] == []
+
+
+def test_a_dig_no_group_took_goes_whole_to_one_group_and_never_to_a_neighbour():
+    """The undug rest's cells go to the nearest group within the segment; a dig in it that no group took (its
+    material unsure) goes whole to the group most of its cells went to. Cut cell by cell, a neighbouring
+    segment holding 10 of its 25 cells came to own it (dig_owned) and took its index and depth (a review's case:
+    NaN -> 2100 N)."""
+    g, (ng2, base) = level_ng2_map()
+    X, Y = g.grid.centres()
+    labels0 = M.segment_intensity(g)
+    labels0[X > 3.45] = 1                                # a neighbouring segment at the right edge
+    unsure = (X > 3.2) & (X < 3.7) & (Y > 1.2) & (Y < 1.7)   # a dig straddling both, 2100 N: no CNN reading
+    M.assign_force_index(g, unsure, 2100.0)
+    fl = g.layers["force_index"]
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=DIG_CNN)
+    assert len(split) == 1 and len(split[0][1]) == 2
+    rest, parts, _ = split[0]
+    assert (labels[unsure & (labels0 == 0)] == rest).all()
+    f = M.segment_features(g, labels)
+    f["cnn_name"] = np.array([""] * len(f["cells"]), dtype=object)
+    f["cnn_confidence"] = np.full(len(f["cells"]), np.nan)
+    joined, _ = M.join_remainders(labels, split, f, CNN_TABLE, force=fl)
+    inside = unsure & (labels0 == 0)
+    assert len(np.unique(joined[inside])) == 1
+    neighbour = int(np.unique(joined[X > 3.45])[0])
+    assert np.isnan(M.segment_features(g, joined)["force_index_n"][neighbour])
+
+
+def test_the_rest_goes_to_the_nearest_group_through_its_own_segment():
+    """_grow_within: a U-shaped segment's cells go to the group nearest along the segment, not across the other
+    ground the U holds: the top of the right arm is 6 cells from the left arm's group in a straight line, 10
+    steps from the group at the bottom of its own arm and 22 from the other."""
+    from scipy import ndimage
+    lab = np.full((9, 9), -1)
+    seg = np.zeros((9, 9), bool)
+    seg[:, :3] = seg[:, 6:] = seg[6:, :] = True          # a U open at the top
+    lab[0, 0], lab[8, 8] = 0, 1                           # a group at the top of the left arm, one at the corner
+    out = M._grow_within(lab, seg)
+    assert out[0, 6] == 1 and out[0, 2] == 0
+    assert (out[~seg] == -1).all() and (out[seg] >= 0).all()
+    _, (jj, ii) = ndimage.distance_transform_edt(lab < 0, return_indices=True)
+    assert lab[jj[0, 6], ii[0, 6]] == 0                   # what the straight line would have given

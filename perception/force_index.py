@@ -96,13 +96,22 @@ def _moving_average(x: np.ndarray, half: int) -> np.ndarray:
     return (c[hi] - c[lo]) / (hi - lo)
 
 
-def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0) -> tuple[np.ndarray, float, int]:
+def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0,
+                  drag_end: float | None = None) -> tuple[np.ndarray, float, int]:
     """(contact point xyz m, its time s, its sample index): the lowest tip point among the masked samples.
 
     smooth_s > 0 averages the tip height over +-smooth_s s first: on a flat drag the lowest point differs from
     its neighbours by less than the LVDT noise moves the computed tip, and the average keeps the choice
-    where the tip truly was lowest. The point returned is the measured (unsmoothed) tip.
+    where the tip truly was lowest. The point returned is the measured (unsmoothed) tip. drag_end (s, the
+    curl's marker): where the smoothed height there lies within ANCHOR_SIGMAS of its noise of the lowest (a
+    flat drag), the lowest point is the drag's end.
     """
+    k, _ = _lowest(t, tip_xyz, mask, smooth_s, drag_end)
+    return np.asarray(tip_xyz, dtype=float)[k].copy(), float(np.asarray(t, float)[k]), k
+
+
+def _lowest(t, tip_xyz, mask, smooth_s: float, drag_end: float | None) -> tuple[int, bool]:
+    """(the contact point's sample index, whether it is the drag's end): contact_point's rule, inputs checked."""
     tt = _finite_1d(t, "contact_point: t")
     tip = np.asarray(tip_xyz, dtype=float)
     m = np.asarray(mask, dtype=bool)
@@ -112,9 +121,13 @@ def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0) -> tuple[np.ndarray, 
         raise ValueError("contact_point: no sample inside the contact phases")
     if not np.all(np.isfinite(tip[m])):
         raise ValueError("contact_point: tip positions in the contact phases contain NaN or inf")
-    z = _smoothed_heights(tt, tip[:, 2], m, smooth_s)[0]
+    z, sigma = _smoothed_heights(tt, tip[:, 2], m, smooth_s)
     k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
-    return tip[k].copy(), float(tt[k]), k
+    if drag_end is not None:
+        e = int(np.searchsorted(tt, drag_end - 1e-6))
+        if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= ANCHOR_SIGMAS * sigma:
+            return e, True
+    return k, False
 
 
 def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray, smooth_s: float) -> tuple[np.ndarray, float]:
@@ -189,18 +202,12 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
     curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
-    has one (curl_onset), and the contact point the tip there. drag_end (s, the curl's marker): where the tip's
-    smoothed height there lies within ANCHOR_SIGMAS of its noise of the lowest (a flat drag), the lowest point
-    is the drag's end, and the drop is looked for within ANCHOR_DROP_S of it.
+    has one (curl_onset), and the contact point the tip there. drag_end: see contact_point; where the lowest
+    point is the drag's end, the drop is looked for within ANCHOR_DROP_S of it.
     """
-    cp, tc, _ = contact_point(t, tip_xyz, mask, smooth_s)
-    reach = CURL_DROP_S
-    if drag_end is not None:
-        tt, m = np.asarray(t, float), np.asarray(mask, bool)
-        zs, sigma = _smoothed_heights(tt, np.asarray(tip_xyz, float)[:, 2], m, smooth_s)
-        k = int(np.searchsorted(tt, drag_end - 1e-6))
-        if k < len(tt) and np.isfinite(zs[k]) and zs[k] - zs.min() <= ANCHOR_SIGMAS * sigma:
-            cp, tc, reach = np.asarray(tip_xyz, float)[k].copy(), float(tt[k]), ANCHOR_DROP_S
+    k, anchored = _lowest(t, tip_xyz, mask, smooth_s, drag_end)
+    cp, tc = np.asarray(tip_xyz, float)[k].copy(), float(np.asarray(t, float)[k])
+    reach = ANCHOR_DROP_S if anchored else CURL_DROP_S
     if curl_drop:
         onset = curl_onset(t_force, force, tc, reach)
         if onset is not None:

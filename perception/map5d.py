@@ -82,8 +82,8 @@ SPLIT_GAP_SHARE = 0.5
 # 3867 N, nearer natural ground 2's) ...
 SURE_LIKELIHOOD_RATIO = 3.0
 # ... and the undug rest joins the group whose material its own intensity and CNN make this many times likelier
-# than any other group's (join_remainders); where nothing tells (no CNN), each of its cells takes the group of the
-# dug cell nearest it: grounds come in patches
+# than any other group's (join_remainders); where nothing tells, each of its cells takes the group nearest it
+# through the segment: grounds come in patches
 JOIN_LIKELIHOOD_RATIO = 3.0
 
 
@@ -906,10 +906,11 @@ def classify_segments(features: dict[str, np.ndarray], table: dict[str, dict], u
 
 # ------------------------------------------------------------------------------------ splitting by the force index
 
-def segment_digs(labels: np.ndarray, force: np.ndarray) -> dict[int, np.ndarray]:
-    """Per segment holding two digs or more: the force indices (N) of the digs it owns (dig_owned), sorted."""
+def segment_digs(labels: np.ndarray, force: np.ndarray, own: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    """Per segment holding two digs or more: the force indices (N) of the digs it owns (own, default
+    dig_owned's), sorted."""
     lab = np.asarray(labels)
-    own = dig_owned(lab, force)
+    own = dig_owned(lab, force) if own is None else own
     out = {}
     for k in np.unique(lab[own]):
         v = np.unique(force[own & (lab == k)])
@@ -939,10 +940,10 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
         raise ValueError(f"labels, force: shapes {lab.shape}, {fl.shape} do not match the grid {g.shape}")
-    many = segment_digs(lab, fl)
+    own = dig_owned(lab, fl)
+    many = segment_digs(lab, fl, own)
     if not many:
         return lab, []
-    own = dig_owned(lab, fl)
     feats = segment_features(g, lab, force=fl)
     stated = {n: float(np.mean(_interval(f["force_index_n"]))) for n, f in table.items()
               if f.get("force_index_n") is not None}

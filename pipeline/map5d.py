@@ -262,10 +262,12 @@ def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray) -> dict[
     lies in a ground wider than itself, and a dig of another ground than the segment's shows by its own
     reading); {} without a CNN."""
     from pipeline.soil_classes import FOOTPRINT_GROW_M, FOOTPRINT_WINDOWS, ground_classes
-    many = m5.segment_digs(labels, force)
-    if state.soil_classes is None or not many:
+    if state.soil_classes is None:
         return {}
     own = m5.dig_owned(labels, force)
+    many = m5.segment_digs(labels, force, own)
+    if not many:
+        return {}
     values = [float(v) for vs in many.values() for v in vs]
     areas = np.full(labels.shape, -1)
     for n, v in enumerate(values):

@@ -396,3 +396,32 @@ def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
     """Angle of R_est^T R_true, degrees."""
     c = (np.trace(np.asarray(R_est).T @ np.asarray(R_true)) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+CHANGE_NOISE_SIGMAS = 4.0   # a height difference within this many robust sigmas of the clouds' own is noise
+
+
+def changed_cells_mask(source: np.ndarray, target: np.ndarray, cell: float, min_change_m: float,
+                       grow_cells: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) and (M,) bool: the (N,3) source and (M,3) target points (m, one frame, aligned) outside the cells
+    where their mean heights differ by more than max(min_change_m, CHANGE_NOISE_SIGMAS robust sigmas of the
+    differences), grown by grow_cells. A dump pile or spill outside the dig region is changed ground: its
+    skirt, inside a robust kernel's reach, tilts the fit (0.2-0.4 mrad after five dumps)."""
+    from scipy.ndimage import binary_dilation
+    from perception.heightmap import Grid, cell_index, rasterize_heights
+    s, t = np.asarray(source, float), np.asarray(target, float)
+    both = np.concatenate([s[:, :2], t[:, :2]])
+    g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
+    d = rasterize_heights(s, g).mean - rasterize_heights(t, g).mean
+    ok = np.isfinite(d)
+    if not ok.any():
+        return np.ones(len(s), bool), np.ones(len(t), bool)
+    sigma = 1.4826 * float(np.median(np.abs(d[ok] - np.median(d[ok]))))
+    changed = np.abs(np.where(ok, d, 0.0)) > max(min_change_m, CHANGE_NOISE_SIGMAS * sigma)
+    if grow_cells > 0 and changed.any():
+        changed = binary_dilation(changed, iterations=grow_cells)
+
+    def outside(p: np.ndarray) -> np.ndarray:
+        j, i, _ = cell_index(g, p[:, :2])
+        return ~changed[j, i]
+    return outside(s), outside(t)

@@ -273,7 +273,7 @@ def occlusion(state: RunState) -> Occlusion:
         return out
 
     def seen_grid(raw: HeightGrid, cam: CameraModel, guess: np.ndarray, block: list, cut=None,
-                  lowest_pass_top=None, wall_top=None, attributed=None):
+                  lowest_pass_top=None, wall_top=None, attributed=None, dig: bool = False):
         """(the capture's grid (raw: seen_heights), dropouts filled; its raw grid as checked, wall readings
         out; why each unseen cell is unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass
         over each cell it cut whole (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds
@@ -288,7 +288,10 @@ def occlusion(state: RunState) -> Occlusion:
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
-        why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
+        # a dig's capture leaves a dropout beside a shadow unknown (the last map's height is carried there): an
+        # interpolation from a step's top into its shadow read 0.10-0.14 m high (held-out layout l); the reference
+        # keeps filling them (a shadow's patch grown by them took another plane: occlusion_opposite -3.8 L)
+        why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M, join_shadows=dig)
         why[wall] = WALL_READING
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
@@ -390,7 +393,7 @@ def occlusion(state: RunState) -> Occlusion:
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
             wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut, ring)
         seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
-                                 attributed_of[cap.index])
+                                 attributed_of[cap.index], dig=True)
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())

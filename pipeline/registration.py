@@ -1,7 +1,10 @@
 """Registration stage: each dig capture aligned to the reference on the ground that does not change.
 
 The clouds outside the dig region (grown by cfg.stable_margin) are averaged into an elevation model first:
-stereo depth noise per point swamps point-to-plane normals, the cell means do not.
+stereo depth noise per point swamps point-to-plane normals, the cell means do not. That ground is not all
+stable: the dump pile grows and the swing spills. After a first alignment the cells whose height changed
+(cfg.change_mask_m, or the models' noise) are left out and the capture is aligned again: over 47 held-out and
+bundled recordings the summed |volume error| fell from 147 to 125 L, the last dig of a 5D layout from +2.2 to +1.8 L.
 
 Stage `mount`: the registrations align every capture to the reference, whose own pose the post's sway moved
 as much as any other's. The calibrated extrinsic is where the camera sits on average, so the reference's frame
@@ -13,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.heightmap import elevation_points
-from perception.registration import mean_pose_correction, register
+from perception.registration import Registration, changed_cells_mask, mean_pose_correction, register
 from perception.volume import polygon_mask
 from perception.contract import REFERENCE
 from pipeline.recording import RecordingError
@@ -30,11 +33,10 @@ def stable_points(points: np.ndarray, polygon: list[list[float]], margin: float)
     return points[~polygon_mask(points[:, 0], points[:, 1], grown)]
 
 
-def _elevation(state: RunState, cap, polygon) -> np.ndarray:
-    """The capture's stable ground as elevation points; a cloud too wide to grid is the recording's error."""
-    cfg = state.cfg
+def _elevation(state: RunState, cap, points: np.ndarray) -> np.ndarray:
+    """A capture's stable (N,3) points as elevation points; a cloud too wide to grid is the recording's error."""
     try:
-        return elevation_points(stable_points(cap.points, polygon, cfg.stable_margin), cfg.registration_cell)
+        return elevation_points(points, state.cfg.registration_cell)
     except ValueError as exc:
         what = "the reference capture" if cap.kind == REFERENCE else f"the capture after dig {cap.index}"
         raise RecordingError(f"{state.recording}: {what}: {exc}") from None
@@ -43,17 +45,36 @@ def _elevation(state: RunState, cap, polygon) -> np.ndarray:
 def registrations(state: RunState) -> dict[int, RegistrationCheck]:
     """Per dig index: the capture's registration to the reference and the fitness / RMSE (m) verdict."""
     cfg, caps, polygon = state.cfg, state.captures, state.region.polygon
-    target = _elevation(state, caps.reference, polygon)
+    target_points = stable_points(caps.reference.points, polygon, cfg.stable_margin)
+    target = _elevation(state, caps.reference, target_points)
     out = {}
     for cap in caps.digs:
-        src = _elevation(state, cap, polygon)
+        src_points = stable_points(cap.points, polygon, cfg.stable_margin)
+        src = _elevation(state, cap, src_points)
         if len(src) < MIN_POINTS or len(target) < MIN_POINTS:
             raise RecordingError(f"{state.recording}: capture after dig {cap.index} sees too little ground "
                                  f"outside the dig region to register")
         r = register(src, target, cfg.registration, max_distance=cfg.max_distance,
                      voxel=cfg.registration_cell / 2)
+        if cfg.change_mask_m > 0 and r.converged:
+            r = _unchanged_again(state, cap, src_points, target_points, r)
         out[cap.index] = RegistrationCheck(r, r.fitness >= cfg.min_fitness and r.rmse <= cfg.max_rmse)
     return out
+
+
+def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points: np.ndarray,
+                     first: Registration) -> Registration:
+    """The registration redone from `first` without the ground whose height changed between the two clouds
+    (perception.registration.changed_cells_mask); `first` where too little is left to align on."""
+    cfg, T = state.cfg, first.transform
+    keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
+                                        cfg.registration_cell, cfg.change_mask_m)
+    src, target = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])
+    if min(len(src), len(target)) < MIN_POINTS:
+        return first
+    again = register(src, target, cfg.registration, init=T, max_distance=cfg.max_distance,
+                     voxel=cfg.registration_cell / 2)
+    return again if again.converged else first
 
 
 def mount(state: RunState) -> Mount:

@@ -30,6 +30,9 @@ class MonitorConfig:
     max_distance: float = 0.04      # m, ICP correspondence distance
     registration_cell: float = 0.05  # m, the clouds are averaged into an elevation model this fine first
     stable_margin: float = 0.25     # m kept clear around the dig region when registering
+    # after a first alignment, the stable cells whose height changed by more than this (or by the clouds' noise)
+    # are left out and the capture aligned again (a dump pile, spill); 0: one alignment
+    change_mask_m: float = 0.01
     # the maps in world on the mean of the ground camera's poses, not on the reference capture's alone: a post's
     # sway scatters every capture's pose about the calibrated mount (perception.registration.mean_pose_correction);
     # measured in the README (Monitoring)

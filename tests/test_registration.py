@@ -73,3 +73,37 @@ def test_the_reference_frame_is_put_at_the_mean_of_the_cameras_poses():
     assert np.allclose(mean_pose_correction([]), np.eye(4))
     with pytest.raises(ValueError, match="finite 4x4"):
         mean_pose_correction([np.full((4, 4), np.nan)])
+
+
+def test_a_dump_pile_outside_the_region_is_left_out_before_the_second_alignment():
+    """The ground around the dig region holds the dump pile, which grows between captures: its skirt, a few cm
+    thick, lies inside the robust kernel's reach and tilts the fit. Over 47 twin recordings the captures read the
+    unchanged region 0.3-0.6 mm low after five dumps (1-2 L over a 4 m2 region). Masking what changed, then
+    aligning again from the first fit, takes the pile out."""
+    from perception.heightmap import elevation_points
+    from perception.registration import changed_cells_mask
+    rng = np.random.default_rng(11)
+    ref = terrain(rng, 150_000)
+    cap = terrain(rng, 150_000)
+    pile = 0.30 * np.exp(-((cap[:, 0] - 1.3) ** 2 + (cap[:, 1] + 1.2) ** 2) / (2 * 0.35 ** 2))
+    cap[:, 2] += pile
+    ref[:, 2] += rng.normal(0, 0.004, len(ref))
+    cap[:, 2] += rng.normal(0, 0.004, len(cap))
+    R, t = rot([1.0, 0.4, 0.0], 0.05), np.array([0.002, -0.001, 0.003])
+    cap = (cap - t) @ R                                      # the post swayed: ref = R cap + t
+    region = np.column_stack([rng.uniform(-0.6, 0.6, (2000, 2)), np.zeros(2000)])
+
+    def region_dz(T):   # mean height error (m) the alignment leaves over the region's ground
+        p = region.copy()
+        p[:, 2] = 0.15 * np.sin(1.7 * p[:, 0]) * np.cos(1.3 * p[:, 1]) + 0.05 * np.sin(5 * p[:, 1] + 1)
+        src = (p - t) @ R
+        return float(np.mean((src @ T[:3, :3].T + T[:3, 3])[:, 2] - p[:, 2]))
+    kw = dict(max_distance=0.04, voxel=0.025)
+    first = register(elevation_points(cap, 0.05), elevation_points(ref, 0.05), "gicp", **kw)
+    T = first.transform
+    keep_c, keep_r = changed_cells_mask(cap @ T[:3, :3].T + T[:3, 3], ref, 0.05, 0.01)
+    assert 0.02 < 1 - keep_c.mean() < 0.3 and keep_r.mean() > 0.7   # the pile and its skirt, not the ground
+    again = register(elevation_points(cap[keep_c], 0.05), elevation_points(ref[keep_r], 0.05), "gicp", init=T, **kw)
+    before, after = region_dz(first.transform), region_dz(again.transform)
+    assert abs(before) > 4e-4                             # 0.8 mm: 3.2 L over a 4 m2 region
+    assert abs(after) < 0.5 * abs(before), (before, after)

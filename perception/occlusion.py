@@ -87,17 +87,15 @@ def surface_triangles(grid: Grid, height: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: np.ndarray,
-                    blockers: list[tuple[np.ndarray, np.ndarray]] = (), tol_m: float | None = None,
-                    join_shadows: bool = False) -> np.ndarray:
+                    blockers: list[tuple[np.ndarray, np.ndarray]] = (), tol_m: float | None = None) -> np.ndarray:
     """(ny, nx) int8 over the ROI's unseen cells: DROPOUT, SHADOW or OUT_OF_VIEW (0 elsewhere).
 
     guess: (ny, nx) m, where the ground is believed to be (the previous map, lowered where the bucket dug);
     cells without a guess are tested at their lowest measured neighbour's height (5 x 5 cells).
     blockers: extra (V,3), (F,3) triangles in world (the machine at the capture's pose). A line of sight is
     blocked when it meets the measured surface or a blocker more than tol_m (default two cells) before the
-    guessed ground. join_shadows: unseen cells joined (8-connected) to a shadow are that shadow; at a step's
-    far edge the test fails on the cells nearest it (their only measured neighbours read the top, or the sight
-    line crosses the edge within tol_m), and a dropout filled there takes the top's height.
+    guessed ground. At a step's far edge the test fails on the cells nearest it (their only measured neighbours
+    read the top, or the sight line crosses the edge within tol_m): see dropouts_beside_shadows.
     """
     g = seen.grid
     unseen = roi & ~seen.known
@@ -122,19 +120,18 @@ def classify_unseen(seen: HeightGrid, roi: np.ndarray, cam: CameraModel, guess: 
     blocked = t < r - tol
     cls = np.where(~view, OUT_OF_VIEW, np.where(blocked, SHADOW, DROPOUT)).astype(np.int8)
     out[unseen] = cls
-    return _joined_to_shadows(out) if join_shadows else out
+    return out
 
 
-def _joined_to_shadows(why: np.ndarray) -> np.ndarray:
-    """why with each 8-connected patch of dropouts that touches a shadow made that shadow."""
+def dropouts_beside_shadows(why: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: the dropout holes (4-connected) that touch a shadow (4-neighbours), whole. Interpolated,
+    such a hole takes the heights on its seen side only: at a raised layer's far edge, the top's."""
     drop = why == DROPOUT
     if not drop.any() or not (why == SHADOW).any():
-        return why
-    lab, _ = label(drop, structure=np.ones((3, 3), bool))
-    touching = np.unique(lab[binary_dilation(why == SHADOW, np.ones((3, 3), bool)) & drop])
-    out = why.copy()
-    out[np.isin(lab, touching[touching > 0])] = SHADOW
-    return out
+        return np.zeros(why.shape, bool)
+    lab, _ = label(drop)
+    touching = np.unique(lab[binary_dilation(why == SHADOW) & drop])
+    return np.isin(lab, touching[touching > 0])
 
 
 def wall_readings(seen: HeightGrid, lowest_pass_top: np.ndarray,

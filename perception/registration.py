@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.heightmap import Grid, cell_index, rasterize_heights
+
 METHODS = ("icp_point_to_plane", "icp_point_to_point", "gicp", "ndt", "cpd")
 THREADS = 1  # small_gicp's worker threads: its parallel sums differ run to run in the last digits, and a rerun must give
 # the same numbers (the same recording, the same metrics)
@@ -398,30 +400,43 @@ def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-CHANGE_NOISE_SIGMAS = 4.0   # a height difference within this many robust sigmas of the clouds' own is noise
+CHANGE_NOISE_SIGMAS = 4.0   # a cell's height difference within this many robust sigmas of all the cells' is noise
+CHANGE_MIN_POINTS = 3       # points a cell needs in both clouds to be judged at all
 
 
 def changed_cells_mask(source: np.ndarray, target: np.ndarray, cell: float, min_change_m: float,
                        grow_cells: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) and (M,) bool: the (N,3) source and (M,3) target points (m, one frame, aligned) outside the cells
-    where their mean heights differ by more than max(min_change_m, CHANGE_NOISE_SIGMAS robust sigmas of the
-    differences), grown by grow_cells. A dump pile or spill outside the dig region is changed ground: its
-    skirt, inside a robust kernel's reach, tilts the fit (0.2-0.4 mrad after five dumps)."""
+    """(N,) and (M,) bool: the (N,3) source and (M,3) target points (m, aligned) outside the cells whose mean
+    heights differ from the median difference by more than min_change_m and CHANGE_NOISE_SIGMAS robust sigmas
+    of the differences (cells with CHANGE_MIN_POINTS points in both clouds judged), grown by grow_cells.
+
+    Not a cell's own sigma from its points' spread: on a pile's skirt that spread is the slope across the cell,
+    and the skirt stayed in the fit (occlusion_opposite's last dig -2.3 -> -3.2 L)."""
     from scipy.ndimage import binary_dilation
-    from perception.heightmap import Grid, cell_index, rasterize_heights
     s, t = np.asarray(source, float), np.asarray(target, float)
     both = np.concatenate([s[:, :2], t[:, :2]])
     g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
-    d = rasterize_heights(s, g).mean - rasterize_heights(t, g).mean
-    ok = np.isfinite(d)
-    if not ok.any():
+    hs, ht = rasterize_heights(s, g), rasterize_heights(t, g)
+    judged = (hs.count >= CHANGE_MIN_POINTS) & (ht.count >= CHANGE_MIN_POINTS)
+    if not judged.any():
         return np.ones(len(s), bool), np.ones(len(t), bool)
-    sigma = 1.4826 * float(np.median(np.abs(d[ok] - np.median(d[ok]))))
-    changed = np.abs(np.where(ok, d, 0.0)) > max(min_change_m, CHANGE_NOISE_SIGMAS * sigma)
+    d = np.where(judged, hs.mean - ht.mean, 0.0)
+    dev = np.abs(d - np.median(d[judged]))
+    spread = 1.4826 * float(np.median(dev[judged]))
+    changed = judged & (dev > max(min_change_m, CHANGE_NOISE_SIGMAS * spread))
     if grow_cells > 0 and changed.any():
-        changed = binary_dilation(changed, iterations=grow_cells)
+        changed = binary_dilation(changed, np.ones((3, 3), bool), iterations=grow_cells)
 
     def outside(p: np.ndarray) -> np.ndarray:
         j, i, _ = cell_index(g, p[:, :2])
         return ~changed[j, i]
     return outside(s), outside(t)
+
+
+def evaluate(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_distance: float,
+             voxel: float) -> tuple[float, float]:
+    """(fitness, inlier RMSE m) of the 4x4 T mapping (N,3) source onto (M,3) target, as register scores its
+    result: on the clouds down-sampled at voxel m, within min(max_distance, 0.6 voxel) m."""
+    fit, rmse = _evaluate(_check("source", source), _check("target", target), np.asarray(T, float),
+                          min(max_distance, 0.6 * voxel), voxel)
+    return round(fit, 12), round(rmse, 12)

@@ -27,7 +27,8 @@ from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
-                                  classify_unseen, coarse_surface, cut_cells, fill_dropouts, fuse,
+                                  classify_unseen, coarse_surface, cut_cells, dropouts_beside_shadows,
+                                  fill_dropouts, fuse,
                                   isolated_spikes, path_stations, plane_fill, settle_blind_cells, shadow_ceiling,
                                   smooth_joints, station_fallback, terrain_hider,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
@@ -288,11 +289,15 @@ def occlusion(state: RunState) -> Occlusion:
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
-        # a dig's capture leaves a dropout beside a shadow unknown (the last map's height is carried there): an
-        # interpolation from a step's top into its shadow read 0.10-0.14 m high (held-out layout l); the reference
-        # keeps filling them (a shadow's patch grown by them took another plane: occlusion_opposite -3.8 L)
-        why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M, join_shadows=dig)
+        why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
         why[wall] = WALL_READING
+        if dig:
+            # a dig's capture does not interpolate a dropout hole that touches a shadow (fuse carries the last map's
+            # height there where it knows one, or rebuilds it from the bucket's path): from a step's top into its
+            # shadow it read 0.10-0.14 m high (held-out layout l). The reference keeps filling them: there a
+            # shadow's patch grown by them took another plane (occlusion_opposite -3.8 L)
+            beside = dropouts_beside_shadows(why)
+            cut = beside if cut is None else cut | beside
         return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
 
     ref_points, cam_ref = state.reference_points(), _moved(cam0, state.reference_to_world())

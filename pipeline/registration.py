@@ -3,8 +3,7 @@
 The clouds outside the dig region (grown by cfg.stable_margin) are averaged into an elevation model first:
 stereo depth noise per point swamps point-to-plane normals, the cell means do not. That ground is not all
 stable: the dump pile grows and the swing spills. After a first alignment the cells whose height changed
-(cfg.change_mask_m, or the models' noise) are left out and the capture is aligned again: over 47 held-out and
-bundled recordings the summed |volume error| fell from 147 to 125 L, the last dig of a 5D layout from +2.2 to +1.8 L.
+(cfg.change_mask_m, or their noise) are left out and the capture is aligned again (README, Monitoring).
 
 Stage `mount`: the registrations align every capture to the reference, whose own pose the post's sway moved
 as much as any other's. The calibrated extrinsic is where the camera sits on average, so the reference's frame
@@ -16,13 +15,14 @@ from __future__ import annotations
 import numpy as np
 
 from perception.heightmap import elevation_points
-from perception.registration import Registration, changed_cells_mask, mean_pose_correction, register
+from perception.registration import Registration, changed_cells_mask, evaluate, mean_pose_correction, register
 from perception.volume import polygon_mask
 from perception.contract import REFERENCE
 from pipeline.recording import RecordingError
 from pipeline.state import Mount, RegistrationCheck, RunState
 
 MIN_POINTS = 10  # elevation cells below which there is nothing to register on
+MIN_KEPT = 0.5   # of a cloud's stable points left after the change mask, below which the first alignment stands
 
 
 def stable_points(points: np.ndarray, polygon: list[list[float]], margin: float) -> np.ndarray:
@@ -65,16 +65,25 @@ def registrations(state: RunState) -> dict[int, RegistrationCheck]:
 def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points: np.ndarray,
                      first: Registration) -> Registration:
     """The registration redone from `first` without the ground whose height changed between the two clouds
-    (perception.registration.changed_cells_mask); `first` where too little is left to align on."""
+    (perception.registration.changed_cells_mask), scored like the first on the whole stable ground; `first`
+    where under MIN_KEPT of either cloud is left, or the second fit does not converge."""
     cfg, T = state.cfg, first.transform
     keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
                                         cfg.registration_cell, cfg.change_mask_m)
+    if keep_s.mean() < MIN_KEPT or keep_t.mean() < MIN_KEPT:
+        return first
     src, target = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])
     if min(len(src), len(target)) < MIN_POINTS:
         return first
-    again = register(src, target, cfg.registration, init=T, max_distance=cfg.max_distance,
-                     voxel=cfg.registration_cell / 2)
-    return again if again.converged else first
+    voxel = cfg.registration_cell / 2
+    again = register(src, target, cfg.registration, init=T, max_distance=cfg.max_distance, voxel=voxel)
+    if not again.converged:
+        return first
+    # the acceptance gate judges it on the same ground as the first: on the kept cells alone it would pass
+    # more easily, having dropped what disagreed
+    fit, rmse = evaluate(_elevation(state, cap, src_points), _elevation(state, cap, target_points),
+                         again.transform, cfg.max_distance, voxel)
+    return Registration(again.transform, fit, rmse, again.method, True, again.note)
 
 
 def mount(state: RunState) -> Mount:

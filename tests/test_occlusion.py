@@ -12,7 +12,7 @@ from perception.contract import GROUND_VOLUME, JOINT_STATES, LINKS, OCCLUDED_VOL
 from perception.heightmap import Grid, rasterize_heights
 from perception.machine_model import MachineModel, on_machine
 from perception.occlusion import (DROPOUT, OUT_OF_VIEW, REBUILT, SHADOW, UNKNOWN, CameraModel, classify_unseen,
-                                  fill_dropouts, settle_blind_cells, swept_envelope)
+                                  dropouts_beside_shadows, fill_dropouts, settle_blind_cells, swept_envelope)
 from pipeline import occlusion as occ_stage
 from pipeline.monitor import STAGES, run_pipeline
 from sim.frames import optical_frame
@@ -1653,18 +1653,18 @@ def test_the_reports_swell_column_names_where_each_swell_came_from():
     assert cell(None, None) == "—"
 
 
-def test_the_unseen_cells_behind_a_steps_smeared_edge_are_its_shadow_and_are_not_filled_at_its_top():
+def test_the_dropouts_behind_a_steps_smeared_edge_are_not_filled_at_its_top():
     """Held-out layout l: a 0.18 m sand layer seen from a side camera. The column just beyond its far edge reads
     the top (its points' depth noise carries them past the edge); the shadow cells beside that column had no
-    belief (the reference alone) and took the lowest measured neighbour in 5 x 5, the top: the ray to the top
-    is clear, so they were 'dropouts', filled at +0.10 ... +0.14 m and carried into every later map (dig 4:
-    -1.8 L). In a dig's capture, unseen cells joined to a shadow are that shadow (the last map is carried there).
-    """
+    belief (the reference alone) and were tested at the lowest measured neighbour in 5 x 5, the top: the ray to
+    the top is clear, so they were 'dropouts', filled at +0.10 ... +0.14 m in each dig's capture and carried into
+    the later maps (dig 4's filled cells -1.8 L; its volume -2.7 L against a 2.1 L target). A dig's capture
+    leaves the dropout holes that touch a shadow unfilled (dropouts_beside_shadows)."""
     import open3d as o3d
     from perception.occlusion import surface_triangles
     g = Grid.covering(0.0, 2.0, -0.6, 0.6, 0.02)
     X, Y = g.centres()
-    top = (X >= 1.0) & (X <= 1.5) & (np.abs(Y) <= 0.3)
+    top = (X >= 1.0) & (X <= 1.5) & (np.abs(Y) <= 0.1)   # 0.2 m wide: its edge's holes are small
     z = np.where(top, 0.18, 0.0)
     origin = np.array([3.0, 0.0, 2.0])
     cam = CameraModel(origin, optical_frame(origin, np.array([1.0, 0.0, 0.0]), 0.0),
@@ -1678,23 +1678,23 @@ def test_the_unseen_cells_behind_a_steps_smeared_edge_are_its_shadow_and_are_not
     t = sc.cast_rays(o3d.core.Tensor(np.concatenate([np.broadcast_to(origin, d.shape), d / r[:, None]], 1)
                                      .astype(np.float32)))["t_hit"].numpy()
     seen = (t > r - 0.01).reshape(z.shape)
-    shadow = ~seen & (np.abs(Y) < 0.28)
-    assert shadow.sum() > 100 and (X[shadow] < 1.0).all()
-    smear = (np.abs(X - 0.99) < 0.005) & (np.abs(Y) < 0.28)      # the column beyond the edge reads the top
+    shadow = ~seen & (np.abs(Y) < 0.08)
+    assert shadow.sum() > 40 and (X[shadow] < 1.0).all()
+    smear = (np.abs(X - 0.99) < 0.005) & (np.abs(Y) < 0.08)      # the column beyond the edge reads the top
     zs = np.where(smear, 0.18, z)
     seen = seen | smear
     hole = (np.abs(X - 1.8) < 0.03) & (np.abs(Y) < 0.03)          # a 9-cell dropout in the open
     seen &= ~hole
     hg = rasterize_heights(np.stack([X[seen], Y[seen], zs[seen]], 1), g)
     roi = np.ones(z.shape, bool)
-    guess = np.full(z.shape, np.nan)
     behind = shadow & ~smear
-    # without joining: the cells beside the smeared column are 'dropouts' (56 of them) and filled at the top
-    plain = classify_unseen(hg, roi, cam, guess, tol_m=0.08)
-    assert (plain[behind] == DROPOUT).sum() > 20
-    why = classify_unseen(hg, roi, cam, guess, tol_m=0.08, join_shadows=True)
-    assert (why[behind] == SHADOW).all(), f"{int((why[behind] == DROPOUT).sum())} shadow cells read as dropouts"
-    assert (why[hole] == DROPOUT).all()
-    filled = fill_dropouts(hg, why, max_hole_cells=25)
+    why = classify_unseen(hg, roi, cam, np.full(z.shape, np.nan), tol_m=0.08)
+    assert (why[behind] == DROPOUT).sum() >= 10 and (why[hole] == DROPOUT).all()
+    plain = fill_dropouts(hg, why, max_hole_cells=25)
+    wrong = behind & plain.known
+    assert wrong.sum() >= 10 and np.median(plain.mean[wrong]) > 0.05   # from the top: 0.06-0.12 m over the ground
+    beside = dropouts_beside_shadows(why)
+    assert beside[behind & (why == DROPOUT)].all() and not beside[hole].any()
+    filled = fill_dropouts(hg, why, max_hole_cells=25, keep=beside)
     assert not filled.known[behind].any()
     assert filled.known[hole].all() and np.allclose(filled.mean[hole], 0.0, atol=1e-9)

@@ -107,3 +107,35 @@ def test_a_dump_pile_outside_the_region_is_left_out_before_the_second_alignment(
     before, after = region_dz(first.transform), region_dz(again.transform)
     assert abs(before) > 4e-4                             # 0.8 mm: 3.2 L over a 4 m2 region
     assert abs(after) < 0.5 * abs(before), (before, after)
+
+
+def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and_yields_to_a_wide_change():
+    """pipeline.registration._unchanged_again: its fitness / RMSE are those of the whole stable ground (on the
+    kept cells alone a fit passes more easily, having dropped what disagreed); where the change covers over half
+    of a cloud, the first alignment stands."""
+    from types import SimpleNamespace
+    from perception.heightmap import elevation_points
+    from perception.registration import evaluate
+    from pipeline.registration import _unchanged_again
+    from pipeline.state import MonitorConfig
+    rng = np.random.default_rng(2)
+    ref, cap = terrain(rng, 120_000), terrain(rng, 120_000)
+    cap[:, 2] += 0.30 * np.exp(-((cap[:, 0] - 1.3) ** 2 + (cap[:, 1] + 1.2) ** 2) / (2 * 0.35 ** 2))
+    ref[:, 2] += rng.normal(0, 0.004, len(ref))
+    cap[:, 2] += rng.normal(0, 0.004, len(cap))
+    cfg = MonitorConfig()
+    state = SimpleNamespace(cfg=cfg, recording="synthetic.mcap")
+    c = SimpleNamespace(kind="capture", index=0)
+    src, tgt = elevation_points(cap, cfg.registration_cell), elevation_points(ref, cfg.registration_cell)
+    kw = dict(max_distance=cfg.max_distance, voxel=cfg.registration_cell / 2)
+    first = register(src, tgt, cfg.registration, **kw)
+    again = _unchanged_again(state, c, cap, ref, first)
+    assert not np.allclose(again.transform, first.transform, atol=1e-7)
+    assert (again.fitness, again.rmse) == pytest.approx(evaluate(src, tgt, again.transform, **kw), abs=1e-9)
+    kept = register(elevation_points(cap[:60_000], cfg.registration_cell), tgt, cfg.registration, init=again.transform, **kw)
+    assert kept.fitness != pytest.approx(again.fitness, abs=1e-6)   # the kept cells' own score would differ
+    wide = cap.copy()
+    bumps = np.hypot(np.mod(wide[:, 0], 0.3) - 0.15, np.mod(wide[:, 1], 0.3) - 0.15) < 0.06
+    wide[:, 2] += np.where(bumps, 0.03, 0.0)    # clods all over the ground: no rigid motion takes them up
+    first_w = register(elevation_points(wide, cfg.registration_cell), tgt, cfg.registration, **kw)
+    assert _unchanged_again(state, c, wide, ref, first_w) is first_w

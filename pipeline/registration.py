@@ -68,8 +68,11 @@ def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points
     (perception.registration.changed_cells_mask), scored like the first on the whole stable ground; `first`
     where under MIN_KEPT of either cloud is left, or the second fit does not converge."""
     cfg, T = state.cfg, first.transform
-    keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
-                                        cfg.registration_cell, cfg.change_mask_m)
+    try:
+        keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
+                                            cfg.registration_cell, cfg.change_mask_m)
+    except ValueError:   # together the clouds span more cells than one grid may hold: nothing to compare
+        return first
     if keep_s.mean() < MIN_KEPT or keep_t.mean() < MIN_KEPT:
         return first
     src, target = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])

@@ -139,3 +139,5 @@ def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and
     wide[:, 2] += np.where(bumps, 0.03, 0.0)    # clods all over the ground: no rigid motion takes them up
     first_w = register(elevation_points(wide, cfg.registration_cell), tgt, cfg.registration, **kw)
     assert _unchanged_again(state, c, wide, ref, first_w) is first_w
+    far = cap + [50_000.0, 0.0, 0.0]   # clouds no grid may span together (8e7 cells): the first stands, no error
+    assert _unchanged_again(state, c, far, ref, first) is first

@@ -57,17 +57,19 @@ def registrations(state: RunState) -> dict[int, RegistrationCheck]:
         r = register(src, target, cfg.registration, max_distance=cfg.max_distance,
                      voxel=cfg.registration_cell / 2)
         if cfg.change_mask_m > 0 and r.converged:
-            r = _unchanged_again(state, cap, src_points, target_points, r)
+            r = _unchanged_again(state, cap, (src_points, src), (target_points, target), r)
         out[cap.index] = RegistrationCheck(r, r.fitness >= cfg.min_fitness and r.rmse <= cfg.max_rmse)
     return out
 
 
-def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points: np.ndarray,
-                     first: Registration) -> Registration:
+def _unchanged_again(state: RunState, cap, source: tuple[np.ndarray, np.ndarray],
+                     target: tuple[np.ndarray, np.ndarray], first: Registration) -> Registration:
     """The registration redone from `first` without the ground whose height changed between the two clouds
     (perception.registration.changed_cells_mask), scored like the first on the whole stable ground; `first`
-    where under MIN_KEPT of either cloud is left, or the second fit does not converge."""
+    where under MIN_KEPT of either cloud is left, or the second fit does not converge. source, target: each
+    cloud's stable (N,3) points and their elevation points, m."""
     cfg, T = state.cfg, first.transform
+    (src_points, src_all), (target_points, target_all) = source, target
     try:
         keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
                                             cfg.registration_cell, cfg.change_mask_m)
@@ -75,17 +77,16 @@ def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points
         return first
     if keep_s.mean() < MIN_KEPT or keep_t.mean() < MIN_KEPT:
         return first
-    src, target = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])
-    if min(len(src), len(target)) < MIN_POINTS:
+    src, tgt = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])
+    if min(len(src), len(tgt)) < MIN_POINTS:
         return first
     voxel = cfg.registration_cell / 2
-    again = register(src, target, cfg.registration, init=T, max_distance=cfg.max_distance, voxel=voxel)
+    again = register(src, tgt, cfg.registration, init=T, max_distance=cfg.max_distance, voxel=voxel)
     if not again.converged:
         return first
     # the acceptance gate judges it on the same ground as the first: on the kept cells alone it would pass
     # more easily, having dropped what disagreed
-    fit, rmse = evaluate(_elevation(state, cap, src_points), _elevation(state, cap, target_points),
-                         again.transform, cfg.max_distance, voxel)
+    fit, rmse = evaluate(src_all, target_all, again.transform, cfg.max_distance, voxel)
     return Registration(again.transform, fit, rmse, again.method, True, again.note)
 
 

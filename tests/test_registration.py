@@ -129,7 +129,7 @@ def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and
     src, tgt = elevation_points(cap, cfg.registration_cell), elevation_points(ref, cfg.registration_cell)
     kw = dict(max_distance=cfg.max_distance, voxel=cfg.registration_cell / 2)
     first = register(src, tgt, cfg.registration, **kw)
-    again = _unchanged_again(state, c, cap, ref, first)
+    again = _unchanged_again(state, c, (cap, src), (ref, tgt), first)
     assert not np.allclose(again.transform, first.transform, atol=1e-7)
     assert (again.fitness, again.rmse) == pytest.approx(evaluate(src, tgt, again.transform, **kw), abs=1e-9)
     kept = register(elevation_points(cap[:60_000], cfg.registration_cell), tgt, cfg.registration, init=again.transform, **kw)
@@ -138,6 +138,6 @@ def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and
     bumps = np.hypot(np.mod(wide[:, 0], 0.3) - 0.15, np.mod(wide[:, 1], 0.3) - 0.15) < 0.06
     wide[:, 2] += np.where(bumps, 0.03, 0.0)    # clods all over the ground: no rigid motion takes them up
     first_w = register(elevation_points(wide, cfg.registration_cell), tgt, cfg.registration, **kw)
-    assert _unchanged_again(state, c, wide, ref, first_w) is first_w
+    assert _unchanged_again(state, c, (wide, elevation_points(wide, cfg.registration_cell)), (ref, tgt), first_w) is first_w
     far = cap + [50_000.0, 0.0, 0.0]   # clouds no grid may span together (8e7 cells): the first stands, no error
-    assert _unchanged_again(state, c, far, ref, first) is first
+    assert _unchanged_again(state, c, (far, src), (ref, tgt), first) is first

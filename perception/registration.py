@@ -433,6 +433,33 @@ def changed_cells_mask(source: np.ndarray, target: np.ndarray, cell: float, min_
     return outside(s), outside(t)
 
 
+def height_agreement(source: np.ndarray, target: np.ndarray, T: np.ndarray, cell: float,
+                     within_m: float) -> tuple[float, float]:
+    """(fitness, RMSE m) of the 4x4 T mapping (N,3) source points onto (M,3) target points (m) as elevation models:
+    both clouds' mean heights on one grid of `cell` m, T applied to the source's points first. Fitness: the share
+    of the source's cells (CHANGE_MIN_POINTS points or more) whose target cell has as many and a mean height within
+    within_m of theirs; RMSE: of those cells' differences. (0, inf) where no grid spans both clouds.
+
+    Nearest-neighbour distances between two elevation models, each on its own frame's lattice, measure where the
+    shift falls within a cell as much as the heights: half a cell off, every pair lay that far apart however
+    right the heights."""
+    s, t = _check("source", source), _check("target", target)
+    T = np.asarray(T, float)
+    s = s @ T[:3, :3].T + T[:3, 3]
+    both = np.concatenate([s[:, :2], t[:, :2]])
+    try:
+        g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
+    except ValueError:
+        return 0.0, math.inf
+    hs, ht = rasterize_heights(s, g), rasterize_heights(t, g)
+    mine = hs.count >= CHANGE_MIN_POINTS
+    d = (hs.mean - ht.mean)[mine & (ht.count >= CHANGE_MIN_POINTS)]
+    inl = d[np.abs(d) <= within_m]
+    if not mine.any() or not len(inl):
+        return 0.0, math.inf
+    return round(len(inl) / int(mine.sum()), 12), round(float(np.sqrt(np.mean(inl ** 2))), 12)
+
+
 def evaluate(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_distance: float,
              voxel: float) -> tuple[float, float]:
     """(fitness, inlier RMSE m) of the 4x4 T mapping (N,3) source onto (M,3) target, as register scores its

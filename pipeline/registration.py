@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from perception.heightmap import elevation_points
-from perception.registration import Registration, changed_cells_mask, evaluate, mean_pose_correction, register
+from perception.registration import (Registration, changed_cells_mask, height_agreement, mean_pose_correction,
+                                     register)
 from perception.volume import polygon_mask
 from perception.contract import REFERENCE
 from pipeline.recording import RecordingError
@@ -57,19 +58,31 @@ def registrations(state: RunState) -> dict[int, RegistrationCheck]:
         r = register(src, target, cfg.registration, max_distance=cfg.max_distance,
                      voxel=cfg.registration_cell / 2)
         if cfg.change_mask_m > 0 and r.converged:
-            r = _unchanged_again(state, cap, (src_points, src), (target_points, target), r)
+            r = _unchanged_again(state, cap, src_points, target_points, r)
+        if r.converged:
+            r = scored(cfg, r, src_points, target_points)
         out[cap.index] = RegistrationCheck(r, r.fitness >= cfg.min_fitness and r.rmse <= cfg.max_rmse)
     return out
 
 
-def _unchanged_again(state: RunState, cap, source: tuple[np.ndarray, np.ndarray],
-                     target: tuple[np.ndarray, np.ndarray], first: Registration) -> Registration:
-    """The registration redone from `first` without the ground whose height changed between the two clouds
-    (perception.registration.changed_cells_mask), scored like the first on the whole stable ground; `first`
-    where under MIN_KEPT of either cloud is left, or the second fit does not converge. source, target: each
-    cloud's stable (N,3) points and their elevation points, m."""
+def scored(cfg, r: Registration, src_points: np.ndarray, target_points: np.ndarray) -> Registration:
+    """r with the fitness and RMSE (m) the gate judges: the whole stable ground's cell heights on one grid
+    (perception.registration.height_agreement), within the distance register's last stage scores at (0.3 of a
+    registration cell). Not the elevation points' nearest neighbours: each cloud's lie on its own frame's
+    lattice, and a sway of half a cell put every pair that far apart (held-out layout v: 2 of 4 right alignments
+    rejected at fitness 0.33). Not the kept cells alone: having dropped what disagreed, a fit passes them more
+    easily."""
+    within = min(cfg.max_distance, 0.3 * cfg.registration_cell)
+    fit, rmse = height_agreement(src_points, target_points, r.transform, cfg.registration_cell, within)
+    return Registration(r.transform, fit, rmse, r.method, r.converged, r.note)
+
+
+def _unchanged_again(state: RunState, cap, src_points: np.ndarray, target_points: np.ndarray,
+                     first: Registration) -> Registration:
+    """The registration redone from `first` without the ground whose height changed between the two clouds'
+    stable (N,3) points, m (perception.registration.changed_cells_mask); `first` where under MIN_KEPT of either
+    cloud is left, or the second fit does not converge. The caller scores either on the whole stable ground."""
     cfg, T = state.cfg, first.transform
-    (src_points, src_all), (target_points, target_all) = source, target
     try:
         keep_s, keep_t = changed_cells_mask(src_points @ T[:3, :3].T + T[:3, 3], target_points,
                                             cfg.registration_cell, cfg.change_mask_m)
@@ -80,14 +93,9 @@ def _unchanged_again(state: RunState, cap, source: tuple[np.ndarray, np.ndarray]
     src, tgt = _elevation(state, cap, src_points[keep_s]), _elevation(state, cap, target_points[keep_t])
     if min(len(src), len(tgt)) < MIN_POINTS:
         return first
-    voxel = cfg.registration_cell / 2
-    again = register(src, tgt, cfg.registration, init=T, max_distance=cfg.max_distance, voxel=voxel)
-    if not again.converged:
-        return first
-    # the acceptance gate judges it on the same ground as the first: on the kept cells alone it would pass
-    # more easily, having dropped what disagreed
-    fit, rmse = evaluate(src_all, target_all, again.transform, cfg.max_distance, voxel)
-    return Registration(again.transform, fit, rmse, again.method, True, again.note)
+    again = register(src, tgt, cfg.registration, init=T, max_distance=cfg.max_distance,
+                     voxel=cfg.registration_cell / 2)
+    return again if again.converged else first
 
 
 def mount(state: RunState) -> Mount:

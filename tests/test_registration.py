@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from perception.registration import register
+from perception.registration import register, rotation_error_deg
 
 
 def terrain(rng, n=60_000):
@@ -110,13 +110,13 @@ def test_a_dump_pile_outside_the_region_is_left_out_before_the_second_alignment(
 
 
 def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and_yields_to_a_wide_change():
-    """pipeline.registration._unchanged_again: its fitness / RMSE are those of the whole stable ground (on the
+    """pipeline.registration: the second alignment's fitness / RMSE are those of the whole stable ground (on the
     kept cells alone a fit passes more easily, having dropped what disagreed); where the change covers over half
     of a cloud, the first alignment stands."""
     from types import SimpleNamespace
     from perception.heightmap import elevation_points
-    from perception.registration import evaluate
-    from pipeline.registration import _unchanged_again
+    from perception.registration import height_agreement
+    from pipeline.registration import _unchanged_again, scored
     from pipeline.state import MonitorConfig
     rng = np.random.default_rng(2)
     ref, cap = terrain(rng, 120_000), terrain(rng, 120_000)
@@ -129,15 +129,49 @@ def test_the_pipelines_second_alignment_is_scored_on_the_whole_stable_ground_and
     src, tgt = elevation_points(cap, cfg.registration_cell), elevation_points(ref, cfg.registration_cell)
     kw = dict(max_distance=cfg.max_distance, voxel=cfg.registration_cell / 2)
     first = register(src, tgt, cfg.registration, **kw)
-    again = _unchanged_again(state, c, (cap, src), (ref, tgt), first)
+    again = _unchanged_again(state, c, cap, ref, first)
     assert not np.allclose(again.transform, first.transform, atol=1e-7)
-    assert (again.fitness, again.rmse) == pytest.approx(evaluate(src, tgt, again.transform, **kw), abs=1e-9)
-    kept = register(elevation_points(cap[:60_000], cfg.registration_cell), tgt, cfg.registration, init=again.transform, **kw)
-    assert kept.fitness != pytest.approx(again.fitness, abs=1e-6)   # the kept cells' own score would differ
+    judged = scored(cfg, again, cap, ref)
+    whole = height_agreement(cap, ref, again.transform, cfg.registration_cell, 0.015)
+    assert (judged.fitness, judged.rmse) == pytest.approx(whole, abs=1e-9)
+    assert 0.6 < judged.fitness < 0.97        # the pile's cells disagree, and count
+    kept = height_agreement(cap[np.hypot(cap[:, 0] - 1.3, cap[:, 1] + 1.2) > 1.2], ref, again.transform,
+                            cfg.registration_cell, 0.015)
+    assert kept[0] > judged.fitness + 0.02    # the kept ground's own score would be higher
     wide = cap.copy()
     bumps = np.hypot(np.mod(wide[:, 0], 0.3) - 0.15, np.mod(wide[:, 1], 0.3) - 0.15) < 0.06
     wide[:, 2] += np.where(bumps, 0.03, 0.0)    # clods all over the ground: no rigid motion takes them up
     first_w = register(elevation_points(wide, cfg.registration_cell), tgt, cfg.registration, **kw)
-    assert _unchanged_again(state, c, (wide, elevation_points(wide, cfg.registration_cell)), (ref, tgt), first_w) is first_w
+    assert _unchanged_again(state, c, wide, ref, first_w) is first_w
     far = cap + [50_000.0, 0.0, 0.0]   # clouds no grid may span together (8e7 cells): the first stands, no error
-    assert _unchanged_again(state, c, (far, src), (ref, tgt), first) is first
+    assert _unchanged_again(state, c, far, ref, first) is first
+    assert scored(cfg, first, far, ref).fitness == 0.0    # ... and no grid scores it
+
+
+def test_a_right_alignment_half_a_cell_off_the_references_lattice_is_accepted():
+    """The stereo stage's gate: a post that swayed 25 mm (half a 5 cm registration cell) in x and y, aligned
+    right, must pass. Scored by nearest elevation points, each cloud's on its own frame's lattice, every pair lay
+    25-35 mm apart across the cell however right the heights (held-out layout v, 0.3 deg sway: 2 of 4 captures
+    rejected at fitness 0.33 with the height over the region right to 0.01 mm); scored on one grid's cell heights
+    it does not depend on where the shift falls within a cell."""
+    from types import SimpleNamespace
+    from pipeline.registration import registrations
+    from pipeline.state import MonitorConfig
+    rng = np.random.default_rng(11)
+    cfg = MonitorConfig()
+    ref = terrain(rng, 150_000)
+    T_true = np.eye(4)
+    T_true[:3, :3], T_true[:3, 3] = rot([0.2, -0.4, 1.0], 0.2), [0.025, 0.025, 0.004]
+    cap = terrain(rng, 150_000)   # the same ground, sampled anew, seen from the swayed post
+    cap = (cap - T_true[:3, 3]) @ T_true[:3, :3]      # capture frame: T_true maps it onto the reference's
+    for p in (ref, cap):
+        p[:, 2] += rng.normal(0, 0.004, len(p))
+    region = [[-0.6, -0.6], [0.6, -0.6], [0.6, 0.6], [-0.6, 0.6]]
+    caps = SimpleNamespace(reference=SimpleNamespace(kind="reference", index=0, points=ref),
+                           digs=[SimpleNamespace(kind="capture", index=0, points=cap)])
+    state = SimpleNamespace(cfg=cfg, recording="synthetic.mcap", captures=caps,
+                            region=SimpleNamespace(polygon=region))
+    check = registrations(state)[0]
+    T = check.result.transform
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.005 and rotation_error_deg(T[:3, :3], T_true[:3, :3]) < 0.05
+    assert check.accepted and check.result.fitness > 0.9, check.result

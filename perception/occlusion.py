@@ -238,9 +238,23 @@ FAR_WALL_BAND_M = 0.1     # m in front of a cut's far wall (seen from the camera
 
 def wall_layer_m(spill_m3: float, cut_area_m2: float) -> float:
     """The most soil (m) a dig's cut cells can hold over the bucket's lowest pass: its spill's layer at its
-    thickest (WALL_LAYER_PEAK times its mean over the cut) and the noise margin, at most FALLBACK_MAX_M."""
+    thickest (WALL_LAYER_PEAK times its mean over the cut) and the noise margin, at most layer_cap_m."""
     mean = spill_m3 / cut_area_m2 if cut_area_m2 > 0 else 0.0
-    return min(FALLBACK_MAX_M, WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
+    return min(layer_cap_m(spill_m3, cut_area_m2), WALL_MARGIN_M + WALL_LAYER_PEAK * mean)
+
+
+SPILL_HEAP = 1.5   # a spill's thickest layer against its mean over the cut, where that mean alone nears FALLBACK_MAX_M
+
+
+def layer_cap_m(spill_m3: float, cut_area_m2: float) -> float:
+    """The thickest layer (m) of fallen soil a cut cell may hold over the bucket's lowest pass: FALLBACK_MAX_M, or
+    SPILL_HEAP times the spill's mean layer over the cut (spill_m3 loose over cut_area_m2) where that is more.
+
+    Why: the spill must fit on the cut. A 0.24 m deep dig in soil overflowed by 25 L onto 0.26 m² of cut, 97 mm
+    on average and 125 mm over the cells a side camera did not see; held to 0.1 m, the hidden cells took 62 mm,
+    the seen ones over 0.1 m were judged walls, and the dig read +8 L (target 2 L)."""
+    mean = spill_m3 / cut_area_m2 if cut_area_m2 > 0 else 0.0
+    return max(FALLBACK_MAX_M, SPILL_HEAP * mean)
 
 
 def beyond_spill_layers(layer: np.ndarray | float, cut: np.ndarray, reach_cells: int) -> np.ndarray:

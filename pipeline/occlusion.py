@@ -29,7 +29,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAN
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, dropouts_beside_shadows,
                                   fill_dropouts, fuse,
-                                  isolated_spikes, path_stations, plane_fill, settle_blind_cells, shadow_ceiling,
+                                  isolated_spikes, layer_cap_m, path_stations, plane_fill, settle_blind_cells, shadow_ceiling,
                                   smooth_joints, station_fallback, terrain_hider,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
@@ -390,9 +390,11 @@ def occlusion(state: RunState) -> Occlusion:
             spill, stations, spilled_at = spill_and_stations(before, pending_digs, loose, grid,
                                                              sweep.bucket.heaped_m3, cfg.spill_by_fill)
             dug = cut_cells(before, pending)
+            # the thickest layer the spill may leave: FALLBACK_MAX_M, more where the spill must fit on the cut
+            layer_cap = layer_cap_m(spill, float(dug.sum()) * grid.cell ** 2)
             if top is not None:
                 front = cut & before_far_wall(grid, cut, cam.origin[:2], FAR_WALL_BAND_M)
-                wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), FALLBACK_MAX_M)
+                wall_top = np.where(front, wall_layer_m(spill, float(dug.sum()) * grid.cell ** 2), layer_cap)
         if top is not None and cfg.wall_check and cfg.older_trench_check:
             # the cells beyond the reach of this dig's spill (it falls beside its own cut: at least the ring of
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
@@ -405,7 +407,7 @@ def occlusion(state: RunState) -> Occlusion:
         layer = np.zeros(roi.shape)   # m added over the fused map: the soil that fell back, the carried cells' share
         if spilling:
             if spill > 0 and cfg.fallback_mode == "station":
-                layer = station_fallback(fused, labels, before, pending, stations, spill, ring,
+                layer = station_fallback(fused, labels, before, pending, stations, spill, ring, max_m=layer_cap,
                                          keep=~np.isfinite(prev),
                                          spilled_at=spilled_at if cfg.spill_by_fill else None)
             elif spill > 0:
@@ -415,7 +417,7 @@ def occlusion(state: RunState) -> Occlusion:
             # again: the layer added, and on the seen cells cut 3 cm or more, the measured one (only where the
             # bucket spilled: else it is the bank's noise, or a rim's wall in its cell)
             deep_seen = dug & (labels == SEEN) & cut_cells(before, pending, 0.03) & (spill > 0)
-            measured = np.clip(np.nan_to_num(fused.mean - np.fmin(before, pending)), 0.0, FALLBACK_MAX_M)
+            measured = np.clip(np.nan_to_num(fused.mean - np.fmin(before, pending)), 0.0, layer_cap)
             loose[dug] = np.where(deep_seen, measured, layer)[dug]
         note = None
         if sweep is None and (labels[roi] == UNKNOWN).any():

@@ -96,7 +96,7 @@ class MonitorConfig:
     # README (Occlusion): it helps side views of trenches dug again in place, and misses the soil slumped over
     # a deep trench's first stations under a far-end view
     spill_by_fill: bool = False
-    # a cell the bucket cut whole, measured more than FALLBACK_MAX_M above its lowest pass, holds a wall's
+    # a cell the bucket cut whole, measured more than FALLBACK_MAX_M (layer_cap_m) above its lowest pass, holds a wall's
     # points, not its ground: unknown (pipeline.occlusion seen_grid)
     wall_check: bool = True
     # with wall_check, a cell of an earlier trench that this dig's spill cannot reach (farther than

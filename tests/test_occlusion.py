@@ -1698,3 +1698,39 @@ def test_the_dropouts_behind_a_steps_smeared_edge_are_not_filled_at_its_top():
     filled = fill_dropouts(hg, why, max_hole_cells=25, keep=beside)
     assert not filled.known[behind].any()
     assert filled.known[hole].all() and np.allclose(filled.mean[hole], 0.0, atol=1e-9)
+
+
+def test_a_deep_digs_spill_thicker_than_the_fallback_cap_fits_on_its_cut():
+    """A bucket that overflowed by more than FALLBACK_MAX_M of soil spread over its cut (a 0.24 m deep dig in soil:
+    25 L over 0.26 m², 97 mm on average) leaves that much in its trench. Held to FALLBACK_MAX_M, the hidden stations
+    took 0.1 m of a 0.14 m layer and the seen cells over 0.1 m were judged walls (a simulated side-camera dig read
+    +8 L, target 2 L); the cap is layer_cap_m: SPILL_HEAP times the spill's mean layer where that is more."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import (FALLBACK_MAX_M, SEEN, layer_cap_m, path_stations, station_fallback,
+                                      wall_layer_m, wall_readings)
+    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
+    X, Y = g.centres()
+    A = g.cell ** 2
+    prev = np.zeros(X.shape)
+    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.28, np.nan)
+    cut = np.isfinite(env)
+    floor = np.where(cut, env + 0.14, 0.0)                       # half the trench refilled
+    st = path_stations(g, cut, np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1), 0.04)
+    labels = np.where(cut & (X > 0.5), REBUILT, SEEN).astype(np.int8)
+    hidden = labels == REBUILT
+    spill = float((floor - env)[cut].sum() * A)                  # all of it fell back into the trench
+    area = float(cut.sum()) * A
+    cap = layer_cap_m(spill, area)
+    assert cap == pytest.approx(1.5 * 0.14) and layer_cap_m(0.2 * spill, area) == FALLBACK_MAX_M
+    mean = np.where(labels == SEEN, floor, env)
+    held = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    station_fallback(held, labels, prev, env, st, spill, ring_cells=3, max_m=FALLBACK_MAX_M)
+    assert float((held.mean - floor)[hidden].mean()) < -0.03     # the old cap: 40 mm of the layer lost
+    fits = HeightGrid(g, mean.copy(), np.ones(X.shape), np.zeros(X.shape))
+    station_fallback(fits, labels, prev, env, st, spill, ring_cells=3, max_m=cap)
+    assert np.abs(fits.mean - floor)[hidden].max() < 0.002
+    # the seen floor, 0.14 m over the lowest pass, is ground, not a wall's points, at the spill's wall layer
+    seen = HeightGrid(g, np.where(cut & ~hidden, floor, np.nan), np.ones(X.shape), np.zeros(X.shape))
+    top = np.where(cut, env, np.nan)
+    assert wall_readings(seen, top, FALLBACK_MAX_M)[cut & ~hidden].all()
+    assert not wall_readings(seen, top, wall_layer_m(spill, area)).any()

@@ -830,6 +830,7 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
         # beyond what the camera measured: their seen cells read the trench's walls (a low side view of a trench
         # dug again in place); together they are scaled to the spill that is left
         out[target] *= max(spill_m3 - on_cut - on_ring, 0.0) / given
+    spent = 0.0   # m³ of the rest given to the unresolved stations and the carried cells beside the cut
     if unresolved.any() and rest > 0:
         beside = grown & (labels == CARRIED)
         n_all = unresolved.sum() + edge_unres.sum() + beside.sum()
@@ -846,6 +847,21 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
                 out[unresolved & (stations == b)] = min(part * wb / (n_b * area), max_m)
         out[beside] = share
         fused.mean[beside] = prev[beside] + share
+        # the unresolved edge cells count as holding their station's layer (their own reading is no sample)
+        edge_layer = np.where(edge_unres, 0.0, np.nan)
+        for b in np.unique(stations[edge_unres & (stations >= 0)]):
+            on_b = unresolved & (stations == b)
+            edge_layer[edge_unres & (stations == b)] = float(out[on_b].max()) if on_b.any() else share
+        edge_layer[edge_unres & (stations < 0)] = share
+        spent = float(out[unresolved].sum() + out[beside].sum() + np.nansum(edge_layer)) * area
+    resolved = target & ~unresolved
+    if rest - spent > 0 and resolved.any() and layer_cap_m(spill_m3, float(cut.sum()) * area) > FALLBACK_MAX_M:
+        # a spill too thick to fit on the cut at FALLBACK_MAX_M refills the trench: what is left of it lies on the
+        # seen stations' hidden cells too. It heaps against the side walls that hid those cells from the camera,
+        # and the seen middle holds less (a 0.24 m deep dig seen from the side: 66 mm seen, 125 mm hidden; with
+        # its stations' medians alone the dig read +4.0 L, target 2 L). A thinner spill's rest is left off: it
+        # lands beyond the ring, or is the error of the swept bank's estimate
+        out[resolved] = np.minimum(out[resolved] + (rest - spent) / (float(resolved.sum()) * area), max_m)
     m = target & (out > 0)
     fused.mean[m] = np.fmin(base[m] + out[m], prev[m])
     return out

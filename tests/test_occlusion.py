@@ -1734,3 +1734,34 @@ def test_a_deep_digs_spill_thicker_than_the_fallback_cap_fits_on_its_cut():
     top = np.where(cut, env, np.nan)
     assert wall_readings(seen, top, FALLBACK_MAX_M)[cut & ~hidden].all()
     assert not wall_readings(seen, top, wall_layer_m(spill, area)).any()
+
+
+def test_a_trench_refilled_by_a_thick_spill_holds_the_rest_of_it_on_the_hidden_cells_of_seen_stations():
+    """A spill too thick for FALLBACK_MAX_M heaps against the trench's side walls, which hide those cells from a
+    camera, while the seen middle holds less: each station's hidden cells hold their share of what the seen
+    medians leave of the spill (a simulated 0.24 m deep dig from the side: 66 mm seen, 125 mm hidden, +4.0 L ->
+    -0.4 L). A thin spill's rest is left off (it lands beyond the ring, or is the swept bank's error)."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN, layer_cap_m, path_stations, station_fallback
+    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
+    X, Y = g.centres()
+    A = g.cell ** 2
+    prev = np.zeros(X.shape)
+    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.28, np.nan)
+    cut = np.isfinite(env)
+    st = path_stations(g, cut, np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1), 0.04)
+    hidden = cut & (np.abs(Y) > 0.09)
+    labels = np.where(hidden, REBUILT, SEEN).astype(np.int8)
+    inner = hidden & (np.abs(Y) < 0.17) & (X > 0.15) & (X < 0.85)   # off the cut's edge cells
+    for side, middle, thick in ((0.20, 0.08, True), (0.05, 0.02, False)):
+        floor = np.where(cut, env + np.where(hidden, side, middle), 0.0)
+        spill = float((floor - env)[cut].sum() * A)              # all of it fell back into the trench
+        cap = layer_cap_m(spill, float(cut.sum()) * A)
+        assert (cap > 0.1) == thick
+        fused = HeightGrid(g, np.where(hidden, env, floor), np.ones(X.shape), np.zeros(X.shape))
+        station_fallback(fused, labels, prev, env, st, spill, ring_cells=3, max_m=cap)
+        err = float((fused.mean - floor)[inner].mean())
+        if thick:   # the stations' seen medians alone gave them 0.08 m of a 0.2 m layer
+            assert abs(err) < 0.01, err
+        else:       # ... and a thin spill keeps them: 0.02 m of 0.05
+            assert err == pytest.approx(-0.03, abs=0.002)

@@ -1700,22 +1700,28 @@ def test_the_dropouts_behind_a_steps_smeared_edge_are_not_filled_at_its_top():
     assert filled.known[hole].all() and np.allclose(filled.mean[hole], 0.0, atol=1e-9)
 
 
+
+def _deep_trench():
+    """A 0.28 m deep trench dug along -x (x 0.9 -> 0.1 m, |y| < 0.2 m) on a 2 cm grid: (grid, X, Y, prev, env,
+    cut, the path's stations)."""
+    from perception.occlusion import path_stations
+    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
+    X, Y = g.centres()
+    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.28, np.nan)
+    cut = np.isfinite(env)
+    st = path_stations(g, cut, np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1), 0.04)
+    return g, X, Y, np.zeros(X.shape), env, cut, st
+
 def test_a_deep_digs_spill_thicker_than_the_fallback_cap_fits_on_its_cut():
     """A bucket that overflowed by more than FALLBACK_MAX_M of soil spread over its cut (a 0.24 m deep dig in soil:
     25 L over 0.26 m², 97 mm on average) leaves that much in its trench. Held to FALLBACK_MAX_M, the hidden stations
     took 0.1 m of a 0.14 m layer and the seen cells over 0.1 m were judged walls (a simulated side-camera dig read
     +8 L, target 2 L); the cap is layer_cap_m: SPILL_HEAP times the spill's mean layer where that is more."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import (FALLBACK_MAX_M, SEEN, layer_cap_m, path_stations, station_fallback,
-                                      wall_layer_m, wall_readings)
-    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
-    X, Y = g.centres()
+    from perception.occlusion import FALLBACK_MAX_M, SEEN, layer_cap_m, station_fallback, wall_layer_m, wall_readings
+    g, X, Y, prev, env, cut, st = _deep_trench()
     A = g.cell ** 2
-    prev = np.zeros(X.shape)
-    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.28, np.nan)
-    cut = np.isfinite(env)
     floor = np.where(cut, env + 0.14, 0.0)                       # half the trench refilled
-    st = path_stations(g, cut, np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1), 0.04)
     labels = np.where(cut & (X > 0.5), REBUILT, SEEN).astype(np.int8)
     hidden = labels == REBUILT
     spill = float((floor - env)[cut].sum() * A)                  # all of it fell back into the trench
@@ -1742,14 +1748,9 @@ def test_a_trench_refilled_by_a_thick_spill_holds_the_rest_of_it_on_the_hidden_c
     medians leave of the spill (a simulated 0.24 m deep dig from the side: 66 mm seen, 125 mm hidden, +4.0 L ->
     -0.4 L). A thin spill's rest is left off (it lands beyond the ring, or is the swept bank's error)."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import SEEN, layer_cap_m, path_stations, station_fallback
-    g = Grid.covering(0.0, 1.0, -0.3, 0.3, 0.02)
-    X, Y = g.centres()
+    from perception.occlusion import SEEN, layer_cap_m, station_fallback
+    g, X, Y, prev, env, cut, st = _deep_trench()
     A = g.cell ** 2
-    prev = np.zeros(X.shape)
-    env = np.where((np.abs(Y) < 0.2) & (X > 0.1) & (X < 0.9), -0.28, np.nan)
-    cut = np.isfinite(env)
-    st = path_stations(g, cut, np.stack([np.linspace(0.9, 0.1, 200), np.zeros(200)], 1), 0.04)
     hidden = cut & (np.abs(Y) > 0.09)
     labels = np.where(hidden, REBUILT, SEEN).astype(np.int8)
     inner = hidden & (np.abs(Y) < 0.17) & (X > 0.15) & (X < 0.85)   # off the cut's edge cells

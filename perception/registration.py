@@ -57,13 +57,13 @@ def _cloud(points: np.ndarray):
     return pc
 
 
-def _check(name: str, p) -> np.ndarray:
-    """An (N>=10, 3) finite float array, or a one-line ValueError naming the argument."""
+def _check(name: str, p, who: str = "register") -> np.ndarray:
+    """An (N>=10, 3) finite float array, or a one-line ValueError naming the function and the argument."""
     if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) < 10:
-        raise ValueError(f"register: {name} needs at least 10 points as an (N, 3) array")
+        raise ValueError(f"{who}: {name} needs at least 10 points as an (N, 3) array")
     a = np.asarray(p, float)
     if not np.isfinite(a).all():
-        raise ValueError(f"register: {name} has {int((~np.isfinite(a)).any(axis=1).sum())} points with NaN or "
+        raise ValueError(f"{who}: {name} has {int((~np.isfinite(a)).any(axis=1).sum())} points with NaN or "
                          f"infinite coordinates")
     return a
 
@@ -443,8 +443,10 @@ def height_agreement(source: np.ndarray, target: np.ndarray, T: np.ndarray, cell
     Nearest-neighbour distances between two elevation models, each on its own frame's lattice, measure where the
     shift falls within a cell as much as the heights: half a cell off, every pair lay that far apart however
     right the heights."""
-    s, t = _check("source", source), _check("target", target)
+    s, t = _check("source", source, "height_agreement"), _check("target", target, "height_agreement")
     T = np.asarray(T, float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError("height_agreement: T must be a finite 4x4 transform")
     s = s @ T[:3, :3].T + T[:3, 3]
     both = np.concatenate([s[:, :2], t[:, :2]])
     try:

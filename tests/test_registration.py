@@ -175,3 +175,15 @@ def test_a_right_alignment_half_a_cell_off_the_references_lattice_is_accepted():
     T = check.result.transform
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.005 and rotation_error_deg(T[:3, :3], T_true[:3, :3]) < 0.05
     assert check.accepted and check.result.fitness > 0.9, check.result
+
+
+def test_height_agreement_refuses_bad_input_by_name():
+    from perception.registration import height_agreement
+    good = terrain(np.random.default_rng(1), 2000)
+    bad = good.copy()
+    bad[5, 2] = np.nan
+    with pytest.raises(ValueError, match=r"^height_agreement: target has 1 points with NaN"):
+        height_agreement(good, bad, np.eye(4), 0.05, 0.015)
+    with pytest.raises(ValueError, match=r"^height_agreement: T must be a finite 4x4"):
+        height_agreement(good, good, np.full((4, 4), np.nan), 0.05, 0.015)
+    assert height_agreement(good, good, np.eye(4), 0.05, 0.015)[0] == 1.0   # a cloud agrees with itself

@@ -461,11 +461,3 @@ def height_agreement(source: np.ndarray, target: np.ndarray, T: np.ndarray, cell
         return 0.0, math.inf
     return round(len(inl) / int(mine.sum()), 12), round(float(np.sqrt(np.mean(inl ** 2))), 12)
 
-
-def evaluate(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_distance: float,
-             voxel: float) -> tuple[float, float]:
-    """(fitness, inlier RMSE m) of the 4x4 T mapping (N,3) source onto (M,3) target, as register scores its
-    result: on the clouds down-sampled at voxel m, within min(max_distance, 0.6 voxel) m."""
-    fit, rmse = _evaluate(_check("source", source), _check("target", target), np.asarray(T, float),
-                          min(max_distance, 0.6 * voxel), voxel)
-    return round(fit, 12), round(rmse, 12)

@@ -252,8 +252,9 @@ def occlusion_rows(state: RunState) -> list[str]:
                 "it (ray attribution)" if state.cfg.ray_attribution else "") + ". Unseen cells are told apart "
              "from the rays: out of view, in a shadow (terrain or machine), or a stereo dropout; only dropouts of "
              f"at most {state.cfg.max_hole_cells} cells are interpolated. A cell the bucket cut whole that reads "
-             f"over {FALLBACK_MAX_M} m above its lowest pass (more where a deep dig's spill must fit on its cut) holds a "
-             "trench wall's points (wall readings): it is unknown. Cells the bucket passed are rebuilt from its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
+             f"over {FALLBACK_MAX_M} m above its lowest pass (more where a deep dig's spill must fit on its cut) "
+             "holds a trench wall's points (wall readings): it is unknown. Cells the bucket passed are rebuilt from "
+             "its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
              "| dig | seen | carried | rebuilt | unknown | occluded cells | rebuilt cells | unresolved | "
              "wall readings | spill's swell | rebuilt − true (m³) | occluded dug cells left empty |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -404,6 +404,14 @@ CHANGE_NOISE_SIGMAS = 4.0   # a cell's height difference within this many robust
 CHANGE_MIN_POINTS = 3       # points a cell needs in both clouds to be judged at all
 
 
+def _on_one_grid(s: np.ndarray, t: np.ndarray, cell: float):
+    """(the grid of `cell` m covering both (N,3) clouds, m; each one's HeightGrid on it); ValueError (Grid.covering)
+    where no grid may span them."""
+    both = np.concatenate([s[:, :2], t[:, :2]])
+    g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
+    return g, rasterize_heights(s, g), rasterize_heights(t, g)
+
+
 def changed_cells_mask(source: np.ndarray, target: np.ndarray, cell: float, min_change_m: float,
                        grow_cells: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """(N,) and (M,) bool: the (N,3) source and (M,3) target points (m, aligned) outside the cells whose mean
@@ -414,9 +422,7 @@ def changed_cells_mask(source: np.ndarray, target: np.ndarray, cell: float, min_
     and the skirt stayed in the fit (occlusion_opposite's last dig -2.3 -> -3.2 L)."""
     from scipy.ndimage import binary_dilation
     s, t = np.asarray(source, float), np.asarray(target, float)
-    both = np.concatenate([s[:, :2], t[:, :2]])
-    g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
-    hs, ht = rasterize_heights(s, g), rasterize_heights(t, g)
+    g, hs, ht = _on_one_grid(s, t, cell)
     judged = (hs.count >= CHANGE_MIN_POINTS) & (ht.count >= CHANGE_MIN_POINTS)
     if not judged.any():
         return np.ones(len(s), bool), np.ones(len(t), bool)
@@ -447,13 +453,10 @@ def height_agreement(source: np.ndarray, target: np.ndarray, T: np.ndarray, cell
     T = np.asarray(T, float)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError("height_agreement: T must be a finite 4x4 transform")
-    s = s @ T[:3, :3].T + T[:3, 3]
-    both = np.concatenate([s[:, :2], t[:, :2]])
     try:
-        g = Grid.covering(both[:, 0].min(), both[:, 0].max(), both[:, 1].min(), both[:, 1].max(), cell)
+        _, hs, ht = _on_one_grid(s @ T[:3, :3].T + T[:3, 3], t, cell)
     except ValueError:
         return 0.0, math.inf
-    hs, ht = rasterize_heights(s, g), rasterize_heights(t, g)
     mine = hs.count >= CHANGE_MIN_POINTS
     d = (hs.mean - ht.mean)[mine & (ht.count >= CHANGE_MIN_POINTS)]
     inl = d[np.abs(d) <= within_m]

@@ -176,13 +176,52 @@ def intensity_weight(ranges_m: np.ndarray, cos_incidence: np.ndarray, ref_range_
     return np.where(gain >= min_gain, gain * gain, 0.0)
 
 
-def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1) -> np.ndarray:
+def _weighted_plane_slopes(z: np.ndarray, weight: np.ndarray, cell: float, k: int):
+    """(dz/dx, dz/dy) of the weighted least-squares plane through the known cells' (centre, z) about each cell:
+    weights `weight` (a cell's point count) times k-tap binomial ones (a 1-cell sigma for k = 5, which keeps a
+    pit's wall as sharp as the averaged slopes do); NaN where the known cells span no plane."""
+    w = np.where(np.isfinite(z) & (weight > 0), weight, 0.0)
+    if not (w > 0).any():
+        return None
+    zz = np.where(w > 0, z, 0.0)
+    j, i = np.indices(z.shape, dtype=np.float64)
+    x, y = i * cell, j * cell
+
+    taps = np.array([math.comb(k - 1, m) for m in range(k)], float)
+    taps /= taps.sum()
+
+    def box(a):
+        return ndimage.correlate1d(ndimage.correlate1d(a, taps, 0, mode="constant"), taps, 1, mode="constant")
+
+    s = box(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mx, my, mz = box(w * x) / s, box(w * y) / s, box(w * zz) / s
+        cxx, cyy, cxy = box(w * x * x) / s - mx * mx, box(w * y * y) / s - my * my, box(w * x * y) / s - mx * my
+        cxz, cyz = box(w * x * zz) / s - mx * mz, box(w * y * zz) / s - my * mz
+        det = cxx * cyy - cxy * cxy
+        # known cells on one line (or one cell) span no plane: det ~ 0 against a full k = 5 window's cell^4
+        ok = (s > 0) & (det > 0.05 * cell ** 4)
+        sx = np.where(ok, (cyy * cxz - cxy * cyz) / det, np.nan)
+        sy = np.where(ok, (cxx * cyz - cxy * cxz) / det, np.nan)
+    return sx, sy
+
+
+def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1,
+                      weight: np.ndarray | None = None) -> np.ndarray:
     """(ny, nx, 3) unit upward surface normals from the elevation layer's gradients (m, cell in m).
 
     Central differences where both neighbours are known, one-sided at a known one, flat where neither (an
     unknown slope reads as level ground). The slopes are then averaged over a (2 smooth + 1)^2 box of known
     cells: a cell's mean z carries the range noise, and the slope of a difference of two noisy means is
     noisier still.
+
+    With `weight` (the cells' point counts), the slopes are instead those of the count-weighted least-squares
+    plane through the cell means about each cell, over the same support (the averaged slopes where the known
+    cells there span no plane). A LiDAR
+    ring's returns scatter along their rays by the range noise; a cell that catches only the tail of a ring
+    (the rim of a shadow, a cell between rings) holds a few points all long or all short, i.e. low or high by
+    centimetres. Weighted by count, those few points tilt the plane little; as equal cells they tilted the
+    rim's normals by 10-20 deg and its corrected intensity by +4 to +8 counts.
     """
     z = np.asarray(elevation, dtype=np.float64)
     known = np.isfinite(z)
@@ -206,6 +245,11 @@ def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1) -> np
         with np.errstate(invalid="ignore", divide="ignore"):
             sx = np.where(w > 0, ndimage.uniform_filter(np.where(known, sx, 0.0), k, mode="constant") / w, 0.0)
             sy = np.where(w > 0, ndimage.uniform_filter(np.where(known, sy, 0.0), k, mode="constant") / w, 0.0)
+        # the same support as the averaged slopes (a difference over 3 cells, averaged over k): 2k - 1 taps
+        fit = None if weight is None else _weighted_plane_slopes(z, np.asarray(weight, np.float64), cell, 2 * k - 1)
+        if fit is not None:
+            sx = np.where(np.isfinite(fit[0]), fit[0], sx)
+            sy = np.where(np.isfinite(fit[1]), fit[1], sy)
     n = np.stack([-sx, -sy, np.ones_like(sx)], -1)
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
@@ -240,7 +284,7 @@ def refresh_intensity(g: Grid5D) -> Grid5D:
     """Recompute intensity_mean / intensity_std (counts) from the stored sums with the current elevation's
     normals; in place, returns g."""
     A, L = g.acc, g.layers
-    n = elevation_normals(L["elevation"], g.grid.cell)
+    n = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"])
     C = A["C"]
     quad = (n[..., 0] ** 2 * C[..., 0] + n[..., 1] ** 2 * C[..., 1] + n[..., 2] ** 2 * C[..., 2]
             + 2 * (n[..., 0] * n[..., 1] * C[..., 3] + n[..., 0] * n[..., 2] * C[..., 4]
@@ -292,7 +336,7 @@ def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, 
     # inverse-variance (a^2) weighted mean of rho_hat = I / a, i.e. sum(a I) / sum(a^2). Both sums are linear
     # and quadratic in n: n . sum(g I d) and n^T sum(g^2 d d^T) n. Keeping those sums lets every cell be
     # re-corrected with the normals of the latest (better) elevation, not only those of the scan that saw it.
-    normals = elevation_normals(L["elevation"], g.grid.cell)[j, i]
+    normals = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"])[j, i]
     d = p - o
     r = np.linalg.norm(d, axis=1)
     d = d / np.maximum(r, 1e-9)[:, None]
@@ -409,6 +453,9 @@ def edge_cells(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> np.ndar
     e[1:, :] |= by
     # an unknown cell (a hole in a pit's returns) counts as on a break here: it does not end a wide area
     e &= ~ndimage.binary_erosion(e | ~np.isfinite(g.layers["elevation"]), np.ones((3, 3), bool), border_value=0)
+    # steepness from the averaged slopes, not the count-weighted plane the intensity is corrected with: the
+    # weighted plane leans on a ramp's well-filled cells and reads it gentler, and a raised layer's ramp cells
+    # facing the sensor (sand, layout d: 70 -> 73) stayed in their segment
     n = elevation_normals(g.layers["elevation"], g.grid.cell)
     with np.errstate(invalid="ignore", divide="ignore"):
         tilt = np.hypot(n[..., 0], n[..., 1]) / n[..., 2]  # |grad z| of the smoothed surface

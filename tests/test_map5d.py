@@ -146,14 +146,50 @@ def test_layers_and_geometry(world):
 def test_normals_from_the_elevation_layer(world):
     g, *_ = world
     X, Y = g.grid.centres()
-    n = M.elevation_normals(g.layers["elevation"], CELL)
-    ang = np.degrees(np.arccos(np.clip((n * true_normals(X, Y)).sum(-1), -1, 1)))
     gentle = true_normals(X, Y)[..., 2] > math.cos(math.radians(10))
     # the 3x3 slope average halves the noise (2.4 deg median unsmoothed) at the price of a bias on the pits'
-    # steep walls
-    assert np.median(ang) < 1.5 and np.median(ang[gentle]) < 1.5 and np.median(ang[~gentle]) < 12.0
+    # steep walls; the count-weighted plane over the same support is as good (1.0, 0.8, 8.4 deg)
+    for weight in (None, g.layers["count"]):
+        n = M.elevation_normals(g.layers["elevation"], CELL, weight=weight)
+        ang = np.degrees(np.arccos(np.clip((n * true_normals(X, Y)).sum(-1), -1, 1)))
+        assert np.median(ang) < 1.5 and np.median(ang[gentle]) < 1.5 and np.median(ang[~gentle]) < 12.0
     flat = M.elevation_normals(np.zeros((5, 5)), CELL)
     np.testing.assert_allclose(flat[..., 2], 1.0)
+
+
+def ring_scan(origin, rng, shadow_x=1.0, rho=21.0):
+    """A spinning LiDAR's rings (fixed depressions, 0.2 deg azimuth steps) over level ground z = 0: world points
+    with the range noise along each ray, raw intensity; rays whose true hit lies at x < shadow_x are blocked
+    (the machine's shadow)."""
+    dep, az = np.meshgrid(np.radians(np.arange(30.0, 80.0, 2.0)), np.radians(np.arange(120.0, 240.0, 0.2)),
+                          indexing="ij")
+    d = np.stack([np.cos(dep) * np.cos(az), np.cos(dep) * np.sin(az), -np.sin(dep)], -1).reshape(-1, 3)
+    t = origin[2] / -d[:, 2]
+    keep = (origin + d * t[:, None])[:, 0] >= shadow_x
+    d, t = d[keep], t[keep]
+    g = np.minimum(1.0, (REF_RANGE_M / t) ** 2)
+    inten = np.clip(np.rint(rho * -d[:, 2] * g + SIGMA_I * rng.standard_normal(len(t))), 0, 255)
+    return origin + d * (t + SIGMA_R * rng.standard_normal(len(t)))[:, None], inten
+
+
+def test_the_rim_of_a_lidar_shadow_reads_the_grounds_intensity():
+    """The cells beyond a shadow's rim catch only the returns whose range noise carried them past it: a few
+    points, all long, so low by centimetres. As equal cells in the slopes they tilted the rim's normals by up
+    to 17 deg and its corrected intensity by +4 to +8 counts (10 cells off by more than 3, held-out layout
+    z1's rim beside the machine read 27 on natural ground 3's 21 and joined natural ground 2's segment).
+    Weighted by their counts, every cell reads 21 within 3."""
+    rng = np.random.default_rng(3)
+    o = np.array([3.0, 0.0, 2.6])
+    g = M.make_grid((0.5, 3.0), (-1.5, 1.5), CELL)
+    for _ in range(10):
+        M.accumulate_scan(g, *ring_scan(o, rng), o, REF_RANGE_M)
+    L = g.layers
+    seen = np.isfinite(L["intensity_mean"])
+    assert seen.sum() > 400 and np.nanmin(L["elevation"]) < -0.03  # the rim's cells are low, as described
+    assert np.abs(L["intensity_mean"][seen] - 21.0).max() <= 3.0
+    tilt = np.degrees(np.arccos(M.elevation_normals(L["elevation"], CELL, weight=L["count"])[..., 2]))
+    assert tilt[seen].max() < 8.0
+    assert np.degrees(np.arccos(M.elevation_normals(L["elevation"], CELL)[..., 2]))[seen].max() > 12.0
 
 
 def test_corrected_intensity_inverts_the_model():

@@ -25,11 +25,13 @@ TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height
 CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's drop into the curl within this of
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
 DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
-ANCHOR_SIGMAS = 3.0      # the drag's end (the curl's marker) is the lowest point where the tip's smoothed height there
-# lies within this many of its noise's sigmas of the lowest: on a flat drag the LVDT's lowest point wanders by up to
-# 120 ms (held out: the index -11.7 %), while the true lowest lies within -50 ... +30 ms of the drag's end (158 digs)
-ANCHOR_DROP_S = 0.03     # ... and the curl's drop is looked for within this of it (a 60 ms reach took a drop
-# of the blade's 15 Hz oscillation 50-60 ms early)
+ANCHOR_SIGMAS = 3.0      # the drag's end is the lowest point where the tip's smoothed height there lies within this
+# many of its noise's sigmas of the lowest: on a flat drag the LVDT's lowest point wanders by up to 120 ms (held
+# out: the index -11.7 %), while the true lowest lies within -50 ... +30 ms of the curl's marker (274 digs of 67
+# twin recordings): on the curl's first tick at 163, on the marker (the drag's last tick) at 69. The machine's
+# inertia carries the tip down one more tick after the controller turns to the curl, so the drag's end is the
+# curl's first tick; there the force's drop into the curl, one tick before, is not looked for (it moved the
+# contact time back to the marker: 20 digs over 3 % against 15, the 90th percentile 2.2 against 1.7 %)
 DROP_FLOOR_N = 1.0       # N: the least spread that drop is measured against (a quantised force's MAD can be 0)
 HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
 # the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
@@ -124,7 +126,9 @@ def _lowest(t, tip_xyz, mask, smooth_s: float, drag_end: float | None) -> tuple[
     z, sigma = _smoothed_heights(tt, tip[:, 2], m, smooth_s)
     k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
     if drag_end is not None:
-        e = int(np.searchsorted(tt, drag_end - 1e-6))
+        e = int(np.searchsorted(tt, drag_end + 1e-6))  # the curl's first tick (ANCHOR_SIGMAS: why)
+        if not (e < len(tt) and np.isfinite(z[e])):
+            e = int(np.searchsorted(tt, drag_end - 1e-6))  # a mask ending on the marker: its last tick
         if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= ANCHOR_SIGMAS * sigma:
             return e, True
     return k, False
@@ -203,13 +207,12 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
     has one (curl_onset), and the contact point the tip there. drag_end: see contact_point; where the lowest
-    point is the drag's end, the drop is looked for within ANCHOR_DROP_S of it.
+    point is the drag's end and no drop is looked for.
     """
     k, anchored = _lowest(t, tip_xyz, mask, smooth_s, drag_end)
     cp, tc = np.asarray(tip_xyz, float)[k].copy(), float(np.asarray(t, float)[k])
-    reach = ANCHOR_DROP_S if anchored else CURL_DROP_S
-    if curl_drop:
-        onset = curl_onset(t_force, force, tc, reach)
+    if curl_drop and not anchored:
+        onset = curl_onset(t_force, force, tc, CURL_DROP_S)
         if onset is not None:
             tt = np.asarray(t, float)
             k = int(np.argmin(np.abs(tt - onset)))

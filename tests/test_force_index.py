@@ -308,8 +308,8 @@ def test_a_flat_drags_lowest_point_is_its_end_where_the_tip_lies_within_its_nois
     the drag's end, with a force oscillating at 15 Hz and no significant drop into the curl, and its index
     -11.7 %. drag_end (the curl's marker) is the lowest point where the tip's smoothed height there lies within
     ANCHOR_SIGMAS of its noise of the lowest; a drag whose tip truly dips lower before its end keeps the dip."""
-    from perception.force_index import force_index
-    rng = np.random.default_rng(11)
+    from perception.force_index import ANCHOR_SIGMAS, _smoothed_heights, force_index
+    rng = np.random.default_rng(9)
     t = np.round(np.arange(10.0, 12.0, 0.01), 6)
     end = 11.5
     z = -0.47 + np.where(t > end, 0.5 * (t - end) ** 2, 0.0)            # flat, then the curl lifts the tip
@@ -317,11 +317,40 @@ def test_a_flat_drags_lowest_point_is_its_end_where_the_tip_lies_within_its_nois
     tip[:, 2] = z + rng.normal(0.0, 0.002, len(t))
     f = 1400.0 + 400.0 * np.sin(2 * np.pi * 15.0 * t) + rng.normal(0.0, 40.0, len(t))
     mask = t <= 11.9
+    first = int(np.searchsorted(t, end + 1e-6))                           # the curl's first tick
+    zs, sigma = _smoothed_heights(t, tip[:, 2], mask, 0.02)
+    assert zs[first] - zs.min() <= ANCHOR_SIGMAS * sigma                  # the premise: within the noise
     _, _, free = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True)
     assert abs(free - end) > 0.05                                         # the noise's lowest point, not the end
     _, cp, tc = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
-    assert tc == pytest.approx(end) and cp[2] == tip[np.argmin(np.abs(t - end)), 2]
+    assert tc == pytest.approx(t[first]) and cp[2] == tip[first, 2]
     dip = tip.copy()
     dip[:, 2] -= 0.02 * np.exp(-0.5 * ((t - 10.8) / 0.05) ** 2)           # 20 mm deeper 0.7 s before the end
     _, _, td = force_index(t, dip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
     assert abs(td - 10.8) <= 0.05
+
+
+def test_a_flat_drags_contact_is_the_curls_first_tick_not_the_force_drop_one_tick_before():
+    """The twin's tip goes on down for a tick after the controller turns to the curl (the true lowest point on
+    the curl's first tick at 163 of 274 digs, on the marker at 69), while the curl unloads the bucket cylinder
+    on the marker's tick. The drop, looked for near the drag's end, moved the contact time back to the marker:
+    the window one tick early (on the twin's force, which swings by kN within a few ticks, a held-out dig, y:
+    -8.0 %, now -3.8 %). Anchored, the index is the window before the curl's first tick."""
+    from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S, force_index
+    rng = np.random.default_rng(4)
+    t = np.round(np.arange(10.0, 12.0, 0.01), 6)
+    end = 11.5
+    first = int(np.searchsorted(t, end + 1e-6))
+    z = -0.47 - 0.01 * np.clip(t - 11.0, 0.0, None)                       # descending 10 mm/s into the end
+    z[first:] = z[first] + 0.5 * (t[first:] - t[first]) ** 2              # one tick more, then the curl lifts
+    tip = np.zeros((len(t), 3))
+    tip[:, 2] = z + rng.normal(0.0, 0.0005, len(t))
+    f = 6000.0 + 2000.0 * np.sin(2 * np.pi * 15.0 * t)                    # the blade's chatter under load
+    f[first:] -= 1500.0                                                   # the curl unloads on the marker's tick
+    mask = t <= 11.9
+    fi_, _, tc = force_index(t, tip, mask, t, f, CONTACT_WINDOW_S, 0.02, CONTACT_GUARD_S, curl_drop=True,
+                             drag_end=end)
+    t1 = t[first] - CONTACT_GUARD_S
+    near = (t > t1 - CONTACT_WINDOW_S + 1e-6) & (t <= t1 + 1e-6)
+    assert tc == pytest.approx(t[first])
+    assert fi_ == pytest.approx(f[near].mean(), rel=1e-12)

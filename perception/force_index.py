@@ -12,6 +12,7 @@ Pure functions on arrays: no simulator, no recording reader.
 from __future__ import annotations
 
 import numpy as np
+from scipy.stats import norm
 
 from perception.kinematics import Linkage
 
@@ -26,7 +27,7 @@ CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's 
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
 DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
 ANCHOR_SIGMAS = 3.0      # the drag's end is the lowest point where the tip's smoothed height there lies within this
-# many of its noise's sigmas of the lowest: on a flat drag the LVDT's lowest point wanders by up to 120 ms (held
+# many of its noise's sigmas of the level the drag's lowest heights scatter about: on a flat drag the LVDT's lowest point wanders by up to 120 ms (held
 # out: the index -11.7 %), while the true lowest lies within -50 ... +30 ms of the curl's marker (274 digs of 67
 # twin recordings): on the curl's first tick at 163, on the marker (the drag's last tick) at 69. The machine's
 # inertia carries the tip down one more tick after the controller turns to the curl, so the drag's end is the
@@ -123,20 +124,25 @@ def _lowest(t, tip_xyz, mask, smooth_s: float, drag_end: float | None) -> tuple[
         raise ValueError("contact_point: no sample inside the contact phases")
     if not np.all(np.isfinite(tip[m])):
         raise ValueError("contact_point: tip positions in the contact phases contain NaN or inf")
-    z, sigma = _smoothed_heights(tt, tip[:, 2], m, smooth_s)
+    z, sigma, n_ind = _smoothed_heights(tt, tip[:, 2], m, smooth_s)
     k = int(np.argmin(z))  # the first of equal minima: the moment the tip first reached its lowest
     if drag_end is not None:
         e = int(np.searchsorted(tt, drag_end + 1e-6))  # the curl's first tick (ANCHOR_SIGMAS: why)
         if not (e < len(tt) and np.isfinite(z[e])):
             e = int(np.searchsorted(tt, drag_end - 1e-6))  # a mask ending on the marker: its last tick
-        if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= ANCHOR_SIGMAS * sigma:
+        # the lowest of n_ind noisy heights lies below the level they scatter about by the expected depth of
+        # that minimum (Blom's normal order statistic): a flat drag's end is within ANCHOR_SIGMAS of the level
+        floor = float(norm.ppf((n_ind - 0.375) / (n_ind + 0.25))) if n_ind > 1 else 0.0
+        if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= (ANCHOR_SIGMAS + floor) * sigma:
             return e, True
     return k, False
 
 
-def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray, smooth_s: float) -> tuple[np.ndarray, float]:
+def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray,
+                      smooth_s: float) -> tuple[np.ndarray, float, float]:
     """(the tip heights averaged over +-smooth_s s within the mask, inf outside it; their noise's sigma, m, from
-    the masked heights' tick-to-tick changes about their median: the LVDT noise, not the motion)."""
+    the masked heights' tick-to-tick changes about their median: the LVDT noise, not the motion; how many
+    independent averages the mask holds)."""
     half = 0
     if smooth_s > 0.0 and len(t) > 1:
         dt = float(np.median(np.diff(t)))
@@ -147,7 +153,7 @@ def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray, smooth_s: flo
         zs = _moving_average(np.where(m, z, 0.0), half) / np.maximum(_moving_average(m.astype(float), half), 1e-12)
     dz = np.diff(z[m])
     sigma = 1.4826 * float(np.median(np.abs(dz - np.median(dz)))) / np.sqrt(2.0 * (2 * half + 1)) if len(dz) else 0.0
-    return np.where(m, zs, np.inf), sigma
+    return np.where(m, zs, np.inf), sigma, float(m.sum()) / (2 * half + 1)
 
 
 def force_at(t_force, force, t_query: float) -> float:

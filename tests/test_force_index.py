@@ -306,28 +306,31 @@ def test_far_reach_index_meets_the_truth(tmp_path):
 def test_a_flat_drags_lowest_point_is_its_end_where_the_tip_lies_within_its_noise_of_the_lowest():
     """On a flat drag the LVDT tip (2 mm noise) is lowest anywhere along it: a held-out dig's read 120 ms before
     the drag's end, with a force oscillating at 15 Hz and no significant drop into the curl, and its index
-    -11.7 %. drag_end (the curl's marker) is the lowest point where the tip's smoothed height there lies within
-    ANCHOR_SIGMAS of its noise of the lowest; a drag whose tip truly dips lower before its end keeps the dip."""
-    from perception.force_index import ANCHOR_SIGMAS, _smoothed_heights, force_index
-    rng = np.random.default_rng(9)
+    -11.7 %. drag_end (the curl's marker) makes the curl's first tick the lowest point where the tip's smoothed
+    height there lies within ANCHOR_SIGMAS of its noise of the level the drag's heights scatter about; a drag
+    whose tip truly dips lower before its end keeps the dip. Over 40 noise draws: measured from the lowest of the
+    drag's 38 independent averages (2.1 sigma below that level), the end missed the bound at 16."""
+    from perception.force_index import force_index
     t = np.round(np.arange(10.0, 12.0, 0.01), 6)
     end = 11.5
-    z = -0.47 + np.where(t > end, 0.5 * (t - end) ** 2, 0.0)            # flat, then the curl lifts the tip
-    tip = np.zeros((len(t), 3))
-    tip[:, 2] = z + rng.normal(0.0, 0.002, len(t))
-    f = 1400.0 + 400.0 * np.sin(2 * np.pi * 15.0 * t) + rng.normal(0.0, 40.0, len(t))
-    mask = t <= 11.9
     first = int(np.searchsorted(t, end + 1e-6))                           # the curl's first tick
-    zs, sigma = _smoothed_heights(t, tip[:, 2], mask, 0.02)
-    assert zs[first] - zs.min() <= ANCHOR_SIGMAS * sigma                  # the premise: within the noise
-    _, _, free = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True)
-    assert abs(free - end) > 0.05                                         # the noise's lowest point, not the end
-    _, cp, tc = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
-    assert tc == pytest.approx(t[first]) and cp[2] == tip[first, 2]
-    dip = tip.copy()
-    dip[:, 2] -= 0.02 * np.exp(-0.5 * ((t - 10.8) / 0.05) ** 2)           # 20 mm deeper 0.7 s before the end
-    _, _, td = force_index(t, dip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
-    assert abs(td - 10.8) <= 0.05
+    z = -0.47 + np.where(t > end, 0.5 * (t - end) ** 2, 0.0)            # flat, then the curl lifts the tip
+    mask = t <= 11.9
+    anchored, wandered = 0, 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        tip = np.zeros((len(t), 3))
+        tip[:, 2] = z + rng.normal(0.0, 0.002, len(t))
+        f = 1400.0 + 400.0 * np.sin(2 * np.pi * 15.0 * t) + rng.normal(0.0, 40.0, len(t))
+        _, _, free = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True)
+        wandered += abs(free - end) > 0.05                                # the noise's lowest point, not the end
+        _, cp, tc = force_index(t, tip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
+        anchored += tc == pytest.approx(t[first]) and cp[2] == tip[first, 2]
+        dip = tip.copy()
+        dip[:, 2] -= 0.02 * np.exp(-0.5 * ((t - 10.8) / 0.05) ** 2)       # 20 mm deeper 0.7 s before the end
+        _, _, td = force_index(t, dip, mask, t, f, 0.15, 0.02, 0.05, curl_drop=True, drag_end=end)
+        assert abs(td - 10.8) <= 0.05
+    assert wandered >= 30 and anchored >= 39, (wandered, anchored)
 
 
 def test_a_flat_drags_contact_is_the_curls_first_tick_not_the_force_drop_one_tick_before():

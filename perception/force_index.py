@@ -11,8 +11,9 @@ Pure functions on arrays: no simulator, no recording reader.
 """
 from __future__ import annotations
 
+from statistics import NormalDist
+
 import numpy as np
-from scipy.stats import norm
 
 from perception.kinematics import Linkage
 
@@ -27,12 +28,13 @@ CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's 
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
 DROP_SIGMAS = 4.0        # tick-to-tick change of F over the drag before it (its robust spread), else the lowest point
 ANCHOR_SIGMAS = 3.0      # the drag's end is the lowest point where the tip's smoothed height there lies within this
-# many of its noise's sigmas of the level the drag's lowest heights scatter about: on a flat drag the LVDT's lowest point wanders by up to 120 ms (held
-# out: the index -11.7 %), while the true lowest lies within -50 ... +30 ms of the curl's marker (274 digs of 67
-# twin recordings): on the curl's first tick at 163, on the marker (the drag's last tick) at 69. The machine's
-# inertia carries the tip down one more tick after the controller turns to the curl, so the drag's end is the
-# curl's first tick; there the force's drop into the curl, one tick before, is not looked for (it moved the
-# contact time back to the marker: 20 digs over 3 % against 15, the 90th percentile 2.2 against 1.7 %)
+# many of its noise's sigmas of the level the drag's smoothed heights scatter about (their minimum plus its expected
+# depth): on a flat drag the LVDT's lowest point wanders by up to 120 ms (held out: the index -11.7 %), while the
+# true lowest lies within -50 ... +30 ms of the curl's marker (274 digs of 67 twin recordings): on the curl's first
+# tick at 163, on the marker (the drag's last tick) at 69. The machine's inertia carries the tip down one more tick
+# after the controller turns to the curl, so the drag's end is the curl's first tick, and the force's drop into the
+# curl, mostly on the marker's tick, is not looked for there (it moved the contact time back to the marker: 20 of
+# the 274 digs over 3 % against 15, the 90th percentile 2.2 against 1.7 %; experiments/FORCE_CALIBRATION.md §14)
 DROP_FLOOR_N = 1.0       # N: the least spread that drop is measured against (a quantised force's MAD can be 0)
 HOLD_SPEED_M_S = 0.05    # m/s: a tip slower than this while the index is read stood still (a hold, not a cut):
 # the twin's resistance ramps in over 0.02 m/s (tanh), full at ~0.05; the LVDT noise alone reads ~0.01 m/s
@@ -106,8 +108,10 @@ def contact_point(t, tip_xyz, mask, smooth_s: float = 0.0,
     smooth_s > 0 averages the tip height over +-smooth_s s first: on a flat drag the lowest point differs from
     its neighbours by less than the LVDT noise moves the computed tip, and the average keeps the choice
     where the tip truly was lowest. The point returned is the measured (unsmoothed) tip. drag_end (s, the
-    curl's marker): where the smoothed height there lies within ANCHOR_SIGMAS of its noise of the lowest (a
-    flat drag), the lowest point is the drag's end.
+    curl's marker): the drag's end is the curl's first tick (the marker's own tick where the mask ends there);
+    where the smoothed height there lies within ANCHOR_SIGMAS of its noise of the level the smoothed heights
+    scatter about (their minimum plus its expected depth, _anchor_depth), a flat drag, the lowest point is the
+    drag's end.
     """
     k, _ = _lowest(t, tip_xyz, mask, smooth_s, drag_end)
     return np.asarray(tip_xyz, dtype=float)[k].copy(), float(np.asarray(t, float)[k]), k
@@ -130,12 +134,17 @@ def _lowest(t, tip_xyz, mask, smooth_s: float, drag_end: float | None) -> tuple[
         e = int(np.searchsorted(tt, drag_end + 1e-6))  # the curl's first tick (ANCHOR_SIGMAS: why)
         if not (e < len(tt) and np.isfinite(z[e])):
             e = int(np.searchsorted(tt, drag_end - 1e-6))  # a mask ending on the marker: its last tick
-        # the lowest of n_ind noisy heights lies below the level they scatter about by the expected depth of
-        # that minimum (Blom's normal order statistic): a flat drag's end is within ANCHOR_SIGMAS of the level
-        floor = float(norm.ppf((n_ind - 0.375) / (n_ind + 0.25))) if n_ind > 1 else 0.0
-        if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= (ANCHOR_SIGMAS + floor) * sigma:
+        if e < len(tt) and np.isfinite(z[e]) and z[e] - z[k] <= (ANCHOR_SIGMAS + _anchor_depth(n_ind)) * sigma:
             return e, True
     return k, False
+
+
+def _anchor_depth(n: float) -> float:
+    """The expected depth, in sigmas, of the lowest of n normal values below their mean (Blom's approximation of
+    the normal order statistic; 0 for n <= 1). Approximate here: the smoothed heights are a moving average (not
+    independent), and n counts the whole contact mask, whose penetrate and curl heights hardly compete for the
+    minimum, so the bound it gives is, if anything, loose."""
+    return NormalDist().inv_cdf((n - 0.375) / (n + 0.25)) if n > 1 else 0.0
 
 
 def _smoothed_heights(t: np.ndarray, z: np.ndarray, m: np.ndarray,
@@ -209,11 +218,11 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
 
     window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
     force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket
-    arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn into the
-    curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
+    arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn
+    into the curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
     contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
-    has one (curl_onset), and the contact point the tip there. drag_end: see contact_point; where the lowest
-    point is the drag's end and no drop is looked for.
+    has one (curl_onset), and the contact point the tip there; not where the lowest point is the drag's end
+    (drag_end: see contact_point), which is the curl's first tick already.
     """
     k, anchored = _lowest(t, tip_xyz, mask, smooth_s, drag_end)
     cp, tc = np.asarray(tip_xyz, float)[k].copy(), float(np.asarray(t, float)[k])
@@ -275,8 +284,9 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
     t, strokes (N,3) and swing come from the joint states; t_pressure, p_head, p_rod (Pa) from the bucket
     cylinder's transducers; events as (t s, dig index, phase). The window before the contact time takes
     only force samples inside the contact phases. curl_drop: the contact time from the force's drop into the
-    curl near the lowest tip point (curl_onset), where it has one. anchor: on a flat drag the lowest point is
-    the drag's end, the dig's curl marker (force_index's drag_end), where the events have one.
+    curl near the lowest tip point (curl_onset), where it has one and the drag's end was not taken. anchor: on
+    a flat drag the lowest point is the drag's end, the curl's first tick after the dig's curl marker
+    (force_index's drag_end), where the events have one.
     """
     tip = tip_positions(lk, strokes, swing)
     f = net_force(p_head, p_rod, a_head, a_rod)

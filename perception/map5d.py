@@ -176,10 +176,12 @@ def intensity_weight(ranges_m: np.ndarray, cos_incidence: np.ndarray, ref_range_
     return np.where(gain >= min_gain, gain * gain, 0.0)
 
 
-def _weighted_plane_slopes(z: np.ndarray, weight: np.ndarray, cell: float, k: int):
+def _weighted_plane_slopes(z: np.ndarray, weight: np.ndarray, cell: float,
+                           k: int) -> tuple[np.ndarray, np.ndarray] | None:
     """(dz/dx, dz/dy) of the weighted least-squares plane through the known cells' (centre, z) about each cell:
     weights `weight` (a cell's point count) times k-tap binomial ones (a 1-cell sigma for k = 5, which keeps a
-    pit's wall as sharp as the averaged slopes do); NaN where the known cells span no plane."""
+    pit's wall as sharp as the averaged slopes do); NaN where the known cells span no plane; None where no
+    cell has weight."""
     w = np.where(np.isfinite(z) & (weight > 0), weight, 0.0)
     if not (w > 0).any():
         return None
@@ -199,8 +201,9 @@ def _weighted_plane_slopes(z: np.ndarray, weight: np.ndarray, cell: float, k: in
         cxx, cyy, cxy = box(w * x * x) / s - mx * mx, box(w * y * y) / s - my * my, box(w * x * y) / s - mx * my
         cxz, cyz = box(w * x * zz) / s - mx * mz, box(w * y * zz) / s - my * mz
         det = cxx * cyy - cxy * cxy
-        # known cells on one line (or one cell) span no plane: det ~ 0 against a full k = 5 window's cell^4
-        ok = (s > 0) & (det > 0.05 * cell ** 4)
+        # known cells on one line (or one cell) span no plane: det ~ 0 against a full window's, whose binomial
+        # taps' variance is (k - 1) / 4 cell^2 along each axis
+        ok = (s > 0) & (det > 0.05 * ((k - 1) / 4 * cell * cell) ** 2)
         sx = np.where(ok, (cyy * cxz - cxy * cyz) / det, np.nan)
         sy = np.where(ok, (cxx * cyz - cxy * cxz) / det, np.nan)
     return sx, sy
@@ -215,16 +218,19 @@ def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1,
     cells: a cell's mean z carries the range noise, and the slope of a difference of two noisy means is
     noisier still.
 
-    With `weight` (the cells' point counts), the slopes are instead those of the count-weighted least-squares
-    plane through the cell means about each cell, over the same support (the averaged slopes where the known
-    cells there span no plane). A LiDAR
-    ring's returns scatter along their rays by the range noise; a cell that catches only the tail of a ring
-    (the rim of a shadow, a cell between rings) holds a few points all long or all short, i.e. low or high by
-    centimetres. Weighted by count, those few points tilt the plane little; as equal cells they tilted the
-    rim's normals by 10-20 deg and its corrected intensity by +4 to +8 counts.
+    With `weight` (the cells' point counts, the layer's shape) and smooth > 0, the slopes are instead those of
+    the count-weighted least-squares plane through the cell means about each cell, over the same support (the
+    averaged slopes where the known cells there span no plane, or no cell has weight). A LiDAR ring's returns
+    scatter along their rays by the range noise; a cell that catches only the tail of a ring (the rim of a
+    shadow, a cell between rings) holds a few points all long or all short, i.e. low or high by centimetres.
+    Weighted by count, those few points tilt the plane little; as equal cells they tilted the rim's normals by
+    10-20 deg and its corrected intensity by +4 to +8 counts.
     """
     z = np.asarray(elevation, dtype=np.float64)
     known = np.isfinite(z)
+    wt = None if weight is None else np.asarray(weight, dtype=np.float64)
+    if wt is not None and wt.shape != z.shape:
+        raise ValueError(f"elevation_normals: weight {wt.shape} must match the elevation layer {z.shape}")
 
     def slope(axis: int) -> np.ndarray:
         zp = np.pad(z, [(1, 1) if a == axis else (0, 0) for a in range(2)], constant_values=np.nan)
@@ -245,8 +251,8 @@ def elevation_normals(elevation: np.ndarray, cell: float, smooth: int = 1,
         with np.errstate(invalid="ignore", divide="ignore"):
             sx = np.where(w > 0, ndimage.uniform_filter(np.where(known, sx, 0.0), k, mode="constant") / w, 0.0)
             sy = np.where(w > 0, ndimage.uniform_filter(np.where(known, sy, 0.0), k, mode="constant") / w, 0.0)
-        # the same support as the averaged slopes (a difference over 3 cells, averaged over k): 2k - 1 taps
-        fit = None if weight is None else _weighted_plane_slopes(z, np.asarray(weight, np.float64), cell, 2 * k - 1)
+        # the same support as the averaged slopes (a difference over 3 cells, averaged over k): k + 2 taps
+        fit = None if weight is None else _weighted_plane_slopes(z, wt, cell, k + 2)
         if fit is not None:
             sx = np.where(np.isfinite(fit[0]), fit[0], sx)
             sy = np.where(np.isfinite(fit[1]), fit[1], sy)
@@ -437,11 +443,11 @@ def layer_edges(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> tuple[
 
 
 def edge_cells(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> np.ndarray:
-    """(ny, nx) bool: cells whose intensity the normals bias. The normals are slopes smoothed over 3x3 cells
-    (elevation_normals), so (a) on either side of a layer-edge break (layer_edges) a ramp facing the sensor
-    reads high, one facing away low, and the flat cells beside it inherit part of its tilt; (b) on a slope
-    steeper than max_slope (a pit's wall), an error of the normal moves cos(theta) the most. A wide area of
-    breaks, cells all round (3x3) on breaks too, is a dug surface the map holds no force index for, not a rim:
+    """(ny, nx) bool: cells whose intensity the normals bias. The normals are smoothed over a few cells (the
+    count-weighted plane of elevation_normals, a 5-cell binomial window), so (a) on either side of a layer-edge
+    break (layer_edges) a ramp facing the sensor reads high, one facing away low, and the flat cells beside it
+    inherit part of its tilt; (b) on a slope steeper than max_slope (a pit's wall), an error of the normal moves
+    cos(theta) the most. A wide area of breaks, cells all round (3x3) on breaks too, is a dug surface the map holds no force index for, not a rim:
     its inner cells stay unless steep."""
     e = np.zeros(g.shape, bool)
     if max_slope is None:

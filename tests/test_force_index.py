@@ -309,7 +309,7 @@ def test_a_flat_drags_lowest_point_is_its_end_where_the_tip_lies_within_its_nois
     -11.7 %. drag_end (the curl's marker) makes the curl's first tick the lowest point where the tip's smoothed
     height there lies within ANCHOR_SIGMAS of its noise of the level the drag's heights scatter about; a drag
     whose tip truly dips lower before its end keeps the dip. Over 40 noise draws: measured from the lowest of the
-    drag's 38 independent averages (2.1 sigma below that level), the end missed the bound at 16."""
+    contact mask's 38 averages of 5 ticks (2.1 sigma below that level), the end missed the bound at 16."""
     from perception.force_index import force_index
     t = np.round(np.arange(10.0, 12.0, 0.01), 6)
     end = 11.5
@@ -348,9 +348,11 @@ def test_a_flat_drags_contact_is_the_curls_first_tick_not_the_force_drop_one_tic
     z[first:] = z[first] + 0.5 * (t[first:] - t[first]) ** 2              # one tick more, then the curl lifts
     tip = np.zeros((len(t), 3))
     tip[:, 2] = z + rng.normal(0.0, 0.0005, len(t))
-    f = 6000.0 + 2000.0 * np.sin(2 * np.pi * 15.0 * t)                    # the blade's chatter under load
+    f = 6000.0 + 200.0 * np.sin(2 * np.pi * 15.0 * t) + rng.normal(0.0, 40.0, len(t))
     f[first:] -= 1500.0                                                   # the curl unloads on the marker's tick
     mask = t <= 11.9
+    _, _, free = force_index(t, tip, mask, t, f, CONTACT_WINDOW_S, 0.02, CONTACT_GUARD_S, curl_drop=True)
+    assert free == pytest.approx(end)                                     # the drop is there, on the marker
     fi_, _, tc = force_index(t, tip, mask, t, f, CONTACT_WINDOW_S, 0.02, CONTACT_GUARD_S, curl_drop=True,
                              drag_end=end)
     t1 = t[first] - CONTACT_GUARD_S

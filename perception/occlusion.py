@@ -340,6 +340,7 @@ ONE_SURFACE_M = 0.015     # m: a ring whose robust fit's kept residuals spread l
 # (the ground's relief and the stereo noise: a few mm; a 0.2 m layer's step in a ring: several cm) ...
 ONE_SURFACE_NOISE = 3.0   # ... or less than this many times the ring's own cell-to-cell noise (a noisy capture's
 # ring is no step: one frame at 0.2 px of disparity noise reads 21 mm rms per cell)
+ONE_SURFACE_KEPT = 0.75  # ... and whose fit kept at least this share of its cells
 NARROW_RING_CELLS = 30    # a narrower ring is fitted only with this many cells (a plane through 12 extrapolates)
 ENCLOSING_SECTORS = 11    # of 12 sectors of 30 deg round a patch's centroid holding ring cells: the ring encloses it
 
@@ -402,7 +403,9 @@ def _robust_surface(X: np.ndarray, Y: np.ndarray, z: np.ndarray, quadratic: bool
         use = np.abs(r) <= PLANE_REJECT_MAD * 1.4826 * mad
         if use.sum() < least:
             return None
-    one = bool(np.std(r[use]) <= max(ONE_SURFACE_M, ONE_SURFACE_NOISE * noise_m))
+    # a ring is one surface where its kept cells are and spread little: a fit that had to drop a large share of
+    # them (a raised layer's rim round a patch, outnumbered by the base beyond it) found one of two levels
+    one = bool(np.std(r[use]) <= max(ONE_SURFACE_M, ONE_SURFACE_NOISE * noise_m)) and use.mean() >= ONE_SURFACE_KEPT
     return _Surface(c, (cx, cy), quadratic, r[use], one)
 
 

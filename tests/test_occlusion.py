@@ -542,6 +542,26 @@ def test_a_patch_no_view_showed_takes_the_plane_of_the_ground_around_it_not_the_
     assert hg.filled[hidden].all() and not hg.filled[~hidden].any()
 
 
+def test_a_patch_inside_a_raised_layer_takes_the_layers_level_not_the_base_around_it():
+    """The parked bucket hid most of a raised 0.12 m soil layer (held-out z5, on natural ground 1; the first dig
+    cut it before any other view saw it). Its reference grid round the patch is a fixture (2 cm cells, the
+    truth beside it). The ring round the patch is mostly base beyond the layer's narrow rim: the robust plane
+    dropped the rim as outliers and called the rest one surface, so the patch took the base's level, 0.11 m
+    under the truth (every dig -17 L). A fit that drops over a quarter of its ring is no one surface: the patch
+    takes the layer's level (within 5 mm on average)."""
+    from pathlib import Path
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import plane_fill
+    f = np.load(Path(__file__).parent / "fixtures" / "occlusion_raised_patch.npz")
+    z, patch, true = f["z"].astype(float), f["patch"], f["true"].astype(float)
+    g = Grid(float(f["x0"]), float(f["y0"]), float(f["cell"]), z.shape[1], z.shape[0])
+    known = np.isfinite(z)
+    hg = HeightGrid(g, z.copy(), np.where(known, 5, 0), np.where(known, 1e-6, np.nan))
+    assert plane_fill(hg, patch, known)[patch].all()
+    assert np.nanmedian(true[~patch]) < true[patch].mean() - 0.1          # the layer stands over the base
+    assert abs(float(np.mean(hg.mean[patch] - true[patch]))) < 0.005
+
+
 def test_a_patch_the_machine_hid_takes_the_surface_through_all_the_ground_around_it():
     """A camera over the parked arm (boomview, held out): the terrain hides nothing there, so the ground on the
     near side is ground like the far side's. Before, the far side's plane alone, extrapolated over a patch on

@@ -286,11 +286,11 @@ def _cell_moments(flat: np.ndarray, values: np.ndarray, weights: np.ndarray, nce
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # the 6 entries of a symmetric 3x3, as stored
 
 
-def refresh_intensity(g: Grid5D) -> Grid5D:
+def refresh_intensity(g: Grid5D, normals: np.ndarray | None = None) -> Grid5D:
     """Recompute intensity_mean / intensity_std (counts) from the stored sums with the current elevation's
-    normals; in place, returns g."""
+    normals ((ny, nx, 3) unit vectors where the caller has them; else elevation_normals); in place, returns g."""
     A, L = g.acc, g.layers
-    n = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"])
+    n = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"]) if normals is None else normals
     C = A["C"]
     quad = (n[..., 0] ** 2 * C[..., 0] + n[..., 1] ** 2 * C[..., 1] + n[..., 2] ** 2 * C[..., 2]
             + 2 * (n[..., 0] * n[..., 1] * C[..., 3] + n[..., 0] * n[..., 2] * C[..., 4]
@@ -342,7 +342,8 @@ def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, 
     # inverse-variance (a^2) weighted mean of rho_hat = I / a, i.e. sum(a I) / sum(a^2). Both sums are linear
     # and quadratic in n: n . sum(g I d) and n^T sum(g^2 d d^T) n. Keeping those sums lets every cell be
     # re-corrected with the normals of the latest (better) elevation, not only those of the scan that saw it.
-    normals = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"])[j, i]
+    grid_normals = elevation_normals(L["elevation"], g.grid.cell, weight=L["count"])  # once: refresh reuses it
+    normals = grid_normals[j, i]
     d = p - o
     r = np.linalg.norm(d, axis=1)
     d = d / np.maximum(r, 1e-9)[:, None]
@@ -357,7 +358,7 @@ def accumulate_scan(g: Grid5D, points_world: np.ndarray, intensity: np.ndarray, 
         for c, (u, v) in enumerate(_SYM):
             A["C"][..., c] += np.bincount(fk, g2 * dk[:, u] * dk[:, v], minlength=ncell).reshape(g.shape)
         A["ii"] += np.bincount(fk, ik * ik, minlength=ncell).reshape(g.shape)
-    refresh_intensity(g)
+    refresh_intensity(g, grid_normals)
     return g
 
 
@@ -447,8 +448,8 @@ def edge_cells(g: Grid5D, max_slope: float | None = LAYER_EDGE_SLOPE) -> np.ndar
     count-weighted plane of elevation_normals, a 5-cell binomial window), so (a) on either side of a layer-edge
     break (layer_edges) a ramp facing the sensor reads high, one facing away low, and the flat cells beside it
     inherit part of its tilt; (b) on a slope steeper than max_slope (a pit's wall), an error of the normal moves
-    cos(theta) the most. A wide area of breaks, cells all round (3x3) on breaks too, is a dug surface the map holds no force index for, not a rim:
-    its inner cells stay unless steep."""
+    cos(theta) the most. A wide area of breaks, cells all round (3x3) on breaks too, is a dug surface the map
+    holds no force index for, not a rim: its inner cells stay unless steep."""
     e = np.zeros(g.shape, bool)
     if max_slope is None:
         return e

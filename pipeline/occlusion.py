@@ -658,6 +658,8 @@ def _plane_cells(ref: HeightGrid, ref_labels: np.ndarray, roi: np.ndarray, ceili
 SAMPLED_PX = 1.0  # px²: a visible cell covering at least this much of the image shows up in a capture
 DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut takes a later view's reading
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
+GROUND_AROUND_M = 0.3  # m: the reference's known cells within this of a hidden cell give the ground around it ...
+GROUND_AROUND_PCT = 10.0  # ... as their 10th percentile (a raised layer's foot, not its top)
 
 
 def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, swept: np.ndarray,
@@ -665,12 +667,16 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     """Reference cells the first capture could not see (the bucket at rest in front of the camera, a pile), or
     whose dropout it interpolated, take their height from a later capture that measured them, where the bucket
     never reached down to that ground: it is the ground as it was before the digs, and a measurement beats an
-    interpolation (at a grazing view the interpolated dropouts beside relief read high). Marked CARRIED in the
-    reference labels."""
+    interpolation (at a grazing view the interpolated dropouts beside relief read high). A bucket whose pass lies
+    UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads. Marked
+    CARRIED in the reference labels."""
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
     with np.errstate(invalid="ignore"):
         untouched = ~np.isfinite(swept) | (swept > seen.mean + UNTOUCHED_M)
     c = roi & ~ref.known & seen.known & ~filled & untouched
+    # the later view reads a trench wall's smear 20-50 mm under the cut beside it, under the bucket's pass: a
+    # pass below the ground around the cell dug it, whatever the later view reads there
+    c[c] = ~(swept[c] < _ground_around(ref, c) - UNTOUCHED_M)
     # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
     from scipy.ndimage import distance_transform_edt
     cut_far = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell >= DROPOUT_CUT_CLEARANCE_M
@@ -680,6 +686,20 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
         if ref.filled is not None:
             ref.filled[c] = False
         labels[c] = CARRIED
+
+
+def _ground_around(ref: HeightGrid, cells: np.ndarray) -> np.ndarray:
+    """(m, one per cell of `cells`) the low level of the reference's known cells in the square of half-side
+    GROUND_AROUND_M about each (their GROUND_AROUND_PCT percentile; NaN where none is known): the ground as it
+    was around a hidden cell, never above a raised layer's foot or a slope's lower side within reach."""
+    r = max(int(round(GROUND_AROUND_M / ref.grid.cell)), 1)
+    out = np.full(int(cells.sum()), np.nan)
+    for n, (j, i) in enumerate(zip(*np.nonzero(cells))):
+        z = ref.mean[max(j - r, 0):j + r + 1, max(i - r, 0):i + r + 1]
+        z = z[np.isfinite(z)]
+        if z.size:
+            out[n] = np.percentile(z, GROUND_AROUND_PCT)
+    return out
 
 
 def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:

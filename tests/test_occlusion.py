@@ -248,6 +248,36 @@ def test_reference_dropouts_away_from_every_cut_take_a_later_views_measurement()
     assert (labels[~drop] == SEEN).all() and np.allclose(ref.mean[~drop], 0.0)
 
 
+def test_a_hidden_reference_cell_the_bucket_dug_is_not_completed_from_a_later_views_wall_smear():
+    """_complete_reference: a reference cell the parked machine hid, which the bucket dug before a later view saw
+    it, is not the ground as it was, even where that view reads it below the bucket's pass (the smear down a
+    trench wall reads 20-50 mm under the cut: held-out layouts p1, p5, o3, 28-100 cells at -0.5 ... -1.4 L a
+    dig). A cell the bucket dug is one whose pass lies below the ground around it; where the bucket passed over
+    the ground, the later view still completes it."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import CARRIED, SEEN
+    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
+    X, Y = g.centres()
+    rng = np.random.default_rng(5)
+    ground = 0.004 * rng.standard_normal(X.shape)
+    roi = np.ones(X.shape, bool)
+    hidden = (X > 0.3) & (X < 0.7) & (Y > 0.15) & (Y < 0.45)
+    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
+    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    cut = (X > 0.35) & (X < 0.6) & (Y > 0.23) & (Y < 0.37)
+    walls = cut & ((Y < 0.25) | (Y > 0.35))                # the cut's side rows: the camera reads the wall's smear
+    lifted = (X > 0.6) & (X < 0.66) & (Y > 0.23) & (Y < 0.37)   # the curl's lift: the bucket passed over the ground
+    swept = np.where(cut, -0.1, np.where(lifted, ground + 0.03, np.nan))
+    later = HeightGrid(g, np.where(walls, -0.13, np.where(cut, -0.1, ground)), np.full(X.shape, 3),
+                       np.full(X.shape, 3e-6))
+    assert walls.sum() == 24 and lifted.sum() == 14
+    occ_stage._complete_reference(ref, labels, later, swept, roi)
+    assert not ref.known[cut].any() and (labels[cut] == UNKNOWN).all()     # neither the floor nor the walls
+    untouched = hidden & ~cut
+    assert (labels[untouched] == CARRIED).all() and np.allclose(ref.mean[untouched], ground[untouched])
+    assert (labels[lifted] == CARRIED).all()
+
+
 def flat_with_wall(g):
     """Ground at z = 0 with a 0.4 m wall across x in [1.0, 1.1]; a trench 0.2 m deep behind it (x in [0.5, 0.95])."""
     X, Y = g.centres()

@@ -2,9 +2,9 @@
 
 F = P_H·A_H − P_R·A_R from the recorded head and rod pressures. The contact point is the lowest bucket-tip
 point during the dig's penetrate/drag/curl phases (tip from the LVDT strokes and the swing through the
-kinematics); the force index is F as the bucket arrives there (by default the mean over 0.15 s ending 0.05 s
-before it, which averages the pressure noise; right after it the curl begins and the blade's load drops within
-a tick, and the guard keeps a contact time a few ticks late out of that drop). A
+kinematics); the force index is F as the bucket arrives there (by default its Hann-weighted mean over the
+0.25 s before it, which averages the pressure noise and the blade's oscillation; right after it the curl begins
+and the blade's load drops within a tick, where the window's weights vanish). A
 robust alternative is the median of F over the drag, which one pressure spike or an ambiguous lowest point (a
 flat drag, a bucket stopped at its lowest) cannot move much; experiments/FORCE_CALIBRATION.md compares them.
 Pure functions on arrays: no simulator, no recording reader.
@@ -18,11 +18,15 @@ import numpy as np
 from perception.kinematics import Linkage
 
 CONTACT_PHASES = ("penetrate", "drag", "curl")  # where the bucket is in the ground
-CONTACT_WINDOW_S = 0.15  # s: the contact force is the mean over this long before the contact time (0: interpolated):
-# 1.5-2 periods of the blade's 10-15 Hz oscillation under load (+-0.4-1 kN), so that a contact time one tick off
-# moves it by 1.5 %, not 3 % (the 90th percentile over 136 digs of 31 twin recordings; 0.1 s before 2026-12-16)
-CONTACT_GUARD_S = 0.05   # s: ... ending this long before it: the LVDT noise moves the contact time by up to ~40 ms,
-# and a window reaching past the true lowest point takes the drop into the curl (a 20 ms late one read -10 %)
+CONTACT_WINDOW_S = 0.25  # s: the contact force is the Hann-weighted mean over this long before the contact time
+# (0: interpolated). Under load the blade oscillates at 10-16 Hz by 0.4-1 kN: a flat mean keeps part of a period
+# and moved by 4-8 % for a contact time 20 ms off (the flat 0.15 s window ending 0.05 s before it, until
+# 2026-12-17: 16 of 330 digs over 3 %); a Hann window keeps a few percent of what a flat one keeps of an
+# oscillation from 2 / 0.25 s = 8 Hz on (8 of 330 over 3 %, the 90th percentile 1.9 -> 1.3 %,
+# experiments/FORCE_CALIBRATION.md §15), and it is centred where the flat window was, 0.125 s before the contact
+CONTACT_GUARD_S = 0.0    # s: ... ending this long before it. The Hann weights vanish towards the window's end, so
+# the curl's drop within a tick of the true lowest point weighs little in a window ending up to 40 ms late (the
+# LVDT noise's reach; a flat window ending there read -10 %, hence a 0.05 s guard until 2026-12-17)
 TIP_SMOOTH_S = 0.02      # s: half-width of the moving average of the tip height before its lowest point is taken
 CURL_DROP_S = 0.06       # s: the contact time is looked for in the net force's drop into the curl within this of
 # the lowest LVDT tip point (whose noise moves it by up to ~40 ms); the drop must stand DROP_SIGMAS above the
@@ -216,10 +220,11 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
                 drag_end: float | None = None) -> tuple[float, np.ndarray, float]:
     """(force index N, contact point xyz m, contact time s): net force at the lowest tip point of the mask.
 
-    window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the mean of the
-    force samples over the window_s s ending guard_s s before it (half-open), the force with which the bucket
-    arrives at its lowest point (one pressure sample's noise cannot move it much, and it stays clear of the turn
-    into the curl, where the load drops within a tick, for a contact time up to guard_s late). smooth_s: see
+    window_s = 0: the force interpolated at the contact time (the paper's reading); > 0: the Hann-weighted mean
+    of the force samples over the window_s s ending guard_s s before it (contact_window_mean), the force with
+    which the bucket arrives at its lowest point (one pressure sample's noise, the blade's oscillation and a
+    contact time a few ticks off move it little; the turn into the curl, where the load drops within a tick,
+    weighs little). smooth_s: see
     contact_point. curl_drop: the contact time is the force's drop into the curl near the lowest point where it
     has one (curl_onset), and the contact point the tip there; not where the lowest point is the drag's end
     (drag_end: see contact_point), which is the curl's first tick already.
@@ -237,13 +242,20 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     tf, f = _finite_1d(t_force, "force_index: times"), _finite_1d(force, "force_index: force")
     if tf.shape != f.shape:
         raise ValueError(f"force_index: times {tf.shape} and forces {f.shape} differ in shape")
-    # half-open, (t1 - window_s, t1]: a whole number of ticks, so that the blade's tick-to-tick chatter against
-    # the soil (where it chatters, F alternates by kN) averages out instead of counting one phase once more
-    t1 = tc - guard_s
-    near = (tf > t1 - window_s + 1e-6) & (tf <= t1 + 1e-6)
-    if not near.any():
-        return force_at(tf, f, tc), cp, tc
-    return float(np.mean(f[near])), cp, tc
+    mean = contact_window_mean(tf, f, tc, window_s, guard_s)
+    return (force_at(tf, f, tc) if mean is None else mean), cp, tc
+
+
+def contact_window_mean(t_force, force, t_c: float, window_s: float = CONTACT_WINDOW_S,
+                        guard_s: float = CONTACT_GUARD_S) -> float | None:
+    """The force index's reading (N) of force samples (times s, increasing; N): their mean over
+    (t_c - guard_s - window_s, t_c - guard_s] weighted by a Hann window, sin^2(pi u) at the fraction u of the
+    window (CONTACT_WINDOW_S: why); None where no sample inside has a weight."""
+    tf, f = np.asarray(t_force, float), np.asarray(force, float)
+    t0 = t_c - guard_s - window_s
+    near = (tf > t0 + 1e-6) & (tf <= t0 + window_s + 1e-6)  # half-open: a whole number of ticks
+    w = np.sin(np.pi * (tf[near] - t0) / window_s) ** 2 if window_s > 0 else np.zeros(0)
+    return float(np.sum(w * f[near]) / np.sum(w)) if w.size and np.sum(w) > 0 else None
 
 
 def force_index_median(t_force, force, drag_mask) -> float:

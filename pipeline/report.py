@@ -15,6 +15,11 @@ MAP5D_PLOT = "map5d.png"
 BUCKET_PLOTS = ("bucket_vs_ground.png", "calibration_fit.png", "bucket_registration.png")  # plots.py writes them
 
 
+
+def _before(guard_s: float) -> str:
+    """'before' or 'ending G s before': the force index window's end, in words."""
+    return "before" if guard_s <= 0 else f"ending {guard_s:g} s before"
+
 def _fmt(v, nd=4) -> str:
     return "—" if v is None else f"{v:.{nd}f}"
 
@@ -109,8 +114,8 @@ def map5d_rows(state: RunState) -> list[str]:
     lines += [f"LiDAR scans in `world` by the extrinsic: {mp.reference_scans} before the digs, {mp.scans} after "
               f"the last; cells of {g.cell} m; {_fmt(100 * mp.coverage, 1) if mp.coverage is not None else '—'} % "
               "of the dig region's cells observed. Intensity corrected for range and incidence; force index: the "
-              "bucket cylinder's net force (eq. 14) at each dig's contact point (its mean over the "
-              f"{CONTACT_WINDOW_S:g} s ending {CONTACT_GUARD_S:g} s before the lowest tip point), on the cells its "
+              "bucket cylinder's net force (eq. 14) at each dig's contact point (its Hann-weighted mean over the "
+              f"{CONTACT_WINDOW_S:g} s {_before(CONTACT_GUARD_S)} the lowest tip point), on the cells its "
               "edge swept. "
               "Files: `map5d.las` (LAS 1.4, extra dimensions force_index, soil_class), `map5d.ply`.", ""]
     truth = (state.map5d_truth or {}).get("segments") if state.map5d_truth else None
@@ -132,7 +137,7 @@ def map5d_rows(state: RunState) -> list[str]:
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
     fd = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}
     lines += ["", "Force index: the paper's net force at the contact point (the lowest tip point; the map's layer), "
-              f"the mean over the {CONTACT_WINDOW_S:g} s ending {CONTACT_GUARD_S:g} s before the bucket reaches it; "
+              f"the Hann-weighted mean over the {CONTACT_WINDOW_S:g} s {_before(CONTACT_GUARD_S)} the bucket reaches it; "
               "beside it the robust alternative, "
               "the median over the drag.", "",
               "| dig | force index (N) | true (N) | drag median (N) | true (N) | contact point (m) | map cells |",

@@ -11,7 +11,7 @@ import numpy as np
 
 from perception.contract import CYLINDERS
 # the truth reads the force index as the pipeline does: the same phases and window, one definition
-from perception.force_index import CONTACT_GUARD_S, CONTACT_PHASES, CONTACT_WINDOW_S
+from perception.force_index import CONTACT_GUARD_S, CONTACT_PHASES, CONTACT_WINDOW_S, contact_window_mean
 from perception.volume import polygon_mask
 from sim.hydraulics import net_force
 from sim.recording import BucketShowNote, CameraPoseNote, PressureMsg
@@ -54,17 +54,14 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def _window_mean(samples: list, t_c: float) -> float | None:
-    """Mean force (N) of (t, F) samples over (t1 - CONTACT_WINDOW_S, t1], t1 = t_c - CONTACT_GUARD_S (s); where
-    that holds no sample (a contact right at a contact phase's start), the force at t_c, as the pipeline reads
-    it; None without any sample."""
+    """The force index's reading (N) of (t, F) samples at the contact time t_c (s), as the pipeline reads it
+    (perception.force_index.contact_window_mean); where its window holds no sample (a contact right at a contact
+    phase's start), the force at t_c; None without any sample."""
     if math.isnan(t_c) or not samples:
         return None
     a = np.asarray(samples)
-    t1 = t_c - CONTACT_GUARD_S
-    near = (a[:, 0] > t1 - CONTACT_WINDOW_S + 1e-6) & (a[:, 0] <= t1 + 1e-6)  # half-open, as the pipeline's
-    if near.any():
-        return float(np.mean(a[near, 1]))
-    return float(np.interp(t_c, a[:, 0], a[:, 1]))
+    mean = contact_window_mean(a[:, 0], a[:, 1], t_c, CONTACT_WINDOW_S, CONTACT_GUARD_S)
+    return float(np.interp(t_c, a[:, 0], a[:, 1])) if mean is None else mean
 
 
 class TruthRecorder:

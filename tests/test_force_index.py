@@ -44,14 +44,18 @@ def test_contact_point_is_the_lowest_masked_tip_and_the_force_interpolates():
     tf = np.array([0.25, 0.35])  # force sampled off the tip's clock: interpolated at the contact time
     fi, cp2, tc2 = force_index(t, tip, mask, tf, np.array([1000.0, 2000.0]))
     assert fi == pytest.approx(1500.0) and tc2 == tc
-    fw, _, _ = force_index(t, tip, mask, np.array([0.1, 0.2, 0.3, 0.4, 0.9]), np.array([9e3, 1.0, 2.0, 3.0, 9e3]),
-                           window_s=0.15)
-    assert fw == pytest.approx(1.5)  # the mean of the samples over the 0.15 s up to 0.3 s, not those after it
+    fw, _, _ = force_index(t, tip, mask, np.array([0.1, 0.2, 0.25, 0.3, 0.4, 0.9]),
+                           np.array([9e3, 1.0, 3.0, 5.0, 7.0, 9e3]), window_s=0.2)
+    # the Hann-weighted mean of the samples over the 0.2 s up to 0.3 s (weights 1 at 0.2, 1/2 at 0.25, 0 at the
+    # window's end), not those after it
+    assert fw == pytest.approx((1.0 + 0.5 * 3.0) / 1.5)
 
 
-def test_the_window_ends_a_guard_before_the_contact_and_holds_whole_ticks():
-    """The index is the mean over (t_c - guard - window, t_c - guard]: a contact time found a few ticks late
-    must not take the drop into the curl, and a tick-to-tick chatter must average out, not count once more."""
+def test_the_window_averages_a_chatter_out_and_weighs_the_curls_drop_little():
+    """The index is the Hann-weighted mean over (t_c - guard - window, t_c - guard]: a tick-to-tick chatter must
+    average out, not count once more, and a contact time found a few ticks late must take little of the drop
+    into the curl (the weights vanish towards the window's end; a guard can keep it out altogether)."""
+    from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S
     dt = 0.01
     t = np.round(np.arange(0.0, 2.0, dt), 6)
     tip = np.zeros((len(t), 3))
@@ -59,14 +63,42 @@ def test_the_window_ends_a_guard_before_the_contact_and_holds_whole_ticks():
     mask = np.ones(len(t), bool)
     f = np.where(t <= 1.0, 2000.0, 200.0)  # the load drops right after the lowest point
     f = f + np.where(np.arange(len(t)) % 2 == 0, 1500.0, -1500.0) * (t <= 1.0)  # and chatters before it
-    fi, _, tc = force_index(t, tip, mask, t, f, window_s=0.1, guard_s=0.05)
-    assert tc == pytest.approx(1.0) and fi == pytest.approx(2000.0)  # 10 ticks: five up, five down
+    for window in (CONTACT_WINDOW_S, 0.1, 0.15):
+        fi, _, tc = force_index(t, tip, mask, t, f, window_s=window, guard_s=CONTACT_GUARD_S)
+        assert tc == pytest.approx(1.0) and fi == pytest.approx(2000.0)
     late = tip.copy()
-    late[:, 2] = np.abs(t - 1.03)  # the contact found 30 ms late: the guard still keeps the drop out
-    fl, _, tl = force_index(t, late, mask, t, f, window_s=0.1, guard_s=0.05)
-    assert tl == pytest.approx(1.03) and fl == pytest.approx(2000.0)
-    fn, _, _ = force_index(t, late, mask, t, f, window_s=0.1, guard_s=0.0)
-    assert fn < 0.85 * 2000.0  # without the guard the late window reads the drop
+    late[:, 2] = np.abs(t - 1.03)  # the contact found 30 ms late
+    fl, _, tl = force_index(t, late, mask, t, f, window_s=CONTACT_WINDOW_S, guard_s=CONTACT_GUARD_S)
+    assert tl == pytest.approx(1.03) and fl == pytest.approx(2000.0, rel=0.01)
+    fg, _, _ = force_index(t, late, mask, t, f, window_s=CONTACT_WINDOW_S, guard_s=0.03)
+    assert fg == pytest.approx(2000.0)  # a guard as long as the lateness keeps the drop out
+    later = tip.copy()
+    later[:, 2] = np.abs(t - 1.1)
+    fn, _, _ = force_index(t, later, mask, t, f, window_s=CONTACT_WINDOW_S, guard_s=CONTACT_GUARD_S)
+    assert fn < 0.85 * 2000.0  # 100 ms late the window reads the drop
+
+
+def test_a_contact_time_two_ticks_off_moves_the_index_by_little_under_the_blades_oscillation():
+    """Under load the twin's blade oscillates at 10-16 Hz by 0.4-1 kN about ~2 kN. A flat mean over a window a
+    non-whole number of periods long keeps part of a period, and a contact time 20 ms off moves it by 4-6 %
+    (held-out p3 dig 2, NG1 at 2.6 m reach: +5.7 % for 20 ms late; 16 of 330 digs over 3 %). The window's
+    weights fall smoothly to zero at both ends (a Hann window, whose spectrum is nil from 2 / window_s on), so
+    the part of a period kept is small at any phase."""
+    from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S, contact_window_mean
+    t = np.round(np.arange(0.0, 4.0, 0.01), 6)
+    worst = 0.0
+    for hz in (10.0, 12.0, 14.0, 16.0):
+        for phase in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
+            f = 2000.0 + 600.0 * np.sin(2 * np.pi * hz * t + phase)
+            at = contact_window_mean(t, f, 3.0, CONTACT_WINDOW_S, CONTACT_GUARD_S)
+            for dt in (-0.02, -0.01, 0.01, 0.02):
+                worst = max(worst, abs(contact_window_mean(t, f, 3.0 + dt, CONTACT_WINDOW_S, CONTACT_GUARD_S) / at - 1))
+    assert worst < 0.015
+    assert contact_window_mean(t, np.full(len(t), 2000.0), 3.0, 0.25, 0.0) == pytest.approx(2000.0)
+    assert contact_window_mean(t, np.where(np.arange(len(t)) % 2, 3500.0, 500.0), 3.0, 0.25, 0.0) == \
+        pytest.approx(2000.0)                                              # a tick-to-tick chatter averages out
+    assert contact_window_mean(t, t, 3.0, 0.25, 0.0) == pytest.approx(3.0 - 0.125, abs=1e-9)  # centred mid-window
+    assert contact_window_mean(t, t, -1.0, 0.25, 0.0) is None               # no sample inside
 
 
 def test_contact_point_and_force_reject_bad_input():
@@ -205,7 +237,7 @@ def test_tip_speed_tells_a_cut_from_a_hold_at_the_lowest_point():
 def test_the_curl_onset_is_the_forces_sharp_drop_near_the_lowest_point():
     """curl_onset: the last sample before F's largest one-tick drop within the reach of the lowest point, where it
     stands 4 robust spreads over F's tick-to-tick change before it; none in a steady or oscillating force."""
-    from perception.force_index import curl_onset, force_index
+    from perception.force_index import contact_window_mean, curl_onset, force_index
     rng = np.random.default_rng(3)
     t = np.round(np.arange(10.0, 12.0, 0.01), 6)
     f = 1500.0 + 2500.0 * (t - 10.0) + rng.normal(0.0, 47.0, len(t))   # rising into the contact, 47 N noise
@@ -226,8 +258,7 @@ def test_the_curl_onset_is_the_forces_sharp_drop_near_the_lowest_point():
     mask = np.ones(len(t), bool)
     fi, cp, tc = force_index(t, tip, mask, t, f, 0.1, 0.02, 0.05, curl_drop=True)
     assert tc == pytest.approx(11.50) and cp[2] == tip[np.argmin(np.abs(t - 11.5)), 2]
-    near = (t > 11.35 + 1e-6) & (t <= 11.45 + 1e-6)
-    assert fi == pytest.approx(f[near].mean())
+    assert fi == pytest.approx(contact_window_mean(t, f, 11.50, 0.1, 0.05))
 
 
 def test_the_curl_onset_is_the_first_significant_drop_not_the_largest():
@@ -235,7 +266,7 @@ def test_the_curl_onset_is_the_first_significant_drop_not_the_largest():
     and the curl unloads the cylinder with a larger drop a few ticks later. A held-out layout's mixture dig
     (seed 31) read that later drop, 60 ms late, and its index -3.1 % (the mean over a window reaching into the
     dip); the first drop that stands 4 spreads out is the contact's end."""
-    from perception.force_index import curl_onset, force_index
+    from perception.force_index import contact_window_mean, curl_onset, force_index
     rng = np.random.default_rng(5)
     t = np.round(np.arange(131.0, 133.2, 0.01), 6)
     f = 1300.0 + 800.0 * (t - 131.0) / 2.0 + rng.normal(0.0, 40.0, len(t))   # the drag, 40 N noise
@@ -248,8 +279,7 @@ def test_the_curl_onset_is_the_first_significant_drop_not_the_largest():
     tip[:, 2] = -0.25 - 0.02 * np.minimum(t - 131.0, 2.02) + 0.3 * np.maximum(t - 133.02, 0.0) \
         + rng.normal(0.0, 0.0005, len(t))                                    # lowest at 133.02 s
     fi, _, tc = force_index(t, tip, np.ones(len(t), bool), t, f, 0.1, 0.0, 0.0, curl_drop=True)
-    near = (t > 132.91 + 1e-6) & (t <= 133.01 + 1e-6)
-    assert tc == pytest.approx(133.01) and fi == pytest.approx(f[near].mean())
+    assert tc == pytest.approx(133.01) and fi == pytest.approx(contact_window_mean(t, f, 133.01, 0.1, 0.0))
 
 
 def test_the_curl_onset_refuses_bad_input_and_measures_a_quantised_force_against_a_floor():
@@ -339,7 +369,7 @@ def test_a_flat_drags_contact_is_the_curls_first_tick_not_the_force_drop_one_tic
     on the marker's tick. The drop, looked for near the drag's end, moved the contact time back to the marker:
     the window one tick early (on the twin's force, which swings by kN within a few ticks, a held-out dig, y:
     -8.0 %, now -3.8 %). Anchored, the index is the window before the curl's first tick."""
-    from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S, force_index
+    from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S, contact_window_mean, force_index
     rng = np.random.default_rng(4)
     t = np.round(np.arange(10.0, 12.0, 0.01), 6)
     end = 11.5
@@ -355,7 +385,5 @@ def test_a_flat_drags_contact_is_the_curls_first_tick_not_the_force_drop_one_tic
     assert free == pytest.approx(end)                                     # the drop is there, on the marker
     fi_, _, tc = force_index(t, tip, mask, t, f, CONTACT_WINDOW_S, 0.02, CONTACT_GUARD_S, curl_drop=True,
                              drag_end=end)
-    t1 = t[first] - CONTACT_GUARD_S
-    near = (t > t1 - CONTACT_WINDOW_S + 1e-6) & (t <= t1 + 1e-6)
     assert tc == pytest.approx(t[first])
-    assert fi_ == pytest.approx(f[near].mean(), rel=1e-12)
+    assert fi_ == pytest.approx(contact_window_mean(t, f, t[first]), rel=1e-12)

@@ -451,7 +451,9 @@ def write_map5d(state: RunState) -> list[Path] | None:
 
 def map5d_truth(state: RunState) -> dict | None:
     """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
-    cells (truth_terrain.npz beside the truth file); dig -> the simulator's true net force (N): at the true
+    cells (truth_terrain.npz beside the truth file), "segment_share": label -> that majority's share of them,
+    "unrecovered": [(material, m²)] merged into another's segment (segment_truth); dig -> the simulator's true
+    net force (N): at the true
     contact point ("force_index_n", the same window before it as the pipeline's), its median over the drag
     ("force_index_drag_median_n"), and that point (m)}."""
     import json
@@ -479,11 +481,30 @@ def map5d_truth(state: RunState) -> dict | None:
         X, Y = mp.grid.grid.centres()
         top = mat[np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1),
                   np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)]
-        for s in mp.segments:
-            v = top[mp.labels == s.label]
-            if len(v):
-                out["segments"][s.label] = names[int(np.bincount(v.astype(int)).argmax())]
+        truth = np.array([names[int(i)] for i in range(len(names))], dtype=object)[top.astype(int)]
+        major, share, missed = segment_truth(mp.labels, truth, mp.grid.grid.cell)
+        out["segments"].update({k: major[k] for k in major if k in {s.label for s in mp.segments}})
+        out["segment_share"], out["unrecovered"] = share, missed
     return out
+
+
+def segment_truth(labels: np.ndarray, truth: np.ndarray, cell_m: float,
+                  min_area_m2: float = m5.MIN_SEGMENT_AREA_M2) -> tuple[dict, dict, list]:
+    """Per segment label (labels >= 0) its true material (the majority of `truth`, per-cell names) and that
+    majority's share of its cells; and the true materials that cover min_area_m2 or more of the segmented cells
+    but are no segment's majority, with their area (m²): a ground the segmentation merged into another's."""
+    lab = np.asarray(labels)
+    tr = np.asarray(truth, dtype=object)
+    if lab.shape != tr.shape:
+        raise ValueError(f"segment_truth: labels {lab.shape} and truth {tr.shape} differ in shape")
+    major, share = {}, {}
+    for k in np.unique(lab[lab >= 0]):
+        names, n = np.unique(tr[lab == k].astype(str), return_counts=True)
+        major[int(k)], share[int(k)] = str(names[n.argmax()]), float(n.max() / n.sum())
+    names, n = np.unique(tr[lab >= 0].astype(str), return_counts=True)
+    missed = [(str(m), float(c * cell_m ** 2)) for m, c in zip(names, n)
+              if c * cell_m ** 2 >= min_area_m2 and m not in major.values()]
+    return major, share, missed
 
 
 def view_map5d(state: RunState, v: ViewLog) -> None:

@@ -158,6 +158,7 @@ def map5d_metrics(state: RunState) -> dict | None:
         row.pop("label")
         if truth is not None:
             row["material_truth"] = truth.get(s.label)
+            row["material_truth_share"] = state.map5d_truth.get("segment_share", {}).get(s.label)
             row["correct"] = row["material_truth"] == s.material_estimate
             row["correct_intensity_only"] = row["material_truth"] == s.material_intensity
             hits["fused"] += row["correct"]
@@ -165,6 +166,8 @@ def map5d_metrics(state: RunState) -> dict | None:
         out["segments"].append(row)
     if truth is not None and mp.segments:
         out["accuracy"] = {k: v / len(mp.segments) for k, v in hits.items()}
+        out["materials_unrecovered"] = [{"material": m, "area_m2": a}
+                                        for m, a in state.map5d_truth.get("unrecovered", [])]
     if mp.splits:
         out["splits"] = list(mp.splits)
     if mp.note:

@@ -133,6 +133,10 @@ def map5d_rows(state: RunState) -> list[str]:
         n = len(mp.segments)
         lines += ["", f"Material per segment: {hits[0]}/{n} from the corrected intensity alone, {hits[1]}/{n} from "
                   "the fused layers (intensity, force index, depth, CNN)."]
+        missed = state.map5d_truth.get("unrecovered", [])
+        if missed:
+            lines += ["", "True materials without a segment of their own (merged into another's, where its majority "
+                      "is counted): " + ", ".join(f"{m} ({_fmt(a, 2)} m²)" for m, a in missed) + "."]
     lines += [""] + [f"Split by the force index: {n}." for n in mp.splits] if mp.splits else []
     ft = (state.map5d_truth or {}).get("force_index_n", {}) if state.map5d_truth else {}
     fd = (state.map5d_truth or {}).get("force_index_drag_median_n", {}) if state.map5d_truth else {}

@@ -959,3 +959,28 @@ def test_the_rest_goes_to_the_nearest_group_through_its_own_segment():
     assert (out[~seg] == -1).all() and (out[seg] >= 0).all()
     _, (jj, ii) = ndimage.distance_transform_edt(lab < 0, return_indices=True)
     assert lab[jj[0, 6], ii[0, 6]] == 0                   # what the straight line would have given
+
+
+def test_a_ground_merged_into_anothers_segment_is_reported_unrecovered():
+    """segment_truth: each segment's true material is its cells' majority, with that majority's share; a true
+    material covering MIN_SEGMENT_AREA_M2 or more of the segmented cells that is no segment's majority was merged
+    into another's segment (held-out q3: a level natural ground 2 beside a level mixture, both reflecting 27, one
+    segment: scored 'correct' by its majority, and the ground 2 not counted at all)."""
+    from pipeline.map5d import segment_truth
+    labels = np.full((10, 20), -1)
+    labels[:, :8] = 0
+    labels[:, 8:] = 1
+    truth = np.full((10, 20), "natural_ground_1", dtype=object)
+    truth[:, 8:15] = "sand_soil_mixture"
+    truth[:, 15:] = "natural_ground_2"                       # 50 cells of 0.1 m: 0.5 m²
+    truth[0, 0] = "sand"                                     # one stray cell: too small to count
+    major, share, missed = segment_truth(labels, truth, 0.1)
+    assert major == {0: "natural_ground_1", 1: "sand_soil_mixture"}
+    assert share[0] == pytest.approx(79 / 80) and share[1] == pytest.approx(70 / 120)
+    assert missed == [("natural_ground_2", pytest.approx(0.5))]
+    assert segment_truth(labels, truth, 0.1, min_area_m2=0.6)[2] == []
+    labels[:, 15:] = 2                                       # its own segment: recovered
+    major, share, missed = segment_truth(labels, truth, 0.1)
+    assert major[2] == "natural_ground_2" and share[1] == 1.0 and missed == []
+    with pytest.raises(ValueError, match="shape"):
+        segment_truth(labels, truth[:, :5], 0.1)

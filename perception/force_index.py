@@ -246,16 +246,25 @@ def force_index(t, tip_xyz, mask, t_force, force, window_s: float = 0.0, smooth_
     return (force_at(tf, f, tc) if mean is None else mean), cp, tc
 
 
-def contact_window_mean(t_force, force, t_c: float, window_s: float = CONTACT_WINDOW_S,
+def contact_window_mean(t_force: np.ndarray, force: np.ndarray, t_c: float, window_s: float = CONTACT_WINDOW_S,
                         guard_s: float = CONTACT_GUARD_S) -> float | None:
     """The force index's reading (N) of force samples (times s, increasing; N): their mean over
     (t_c - guard_s - window_s, t_c - guard_s] weighted by a Hann window, sin^2(pi u) at the fraction u of the
-    window (CONTACT_WINDOW_S: why); None where no sample inside has a weight."""
+    window (CONTACT_WINDOW_S: why); None where no sample inside has a weight (the window's ends weigh nothing).
+    On an even clock a tick-to-tick chatter cancels exactly; a dropped sample leaves one tick's share of it."""
     tf, f = np.asarray(t_force, float), np.asarray(force, float)
+    if tf.ndim != 1 or tf.shape != f.shape:
+        raise ValueError(f"contact_window_mean: times {tf.shape} and forces {f.shape} must be one-dimensional and "
+                         f"of one length")
+    if not (window_s > 0) or not np.isfinite(t_c):
+        return None
     t0 = t_c - guard_s - window_s
-    near = (tf > t0 + 1e-6) & (tf <= t0 + window_s + 1e-6)  # half-open: a whole number of ticks
-    w = np.sin(np.pi * (tf[near] - t0) / window_s) ** 2 if window_s > 0 else np.zeros(0)
-    return float(np.sum(w * f[near]) / np.sum(w)) if w.size and np.sum(w) > 0 else None
+    near = np.flatnonzero((tf > t0 + 1e-6) & (tf <= t0 + window_s + 1e-6))  # half-open: a whole number of ticks
+    if not near.size:
+        return None
+    w = np.sin(np.pi * (tf[near] - t0) / window_s) ** 2
+    w[w < 1e-12] = 0.0  # the window's ends (sin^2 of pi is 1e-32, not 0)
+    return float(np.sum(w * f[near]) / np.sum(w)) if np.sum(w) > 0 else None
 
 
 def force_index_median(t_force, force, drag_mask) -> float:
@@ -311,4 +320,13 @@ def dig_force_index(lk: Linkage, t, strokes, swing, t_pressure, p_head, p_rod, a
                              curl_drop, min(curl) if curl and anchor else None)
     med = force_index_median(tp, f, phase_mask(tp, events, dig, ("drag",)))
     return {"force_index_n": fi, "contact_point": cp.tolist(), "contact_time_s": tc, "force_drag_median_n": med,
-            "contact_speed_m_s": tip_speed(t, tip, tc - guard_s - window_s, tc - guard_s)}
+            "contact_speed_m_s": tip_speed(t, tip, *_reading_span(tc, window_s, guard_s))}
+
+
+def _reading_span(tc: float, window_s: float, guard_s: float) -> tuple[float, float]:
+    """(t0, t1) s: where the index is read, the middle half of its window (where the Hann weights lie; the
+    window's end, at the contact, meets the curl's start), for the tip's speed there; an interpolated index
+    (window_s 0) is read over the CONTACT_WINDOW_S before it."""
+    w = window_s if window_s > 0 else CONTACT_WINDOW_S
+    end = tc - guard_s
+    return end - 0.75 * w, end - 0.25 * w

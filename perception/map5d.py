@@ -85,6 +85,17 @@ SURE_LIKELIHOOD_RATIO = 3.0
 # than any other group's (join_remainders); where nothing tells, each of its cells takes the group nearest it
 # through the segment: grounds come in patches
 JOIN_LIKELIHOOD_RATIO = 3.0
+# ... or, where no two digs are that sure (the index alone never is between the mixture and natural ground 2, and a
+# small patch gives the CNN no window), two digs on fresh ground (no earlier dig's contact point within
+# PAIR_FRESH_M) at the same depth (within PAIR_DEPTH_SHARE) and reach (within PAIR_REACH_M): one material's index
+# moves by hundreds of N with depth and reach, but at equal depth and reach it repeats within 6 % (47 pairs of
+# held-out twin digs: p4, p5, q2, q5, z3 ...), so indices PAIR_RATIO apart are two materials; the segment's
+# intensity admits exactly two (each within SURE_LIKELIHOOD_RATIO of the likeliest), the harder dig takes the one
+# of the higher table index (held-out q3: a level natural ground 2 beside a level mixture, 1857 N against 1379 N)
+PAIR_RATIO = 1.2
+PAIR_DEPTH_SHARE = 0.05
+PAIR_REACH_M = 0.1
+PAIR_FRESH_M = 0.3
 
 
 @dataclass
@@ -911,7 +922,10 @@ def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dic
     force_index_n (SIGMA_FORCE_N, a Student t of FORCE_T_NU degrees of freedom: heavy-tailed), 'depth' against
     depth_m (SIGMA_DEPTH_M); 'cnn': log p with p the CNN's
     confidence where the material's cnn_class is the segment's cnn_name, 1 - p where it is another, clipped
-    to CNN_P_CLIP. A feature the segment lacks (NaN) or the material does not state adds 0: no evidence.
+    to CNN_P_CLIP. A feature the segment lacks (NaN) or the material does not state adds 0: no evidence. With
+    'force', a segment that split_by_force made of a group of digs (features' optional "split_material", "" for
+    none) counts that material SURE_LIKELIHOOD_RATIO times likelier: the split was the digs' evidence together (a
+    pair of them, _paired), which each one's index alone does not carry.
     """
     s = {"intensity": SIGMA_INTENSITY, "force": SIGMA_FORCE_N, "depth": SIGMA_DEPTH_M, **(sigmas or {})}
     bad = set(use) - {"intensity", "force", "depth", "cnn"}
@@ -934,6 +948,9 @@ def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dic
                 match = np.array([n == f["cnn_class"] for n in names])
                 ll[:, m] += np.where(known, np.log(np.where(match, p, 1 - p)), 0.0)
                 continue
+            if feat == "force" and "split_material" in features:
+                ll[:, m] += np.where(np.asarray(features["split_material"], object) == name,
+                                     math.log(SURE_LIKELIHOOD_RATIO), 0.0)
             col, key = cols[feat]
             if key not in f or f[key] is None:
                 continue
@@ -974,7 +991,8 @@ def segment_digs(labels: np.ndarray, force: np.ndarray, own: np.ndarray | None =
 
 
 def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force: np.ndarray | None = None,
-                   dig_cnn: dict[float, tuple[str, float]] | None = None
+                   dig_cnn: dict[float, tuple[str, float]] | None = None,
+                   dig_geometry: dict[float, tuple[float, float, bool]] | None = None
                    ) -> tuple[np.ndarray, list[tuple[int | None, list[int], list[str]]]]:
     """Segments whose digs read different materials, split: labels and, per split segment, (the label of its
     undug rest or None, the labels of its dig groups, their materials).
@@ -989,7 +1007,9 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     result, and each pair's median indices lie in their materials' table order, SPLIT_GAP_SHARE of the table gap
     apart at least (a CNN reading against the index splits nothing), each group's cells become a segment and the
     segment's undug rest (with the digs no group took) another: join_remainders rejoins it. A dig's cells are
-    where the map knows the material; the boundary between the grounds across undug cells it does not."""
+    where the map knows the material; the boundary between the grounds across undug cells it does not. Where no
+    two groups are sure, dig_geometry (a dig's index -> its depth m, its reach m from the swing axis, whether its
+    ground was fresh) may still pair two digs (_paired: PAIR_RATIO)."""
     lab = np.asarray(labels).copy()
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
@@ -1016,6 +1036,8 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             np.ones(len(digs), bool)
         names = np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object)
         groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
+        if len(groups) < 2 and dig_geometry:
+            groups = _paired(digs, feats["intensity_mean"][k], table, stated, dig_geometry)
         if len(groups) < 2 or not all(n in stated for n in groups):
             continue
         mk = (lab == k) & own
@@ -1031,6 +1053,31 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             nxt += 1
         split.append(((k if (lab == k).any() else None), parts, gn))
     return _relabel(lab, split)
+
+
+def _paired(digs: np.ndarray, intensity: float, table: dict[str, dict], stated: dict[str, float],
+            geometry: dict[float, tuple[float, float, bool]]) -> dict[str, np.ndarray]:
+    """{material: the dig index (N) it takes} for the pair of digs split_by_force's PAIR rule finds (the widest
+    apart), or {}: fresh ground, equal depth and reach, indices PAIR_RATIO apart, and the segment's intensity
+    admitting exactly two materials that state an index."""
+    ll = segment_log_likelihood({"intensity_mean": np.array([intensity])}, table, ("intensity",))[0]
+    names = list(table)
+    fits = [names[m] for m in np.flatnonzero(ll >= ll.max() - math.log(SURE_LIKELIHOOD_RATIO)) if names[m] in stated]
+    if len(fits) != 2:
+        return {}
+    soft, hard = sorted(fits, key=lambda n: stated[n])
+    best = None
+    for i, a in enumerate(digs):
+        for b in digs[i + 1:]:
+            ga, gb = geometry.get(float(a)), geometry.get(float(b))
+            if ga is None or gb is None or not (ga[2] and gb[2]) or min(a, b) <= 0:
+                continue
+            if abs(ga[0] / gb[0] - 1) > PAIR_DEPTH_SHARE or abs(ga[1] - gb[1]) > PAIR_REACH_M or min(ga[0], gb[0]) <= 0:
+                continue
+            r = max(a, b) / min(a, b)
+            if r >= PAIR_RATIO and (best is None or r > best[0]):
+                best = (r, min(a, b), max(a, b))
+    return {} if best is None else {soft: np.array([best[1]]), hard: np.array([best[2]])}
 
 
 def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:

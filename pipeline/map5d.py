@@ -346,7 +346,30 @@ def _features(ref, g, labels: np.ndarray, cnn: list) -> dict:
     return feats
 
 
-def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], list[str]]:
+def _dig_geometry(ref, forces: dict[int, DigForce]) -> dict[float, tuple[float, float, bool]]:
+    """A dig's force index (N) -> its depth (m: the map before the digs around its contact point, the median of
+    the 3 x 3 cells, above the contact point), its reach (m: the contact point from the swing axis, world's z
+    axis) and whether its ground was fresh (no earlier dig's contact point within PAIR_FRESH_M)."""
+    out: dict[float, tuple[float, float, bool]] = {}
+    z, gr = ref.layers["elevation"], ref.grid
+    done: list[np.ndarray] = []
+    for i in sorted(forces):
+        f = forces[i]
+        if f.force_index_n is None or f.contact_point is None:
+            continue
+        cp = np.asarray(f.contact_point, float)
+        fresh = all(np.hypot(*(cp[:2] - q[:2])) > m5.PAIR_FRESH_M for q in done)
+        done.append(cp)
+        col, row = int(round((cp[0] - gr.x0) / gr.cell)), int(round((cp[1] - gr.y0) / gr.cell))
+        around = z[max(row - 1, 0):row + 2, max(col - 1, 0):col + 2]
+        if not (0 <= row < gr.ny and 0 <= col < gr.nx) or not np.isfinite(around).any():
+            continue
+        out[float(f.force_index_n)] = (float(np.nanmedian(around) - cp[2]), float(np.hypot(cp[0], cp[1])), fresh)
+    return out
+
+
+def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
+              ) -> tuple[np.ndarray, list[Segment5D], list[str]]:
     """Segments of the ground before the digs (`ref`: its surfaces are whole; the pits of the final map `g`
     are all slope at a map's cell), their intensity from it, their force index and dig depth from `g`; a
     segment whose digs' force indices read different materials split by them (perception.map5d.split_by_force),
@@ -358,7 +381,8 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], lis
     labels = m5.segment_intensity(ref)
     fl = g.layers["force_index"]
     dig_cnn = _dig_cnn(state, g, labels, fl)
-    labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn)
+    labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn,
+                                      dig_geometry=_dig_geometry(ref, forces or {}))
     cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
     for q in (q for _, parts, _ in split for q in parts):
         # a dig group's cells are a bucket's cut: too small for the segment's strict windows, often; its digs'
@@ -374,6 +398,10 @@ def _segments(state: RunState, g, ref) -> tuple[np.ndarray, list[Segment5D], lis
         cnn = [cnn[keep[k]] for k in range(len(keep))]
         feats = _features(ref, g, labels, cnn)
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
+        feats["split_material"] = np.full(len(feats["cells"]), "", dtype=object)
+        for _, parts, materials in split:
+            for q, mat in zip(parts, materials):
+                feats["split_material"][to[q]] = mat
         for rest, parts, materials in split:
             digs = ", ".join(f"{m} (map_segment_{to[q]}, {feats['force_index_n'][to[q]]:.0f} N)"
                              for q, m in zip(parts, materials))
@@ -434,7 +462,7 @@ def map5d(state: RunState) -> Map5D:
     if n_ref:
         _fill_unseen(state, ref, lambda t0: _build(box, cfg.map5d_cell, scans, extr, t0, cfg.map5d_window_s,
                                                    ref_range, keep))
-    labels, segs, splits = _segments(state, g, ref if n_ref else g)
+    labels, segs, splits = _segments(state, g, ref if n_ref else g, forces)
     return Map5D(g, labels, segs, forces, n, n_ref, cov, splits=splits)
 
 
@@ -481,29 +509,46 @@ def map5d_truth(state: RunState) -> dict | None:
         X, Y = mp.grid.grid.centres()
         top = mat[np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1),
                   np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)]
-        truth = np.array([names[int(i)] for i in range(len(names))], dtype=object)[top.astype(int)]
-        major, share, missed = segment_truth(mp.labels, truth, mp.grid.grid.cell)
+        rows = np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1)
+        cols = np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)
+        named = np.array([str(n) for n in names], dtype=object)
+        major, share, missed = segment_truth(mp.labels, named[top.astype(int)], mp.grid.grid.cell,
+                                             before=named[tt["material"][0][rows, cols].astype(int)])
         out["segments"].update({k: major[k] for k in major if k in {s.label for s in mp.segments}})
         out["segment_share"], out["unrecovered"] = share, missed
     return out
 
 
 def segment_truth(labels: np.ndarray, truth: np.ndarray, cell_m: float,
-                  min_area_m2: float = m5.MIN_SEGMENT_AREA_M2) -> tuple[dict, dict, list]:
+                  min_area_m2: float = m5.MIN_SEGMENT_AREA_M2,
+                  before: np.ndarray | None = None) -> tuple[dict, dict, list]:
     """Per segment label (labels >= 0) its true material (the majority of `truth`, per-cell names) and that
-    majority's share of its cells; and the true materials that cover min_area_m2 or more of the segmented cells
-    but are no segment's majority, with their area (m²): a ground the segmentation merged into another's."""
+    majority's share of its cells; and the true grounds before the digs (`before`, default `truth`: a trench
+    floor that bared another material is no ground of its own) whose connected patch over the segmented cells
+    covers min_area_m2 or more but whose material is no segment's majority, with the patch's area (m²): a ground
+    the segmentation merged into another's."""
+    from scipy import ndimage
     lab = np.asarray(labels)
-    tr = np.asarray(truth, dtype=object)
-    if lab.shape != tr.shape:
-        raise ValueError(f"segment_truth: labels {lab.shape} and truth {tr.shape} differ in shape")
+    tr = np.asarray(truth, dtype=object).astype(str)
+    pre = tr if before is None else np.asarray(before, dtype=object).astype(str)
+    if lab.shape != tr.shape or lab.shape != pre.shape:
+        raise ValueError(f"segment_truth: labels {lab.shape}, truth {tr.shape} and before {pre.shape} differ in "
+                         f"shape")
     major, share = {}, {}
+    held = set()
     for k in np.unique(lab[lab >= 0]):
-        names, n = np.unique(tr[lab == k].astype(str), return_counts=True)
+        for which in (pre, tr):
+            names, n = np.unique(which[lab == k], return_counts=True)
+            held.add(str(names[n.argmax()]))
+        names, n = np.unique(tr[lab == k], return_counts=True)
         major[int(k)], share[int(k)] = str(names[n.argmax()]), float(n.max() / n.sum())
-    names, n = np.unique(tr[lab >= 0].astype(str), return_counts=True)
-    missed = [(str(m), float(c * cell_m ** 2)) for m, c in zip(names, n)
-              if c * cell_m ** 2 >= min_area_m2 and m not in major.values()]
+    missed = []
+    for m in np.unique(pre[lab >= 0]):
+        if m in held:
+            continue
+        patches, count = ndimage.label((lab >= 0) & (pre == m))
+        areas = np.bincount(patches.ravel())[1:] * cell_m ** 2
+        missed += [(str(m), float(a)) for a in areas if a >= min_area_m2]
     return major, share, missed
 
 

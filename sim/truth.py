@@ -191,7 +191,8 @@ class TruthRecorder:
                 "contact_point": tr.contact_point, "contact_depth_m": tr.contact_depth_m,
                 # None (JSON null) for a dig that never reached a contact phase
                 "contact_time_s": _finite_or_none(tr.contact_time_s),
-                # the mean true force over the window before the contact time, as the pipeline takes it from
+                # the true force's Hann-weighted mean over the window before the contact time, as the pipeline
+                # takes it from
                 # the pressures: one tick's force swings by kN where the blade chatters against the soil
                 "force_index_truth_n": _window_mean(tr.contact_forces, tr.contact_time_s),
                 "force_index_truth_instant_n": _finite_or_none(tr.force_index_truth_n),

@@ -80,14 +80,15 @@ def test_the_window_averages_a_chatter_out_and_weighs_the_curls_drop_little():
 
 def test_a_contact_time_two_ticks_off_moves_the_index_by_little_under_the_blades_oscillation():
     """Under load the twin's blade oscillates at 10-16 Hz by 0.4-1 kN about ~2 kN. A flat mean over a window a
-    non-whole number of periods long keeps part of a period, and a contact time 20 ms off moves it by 4-6 %
+    non-whole number of periods long keeps part of a period, and a contact time 20 ms off moves it by 4-8 %
     (held-out p3 dig 2, NG1 at 2.6 m reach: +5.7 % for 20 ms late; 16 of 330 digs over 3 %). The window's
-    weights fall smoothly to zero at both ends (a Hann window, whose spectrum is nil from 2 / window_s on), so
-    the part of a period kept is small at any phase."""
+    weights fall smoothly to zero at both ends (a Hann window, which keeps a few percent of what a flat one keeps
+    of an oscillation from 2 / window_s on), so the part of a period kept is small at any phase. The frequencies
+    are no whole number of periods in 0.25 s."""
     from perception.force_index import CONTACT_GUARD_S, CONTACT_WINDOW_S, contact_window_mean
     t = np.round(np.arange(0.0, 4.0, 0.01), 6)
     worst = 0.0
-    for hz in (10.0, 12.0, 14.0, 16.0):
+    for hz in (10.0, 11.0, 13.0, 15.0):
         for phase in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
             f = 2000.0 + 600.0 * np.sin(2 * np.pi * hz * t + phase)
             at = contact_window_mean(t, f, 3.0, CONTACT_WINDOW_S, CONTACT_GUARD_S)
@@ -99,6 +100,10 @@ def test_a_contact_time_two_ticks_off_moves_the_index_by_little_under_the_blades
         pytest.approx(2000.0)                                              # a tick-to-tick chatter averages out
     assert contact_window_mean(t, t, 3.0, 0.25, 0.0) == pytest.approx(3.0 - 0.125, abs=1e-9)  # centred mid-window
     assert contact_window_mean(t, t, -1.0, 0.25, 0.0) is None               # no sample inside
+    assert contact_window_mean(t, t, 3.0, 0.0, 0.0) is None                 # no window
+    assert contact_window_mean(t, t, 3.0 + 0.25, 0.01, 0.25) is None        # its one sample at the window's end
+    with pytest.raises(ValueError, match="one length"):
+        contact_window_mean(t, t[:-1], 3.0)
 
 
 def test_contact_point_and_force_reject_bad_input():
@@ -311,7 +316,7 @@ def test_far_reach_index_meets_the_truth(tmp_path):
     oscillates at ~15 Hz (+-0.4 kN) there, so the force's drop into the curl is not significant (curl_onset).
     The contact time was the LVDT tip's lowest point, 30 ms early, and the 0.1 s window's mean moved with the
     oscillation: -6.9 % (a strict xfail until 2026-12-16). Now the flat drag's lowest point is its end, and the
-    window 0.15 s."""
+    window Hann-weighted (0.15 s flat until 2026-12-17)."""
     import json
 
     import yaml

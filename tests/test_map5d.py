@@ -908,6 +908,43 @@ def test_digs_of_one_material_never_split_its_segment(forces, cnn):
     assert split == [] and np.array_equal(labels, labels0)
 
 
+def test_two_digs_at_one_depth_and_reach_whose_indices_differ_split_a_segment_of_two_grounds():
+    """Held-out q3: a level natural ground 2 beside a level mixture (both 27: one segment), one dig 0.09 m deep in
+    each at the same reach, 1857 N and 1379 N, no CNN reading (the patch too small in the image). Each index
+    alone is nearer the mixture's table value, so neither dig was sure and natural ground 2 had no segment. At
+    equal depth and reach on fresh ground one material repeats its index within 6 %: indices 1.2x apart are two
+    materials, the harder one natural ground 2 (_paired). Not where the depths, the reaches or the ratio differ,
+    nor where a dig re-cut an earlier one's ground."""
+    g, (ng2, base) = level_ng2_map(1857.0, 1379.0)
+    labels0 = M.segment_intensity(g)
+    geom = {1857.0: (0.092, 1.56, True), 1379.0: (0.090, 1.55, True)}
+    assert M.split_by_force(g, labels0, CNN_TABLE)[1] == []                  # the defect: no split
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_geometry=geom)
+    assert len(split) == 1
+    rest, parts, materials = split[0]
+    assert dict(zip(parts, materials)) == {labels[ng2][0]: "natural_ground_2", labels[base][0]: "sand_soil_mixture"}
+    f = M.segment_features(g, labels)
+    by_f, _ = M.classify_segments(f, CNN_TABLE)
+    assert by_f[labels[ng2][0]] == "sand_soil_mixture"                      # each index alone: the mixture
+    f["split_material"] = np.array([dict(zip(parts, materials)).get(k, "") for k in range(len(f["cells"]))],
+                                   dtype=object)
+    by_f, _ = M.classify_segments(f, CNN_TABLE)
+    assert by_f[labels[ng2][0]] == "natural_ground_2" and by_f[labels[base][0]] == "sand_soil_mixture"
+    for other in ({1857.0: (0.101, 1.56, True), 1379.0: (0.090, 1.55, True)},   # 12 % deeper
+                  {1857.0: (0.092, 1.76, True), 1379.0: (0.090, 1.55, True)},   # 0.21 m further out
+                  {1857.0: (0.092, 1.56, False), 1379.0: (0.090, 1.55, True)}): # an earlier dig's ground
+        assert M.split_by_force(g, labels0, CNN_TABLE, dig_geometry=other)[1] == []
+    g2, _ = level_ng2_map(1540.0, 1379.0)                                     # 1.12x: one material's scatter
+    geom2 = {1540.0: (0.092, 1.56, True), 1379.0: (0.090, 1.55, True)}
+    assert M.split_by_force(g2, M.segment_intensity(g2), CNN_TABLE, dig_geometry=geom2)[1] == []
+    g3 = build_small(seed=4, layout=[("natural_ground_1", 35, (1.13, 1.68, 0.93, 1.53), False)], base=35.0)
+    X, _ = g3.grid.centres()
+    M.assign_force_index(g3, X < 1.2, 1900.0)
+    M.assign_force_index(g3, X > 3.2, 3200.0)
+    geom3 = {1900.0: (0.09, 1.5, True), 3200.0: (0.09, 1.5, True)}           # one material fits 35
+    assert M.split_by_force(g3, M.segment_intensity(g3), CNN_TABLE, dig_geometry=geom3)[1] == []
+
+
 def test_a_reflectivity_of_its_own_decides_over_the_force_index():
     """Natural ground 1 (35, unique in the table) dug shallow and deep, 1900 N and 3200 N: the intensity tells the
     material, both digs read natural ground 1, no split."""
@@ -979,6 +1016,14 @@ def test_a_ground_merged_into_anothers_segment_is_reported_unrecovered():
     assert share[0] == pytest.approx(79 / 80) and share[1] == pytest.approx(70 / 120)
     assert missed == [("natural_ground_2", pytest.approx(0.5))]
     assert segment_truth(labels, truth, 0.1, min_area_m2=0.6)[2] == []
+    split = truth.copy()
+    split[5, 15:] = "natural_ground_1"                       # two patches of 0.2 and 0.25 m²
+    assert segment_truth(labels, split, 0.1, min_area_m2=0.22)[2] == [("natural_ground_2", pytest.approx(0.25))]
+    after = truth.copy()
+    after[:, 15:] = "sand_soil_mixture"
+    after[2:5, 2:6] = "soil"                                 # a trench floor bared soil: 0.12 m², not a ground
+    assert segment_truth(labels, after, 0.1, before=truth)[2] == [("natural_ground_2", pytest.approx(0.5))]
+    assert segment_truth(labels, after, 0.1)[2] == [("soil", pytest.approx(0.12))]
     labels[:, 15:] = 2                                       # its own segment: recovered
     major, share, missed = segment_truth(labels, truth, 0.1)
     assert major[2] == "natural_ground_2" and share[1] == 1.0 and missed == []

@@ -977,22 +977,24 @@ def classify_segments(features: dict[str, np.ndarray], table: dict[str, dict], u
 
 # ------------------------------------------------------------------------------------ splitting by the force index
 
-def segment_digs(labels: np.ndarray, force: np.ndarray, own: np.ndarray | None = None) -> dict[int, np.ndarray]:
-    """Per segment holding two digs or more: the force indices (N) of the digs it owns (own, default
+def segment_digs(labels: np.ndarray, force: np.ndarray, own: np.ndarray | None = None,
+                 least: int = 2) -> dict[int, np.ndarray]:
+    """Per segment holding `least` digs or more: the force indices (N) of the digs it owns (own, default
     dig_owned's), sorted."""
     lab = np.asarray(labels)
     own = dig_owned(lab, force) if own is None else own
     out = {}
     for k in np.unique(lab[own]):
         v = np.unique(force[own & (lab == k)])
-        if len(v) >= 2:
+        if len(v) >= least:
             out[int(k)] = v
     return out
 
 
 def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force: np.ndarray | None = None,
                    dig_cnn: dict[float, tuple[str, float]] | None = None,
-                   dig_geometry: dict[float, tuple[float, float, bool]] | None = None
+                   dig_geometry: dict[float, tuple[float, float, bool]] | None = None,
+                   rest_cnn: dict[int, tuple[str, float]] | None = None
                    ) -> tuple[np.ndarray, list[tuple[int | None, list[int], list[str]]]]:
     """Segments whose digs read different materials, split: labels and, per split segment, (the label of its
     undug rest or None, the labels of its dig groups, their materials).
@@ -1009,19 +1011,33 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     segment's undug rest (with the digs no group took) another: join_remainders rejoins it. A dig's cells are
     where the map knows the material; the boundary between the grounds across undug cells it does not. Where no
     two groups are sure, dig_geometry (a dig's index -> its depth m, its reach m from the swing axis, whether its
-    ground was fresh) may still pair two digs (_paired: PAIR_RATIO)."""
+    ground was fresh) may still pair two digs (_paired: PAIR_RATIO). A segment with one dig (_lone) splits where
+    the dig is sure of one material and its undug ground (its intensity and rest_cnn, a label -> the CNN's class
+    and confidence on the segment's undug cells) sure of another: the dig's cells and the rest become two
+    segments (no undug rest to rejoin)."""
     lab = np.asarray(labels).copy()
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
         raise ValueError(f"labels, force: shapes {lab.shape}, {fl.shape} do not match the grid {g.shape}")
     own = dig_owned(lab, fl)
     many = segment_digs(lab, fl, own)
-    if not many:
+    lone = {k: v for k, v in segment_digs(lab, fl, own, least=1).items() if k not in many} if rest_cnn else {}
+    if not many and not lone:
         return lab, []
     feats = segment_features(g, lab, force=fl)
     stated = {n: float(np.mean(_interval(f["force_index_n"]))) for n, f in table.items()
               if f.get("force_index_n") is not None}
     nxt, split = int(lab.max()) + 1, []
+    for k, digs in lone.items():
+        got = _lone(float(digs[0]), feats["intensity_mean"][k], (dig_cnn or {}).get(float(digs[0])),
+                    rest_cnn.get(k), table)
+        if got is None:
+            continue
+        mk = (lab == k) & own & (fl == digs[0])
+        lab[mk] = nxt
+        lab[(lab == k)] = nxt + 1
+        split.append((None, [nxt, nxt + 1], list(got)))
+        nxt += 2
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
             continue
@@ -1053,6 +1069,27 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             nxt += 1
         split.append(((k if (lab == k).any() else None), parts, gn))
     return _relabel(lab, split)
+
+
+def _lone(force_n: float, intensity: float, dig_cnn: tuple[str, float] | None, rest_cnn: tuple[str, float] | None,
+          table: dict[str, dict]) -> tuple[str, str] | None:
+    """(the dig's material, its segment's undug ground's) where each is SURE_LIKELIHOOD_RATIO sure of its own and
+    they differ: the dig by the segment's intensity, its index (N) and the CNN on its ground; the undug ground by
+    the intensity and the CNN on it; None otherwise (either unread, unsure, or both one material)."""
+    if dig_cnn is None or rest_cnn is None or not dig_cnn[0] or not rest_cnn[0] or not math.isfinite(intensity):
+        return None
+    names = list(table)
+    picks = []
+    for feats, use in (({"intensity_mean": np.array([intensity]), "force_index_n": np.array([force_n]),
+                         "cnn_name": np.array([dig_cnn[0]], dtype=object),
+                         "cnn_confidence": np.array([dig_cnn[1]], float)}, ("intensity", "force", "cnn")),
+                       ({"intensity_mean": np.array([intensity]), "cnn_name": np.array([rest_cnn[0]], dtype=object),
+                         "cnn_confidence": np.array([rest_cnn[1]], float)}, ("intensity", "cnn"))):
+        ll = np.sort(segment_log_likelihood(feats, table, use)[0])
+        if len(ll) < 2 or ll[-1] - ll[-2] < math.log(SURE_LIKELIHOOD_RATIO):
+            return None
+        picks.append(names[int(np.argmax(segment_log_likelihood(feats, table, use)[0]))])
+    return (picks[0], picks[1]) if picks[0] != picks[1] else None
 
 
 def _paired(digs: np.ndarray, intensity: float, table: dict[str, dict], stated: dict[str, float],

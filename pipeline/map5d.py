@@ -253,21 +253,23 @@ def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
     return out
 
 
-def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray) -> dict[float, tuple[str, float]]:
-    """A dig's force index (N) -> the soil CNN's (class, confidence) on the ground it dug, read as a map segment's
-    (_segment_cnn: a terrain segment holding most of it, else its own ground before any bucket reached it, in
-    windows of MIN_WINDOW_GROUND_M strictly), for the digs of segments that hold two or more
+def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray
+             ) -> tuple[dict[float, tuple[str, float]], dict[int, tuple[str, float]]]:
+    """(a dig's force index (N) -> the soil CNN's (class, confidence) on the ground it dug, read as a map
+    segment's (_segment_cnn: a terrain segment holding most of it, else its own ground before any bucket reached
+    it, in windows of MIN_WINDOW_GROUND_M strictly), for the digs of segments that hold one or more
     (perception.map5d.segment_digs); where a dig's cells are too small a ground for that, its footprint's (the
-    largest windows it holds, or the ground just around it), else the reading of its segment's undug cells (a cut
-    lies in a ground wider than itself, and a dig of another ground than the segment's shows by its own
-    reading); {} without a CNN."""
+    largest windows it holds, or the ground just around it), else, in a segment of two digs or more, the reading
+    of its segment's undug cells (a cut lies in a ground wider than itself, and a dig of another ground than the
+    segment's shows by its own reading); a segment's label -> that reading of its undug cells), ({}, {}) without
+    a CNN."""
     from pipeline.soil_classes import FOOTPRINT_GROW_M, FOOTPRINT_WINDOWS, ground_classes
     if state.soil_classes is None:
-        return {}
+        return {}, {}
     own = m5.dig_owned(labels, force)
-    many = m5.segment_digs(labels, force, own)
+    many = m5.segment_digs(labels, force, own, least=1)
     if not many:
-        return {}
+        return {}, {}
     values = [float(v) for vs in many.values() for v in vs]
     areas = np.full(labels.shape, -1)
     for n, v in enumerate(values):
@@ -288,10 +290,10 @@ def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray) -> dict[
             c, p = got[values.index(float(v))]
             if c is None and foot.get(float(v)) is not None and foot[float(v)].cnn_class is not None:
                 c, p = foot[float(v)].cnn_class, foot[float(v)].cnn_confidence
-            c, p = (c, p) if c is not None else whole[k]
+            c, p = (c, p) if c is not None or len(vs) < 2 else whole[k]   # a lone dig's is not its segment's
             if c is not None:
                 out[float(v)] = (c, float(p))
-    return out
+    return out, {k: (c, float(p)) for k, (c, p) in whole.items() if c is not None}
 
 
 def _fill_unseen(state: RunState, ref, build) -> int:
@@ -380,9 +382,9 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
     table = _table(state)
     labels = m5.segment_intensity(ref)
     fl = g.layers["force_index"]
-    dig_cnn = _dig_cnn(state, g, labels, fl)
+    dig_cnn, rest_cnn = _dig_cnn(state, g, labels, fl)
     labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn,
-                                      dig_geometry=_dig_geometry(ref, forces or {}))
+                                      dig_geometry=_dig_geometry(ref, forces or {}), rest_cnn=rest_cnn)
     cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
     for q in (q for _, parts, _ in split for q in parts):
         # a dig group's cells are a bucket's cut: too small for the segment's strict windows, often; its digs'
@@ -403,6 +405,12 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
             for q, mat in zip(parts, materials):
                 feats["split_material"][to[q]] = mat
         for rest, parts, materials in split:
+            if rest is None and len(parts) == 2 and not math.isfinite(feats["force_index_n"][to[parts[1]]]):
+                notes.append(f"one segment of one intensity held a dig of another material than its undug ground "
+                             f"(the dig's index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
+                             f"{feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "
+                             f"(map_segment_{to[parts[1]]})")
+                continue
             digs = ", ".join(f"{m} (map_segment_{to[q]}, {feats['force_index_n'][to[q]]:.0f} N)"
                              for q, m in zip(parts, materials))
             if rest is None:

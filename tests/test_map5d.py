@@ -945,6 +945,29 @@ def test_two_digs_at_one_depth_and_reach_whose_indices_differ_split_a_segment_of
     assert M.split_by_force(g3, M.segment_intensity(g3), CNN_TABLE, dig_geometry=geom3)[1] == []
 
 
+def test_a_lone_dig_of_another_ground_than_its_segments_undug_cells_splits_it_off():
+    """Session 20's held-out c: a natural ground 2 layer level in a mixture base (both 27: one segment), one dig
+    in the layer and none in the base. With one dig no two groups can form, and natural ground 2 had no segment.
+    Where the dig is sure of its material (the intensity, its index and the CNN on its ground) and the segment's
+    undug cells sure of another (the intensity and the CNN on them), the dig's cells and the rest are two
+    segments (_lone). Not without a reading of the rest, nor where both read one material or either is unsure."""
+    g, (ng2, base) = level_ng2_map()
+    g.layers["force_index"][base] = np.nan                                  # the base has no dig
+    labels0 = M.segment_intensity(g)
+    assert labels0.max() + 1 == 1
+    dig = {2216.0: ("natural_ground_2", 0.9)}
+    assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig)[1] == []    # the defect: nothing splits
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig, rest_cnn={0: ("sand_soil_mixture", 0.9)})
+    assert len(split) == 1 and split[0][0] is None and split[0][2] == ["natural_ground_2", "sand_soil_mixture"]
+    a, b = split[0][1]
+    assert (labels[ng2] == a).all() and (labels[(labels0 == 0) & ~ng2] == b).all()
+    for d, r in ((dig, {0: ("natural_ground_2", 0.9)}),                     # both one material
+                 (dig, {0: ("sand_soil_mixture", 0.55)}),                   # the rest unsure
+                 ({2216.0: ("natural_ground_2", 0.55)}, {0: ("sand_soil_mixture", 0.9)}),   # the dig unsure
+                 ({}, {0: ("sand_soil_mixture", 0.9)})):                    # the dig unread
+        assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=d, rest_cnn=r)[1] == [], (d, r)
+
+
 def test_a_reflectivity_of_its_own_decides_over_the_force_index():
     """Natural ground 1 (35, unique in the table) dug shallow and deep, 1900 N and 3200 N: the intensity tells the
     material, both digs read natural ground 1, no split."""

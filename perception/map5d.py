@@ -923,9 +923,9 @@ def segment_log_likelihood(features: dict[str, np.ndarray], table: dict[str, dic
     depth_m (SIGMA_DEPTH_M); 'cnn': log p with p the CNN's
     confidence where the material's cnn_class is the segment's cnn_name, 1 - p where it is another, clipped
     to CNN_P_CLIP. A feature the segment lacks (NaN) or the material does not state adds 0: no evidence. With
-    'force', a segment that split_by_force made of a group of digs (features' optional "split_material", "" for
-    none) counts that material SURE_LIKELIHOOD_RATIO times likelier: the split was the digs' evidence together (a
-    pair of them, _paired), which each one's index alone does not carry.
+    'force', a segment that split_by_force made of a pair of digs (features' optional "split_material", "" for
+    none; _paired) counts that material SURE_LIKELIHOOD_RATIO times likelier: the split was the pair's evidence
+    together, which each one's index alone does not carry.
     """
     s = {"intensity": SIGMA_INTENSITY, "force": SIGMA_FORCE_N, "depth": SIGMA_DEPTH_M, **(sigmas or {})}
     bad = set(use) - {"intensity", "force", "depth", "cnn"}
@@ -1030,13 +1030,13 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     nxt, split = int(lab.max()) + 1, []
     for k, digs in lone.items():
         got = _lone(float(digs[0]), feats["intensity_mean"][k], (dig_cnn or {}).get(float(digs[0])),
-                    rest_cnn.get(k), table)
-        if got is None:
+                    rest_cnn.get(k), table, stated)
+        mk = (lab == k) & own
+        if got is None or not ((lab == k) & ~mk).any():
             continue
-        mk = (lab == k) & own & (fl == digs[0])
         lab[mk] = nxt
-        lab[(lab == k)] = nxt + 1
-        split.append((None, [nxt, nxt + 1], list(got)))
+        lab[lab == k] = nxt + 1
+        split.append(Split(None, [nxt, nxt + 1], list(got), "lone"))
         nxt += 2
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
@@ -1052,8 +1052,9 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             np.ones(len(digs), bool)
         names = np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object)
         groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
+        kind = "sure"
         if len(groups) < 2 and dig_geometry:
-            groups = _paired(digs, feats["intensity_mean"][k], table, stated, dig_geometry)
+            groups, kind = _paired(digs, feats["intensity_mean"][k], table, stated, dig_geometry), "pair"
         if len(groups) < 2 or not all(n in stated for n in groups):
             continue
         mk = (lab == k) & own
@@ -1067,16 +1068,34 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             lab[mk & np.isin(fl, groups[n])] = nxt
             parts.append(nxt)
             nxt += 1
-        split.append(((k if (lab == k).any() else None), parts, gn))
+        split.append(Split((k if (lab == k).any() else None), parts, gn, kind))
     return _relabel(lab, split)
 
 
+class Split(tuple):
+    """One split of split_by_force: (the label of the segment's undug rest or None, the labels of its parts, their
+    materials), and `kind`, how it was found: 'sure' (dig groups each sure of its material), 'pair' (_paired: the
+    pair's evidence, which neither dig's index carries, is the classifier's too) or 'lone' (_lone: the parts are
+    the dig and the undug rest)."""
+    kind: str
+
+    def __new__(cls, rest, parts, materials, kind: str = "sure"):
+        t = super().__new__(cls, (rest, parts, materials))
+        t.kind = kind
+        return t
+
+
 def _lone(force_n: float, intensity: float, dig_cnn: tuple[str, float] | None, rest_cnn: tuple[str, float] | None,
-          table: dict[str, dict]) -> tuple[str, str] | None:
+          table: dict[str, dict], stated: dict[str, float]) -> tuple[str, str] | None:
     """(the dig's material, its segment's undug ground's) where each is SURE_LIKELIHOOD_RATIO sure of its own and
     they differ: the dig by the segment's intensity, its index (N) and the CNN on its ground; the undug ground by
-    the intensity and the CNN on it; None otherwise (either unread, unsure, or both one material)."""
-    if dig_cnn is None or rest_cnn is None or not dig_cnn[0] or not rest_cnn[0] or not math.isfinite(intensity):
+    the intensity and the CNN on it; and the dig's index lies on its material's side of the other's table index,
+    SPLIT_GAP_SHARE of their gap at least (the CNN reading 0.9 outweighs any index between the mixture and
+    natural ground 2: a CNN reading against the index splits nothing). None otherwise (either unread, unsure,
+    both one material, a class no material has, or the index against them)."""
+    classes = {f.get("cnn_class") for f in table.values()}
+    if dig_cnn is None or rest_cnn is None or dig_cnn[0] not in classes or rest_cnn[0] not in classes \
+            or not math.isfinite(intensity):
         return None
     names = list(table)
     picks = []
@@ -1085,11 +1104,16 @@ def _lone(force_n: float, intensity: float, dig_cnn: tuple[str, float] | None, r
                          "cnn_confidence": np.array([dig_cnn[1]], float)}, ("intensity", "force", "cnn")),
                        ({"intensity_mean": np.array([intensity]), "cnn_name": np.array([rest_cnn[0]], dtype=object),
                          "cnn_confidence": np.array([rest_cnn[1]], float)}, ("intensity", "cnn"))):
-        ll = np.sort(segment_log_likelihood(feats, table, use)[0])
-        if len(ll) < 2 or ll[-1] - ll[-2] < math.log(SURE_LIKELIHOOD_RATIO):
+        ll = segment_log_likelihood(feats, table, use)[0]
+        top = np.sort(ll)
+        if len(top) < 2 or top[-1] - top[-2] < math.log(SURE_LIKELIHOOD_RATIO):
             return None
-        picks.append(names[int(np.argmax(segment_log_likelihood(feats, table, use)[0]))])
-    return (picks[0], picks[1]) if picks[0] != picks[1] else None
+        picks.append(names[int(np.argmax(ll))])
+    a, b = picks
+    if a == b or a not in stated or b not in stated:
+        return None
+    gap = stated[a] - stated[b]
+    return (a, b) if (force_n - stated[b]) * gap >= SPLIT_GAP_SHARE * gap ** 2 > 0 else None
 
 
 def _paired(digs: np.ndarray, intensity: float, table: dict[str, dict], stated: dict[str, float],
@@ -1122,7 +1146,8 @@ def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:
     new = _dense(lab)
     ok = lab >= 0
     to = dict(zip(*np.unique(np.stack([lab[ok], new[ok]]), axis=1).tolist()))
-    return new, [((to[r] if r is not None else None), [to[q] for q in p], list(n)) for r, p, n in split]
+    return new, [Split((to[r] if r is not None else None), [to[q] for q in p], list(n), getattr(x, "kind", "sure"))
+                 for x in split for r, p, n in (x,)]
 
 
 def _grow_within(lab: np.ndarray, free: np.ndarray) -> np.ndarray:

@@ -401,11 +401,13 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
         feats = _features(ref, g, labels, cnn)
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
         feats["split_material"] = np.full(len(feats["cells"]), "", dtype=object)
-        for _, parts, materials in split:
-            for q, mat in zip(parts, materials):
-                feats["split_material"][to[q]] = mat
-        for rest, parts, materials in split:
-            if rest is None and len(parts) == 2 and not math.isfinite(feats["force_index_n"][to[parts[1]]]):
+        for x in split:   # a pair's evidence is its own; a sure group's or a lone dig's is its features' already
+            if getattr(x, "kind", "sure") == "pair":
+                for q, mat in zip(x[1], x[2]):
+                    feats["split_material"][to[q]] = mat
+        for x in split:
+            rest, parts, materials = x
+            if getattr(x, "kind", "sure") == "lone":
                 notes.append(f"one segment of one intensity held a dig of another material than its undug ground "
                              f"(the dig's index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
                              f"{feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "

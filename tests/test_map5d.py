@@ -964,8 +964,17 @@ def test_a_lone_dig_of_another_ground_than_its_segments_undug_cells_splits_it_of
     for d, r in ((dig, {0: ("natural_ground_2", 0.9)}),                     # both one material
                  (dig, {0: ("sand_soil_mixture", 0.55)}),                   # the rest unsure
                  ({2216.0: ("natural_ground_2", 0.55)}, {0: ("sand_soil_mixture", 0.9)}),   # the dig unsure
-                 ({}, {0: ("sand_soil_mixture", 0.9)})):                    # the dig unread
+                 ({}, {0: ("sand_soil_mixture", 0.9)}),                     # the dig unread
+                 ({2216.0: ("gravel", 0.9)}, {0: ("sand_soil_mixture", 0.9)})):   # a class no material has
         assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=d, rest_cnn=r)[1] == [], (d, r)
+    assert split[0].kind == "lone"
+    # a CNN reading against the index splits nothing: 1395 N read as natural ground 2 (the CNN at 0.9 alone would
+    # make it 3x sure at any index between the two materials' table values)
+    g2, (_, base2) = level_ng2_map(force_ng2=1395.0)
+    g2.layers["force_index"][base2] = np.nan
+    l2 = M.segment_intensity(g2)
+    assert M.split_by_force(g2, l2, CNN_TABLE, dig_cnn={1395.0: ("natural_ground_2", 0.9)},
+                            rest_cnn={0: ("sand_soil_mixture", 0.9)})[1] == []
 
 
 def test_a_reflectivity_of_its_own_decides_over_the_force_index():

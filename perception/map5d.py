@@ -1146,8 +1146,8 @@ def _relabel(lab: np.ndarray, split: list) -> tuple[np.ndarray, list]:
     new = _dense(lab)
     ok = lab >= 0
     to = dict(zip(*np.unique(np.stack([lab[ok], new[ok]]), axis=1).tolist()))
-    return new, [Split((to[r] if r is not None else None), [to[q] for q in p], list(n), getattr(x, "kind", "sure"))
-                 for x in split for r, p, n in (x,)]
+    return new, [Split(None if x[0] is None else to[x[0]], [to[q] for q in x[1]], list(x[2]), x.kind)
+                 for x in split]
 
 
 def _grow_within(lab: np.ndarray, free: np.ndarray) -> np.ndarray:

@@ -363,8 +363,10 @@ def _dig_geometry(ref, forces: dict[int, DigForce]) -> dict[float, tuple[float, 
         fresh = all(np.hypot(*(cp[:2] - q[:2])) > m5.PAIR_FRESH_M for q in done)
         done.append(cp)
         col, row = int(round((cp[0] - gr.x0) / gr.cell)), int(round((cp[1] - gr.y0) / gr.cell))
+        if not (0 <= row < gr.ny and 0 <= col < gr.nx):
+            continue
         around = z[max(row - 1, 0):row + 2, max(col - 1, 0):col + 2]
-        if not (0 <= row < gr.ny and 0 <= col < gr.nx) or not np.isfinite(around).any():
+        if not np.isfinite(around).any():
             continue
         out[float(f.force_index_n)] = (float(np.nanmedian(around) - cp[2]), float(np.hypot(cp[0], cp[1])), fresh)
     return out
@@ -402,12 +404,12 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
         feats["split_material"] = np.full(len(feats["cells"]), "", dtype=object)
         for x in split:   # a pair's evidence is its own; a sure group's or a lone dig's is its features' already
-            if getattr(x, "kind", "sure") == "pair":
+            if x.kind == "pair":
                 for q, mat in zip(x[1], x[2]):
                     feats["split_material"][to[q]] = mat
         for x in split:
             rest, parts, materials = x
-            if getattr(x, "kind", "sure") == "lone":
+            if x.kind == "lone":
                 notes.append(f"one segment of one intensity held a dig of another material than its undug ground "
                              f"(the dig's index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
                              f"{feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "
@@ -491,9 +493,8 @@ def map5d_truth(state: RunState) -> dict | None:
     """Scoring stage: {"segments": label -> the majority of the final true top material over the segment's
     cells (truth_terrain.npz beside the truth file), "segment_share": label -> that majority's share of them,
     "unrecovered": [(material, m²)] merged into another's segment (segment_truth); dig -> the simulator's true
-    net force (N): at the true
-    contact point ("force_index_n", the same window before it as the pipeline's), its median over the drag
-    ("force_index_drag_median_n"), and that point (m)}."""
+    net force (N): at the true contact point ("force_index_n", the same window before it as the pipeline's), its
+    median over the drag ("force_index_drag_median_n"), and that point (m)}."""
     import json
     mp = state.map5d
     if mp is None:
@@ -517,14 +518,13 @@ def map5d_truth(state: RunState) -> dict | None:
         mat, names = tt["material"][-1], tt["names"]
         x0, y0, cell = tt["x0"], tt["y0"], tt["cell"]
         X, Y = mp.grid.grid.centres()
-        top = mat[np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1),
-                  np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)]
         rows = np.clip(np.rint((Y - y0) / cell).astype(int), 0, mat.shape[0] - 1)
         cols = np.clip(np.rint((X - x0) / cell).astype(int), 0, mat.shape[1] - 1)
         named = np.array([str(n) for n in names], dtype=object)
-        major, share, missed = segment_truth(mp.labels, named[top.astype(int)], mp.grid.grid.cell,
+        major, share, missed = segment_truth(mp.labels, named[mat[rows, cols].astype(int)], mp.grid.grid.cell,
                                              before=named[tt["material"][0][rows, cols].astype(int)])
-        out["segments"].update({k: major[k] for k in major if k in {s.label for s in mp.segments}})
+        found = {s.label for s in mp.segments}
+        out["segments"].update({k: v for k, v in major.items() if k in found})
         out["segment_share"], out["unrecovered"] = share, missed
     return out
 

@@ -676,7 +676,8 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     c = roi & ~ref.known & seen.known & ~filled & untouched
     # the later view reads a trench wall's smear 20-50 mm under the cut beside it, under the bucket's pass: a
     # pass below the ground around the cell dug it, whatever the later view reads there
-    c[c] = ~(swept[c] < _ground_around(ref, c) - UNTOUCHED_M)
+    passed = c & np.isfinite(swept)   # a cell no bucket passed over cannot have been dug
+    c[passed] = ~(swept[passed] < _ground_around(ref, passed) - UNTOUCHED_M)
     # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
     from scipy.ndimage import distance_transform_edt
     cut_far = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell >= DROPOUT_CUT_CLEARANCE_M

@@ -1011,10 +1011,10 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     segment's undug rest (with the digs no group took) another: join_remainders rejoins it. A dig's cells are
     where the map knows the material; the boundary between the grounds across undug cells it does not. Where no
     two groups are sure, dig_geometry (a dig's index -> its depth m, its reach m from the swing axis, whether its
-    ground was fresh) may still pair two digs (_paired: PAIR_RATIO). A segment with one dig (_lone) splits where
-    the dig is sure of one material and its undug ground (its intensity and rest_cnn, a label -> the CNN's class
-    and confidence on the segment's undug cells) sure of another: the dig's cells and the rest become two
-    segments (no undug rest to rejoin)."""
+    ground was fresh) may still pair two digs (_paired: PAIR_RATIO). A segment with one dig (_lone), or whose digs
+    are all sure of one material (each read by the CNN), splits where its undug ground (its intensity and rest_cnn,
+    a label -> the CNN's class and confidence on the segment's undug cells) is sure of another (_against_rest):
+    the digs' cells and the rest become two segments (no undug rest to rejoin)."""
     lab = np.asarray(labels).copy()
     fl = g.layers["force_index"] if force is None else np.asarray(force, float)
     if lab.shape != g.shape or fl.shape != g.shape:
@@ -1036,7 +1036,7 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             continue
         lab[mk] = nxt
         lab[lab == k] = nxt + 1
-        split.append(Split(None, [nxt, nxt + 1], list(got), "lone"))
+        split.append(Split(None, [nxt, nxt + 1], list(got), "rest"))
         nxt += 2
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
@@ -1053,11 +1053,22 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
         names = np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object)
         groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
         kind = "sure"
+        mk = (lab == k) & own
+        if len(groups) == 1 and sure.all() and all(c[0] for c in cnn) and rest_cnn:
+            # every dig sure of one material (each read by the CNN too): the lone rule's case with more digs
+            (a, v), = groups.items()
+            got = _against_rest(a, float(np.median(fl[mk])), feats["intensity_mean"][k], rest_cnn.get(k),
+                                table, stated)
+            if got is not None and ((lab == k) & ~mk).any():
+                lab[mk] = nxt
+                lab[lab == k] = nxt + 1
+                split.append(Split(None, [nxt, nxt + 1], list(got), "rest"))
+                nxt += 2
+                continue
         if len(groups) < 2 and dig_geometry:
             groups, kind = _paired(digs, feats["intensity_mean"][k], table, stated, dig_geometry), "pair"
         if len(groups) < 2 or not all(n in stated for n in groups):
             continue
-        mk = (lab == k) & own
         med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
         gn = list(groups)
         if not all((med[a] - med[b]) * (stated[a] - stated[b]) >= SPLIT_GAP_SHARE * (stated[a] - stated[b]) ** 2 > 0
@@ -1075,8 +1086,8 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
 class Split(tuple):
     """One split of split_by_force: (the label of the segment's undug rest or None, the labels of its parts, their
     materials), and `kind`, how it was found: 'sure' (dig groups each sure of its material), 'pair' (_paired: the
-    pair's evidence, which neither dig's index carries, is the classifier's too) or 'lone' (_lone: the parts are
-    the dig and the undug rest)."""
+    pair's evidence, which neither dig's index carries, is the classifier's too) or 'rest' (_lone, _against_rest:
+    the parts are the segment's digs, all sure of one material, and its undug rest, sure of another)."""
     kind: str
 
     def __new__(cls, rest, parts, materials, kind: str = "sure"):
@@ -1088,32 +1099,41 @@ class Split(tuple):
 def _lone(force_n: float, intensity: float, dig_cnn: tuple[str, float] | None, rest_cnn: tuple[str, float] | None,
           table: dict[str, dict], stated: dict[str, float]) -> tuple[str, str] | None:
     """(the dig's material, its segment's undug ground's) where each is SURE_LIKELIHOOD_RATIO sure of its own and
-    they differ: the dig by the segment's intensity, its index (N) and the CNN on its ground; the undug ground by
-    the intensity and the CNN on it; and the dig's index lies on its material's side of the other's table index,
-    SPLIT_GAP_SHARE of their gap at least (the CNN reading 0.9 outweighs any index between the mixture and
-    natural ground 2: a CNN reading against the index splits nothing). None otherwise (either unread, unsure,
-    both one material, a class no material has, or the index against them)."""
-    classes = {f.get("cnn_class") for f in table.values()}
-    if dig_cnn is None or rest_cnn is None or dig_cnn[0] not in classes or rest_cnn[0] not in classes \
+    they differ (_against_rest): the dig by the segment's intensity, its index (N) and the CNN on its ground. None
+    otherwise (either unread, unsure, both one material, a class no material has, or the index against them)."""
+    if dig_cnn is None or dig_cnn[0] not in {f.get("cnn_class") for f in table.values()} \
             or not math.isfinite(intensity):
         return None
-    names = list(table)
-    picks = []
-    for feats, use in (({"intensity_mean": np.array([intensity]), "force_index_n": np.array([force_n]),
-                         "cnn_name": np.array([dig_cnn[0]], dtype=object),
-                         "cnn_confidence": np.array([dig_cnn[1]], float)}, ("intensity", "force", "cnn")),
-                       ({"intensity_mean": np.array([intensity]), "cnn_name": np.array([rest_cnn[0]], dtype=object),
-                         "cnn_confidence": np.array([rest_cnn[1]], float)}, ("intensity", "cnn"))):
-        ll = segment_log_likelihood(feats, table, use)[0]
-        top = np.sort(ll)
-        if len(top) < 2 or top[-1] - top[-2] < math.log(SURE_LIKELIHOOD_RATIO):
-            return None
-        picks.append(names[int(np.argmax(ll))])
-    a, b = picks
-    if a == b or a not in stated or b not in stated:
+    ll = segment_log_likelihood({"intensity_mean": np.array([intensity]), "force_index_n": np.array([force_n]),
+                                 "cnn_name": np.array([dig_cnn[0]], dtype=object),
+                                 "cnn_confidence": np.array([dig_cnn[1]], float)}, table, ("intensity", "force", "cnn"))
+    top = np.sort(ll[0])
+    if len(top) < 2 or top[-1] - top[-2] < math.log(SURE_LIKELIHOOD_RATIO):
         return None
-    gap = stated[a] - stated[b]
-    return (a, b) if (force_n - stated[b]) * gap >= SPLIT_GAP_SHARE * gap ** 2 > 0 else None
+    return _against_rest(list(table)[int(np.argmax(ll[0]))], force_n, intensity, rest_cnn, table, stated)
+
+
+def _against_rest(material: str, force_n: float, intensity: float, rest_cnn: tuple[str, float] | None,
+                  table: dict[str, dict], stated: dict[str, float]) -> tuple[str, str] | None:
+    """(material, the undug ground's) where a segment's digs are sure of `material` and its undug ground, by the
+    segment's intensity and the CNN on it (rest_cnn), SURE_LIKELIHOOD_RATIO sure of another, and the digs' index
+    (N; a group's median) lies on material's side of the other's table index, SPLIT_GAP_SHARE of their gap at
+    least (the CNN reading 0.9 outweighs any index between the mixture and natural ground 2: a CNN reading against
+    the index splits nothing). None otherwise."""
+    if rest_cnn is None or rest_cnn[0] not in {f.get("cnn_class") for f in table.values()} \
+            or not math.isfinite(intensity):
+        return None
+    ll = segment_log_likelihood({"intensity_mean": np.array([intensity]),
+                                 "cnn_name": np.array([rest_cnn[0]], dtype=object),
+                                 "cnn_confidence": np.array([rest_cnn[1]], float)}, table, ("intensity", "cnn"))[0]
+    top = np.sort(ll)
+    if len(top) < 2 or top[-1] - top[-2] < math.log(SURE_LIKELIHOOD_RATIO):
+        return None
+    b = list(table)[int(np.argmax(ll))]
+    if b == material or material not in stated or b not in stated:
+        return None
+    gap = stated[material] - stated[b]
+    return (material, b) if (force_n - stated[b]) * gap >= SPLIT_GAP_SHARE * gap ** 2 > 0 else None
 
 
 def _paired(digs: np.ndarray, intensity: float, table: dict[str, dict], stated: dict[str, float],

@@ -409,9 +409,9 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
                     feats["split_material"][to[q]] = mat
         for x in split:
             rest, parts, materials = x
-            if x.kind == "lone":
-                notes.append(f"one segment of one intensity held a dig of another material than its undug ground "
-                             f"(the dig's index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
+            if x.kind == "rest":
+                notes.append(f"one segment of one intensity held digs of another material than its undug ground "
+                             f"(the digs' index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
                              f"{feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "
                              f"(map_segment_{to[parts[1]]})")
                 continue

@@ -151,12 +151,15 @@ SPIKE_M = 0.08          # m above the median of the ground around it (a pile's s
                         # 35 deg, stands ~4 cm over the median of the cells within 0.1 m)
 SPIKE_REACH_CELLS = 5   # cells: the median over a square 2 x this + 1 cells wide
 SPIKE_MAX_CELLS = 25    # cells: a larger cluster is ground (a pile, a mound), not strays (0.01 m2 at 2 cm)
+SPIKE_MIN_KNOWN = 9     # known cells: a square holding fewer (itself included) says nothing of the ground around
+SPIKE_WIDEN = 4         # ... and the square is widened to 2x, then this many times, its reach
 
 
 def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int = SPIKE_REACH_CELLS,
                     max_cells: int = SPIKE_MAX_CELLS) -> np.ndarray:
     """(ny, nx) bool: the known cells more than height_m (m) above the median of the known cells within
-    reach_cells, in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
+    reach_cells (where that square holds fewer than SPIKE_MIN_KNOWN, within twice, then SPIKE_WIDEN times, that
+    reach), in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
     stray points of a silhouette (the machine's, past the self-filter's margin by the depth noise) stand up to
     35 cm over single cells, and the dropouts around them would be filled from them."""
     from scipy import ndimage
@@ -177,6 +180,16 @@ def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int 
             med = np.nanmedian(win[j - j[0]].reshape(len(j), known.shape[1], -1), axis=2)
         with np.errstate(invalid="ignore"):
             high[j] = known[j] & (hg.mean[j] - med > height_m)
+    # a cell alone in a shadow (the machine's, a stray of its silhouette) is the median of its own square: it is
+    # judged against the nearest known ground, in a square up to SPIKE_WIDEN times as wide
+    n_known = ndimage.uniform_filter(known.astype(float), 2 * r + 1, mode="constant") * (2 * r + 1) ** 2
+    for j, i in zip(*np.nonzero(known & (n_known < SPIKE_MIN_KNOWN - 0.5))):
+        for w in (2 * r, SPIKE_WIDEN * r):
+            z = hg.mean[max(j - w, 0):j + w + 1, max(i - w, 0):i + w + 1]
+            z = z[np.isfinite(z)]
+            if z.size >= SPIKE_MIN_KNOWN:
+                high[j, i] = hg.mean[j, i] - np.median(z) > height_m
+                break
     lab, n = ndimage.label(high, structure=np.ones((3, 3), bool))
     if not n:
         return high

@@ -660,6 +660,8 @@ DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut 
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
 GROUND_AROUND_M = 0.3  # m: the reference's known cells within this of a hidden cell give the ground around it ...
 GROUND_AROUND_PCT = 10.0  # ... as their 10th percentile (a raised layer's foot, not its top)
+SPILL_REACH_M = 0.3    # m: within this of a swept cell a later view may read a cut's spill ...
+SPILL_ABOVE_PCT = 90.0  # ... where it reads UNTOUCHED_M over this percentile of the ground around (its top)
 
 
 def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, swept: np.ndarray,
@@ -668,8 +670,10 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     whose dropout it interpolated, take their height from a later capture that measured them, where the bucket
     never reached down to that ground: it is the ground as it was before the digs, and a measurement beats an
     interpolation (at a grazing view the interpolated dropouts beside relief read high). A bucket whose pass lies
-    UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads. Marked
-    CARRIED in the reference labels."""
+    UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads; a later
+    reading near a cut UNTOUCHED_M over the top of the ground around (SPILL_ABOVE_PCT) is the cut's spill. Marked
+    CARRIED in the reference labels; the cells left go to the plane (_plane_cells)."""
+    from scipy.ndimage import distance_transform_edt
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
     with np.errstate(invalid="ignore"):
         untouched = ~np.isfinite(swept) | (swept > seen.mean + UNTOUCHED_M)
@@ -678,9 +682,12 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     # pass below the ground around the cell dug it, whatever the later view reads there
     passed = c & np.isfinite(swept)   # a cell no bucket passed over cannot have been dug
     c[passed] = ~(swept[passed] < _ground_around(ref, passed) - UNTOUCHED_M)
+    # the spill of a cut beside the cell raised it above all the ground around: not the ground as it was
+    to_cut = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell   # m from the nearest swept cell
+    near = c & (to_cut <= SPILL_REACH_M)
+    c[near] = ~(seen.mean[near] > _ground_around(ref, near, SPILL_ABOVE_PCT) + UNTOUCHED_M)
     # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
-    from scipy.ndimage import distance_transform_edt
-    cut_far = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell >= DROPOUT_CUT_CLEARANCE_M
+    cut_far = to_cut >= DROPOUT_CUT_CLEARANCE_M
     c |= roi & (labels == FILLED) & seen.known & ~filled & cut_far
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
@@ -689,17 +696,18 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
         labels[c] = CARRIED
 
 
-def _ground_around(ref: HeightGrid, cells: np.ndarray) -> np.ndarray:
+def _ground_around(ref: HeightGrid, cells: np.ndarray, pct: float | None = None) -> np.ndarray:
     """(m, one per cell of `cells`) the low level of the reference's known cells in the square of half-side
-    GROUND_AROUND_M about each (their GROUND_AROUND_PCT percentile; NaN where none is known): the ground as it
-    was around a hidden cell, never above a raised layer's foot or a slope's lower side within reach."""
+    GROUND_AROUND_M about each (their GROUND_AROUND_PCT percentile, or pct's; NaN where none is known): the
+    ground as it was around a hidden cell, never above a raised layer's foot or a slope's lower side within
+    reach."""
     r = max(int(round(GROUND_AROUND_M / ref.grid.cell)), 1)
     out = np.full(int(cells.sum()), np.nan)
     for n, (j, i) in enumerate(zip(*np.nonzero(cells))):
         z = ref.mean[max(j - r, 0):j + r + 1, max(i - r, 0):i + r + 1]
         z = z[np.isfinite(z)]
         if z.size:
-            out[n] = np.percentile(z, GROUND_AROUND_PCT)
+            out[n] = np.percentile(z, GROUND_AROUND_PCT if pct is None else pct)
     return out
 
 

@@ -123,6 +123,29 @@ def test_isolated_spikes_are_a_silhouettes_strays_not_a_pile_or_the_grounds_nois
     assert not isolated_spikes(empty).any()
 
 
+def test_a_stray_alone_in_the_machines_shadow_is_a_spike():
+    """Held-out dD (a side camera, the bucket at rest on the ground in the reference): two stray points of the
+    bucket's silhouette stood 0.30 and 0.34 m over single cells inside its shadow, with no other known cell within
+    the 11-cell square, so each was the median of its own ground; the dropouts round one were interpolated from it
+    (+0.23 m) and the digs beside read +1 L high. A cell that sparse is judged against the nearest known ground."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import isolated_spikes
+    rng = np.random.default_rng(12)
+    g = Grid(0.0, 0.0, 0.02, 80, 60)
+    X, Y = g.centres()
+    z = 0.05 * X + rng.normal(0.0, 0.004, X.shape)
+    z[15:45, 20:55] = np.nan                                   # the machine's shadow
+    stray = np.zeros(X.shape, bool)
+    stray[28, 30] = stray[22, 27] = True
+    z[stray] = 0.05 * X[stray] + np.array([0.30, 0.34])
+    summit = np.zeros(X.shape, bool)                           # a seen patch of 9 cells 0.2 m up: ground
+    summit[36:39, 46:49] = True
+    z[summit] = 0.05 * X[summit] + 0.2 + rng.normal(0.0, 0.004, 9)
+    hg = HeightGrid(g, z, np.where(np.isfinite(z), 1, 0), np.full(X.shape, 1e-5))
+    got = isolated_spikes(hg)
+    assert got[stray].all() and not got[summit].any() and got.sum() == 2
+
+
 def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
     """The twin's surface runs from cell centre to cell centre, so the near half of the square beside a cut holds
     the trench wall: its points' mean reads the rim a sixth of the depth low (a face-on wall's points twice as
@@ -276,6 +299,37 @@ def test_a_hidden_reference_cell_the_bucket_dug_is_not_completed_from_a_later_vi
     untouched = hidden & ~cut
     assert (labels[untouched] == CARRIED).all() and np.allclose(ref.mean[untouched], ground[untouched])
     assert (labels[lifted] == CARRIED).all()
+
+
+def test_a_hidden_reference_cell_a_cuts_spill_raised_is_not_completed_from_the_later_view():
+    """_complete_reference: the parked bucket hid the reference's cells beside the first cut; the later view
+    read them after the dig's spill had landed there (held-out dD: 20-47 mm over the ground as it was), and the
+    reference took the spill: the dig's volume read the spill's depth high there. A later reading above all the
+    ground around (its 90th percentile and UNTOUCHED_M) near a cut is no ground as it was; one within the
+    ground's spread is, and so is a hidden cell of a raised layer the reference knows the top of (within 0.3 m of
+    such a layer the percentile is its top, and spill under it is taken: a known limit)."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import CARRIED, SEEN
+    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
+    X, Y = g.centres()
+    rng = np.random.default_rng(6)
+    ground = 0.004 * rng.standard_normal(X.shape)
+    layer = (X > 0.9) & (Y > 0.1) & (Y < 0.5)                  # a raised layer 0.1 m thick, its top known
+    ground[layer] += 0.1
+    roi = np.ones(X.shape, bool)
+    hidden = (X > 0.3) & (X < 0.95) & (Y > 0.15) & (Y < 0.45)
+    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
+    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    cut = (X > 0.35) & (X < 0.55) & (Y > 0.23) & (Y < 0.31)
+    spilled = (X > 0.35) & (X < 0.55) & (Y > 0.31) & (Y < 0.37)   # beside the cut: 40 mm of spill
+    swept = np.where(cut, -0.1, np.nan)
+    later = HeightGrid(g, np.where(cut, -0.1, np.where(spilled, ground + 0.04, ground)), np.full(X.shape, 3),
+                       np.full(X.shape, 3e-6))
+    occ_stage._complete_reference(ref, labels, later, swept, roi)
+    assert spilled.sum() == 30 and (labels[spilled] == UNKNOWN).all() and not ref.known[spilled].any()
+    rest = hidden & ~cut & ~spilled
+    assert (labels[rest] == CARRIED).all() and np.allclose(ref.mean[rest], ground[rest])
+    assert (labels[hidden & layer] == CARRIED).all()
 
 
 def flat_with_wall(g):

@@ -1036,7 +1036,7 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             continue
         lab[mk] = nxt
         lab[lab == k] = nxt + 1
-        split.append(Split(None, [nxt, nxt + 1], list(got), "rest"))
+        split.append(Split(None, [nxt, nxt + 1], list(got), "undug"))
         nxt += 2
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
@@ -1054,15 +1054,17 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
         groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
         kind = "sure"
         mk = (lab == k) & own
-        if len(groups) == 1 and sure.all() and all(c[0] for c in cnn) and rest_cnn:
-            # every dig sure of one material (each read by the CNN too): the lone rule's case with more digs
-            (a, v), = groups.items()
+        (a,) = groups if len(groups) == 1 else ("",)
+        if a and sure.all() and rest_cnn and all(c[0] == table[a].get("cnn_class") for c in cnn):
+            # every dig sure of one material, and the CNN on each dig's ground reading that material's class (a
+            # dig without a reading of its own borrows its segment's, which is the rest's): the lone rule's case
+            # with more digs
             got = _against_rest(a, float(np.median(fl[mk])), feats["intensity_mean"][k], rest_cnn.get(k),
                                 table, stated)
             if got is not None and ((lab == k) & ~mk).any():
                 lab[mk] = nxt
                 lab[lab == k] = nxt + 1
-                split.append(Split(None, [nxt, nxt + 1], list(got), "rest"))
+                split.append(Split(None, [nxt, nxt + 1], list(got), "undug"))
                 nxt += 2
                 continue
         if len(groups) < 2 and dig_geometry:
@@ -1086,8 +1088,9 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
 class Split(tuple):
     """One split of split_by_force: (the label of the segment's undug rest or None, the labels of its parts, their
     materials), and `kind`, how it was found: 'sure' (dig groups each sure of its material), 'pair' (_paired: the
-    pair's evidence, which neither dig's index carries, is the classifier's too) or 'rest' (_lone, _against_rest:
-    the parts are the segment's digs, all sure of one material, and its undug rest, sure of another)."""
+    pair's evidence, which neither dig's index carries, is the classifier's too) or 'undug' (_lone,
+    _against_rest: the parts are the segment's digs, all sure of one material, and its undug cells, sure of
+    another; the first field is None, as the undug cells are a part)."""
     kind: str
 
     def __new__(cls, rest, parts, materials, kind: str = "sure"):
@@ -1120,8 +1123,7 @@ def _against_rest(material: str, force_n: float, intensity: float, rest_cnn: tup
     (N; a group's median) lies on material's side of the other's table index, SPLIT_GAP_SHARE of their gap at
     least (the CNN reading 0.9 outweighs any index between the mixture and natural ground 2: a CNN reading against
     the index splits nothing). None otherwise."""
-    if rest_cnn is None or rest_cnn[0] not in {f.get("cnn_class") for f in table.values()} \
-            or not math.isfinite(intensity):
+    if rest_cnn is None or rest_cnn[0] not in {f.get("cnn_class") for f in table.values()}:
         return None
     ll = segment_log_likelihood({"intensity_mean": np.array([intensity]),
                                  "cnn_name": np.array([rest_cnn[0]], dtype=object),

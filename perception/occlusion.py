@@ -152,14 +152,16 @@ SPIKE_M = 0.08          # m above the median of the ground around it (a pile's s
 SPIKE_REACH_CELLS = 5   # cells: the median over a square 2 x this + 1 cells wide
 SPIKE_MAX_CELLS = 25    # cells: a larger cluster is ground (a pile, a mound), not strays (0.01 m2 at 2 cm)
 SPIKE_MIN_KNOWN = 9     # known cells: a square holding fewer (itself included) says nothing of the ground around
-SPIKE_WIDEN = 4         # ... and the square is widened to 2x, then this many times, its reach
+SPIKE_WIDEN = 4         # ... and its ground is then the nearest as many within this many times the reach
+SPIKE_SLOPE = 0.8       # a pile's flank at the steepest angle of repose of the material table (39 deg)
 
 
 def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int = SPIKE_REACH_CELLS,
                     max_cells: int = SPIKE_MAX_CELLS) -> np.ndarray:
     """(ny, nx) bool: the known cells more than height_m (m) above the median of the known cells within
-    reach_cells (where that square holds fewer than SPIKE_MIN_KNOWN, within twice, then SPIKE_WIDEN times, that
-    reach), in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
+    reach_cells (where that square holds fewer than SPIKE_MIN_KNOWN, of the SPIKE_MIN_KNOWN known cells nearest
+    it within SPIKE_WIDEN times that reach, and by SPIKE_SLOPE times their median distance more; where there are
+    fewer, the small square's verdict), in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
     stray points of a silhouette (the machine's, past the self-filter's margin by the depth noise) stand up to
     35 cm over single cells, and the dropouts around them would be filled from them."""
     from scipy import ndimage
@@ -181,15 +183,21 @@ def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int 
         with np.errstate(invalid="ignore"):
             high[j] = known[j] & (hg.mean[j] - med > height_m)
     # a cell alone in a shadow (the machine's, a stray of its silhouette) is the median of its own square: it is
-    # judged against the nearest known ground, in a square up to SPIKE_WIDEN times as wide
+    # judged against the SPIKE_MIN_KNOWN known cells nearest it within SPIKE_WIDEN times the reach, over which
+    # real ground may stand higher the farther they lie (a pile's summit: SPIKE_SLOPE times their median distance)
     n_known = ndimage.uniform_filter(known.astype(float), 2 * r + 1, mode="constant") * (2 * r + 1) ** 2
+    w = SPIKE_WIDEN * r
     for j, i in zip(*np.nonzero(known & (n_known < SPIKE_MIN_KNOWN - 0.5))):
-        for w in (2 * r, SPIKE_WIDEN * r):
-            z = hg.mean[max(j - w, 0):j + w + 1, max(i - w, 0):i + w + 1]
-            z = z[np.isfinite(z)]
-            if z.size >= SPIKE_MIN_KNOWN:
-                high[j, i] = hg.mean[j, i] - np.median(z) > height_m
-                break
+        sj, si = slice(max(j - w, 0), j + w + 1), slice(max(i - w, 0), i + w + 1)
+        ok = np.isfinite(hg.mean[sj, si])
+        ok[j - sj.start, i - si.start] = False
+        jj, ii = np.nonzero(ok)
+        if len(jj) < SPIKE_MIN_KNOWN:
+            continue   # nothing known near enough: the small square's verdict
+        d = np.hypot(jj + sj.start - j, ii + si.start - i)
+        near = np.argsort(d, kind="stable")[:SPIKE_MIN_KNOWN]
+        ground = np.median(hg.mean[jj[near] + sj.start, ii[near] + si.start])
+        high[j, i] = hg.mean[j, i] - ground > height_m + SPIKE_SLOPE * np.median(d[near]) * hg.grid.cell
     lab, n = ndimage.label(high, structure=np.ones((3, 3), bool))
     if not n:
         return high

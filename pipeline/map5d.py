@@ -403,15 +403,15 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
         feats = _features(ref, g, labels, cnn)
         to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
         feats["split_material"] = np.full(len(feats["cells"]), "", dtype=object)
-        for x in split:   # a pair's evidence is its own; a sure group's or a lone dig's is its features' already
+        for x in split:   # a pair's evidence is its own; a sure group's or an undug split's is its features'
             if x.kind == "pair":
                 for q, mat in zip(x[1], x[2]):
                     feats["split_material"][to[q]] = mat
         for x in split:
             rest, parts, materials = x
-            if x.kind == "rest":
-                notes.append(f"one segment of one intensity held digs of another material than its undug ground "
-                             f"(the digs' index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
+            if x.kind == "undug":
+                notes.append(f"one segment of one intensity held a dig or digs of another material than its undug "
+                             f"ground (the digs' index and the CNN on each): {materials[0]} (map_segment_{to[parts[0]]}, "
                              f"{feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "
                              f"(map_segment_{to[parts[1]]})")
                 continue

@@ -671,8 +671,9 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     never reached down to that ground: it is the ground as it was before the digs, and a measurement beats an
     interpolation (at a grazing view the interpolated dropouts beside relief read high). A bucket whose pass lies
     UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads; a later
-    reading near a cut UNTOUCHED_M over the top of the ground around (SPILL_ABOVE_PCT) is the cut's spill. Marked
-    CARRIED in the reference labels; the cells left go to the plane (_plane_cells)."""
+    reading within SPILL_REACH_M of a cut UNTOUCHED_M over the top of the ground around (SPILL_ABOVE_PCT) is the
+    cut's spill. Marked CARRIED in the reference labels; the cells left stay unknown (with reference_plane, the
+    plane takes them: _plane_cells)."""
     from scipy.ndimage import distance_transform_edt
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
     with np.errstate(invalid="ignore"):
@@ -682,13 +683,15 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     # pass below the ground around the cell dug it, whatever the later view reads there
     passed = c & np.isfinite(swept)   # a cell no bucket passed over cannot have been dug
     c[passed] = ~(swept[passed] < _ground_around(ref, passed) - UNTOUCHED_M)
-    # the spill of a cut beside the cell raised it above all the ground around: not the ground as it was
-    to_cut = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell   # m from the nearest swept cell
+    # m from the nearest swept cell (the transform of a grid with none measures to a point off its corner)
+    to_cut = distance_transform_edt(~np.isfinite(swept)) * ref.grid.cell if np.isfinite(swept).any() else \
+        np.full(swept.shape, np.inf)
+    # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
+    c |= roi & (labels == FILLED) & seen.known & ~filled & (to_cut >= DROPOUT_CUT_CLEARANCE_M)
+    # the spill of a cut beside the cell raised it above all the ground around: not the ground as it was (where
+    # no known reference cell lies within GROUND_AROUND_M, nothing says so, and the later reading is taken)
     near = c & (to_cut <= SPILL_REACH_M)
     c[near] = ~(seen.mean[near] > _ground_around(ref, near, SPILL_ABOVE_PCT) + UNTOUCHED_M)
-    # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
-    cut_far = to_cut >= DROPOUT_CUT_CLEARANCE_M
-    c |= roi & (labels == FILLED) & seen.known & ~filled & cut_far
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
         if ref.filled is not None:
@@ -696,18 +699,18 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
         labels[c] = CARRIED
 
 
-def _ground_around(ref: HeightGrid, cells: np.ndarray, pct: float | None = None) -> np.ndarray:
-    """(m, one per cell of `cells`) the low level of the reference's known cells in the square of half-side
-    GROUND_AROUND_M about each (their GROUND_AROUND_PCT percentile, or pct's; NaN where none is known): the
-    ground as it was around a hidden cell, never above a raised layer's foot or a slope's lower side within
-    reach."""
+def _ground_around(ref: HeightGrid, cells: np.ndarray, pct: float = GROUND_AROUND_PCT) -> np.ndarray:
+    """(m, one per cell of `cells`) the pct percentile of the reference's known cells in the square of
+    half-side GROUND_AROUND_M about each (NaN where none is known): the ground as it was around a hidden cell; by
+    default its low level (GROUND_AROUND_PCT), never above a raised layer's foot or a slope's lower side within
+    reach; SPILL_ABOVE_PCT, its top."""
     r = max(int(round(GROUND_AROUND_M / ref.grid.cell)), 1)
     out = np.full(int(cells.sum()), np.nan)
     for n, (j, i) in enumerate(zip(*np.nonzero(cells))):
         z = ref.mean[max(j - r, 0):j + r + 1, max(i - r, 0):i + r + 1]
         z = z[np.isfinite(z)]
         if z.size:
-            out[n] = np.percentile(z, GROUND_AROUND_PCT if pct is None else pct)
+            out[n] = np.percentile(z, pct)
     return out
 
 

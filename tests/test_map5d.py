@@ -967,7 +967,7 @@ def test_a_lone_dig_of_another_ground_than_its_segments_undug_cells_splits_it_of
                  ({}, {0: ("sand_soil_mixture", 0.9)}),                     # the dig unread
                  ({2216.0: ("gravel", 0.9)}, {0: ("sand_soil_mixture", 0.9)})):   # a class no material has
         assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=d, rest_cnn=r)[1] == [], (d, r)
-    assert split[0].kind == "rest"
+    assert split[0].kind == "undug"
     # a CNN reading against the index splits nothing: 1395 N read as natural ground 2 (the CNN at 0.9 alone would
     # make it 3x sure at any index between the two materials' table values)
     g2, (_, base2) = level_ng2_map(force_ng2=1395.0)
@@ -981,7 +981,7 @@ def test_digs_all_of_another_ground_than_their_segments_undug_cells_split_it_off
     """The lone-dig case with two digs: both in the natural ground 2 layer (2216 and 2290 N, each read by the CNN
     as natural ground 2), none in the mixture base around it. The digs make one sure group, so no two groups
     form, and the segment held more than one dig, so the lone rule did not look: nothing split. Now the digs, all
-    sure of one material, and the undug rest, sure of another, are two segments (kind 'rest'). Not where one
+    sure of one material, and the undug rest, sure of another, are two segments (kind 'undug'). Not where one
     dig is unsure, nor where the rest reads the digs' material, nor where the group's index reads against it."""
     g, (ng2, base) = level_ng2_map()
     g.layers["force_index"][base] = np.nan
@@ -993,14 +993,15 @@ def test_digs_all_of_another_ground_than_their_segments_undug_cells_split_it_off
     digs = {2216.0: ("natural_ground_2", 0.9), 2290.0: ("natural_ground_2", 0.9)}
     rest = {0: ("sand_soil_mixture", 0.9)}
     labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=digs, rest_cnn=rest)
-    assert len(split) == 1 and split[0][0] is None and split[0].kind == "rest"
+    assert len(split) == 1 and split[0][0] is None and split[0].kind == "undug"
     assert split[0][2] == ["natural_ground_2", "sand_soil_mixture"]
     a, b = split[0][1]
     assert (labels[ng2] == a).all() and (labels[(labels0 == 0) & ~ng2] == b).all()
     for d, r in (({**digs, 2290.0: ("natural_ground_2", 0.55)}, rest),        # one dig unsure
                  ({2216.0: digs[2216.0]}, rest),                              # one dig unread
                  (digs, {0: ("natural_ground_2", 0.9)}),                      # the rest of the digs' material
-                 (digs, {0: ("sand_soil_mixture", 0.55)})):                   # the rest unsure
+                 (digs, {0: ("sand_soil_mixture", 0.55)}),                    # the rest unsure
+                 ({**digs, 2290.0: ("gravel", 0.9)}, rest)):                  # a class no material has
         assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=d, rest_cnn=r)[1] == [], (d, r)
     g2, (n2, base2) = level_ng2_map(force_ng2=1395.0)                         # the index reads against the CNN
     g2.layers["force_index"][base2] = np.nan

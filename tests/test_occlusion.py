@@ -141,9 +141,19 @@ def test_a_stray_alone_in_the_machines_shadow_is_a_spike():
     summit = np.zeros(X.shape, bool)                           # a seen patch of 9 cells 0.2 m up: ground
     summit[36:39, 46:49] = True
     z[summit] = 0.05 * X[summit] + 0.2 + rng.normal(0.0, 0.004, 9)
+    low = np.zeros(X.shape, bool)                              # 8 cells 0.2 m up, 0.16 m into the shadow: a
+    low[28:30, 44:48] = True                                   # pile's crest seen alone, within its flank's rise
+    z[low] = 0.05 * X[low] + 0.2
     hg = HeightGrid(g, z, np.where(np.isfinite(z), 1, 0), np.full(X.shape, 1e-5))
     got = isolated_spikes(hg)
-    assert got[stray].all() and not got[summit].any() and got.sum() == 2
+    assert got[stray].all() and not got[summit | low].any() and got.sum() == 2
+    # a pile and a spoil ridge at 35 deg seen in scattered cells (a grazing far view, 4 % of the cells): ground
+    g2 = Grid(0.0, 0.0, 0.02, 120, 120)
+    X2, Y2 = g2.centres()
+    for relief in (np.maximum(0.4 - 0.7 * np.hypot(X2 - 1.2, Y2 - 1.2), 0.0), np.maximum(0.3 - 0.7 * np.abs(X2 - 1.2), 0.0)):
+        z2 = relief + rng.normal(0.0, 0.004, X2.shape)
+        z2[rng.random(X2.shape) > 0.04] = np.nan
+        assert not isolated_spikes(HeightGrid(g2, z2, np.where(np.isfinite(z2), 1, 0), np.full(X2.shape, 1e-5))).any()
 
 
 def test_a_cell_beside_the_cut_reads_the_half_of_its_square_away_from_it():
@@ -325,11 +335,26 @@ def test_a_hidden_reference_cell_a_cuts_spill_raised_is_not_completed_from_the_l
     swept = np.where(cut, -0.1, np.nan)
     later = HeightGrid(g, np.where(cut, -0.1, np.where(spilled, ground + 0.04, ground)), np.full(X.shape, 3),
                        np.full(X.shape, 3e-6))
+    ref0, labels0 = HeightGrid(g, ref.mean.copy(), ref.count.copy(), ref.var.copy()), labels.copy()
     occ_stage._complete_reference(ref, labels, later, swept, roi)
     assert spilled.sum() == 30 and (labels[spilled] == UNKNOWN).all() and not ref.known[spilled].any()
     rest = hidden & ~cut & ~spilled
     assert (labels[rest] == CARRIED).all() and np.allclose(ref.mean[rest], ground[rest])
     assert (labels[hidden & layer] == CARRIED).all()
+    # with nothing swept yet (a dig without an envelope) no cell is near a cut, the grid's corner neither
+    corner = (X < 0.2) & (Y < 0.2)
+    ref1, labels1 = HeightGrid(g, np.where(corner, np.nan, ground), np.where(corner, 0, 4), ref.var.copy()), \
+        np.where(corner, UNKNOWN, SEEN).astype(np.int8)
+    occ_stage._complete_reference(ref1, labels1, HeightGrid(g, ground + 0.04, later.count, later.var),
+                                  np.full(X.shape, np.nan), roi)
+    assert (labels1[corner] == CARRIED).all()
+    # an interpolated dropout of the reference 0.1-0.3 m from the cut takes no spill either
+    from perception.occlusion import FILLED
+    drop = (X > 0.15) & (X < 0.21) & (Y > 0.29) & (Y < 0.35)   # 0.16-0.2 m from the cut, outside the hidden patch
+    labels0[drop] = FILLED
+    later2 = HeightGrid(g, np.where(drop, ground + 0.04, later.mean), later.count, later.var)
+    occ_stage._complete_reference(ref0, labels0, later2, swept, roi)
+    assert drop.sum() == 9 and (labels0[drop] == FILLED).all()
 
 
 def flat_with_wall(g):

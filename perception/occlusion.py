@@ -161,8 +161,8 @@ def isolated_spikes(hg: HeightGrid, height_m: float = SPIKE_M, reach_cells: int 
     """(ny, nx) bool: the known cells more than height_m (m) above the median of the known cells within
     reach_cells (where that square holds fewer than SPIKE_MIN_KNOWN, of the SPIKE_MIN_KNOWN known cells nearest
     it within SPIKE_WIDEN times that reach, and by SPIKE_SLOPE times their median distance more; where there are
-    fewer, the small square's verdict), in 8-connected clusters of at most max_cells. On undisturbed ground these are no soil: the
-    stray points of a silhouette (the machine's, past the self-filter's margin by the depth noise) stand up to
+    fewer, the small square's verdict), in 8-connected clusters of at most max_cells. On undisturbed ground these
+    are no soil: the stray points of a silhouette (the machine's, past the self-filter's margin by the depth noise) stand up to
     35 cm over single cells, and the dropouts around them would be filled from them."""
     from scipy import ndimage
     known = hg.known

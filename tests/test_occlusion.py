@@ -150,7 +150,8 @@ def test_a_stray_alone_in_the_machines_shadow_is_a_spike():
     # a pile and a spoil ridge at 35 deg seen in scattered cells (a grazing far view, 4 % of the cells): ground
     g2 = Grid(0.0, 0.0, 0.02, 120, 120)
     X2, Y2 = g2.centres()
-    for relief in (np.maximum(0.4 - 0.7 * np.hypot(X2 - 1.2, Y2 - 1.2), 0.0), np.maximum(0.3 - 0.7 * np.abs(X2 - 1.2), 0.0)):
+    for relief in (np.maximum(0.4 - 0.7 * np.hypot(X2 - 1.2, Y2 - 1.2), 0.0),
+                   np.maximum(0.3 - 0.7 * np.abs(X2 - 1.2), 0.0)):
         z2 = relief + rng.normal(0.0, 0.004, X2.shape)
         z2[rng.random(X2.shape) > 0.04] = np.nan
         assert not isolated_spikes(HeightGrid(g2, z2, np.where(np.isfinite(z2), 1, 0), np.full(X2.shape, 1e-5))).any()

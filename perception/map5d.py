@@ -1028,29 +1028,25 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     stated = {n: float(np.mean(_interval(f["force_index_n"]))) for n, f in table.items()
               if f.get("force_index_n") is not None}
     nxt, split = int(lab.max()) + 1, []
-    for k, digs in lone.items():
-        got = _lone(float(digs[0]), feats["intensity_mean"][k], (dig_cnn or {}).get(float(digs[0])),
-                    rest_cnn.get(k), table, stated)
-        mk = (lab == k) & own
+    def split_off(k: int, mk: np.ndarray, got: tuple[str, str] | None) -> bool:
+        # the digs' cells (mk) one segment, the undug rest of segment k another
+        nonlocal nxt
         if got is None or not ((lab == k) & ~mk).any():
-            continue
+            return False
         lab[mk] = nxt
         lab[lab == k] = nxt + 1
         split.append(Split(None, [nxt, nxt + 1], list(got), "undug"))
         nxt += 2
+        return True
+
+    for k, digs in lone.items():
+        split_off(k, (lab == k) & own, _lone(float(digs[0]), feats["intensity_mean"][k],
+                                             (dig_cnn or {}).get(float(digs[0])), rest_cnn.get(k), table, stated))
     for k, digs in many.items():
         if not math.isfinite(feats["intensity_mean"][k]):
             continue
         cnn = [(dig_cnn or {}).get(float(v), ("", math.nan)) for v in digs]
-        ll = segment_log_likelihood({"intensity_mean": np.full(len(digs), feats["intensity_mean"][k]),
-                                     "force_index_n": digs,
-                                     "cnn_name": np.array([c[0] or "" for c in cnn], dtype=object),
-                                     "cnn_confidence": np.array([c[1] for c in cnn], float)},
-                                    table, ("intensity", "force", "cnn"))
-        top = np.sort(ll, axis=1)
-        sure = top[:, -1] - top[:, -2] >= math.log(SURE_LIKELIHOOD_RATIO) if ll.shape[1] > 1 else \
-            np.ones(len(digs), bool)
-        names = np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object)
+        names, sure = _dig_materials(feats["intensity_mean"][k], digs, cnn, table)
         groups = {n: digs[sure & (names == n)] for n in dict.fromkeys(names[sure])}
         kind = "sure"
         mk = (lab == k) & own
@@ -1059,13 +1055,8 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             # every dig sure of one material, and the CNN on each dig's ground reading that material's class (a
             # dig without a reading of its own borrows its segment's, which is the rest's): the lone rule's case
             # with more digs
-            got = _against_rest(a, float(np.median(fl[mk])), feats["intensity_mean"][k], rest_cnn.get(k),
-                                table, stated)
-            if got is not None and ((lab == k) & ~mk).any():
-                lab[mk] = nxt
-                lab[lab == k] = nxt + 1
-                split.append(Split(None, [nxt, nxt + 1], list(got), "undug"))
-                nxt += 2
+            if split_off(k, mk, _against_rest(a, float(np.median(fl[mk])), feats["intensity_mean"][k],
+                                              rest_cnn.get(k), table, stated)):
                 continue
         if len(groups) < 2 and dig_geometry:
             groups, kind = _paired(digs, feats["intensity_mean"][k], table, stated, dig_geometry), "pair"
@@ -1105,15 +1096,26 @@ def _lone(force_n: float, intensity: float, dig_cnn: tuple[str, float] | None, r
     they differ (_against_rest): the dig by the segment's intensity, its index (N) and the CNN on its ground. None
     otherwise (either unread, unsure, both one material, a class no material has, or the index against them)."""
     if dig_cnn is None or dig_cnn[0] not in {f.get("cnn_class") for f in table.values()} \
-            or not math.isfinite(intensity):
+            or not math.isfinite(intensity) or len(table) < 2:
         return None
-    ll = segment_log_likelihood({"intensity_mean": np.array([intensity]), "force_index_n": np.array([force_n]),
-                                 "cnn_name": np.array([dig_cnn[0]], dtype=object),
-                                 "cnn_confidence": np.array([dig_cnn[1]], float)}, table, ("intensity", "force", "cnn"))
-    top = np.sort(ll[0])
-    if len(top) < 2 or top[-1] - top[-2] < math.log(SURE_LIKELIHOOD_RATIO):
-        return None
-    return _against_rest(list(table)[int(np.argmax(ll[0]))], force_n, intensity, rest_cnn, table, stated)
+    names, sure = _dig_materials(intensity, np.array([force_n]), [dig_cnn], table)
+    return _against_rest(names[0], force_n, intensity, rest_cnn, table, stated) if sure[0] else None
+
+
+def _dig_materials(intensity: float, forces: np.ndarray, cnn: list[tuple[str, float]],
+                   table: dict[str, dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(each dig's likeliest material, whether it is SURE_LIKELIHOOD_RATIO likelier than the next): by its segment's
+    intensity, its index (N) and the CNN's (class, confidence) on its ground ("" where unread); every dig is sure
+    in a table of one material."""
+    ll = segment_log_likelihood({"intensity_mean": np.full(len(forces), intensity),
+                                 "force_index_n": np.asarray(forces, float),
+                                 "cnn_name": np.array([c[0] or "" for c in cnn], dtype=object),
+                                 "cnn_confidence": np.array([c[1] for c in cnn], float)},
+                                table, ("intensity", "force", "cnn"))
+    top = np.sort(ll, axis=1)
+    sure = top[:, -1] - top[:, -2] >= math.log(SURE_LIKELIHOOD_RATIO) if ll.shape[1] > 1 else \
+        np.ones(len(forces), bool)
+    return np.array([list(table)[m] for m in np.argmax(ll, axis=1)], dtype=object), sure
 
 
 def _against_rest(material: str, force_n: float, intensity: float, rest_cnn: tuple[str, float] | None,

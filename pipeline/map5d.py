@@ -412,8 +412,8 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
             if x.kind == "undug":
                 notes.append(f"one segment of one intensity held a dig or digs of another material than its undug "
                              f"ground (the digs' index and the CNN on each): {materials[0]} "
-                             f"(map_segment_{to[parts[0]]}, {feats['force_index_n'][to[parts[0]]]:.0f} N), its undug ground {materials[1]} "
-                             f"(map_segment_{to[parts[1]]})")
+                             f"(map_segment_{to[parts[0]]}, {feats['force_index_n'][to[parts[0]]]:.0f} N), its undug "
+                             f"ground {materials[1]} (map_segment_{to[parts[1]]})")
                 continue
             digs = ", ".join(f"{m} (map_segment_{to[q]}, {feats['force_index_n'][to[q]]:.0f} N)"
                              for q, m in zip(parts, materials))

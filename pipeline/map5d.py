@@ -407,25 +407,7 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
             if x.kind == "pair":
                 for q, mat in zip(x[1], x[2]):
                     feats["split_material"][to[q]] = mat
-        for x in split:
-            rest, parts, materials = x
-            if x.kind == "undug":
-                notes.append(f"one segment of one intensity held a dig or digs of another material than its undug "
-                             f"ground (the digs' index and the CNN on each): {materials[0]} "
-                             f"(map_segment_{to[parts[0]]}, {feats['force_index_n'][to[parts[0]]]:.0f} N), its undug "
-                             f"ground {materials[1]} (map_segment_{to[parts[1]]})")
-                continue
-            digs = ", ".join(f"{m} (map_segment_{to[q]}, {feats['force_index_n'][to[q]]:.0f} N)"
-                             for q, m in zip(parts, materials))
-            if rest is None:
-                end = "no undug rest"
-            elif len(np.unique(labels[pieces == rest])) == 1:
-                end = f"its undug rest joined map_segment_{to[rest]}, 3x likelier by its intensity and CNN reading"
-            else:
-                end = ("its undug cells each joined the group nearest them (their intensity and CNN reading leave "
-                       "no group 3x likelier)")
-            notes.append(f"one segment of one intensity held digs of different materials (their force indices and "
-                         f"the CNN on their ground): {digs}; {end}")
+        notes = split_notes(split, pieces, labels, feats["force_index_n"])
     by_f, post = m5.classify_segments(feats, table, m5.FUSED)
     by_i, _ = m5.classify_segments(feats, table, m5.INTENSITY_ONLY)
     K = len(feats["cells"])
@@ -439,6 +421,35 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
                       by_i[k], by_f[k], {n: round(float(p), 4) for n, p in zip(names, post[k])})
             for k in range(K)]
     return labels, segs, notes
+
+
+def split_notes(split: list, pieces: np.ndarray, labels: np.ndarray, force_n: np.ndarray) -> list[str]:
+    """One report line per split (perception.map5d.Split): the digs' materials, their final segments and force
+    indices (N), and where the split segment's undug rest went; `pieces` the labels split_by_force gave, `labels`
+    the final ones (after join_remainders), force_n the final segments' force indices."""
+    to = {int(o): int(labels[pieces == o][0]) for o in np.unique(pieces[pieces >= 0])}
+    notes = []
+    for x in split:
+        rest, parts, materials = x
+        if x.kind == "undug":
+            notes.append(f"one segment of one intensity held a dig or digs of another material than its undug "
+                         f"ground (the digs' index and the CNN on each): {materials[0]} "
+                         f"(map_segment_{to[parts[0]]}, {force_n[to[parts[0]]]:.0f} N), its undug "
+                         f"ground {materials[1]} (map_segment_{to[parts[1]]})")
+            continue
+        digs = ", ".join(f"{m} (map_segment_{to[q]}, {force_n[to[q]]:.0f} N)"
+                         for q, m in zip(parts, materials))
+        if rest is None:
+            end = "no undug rest"
+        elif len(np.unique(labels[pieces == rest])) == 1:
+            end = f"its undug rest joined map_segment_{to[rest]}, 3x likelier by its intensity and CNN reading"
+        else:
+            end = ("its undug cells each joined the group nearest them (their intensity and CNN reading leave "
+                   "no group 3x likelier)")
+        notes.append(f"one segment of one intensity held digs of different materials (their force indices and "
+                     f"the CNN on their ground): {digs}; {end}")
+    return notes
+
 
 
 def map5d(state: RunState) -> Map5D:

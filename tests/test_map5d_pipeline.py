@@ -227,3 +227,27 @@ def test_a_level_ground_of_the_same_reflectivity_is_found_by_its_digs_force_inde
     assert by["sand_soil_mixture"]["force_index_n"] == pytest.approx(f[1])
     assert len(m["map5d"]["splits"]) == 1 and "natural_ground_2" in m["map5d"]["splits"][0]
     assert "Split by the force index" in (tmp_path / "mon" / "report.md").read_text()
+
+
+def test_each_kind_of_split_is_reported_with_its_final_segments_and_indices():
+    """The report's split lines name each dig group's material, the segment it ended in (after the undug rest
+    joined) and that segment's force index; an 'undug' split names the digs' material and the undug ground's."""
+    from perception.map5d import Split
+    from pipeline.map5d import split_notes
+    # pieces: 0 the rest, 1 and 2 two dig groups of one split; 3 a dig group and 4 the undug cells of another
+    pieces = np.array([[0, 0, 1, 1, -1], [2, 2, 3, 4, 4]])
+    joined = np.array([[1, 1, 1, 1, -1], [0, 0, 2, 3, 3]])   # the rest joined group 1 (now segment 1)
+    force = np.array([2250.0, 1987.4, 1900.0, 2000.0])
+    notes = split_notes([Split(0, [1, 2], ["sand_soil_mixture", "natural_ground_2"], "sure"),
+                         Split(None, [3, 4], ["natural_ground_2", "sand_soil_mixture"], "undug")],
+                        pieces, joined, force)
+    assert len(notes) == 2
+    assert ("sand_soil_mixture (map_segment_1, 1987 N), natural_ground_2 (map_segment_0, 2250 N); "
+            "its undug rest joined map_segment_1") in notes[0]
+    assert notes[1].endswith("natural_ground_2 (map_segment_2, 1900 N), its undug ground sand_soil_mixture "
+                             "(map_segment_3)")
+    # the rest's cells shared out between the groups; a split with no rest
+    shared = np.array([[1, 0, 1, 1, -1], [0, 0, 2, 3, 3]])
+    notes = split_notes([Split(0, [1, 2], ["soil", "sand"], "pair"), Split(None, [3], ["soil"], "sure")],
+                        pieces, shared, force)
+    assert "each joined the group nearest them" in notes[0] and notes[1].endswith("; no undug rest")

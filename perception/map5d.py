@@ -1064,8 +1064,16 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
             continue
         med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
         gn = list(groups)
-        if not all((med[a] - med[b]) * (stated[a] - stated[b]) >= SPLIT_GAP_SHARE * (stated[a] - stated[b]) ** 2 > 0
-                   for i, a in enumerate(gn) for b in gn[i + 1:]):
+        read = {float(v): c[0] for v, c in zip(digs, cnn)}
+        def told(a: str, b: str) -> bool:
+            # the groups' indices in their table order, half the gap apart; or, where kind is 'sure', the digs'
+            # geometry unlike (the index order tells nothing) and the CNN on each dig's ground reading its group's
+            # material: the readings split
+            if (med[a] - med[b]) * (stated[a] - stated[b]) >= SPLIT_GAP_SHARE * (stated[a] - stated[b]) ** 2 > 0:
+                return True
+            return kind == "sure" and _unlike(groups[a], groups[b], dig_geometry) and all(
+                read[float(v)] == table[n].get("cnn_class") for n in (a, b) for v in groups[n])
+        if not all(told(a, b) for i, a in enumerate(gn) for b in gn[i + 1:]):
             continue
         parts = []
         for n in gn:
@@ -1138,6 +1146,24 @@ def _against_rest(material: str, force_n: float, intensity: float, rest_cnn: tup
         return None
     gap = stated[material] - stated[b]
     return (material, b) if (force_n - stated[b]) * gap >= SPLIT_GAP_SHARE * gap ** 2 > 0 else None
+
+
+def _unlike(da: np.ndarray, db: np.ndarray, geometry: dict[float, tuple[float, float, bool]] | None) -> bool:
+    """Whether every dig of da and every dig of db (indices, N) differ in depth by over PAIR_DEPTH_SHARE or in
+    reach by over PAIR_REACH_M (geometry: a dig's index -> its depth m, reach m, fresh ground), all known: one
+    material's index moves by hundreds of N with the depth and the reach (held-out a3: natural ground 2 at 1.43 m
+    reach read 1993 N, the mixture at 2.0 m 2166 N, against their table order), so between such digs the
+    indices' order tells nothing of their materials."""
+    if not geometry:
+        return False
+    for a in da:
+        for b in db:
+            ga, gb = geometry.get(float(a)), geometry.get(float(b))
+            if ga is None or gb is None or min(ga[0], gb[0]) <= 0:
+                return False
+            if abs(ga[0] / gb[0] - 1) <= PAIR_DEPTH_SHARE and abs(ga[1] - gb[1]) <= PAIR_REACH_M:
+                return False
+    return True
 
 
 def _paired(digs: np.ndarray, intensity: float, table: dict[str, dict], stated: dict[str, float],

@@ -1095,3 +1095,32 @@ def test_a_ground_merged_into_anothers_segment_is_reported_unrecovered():
     assert major[2] == "natural_ground_2" and share[1] == 1.0 and missed == []
     with pytest.raises(ValueError, match="shape"):
         segment_truth(labels, truth[:, :5], 0.1)
+
+
+def test_two_sure_digs_of_unlike_depth_or_reach_split_though_their_indices_run_against_the_table():
+    """Held-out a3: natural ground 2 level beside the mixture (both 27: one segment), one dig in each, the CNN
+    sure of each dig's ground (natural ground 2 at 0.95, the mixture at 0.87), but natural ground 2's dig, 0.096 m
+    deep at 1.43 m reach, read 1993 N and the mixture's, 0.102 m at 2.0 m, 2166 N: against the table's order
+    (2250 over 2000 N), so the index order check kept one segment and natural ground 2 was no segment's. One
+    material's index moves by hundreds of N with the depth and the reach: between digs of unlike geometry (the
+    pair rule's tolerances) the order tells nothing, and the digs' own sure readings split. Not at like geometry,
+    nor without the geometry, nor where a dig's CNN class is not its group's material."""
+    g, (ng2, base) = level_ng2_map(1993.0, 2166.0)
+    labels0 = M.segment_intensity(g)
+    dig_cnn = {1993.0: ("natural_ground_2", 0.95), 2166.0: ("sand_soil_mixture", 0.87)}
+    unlike = {1993.0: (0.096, 1.43, True), 2166.0: (0.102, 2.00, True)}
+    assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn)[1] == []           # no geometry: no split
+    labels, split = M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=unlike)
+    assert len(split) == 1
+    _, parts, materials = split[0]
+    assert dict(zip(parts, materials)) == {labels[ng2][0]: "natural_ground_2", labels[base][0]: "sand_soil_mixture"}
+    for geom in ({1993.0: (0.100, 1.95, True), 2166.0: (0.102, 2.00, True)},          # like depth and reach
+                 {1993.0: (0.096, 1.43, True)}):                                        # one dig's unknown
+        assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=geom)[1] == []
+    for depth in (0.096, 0.12):   # unlike by depth alone (a shallower and a deeper dig) splits too
+        geom = {1993.0: (depth, 1.98, True), 2166.0: (0.102, 2.00, True)}
+        assert len(M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=geom)[1]) == 1
+    # a dig sure of natural ground 2 by intensity and index, but its CNN reading the mixture: no split
+    g2, _ = level_ng2_map(1993.0, 2166.0)
+    wrong = {1993.0: ("sand_soil_mixture", 0.4), 2166.0: ("sand_soil_mixture", 0.87)}
+    assert M.split_by_force(g2, labels0, CNN_TABLE, dig_cnn=wrong, dig_geometry=unlike)[1] == []

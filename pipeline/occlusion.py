@@ -660,7 +660,7 @@ DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut 
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
 GROUND_AROUND_M = 0.3  # m: the reference's known cells within this of a hidden cell give the ground around it ...
 GROUND_AROUND_PCT = 10.0  # ... as their 10th percentile (a raised layer's foot, not its top)
-SPILL_REACH_M = 0.3    # m: within this of a swept cell a later view may read a cut's spill ...
+SPILL_REACH_M = 0.3    # m: within this of a swept cell a later view may read a cut's spill or the cut ...
 SPILL_ABOVE_PCT = 90.0  # ... where it reads UNTOUCHED_M over this percentile of the ground around (its top)
 
 
@@ -672,7 +672,8 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     interpolation (at a grazing view the interpolated dropouts beside relief read high). A bucket whose pass lies
     UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads; a later
     reading within SPILL_REACH_M of a cut UNTOUCHED_M over the top of the ground around (SPILL_ABOVE_PCT) is the
-    cut's spill. Marked CARRIED in the reference labels; the cells left stay unknown (with reference_plane, the
+    cut's spill, and one UNTOUCHED_M under its low level (GROUND_AROUND_PCT) the cut's own ground, passed or not
+    (the cut reaches past the bucket's path as the kinematics place it). Marked CARRIED in the reference labels; the cells left stay unknown (with reference_plane, the
     plane takes them: _plane_cells)."""
     from scipy.ndimage import distance_transform_edt
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
@@ -688,10 +689,14 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
         np.full(swept.shape, np.inf)
     # an interpolated dropout only away from every cut: beside a trench's wall a later view reads the wall's smear
     c |= roi & (labels == FILLED) & seen.known & ~filled & (to_cut >= DROPOUT_CUT_CLEARANCE_M)
-    # the spill of a cut beside the cell raised it above all the ground around: not the ground as it was (where
-    # no known reference cell lies within GROUND_AROUND_M, nothing says so, and the later reading is taken)
+    # the spill of a cut beside the cell raised it above all the ground around, or the cut itself reached it
+    # past the bucket's path as the kinematics place it (occlusion_opposite: a cell or two along the first cut's
+    # far rim, read 36-90 mm low, and the plane of the hidden patch beside them, fitted on that ring, stood up to
+    # 155 mm low): not the ground as it was (where no known reference cell lies within GROUND_AROUND_M, nothing
+    # says so, and the later reading is taken)
     near = c & (to_cut <= SPILL_REACH_M)
-    c[near] = ~(seen.mean[near] > _ground_around(ref, near, SPILL_ABOVE_PCT) + UNTOUCHED_M)
+    low, top = _ground_around(ref, near, (GROUND_AROUND_PCT, SPILL_ABOVE_PCT))
+    c[near] = ~((seen.mean[near] > top + UNTOUCHED_M) | (seen.mean[near] < low - UNTOUCHED_M))
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
         if ref.filled is not None:
@@ -699,19 +704,20 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
         labels[c] = CARRIED
 
 
-def _ground_around(ref: HeightGrid, cells: np.ndarray, pct: float = GROUND_AROUND_PCT) -> np.ndarray:
-    """(m, one per cell of `cells`) the pct percentile of the reference's known cells in the square of
-    half-side GROUND_AROUND_M about each (NaN where none is known): the ground as it was around a hidden cell; by
-    default its low level (GROUND_AROUND_PCT), never above a raised layer's foot or a slope's lower side within
-    reach; SPILL_ABOVE_PCT, its top."""
+def _ground_around(ref: HeightGrid, cells: np.ndarray, pct=GROUND_AROUND_PCT) -> np.ndarray:
+    """(m, one per cell of `cells`; (len(pct), n) for several percentiles) the pct percentile of the reference's
+    known cells in the square of half-side GROUND_AROUND_M about each (NaN where none is known): the ground as it
+    was around a hidden cell; by default its low level (GROUND_AROUND_PCT), never above a raised layer's foot or a
+    slope's lower side within reach; SPILL_ABOVE_PCT, its top."""
     r = max(int(round(GROUND_AROUND_M / ref.grid.cell)), 1)
-    out = np.full(int(cells.sum()), np.nan)
+    q = np.atleast_1d(np.asarray(pct, float))
+    out = np.full((len(q), int(cells.sum())), np.nan)
     for n, (j, i) in enumerate(zip(*np.nonzero(cells))):
         z = ref.mean[max(j - r, 0):j + r + 1, max(i - r, 0):i + r + 1]
         z = z[np.isfinite(z)]
         if z.size:
-            out[n] = np.percentile(z, pct)
-    return out
+            out[:, n] = np.percentile(z, q)
+    return out if np.ndim(pct) else out[0]
 
 
 def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:

@@ -358,6 +358,48 @@ def test_a_hidden_reference_cell_a_cuts_spill_raised_is_not_completed_from_the_l
     assert drop.sum() == 9 and (labels0[drop] == FILLED).all()
 
 
+def test_a_hidden_reference_cell_the_cut_reached_beside_the_bucket_path_is_not_completed_from_the_later_view():
+    """_complete_reference: on occlusion_opposite (as this machine simulates it) the parked bucket hid the
+    reference's cells along dig 0's far rim, where the cut reached a cell or two past the bucket's path as the
+    kinematics place it (no pass over them: 'a cell no bucket passed over cannot have been dug'); the later
+    view read the cut there, 36-90 mm under the ground as it was, the reference took it, and the plane of the
+    hidden patch beside them, fitted on that ring, stood 40-155 mm low: digs 1-3 read -2.6 ... -3.3 L (target
+    2 L). Near a cut a later reading UNTOUCHED_M under the low ground around (its 10th percentile) is the cut's,
+    passed or not; one within the ground's spread is the ground as it was, and so is a low reading far from
+    every cut."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import CARRIED, SEEN
+    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
+    X, Y = g.centres()
+    rng = np.random.default_rng(7)
+    ground = 0.004 * rng.standard_normal(X.shape)
+    roi = np.ones(X.shape, bool)
+    hidden = (X > 0.3) & (X < 0.8) & (Y > 0.15) & (Y < 0.45)
+    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
+    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    path = (X > 0.35) & (X < 0.55) & (Y > 0.23) & (Y < 0.31)    # where the bucket's path lies
+    reached = (X > 0.35) & (X < 0.55) & (Y > 0.31) & (Y < 0.35)  # ... and the cut beyond it: 50 mm down
+    far = (X > 0.72) & (X < 0.78) & (Y > 0.2) & (Y < 0.26)      # a low reading ...
+    swept = np.where(path, -0.1, np.nan)
+    later = HeightGrid(g, np.where(path, -0.1, np.where(reached, ground - 0.05, ground)), np.full(X.shape, 3),
+                       np.full(X.shape, 3e-6))
+    ref0, labels0 = HeightGrid(g, ref.mean.copy(), ref.count.copy(), ref.var.copy()), labels.copy()
+    occ_stage._complete_reference(ref, labels, later, swept, roi)
+    assert reached.sum() == 20 and (labels[reached] == UNKNOWN).all() and not ref.known[reached].any()
+    rest = hidden & ~path & ~reached
+    assert (labels[rest] == CARRIED).all() and np.allclose(ref.mean[rest], ground[rest])
+    # 15 mm under the ground around is within its spread; a low reading beyond SPILL_REACH_M of the cut is taken
+    later.mean[reached] = ground[reached] - 0.01
+    occ_stage._complete_reference(ref0, labels0, later, swept, roi)
+    assert (labels0[reached] == CARRIED).all()
+    ref1, labels1 = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), ref.var.copy()), \
+        np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
+    swept_far = np.where((X > 0.35) & (X < 0.4) & (Y > 0.4) & (Y < 0.45), -0.1, np.nan)   # 0.3 m or more away
+    later3 = HeightGrid(g, np.where(far, ground - 0.05, ground), later.count, later.var)
+    occ_stage._complete_reference(ref1, labels1, later3, swept_far, roi)
+    assert (labels1[far] == CARRIED).all() and np.allclose(ref1.mean[far], ground[far] - 0.05)
+
+
 def flat_with_wall(g):
     """Ground at z = 0 with a 0.4 m wall across x in [1.0, 1.1]; a trench 0.2 m deep behind it (x in [0.5, 0.95])."""
     X, Y = g.centres()
@@ -730,6 +772,33 @@ def test_the_ground_behind_a_raised_layers_step_takes_the_plane_of_the_ground_be
     # the ground behind the shadow along the sight lines is the base, none of the layer's top
     beyond = behind_patch(g, ~shadow & ~patch, patch, origin[:2], 0.3)
     assert beyond.sum() > 50 and (z[beyond] < -0.35).all()
+
+
+def test_a_patch_with_a_pile_rising_behind_it_does_not_take_the_piles_flank_extrapolated():
+    """occlusion_opposite (as this machine simulates it): the parked bucket hid a strip of the reference along
+    dig 0's far rim; behind it along the sight lines the ring held the spoil pile's flank rising away, and its
+    plane, extrapolated over the strip, stood 82 mm under the ground (and the terrain hid the strip at that
+    height, so it was taken as the terrain's shadow): -1.25 L in the reference, digs 1-3 read -2.6 ... -3.3 L
+    with the cut's cells below. A far side whose plane dives, over the patch, ONE_SURFACE_M under the whole
+    ring's low level is not the ground going on: the ring round the patch gives it."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import plane_fill, terrain_hides
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
+    g = Grid.covering(1.4, 2.5, -1.3, 0.1, 0.02)
+    X, Y = g.centres()
+    rng = np.random.default_rng(3)
+    z = -0.4 + 0.003 * rng.standard_normal(X.shape)
+    r = np.hypot(X - 1.95, Y + 1.55)
+    z = np.maximum(z, -0.4 + 0.5 * (1 - r / 0.68))                    # the pile behind, its foot at y = -0.87
+    origin = np.array([1.9, 3.0, 0.9])
+    cam = CameraModel(origin, optical_frame(origin, np.array([1.9, -0.5, -0.4]), 0.0), K, 640, 360)
+    patch = (X > 1.93) & (X < 2.05) & (Y > -0.81) & (Y < -0.59)
+    raw = HeightGrid(g, np.where(patch, np.nan, z), np.where(patch, 0, 4), np.where(patch, np.nan, 1e-6))
+    for hides in (None, lambda cells, zz: terrain_hides(raw, cells, cam, zz, tol_m=0.08)):
+        hg = HeightGrid(g, raw.mean.copy(), raw.count.copy(), raw.var.copy())
+        assert plane_fill(hg, patch, ~patch, far_from=origin[:2], hides=hides)[patch].all()
+        err = hg.mean[patch] - z[patch]      # the ring's plane: the pile's foot in it tilts it by a few mm
+        assert abs(err.mean()) < 0.006 and np.abs(err).max() < 0.015, (err.mean(), np.abs(err).max())
 
 
 def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest_it():

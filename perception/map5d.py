@@ -994,7 +994,8 @@ def segment_digs(labels: np.ndarray, force: np.ndarray, own: np.ndarray | None =
 def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force: np.ndarray | None = None,
                    dig_cnn: dict[float, tuple[str, float]] | None = None,
                    dig_geometry: dict[float, tuple[float, float, bool]] | None = None,
-                   rest_cnn: dict[int, tuple[str, float]] | None = None
+                   rest_cnn: dict[int, tuple[str, float]] | None = None,
+                   borrowed_cnn: set[float] | frozenset = frozenset()
                    ) -> tuple[np.ndarray, list[tuple[int | None, list[int], list[str]]]]:
     """Segments whose digs read different materials, split: labels and, per split segment, (the label of its
     undug rest or None, the labels of its dig groups, their materials).
@@ -1003,11 +1004,14 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
     mixture and natural ground 2 both reflect 27); the paper's case for the force index is that it tells them
     apart. Each dig a segment owns (segment_digs) is classified by the segment's intensity, the dig's index (N,
     the (ny, nx) layer `force`, default g's) and, where dig_cnn gives one (a dig's index -> the CNN's class and
-    confidence on the ground it dug), the CNN's reading of its ground: one material's index moves by hundreds of
+    confidence on the ground it dug; borrowed_cnn: the indices whose reading is its segment's undug ground's, not
+    its own), the CNN's reading of its ground: one material's index moves by hundreds of
     N with the dig's depth and reach, so the index alone may put two grounds' digs on the same side of their
     table values. The digs SURE_LIKELIHOOD_RATIO sure of one material make a group. Where two groups or more
     result, and each pair's median indices lie in their materials' table order, SPLIT_GAP_SHARE of the table gap
-    apart at least (a CNN reading against the index splits nothing), each group's cells become a segment and the
+    apart at least (a CNN reading against the index splits nothing; except between groups of unlike geometry,
+    _unlike, whose every dig the CNN on its own ground reads as its group's material, and whose indices, where
+    they run against the table, do so by less than its gap), each group's cells become a segment and the
     segment's undug rest (with the digs no group took) another: join_remainders rejoins it. A dig's cells are
     where the map knows the material; the boundary between the grounds across undug cells it does not. Where no
     two groups are sure, dig_geometry (a dig's index -> its depth m, its reach m from the swing axis, whether its
@@ -1065,15 +1069,19 @@ def split_by_force(g: Grid5D, labels: np.ndarray, table: dict[str, dict], force:
         med = {n: float(np.median(fl[mk & np.isin(fl, v)])) for n, v in groups.items()}
         gn = list(groups)
         read = {float(v): c[0] for v, c in zip(digs, cnn)}
-        def told(a: str, b: str) -> bool:
+
+        def told(m: str, n: str) -> bool:
             # the groups' indices in their table order, half the gap apart; or, where kind is 'sure', the digs'
-            # geometry unlike (the index order tells nothing) and the CNN on each dig's ground reading its group's
-            # material: the readings split
-            if (med[a] - med[b]) * (stated[a] - stated[b]) >= SPLIT_GAP_SHARE * (stated[a] - stated[b]) ** 2 > 0:
+            # geometry unlike (the index order tells little) and the CNN on each dig's own ground reading its
+            # group's material: the readings split, where the indices run against the table by less than its gap
+            gap = stated[m] - stated[n]
+            if (med[m] - med[n]) * gap >= SPLIT_GAP_SHARE * gap ** 2 > 0:
                 return True
-            return kind == "sure" and _unlike(groups[a], groups[b], dig_geometry) and all(
-                read[float(v)] == table[n].get("cnn_class") for n in (a, b) for v in groups[n])
-        if not all(told(a, b) for i, a in enumerate(gn) for b in gn[i + 1:]):
+            return kind == "sure" and _unlike(groups[m], groups[n], dig_geometry) and \
+                -(med[m] - med[n]) * gap < gap ** 2 and all(
+                    read[float(v)] == table[q].get("cnn_class") and float(v) not in borrowed_cnn
+                    for q in (m, n) for v in groups[q])
+        if not all(told(m, n) for i, m in enumerate(gn) for n in gn[i + 1:]):
             continue
         parts = []
         for n in gn:
@@ -1159,7 +1167,8 @@ def _unlike(da: np.ndarray, db: np.ndarray, geometry: dict[float, tuple[float, f
     for a in da:
         for b in db:
             ga, gb = geometry.get(float(a)), geometry.get(float(b))
-            if ga is None or gb is None or min(ga[0], gb[0]) <= 0:
+            if ga is None or gb is None or not np.all(np.isfinite([ga[0], ga[1], gb[0], gb[1]])) or \
+                    min(ga[0], gb[0]) <= 0:
                 return False
             if abs(ga[0] / gb[0] - 1) <= PAIR_DEPTH_SHARE and abs(ga[1] - gb[1]) <= PAIR_REACH_M:
                 return False

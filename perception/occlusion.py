@@ -363,8 +363,8 @@ ONE_SURFACE_NOISE = 3.0   # ... or less than this many times the ring's own cell
 # ring is no step: one frame at 0.2 px of disparity noise reads 21 mm rms per cell)
 ONE_SURFACE_KEPT = 0.75  # ... and whose fit kept at least this share of its cells
 NARROW_RING_CELLS = 30    # a narrower ring is fitted only with this many cells (a plane through 12 extrapolates)
-FAR_FLOOR_PCT = 10.0      # the far side's plane is no ground where it lies, over the patch, ONE_SURFACE_M under this
-# percentile of the whole ring (the ring's low level: a step's foot, the ground beyond a pile that hid the patch)
+FAR_FLOOR_PCT = 10.0  # the far side's plane is no ground where it lies, over the patch, ONE_SURFACE_M under this
+# percentile of both the whole ring and its own cells (their low levels: a step's foot stays below a ring of its top)
 ENCLOSING_SECTORS = 11    # of 12 sectors of 30 deg round a patch's centroid holding ring cells: the ring encloses it
 
 
@@ -452,7 +452,8 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
     With far_from (x, y of the camera, m), the ring behind the patch along the sight lines (behind_patch)
     where it has 10 cells or more (else, at the whole width only, the ring's half farther from the camera): the
     near side is what hid the patch, the far side is the ground going on, unless its plane lies, over the patch,
-    ONE_SURFACE_M under the whole ring's low level (FAR_FLOOR_PCT): a far side rising away, extrapolated. With hides too (hides(cells (ny, nx)
+    ONE_SURFACE_M under both the whole ring's and its own cells' low level (FAR_FLOOR_PCT): a far side rising
+    away, extrapolated. With hides too (hides(cells (ny, nx)
     bool, z (K,) m) -> (K,) bool: the terrain lies across the sight line to each cell at that height), that
     holds only for a patch the terrain hides, over half of its cells, at the far side's plane. One it does not
     (the machine stood over it, a stereo dropout) lies at the level of the ground in front of it:
@@ -512,10 +513,13 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
                     far = cells & (dist > np.median(dist[patch]))
                 return far
             fit_far = nearest_surface(behind)
-            if fit_far is not None and whole_ring.any() and np.mean(fit_far.at(X[patch], Y[patch])) < \
-                    np.percentile(z[whole_ring], FAR_FLOOR_PCT) - ONE_SURFACE_M:
+            far_cells = behind(whole_ring, widths[0], True)
+            if fit_far is not None and far_cells.any() and np.mean(fit_far.at(X[patch], Y[patch])) < min(
+                    np.percentile(z[whole_ring], FAR_FLOOR_PCT), np.percentile(z[far_cells], FAR_FLOOR_PCT)) - \
+                    ONE_SURFACE_M:
                 # a far side that rises away (a pile's flank behind the patch), extrapolated, dives under all the
-                # ground round it: the ground going on does not (occlusion_opposite: 82 mm low over 38 cells)
+                # ground round it, its own cells too: the ground going on does not (occlusion_opposite: 82 mm
+                # low on average over 38 cells). A step's foot behind a patch stays: its own cells are as low
                 fit_far = None
             full = np.zeros(mask.shape, bool)
             full[sj, si] = patch

@@ -254,22 +254,22 @@ def _swept_by_dig(state: RunState, g) -> dict[int, np.ndarray] | None:
 
 
 def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray
-             ) -> tuple[dict[float, tuple[str, float]], dict[int, tuple[str, float]]]:
+             ) -> tuple[dict[float, tuple[str, float]], dict[int, tuple[str, float]], set[float]]:
     """(a dig's force index (N) -> the soil CNN's (class, confidence) on the ground it dug, read as a map
     segment's (_segment_cnn: a terrain segment holding most of it, else its own ground before any bucket reached
     it, in windows of MIN_WINDOW_GROUND_M strictly), for the digs of segments that hold one or more
     (perception.map5d.segment_digs); where a dig's cells are too small a ground for that, its footprint's (the
     largest windows it holds, or the ground just around it), else, in a segment of two digs or more, the reading
     of its segment's undug cells (a cut lies in a ground wider than itself, and a dig of another ground than the
-    segment's shows by its own reading); a segment's label -> that reading of its undug cells), ({}, {}) without
-    a CNN."""
+    segment's shows by its own reading); a segment's label -> that reading of its undug cells; the indices of the
+    digs whose reading is that borrowed one), ({}, {}, set()) without a CNN."""
     from pipeline.soil_classes import FOOTPRINT_GROW_M, FOOTPRINT_WINDOWS, ground_classes
     if state.soil_classes is None:
-        return {}, {}
+        return {}, {}, set()
     own = m5.dig_owned(labels, force)
     many = m5.segment_digs(labels, force, own, least=1)
     if not many:
-        return {}, {}
+        return {}, {}, set()
     values = [float(v) for vs in many.values() for v in vs]
     areas = np.full(labels.shape, -1)
     for n, v in enumerate(values):
@@ -284,16 +284,18 @@ def _dig_cnn(state: RunState, g, labels: np.ndarray, force: np.ndarray
     small = {v: areas == n for n, v in enumerate(values) if got[n][0] is None}
     foot, _ = ground_classes(state, small, g.grid, "map dig", FOOTPRINT_WINDOWS, FOOTPRINT_GROW_M,
                              strict=False) if small else ({}, None)
-    out = {}
+    out, borrowed = {}, set()
     for k, vs in many.items():
         for v in vs:
             c, p = got[values.index(float(v))]
             if c is None and foot.get(float(v)) is not None and foot[float(v)].cnn_class is not None:
                 c, p = foot[float(v)].cnn_class, foot[float(v)].cnn_confidence
-            c, p = (c, p) if c is not None or len(vs) < 2 else whole[k]   # a lone dig's is not its segment's
+            if c is None and len(vs) >= 2 and whole[k][0] is not None:   # a lone dig's is not its segment's
+                c, p = whole[k]
+                borrowed.add(float(v))
             if c is not None:
                 out[float(v)] = (c, float(p))
-    return out, {k: (c, float(p)) for k, (c, p) in whole.items() if c is not None}
+    return out, {k: (c, float(p)) for k, (c, p) in whole.items() if c is not None}, borrowed
 
 
 def _fill_unseen(state: RunState, ref, build) -> int:
@@ -384,9 +386,10 @@ def _segments(state: RunState, g, ref, forces: dict[int, DigForce] | None = None
     table = _table(state)
     labels = m5.segment_intensity(ref)
     fl = g.layers["force_index"]
-    dig_cnn, rest_cnn = _dig_cnn(state, g, labels, fl)
+    dig_cnn, rest_cnn, borrowed = _dig_cnn(state, g, labels, fl)
     labels, split = m5.split_by_force(ref, labels, table, force=fl, dig_cnn=dig_cnn,
-                                      dig_geometry=_dig_geometry(ref, forces or {}), rest_cnn=rest_cnn)
+                                      dig_geometry=_dig_geometry(ref, forces or {}), rest_cnn=rest_cnn,
+                                      borrowed_cnn=borrowed)
     cnn = _segment_cnn(state, g, labels, int(labels.max()) + 1 if (labels >= 0).any() else 0)
     for q in (q for _, parts, _ in split for q in parts):
         # a dig group's cells are a bucket's cut: too small for the segment's strict windows, often; its digs'
@@ -449,7 +452,6 @@ def split_notes(split: list, pieces: np.ndarray, labels: np.ndarray, force_n: np
         notes.append(f"one segment of one intensity held digs of different materials (their force indices and "
                      f"the CNN on their ground): {digs}; {end}")
     return notes
-
 
 
 def map5d(state: RunState) -> Map5D:

@@ -660,8 +660,10 @@ DROPOUT_CUT_CLEARANCE_M = 0.1  # m: a reference dropout this far from every cut 
 UNTOUCHED_M = 0.02  # m: a bucket that passed this far above a cell's later surface did not dig it
 GROUND_AROUND_M = 0.3  # m: the reference's known cells within this of a hidden cell give the ground around it ...
 GROUND_AROUND_PCT = 10.0  # ... as their 10th percentile (a raised layer's foot, not its top)
-SPILL_REACH_M = 0.3    # m: within this of a swept cell a later view may read a cut's spill or the cut ...
+SPILL_REACH_M = 0.3    # m: within this of a swept cell a later view may read a cut's spill ...
 SPILL_ABOVE_PCT = 90.0  # ... where it reads UNTOUCHED_M over this percentile of the ground around (its top)
+CUT_BEYOND_PATH_M = 0.06  # m: and within this, the cut itself where it reads UNTOUCHED_M under the ground around's
+# low level (GROUND_AROUND_PCT): the cut reaches a cell or two past the bucket's path as the kinematics place it
 
 
 def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, swept: np.ndarray,
@@ -672,8 +674,9 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     interpolation (at a grazing view the interpolated dropouts beside relief read high). A bucket whose pass lies
     UNTOUCHED_M under the ground around the cell (_ground_around) dug it, whatever the later view reads; a later
     reading within SPILL_REACH_M of a cut UNTOUCHED_M over the top of the ground around (SPILL_ABOVE_PCT) is the
-    cut's spill, and one UNTOUCHED_M under its low level (GROUND_AROUND_PCT) the cut's own ground, passed or not
-    (the cut reaches past the bucket's path as the kinematics place it). Marked CARRIED in the reference labels; the cells left stay unknown (with reference_plane, the
+    cut's spill, and one within CUT_BEYOND_PATH_M of it UNTOUCHED_M under the ground's low level
+    (GROUND_AROUND_PCT) the cut's own ground, passed or not (the cut reaches past the bucket's path as the
+    kinematics place it). Marked CARRIED in the reference labels; the cells left stay unknown (with reference_plane, the
     plane takes them: _plane_cells)."""
     from scipy.ndimage import distance_transform_edt
     filled = np.zeros_like(seen.known) if seen.filled is None else seen.filled
@@ -696,7 +699,8 @@ def _complete_reference(ref: HeightGrid, labels: np.ndarray, seen: HeightGrid, s
     # says so, and the later reading is taken)
     near = c & (to_cut <= SPILL_REACH_M)
     low, top = _ground_around(ref, near, (GROUND_AROUND_PCT, SPILL_ABOVE_PCT))
-    c[near] = ~((seen.mean[near] > top + UNTOUCHED_M) | (seen.mean[near] < low - UNTOUCHED_M))
+    beside = (to_cut <= CUT_BEYOND_PATH_M)[near]
+    c[near] = ~((seen.mean[near] > top + UNTOUCHED_M) | beside & (seen.mean[near] < low - UNTOUCHED_M))
     if c.any():
         ref.mean[c], ref.var[c], ref.count[c] = seen.mean[c], seen.var[c], seen.count[c]
         if ref.filled is not None:

@@ -1103,8 +1103,10 @@ def test_two_sure_digs_of_unlike_depth_or_reach_split_though_their_indices_run_a
     deep at 1.43 m reach, read 1993 N and the mixture's, 0.102 m at 2.0 m, 2166 N: against the table's order
     (2250 over 2000 N), so the index order check kept one segment and natural ground 2 was no segment's. One
     material's index moves by hundreds of N with the depth and the reach: between digs of unlike geometry (the
-    pair rule's tolerances) the order tells nothing, and the digs' own sure readings split. Not at like geometry,
-    nor without the geometry, nor where a dig's CNN class is not its group's material."""
+    pair rule's tolerances) the order tells little, and the digs' own sure readings split. Not at like geometry,
+    nor without the geometry (or with a depth or reach unknown), nor where a dig's CNN class is not its group's
+    material or its reading is borrowed from its segment's undug ground, nor where the indices run against the
+    table by more than its gap."""
     g, (ng2, base) = level_ng2_map(1993.0, 2166.0)
     labels0 = M.segment_intensity(g)
     dig_cnn = {1993.0: ("natural_ground_2", 0.95), 2166.0: ("sand_soil_mixture", 0.87)}
@@ -1117,10 +1119,29 @@ def test_two_sure_digs_of_unlike_depth_or_reach_split_though_their_indices_run_a
     for geom in ({1993.0: (0.100, 1.95, True), 2166.0: (0.102, 2.00, True)},          # like depth and reach
                  {1993.0: (0.096, 1.43, True)}):                                        # one dig's unknown
         assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=geom)[1] == []
-    for depth in (0.096, 0.12):   # unlike by depth alone (a shallower and a deeper dig) splits too
-        geom = {1993.0: (depth, 1.98, True), 2166.0: (0.102, 2.00, True)}
+    for depth, reach in ((0.096, 1.98), (0.12, 1.98), (0.100, 1.43)):   # unlike by depth alone, by reach alone
+        geom = {1993.0: (depth, reach, True), 2166.0: (0.102, 2.00, True)}
         assert len(M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=geom)[1]) == 1
-    # a dig sure of natural ground 2 by intensity and index, but its CNN reading the mixture: no split
-    g2, _ = level_ng2_map(1993.0, 2166.0)
-    wrong = {1993.0: ("sand_soil_mixture", 0.4), 2166.0: ("sand_soil_mixture", 0.87)}
-    assert M.split_by_force(g2, labels0, CNN_TABLE, dig_cnn=wrong, dig_geometry=unlike)[1] == []
+    for geom in ({1993.0: (np.nan, 1.43, True), 2166.0: (0.102, 2.00, True)},          # a depth unknown
+                 {1993.0: (0.096, np.nan, True), 2166.0: (0.102, 2.00, True)}):        # a reach unknown
+        assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=geom)[1] == []
+    # a dig's reading borrowed from its segment's undug ground is no reading of its own
+    assert M.split_by_force(g, labels0, CNN_TABLE, dig_cnn=dig_cnn, dig_geometry=unlike,
+                            borrowed_cnn={2166.0})[1] == []
+    # both digs sure (2400 N of natural ground 2 by its index, the CNN unsure; 2600 N of the mixture by the CNN),
+    # their indices against the table: the first dig's CNN class is not natural ground 2's, no split; read as
+    # natural ground 2 it splits; and indices against the table by more than its gap (2800 against 2100 N) do not
+    g2, _ = level_ng2_map(2400.0, 2600.0)
+    l2 = M.segment_intensity(g2)
+    far = {2400.0: (0.096, 1.43, True), 2600.0: (0.102, 2.00, True)}
+    weak = {2400.0: ("sand_soil_mixture", 0.3), 2600.0: ("sand_soil_mixture", 0.95)}
+    names, sure = M._dig_materials(27.0, np.array([2400.0, 2600.0]), list(weak.values()), CNN_TABLE)
+    assert list(names) == ["natural_ground_2", "sand_soil_mixture"] and sure.all()
+    assert M.split_by_force(g2, l2, CNN_TABLE, dig_cnn=weak, dig_geometry=far)[1] == []
+    read = {2400.0: ("natural_ground_2", 0.95), 2600.0: ("sand_soil_mixture", 0.95)}
+    assert len(M.split_by_force(g2, l2, CNN_TABLE, dig_cnn=read, dig_geometry=far)[1]) == 1
+    g3, _ = level_ng2_map(2100.0, 2800.0)
+    l3 = M.segment_intensity(g3)
+    wide = {2100.0: ("natural_ground_2", 0.95), 2800.0: ("sand_soil_mixture", 0.95)}
+    geom3 = {2100.0: (0.096, 1.43, True), 2800.0: (0.102, 2.00, True)}
+    assert M.split_by_force(g3, l3, CNN_TABLE, dig_cnn=wide, dig_geometry=geom3)[1] == []

@@ -364,9 +364,9 @@ def test_a_hidden_reference_cell_the_cut_reached_beside_the_bucket_path_is_not_c
     kinematics place it (no pass over them: 'a cell no bucket passed over cannot have been dug'); the later
     view read the cut there, 36-90 mm under the ground as it was, the reference took it, and the plane of the
     hidden patch beside them, fitted on that ring, stood 40-155 mm low: digs 1-3 read -2.6 ... -3.3 L (target
-    2 L). Near a cut a later reading UNTOUCHED_M under the low ground around (its 10th percentile) is the cut's,
-    passed or not; one within the ground's spread is the ground as it was, and so is a low reading far from
-    every cut."""
+    2 L). Within CUT_BEYOND_PATH_M of a cut a later reading UNTOUCHED_M under the low ground around (its 10th
+    percentile) is the cut's, passed or not; one within the ground's spread is the ground as it was, and so is
+    a low reading farther from every cut (a hollow, the base in a raised layer's shadow)."""
     from perception.heightmap import HeightGrid
     from perception.occlusion import CARRIED, SEEN
     g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
@@ -379,7 +379,7 @@ def test_a_hidden_reference_cell_the_cut_reached_beside_the_bucket_path_is_not_c
     ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
     path = (X > 0.35) & (X < 0.55) & (Y > 0.23) & (Y < 0.31)    # where the bucket's path lies
     reached = (X > 0.35) & (X < 0.55) & (Y > 0.31) & (Y < 0.35)  # ... and the cut beyond it: 50 mm down
-    far = (X > 0.72) & (X < 0.78) & (Y > 0.2) & (Y < 0.26)      # a low reading ...
+    far = (X > 0.65) & (X < 0.71) & (Y > 0.23) & (Y < 0.31)     # a low reading 0.1-0.16 m from the cut ...
     swept = np.where(path, -0.1, np.nan)
     later = HeightGrid(g, np.where(path, -0.1, np.where(reached, ground - 0.05, ground)), np.full(X.shape, 3),
                        np.full(X.shape, 3e-6))
@@ -388,15 +388,14 @@ def test_a_hidden_reference_cell_the_cut_reached_beside_the_bucket_path_is_not_c
     assert reached.sum() == 20 and (labels[reached] == UNKNOWN).all() and not ref.known[reached].any()
     rest = hidden & ~path & ~reached
     assert (labels[rest] == CARRIED).all() and np.allclose(ref.mean[rest], ground[rest])
-    # 15 mm under the ground around is within its spread; a low reading beyond SPILL_REACH_M of the cut is taken
+    # 10 mm under the ground is within its spread; a low reading farther than CUT_BEYOND_PATH_M from a cut is taken
     later.mean[reached] = ground[reached] - 0.01
     occ_stage._complete_reference(ref0, labels0, later, swept, roi)
     assert (labels0[reached] == CARRIED).all()
     ref1, labels1 = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), ref.var.copy()), \
         np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
-    swept_far = np.where((X > 0.35) & (X < 0.4) & (Y > 0.4) & (Y < 0.45), -0.1, np.nan)   # 0.3 m or more away
-    later3 = HeightGrid(g, np.where(far, ground - 0.05, ground), later.count, later.var)
-    occ_stage._complete_reference(ref1, labels1, later3, swept_far, roi)
+    later3 = HeightGrid(g, np.where(path, -0.1, np.where(far, ground - 0.05, ground)), later.count, later.var)
+    occ_stage._complete_reference(ref1, labels1, later3, swept, roi)
     assert (labels1[far] == CARRIED).all() and np.allclose(ref1.mean[far], ground[far] - 0.05)
 
 
@@ -799,6 +798,18 @@ def test_a_patch_with_a_pile_rising_behind_it_does_not_take_the_piles_flank_extr
         assert plane_fill(hg, patch, ~patch, far_from=origin[:2], hides=hides)[patch].all()
         err = hg.mean[patch] - z[patch]      # the ring's plane: the pile's foot in it tilts it by a few mm
         assert abs(err.mean()) < 0.006 and np.abs(err).max() < 0.015, (err.mean(), np.abs(err).max())
+    # a step's shadow with only a row or two of the base known behind it (under a tenth of the ring, whose low
+    # level is then the step's top): the far side is as low as its own cells, and is kept
+    g2 = Grid.covering(0.0, 1.2, 0.0, 1.2, 0.02)
+    X2, Y2 = g2.centres()
+    z2 = np.where(Y2 > 0.7, 0.10, 0.0) + 0.002 * rng.standard_normal(X2.shape)   # the step at y = 0.7
+    shade = (Y2 > 0.6) & (Y2 < 0.7)
+    for rows in (1, 2, 15):
+        known = ~shade & (Y2 > 0.6 - 0.02 * rows)
+        hg = HeightGrid(g2, np.where(known, z2, np.nan), np.where(known, 4, 0), np.full(X2.shape, 1e-6))
+        plane_fill(hg, shade, known, far_from=np.array([0.6, 5.0]),
+                   hides=lambda cells, zz: np.ones(int(cells.sum()), bool))
+        assert abs(np.mean(hg.mean[shade] - z2[shade])) < 0.005, (rows, np.mean(hg.mean[shade] - z2[shade]))
 
 
 def test_a_strip_between_two_raised_layers_takes_the_level_of_the_ground_nearest_it():

@@ -282,6 +282,20 @@ def test_reference_dropouts_away_from_every_cut_take_a_later_views_measurement()
     assert (labels[~drop] == SEEN).all() and np.allclose(ref.mean[~drop], 0.0)
 
 
+
+def _blind_reference(seed: int, x_max: float):
+    """(grid, X, Y, ground (4 mm rough), roi, hidden, labels, reference): a reference on a 1 x 0.6 m grid blind over
+    x 0.3-x_max, y 0.15-0.45 m (the parked machine's shadow), known elsewhere."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import SEEN
+    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
+    X, Y = g.centres()
+    ground = 0.004 * np.random.default_rng(seed).standard_normal(X.shape)
+    hidden = (X > 0.3) & (X < x_max) & (Y > 0.15) & (Y < 0.45)
+    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
+    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    return g, X, Y, ground, np.ones(X.shape, bool), hidden, labels, ref
+
 def test_a_hidden_reference_cell_the_bucket_dug_is_not_completed_from_a_later_views_wall_smear():
     """_complete_reference: a reference cell the parked machine hid, which the bucket dug before a later view saw
     it, is not the ground as it was, even where that view reads it below the bucket's pass (the smear down a
@@ -289,15 +303,8 @@ def test_a_hidden_reference_cell_the_bucket_dug_is_not_completed_from_a_later_vi
     dig). A cell the bucket dug is one whose pass lies below the ground around it; where the bucket passed over
     the ground, the later view still completes it."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import CARRIED, SEEN
-    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
-    X, Y = g.centres()
-    rng = np.random.default_rng(5)
-    ground = 0.004 * rng.standard_normal(X.shape)
-    roi = np.ones(X.shape, bool)
-    hidden = (X > 0.3) & (X < 0.7) & (Y > 0.15) & (Y < 0.45)
-    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
-    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    from perception.occlusion import CARRIED
+    g, X, Y, ground, roi, hidden, labels, ref = _blind_reference(5, 0.7)
     cut = (X > 0.35) & (X < 0.6) & (Y > 0.23) & (Y < 0.37)
     walls = cut & ((Y < 0.25) | (Y > 0.35))                # the cut's side rows: the camera reads the wall's smear
     lifted = (X > 0.6) & (X < 0.66) & (Y > 0.23) & (Y < 0.37)   # the curl's lift: the bucket passed over the ground
@@ -369,14 +376,7 @@ def test_a_hidden_reference_cell_the_cut_reached_beside_the_bucket_path_is_not_c
     a low reading farther from every cut (a hollow, the base in a raised layer's shadow)."""
     from perception.heightmap import HeightGrid
     from perception.occlusion import CARRIED, SEEN
-    g = Grid.covering(0.0, 1.0, 0.0, 0.6, 0.02)
-    X, Y = g.centres()
-    rng = np.random.default_rng(7)
-    ground = 0.004 * rng.standard_normal(X.shape)
-    roi = np.ones(X.shape, bool)
-    hidden = (X > 0.3) & (X < 0.8) & (Y > 0.15) & (Y < 0.45)
-    labels = np.where(hidden, UNKNOWN, SEEN).astype(np.int8)
-    ref = HeightGrid(g, np.where(hidden, np.nan, ground), np.where(hidden, 0, 4), np.full(X.shape, 4e-6))
+    g, X, Y, ground, roi, hidden, labels, ref = _blind_reference(7, 0.8)
     path = (X > 0.35) & (X < 0.55) & (Y > 0.23) & (Y < 0.31)    # where the bucket's path lies
     reached = (X > 0.35) & (X < 0.55) & (Y > 0.31) & (Y < 0.35)  # ... and the cut beyond it: 50 mm down
     far = (X > 0.65) & (X < 0.71) & (Y > 0.23) & (Y < 0.31)     # a low reading 0.1-0.16 m from the cut ...

@@ -1161,7 +1161,7 @@ def _unlike(da: np.ndarray, db: np.ndarray, geometry: dict[float, tuple[float, f
     reach by over PAIR_REACH_M (geometry: a dig's index -> its depth m, reach m, fresh ground), all known: one
     material's index moves by hundreds of N with the depth and the reach (held-out a3: natural ground 2 at 1.43 m
     reach read 1993 N, the mixture at 2.0 m 2166 N, against their table order), so between such digs the
-    indices' order tells nothing of their materials."""
+    indices' order tells little of their materials."""
     if not geometry:
         return False
     for a in da:

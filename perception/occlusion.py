@@ -513,8 +513,8 @@ def plane_fill(hg: HeightGrid, mask: np.ndarray, known: np.ndarray, ring_m: floa
                     far = cells & (dist > np.median(dist[patch]))
                 return far
             fit_far = nearest_surface(behind)
-            far_cells = behind(whole_ring, widths[0], True)
-            if fit_far is not None and far_cells.any() and np.mean(fit_far.at(X[patch], Y[patch])) < min(
+            far_cells = behind(whole_ring, widths[0], True) if fit_far is not None else None
+            if far_cells is not None and far_cells.any() and np.mean(fit_far.at(X[patch], Y[patch])) < min(
                     np.percentile(z[whole_ring], FAR_FLOOR_PCT), np.percentile(z[far_cells], FAR_FLOOR_PCT)) - \
                     ONE_SURFACE_M:
                 # a far side that rises away (a pile's flank behind the patch), extrapolated, dives under all the

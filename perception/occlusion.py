@@ -306,6 +306,36 @@ def before_far_wall(grid: Grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: 
     return out.reshape(cut.shape)
 
 
+RIM_DROP_M = 0.05   # m under the last map: a rim cell behind a far wall reading this low holds the wall's points
+
+
+def behind_far_wall(grid: Grid, passed: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
+    """(ny, nx) bool: the cells outside `passed` ((ny, nx) bool) from which, looking toward the camera (x, y m),
+    a passed cell lies within band_m: the rim behind the wall that faces the camera."""
+    X, Y = grid.centres()
+    xy = np.stack([X.ravel(), Y.ravel()], 1)
+    d = np.asarray(camera_xy, float)[:2] - xy
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    out = np.zeros(passed.size, bool)
+    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
+        j, i, inside = cell_index(grid, xy + s * d)
+        out |= inside & passed[j, i]
+    return out.reshape(passed.shape) & ~passed
+
+
+def rim_readings(seen: HeightGrid, last: np.ndarray, passed: np.ndarray, camera_xy: np.ndarray,
+                 band_m: float = FAR_WALL_BAND_M, drop_m: float = RIM_DROP_M) -> np.ndarray:
+    """(ny, nx) bool: the known cells behind a trench's far wall (behind_far_wall of the cells the bucket
+    passed over, `passed`) measured more than drop_m (m) under the last map (last, (ny, nx) m). No bucket went
+    down there, so the ground did not either; but the wall that faces the camera, seen at an angle, throws its
+    points past its top along their rays (the range noise: it images the wall densely, the rim behind it
+    sparsely), and they read the rim low: 65-120 mm, 2-8 cm behind a wall 0.33 m high (held-out h905, dug three
+    times in place, seen from the side). Such a cell is unknown, so carried, as a wall reading in the cut is."""
+    behind = behind_far_wall(seen.grid, np.asarray(passed, bool), camera_xy, band_m)
+    with np.errstate(invalid="ignore"):
+        return seen.known & behind & (seen.mean < last - drop_m)
+
+
 def without_cells(hg: HeightGrid, cells: np.ndarray) -> HeightGrid:
     """A copy of the grid with `cells` (ny, nx bool) unknown."""
     def blank(a, fill):
@@ -825,7 +855,8 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
     path's first stations get none), else evenly. A seen station's layer is at most the spill spread over the
     cut (its cells read their walls too), every layer at most max_m; when the seen stations' layers together
     hold more than the spill less what was measured, they are scaled down to it. `keep` cells are never raised
-    (the reference did not know them yet: settle_blind_cells redoes them). Returns the (ny, nx) layer added, m
+    (the reference did not know them yet: settle_blind_cells redoes them; a rim's wall reading, rim_readings: the
+    camera saw it and no layer). Returns the (ny, nx) layer added, m
     (0 where none)."""
     from scipy.ndimage import binary_dilation, binary_erosion
     cut = cut_cells(prev, envelope)
@@ -868,7 +899,7 @@ def station_fallback(fused: HeightGrid, labels: np.ndarray, prev: np.ndarray, en
         out[target] *= max(spill_m3 - on_cut - on_ring, 0.0) / given
     spent = 0.0   # m³ of the rest given to the unresolved stations and the carried cells beside the cut
     if unresolved.any() and rest > 0:
-        beside = grown & (labels == CARRIED)
+        beside = grown & (labels == CARRIED) & (True if keep is None else ~keep)
         n_all = unresolved.sum() + edge_unres.sum() + beside.sum()
         ids = np.unique(stations[unresolved & (stations >= 0)])
         w = np.array([max(spilled_at.get(int(b), 0.0), 0.0) for b in ids]) if spilled_at is not None else None

@@ -227,6 +227,7 @@ def occlusion_metrics(state: RunState) -> dict | None:
                max_hole_cells=state.cfg.max_hole_cells, ray_attribution=state.cfg.ray_attribution,
                cut_edge_cells=state.cfg.cut_edge_cells, envelope_at_centre=state.cfg.envelope_at_centre,
                older_trench_check=state.cfg.older_trench_check and state.cfg.wall_check,
+               rim_check=state.cfg.rim_check and state.cfg.wall_check,
                reference_despike=state.cfg.reference_despike, digs=per,
                note=occ.note)
     return out

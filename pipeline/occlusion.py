@@ -29,7 +29,7 @@ from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAN
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, dropouts_beside_shadows,
                                   fill_dropouts, fuse, isolated_spikes, layer_cap_m, path_stations, plane_fill,
-                                  settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, terrain_hider,
+                                  rim_readings, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, terrain_hider,
                                   station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
 from perception.volume import mean_variance
@@ -273,18 +273,21 @@ def occlusion(state: RunState) -> Occlusion:
         return out
 
     def seen_grid(raw: HeightGrid, cam: CameraModel, guess: np.ndarray, block: list, cut=None,
-                  lowest_pass_top=None, wall_top=None, attributed=None, dig: bool = False):
+                  lowest_pass_top=None, wall_top=None, attributed=None, dig: bool = False, rim_of=None):
         """(the capture's grid (raw: seen_heights), dropouts filled; its raw grid as checked, wall readings
         out; why each unseen cell is unseen). lowest_pass_top: (ny, nx) m, the top of the bucket's lowest pass
         over each cell it cut whole (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds
         a wall's points, not its ground (perception.occlusion.wall_readings); it is unknown, and not
         interpolated. attributed: the capture's points in the columns raw counted them in, for the cells beside
-        the cut (beside_cut_heights)."""
+        the cut (beside_cut_heights). rim_of: (the cells any bucket passed over, the last map m), for the rim
+        behind a far wall that reads its points (cfg.rim_check: perception.occlusion.rim_readings): unknown too."""
         wall = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
             if cfg.cut_edge_cells and attributed is not None:
                 raw = beside_cut_heights(raw, attributed, np.isfinite(lowest_pass_top))
             wall = roi & wall_readings(raw, lowest_pass_top, wall_top)
+            if rim_of is not None and cfg.rim_check:
+                wall |= roi & rim_readings(raw, rim_of[1], rim_of[0], cam.origin[:2])
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
@@ -399,15 +402,19 @@ def occlusion(state: RunState) -> Occlusion:
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
             wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut, ring)
         seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
-                                 attributed_of[cap.index], dig=True)
+                                 attributed_of[cap.index], dig=True, rim_of=(np.isfinite(swept), prev))
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
         layer = np.zeros(roi.shape)   # m added over the fused map: the soil that fell back, the carried cells' share
         if spilling:
             if spill > 0 and cfg.fallback_mode == "station":
+                # a rim cell behind the far wall that read the wall's points (rim_readings) carries the last map:
+                # no share of the spill (its true rise on the held-out layouts of the check: 0-4 mm; with the share
+                # of the carried cells beside a cut, 55-60 mm)
+                rim = (why == WALL_READING) & ~np.isfinite(swept)
                 layer = station_fallback(fused, labels, before, pending, stations, spill, ring, max_m=layer_cap,
-                                         keep=~np.isfinite(prev),
+                                         keep=~np.isfinite(prev) | rim,
                                          spilled_at=spilled_at if cfg.spill_by_fill else None)
             elif spill > 0:
                 layer = add_fallback(fused, labels, prev, pending, ring,

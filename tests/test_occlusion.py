@@ -233,6 +233,39 @@ def test_the_floor_before_a_far_wall_is_checked_against_the_spill_the_dig_could_
     assert not wall_readings(seen, top).any()
 
 
+def test_a_rim_behind_the_far_wall_reading_under_the_last_map_is_a_wall_reading():
+    """A trench seen from the side at x=5 m: its far wall (x=0.8) faces the camera and throws its points past its
+    top, onto the rim behind it (x<0.8), which then reads low. A cell there that no bucket passed over and that
+    reads more than RIM_DROP_M under the last map is a wall reading; the same drop on the near rim (the camera's
+    side, x>1.2, where the wall faces away), a smaller one (noise), a cell farther behind than the band, or a
+    passed cell (the bucket went down there) is not."""
+    from perception.heightmap import HeightGrid
+    from perception.occlusion import FAR_WALL_BAND_M, RIM_DROP_M, behind_far_wall, rim_readings
+    g = Grid(0.01, 0.01, 0.02, 100, 50)
+    X, Y = g.centres()
+    passed = (X > 0.8) & (X < 1.2) & (Y > 0.3) & (Y < 0.7)
+    cam = np.array([5.0, 0.5])
+    behind = behind_far_wall(g, passed, cam, FAR_WALL_BAND_M)
+    rows = (Y > 0.32) & (Y < 0.68)
+    assert behind[rows & (X > 0.8 - FAR_WALL_BAND_M + 0.01) & (X < 0.8)].all()
+    assert not behind[(X < 0.8 - FAR_WALL_BAND_M - 0.01) | (X > 0.8)].any()
+    last = np.zeros(X.shape)
+    drop = np.where(passed, -0.3, 0.0)
+    far_rim = rows & (X > 0.74) & (X < 0.8)
+    near_rim = rows & (X > 1.2) & (X < 1.26)
+    drop[far_rim | near_rim] = -(RIM_DROP_M + 0.03)
+    drop[rows & (X > 0.7) & (X < 0.74)] = -(RIM_DROP_M - 0.02)   # within the band, but noise
+    drop[rows & (X > 0.6) & (X < 0.66)] = -(RIM_DROP_M + 0.03)   # beyond the band
+    seen = HeightGrid(g, last + drop, np.full(X.shape, 4), np.full(X.shape, 1e-6))
+    rim = rim_readings(seen, last, passed, cam)
+    assert (rim == far_rim).all()
+    # a cell unknown now, or unknown to the last map, is no reading
+    seen.mean[far_rim & (Y < 0.4)] = np.nan
+    seen.count[far_rim & (Y < 0.4)] = 0
+    last2 = np.where(far_rim & (Y > 0.6), np.nan, last)
+    assert (rim_readings(seen, last2, passed, cam) == (far_rim & (Y >= 0.4) & (Y <= 0.6))).all()
+
+
 def test_beyond_the_reach_of_a_digs_spill_an_older_trench_rises_by_the_noise_only():
     """The second trench's spill falls beside it: the first trench, 0.3 m off, may read at most WALL_MARGIN_M over
     what the last map had (its far wall's top, 8 cm over the floor, is a wall's reading); the second's own cut and

@@ -306,34 +306,45 @@ def before_far_wall(grid: Grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: 
     return out.reshape(cut.shape)
 
 
-RIM_DROP_M = 0.05   # m under the last map: a rim cell behind a far wall reading this low holds the wall's points
+RIM_DROP_M = 0.05   # m under the last measurement: a rim cell behind a far wall reading this low holds the wall's points
+RIM_MAX_SHARE = 0.8  # ... but a drop of this share of the wall in front or more is the cut itself, reaching past
+# the bucket's path as the kinematics place it (its floor: ~100 %); the wall's points read most rims 20-45 % of the
+# wall low, some to 80 % (0.6 gave back a third of the gain on occlusion_sideview.yaml)
 
 
-def behind_far_wall(grid: Grid, passed: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
-    """(ny, nx) bool: the cells outside `passed` ((ny, nx) bool) from which, looking toward the camera (x, y m),
-    a passed cell lies within band_m: the rim behind the wall that faces the camera."""
+def far_wall_floor(grid: Grid, floor: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
+    """(ny, nx) m: for each cell the bucket never passed over (floor NaN), the floor (floor, (ny, nx) m: its
+    lowest pass, NaN where none) of the nearest passed cell within band_m toward the camera (x, y m): the foot of
+    the wall that faces the camera, seen from the rim behind it; NaN elsewhere."""
     X, Y = grid.centres()
     xy = np.stack([X.ravel(), Y.ravel()], 1)
     d = np.asarray(camera_xy, float)[:2] - xy
     d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
-    out = np.zeros(passed.size, bool)
+    f = np.asarray(floor, float)
+    out = np.full(f.size, np.nan)
     for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
         j, i, inside = cell_index(grid, xy + s * d)
-        out |= inside & passed[j, i]
-    return out.reshape(passed.shape) & ~passed
+        hit = inside & np.isnan(out) & np.isfinite(f[j, i])
+        out[hit] = f[j, i][hit]
+    out[np.isfinite(f.ravel())] = np.nan
+    return out.reshape(f.shape)
 
 
-def rim_readings(seen: HeightGrid, last: np.ndarray, passed: np.ndarray, camera_xy: np.ndarray,
-                 band_m: float = FAR_WALL_BAND_M, drop_m: float = RIM_DROP_M) -> np.ndarray:
-    """(ny, nx) bool: the known cells behind a trench's far wall (behind_far_wall of the cells the bucket
-    passed over, `passed`) measured more than drop_m (m) under the last map (last, (ny, nx) m). No bucket went
-    down there, so the ground did not either; but the wall that faces the camera, seen at an angle, throws its
-    points past its top along their rays (the range noise: it images the wall densely, the rim behind it
-    sparsely), and they read the rim low: 65-120 mm, 2-8 cm behind a wall 0.33 m high (held-out h905, dug three
-    times in place, seen from the side). Such a cell is unknown, so carried, as a wall reading in the cut is."""
-    behind = behind_far_wall(seen.grid, np.asarray(passed, bool), camera_xy, band_m)
+def rim_readings(seen: HeightGrid, last: np.ndarray, floor: np.ndarray, camera_xy: np.ndarray,
+                 band_m: float = FAR_WALL_BAND_M, drop_m: float = RIM_DROP_M,
+                 max_share: float = RIM_MAX_SHARE) -> np.ndarray:
+    """(ny, nx) bool: the known cells behind a trench's far wall (far_wall_floor of the bucket's lowest pass so
+    far, `floor`, (ny, nx) m, NaN where it never passed) measured more than drop_m (m) under their last
+    measurement (last, (ny, nx) m), by less than max_share of the wall in front (last - its floor). No bucket
+    went down there, so the ground did not either (assumed: a rim that truly slumps into the trench by as much
+    is taken for the wall's points, and kept); but the wall that faces the camera, seen at an angle, throws
+    its points past its top along their rays (the range noise: it images the wall densely, the rim behind it
+    sparsely), and they read the rim low: 65-135 mm, 2-8 cm behind a wall 0.3 m high (held-out side views of
+    trenches dug three times in place). Such a cell is unknown, so carried, as a wall reading in the cut is."""
+    front = far_wall_floor(seen.grid, floor, camera_xy, band_m)
     with np.errstate(invalid="ignore"):
-        return seen.known & behind & (seen.mean < last - drop_m)
+        drop = last - seen.mean
+        return seen.known & np.isfinite(front) & (drop > drop_m) & (drop < max_share * (last - front))
 
 
 def without_cells(hg: HeightGrid, cells: np.ndarray) -> HeightGrid:

@@ -279,15 +279,18 @@ def occlusion(state: RunState) -> Occlusion:
         over each cell it cut whole (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds
         a wall's points, not its ground (perception.occlusion.wall_readings); it is unknown, and not
         interpolated. attributed: the capture's points in the columns raw counted them in, for the cells beside
-        the cut (beside_cut_heights). rim_of: (the cells any bucket passed over, the last map m), for the rim
-        behind a far wall that reads its points (cfg.rim_check: perception.occlusion.rim_readings): unknown too."""
+        the cut (beside_cut_heights). rim_of: (the bucket's lowest pass so far m, NaN where none; each cell's
+        last measurement m), for the rim behind a far wall that reads its points (cfg.rim_check:
+        perception.occlusion.rim_readings): unknown too, and returned as the fourth value."""
         wall = np.zeros(roi.shape, bool)
+        rim = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
             if cfg.cut_edge_cells and attributed is not None:
                 raw = beside_cut_heights(raw, attributed, np.isfinite(lowest_pass_top))
             wall = roi & wall_readings(raw, lowest_pass_top, wall_top)
             if rim_of is not None and cfg.rim_check:
-                wall |= roi & rim_readings(raw, rim_of[1], rim_of[0], cam.origin[:2])
+                rim = roi & rim_readings(raw, rim_of[1], rim_of[0], cam.origin[:2])
+                wall |= rim
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
@@ -300,7 +303,7 @@ def occlusion(state: RunState) -> Occlusion:
             # shadow's patch grown by them took another plane (occlusion_opposite -3.8 L)
             beside = dropouts_beside_shadows(why)
             cut = beside if cut is None else cut | beside
-        return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why
+        return (fill_dropouts(raw, why, cfg.max_hole_cells, cut) if cfg.fill_holes else raw), raw, why, rim
 
     ref_points, cam_ref = state.reference_points(), _moved(cam0, state.reference_to_world())
     ref_block = blockers(ref_points, caps.reference.t)  # built once: the ceilings reuse it
@@ -308,7 +311,7 @@ def occlusion(state: RunState) -> Occlusion:
     spikes = isolated_spikes(raw_ref) if cfg.reference_despike else np.zeros(roi.shape, bool)
     if spikes.any():
         raw_ref = without_cells(raw_ref, spikes)
-    ref, raw_ref, ref_why = seen_grid(raw_ref, cam_ref, np.full(roi.shape, np.nan), ref_block)
+    ref, raw_ref, ref_why, _ = seen_grid(raw_ref, cam_ref, np.full(roi.shape, np.nan), ref_block)
     prev, prev_var = ref.mean.copy(), mean_variance(ref)
     ref_labels = _labels_of(ref, roi)
 
@@ -355,6 +358,7 @@ def occlusion(state: RunState) -> Occlusion:
     carried_layers: dict[int, np.ndarray] = {}
     digs: dict[int, OcclusionDig] = {}
     ring = max(int(round(cfg.fallback_radius_m / grid.cell)), 1)  # cells: where a dig's spill lands beside its cut
+    last_seen = ref.mean.copy()   # m: each cell as a capture last measured it (the reference: as completed)
     for cap in dig_caps:
         env, tip, sigma, env_hi = swept_envs[cap.index]
         if env is not None:
@@ -401,8 +405,8 @@ def occlusion(state: RunState) -> Occlusion:
             # the cells beyond the reach of this dig's spill (it falls beside its own cut: at least the ring of
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
             wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut, ring)
-        seen, _, why = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top, wall_top,
-                                 attributed_of[cap.index], dig=True, rim_of=(np.isfinite(swept), prev))
+        seen, _, why, rim = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top,
+                                      wall_top, attributed_of[cap.index], dig=True, rim_of=(swept, last_seen))
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -412,7 +416,6 @@ def occlusion(state: RunState) -> Occlusion:
                 # a rim cell behind the far wall that read the wall's points (rim_readings) carries the last map:
                 # no share of the spill (its true rise on the held-out layouts of the check: 0-4 mm; with the share
                 # of the carried cells beside a cut, 55-60 mm)
-                rim = (why == WALL_READING) & ~np.isfinite(swept)
                 layer = station_fallback(fused, labels, before, pending, stations, spill, ring, max_m=layer_cap,
                                          keep=~np.isfinite(prev) | rim,
                                          spilled_at=spilled_at if cfg.spill_by_fill else None)
@@ -436,6 +439,10 @@ def occlusion(state: RunState) -> Occlusion:
         digs[cap.index] = OcclusionDig(cap.index, fused, labels, why, env, tip, sigma, note, swell, swell_from)
         swept_by[cap.index] = swept.copy()
         prev, prev_var = fused.mean.copy(), mean_variance(fused)
+        # what the cameras last measured of each cell (the rim check compares with it, not with a layer the map
+        # gave a hidden cell, nor with its own carried value)
+        fresh = np.isin(labels, (SEEN, FILLED))
+        last_seen[fresh] = fused.mean[fresh]
         pending, pending_digs = None, []
     if cfg.reference_plane and sweep is not None:
         _carry_reference(ref, roi, digs, swept_by)

@@ -233,37 +233,44 @@ def test_the_floor_before_a_far_wall_is_checked_against_the_spill_the_dig_could_
     assert not wall_readings(seen, top).any()
 
 
-def test_a_rim_behind_the_far_wall_reading_under_the_last_map_is_a_wall_reading():
-    """A trench seen from the side at x=5 m: its far wall (x=0.8) faces the camera and throws its points past its
-    top, onto the rim behind it (x<0.8), which then reads low. A cell there that no bucket passed over and that
-    reads more than RIM_DROP_M under the last map is a wall reading; the same drop on the near rim (the camera's
-    side, x>1.2, where the wall faces away), a smaller one (noise), a cell farther behind than the band, or a
-    passed cell (the bucket went down there) is not."""
+def test_a_rim_behind_the_far_wall_reading_under_its_last_measurement_is_a_wall_reading():
+    """A trench 0.3 m deep seen from the side at x=5 m: its far wall (x=0.8) faces the camera and throws its
+    points past its top, onto the rim behind it (x<0.8), which then reads low. A cell there that no bucket passed
+    over and that reads more than RIM_DROP_M under its last measurement, by less than RIM_MAX_SHARE of the wall
+    in front, is a wall reading; the same drop on the near rim (the camera's side, x>1.2, where the wall faces
+    away), a smaller one (noise), one nearly as deep as the wall (the cut itself, past the bucket's path as the
+    kinematics place it), a cell farther behind than the band, or a passed cell is not."""
     from perception.heightmap import HeightGrid
-    from perception.occlusion import FAR_WALL_BAND_M, RIM_DROP_M, behind_far_wall, rim_readings
+    from perception.occlusion import FAR_WALL_BAND_M, RIM_DROP_M, RIM_MAX_SHARE, far_wall_floor, rim_readings
     g = Grid(0.01, 0.01, 0.02, 100, 50)
     X, Y = g.centres()
     passed = (X > 0.8) & (X < 1.2) & (Y > 0.3) & (Y < 0.7)
+    floor = np.where(passed, -0.3 + 0.1 * (X - 0.8), np.nan)   # the lowest pass, rising towards the camera
     cam = np.array([5.0, 0.5])
-    behind = behind_far_wall(g, passed, cam, FAR_WALL_BAND_M)
+    front = far_wall_floor(g, floor, cam, FAR_WALL_BAND_M)
     rows = (Y > 0.32) & (Y < 0.68)
-    assert behind[rows & (X > 0.8 - FAR_WALL_BAND_M + 0.01) & (X < 0.8)].all()
-    assert not behind[(X < 0.8 - FAR_WALL_BAND_M - 0.01) | (X > 0.8)].any()
+    behind = rows & (X > 0.8 - FAR_WALL_BAND_M + 0.01) & (X < 0.8)
+    assert np.isfinite(front[behind]).all()
+    assert np.allclose(front[behind], -0.3 + 0.1 * 0.01)      # the foot of the wall: the nearest passed cell
+    assert not np.isfinite(front[(X < 0.8 - FAR_WALL_BAND_M - 0.01) | (X > 0.8)]).any()
     last = np.zeros(X.shape)
     drop = np.where(passed, -0.3, 0.0)
-    far_rim = rows & (X > 0.74) & (X < 0.8)
-    near_rim = rows & (X > 1.2) & (X < 1.26)
+    far_rim = rows & (X > 0.76) & (X < 0.8)
+    near_rim = rows & (X > 1.2) & (X < 1.24)
     drop[far_rim | near_rim] = -(RIM_DROP_M + 0.03)
-    drop[rows & (X > 0.7) & (X < 0.74)] = -(RIM_DROP_M - 0.02)   # within the band, but noise
-    drop[rows & (X > 0.6) & (X < 0.66)] = -(RIM_DROP_M + 0.03)   # beyond the band
+    drop[rows & (X > 0.72) & (X < 0.76)] = -(RIM_DROP_M - 0.02)                # within the band, but noise
+    drop[rows & (X > 0.7) & (X < 0.72)] = -(RIM_MAX_SHARE * 0.3 + 0.02)        # the cut itself
+    drop[rows & (X > 0.6) & (X < 0.66)] = -(RIM_DROP_M + 0.03)                 # beyond the band
     seen = HeightGrid(g, last + drop, np.full(X.shape, 4), np.full(X.shape, 1e-6))
-    rim = rim_readings(seen, last, passed, cam)
+    rim = rim_readings(seen, last, floor, cam)
     assert (rim == far_rim).all()
-    # a cell unknown now, or unknown to the last map, is no reading
+    # a cell unknown now, or never measured, is no reading
     seen.mean[far_rim & (Y < 0.4)] = np.nan
     seen.count[far_rim & (Y < 0.4)] = 0
     last2 = np.where(far_rim & (Y > 0.6), np.nan, last)
-    assert (rim_readings(seen, last2, passed, cam) == (far_rim & (Y >= 0.4) & (Y <= 0.6))).all()
+    assert (rim_readings(seen, last2, floor, cam) == (far_rim & (Y >= 0.4) & (Y <= 0.6))).all()
+    # nothing passed: no rim
+    assert not rim_readings(seen, last, np.full(X.shape, np.nan), cam).any()
 
 
 def test_beyond_the_reach_of_a_digs_spill_an_older_trench_rises_by_the_noise_only():
@@ -1565,10 +1572,13 @@ def test_the_cells_at_the_cuts_edge_read_nearer_their_centres_than_their_points_
     from scipy.ndimage import distance_transform_edt
 
     from perception.occlusion import SEEN
-    st, m, d = occlusion_run
+    st0, m, d = occlusion_run
     assert m["occlusion"]["cut_edge_cells"] is True
-    off = run_pipeline(d / "run" / "recording.mcap", d / "run" / "truth.json", replace(st.cfg, cut_edge_cells=False),
-                       stages=[s for s in STAGES if s.kind != "output"])
+    # without the rim check on both sides: it takes the rim cells that read a far wall's points out of the seen
+    # ones, either way
+    rec, truth, stages = d / "run" / "recording.mcap", d / "run" / "truth.json", [s for s in STAGES if s.kind != "output"]
+    st = run_pipeline(rec, truth, replace(st0.cfg, rim_check=False), stages=stages)
+    off = run_pipeline(rec, truth, replace(st0.cfg, cut_edge_cells=False, rim_check=False), stages=stages)
     H = occ_stage.true_heights(st)
     gains = []
     for i in st.occlusion.digs:

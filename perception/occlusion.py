@@ -295,15 +295,21 @@ def beyond_spill_layers(layer: np.ndarray | float, cut: np.ndarray, reach_cells:
 def before_far_wall(grid: Grid, cut: np.ndarray, camera_xy: np.ndarray, band_m: float) -> np.ndarray:
     """(ny, nx) bool: the cells from which, looking away from the camera (x, y m), the `cut` (ny, nx bool) ends
     within band_m: the floor in front of the wall that faces the camera, where its points fall."""
-    X, Y = grid.centres()
-    xy = np.stack([X.ravel(), Y.ravel()], 1)
-    d = xy - np.asarray(camera_xy, float)[:2]
-    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
     out = np.zeros(cut.size, bool)
-    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
-        j, i, inside = cell_index(grid, xy + s * d)
+    for j, i, inside in _steps_along_view(grid, camera_xy, band_m, away=True):
         out |= inside & ~cut[j, i]
     return out.reshape(cut.shape)
+
+
+def _steps_along_view(grid: Grid, camera_xy: np.ndarray, band_m: float, away: bool):
+    """For each step of one cell out to band_m (m) from every cell centre, away from the camera (x, y m) or
+    toward it: (j, i, inside), the cells reached (perception.heightmap.cell_index, flattened grid order)."""
+    X, Y = grid.centres()
+    xy = np.stack([X.ravel(), Y.ravel()], 1)
+    d = (xy - np.asarray(camera_xy, float)[:2]) * (1.0 if away else -1.0)
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
+        yield cell_index(grid, xy + s * d)
 
 
 RIM_DROP_M = 0.05   # m under the last measurement: a rim cell behind a far wall reading this low holds the wall's points
@@ -316,14 +322,9 @@ def far_wall_floor(grid: Grid, floor: np.ndarray, camera_xy: np.ndarray, band_m:
     """(ny, nx) m: for each cell the bucket never passed over (floor NaN), the floor (floor, (ny, nx) m: its
     lowest pass, NaN where none) of the nearest passed cell within band_m toward the camera (x, y m): the foot of
     the wall that faces the camera, seen from the rim behind it; NaN elsewhere."""
-    X, Y = grid.centres()
-    xy = np.stack([X.ravel(), Y.ravel()], 1)
-    d = np.asarray(camera_xy, float)[:2] - xy
-    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
     f = np.asarray(floor, float)
     out = np.full(f.size, np.nan)
-    for s in np.arange(grid.cell, band_m + 1e-9, grid.cell):
-        j, i, inside = cell_index(grid, xy + s * d)
+    for j, i, inside in _steps_along_view(grid, camera_xy, band_m, away=False):
         hit = inside & np.isnan(out) & np.isfinite(f[j, i])
         out[hit] = f[j, i][hit]
     out[np.isfinite(f.ravel())] = np.nan

@@ -29,8 +29,8 @@ from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAN
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, dropouts_beside_shadows,
                                   fill_dropouts, fuse, isolated_spikes, layer_cap_m, path_stations, plane_fill,
-                                  rim_readings, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback, terrain_hider,
-                                  station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
+                                  rim_readings, settle_blind_cells, shadow_ceiling, smooth_joints, station_fallback,
+                                  terrain_hider, station_spills, swept_envelope, swept_loose_m3, tip_height_sigma, wall_layer_m,
                                   wall_readings, without_cells)
 from perception.volume import mean_variance
 from pipeline.reading import machine_of

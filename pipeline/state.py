@@ -106,8 +106,9 @@ class MonitorConfig:
     # dig's own cut)
     older_trench_check: bool = True
     # with wall_check, a cell no bucket passed over, behind a trench's far wall as the camera sees it (within
-    # FAR_WALL_BAND_M), measured more than RIM_DROP_M under the last map, holds the wall's points thrown past its
-    # top by the range noise: unknown, so carried (perception.occlusion.rim_readings)
+    # FAR_WALL_BAND_M), measured more than RIM_DROP_M under its last measurement but by less than RIM_MAX_SHARE of
+    # the wall in front, holds the wall's points thrown past its top by the range noise: unknown, so carried,
+    # with no share of the spill (perception.occlusion.rim_readings)
     rim_check: bool = True
     # a cell is the ground at its centre: one the bucket cut in part is checked against the pass over its centre,
     # and one beside the cut reads the half of its square away from it (perception.occlusion.beside_cut_heights);

@@ -26,8 +26,9 @@ from perception.kinematics import Linkage
 SEEN, FILLED, REBUILT, CARRIED, UNKNOWN, PLANE = 0, 1, 2, 3, 4, 5
 LABELS = {SEEN: "seen", FILLED: "filled", REBUILT: "rebuilt", CARRIED: "carried", UNKNOWN: "unknown",
           PLANE: "ground plane"}
-# why an unseen cell is unseen (WALL_READING: its points were a trench wall's, see wall_readings)
-DROPOUT, SHADOW, OUT_OF_VIEW, WALL_READING = 1, 2, 3, 4
+# why an unseen cell is unseen (WALL_READING: its points were a trench wall's, see wall_readings; RIM_READING:
+# a rim behind the far wall that read the wall's points, see rim_readings)
+DROPOUT, SHADOW, OUT_OF_VIEW, WALL_READING, RIM_READING = 1, 2, 3, 4, 5
 SMOOTH_SAMPLES = 5       # joint-state samples averaged (centred) before the kinematics: 50 ms at 100 Hz
 
 

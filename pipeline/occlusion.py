@@ -25,6 +25,7 @@ from perception.kinematics import Linkage
 from perception.machine import Machine
 from perception.machine_model import MachineModel, PosedMesh, on_machine
 from perception.occlusion import (CARRIED, DROPOUT, FALLBACK_MAX_M, FAR_WALL_BAND_M, FILLED, OUT_OF_VIEW, PLANE,
+                                  RIM_READING,
                                   REBUILT, SEEN, SHADOW, UNKNOWN, WALL_READING, CameraModel, add_fallback,
                                   before_far_wall, beside_cut_heights, beyond_spill_layers, centre_pass_top,
                                   classify_unseen, coarse_surface, cut_cells, dropouts_beside_shadows,
@@ -279,9 +280,9 @@ def occlusion(state: RunState) -> Occlusion:
         over each cell it cut whole (cfg.cut_edge_cells: or over its centre): a cell measured far above it holds
         a wall's points, not its ground (perception.occlusion.wall_readings); it is unknown, and not
         interpolated. attributed: the capture's points in the columns raw counted them in, for the cells beside
-        the cut (beside_cut_heights). rim_of: (the bucket's lowest pass so far m, NaN where none; each cell's
-        last measurement m), for the rim behind a far wall that reads its points (cfg.rim_check:
-        perception.occlusion.rim_readings): unknown too, and returned as the fourth value."""
+        the cut (beside_cut_heights). rim_of: (each cell's last measurement m; the bucket's lowest pass so far m,
+        NaN where none), in perception.occlusion.rim_readings' order, for the rim behind a far wall that reads its
+        points (cfg.rim_check): unknown too (RIM_READING), and returned as the fourth value."""
         wall = np.zeros(roi.shape, bool)
         rim = np.zeros(roi.shape, bool)
         if lowest_pass_top is not None and cfg.wall_check:
@@ -289,13 +290,14 @@ def occlusion(state: RunState) -> Occlusion:
                 raw = beside_cut_heights(raw, attributed, np.isfinite(lowest_pass_top))
             wall = roi & wall_readings(raw, lowest_pass_top, wall_top)
             if rim_of is not None and cfg.rim_check:
-                rim = roi & rim_readings(raw, rim_of[1], rim_of[0], cam.origin[:2])
+                rim = roi & rim_readings(raw, *rim_of, cam.origin[:2])
                 wall |= rim
             if wall.any():
                 raw = without_cells(raw, wall)
                 cut = wall if cut is None else cut | wall
         why = classify_unseen(raw, roi, cam, guess, block, BLOCKER_TOL_M)
         why[wall] = WALL_READING
+        why[rim] = RIM_READING
         if dig:
             # a dig's capture does not interpolate a dropout hole that touches a shadow (fuse carries the last map's
             # height there where it knows one, or rebuilds it from the bucket's path): from a step's top into its
@@ -406,7 +408,7 @@ def occlusion(state: RunState) -> Occlusion:
             # cells round it, as the fallen-back layer's) rise by no more than the noise over the last map
             wall_top = beyond_spill_layers(FALLBACK_MAX_M if wall_top is None else wall_top, cut, ring)
         seen, _, why, rim = seen_grid(raw_of[cap.index], cam, guess, blockers(pts, cap.t), no_fill, top,
-                                      wall_top, attributed_of[cap.index], dig=True, rim_of=(swept, last_seen))
+                                      wall_top, attributed_of[cap.index], dig=True, rim_of=(last_seen, swept))
         fused, labels = fuse(seen, prev, pending, roi, (sigma or 0.0) ** 2, prev_var)
         blind[cap.index] = ((labels == REBUILT) & ~np.isfinite(prev), labels == CARRIED,
                             None if pending is None else pending.copy())
@@ -741,7 +743,8 @@ def _ground_around(ref: HeightGrid, cells: np.ndarray, pct=GROUND_AROUND_PCT) ->
 def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:
     """Cells of the ROI: occluded (unseen and not an interpolated dropout), of those rebuilt from the bucket's
     path, carried from the previous map, and unresolved (still unknown); and why the unseen ones were unseen
-    (a wall reading: measured, but its points were a trench wall's)."""
+    (a wall reading: measured, but its points were a trench wall's; a rim reading: a rim behind the far wall
+    measured with the wall's points)."""
     occluded = roi & np.isin(od.labels, (REBUILT, CARRIED, UNKNOWN))
     return {"occluded_cells": int(occluded.sum()), "filled_cells": int((occluded & (od.labels == REBUILT)).sum()),
             "carried_cells": int((occluded & (od.labels == CARRIED)).sum()),
@@ -749,7 +752,8 @@ def counts(od: OcclusionDig, roi: np.ndarray) -> dict[str, int]:
             "shadow_cells": int((roi & (od.why == SHADOW)).sum()),
             "out_of_view_cells": int((roi & (od.why == OUT_OF_VIEW)).sum()),
             "dropout_cells": int((roi & (od.why == DROPOUT)).sum()),
-            "wall_reading_cells": int((roi & (od.why == WALL_READING)).sum())}
+            "wall_reading_cells": int((roi & (od.why == WALL_READING)).sum()),
+            "rim_reading_cells": int((roi & (od.why == RIM_READING)).sum())}
 
 
 def true_heights(state: RunState):

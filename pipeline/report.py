@@ -262,18 +262,19 @@ def occlusion_rows(state: RunState) -> list[str]:
              "from the rays: out of view, in a shadow (terrain or machine), or a stereo dropout; only dropouts of "
              f"at most {state.cfg.max_hole_cells} cells are interpolated. A cell the bucket cut whole that reads "
              f"over {FALLBACK_MAX_M} m above its lowest pass (more where a deep dig's spill must fit on its cut) "
-             "holds a trench wall's points (wall readings): it is unknown. Cells the bucket passed are rebuilt from "
+             "holds a trench wall's points (wall readings): it is unknown, as is a rim behind the far wall read well "
+             "under its last measurement (rim readings; no bucket went down there). Cells the bucket passed are rebuilt from "
              "its swept envelope (LVDT strokes + swing → kinematics → CAD mesh).", "",
              "| dig | seen | carried | rebuilt | unknown | occluded cells | rebuilt cells | unresolved | "
-             "wall readings | spill's swell | rebuilt − true (m³) | occluded dug cells left empty |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "wall readings | rim readings | spill's swell | rebuilt − true (m³) | occluded dug cells left empty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     truth = state.occlusion_truth or {}
     for i, od in sorted(occ.digs.items()):
         sp, c, t = od.split(roi), counts(od, roi), truth.get(i, {})
         dev = t.get("volume_deviation_m3")
         lines.append(f"| {i} | {sp['seen']:.3f} | {sp['carried']:.3f} | {sp['rebuilt']:.3f} | {sp['unknown']:.3f} | "
                      f"{c['occluded_cells']} | {c['filled_cells']} | {c['unresolved_cells']} | "
-                     f"{c['wall_reading_cells']} | {_swell_cell(od)} | {'—' if dev is None else f'{-dev:+.4f}'} | "
+                     f"{c['wall_reading_cells']} | {c['rim_reading_cells']} | {_swell_cell(od)} | {'—' if dev is None else f'{-dev:+.4f}'} | "
                      f"{t.get('occluded_dug_cells_empty', '—')} |")
     removed = ", ".join(f"{k} {v}" for k, v in occ.removed_points.items())
     lines += ["", f"Self-filter: points removed as the machine's: {removed}." if removed else "", ""]

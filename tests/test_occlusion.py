@@ -1302,6 +1302,7 @@ def test_extwin_monitor_without_truth_fuses_the_same_maps(occlusion_run, capsys)
     for i, dm in field["digs"].items():
         r = rows[str(i)]
         assert int(r[cols.index("wall readings")]) == dm["wall_reading_cells"]
+        assert int(r[cols.index("rim readings")]) == dm["rim_reading_cells"]
         assert r[cols.index("spill's swell")].startswith(f"{dm['swell']:.2f} ("), (r, dm["swell_source"])
 
 

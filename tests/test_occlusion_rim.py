@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from perception.contract import GROUND_VOLUME
-from perception.occlusion import CARRIED, WALL_READING
+from perception.occlusion import CARRIED, RIM_READING, WALL_READING
 from pipeline.metrics import metrics_dict
 from pipeline.monitor import run_pipeline
 from pipeline.occlusion import true_heights
@@ -46,8 +46,12 @@ def test_the_rim_behind_the_far_wall_keeps_the_last_map_and_the_digs_read_nearer
         od, od_off = on.occlusion.digs[i], off.occlusion.digs[i]
         if od.envelope is not None:
             swept = np.fmin(swept, od.envelope)
-        rim = roi & (od.why == WALL_READING) & ~np.isfinite(swept)
+        rim = roi & (od.why == RIM_READING)
+        assert not (rim & np.isfinite(swept)).any(), i               # no bucket passed over a rim reading
+        assert not (roi & (od_off.why == RIM_READING)).any(), i
         assert not (roi & (od_off.why == WALL_READING) & ~np.isfinite(swept)).any(), i   # the cut's own only
+        per = metrics_dict(on)["occlusion"]["digs"]
+        assert per.get(i, per.get(str(i)))["rim_reading_cells"] == int(rim.sum()), i
         if i == max(on.occlusion.digs):
             assert rim.sum() >= 20, rim.sum()
             assert np.mean((od_off.fused.mean - H[i + 1])[rim]) < -0.06

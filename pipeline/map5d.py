@@ -29,7 +29,7 @@ import numpy as np
 from models import MATERIALS_YAML
 from perception import force_index as fi
 from perception import map5d as m5
-from perception.contract import (CHAMBERS, CYLINDERS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
+from perception.contract import (CHAMBERS, CYLINDERS, DIG_EVENTS, FORCE_INDEX_CYLINDER, LIDAR_FRAME,
                                  LIDAR_INTENSITY_REF, LIDAR_POINTS, TF_STATIC, WORLD)
 from perception.export5d import grid_to_points, write_las, write_ply
 from perception.kinematics import Linkage
@@ -59,7 +59,12 @@ def _scans(state: RunState):
     """(extrinsic, [(t, xyz lidar frame, intensity)]) of the recording's LiDAR; no scans: (None, [])."""
     path = state.recording
     extr, scans = None, []
-    for m in iter_messages(path, {TF_STATIC, LIDAR_POINTS}):
+    marked: dict[float, int] = {}   # a marker's stamp -> the file position of the last marker with it
+    written: list[int] = []         # each scan's file position
+    for seq, m in enumerate(iter_messages(path, {TF_STATIC, LIDAR_POINTS, DIG_EVENTS}, frozenset({DIG_EVENTS}))):
+        if m.topic == DIG_EVENTS:
+            marked[m.t] = seq
+            continue
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == LIDAR_FRAME:
@@ -73,8 +78,14 @@ def _scans(state: RunState):
             raise RecordingError(f"{path}: {LIDAR_POINTS} at {m.t:.3f} s: {exc}") from None
         ok = np.isfinite(f["intensity"])
         scans.append((m.t, f["xyz"][ok], f["intensity"][ok]))
+        written.append(seq)
     if scans and extr is None:
         raise RecordingError(f"{path}: {TF_STATIC} has no transform {WORLD} -> {LIDAR_FRAME}")
+    # a scan of the tick a marker is stamped with, written before it, shows the world before it (the twin settles
+    # the soil at a capture's instant): it is just before the marker, out of the capture's window
+    for k, ((ts, p, inten), at) in enumerate(zip(scans, written)):
+        if at < marked.get(ts, -1):
+            scans[k] = (float(np.nextafter(ts, -math.inf)), p, inten)
     return extr, scans
 
 

@@ -136,13 +136,19 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
     extr = None
     events: list[tuple[float, str | None, int]] = []   # phase None: a marker that only ends a burst
     clouds: list[tuple[float, np.ndarray]] = []
+    # each marker's and cloud's place in the file: a stamp tied with a marker's is on the side the file puts it
+    # (a streaming camera's frame of the tick a capture is marked on, written before the marker, shows the
+    # world before it)
+    event_at: list[tuple[float, int]] = []
+    cloud_at: list[tuple[float, int]] = []
     info = None
     pro, js_error = ProprioRows(path), None
     skipped: list = []
     # the bucket camera's frames in the same pass: a second pass over the file cost its stage more than its work
     bucket = BucketFrames([], None, None)
-    for m in iter_messages(path, {TF_STATIC, STEREO_POINTS, STEREO_INFO, BUCKET_CAM_POINTS, BUCKET_CAM_INFO,
-                                  *pro.topics}, frozenset(pro.topics - {DIG_EVENTS}), skipped):
+    for seq, m in enumerate(iter_messages(path, {TF_STATIC, STEREO_POINTS, STEREO_INFO, BUCKET_CAM_POINTS,
+                                                 BUCKET_CAM_INFO, *pro.topics}, frozenset(pro.topics - {DIG_EVENTS}),
+                                          skipped)):
         if m.topic == TF_STATIC:
             for tf in m.msg.transforms:
                 if tf.child_frame_id == STEREO_FRAME:
@@ -156,6 +162,7 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
                 bucket.fx = float(m.msg.k[0])
         elif m.topic == DIG_EVENTS:
             events.append((m.t, m.msg.phase if m.msg.phase in (REFERENCE, CAPTURE) else None, int(m.msg.index)))
+            event_at.append((m.t, seq))
             pro.add(m)
         elif m.topic in pro.topics:
             if js_error is None or m.topic != JOINT_STATES:
@@ -168,6 +175,7 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
                 info = m.msg
         else:
             clouds.append((m.t, camera_cloud(m, path, STEREO_POINTS, STEREO_FRAME)))
+            cloud_at.append((m.t, seq))
     if not clouds:
         raise RecordingError(f"{path}: topic {STEREO_POINTS} is missing or empty{_why(status)}")
     if extr is None:
@@ -185,7 +193,8 @@ def read_captures(path: str | Path, status: RecordingStatus | None = None) -> Ca
             if kind is None:
                 continue
             t_next = events[k + 1][0] if k + 1 < len(events) else math.inf
-            burst = [(tc, p) for tc, p in clouds if te <= tc < t_next]
+            end = event_at[k + 1] if k + 1 < len(events) else (math.inf, 0)
+            burst = [(tc, p) for (tc, p), at in zip(clouds, cloud_at) if event_at[k] < at < end]
             if burst:
                 caps.append(Capture(kind, idx, te, np.concatenate([p for _, p in burst]) @ R.T + t, len(burst),
                                     np.array([tc for tc, _ in burst]), np.array([len(p) for _, p in burst])))

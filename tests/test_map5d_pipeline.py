@@ -200,6 +200,32 @@ def test_an_unreadable_lidar_is_a_one_line_note_naming_the_file_and_topic(tmp_pa
         _scans(RunState(path))
 
 
+
+def test_a_scan_stamped_with_a_capture_marker_but_written_before_it_is_before_the_capture(tmp_path):
+    """A scan published on the tick a capture is marked on and written before the marker shows the world before
+    it (the twin settles the soil and empties the bucket at that instant): it is not one of the scans of the
+    capture's window [t, t + map5d_window_s] (map5d._build); the scan written after the marker is."""
+    from perception.contract import CAPTURE, LIDAR_FRAME, WORLD
+    from pipeline.map5d import _scans
+    from pipeline.state import RunState
+    from sim.recording import RecordingWriter
+    xyz = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
+    path = tmp_path / "tie.mcap"
+    w = RecordingWriter(path, {"scenario": "x"})
+    w.tf(0.0, [(WORLD, LIDAR_FRAME, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))], static=True)
+    args = (LIDAR_POINTS, LIDAR_FRAME, xyz, np.full(20, 10.0, np.float32), np.zeros(20, np.uint16),
+            np.zeros(20, np.float32))
+    w.lidar_cloud(2.9, *args)
+    w.lidar_cloud(3.0, *args)            # the tick of the marker, before it
+    w.dig_event(3.0, 0, CAPTURE)
+    w.lidar_cloud(3.0, *args)            # after it
+    w.lidar_cloud(3.1, *args)
+    w.close()
+    _, scans = _scans(RunState(path))
+    ts = [t for t, _, _ in scans]
+    assert len(ts) == 4 and ts[0] < ts[1] < 3.0 == ts[2] < ts[3], ts
+    assert sum(3.0 <= t <= 3.2 for t in ts) == 2
+
 def test_a_level_ground_of_the_same_reflectivity_is_found_by_its_digs_force_index(tmp_path):
     """Natural ground 2 level inside a sand+soil mixture base (both reflect 27, no step between them), one dig in
     each: the intensity makes one segment of both (before: one segment, the mixture, at the base dig's index),

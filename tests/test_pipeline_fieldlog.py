@@ -152,6 +152,34 @@ def test_dig_markers_group_bursts_and_other_phases_end_them(tmp_path):
                                                                                 (CAPTURE, 1, 3, 12)]
 
 
+
+def test_a_cloud_stamped_with_its_marker_but_written_before_it_is_not_the_bursts(tmp_path):
+    """A camera streaming between bursts (scenario stereo mode 'continuous') can publish a frame on the very
+    tick a capture's marker is stamped with, written before the marker: the world before the capture (the
+    twin's h904-like side view, 4 digs in place: its loose heap before it slumped, 0.2-0.3 m over the near
+    rim in 1515 points, and that dig's seen cells 16 mm over the truth on average). Stamps tie, so the file's
+    order says which side of the marker a cloud is on; the burst's own first frame, written after it, stays."""
+    rng = np.random.default_rng(2)
+    log = FieldLog(tmp_path / "t.mcap")
+    log.extrinsic(0.0, np.eye(3), np.zeros(3))
+    pts = lambda n: rng.uniform(-1, 1, (n, 3))
+    log.marker(1.0, 0, REFERENCE)
+    log.cloud(1.0, pts(10))
+    log.cloud(1.1, pts(10))
+    log.marker(2.0, 0, "drag")           # ends the reference's burst
+    log.cloud(3.0, pts(5))               # the stream's frame of the tick the capture is marked on: before it
+    log.marker(3.0, 0, CAPTURE)
+    log.cloud(3.0, pts(6))               # the burst's first frame
+    log.cloud(3.1, pts(7))
+    log.cloud(4.0, pts(8))               # stamped with the next marker, written before it: still this burst's
+    log.marker(4.0, 1, "approach")
+    log.cloud(4.0, pts(9))               # after it: no burst's
+    log.close()
+    caps = read_captures(tmp_path / "t.mcap")
+    assert (caps.reference.frames, len(caps.reference.points)) == (2, 20)
+    assert [(c.index, c.frames, len(c.points)) for c in caps.digs] == [(0, 3, 21)]
+    assert list(caps.digs[0].frame_n) == [6, 7, 8]
+
 def test_extrinsic_is_applied(tmp_path):
     log = write_field_log(tmp_path / "e.mcap", pits=(False,), seed=3)
     caps = read_captures(log)

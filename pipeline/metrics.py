@@ -225,6 +225,7 @@ def occlusion_metrics(state: RunState) -> dict | None:
                self_filter={"removed_points": occ.removed_points,
                             "note": state.captures.self_filter_note if state.captures else None},
                max_hole_cells=state.cfg.max_hole_cells, ray_attribution=state.cfg.ray_attribution,
+               ray_passes=state.cfg.ray_passes if state.cfg.ray_attribution else 0,
                cut_edge_cells=state.cfg.cut_edge_cells, envelope_at_centre=state.cfg.envelope_at_centre,
                older_trench_check=state.cfg.older_trench_check and state.cfg.wall_check,
                rim_check=state.cfg.rim_check and state.cfg.wall_check,

@@ -146,10 +146,12 @@ def _range_sigma(state: RunState, cam: CameraModel, points: np.ndarray) -> np.nd
 
 def seen_points(state: RunState, points: np.ndarray, cam: CameraModel) -> np.ndarray:
     """A capture's (N,3) world points (m), each moved to the column where its ray meets the ground
-    (perception.heightmap.ray_attributed_points; cfg.ray_attribution), from the camera's depth noise."""
+    (perception.heightmap.ray_attributed_points, cfg.ray_passes times; cfg.ray_attribution), from the camera's
+    depth noise."""
     if not state.cfg.ray_attribution or cam.K is None or not len(points):
         return np.asarray(points, float)
-    return ray_attributed_points(points, cam.origin, _range_sigma(state, cam, points), state.region.grid)
+    return ray_attributed_points(points, cam.origin, _range_sigma(state, cam, points), state.region.grid,
+                                 state.cfg.ray_passes)
 
 
 def seen_heights(state: RunState, points: np.ndarray, cam: CameraModel) -> HeightGrid:

@@ -82,6 +82,11 @@ class MonitorConfig:
     stereo_baseline_m: float = 0.12          # the ground camera's stereo baseline, m
     # each stereo point counted in the column its ray meets the ground, not where its depth noise put it
     ray_attribution: bool = True
+    # passes of it, each on the grid the one before attributed: a second one sharpens the step a raised layer
+    # (or a trench's far wall) shows the camera, whose points the first pass still leaves 50-110 mm under its
+    # top a few cells behind it, but costs 3-45 % of the occlusion stage (occlusion.yaml: 0.44 -> 0.50 s a dig,
+    # the target's limit; README, Occlusion)
+    ray_passes: int = 1
     max_hole_cells: int = 25             # cells: 0.01 m2 at 2 cm
     lvdt_noise_m: float = 1e-4           # m, 1 sigma (the LVDTs' datasheet)
     rebuild_from_trajectory: bool = True

@@ -1672,7 +1672,7 @@ def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occ
 
     from perception.heightmap import ray_attributed_heights
     st, m, _ = occlusion_run
-    assert m["occlusion"]["ray_attribution"] is True
+    assert m["occlusion"]["ray_attribution"] is True and m["occlusion"]["ray_passes"] == st.cfg.ray_passes == 1
     cam, pts = st.captures.camera, st.captures.reference.points
     grid = st.region.grid
     d = pts - cam.origin
@@ -1681,9 +1681,13 @@ def test_the_stage_rasterizes_captures_by_ray_attribution_unless_told_not_to(occ
     sigma_z = z ** 2 * st.cfg.stereo_disparity_sigma_px / (cam.K[0, 0] * st.cfg.stereo_baseline_m)
     sigma_r = occ_stage._range_sigma(st, cam, pts)
     assert np.allclose(sigma_r, sigma_z * r / z)          # the depth noise, along the ray
-    want = ray_attributed_heights(pts, cam.origin, sigma_r, grid)
+    want = ray_attributed_heights(pts, cam.origin, sigma_r, grid, st.cfg.ray_passes)
     got = occ_stage.seen_heights(st, pts, cam)
     assert np.array_equal(got.count, want.count)
+    two = SimpleNamespace(cfg=replace(st.cfg, ray_passes=2), region=st.region)
+    assert np.array_equal(occ_stage.seen_heights(two, pts, cam).count,
+                          ray_attributed_heights(pts, cam.origin, sigma_r, grid, 2).count)
+    assert not np.array_equal(occ_stage.seen_heights(two, pts, cam).count, got.count)   # the second pass moves some
     plain = rasterize_heights(pts, grid)
     assert not np.array_equal(got.count, plain.count)    # it moved points on this recording's walls
     off = SimpleNamespace(cfg=replace(st.cfg, ray_attribution=False), region=st.region)
